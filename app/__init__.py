@@ -1,0 +1,1 @@
+"""badgetrack's service: FastAPI app, auth, REST, WebSocket, persistence, alerts and CLI."""

@@ -1,0 +1,201 @@
+"""The relational schema. Alembic migrations in ``migrations/`` create exactly this.
+
+Scale shapes it (10,000 badges, a track point per step): a processed uplink is ONE row of
+``track_chunks`` holding all its points as packed arrays, keyed (badge_id, t_start) so that "one
+badge, one time range" is a single index range scan; on PostgreSQL ``uplinks`` and
+``track_chunks`` are range-partitioned by day (see the migration). The badge row carries the
+latest filter state and position, so ingesting an uplink in order never reads history.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    Date,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+# BIGINT on PostgreSQL, INTEGER (the rowid alias, so it autoincrements) on SQLite.
+BigId = BigInteger().with_variant(Integer(), "sqlite")
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, datetime: DateTime(timezone=True)}
+
+
+class Facility(Base):
+    """A tenant: one customer site with its own local frame, badges, fences, keys and settings."""
+
+    __tablename__ = "facilities"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    # Local-frame origin; NULL until configured or set from the first fix seen.
+    origin_lat: Mapped[float | None] = mapped_column(Float)
+    origin_lon: Mapped[float | None] = mapped_column(Float)
+    origin_alt_m: Mapped[float] = mapped_column(Float, default=0.0)
+    timezone: Mapped[str] = mapped_column(String(64), default="UTC")
+    accuracy_target_m: Mapped[float] = mapped_column(Float, default=10.0)
+    offline_timeout_s: Mapped[int] = mapped_column(Integer, default=900)
+    retention_days: Mapped[int] = mapped_column(Integer, default=90)
+    created_at: Mapped[datetime]
+
+
+class FacilityApplication(Base):
+    """Network-server application id (TTS application_id, ChirpStack applicationId) -> facility."""
+
+    __tablename__ = "facility_applications"
+
+    application_id: Mapped[str] = mapped_column(String(200), primary_key=True)
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+
+
+class ApiKey(Base):
+    """An API key; only a hash of its secret is stored. ``facility_id`` is NULL for operators."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    facility_id: Mapped[int | None] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+    role: Mapped[str] = mapped_column(String(16))  # operator | admin | manager | ingest
+    name: Mapped[str] = mapped_column(String(200))
+    prefix: Mapped[str] = mapped_column(String(16))  # first characters of the secret, to tell keys apart
+    secret_hash: Mapped[str] = mapped_column(String(128), unique=True)  # sha256 hex of the secret
+    created_at: Mapped[datetime]
+    revoked_at: Mapped[datetime | None]
+    last_used_at: Mapped[datetime | None]
+
+
+class Badge(Base):
+    __tablename__ = "badges"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    dev_eui: Mapped[str] = mapped_column(String(16), unique=True)  # lower-case hex
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"), index=True)
+    display_name: Mapped[str | None] = mapped_column(String(200))
+    wearer: Mapped[str | None] = mapped_column(String(200))
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    network: Mapped[str | None] = mapped_column(String(16))
+    application_id: Mapped[str | None] = mapped_column(String(200))
+    first_seen_at: Mapped[datetime]
+    last_uplink_at: Mapped[datetime | None]  # network-server reception time of the newest uplink
+    battery_pct: Mapped[int | None] = mapped_column(Integer)
+    firmware: Mapped[int | None] = mapped_column(Integer)
+    temperature_c: Mapped[int | None] = mapped_column(Integer)
+    last_fix_at: Mapped[datetime | None]
+    # Latest fused position (badge time of the newest track point).
+    position_time: Mapped[datetime | None]
+    position_lat: Mapped[float | None] = mapped_column(Float)
+    position_lon: Mapped[float | None] = mapped_column(Float)
+    position_accuracy_m: Mapped[float | None] = mapped_column(Float)
+    position_heading_deg: Mapped[float | None] = mapped_column(Float)
+    # Filter state after the newest (by badge time) processed uplink, and that badge time.
+    filter_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    filter_time_s: Mapped[float | None] = mapped_column(Float)
+    filter_summary: Mapped[dict[str, Any] | None]
+    downlink_push_url: Mapped[str | None] = mapped_column(Text)
+    downlink_api_key: Mapped[str | None] = mapped_column(Text)
+
+
+class Uplink(Base):
+    """The raw archive: every uplink as received, stored before (and with) its processing result.
+
+    ``day`` (badge day of t0 when the payload decoded, else reception day) is the partition key on
+    PostgreSQL; the dedup key (device + frame counter + payload) is unique within it, and a retry
+    carries the same t0, hence the same day.
+    """
+
+    __tablename__ = "uplinks"
+    __table_args__ = (
+        UniqueConstraint("dedup_key", "day", name="uq_uplinks_dedup_day"),
+        Index("ix_uplinks_badge_t0", "badge_id", "t0"),
+        Index("ix_uplinks_facility_status_received", "facility_id", "status", "received_at"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    day: Mapped[Any] = mapped_column(Date)
+    badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"))
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+    network: Mapped[str] = mapped_column(String(16))
+    received_at: Mapped[datetime]
+    f_cnt: Mapped[int | None] = mapped_column(BigInteger)
+    f_port: Mapped[int | None] = mapped_column(Integer)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+    raw: Mapped[dict[str, Any]]
+    radio: Mapped[dict[str, Any] | None]
+    dedup_key: Mapped[str] = mapped_column(String(64))
+    # processed | decode_error | ignored (not fPort 1) | late (outside the replay window)
+    status: Mapped[str] = mapped_column(String(16))
+    error: Mapped[str | None] = mapped_column(Text)
+    t0: Mapped[int | None] = mapped_column(BigInteger)  # badge time, from the payload
+    t_end: Mapped[float | None] = mapped_column(Float)
+
+
+class TrackChunk(Base):
+    """The fused track points one processed uplink produced, as packed little-endian arrays.
+
+    ``state_after`` is the filter checkpoint after this uplink: a late uplink rewinds to the last
+    chunk ending before it and replays from there.
+    """
+
+    __tablename__ = "track_chunks"
+    __table_args__ = (Index("ix_track_chunks_t_start", "t_start"),)
+
+    badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"), primary_key=True)
+    t_start: Mapped[datetime] = mapped_column(primary_key=True)  # badge time of the uplink's t0
+    uplink_id: Mapped[int] = mapped_column(BigInteger, primary_key=True)
+    t_end: Mapped[datetime]
+    n_points: Mapped[int] = mapped_column(Integer)
+    time_s: Mapped[bytes] = mapped_column(LargeBinary)  # float64 Unix seconds
+    lat_deg: Mapped[bytes] = mapped_column(LargeBinary)  # float64
+    lon_deg: Mapped[bytes] = mapped_column(LargeBinary)  # float64
+    heading_deg: Mapped[bytes] = mapped_column(LargeBinary)  # float32
+    accuracy_m: Mapped[bytes] = mapped_column(LargeBinary)  # float32, 95 % circle radius
+    state_after: Mapped[bytes] = mapped_column(LargeBinary)
+    events: Mapped[dict[str, Any] | None]  # gaps, fixes accepted/rejected, re-initialisations
+
+
+class NetworkEventRecord(Base):
+    """Non-uplink network-server events (joins, acks, status, logs), kept for inspection."""
+
+    __tablename__ = "network_events"
+    __table_args__ = (Index("ix_network_events_dev_eui_received", "dev_eui", "received_at"),)
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    network: Mapped[str] = mapped_column(String(16))
+    event: Mapped[str] = mapped_column(String(32))
+    dev_eui: Mapped[str | None] = mapped_column(String(16))
+    facility_id: Mapped[int | None] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+    received_at: Mapped[datetime]
+    raw: Mapped[dict[str, Any]]
+
+
+class AuditEntry(Base):
+    """Who read whose location, and when (tracks, positions): personal data under LGPD/GDPR."""
+
+    __tablename__ = "audit_log"
+    __table_args__ = (Index("ix_audit_log_facility_at", "facility_id", "at"),)
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    at: Mapped[datetime]
+    key_id: Mapped[int | None] = mapped_column(Integer)
+    facility_id: Mapped[int | None] = mapped_column(Integer)
+    action: Mapped[str] = mapped_column(String(32))  # track | positions | ...
+    badge: Mapped[str | None] = mapped_column(String(16))
+    range_start: Mapped[datetime | None]
+    range_end: Mapped[datetime | None]
+    detail: Mapped[dict[str, Any] | None]

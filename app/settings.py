@@ -1,0 +1,64 @@
+"""The one typed settings object, read from the environment (and a ``.env`` file if present).
+
+Names are those of ``shared/CONTRACT.md``; everything else is prefixed ``BADGETRACK_``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Annotated
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_file=".env", env_file_encoding="utf-8", extra="ignore")
+
+    database_url: str = Field(default="sqlite:///./badgetrack.db", alias="DATABASE_URL")
+    operator_token: str | None = Field(default=None, alias="BADGETRACK_OPERATOR_TOKEN")
+    admin_token: str | None = Field(default=None, alias="BADGETRACK_ADMIN_TOKEN")
+    ingest_token: str | None = Field(default=None, alias="BADGETRACK_INGEST_TOKEN")
+    # "lat,lon" of the default facility's local-frame origin; None = first fix seen.
+    origin: Annotated[tuple[float, float] | None, NoDecode] = Field(default=None, alias="BADGETRACK_ORIGIN")
+    # "app-id=facility-name,app-id2=facility-name2": network-server application -> facility.
+    applications: Annotated[dict[str, str], NoDecode] = Field(default_factory=dict, alias="BADGETRACK_APPLICATIONS")
+    default_facility_name: str = Field(default="default", alias="BADGETRACK_DEFAULT_FACILITY")
+    # Late uplinks older than this (badge time, behind the newest processed) are archived but not
+    # replayed into the track.
+    replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
+    retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
+    log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
+
+    @field_validator("origin", mode="before")
+    @classmethod
+    def _parse_origin(cls, value: object) -> object:
+        if isinstance(value, str):
+            if not value.strip():
+                return None
+            parts = value.split(",")
+            if len(parts) != 2:
+                raise ValueError("BADGETRACK_ORIGIN must be 'lat,lon'")
+            lat, lon = (float(part) for part in parts)
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                raise ValueError("BADGETRACK_ORIGIN out of range")
+            return (lat, lon)
+        return value
+
+    @field_validator("applications", mode="before")
+    @classmethod
+    def _parse_applications(cls, value: object) -> object:
+        if isinstance(value, str):
+            mapping: dict[str, str] = {}
+            for item in filter(None, (part.strip() for part in value.split(","))):
+                application_id, sep, facility = item.partition("=")
+                if not sep or not application_id.strip() or not facility.strip():
+                    raise ValueError("BADGETRACK_APPLICATIONS must be 'app-id=facility,...'")
+                mapping[application_id.strip()] = facility.strip()
+            return mapping
+        return value
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

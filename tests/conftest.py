@@ -1,0 +1,60 @@
+"""Shared fixtures: a fresh, migrated database on SQLite and (where configured) PostgreSQL.
+
+``TEST_DATABASE_URL`` points at a PostgreSQL server (CI sets it, see ``.ci/run``); each test that
+asks for ``database_url`` gets a database of its own there, created from that URL and dropped
+afterwards. Without it the PostgreSQL variant is skipped, except under CI, where that is an error.
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+BACKENDS = ["sqlite", "postgresql"]
+
+
+def _postgres_admin_url() -> str | None:
+    url = os.environ.get("TEST_DATABASE_URL")
+    if not url and os.environ.get("CI"):
+        raise RuntimeError("CI must set TEST_DATABASE_URL: the suite runs against PostgreSQL too")
+    return url
+
+
+def _fresh_postgres_database(admin_url: str) -> Iterator[str]:
+    name = f"bt_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with admin.connect() as connection:
+            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+
+@pytest.fixture(params=BACKENDS)
+def empty_database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A URL of an empty database of each backend (no schema yet)."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'badgetrack.db'}"
+        return
+    admin_url = _postgres_admin_url()
+    if admin_url is None:
+        pytest.skip("TEST_DATABASE_URL not set: PostgreSQL variant skipped outside CI")
+    yield from _fresh_postgres_database(admin_url)
+
+
+@pytest.fixture
+def database_url(empty_database_url: str) -> str:
+    """A URL of a fresh database of each backend, migrated to the newest schema."""
+    from app.db.migrate import upgrade
+
+    upgrade(empty_database_url)
+    return empty_database_url
