@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
-from sqlalchemy import Engine, create_engine, event
+from typing import Any
+
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
+
+# Execution option: begin SQLite transactions with BEGIN IMMEDIATE (take the writer lock up front).
+SQLITE_IMMEDIATE = "badgetrack_sqlite_immediate"
 
 
 def make_engine(database_url: str) -> Engine:
@@ -11,7 +16,10 @@ def make_engine(database_url: str) -> Engine:
         engine = create_engine(database_url, connect_args={"check_same_thread": False, "timeout": 30})
 
         @event.listens_for(engine, "connect")
-        def _sqlite_pragmas(dbapi_connection, _record) -> None:  # type: ignore[no-untyped-def]
+        def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+            # pysqlite's own implicit BEGIN is disabled, SQLAlchemy's "begin" event below emits it
+            # (the recipe of SQLAlchemy's pysqlite docs), so that writers can ask for IMMEDIATE.
+            dbapi_connection.isolation_level = None
             # WAL: readers do not block the ingest writer; foreign keys are off by default in SQLite.
             cursor = dbapi_connection.cursor()
             cursor.execute("PRAGMA journal_mode=WAL")
@@ -19,8 +27,26 @@ def make_engine(database_url: str) -> Engine:
             cursor.execute("PRAGMA foreign_keys=ON")
             cursor.close()
 
+        @event.listens_for(engine, "begin")
+        def _sqlite_begin(connection: Connection) -> None:
+            # A deferred transaction that reads and then writes can fail with SQLITE_BUSY at once
+            # (no busy wait) when another writer got there first; IMMEDIATE waits for the lock.
+            immediate = connection.get_execution_options().get(SQLITE_IMMEDIATE, False)
+            connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
         return engine
     return create_engine(database_url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+
+
+def writer_engine(engine: Engine) -> Engine:
+    """The same engine (same pool) whose transactions take SQLite's writer lock at BEGIN.
+
+    For read-modify-write transactions (the ingest pipeline). No effect on PostgreSQL, where row
+    locks serialise per badge instead.
+    """
+    if engine.dialect.name != "sqlite":
+        return engine
+    return engine.execution_options(**{SQLITE_IMMEDIATE: True})
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

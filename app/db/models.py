@@ -9,7 +9,7 @@ latest filter state and position, so ingesting an uplink in order never reads hi
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import date, datetime, timezone
 from typing import Any
 
 from sqlalchemy import (
@@ -27,14 +27,59 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
+from sqlalchemy import text as sql_text
+from sqlalchemy.engine import Dialect
+from sqlalchemy.engine.default import DefaultExecutionContext
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy.types import TypeDecorator
 
 # BIGINT on PostgreSQL, INTEGER (the rowid alias, so it autoincrements) on SQLite.
 BigId = BigInteger().with_variant(Integer(), "sqlite")
 
 
+class UtcDateTime(TypeDecorator[datetime]):
+    """``timestamptz`` on PostgreSQL; on SQLite (no time zones) stored as UTC, read back aware.
+
+    SQLAlchemy's SQLite DateTime drops the offset and returns naive values; comparing those with
+    aware ones raises, and a non-UTC value would sort wrongly as text. So every value is converted
+    to UTC on the way in (naive input is taken as UTC) and tagged UTC on the way out.
+    """
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=timezone.utc)
+        value = value.astimezone(timezone.utc)
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=timezone.utc)
+        return value.astimezone(timezone.utc)
+
+
 class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON, datetime: DateTime(timezone=True)}
+    type_annotation_map = {dict[str, Any]: JSON, datetime: UtcDateTime()}
+
+
+def _next_uplink_id(context: DefaultExecutionContext) -> int:
+    """Primary-key value for a new ``uplinks`` row.
+
+    The PK is (id, day) because PostgreSQL requires the partition key in it; a composite key has no
+    implicit autoincrement on SQLite, so there the id is max + 1, which is race-free because every
+    writing transaction on SQLite holds the database's single writer lock (BEGIN IMMEDIATE, see
+    ``app.db.engine``). On PostgreSQL it comes from the BIGSERIAL sequence.
+    """
+    if context.dialect.name == "postgresql":
+        return int(context.connection.execute(sql_text("SELECT nextval('uplinks_id_seq')")).scalar_one())
+    value = context.connection.execute(sql_text("SELECT coalesce(max(id), 0) + 1 FROM uplinks")).scalar_one()
+    return int(value)
 
 
 class Facility(Base):
@@ -124,10 +169,15 @@ class Uplink(Base):
         UniqueConstraint("dedup_key", "day", name="uq_uplinks_dedup_day"),
         Index("ix_uplinks_badge_t0", "badge_id", "t0"),
         Index("ix_uplinks_facility_status_received", "facility_id", "status", "received_at"),
+        # PostgreSQL: one partition per day, created on demand (app.db.partitions); retention drops
+        # whole partitions. Ignored by SQLite.
+        {"postgresql_partition_by": "RANGE (day)"},
     )
 
-    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
-    day: Mapped[Any] = mapped_column(Date)
+    # Always given by _next_uplink_id (the migration makes it BIGSERIAL on PostgreSQL; SQLite has
+    # no autoincrement for composite keys, hence autoincrement=False here: create_all works on both).
+    id: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False, default=_next_uplink_id)
+    day: Mapped[date] = mapped_column(Date, primary_key=True)
     badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"))
     facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
     network: Mapped[str] = mapped_column(String(16))
@@ -153,7 +203,11 @@ class TrackChunk(Base):
     """
 
     __tablename__ = "track_chunks"
-    __table_args__ = (Index("ix_track_chunks_t_start", "t_start"),)
+    __table_args__ = (
+        # "all badges at an instant"; "one badge, one range" is the primary key.
+        Index("ix_track_chunks_t_start", "t_start"),
+        {"postgresql_partition_by": "RANGE (t_start)"},
+    )
 
     badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"), primary_key=True)
     t_start: Mapped[datetime] = mapped_column(primary_key=True)  # badge time of the uplink's t0
