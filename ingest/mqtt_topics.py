@@ -1,0 +1,89 @@
+"""MQTT topics of the network servers' integrations: which messages are ours, and their parsers.
+
+- ChirpStack v4: ``application/{applicationId}/device/{devEui}/event/{event}``, the same JSON
+  bodies as its HTTP integration (:func:`ingest.chirpstack.parse_chirpstack`).
+- The Things Stack v3: ``v3/{application-id}[@{tenant-id}]/devices/{device-id}/{message}`` with
+  ``{message}`` one of ``up``, ``join``, ``down/queued|sent|ack|nack|failed``, ``service/data``,
+  ``location/solved``..., the same ``ApplicationUp`` JSON as its webhooks
+  (:func:`ingest.ttn.parse_ttn`).
+
+Anything else (including the ``command/down`` and ``down/push`` topics the backend itself
+publishes to) is not ours and yields ``None``; a bad payload on one of our topics is a
+:class:`MessageError`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from datetime import datetime
+from typing import Final
+
+from ingest.chirpstack import parse_chirpstack
+from ingest.messages import MessageError, NetworkEvent, NetworkUplink
+from ingest.ttn import parse_ttn
+
+CHIRPSTACK_TOPIC: Final = re.compile(
+    r"application/(?P<application_id>[^/]+)/device/(?P<dev_eui>[^/]+)/event/(?P<event>[^/]+)"
+)
+TTS_TOPIC: Final = re.compile(
+    r"v3/(?P<application_id>[^/@]+)(?:@(?P<tenant_id>[^/]+))?/devices/(?P<device_id>[^/]+)/"
+    r"(?P<message>.+)"
+)
+#: TTS MQTT message suffixes the backend subscribes to (all upstream ``ApplicationUp`` kinds).
+TTS_UPSTREAM: Final = frozenset(
+    {
+        "up",
+        "up/normalized",
+        "join",
+        "down/queued",
+        "down/sent",
+        "down/ack",
+        "down/nack",
+        "down/failed",
+        "down/queue/invalidated",
+        "service/data",
+        "location/solved",
+    }
+)
+
+#: Subscription filters for the MQTT loop (``app.mqtt``).
+CHIRPSTACK_SUBSCRIPTION: Final = "application/+/device/+/event/+"
+TTS_SUBSCRIPTION: Final = "v3/+/devices/+/#"
+
+
+def _json_object(payload: bytes, topic: str) -> dict:
+    try:
+        body = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise MessageError(f"payload on {topic} is not JSON: {error}") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"payload on {topic} must be a JSON object, not {type(body).__name__}")
+    return body
+
+
+def parse_mqtt(
+    topic: str, payload: bytes, *, now: datetime | None = None
+) -> NetworkUplink | NetworkEvent | None:
+    """Parse one MQTT message; ``None`` when the topic is not a network-server event topic."""
+    match = CHIRPSTACK_TOPIC.fullmatch(topic)
+    if match is not None:
+        body = _json_object(payload, topic)
+        message = parse_chirpstack(match["event"], body, now=now)
+        if message.dev_eui is not None and message.dev_eui != match["dev_eui"].lower():
+            raise MessageError(
+                f"deviceInfo.devEui {message.dev_eui} does not match the topic's {match['dev_eui']}"
+            )
+        return message
+    match = TTS_TOPIC.fullmatch(topic)
+    if match is not None and match["message"] in TTS_UPSTREAM:
+        body = _json_object(payload, topic)
+        message = parse_ttn(body, {}, now=now)
+        ids = body.get("end_device_ids", {})
+        if ids.get("device_id") is not None and ids["device_id"] != match["device_id"]:
+            raise MessageError(
+                f"end_device_ids.device_id {ids['device_id']!r} does not match the topic's "
+                f"{match['device_id']!r}"
+            )
+        return message
+    return None

@@ -1,0 +1,178 @@
+"""The Things Stack v3 webhook bodies: the shared example, omitted fields, other messages, bad bodies."""
+
+from __future__ import annotations
+
+import base64
+import copy
+from datetime import datetime, timezone
+from typing import Any
+
+import pytest
+
+from ingest.codec import decode_uplink
+from ingest.messages import DownlinkTarget, MessageError, NetworkEvent, NetworkUplink
+from ingest.ttn import parse_ttn
+
+from .vectors import example
+
+EXAMPLE = example("tts-uplink-webhook.json")
+
+
+def _body() -> dict[str, Any]:
+    return copy.deepcopy(EXAMPLE["body"])
+
+
+def test_shared_example() -> None:
+    message = parse_ttn(_body(), EXAMPLE["headers"])
+    assert isinstance(message, NetworkUplink)
+    assert message.network == "ttn"
+    assert message.dev_eui == "0004a30b001c0530"
+    assert message.application_id == "site-badges"
+    assert message.device_name == "badge-1c0530"
+    assert message.f_cnt == 42 and message.f_port == 1
+    assert message.payload == base64.b64decode(EXAMPLE["body"]["uplink_message"]["frm_payload"])
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)
+    assert message.raw == EXAMPLE["body"]
+    assert message.downlink == DownlinkTarget(
+        push_url=EXAMPLE["headers"]["X-Downlink-Push"], api_key=EXAMPLE["headers"]["X-Downlink-Apikey"]
+    )
+    assert message.radio["rssi_dbm"] == -97 and message.radio["snr_db"] == 7.25
+    assert message.radio["gateway_count"] == 1 and message.radio["data_rate"] == "SF9BW125"
+    assert message.radio["frequency_hz"] == 916800000
+    uplink = decode_uplink(message.payload)  # the example carries segments, a fix and a status
+    assert len(uplink.segments) == 2 and uplink.fix is not None and uplink.status is not None
+
+
+def test_headers_case_insensitive_and_optional() -> None:
+    headers = {"x-downlink-push": "https://tts.example/push", "X-DOWNLINK-APIKEY": "NNSXS.KEY"}
+    message = parse_ttn(_body(), headers)
+    assert message.downlink == DownlinkTarget("https://tts.example/push", "NNSXS.KEY")
+    assert parse_ttn(_body(), {}).downlink is None
+    assert parse_ttn(_body(), {"X-Downlink-Push": "https://tts.example/push"}).downlink == DownlinkTarget(
+        "https://tts.example/push", None
+    )
+
+
+def test_omitted_fields() -> None:
+    body = _body()
+    message_fields = body["uplink_message"]
+    for key in ("f_cnt", "frm_payload", "rx_metadata", "settings", "received_at"):
+        del message_fields[key]
+    body["end_device_ids"]["dev_eui"] = "0004a30b001c0530"
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkUplink)
+    assert message.f_cnt is None  # TTS omits f_cnt == 0
+    assert message.payload == b""
+    assert message.radio == {}
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)  # top-level
+    del body["received_at"]
+    fallback = datetime(2030, 1, 1, tzinfo=timezone.utc)
+    assert parse_ttn(body, {}, now=fallback).received_at == fallback
+    del body["end_device_ids"]["application_ids"]
+    assert parse_ttn(body, {}).application_id is None
+
+
+def test_mac_only_frame_has_no_port() -> None:
+    body = _body()
+    del body["uplink_message"]["f_port"], body["uplink_message"]["frm_payload"]
+    message = parse_ttn(body, {})
+    assert message.f_port is None and message.payload == b""
+
+
+def test_extra_fields_ignored_and_best_radio() -> None:
+    body = _body()
+    body["brand_new_field"] = {"x": 1}
+    body["uplink_message"]["decoded_payload"] = {"anything": True}
+    body["uplink_message"]["rx_metadata"].append(
+        {"gateway_ids": {"gateway_id": "gw-2"}, "rssi": -80, "snr": -2.5}
+    )
+    body["uplink_message"]["rx_metadata"].append({"gateway_ids": {"gateway_id": "gw-3"}, "snr": 9})
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkUplink)
+    assert message.radio["rssi_dbm"] == -80 and message.radio["snr_db"] == 9
+    assert message.radio["gateway_count"] == 3
+    assert message.radio["gateway_ids"] == ["gw-quay-3", "gw-2", "gw-3"]
+
+
+def test_nanosecond_and_offset_times() -> None:
+    body = _body()
+    body["uplink_message"]["received_at"] = "2025-12-12T13:00:11.123456789+01:00"
+    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, 123456, tzinfo=timezone.utc)
+    body["uplink_message"]["received_at"] = "2025-12-12T12:00:11Z"
+    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, tzinfo=timezone.utc)
+
+
+@pytest.mark.parametrize(
+    "field",
+    [
+        "join_accept",
+        "downlink_ack",
+        "downlink_nack",
+        "downlink_sent",
+        "downlink_failed",
+        "downlink_queued",
+        "location_solved",
+        "service_data",
+        "uplink_normalized",
+        "some_future_message",
+    ],
+)
+def test_other_messages_are_events(field: str) -> None:
+    body = _body()
+    del body["uplink_message"]
+    body[field] = {"session_key_id": "AXA50tHUGUucuzS/bCGMNw==", "received_at": "2025-12-12T12:00:00Z"}
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkEvent)
+    assert message.event == field and message.network == "ttn"
+    assert message.dev_eui == "0004a30b001c0530" and message.application_id == "site-badges"
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)
+
+
+def test_event_without_dev_eui() -> None:
+    body = _body()
+    del body["uplink_message"], body["end_device_ids"]["dev_eui"]
+    body["downlink_queued"] = {"f_port": 2, "frm_payload": "AQDw"}
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkEvent) and message.dev_eui is None
+
+
+def _mutated(change: Any) -> object:
+    body = _body()
+    result = change(body)
+    return body if result is None else result
+
+
+@pytest.mark.parametrize(
+    ("make_body", "reason"),
+    [
+        (lambda b: [b], "body must be a JSON object, not list"),
+        (lambda b: "uplink", "body must be a JSON object, not str"),
+        (lambda b: 42, "body must be a JSON object, not int"),
+        (lambda b: b.pop("end_device_ids") and b, "end_device_ids missing"),
+        (lambda b: b.update(end_device_ids="x"), "end_device_ids must be an object"),
+        (lambda b: b["end_device_ids"].pop("dev_eui") and b, "end_device_ids.dev_eui missing"),
+        (lambda b: b["end_device_ids"].update(dev_eui="0004A30B001C05"), "16 hex digits"),
+        (lambda b: b["end_device_ids"].update(dev_eui="0004A30B001C05ZZ"), "16 hex digits"),
+        (lambda b: b["end_device_ids"].update(dev_eui=1234), "must be a string"),
+        (lambda b: b["end_device_ids"].update(device_id=7), "end_device_ids.device_id must be a string"),
+        (lambda b: b["end_device_ids"].update(application_ids=["a"]), "application_ids must be an object"),
+        (lambda b: b.pop("uplink_message") and b, "no message field"),
+        (lambda b: b.update(uplink_message="FWk8"), "uplink_message must be an object"),
+        (lambda b: b["uplink_message"].update(frm_payload="not base64!"), "frm_payload is not valid base64"),
+        (lambda b: b["uplink_message"].update(frm_payload="FWk8A"), "frm_payload is not valid base64"),
+        (lambda b: b["uplink_message"].update(frm_payload=[1, 2]), "frm_payload must be a base64 string"),
+        (lambda b: b["uplink_message"].update(f_cnt="forty-two"), "f_cnt must be an integer"),
+        (lambda b: b["uplink_message"].update(f_cnt=4.2), "f_cnt must be an integer"),
+        (lambda b: b["uplink_message"].update(f_cnt=True), "f_cnt must be an integer"),
+        (lambda b: b["uplink_message"].update(f_cnt=-1), "f_cnt -1 out of range"),
+        (lambda b: b["uplink_message"].update(f_port=256), "f_port 256 out of range"),
+        (lambda b: b["uplink_message"].update(received_at="yesterday"), "not an RFC 3339 timestamp"),
+        (lambda b: b["uplink_message"].update(received_at="2025-12-12T12:00:11"), "not an RFC 3339"),
+        (lambda b: b["uplink_message"].update(received_at="2025-13-12T12:00:11Z"), "not a valid time"),
+        (lambda b: b["uplink_message"].update(received_at=1765540800), "must be an RFC 3339 string"),
+    ],
+)
+def test_bad_bodies(make_body: Any, reason: str) -> None:
+    with pytest.raises(MessageError) as caught:
+        parse_ttn(_mutated(make_body), EXAMPLE["headers"])
+    assert reason in str(caught.value)
