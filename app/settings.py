@@ -28,6 +28,8 @@ class Settings(BaseSettings):
     # replayed into the track.
     replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
+    # How often the retention job (app/retention.py) purges expired data; 0 disables it.
+    retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
 
     @field_validator("origin", mode="before")

@@ -1,0 +1,52 @@
+"""The access audit log: who (API key) read whose location (badge, range), and when.
+
+Worker locations are personal data (LGPD, GDPR); every read of a track or of positions is
+recorded *before* the data is sent, in its own committed transaction, so that a read whose
+response is interrupted is still on record.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.auth import Principal
+from app.db.models import AuditEntry
+
+log = logging.getLogger(__name__)
+
+
+def record_access(
+    session_factory: sessionmaker[Session],
+    principal: Principal,
+    *,
+    action: str,
+    facility_id: int | None,
+    badge: str | None = None,
+    range_start: datetime | None = None,
+    range_end: datetime | None = None,
+    detail: dict[str, Any] | None = None,
+) -> int:
+    """Write one audit entry and commit; returns its id. ``facility_id`` is the data's facility."""
+    entry = AuditEntry(
+        at=datetime.now(UTC),
+        key_id=principal.key_id,
+        facility_id=facility_id,
+        action=action,
+        badge=badge,
+        range_start=range_start,
+        range_end=range_end,
+        detail=detail,
+    )
+    with session_factory() as session:
+        session.add(entry)
+        session.commit()
+        entry_id = int(entry.id)
+    log.info(
+        "audit %s by key %s (%s) badge=%s", action, principal.key_id, principal.role, badge,
+        extra={"audit_id": entry_id, "facility_id": facility_id},
+    )
+    return entry_id

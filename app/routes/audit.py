@@ -1,0 +1,74 @@
+"""``/audit``: the access log of location reads (admins: their facility; operators: all)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query
+from pydantic import BaseModel, Field
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal, facility_scope, require_role
+from app.db.models import AuditEntry
+from app.routes.badges import DEV_EUI_PATTERN
+from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.timeutil import as_utc
+
+router = APIRouter(tags=["audit"], responses=AUTH_ERRORS)
+
+
+class AuditOut(BaseModel):
+    id: int = Field(examples=[99])
+    at: datetime = Field(description="when the read happened")
+    key_id: int | None = Field(description="the API key that read", examples=[7])
+    facility_id: int | None = Field(description="facility of the data read (null: every facility)", examples=[1])
+    action: str = Field(examples=["track"])
+    badge: str | None = Field(default=None, examples=["70b3d57ed0001a2b"])
+    range_start: datetime | None = None
+    range_end: datetime | None = None
+    detail: dict[str, Any] | None = Field(default=None, examples=[{"format": "gpx", "smooth": False}])
+
+
+class AuditPage(BaseModel):
+    items: list[AuditOut]
+    next_cursor: int | None = Field(description="pass as `cursor` for the next (older) page; null at the end")
+
+
+@router.get("/audit", response_model=AuditPage, responses=error_responses(404, 422), summary="Audit log, newest first")
+def list_audit(
+    principal: Annotated[Principal, Depends(require_role("admin"))],
+    session: Annotated[Session, Depends(get_session)],
+    badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN)] = None,
+    action: Annotated[str | None, Query(max_length=32, examples=["track"])] = None,
+    key: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="only reads by this key")] = None,
+    since: Annotated[datetime | None, Query()] = None,
+    facility: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="operators: only this facility")] = None,
+    cursor: Annotated[int | None, Query(ge=0, le=2**62)] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> AuditPage:
+    query = select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit + 1)
+    scope = facility_scope(principal, facility)
+    if scope is not None:
+        query = query.where(AuditEntry.facility_id == scope)
+    if badge is not None:
+        query = query.where(AuditEntry.badge == badge.lower())
+    if action is not None:
+        query = query.where(AuditEntry.action == action)
+    if key is not None:
+        query = query.where(AuditEntry.key_id == key)
+    if since is not None:
+        query = query.where(AuditEntry.at >= as_utc(since))
+    if cursor is not None:
+        query = query.where(AuditEntry.id < cursor)
+    rows = list(session.scalars(query))
+    items = [
+        AuditOut(
+            id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,  # type: ignore[arg-type]
+            action=entry.action, badge=entry.badge, range_start=as_utc(entry.range_start),
+            range_end=as_utc(entry.range_end), detail=entry.detail,
+        )
+        for entry in rows[:limit]
+    ]
+    return AuditPage(items=items, next_cursor=items[-1].id if len(rows) > limit else None)

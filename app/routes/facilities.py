@@ -1,0 +1,302 @@
+"""``/facilities``: the tenants of the deployment. Operators create, change and delete them;
+a facility's own admins and managers may read their facility (origin, time zone, settings)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from functools import lru_cache
+from typing import Annotated
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError, available_timezones
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response, status
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from sqlalchemy import delete, exists, select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal, facility_scope, require_role
+from app.db.models import Badge, Facility, FacilityApplication
+from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.timeutil import as_utc
+
+router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
+
+FacilityId = Annotated[int, Path(ge=1, le=2**31 - 1, description="facility id")]
+
+
+class Origin(BaseModel):
+    """Origin of the facility's local north-east-down frame."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    lat: float = Field(ge=-90.0, le=90.0, examples=[-23.5614])
+    lon: float = Field(ge=-180.0, le=180.0, examples=[-46.6559])
+
+
+@lru_cache(maxsize=1)
+def _known_timezones() -> frozenset[str]:
+    return frozenset(available_timezones()) | {"UTC"}
+
+
+def _check_timezone(value: str | None) -> str | None:
+    if value is None:
+        return None
+    try:
+        if value not in _known_timezones():
+            raise ZoneInfoNotFoundError(value)
+        ZoneInfo(value)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ValueError(f"unknown time zone {value!r} (an IANA name such as 'America/Sao_Paulo')") from None
+    return value
+
+
+def _check_applications(value: list[str] | None) -> list[str] | None:
+    if value is None:
+        return None
+    cleaned = [item.strip() for item in value]
+    if any(not item for item in cleaned):
+        raise ValueError("application ids must not be empty")
+    if len(set(cleaned)) != len(cleaned):
+        raise ValueError("application ids must be unique")
+    return cleaned
+
+
+class FacilityBase(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    origin: Origin | None = Field(default=None, description="null = set from the first GNSS fix")
+    timezone: str = Field(default="UTC", max_length=64, examples=["America/Sao_Paulo"])
+    accuracy_target_m: float = Field(default=10.0, gt=0.0, le=10_000.0, examples=[10.0])
+    offline_timeout_s: int = Field(default=900, ge=1, le=30 * 86400, examples=[900])
+    retention_days: int = Field(default=90, ge=1, le=36500, description="raw uplinks and tracks kept this long")
+    applications: list[Annotated[str, Field(min_length=1, max_length=200)]] = Field(
+        default_factory=list, max_length=1000, description="network-server application ids mapped to this facility",
+        examples=[["warehouse-badges"]],
+    )
+
+    @field_validator("timezone")
+    @classmethod
+    def _valid_timezone(cls, value: str | None) -> str | None:
+        return _check_timezone(value)
+
+    @field_validator("applications")
+    @classmethod
+    def _valid_applications(cls, value: list[str] | None) -> list[str] | None:
+        return _check_applications(value)
+
+
+class FacilityCreate(FacilityBase):
+    name: str = Field(min_length=1, max_length=200, pattern=r"\S", examples=["sao-paulo-dc"])
+    retention_days: int | None = Field(  # type: ignore[assignment]
+        default=None, ge=1, le=36500, description="null = the deployment default (BADGETRACK_RETENTION_DAYS)"
+    )
+
+
+class FacilityUpdate(BaseModel):
+    """Fields left out stay as they are."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = Field(default=None, min_length=1, max_length=200, pattern=r"\S")
+    origin: Origin | None = None
+    timezone: str | None = Field(default=None, max_length=64)
+    accuracy_target_m: float | None = Field(default=None, gt=0.0, le=10_000.0)
+    offline_timeout_s: int | None = Field(default=None, ge=1, le=30 * 86400)
+    retention_days: int | None = Field(default=None, ge=1, le=36500)
+    applications: list[Annotated[str, Field(min_length=1, max_length=200)]] | None = Field(default=None, max_length=1000)
+
+    @field_validator("timezone")
+    @classmethod
+    def _valid_timezone(cls, value: str | None) -> str | None:
+        return _check_timezone(value)
+
+    @field_validator("applications")
+    @classmethod
+    def _valid_applications(cls, value: list[str] | None) -> list[str] | None:
+        return _check_applications(value)
+
+
+class FacilityOut(FacilityBase):
+    model_config = ConfigDict(extra="ignore")
+
+    id: int = Field(examples=[1])
+    name: str = Field(examples=["sao-paulo-dc"])
+    created_at: datetime
+    badges: int = Field(description="badges in this facility", examples=[120])
+
+
+def _conflict(detail: str) -> HTTPException:
+    return HTTPException(status_code=status.HTTP_409_CONFLICT, detail=detail)
+
+
+def facility_out(session: Session, facility: Facility) -> FacilityOut:
+    applications = list(
+        session.scalars(
+            select(FacilityApplication.application_id)
+            .where(FacilityApplication.facility_id == facility.id)
+            .order_by(FacilityApplication.application_id)
+        )
+    )
+    badge_count = len(list(session.scalars(select(Badge.id).where(Badge.facility_id == facility.id))))
+    origin = None
+    if facility.origin_lat is not None and facility.origin_lon is not None:
+        origin = Origin(lat=facility.origin_lat, lon=facility.origin_lon)
+    return FacilityOut(
+        id=facility.id,
+        name=facility.name,
+        origin=origin,
+        timezone=facility.timezone,
+        accuracy_target_m=facility.accuracy_target_m,
+        offline_timeout_s=facility.offline_timeout_s,
+        retention_days=facility.retention_days,
+        applications=applications,
+        created_at=as_utc(facility.created_at),  # type: ignore[arg-type]
+        badges=badge_count,
+    )
+
+
+def _get_visible(session: Session, principal: Principal, facility_id: int) -> Facility:
+    facility_scope(principal, facility_id)  # 404 for another facility's key
+    facility = session.get(Facility, facility_id)
+    if facility is None:
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="facility not found")
+    return facility
+
+
+def _name_taken(session: Session, name: str, except_id: int | None = None) -> bool:
+    query = select(Facility.id).where(Facility.name == name)
+    if except_id is not None:
+        query = query.where(Facility.id != except_id)
+    return session.scalars(query).first() is not None
+
+
+def _set_applications(session: Session, facility_id: int, applications: list[str]) -> None:
+    taken = session.scalars(
+        select(FacilityApplication).where(
+            FacilityApplication.application_id.in_(applications), FacilityApplication.facility_id != facility_id
+        )
+    ).first()
+    if taken is not None:
+        raise _conflict(f"application {taken.application_id!r} already belongs to facility {taken.facility_id}")
+    session.execute(delete(FacilityApplication).where(FacilityApplication.facility_id == facility_id))
+    session.add_all(FacilityApplication(application_id=item, facility_id=facility_id) for item in applications)
+
+
+@router.get("/facilities", response_model=list[FacilityOut], responses=error_responses(422), summary="List facilities")
+def list_facilities(
+    principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
+    session: Annotated[Session, Depends(get_session)],
+    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+    offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
+) -> list[FacilityOut]:
+    query = select(Facility).order_by(Facility.id).limit(limit).offset(offset)
+    scope = facility_scope(principal)
+    if scope is not None:
+        query = query.where(Facility.id == scope)
+    return [facility_out(session, facility) for facility in session.scalars(query)]
+
+
+@router.post(
+    "/facilities",
+    response_model=FacilityOut,
+    status_code=status.HTTP_201_CREATED,
+    responses=error_responses(409, 422),
+    summary="Create a facility (operator)",
+)
+def create_facility(
+    request: Request,
+    body: FacilityCreate,
+    principal: Annotated[Principal, Depends(require_role(operator=True))],
+    session: Annotated[Session, Depends(get_session)],
+) -> FacilityOut:
+    name = body.name.strip()
+    if _name_taken(session, name):
+        raise _conflict(f"a facility named {name!r} exists")
+    facility = Facility(
+        name=name,
+        origin_lat=body.origin.lat if body.origin else None,
+        origin_lon=body.origin.lon if body.origin else None,
+        timezone=body.timezone,
+        accuracy_target_m=body.accuracy_target_m,
+        offline_timeout_s=body.offline_timeout_s,
+        retention_days=body.retention_days or request.app.state.settings.retention_days,
+        created_at=datetime.now(UTC),
+    )
+    session.add(facility)
+    session.flush()
+    _set_applications(session, facility.id, body.applications)
+    session.commit()
+    return facility_out(session, facility)
+
+
+@router.get(
+    "/facilities/{facility_id}", response_model=FacilityOut, responses=error_responses(404, 422), summary="One facility"
+)
+def get_facility(
+    facility_id: FacilityId,
+    principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
+    session: Annotated[Session, Depends(get_session)],
+) -> FacilityOut:
+    return facility_out(session, _get_visible(session, principal, facility_id))
+
+
+@router.put(
+    "/facilities/{facility_id}",
+    response_model=FacilityOut,
+    responses=error_responses(404, 409, 422),
+    summary="Change a facility (operator)",
+)
+def update_facility(
+    facility_id: FacilityId,
+    body: FacilityUpdate,
+    principal: Annotated[Principal, Depends(require_role(operator=True))],
+    session: Annotated[Session, Depends(get_session)],
+) -> FacilityOut:
+    facility = _get_visible(session, principal, facility_id)
+    changes = body.model_fields_set
+    for field in ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days"):
+        if field in changes and getattr(body, field) is None:
+            raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=f"{field} must not be null")
+    if "name" in changes and body.name is not None:
+        name = body.name.strip()
+        if _name_taken(session, name, except_id=facility.id):
+            raise _conflict(f"a facility named {name!r} exists")
+        facility.name = name
+    if "origin" in changes:
+        new = (body.origin.lat, body.origin.lon) if body.origin else (None, None)
+        if new != (facility.origin_lat, facility.origin_lon):
+            # Filter states are kept in the facility's local frame: moving the origin under them
+            # would shift every live track. Only a facility without filter state may move.
+            has_state = session.scalar(
+                select(exists().where(Badge.facility_id == facility.id, Badge.filter_state.is_not(None)))
+            )
+            if has_state:
+                raise _conflict("the origin cannot change once badges have filter state (reprocess instead)")
+            facility.origin_lat, facility.origin_lon = new
+    for field in ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days"):
+        if field in changes:
+            setattr(facility, field, getattr(body, field))
+    if "applications" in changes:
+        _set_applications(session, facility.id, body.applications or [])
+    session.commit()
+    return facility_out(session, facility)
+
+
+@router.delete(
+    "/facilities/{facility_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    response_class=Response,
+    responses=error_responses(404, 409, 422),
+    summary="Delete a facility and everything in it (operator)",
+)
+def delete_facility(
+    request: Request,
+    facility_id: FacilityId,
+    principal: Annotated[Principal, Depends(require_role(operator=True))],
+    session: Annotated[Session, Depends(get_session)],
+) -> Response:
+    facility = _get_visible(session, principal, facility_id)
+    if facility.id == getattr(request.app.state, "default_facility_id", None):
+        raise _conflict("the default facility cannot be deleted")
+    session.delete(facility)
+    session.commit()
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,112 @@
+"""``/positions``: where every badge of a facility was at an instant ("who was here at 14:05")."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query, Request
+from pydantic import BaseModel, Field
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.audit import record_access
+from app.auth import Principal, facility_scope, require_role
+from app.db.models import Facility
+from app.routes.badges import READERS
+from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.timeutil import as_utc, bad_request
+
+router = APIRouter(tags=["positions"], responses=AUTH_ERRORS)
+
+
+class BadgePositionOut(BaseModel):
+    badge: str = Field(examples=["70b3d57ed0001a2b"])
+    facility_id: int = Field(examples=[1])
+    time: datetime = Field(description="badge time of the position", examples=["2026-12-12T14:04:58.500Z"])
+    lat: float = Field(examples=[-23.5614])
+    lon: float = Field(examples=[-46.6559])
+    accuracy_m: float | None = Field(default=None, examples=[3.4])
+    heading_deg: float | None = Field(default=None, examples=[181.0])
+
+
+class PositionsOut(BaseModel):
+    at: datetime | None = Field(description="the instant asked for; null = latest positions")
+    bbox: list[float] | None = Field(default=None, examples=[[-46.66, -23.57, -46.65, -23.56]])
+    positions: list[BadgePositionOut]
+
+
+def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
+    """``min_lon,min_lat,max_lon,max_lat`` (GeoJSON order); 400 when malformed or out of range."""
+    if text is None or text == "":
+        return None
+    parts = text.split(",")
+    if len(parts) != 4:
+        raise bad_request("bbox must be min_lon,min_lat,max_lon,max_lat")
+    try:
+        min_lon, min_lat, max_lon, max_lat = (float(part) for part in parts)
+    except ValueError:
+        raise bad_request("bbox values must be numbers") from None
+    values = (min_lon, min_lat, max_lon, max_lat)
+    if not all(abs(value) < float("inf") for value in values):
+        raise bad_request("bbox values must be finite")
+    if not (-180.0 <= min_lon <= max_lon <= 180.0 and -90.0 <= min_lat <= max_lat <= 90.0):
+        raise bad_request("bbox out of range or min greater than max")
+    return values
+
+
+def _field(item: Any, *names: str) -> Any:
+    for name in names:
+        if isinstance(item, dict) and name in item:
+            return item[name]
+        if hasattr(item, name):
+            return getattr(item, name)
+    return None
+
+
+@router.get(
+    "/positions",
+    response_model=PositionsOut,
+    responses=error_responses(400, 404, 422),
+    summary="Positions of all badges at an instant (latest when `at` is absent)",
+)
+def get_positions(
+    request: Request,
+    principal: Annotated[Principal, Depends(require_role(*READERS))],
+    session: Annotated[Session, Depends(get_session)],
+    bbox: Annotated[
+        str | None, Query(description="min_lon,min_lat,max_lon,max_lat", examples=["-46.66,-23.57,-46.65,-23.56"])
+    ] = None,
+    at: Annotated[datetime | None, Query(description="RFC 3339 instant; default: latest")] = None,
+    facility: Annotated[int | None, Query(description="operators: only this facility")] = None,
+) -> PositionsOut:
+    from app.tracks import positions_at
+
+    box = parse_bbox(bbox)
+    at_utc = as_utc(at)
+    scope = facility_scope(principal, facility)
+    if scope is not None:
+        facility_ids = [scope]
+    else:
+        facility_ids = list(session.scalars(select(Facility.id).order_by(Facility.id)))
+    positions: list[BadgePositionOut] = []
+    for facility_id in facility_ids:
+        for item in positions_at(session, facility_id, at_utc, box):
+            positions.append(
+                BadgePositionOut(
+                    badge=_field(item, "dev_eui", "badge"),
+                    facility_id=facility_id,
+                    time=as_utc(_field(item, "time")),  # type: ignore[arg-type]
+                    lat=_field(item, "lat", "lat_deg"),
+                    lon=_field(item, "lon", "lon_deg"),
+                    accuracy_m=_field(item, "accuracy_m"),
+                    heading_deg=_field(item, "heading_deg"),
+                )
+            )
+    session.close()
+    record_access(
+        request.app.state.session_factory, principal, action="positions", facility_id=scope,
+        range_start=at_utc, range_end=at_utc,
+        detail={"bbox": list(box) if box else None, "latest": at_utc is None, "badges": len(positions)},
+    )
+    return PositionsOut(at=at_utc, bbox=list(box) if box else None, positions=positions)

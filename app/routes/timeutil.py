@@ -1,0 +1,44 @@
+"""Time handling shared by the routers: everything is UTC, aware, and RFC 3339 on the wire."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+
+from fastapi import HTTPException, status
+
+
+def as_utc(value: datetime | None) -> datetime | None:
+    """Aware UTC datetime; a naive value (no offset given, or from SQLite) is taken as UTC."""
+    if value is None:
+        return None
+    if value.tzinfo is None:
+        return value.replace(tzinfo=UTC)
+    return value.astimezone(UTC)
+
+
+def bad_request(detail: str) -> HTTPException:
+    return HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail=detail)
+
+
+def resolve_range(
+    start: datetime | None, end: datetime | None, *, default: timedelta, maximum: timedelta
+) -> tuple[datetime, datetime]:
+    """``[start, end)`` with defaults end = now, start = end - ``default``; 400 when invalid.
+
+    Arithmetic near datetime's limits (year 1 or 9999) overflows; that is a bad request, not a bug.
+    """
+    try:
+        end_utc = as_utc(end) or datetime.now(UTC)
+        start_utc = as_utc(start) or end_utc - default
+    except OverflowError:
+        raise bad_request("time out of range") from None
+    if end_utc <= start_utc:
+        raise bad_request("end must be after start")
+    if end_utc - start_utc > maximum:
+        raise bad_request(f"range longer than the maximum of {maximum.total_seconds() / 86400:g} days")
+    return start_utc, end_utc
+
+
+def rfc3339(value: datetime | None) -> str | None:
+    value = as_utc(value)
+    return None if value is None else value.isoformat().replace("+00:00", "Z")

@@ -1,0 +1,92 @@
+"""``/uplinks``: the raw uplink archive of a facility, to inspect payloads and decode errors."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query
+from pydantic import BaseModel, Field
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.auth import Principal, facility_scope, require_role
+from app.db.models import Badge, Uplink
+from app.routes.badges import DEV_EUI_PATTERN
+from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.timeutil import as_utc
+
+router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
+
+# The raw archive is operational data (payloads, network metadata): admins and operators.
+UPLINK_READERS = ("admin",)
+
+
+class UplinkOut(BaseModel):
+    id: int = Field(examples=[1234])
+    badge: str = Field(examples=["70b3d57ed0001a2b"])
+    facility_id: int = Field(examples=[1])
+    network: str = Field(examples=["ttn"])
+    received_at: datetime
+    f_cnt: int | None = Field(default=None, examples=[42])
+    f_port: int | None = Field(default=None, examples=[1])
+    payload_hex: str = Field(examples=["01a2b3c4"])
+    status: str = Field(description="processed | decode_error | ignored | late", examples=["decode_error"])
+    error: str | None = Field(default=None, examples=["segment count exceeds payload length"])
+    t0: datetime | None = Field(default=None, description="badge time of the first segment, when decoded")
+
+
+class UplinkPage(BaseModel):
+    items: list[UplinkOut]
+    next_cursor: int | None = Field(description="pass as `cursor` for the next (older) page; null at the end")
+
+
+@router.get(
+    "/uplinks",
+    response_model=UplinkPage,
+    responses=error_responses(404, 422),
+    summary="Raw uplinks and decode errors, newest first",
+)
+def list_uplinks(
+    principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
+    session: Annotated[Session, Depends(get_session)],
+    badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
+    status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
+    since: Annotated[datetime | None, Query(description="received at or after (RFC 3339)")] = None,
+    facility: Annotated[int | None, Query(description="operators: only this facility")] = None,
+    cursor: Annotated[int | None, Query(ge=0, le=2**62, description="from `next_cursor`")] = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> UplinkPage:
+    query = (
+        select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id).order_by(Uplink.id.desc()).limit(limit + 1)
+    )
+    scope = facility_scope(principal, facility)
+    if scope is not None:
+        query = query.where(Uplink.facility_id == scope)
+    if badge is not None:
+        query = query.where(Badge.dev_eui == badge.lower())
+    if status is not None:
+        query = query.where(Uplink.status == status)
+    if since is not None:
+        query = query.where(Uplink.received_at >= as_utc(since))
+    if cursor is not None:
+        query = query.where(Uplink.id < cursor)
+    rows = session.execute(query).all()
+    items = [
+        UplinkOut(
+            id=uplink.id,
+            badge=dev_eui,
+            facility_id=uplink.facility_id,
+            network=uplink.network,
+            received_at=as_utc(uplink.received_at),  # type: ignore[arg-type]
+            f_cnt=uplink.f_cnt,
+            f_port=uplink.f_port,
+            payload_hex=bytes(uplink.payload).hex(),
+            status=uplink.status,
+            error=uplink.error,
+            t0=datetime.fromtimestamp(uplink.t0, UTC) if uplink.t0 is not None else None,
+        )
+        for uplink, dev_eui in rows[:limit]
+    ]
+    next_cursor = items[-1].id if len(rows) > limit else None
+    return UplinkPage(items=items, next_cursor=next_cursor)
