@@ -1,0 +1,286 @@
+"""The ``badgetrack`` command line: serve, migrate, demo, mqtt, reprocess, keys.
+
+Each sub-command is a thin shell around a library call, so that everything it does is also
+reachable (and tested) from Python. Logging is configured here, once, as ``key=value`` lines
+(one event per line, greppable, and parsed as-is by Loki/Vector/journald tooling); library
+modules only ever call ``logging.getLogger(__name__)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from typing import Any, TextIO
+
+from app.settings import Settings, get_settings
+
+log = logging.getLogger(__name__)
+
+# Attributes every LogRecord has; anything else on a record came in through ``extra=`` and is
+# printed as a key=value field of its own.
+_STANDARD_RECORD_ATTRS = frozenset(
+    vars(logging.LogRecord("", 0, "", 0, "", (), None)).keys() | {"message", "asctime", "taskName"}
+)
+
+
+def _format_value(value: object) -> str:
+    text = str(value)
+    if text == "" or any(ch in text for ch in ' "=\n\t'):
+        return '"' + text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    return text
+
+
+class KeyValueFormatter(logging.Formatter):
+    """``ts=... level=... logger=... msg="..." key=value ...`` (logfmt)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        timestamp = datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds")
+        fields: list[tuple[str, object]] = [
+            ("ts", timestamp.replace("+00:00", "Z")),
+            ("level", record.levelname),
+            ("logger", record.name),
+            ("msg", record.getMessage()),
+        ]
+        fields.extend(
+            (key, value) for key, value in vars(record).items() if key not in _STANDARD_RECORD_ATTRS
+        )
+        if record.exc_info:
+            fields.append(("exc", self.formatException(record.exc_info)))
+        return " ".join(f"{key}={_format_value(value)}" for key, value in fields)
+
+
+def configure_logging(level: str, stream: TextIO | None = None) -> None:
+    """Route every logger (ours, uvicorn's, alembic's) through one key=value handler on stderr."""
+    handler = logging.StreamHandler(stream or sys.stderr)
+    handler.setFormatter(KeyValueFormatter())
+    root = logging.getLogger()
+    for existing in list(root.handlers):
+        root.removeHandler(existing)
+    root.addHandler(handler)
+    root.setLevel(level.upper())
+    # uvicorn and alembic install handlers of their own when asked to; we pass log_config=None to
+    # uvicorn and make sure theirs propagate to ours instead of printing twice.
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "alembic"):
+        named = logging.getLogger(name)
+        named.handlers.clear()
+        named.propagate = True
+    # One line per plugin alembic loads, on every start: noise.
+    logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
+
+
+# --------------------------------------------------------------------------- sub-commands
+
+
+def _cmd_migrate(args: argparse.Namespace, settings: Settings) -> int:
+    from app.db.migrate import upgrade
+
+    upgrade(settings.database_url)
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
+    import uvicorn
+
+    from app.db.migrate import upgrade
+    from app.main import create_app
+
+    upgrade(settings.database_url)
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
+    return 0
+
+
+def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
+    from app.db.migrate import upgrade
+    from app.mqtt import MqttOptions, MqttSettings, run_mqtt_service
+
+    env = MqttSettings()
+    options = MqttOptions.from_url(
+        args.url or env.url or "mqtt://127.0.0.1:1883",
+        username=args.username or env.username,
+        password=args.password or env.password,
+        tls=args.tls,
+        client_id=args.client_id,
+        workers=args.workers,
+    )
+    upgrade(settings.database_url)
+    return run_mqtt_service(settings, options, topics=args.topic or None)
+
+
+def _cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
+    from app.demo import DemoOptions, run_demo
+
+    options = DemoOptions(
+        host=args.host,
+        port=args.port,
+        badges=args.badges,
+        duration_s=args.duration,
+        speed=args.speed,
+        seed=args.seed,
+    )
+    return run_demo(settings, options)
+
+
+class ProgressBar:
+    """A one-line progress bar on a terminal (carriage-return redraw), plain lines otherwise."""
+
+    def __init__(self, stream: TextIO, label: str, *, width: int = 30) -> None:
+        self._stream = stream
+        self._label = label
+        self._width = width
+        self._tty = stream.isatty()
+        self._last_draw = 0.0
+        self._started = time.monotonic()
+
+    def update(self, done: int, total: int | None) -> None:
+        now = time.monotonic()
+        finished = total is not None and done >= total
+        if not finished and now - self._last_draw < (0.1 if self._tty else 5.0):
+            return
+        self._last_draw = now
+        elapsed_s = now - self._started
+        if total:
+            fraction = min(done / total, 1.0)
+            filled = int(round(fraction * self._width))
+            bar = "#" * filled + "-" * (self._width - filled)
+            text = f"{self._label} [{bar}] {done}/{total} {fraction:4.0%} {elapsed_s:.0f}s"
+        else:
+            text = f"{self._label} {done} {elapsed_s:.0f}s"
+        if self._tty:
+            self._stream.write("\r" + text)
+        else:
+            self._stream.write(text + "\n")
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+            self._stream.flush()
+
+
+def _parse_since(text: str) -> datetime:
+    """RFC 3339 / ISO 8601; a naive time is taken as UTC (what every API time in badgetrack is)."""
+    try:
+        value = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not an RFC 3339 time: {text!r}") from exc
+    return value if value.tzinfo else value.replace(tzinfo=UTC)
+
+
+def _cmd_reprocess(args: argparse.Namespace, settings: Settings) -> int:
+    from app.db.engine import make_engine, make_session_factory
+    from app.db.migrate import upgrade
+    from app.reprocess import reprocess
+
+    upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    bar = ProgressBar(sys.stderr, "reprocess")
+    try:
+        result = reprocess(
+            make_session_factory(engine),
+            settings,
+            badge=args.badge,
+            since=args.since,
+            progress=bar.update,
+        )
+    finally:
+        bar.close()
+        engine.dispose()
+    log.info("reprocess finished", extra={"result": result})
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="badgetrack",
+        description="Smart Badge backend: LoRaWAN ingestion, per-badge EKF tracks, REST/WebSocket API.",
+    )
+    parser.add_argument("--log-level", help="overrides BADGETRACK_LOG_LEVEL (DEBUG, INFO, ...)")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    serve = commands.add_parser("serve", help="apply pending migrations, then run the HTTP server")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.set_defaults(handler=_cmd_serve)
+
+    migrate = commands.add_parser("migrate", help="create or upgrade the database schema")
+    migrate.set_defaults(handler=_cmd_migrate)
+
+    demo = commands.add_parser("demo", help="server + simulated fleet posting real webhooks")
+    demo.add_argument("--host", default="127.0.0.1")
+    demo.add_argument("--port", type=int, default=8000)
+    demo.add_argument("--badges", type=int, default=8, help="number of simulated badges (default 8)")
+    demo.add_argument(
+        "--duration", type=float, default=2 * 3600.0, help="badge-time length of each walk, seconds"
+    )
+    demo.add_argument("--speed", type=float, default=1.0, help="badge seconds per wall-clock second")
+    demo.add_argument("--seed", type=int, default=0, help="first simulator seed")
+    demo.set_defaults(handler=_cmd_demo)
+
+    mqtt = commands.add_parser("mqtt", help="ingest ChirpStack / The Things Stack MQTT uplinks")
+    mqtt.add_argument(
+        "--url", help="mqtt://host:port or mqtts:// (default: BADGETRACK_MQTT_URL, else mqtt://127.0.0.1:1883)"
+    )
+    mqtt.add_argument("--username")
+    mqtt.add_argument("--password")
+    mqtt.add_argument("--tls", action="store_true", help="TLS with the system CA store")
+    mqtt.add_argument("--client-id", default="badgetrack-ingest", help="persistent-session client id")
+    mqtt.add_argument("--workers", type=int, default=4, help="pipeline worker threads")
+    mqtt.add_argument(
+        "--topic",
+        action="append",
+        help="subscription filter (repeatable); default: ChirpStack and The Things Stack events",
+    )
+    mqtt.set_defaults(handler=_cmd_mqtt)
+
+    reprocess = commands.add_parser("reprocess", help="recompute stored tracks from the raw archive")
+    reprocess.add_argument("--badge", help="DevEUI of one badge (default: all)")
+    reprocess.add_argument("--since", type=_parse_since, help="only uplinks from this time on (RFC 3339)")
+    reprocess.set_defaults(handler=_cmd_reprocess)
+
+    try:
+        from app import keys_cli
+    except ImportError:
+        keys_cli = None  # type: ignore[assignment]
+    if keys_cli is not None and hasattr(keys_cli, "register"):
+        keys_cli.register(commands)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings = get_settings()
+    configure_logging(args.log_level or settings.log_level)
+    handler: Any = getattr(args, "handler", None) or getattr(args, "func", None)
+    if handler is None:
+        parser.error(f"{args.command}: nothing to run")
+    try:
+        result = handler(args, settings) if _takes_settings(handler) else handler(args)
+    except KeyboardInterrupt:
+        return 130
+    return int(result or 0)
+
+
+def _takes_settings(handler: Callable[..., Any]) -> bool:
+    """``keys_cli`` handlers may take ``(args)`` or ``(args, settings)``: call what they accept."""
+    import inspect
+
+    try:
+        parameters = inspect.signature(handler).parameters
+    except (TypeError, ValueError):
+        return True
+    return len(parameters) >= 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,317 @@
+"""``badgetrack demo``: the real server plus a simulated fleet posting real webhooks to it.
+
+Nothing is short-circuited: the badges' uplinks are encoded with the protocol codec, wrapped in
+The Things Stack v3 webhook bodies and POSTed over loopback HTTP with the ingest token, exactly
+as a network server would; the fleet is paced by badge time (an uplink is posted once the wall
+clock, scaled by ``--speed``, has passed the end of its last segment). What the demo shows is
+therefore what a deployment does.
+
+The message builders (:func:`ttn_uplink_body`, :func:`chirpstack_up_body`) are also what the
+end-to-end tests post.
+"""
+
+from __future__ import annotations
+
+import base64
+import heapq
+import logging
+import secrets
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any, TextIO
+
+import httpx
+
+from app.settings import Settings
+
+log = logging.getLogger(__name__)
+
+# The demo facility: the UFSC campus in Florianópolis, where the thesis' walks were recorded.
+DEMO_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
+DEMO_APPLICATION_ID = "demo-badges"
+_DEMO_DEV_EUI_PREFIX = "70b3d5499a00"
+
+
+def demo_dev_eui(index: int) -> str:
+    return f"{_DEMO_DEV_EUI_PREFIX}{index:04x}"
+
+
+def _rfc3339(moment: datetime) -> str:
+    return moment.astimezone(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def ttn_uplink_body(
+    *,
+    dev_eui: str,
+    f_cnt: int,
+    payload: bytes,
+    received_at: datetime,
+    application_id: str = DEMO_APPLICATION_ID,
+    device_id: str | None = None,
+    f_port: int = 1,
+) -> dict[str, Any]:
+    """A The Things Stack v3 webhook uplink message as TTS sends it (``f_cnt`` omitted when 0)."""
+    stamp = _rfc3339(received_at)
+    uplink: dict[str, Any] = {
+        "f_port": f_port,
+        "frm_payload": base64.b64encode(payload).decode("ascii"),
+        "rx_metadata": [
+            {
+                "gateway_ids": {"gateway_id": "demo-gw-1", "eui": "9C5C8E00001A05C4"},
+                "time": stamp,
+                "rssi": -92,
+                "channel_rssi": -92,
+                "snr": 7.5,
+                "channel_index": 2,
+            }
+        ],
+        "settings": {
+            "data_rate": {"lora": {"bandwidth": 125000, "spreading_factor": 9}},
+            "coding_rate": "4/5",
+            "frequency": "916800000",
+        },
+        "received_at": stamp,
+        "consumed_airtime": "0.185344s",
+    }
+    if f_cnt:
+        uplink["f_cnt"] = f_cnt
+    return {
+        "end_device_ids": {
+            "device_id": device_id or f"badge-{dev_eui[-6:]}",
+            "application_ids": {"application_id": application_id},
+            "dev_eui": dev_eui.upper(),
+            "join_eui": "70B3D57ED0000000",
+        },
+        "correlation_ids": [f"as:up:{secrets.token_hex(13).upper()}"],
+        "received_at": stamp,
+        "uplink_message": uplink,
+    }
+
+
+def chirpstack_up_body(
+    *,
+    dev_eui: str,
+    f_cnt: int,
+    payload: bytes,
+    received_at: datetime,
+    application_id: str = "17c82e96-be03-4f38-aef3-f83d48582d97",
+    device_name: str | None = None,
+    f_port: int = 1,
+) -> dict[str, Any]:
+    """A ChirpStack v4 ``up`` event, JSON encoding (``fCnt: 0`` explicit, zero values omitted)."""
+    return {
+        "deduplicationId": f"{secrets.token_hex(4)}-4401-4b8d-9386-{secrets.token_hex(6)}",
+        "time": received_at.astimezone(UTC).isoformat(timespec="microseconds"),
+        "deviceInfo": {
+            "tenantId": "52f14cd4-c6f1-4fbd-8f87-4025e1d49242",
+            "tenantName": "Demo",
+            "applicationId": application_id,
+            "applicationName": "badges",
+            "deviceProfileName": "smart-badge",
+            "deviceName": device_name or f"badge {dev_eui[-4:]}",
+            "devEui": dev_eui.lower(),
+            "tags": {},
+        },
+        "devAddr": "00189440",
+        "adr": True,
+        "dr": 3,
+        "fCnt": f_cnt,
+        "fPort": f_port,
+        "confirmed": False,
+        "data": base64.b64encode(payload).decode("ascii"),
+        "rxInfo": [{"gatewayId": "0016c001f153a14c", "rssi": -96, "snr": 8.5, "context": "E3OWOQ=="}],
+        "txInfo": {
+            "frequency": 916800000,
+            "modulation": {"lora": {"bandwidth": 125000, "spreadingFactor": 9, "codeRate": "CR_4_5"}},
+        },
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class DemoOptions:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    badges: int = 8
+    duration_s: float = 2 * 3600.0  # badge time each simulated walk lasts
+    speed: float = 1.0  # badge seconds per wall-clock second
+    seed: int = 0
+
+
+@dataclass(order=True)
+class _Pending:
+    due_s: float  # badge time at which the uplink is sent (end of its last segment)
+    badge: int
+    f_cnt: int
+    payload: bytes
+
+
+def _fleet_uplinks(options: DemoOptions, start_time_s: int, origin: tuple[float, float]) -> Iterator[_Pending]:
+    """Every uplink of the fleet, in sending order (merged over badges by badge time)."""
+    from fusion.geodesy import LocalFrame
+    from fusion.simulator import fleet_scenario, simulate
+    from ingest.codec import encode_uplink
+
+    frame = LocalFrame(origin[0], origin[1])
+    per_badge: list[list[_Pending]] = []
+    for index in range(options.badges):
+        walk = simulate(
+            fleet_scenario(index, options.duration_s),
+            options.seed + index,
+            start_time_s=start_time_s,
+            frame=frame,
+        )
+        per_badge.append(
+            [
+                _Pending(uplink.end_s, index, f_cnt, encode_uplink(uplink))
+                for f_cnt, uplink in enumerate(walk.uplinks)
+            ]
+        )
+    return heapq.merge(*per_badge)
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((host, port))
+    sock.set_inheritable(True)
+    return sock
+
+
+def _banner(stream: TextIO, base_url: str, token: str, options: DemoOptions, origin: tuple[float, float]) -> None:
+    api = f"{base_url}/api/v1"
+    lines = [
+        "",
+        f"badgetrack demo: {options.badges} simulated badges walking around "
+        f"{origin[0]:.5f},{origin[1]:.5f} at {options.speed:g}x real time",
+        f"  API       {api}",
+        f"  API docs  {base_url}/docs",
+        f"  token     {token}   (admin of the demo facility)",
+        "",
+        "Try:",
+        f'  curl -s -H "Authorization: Bearer {token}" {api}/badges',
+        f'  curl -s -H "Authorization: Bearer {token}" {api}/badges/{demo_dev_eui(0)}',
+        f'  curl -s -H "Authorization: Bearer {token}" "{api}/badges/{demo_dev_eui(0)}/track?format=geojson"',
+        f'  curl -s -H "Authorization: Bearer {token}" "{api}/badges/{demo_dev_eui(0)}/track?smooth=true&format=gpx"',
+        "",
+        "Ctrl-C stops the demo.",
+        "",
+    ]
+    stream.write("\n".join(lines))
+    stream.flush()
+
+
+def run_demo(settings: Settings, options: DemoOptions, *, stdout: TextIO | None = None) -> int:
+    """Migrate, serve, walk the fleet until it is done or SIGINT/SIGTERM; returns the exit code."""
+    import uvicorn
+
+    from app.db.migrate import upgrade
+    from app.main import create_app
+
+    out = stdout or sys.stdout
+    stop = threading.Event()
+
+    def _request_stop(signum: int, _frame: object) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        origin = settings.origin or DEMO_ORIGIN
+        admin_token = settings.admin_token or f"demo-admin-{secrets.token_urlsafe(18)}"
+        ingest_token = settings.ingest_token or f"demo-ingest-{secrets.token_urlsafe(18)}"
+        settings = settings.model_copy(
+            update={"origin": origin, "admin_token": admin_token, "ingest_token": ingest_token}
+        )
+        upgrade(settings.database_url)
+        try:
+            sock = _bind(options.host, options.port)
+        except OSError as exc:
+            log.error("cannot listen", extra={"host": options.host, "port": options.port, "error": str(exc)})
+            out.write(f"badgetrack demo: cannot listen on {options.host}:{options.port}: {exc.strerror}\n")
+            return 1
+        app = create_app(settings)
+        config = uvicorn.Config(app, log_config=None, lifespan="on", access_log=False)
+        server = uvicorn.Server(config)
+        # Signals are ours (main thread); uvicorn runs in a thread, where it installs none.
+        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="uvicorn", daemon=True)
+        thread.start()
+        while not server.started:
+            if not thread.is_alive():
+                out.write("badgetrack demo: the server did not start (see the log above)\n")
+                return 1
+            if stop.wait(0.05):
+                break
+        port = sock.getsockname()[1]
+        host = f"[{options.host}]" if ":" in options.host else options.host
+        base_url = f"http://{host}:{port}"
+        try:
+            if not stop.is_set():
+                _banner(out, base_url, admin_token, options, origin)
+                _walk_fleet(base_url, ingest_token, options, origin, stop, out)
+                if not stop.is_set():
+                    out.write("badgetrack demo: the fleet's walks are over; the server keeps running (Ctrl-C)\n")
+                    out.flush()
+                    stop.wait()
+        finally:
+            server.should_exit = True
+            thread.join(timeout=15.0)
+            sock.close()
+        out.write("badgetrack demo: stopped\n")
+        out.flush()
+        return 0
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _walk_fleet(
+    base_url: str,
+    ingest_token: str,
+    options: DemoOptions,
+    origin: tuple[float, float],
+    stop: threading.Event,
+    out: TextIO,
+) -> None:
+    if options.speed <= 0:
+        raise ValueError("speed must be positive")
+    start_time_s = int(time.time())
+    pending = _fleet_uplinks(options, start_time_s, origin)
+    wall_start = time.monotonic()
+    posted = failed = 0
+    with httpx.Client(
+        base_url=base_url, headers={"Authorization": f"Bearer {ingest_token}"}, timeout=30.0
+    ) as client:
+        for item in pending:
+            # Badge clock runs ``speed`` times faster than the wall clock from the walk's start.
+            wait_s = (item.due_s - start_time_s) / options.speed - (time.monotonic() - wall_start)
+            if wait_s > 0 and stop.wait(wait_s):
+                break
+            if stop.is_set():
+                break
+            dev_eui = demo_dev_eui(item.badge)
+            body = ttn_uplink_body(
+                dev_eui=dev_eui, f_cnt=item.f_cnt, payload=item.payload, received_at=datetime.now(UTC)
+            )
+            try:
+                response = client.post("/api/v1/ingest/ttn", json=body)
+            except httpx.HTTPError as exc:
+                failed += 1
+                log.warning("demo uplink not delivered", extra={"dev_eui": dev_eui, "error": str(exc)})
+                continue
+            if response.is_success:
+                posted += 1
+                log.debug("demo uplink", extra={"dev_eui": dev_eui, "status": response.json().get("status")})
+            else:
+                failed += 1
+                log.warning(
+                    "demo uplink refused",
+                    extra={"dev_eui": dev_eui, "status_code": response.status_code, "body": response.text[:200]},
+                )
+            if (posted + failed) % 100 == 0:
+                log.info("demo fleet", extra={"posted": posted, "failed": failed})
+    log.info("demo fleet done", extra={"posted": posted, "failed": failed})
