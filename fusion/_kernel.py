@@ -1,0 +1,535 @@
+"""Compiled EKF kernel: the FUSION.md model in closed form, for one or many badges.
+
+Python (``fusion.ekf``) packs uplinks into flat arrays (``fusion._pack``) and calls ``run`` once
+per uplink (real time), once per badge history (replay, smoothing) or once for a whole fleet
+(batch replay). Everything per step happens here, with no allocation: the sparse Jacobian
+F = I + E (E has only the entries dN/dpsi, dE/dpsi, dN/ddK, dE/ddK, dpsi/db_z) is applied to P by
+row and column operations instead of dense 5x5 products, and P is kept exactly symmetric
+(upper triangle computed, mirrored) so a checkpoint of its upper triangle restores bit-exactly.
+
+State per badge (rows of the batch arrays):
+  X[b]  = [N, E, psi, b_z, dK]           (m, m, rad in [0, 2pi), rad/s, -)
+  P[b]  = 5x5 covariance
+  FS[b] = float state, layout FS_*        IS[b] = integer state, layout IS_*
+No fastmath: results must be bit-for-bit reproducible.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from fusion import config as C
+
+# Float state layout.
+FS_TIME = 0  # badge time of the state (end of the last processed uplink), s
+FS_GAP_SECONDS = 1  # total duration of detected gaps, s
+N_FS = 2
+# Integer state layout.
+IS_INITIALISED = 0
+IS_HEADING_KNOWN = 1
+IS_HAS_TIME = 2
+IS_STEPS = 3
+IS_FIXES_USED = 4
+IS_OUTLIERS = 5
+IS_REINITS = 6
+IS_GAPS = 7
+IS_OVERLAPS = 8
+IS_CONSECUTIVE = 9
+IS_FIXES_SEEN = 10
+N_IS = 11
+
+# Fix outcome codes (fix_status).
+FIX_NOT_PROCESSED = -1
+FIX_ACCEPTED = 0
+FIX_REJECTED = 1
+FIX_REINITIALISED = 2
+FIX_INITIALISED = 3
+
+TWO_PI = 2.0 * math.pi
+
+# 95 % radius of a zero-mean 2-D Gaussian, in units of the major-axis sigma, as a function of the
+# axis ratio rho = sigma_minor / sigma_major on 65 evenly spaced points of [0, 1]. Computed with
+# SciPy (quad + brentq, 1e-13) by integrating P(X1^2 + rho^2 X2^2 <= c^2) = 0.95; linear
+# interpolation error < 3e-5 relative. rho = 0: 1.95996 (1-D 95 %), rho = 1: sqrt(-2 ln 0.05).
+# tests/fusion/test_ekf_accuracy_radius.py re-derives it and checks it by Monte Carlo.
+RADIUS95_TABLE = np.array([
+    1.95996398454, 1.96002627505, 1.960213249801, 1.960525219125, 1.960962702493,
+    1.961526431936, 1.962217356907, 1.963036650675, 1.96398571836, 1.965066206756,
+    1.966280016124, 1.967629314186, 1.969116552623, 1.970744486425, 1.972516196568,
+    1.974435116607, 1.976505063948, 1.978730276815, 1.981115458297, 1.983665829472,
+    1.986387194657, 1.989286023528, 1.992369557142, 1.995645946402, 1.999124429798,
+    2.002815549755, 2.006731393042, 2.010885823679, 2.015294662339, 2.019975760429,
+    2.02494892329, 2.030235654702, 2.035858720286, 2.041841554486, 2.048207558928,
+    2.054979354516, 2.062178053827, 2.06982261435, 2.077929319362, 2.086511414997,
+    2.095578913081, 2.10513855242, 2.115193898537, 2.125745554005, 2.136791448441,
+    2.148327177903, 2.160346366855, 2.172841030711, 2.185801922362, 2.199218851274,
+    2.213080968259, 2.227377012704, 2.242095521794, 2.257225003264, 2.272754074425,
+    2.288671570949, 2.30496662916, 2.321628745627, 2.338647817611, 2.356014167677,
+    2.373718555391, 2.39175217866, 2.410106666933, 2.428774068102, 2.447746830681,
+])
+
+
+@njit(cache=True)
+def radius95(p_nn: float, p_ne: float, p_ee: float) -> float:
+    """Radius of the circle holding 95 % of N(0, [[p_nn, p_ne], [p_ne, p_ee]])."""
+    half_trace = 0.5 * (p_nn + p_ee)
+    half_diff = 0.5 * (p_nn - p_ee)
+    root = math.sqrt(half_diff * half_diff + p_ne * p_ne)
+    major = half_trace + root
+    if major <= 0.0:
+        return 0.0
+    minor = max(half_trace - root, 0.0)
+    rho = math.sqrt(minor / major)
+    position = rho * (RADIUS95_TABLE.shape[0] - 1)
+    index = min(int(position), RADIUS95_TABLE.shape[0] - 2)
+    fraction = position - index
+    factor = RADIUS95_TABLE[index] + fraction * (RADIUS95_TABLE[index + 1] - RADIUS95_TABLE[index])
+    return math.sqrt(major) * factor
+
+
+@njit(cache=True)
+def wrap_2pi(angle: float) -> float:
+    """Angle in [0, 2pi)."""
+    wrapped = angle % TWO_PI
+    if wrapped >= TWO_PI:  # -tiny % 2pi rounds to 2pi
+        wrapped = 0.0
+    return wrapped
+
+
+@njit(cache=True)
+def wrap_pi(angle: float) -> float:
+    """Angle in (-pi, pi]."""
+    wrapped = angle % TWO_PI  # [0, 2pi)
+    if wrapped > math.pi:
+        wrapped -= TWO_PI
+    return wrapped
+
+
+@njit(cache=True)
+def _propagate_covariance(P, f02, f12, f04, f14, f23, q_pos, q_psi, q_bias, q_dk):
+    """P <- F P F^T + Q for F = I + E (sparse, see module docstring); result exactly symmetric."""
+    # Rows: M = F P (rows 0 and 1 use the old row 2, so they go first).
+    for j in range(5):
+        p2 = P[2, j]
+        P[0, j] += f02 * p2 + f04 * P[4, j]
+        P[1, j] += f12 * p2 + f14 * P[4, j]
+        P[2, j] = p2 + f23 * P[3, j]
+    # Columns: P' = M F^T.
+    for i in range(5):
+        m2 = P[i, 2]
+        P[i, 0] += f02 * m2 + f04 * P[i, 4]
+        P[i, 1] += f12 * m2 + f14 * P[i, 4]
+        P[i, 2] = m2 + f23 * P[i, 3]
+    for i in range(5):
+        for j in range(i + 1, 5):
+            P[j, i] = P[i, j]
+    P[0, 0] += q_pos
+    P[1, 1] += q_pos
+    P[2, 2] += q_psi
+    P[3, 3] += q_bias
+    P[4, 4] += q_dk
+
+
+@njit(cache=True)
+def _accumulate_jacobian(Facc, f02, f12, f04, f14, f23):
+    """Facc <- F Facc (transition Jacobian over a propagation interval, for the smoother)."""
+    for j in range(5):
+        a2 = Facc[2, j]
+        Facc[0, j] += f02 * a2 + f04 * Facc[4, j]
+        Facc[1, j] += f12 * a2 + f14 * Facc[4, j]
+        Facc[2, j] = a2 + f23 * Facc[3, j]
+
+
+@njit(cache=True)
+def predict_step(x, P, amp4, dt_s, omega_rad_s, heading_known, prm, record, Facc):
+    """One step: Weinberg length, position along the heading before the step, then heading.
+
+    d = (K - dK) A^(1/4); N += d cos psi; E += d sin psi; psi += (omega - b_z) dt (FUSION.md).
+    While no course was ever seen the heading is meaningless: the position then stays put and
+    the step's length goes into the position variance isotropically (d^2/2 per axis, the
+    covariance of a step in a uniformly random direction) instead of being linearised.
+    """
+    psi = x[2]
+    cos_psi = math.cos(psi)
+    sin_psi = math.sin(psi)
+    length = (prm[C.P_K] - x[4]) * amp4
+    q_pos = prm[C.P_Q_POS_STEP] + prm[C.P_Q_POS_S] * dt_s
+    if heading_known:
+        f02 = -length * sin_psi
+        f12 = length * cos_psi
+        f04 = -amp4 * cos_psi
+        f14 = -amp4 * sin_psi
+        x[0] += length * cos_psi
+        x[1] += length * sin_psi
+    else:
+        f02 = 0.0
+        f12 = 0.0
+        f04 = 0.0
+        f14 = 0.0
+        q_pos += 0.5 * length * length
+    f23 = -dt_s
+    x[2] = wrap_2pi(psi + (omega_rad_s - x[3]) * dt_s)
+    _propagate_covariance(
+        P, f02, f12, f04, f14, f23, q_pos,
+        prm[C.P_Q_PSI_STEP] + prm[C.P_Q_PSI_S] * dt_s,
+        prm[C.P_Q_BIAS_S] * dt_s,
+        prm[C.P_Q_DK_STEP],
+    )
+    if record:
+        _accumulate_jacobian(Facc, f02, f12, f04, f14, f23)
+
+
+@njit(cache=True)
+def predict_time(x, P, dt_s, omega_rad_s, prm, record, Facc):
+    """Time passing without steps: heading integrates the gyro, noise grows with time."""
+    if dt_s <= 0.0:
+        return
+    f23 = -dt_s
+    x[2] = wrap_2pi(x[2] + (omega_rad_s - x[3]) * dt_s)
+    q_pos = prm[C.P_Q_POS_S] * dt_s
+    _propagate_covariance(
+        P, 0.0, 0.0, 0.0, 0.0, f23, q_pos, prm[C.P_Q_PSI_S] * dt_s, prm[C.P_Q_BIAS_S] * dt_s, 0.0
+    )
+    if record:
+        _accumulate_jacobian(Facc, 0.0, 0.0, 0.0, 0.0, f23)
+
+
+@njit(cache=True)
+def inflate_gap(P, gap_s, prm):
+    """Lost uplinks: the wearer moved at most v_max * gap per axis and may have turned."""
+    bound = prm[C.P_VMAX] * gap_s
+    P[0, 0] += bound * bound
+    P[1, 1] += bound * bound
+    P[2, 2] += (prm[C.P_Q_PSI_S] + prm[C.P_Q_PSI_GAP_S]) * gap_s
+    P[3, 3] += prm[C.P_Q_BIAS_S] * gap_s
+
+
+@njit(cache=True)
+def _reset_rows(P, index, variance):
+    for j in range(5):
+        P[index, j] = 0.0
+        P[j, index] = 0.0
+    P[index, index] = variance
+
+
+@njit(cache=True)
+def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
+    """Gate, then update, re-initialise or reject one fix. Returns (status, nis, chain_break).
+
+    H selects [N, E] or [N, E, psi]; the heading residual is wrapped to (-pi, pi]. P uses the
+    Joseph form (I-KH) P (I-KH)^T + K R K^T (as FilterPy does; stable for any gain).
+    """
+    chain_break = False
+    if has_course and state[IS_HEADING_KNOWN] == 0:
+        # First course ever: take it as the heading (there is nothing to linearise about yet).
+        x[2] = wrap_2pi(z_psi)
+        _reset_rows(P, 2, r_psi)
+        state[IS_HEADING_KNOWN] = 1
+        has_course = False
+        chain_break = True
+    m = 3 if has_course else 2
+    y = np.empty(3)
+    y[0] = z_n - x[0]
+    y[1] = z_e - x[1]
+    y[2] = wrap_pi(z_psi - x[2]) if has_course else 0.0
+    r = np.empty(3)
+    r[0] = r_pos
+    r[1] = r_pos
+    r[2] = r_psi
+    S = np.empty((3, 3))
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = P[i, j]
+        S[i, i] += r[i]
+    Si = np.zeros((3, 3))
+    if m == 2:
+        det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+        Si[0, 0] = S[1, 1] / det
+        Si[1, 1] = S[0, 0] / det
+        Si[0, 1] = -S[0, 1] / det
+        Si[1, 0] = -S[1, 0] / det
+    else:
+        c00 = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
+        c01 = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
+        c02 = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
+        det = S[0, 0] * c00 + S[0, 1] * c01 + S[0, 2] * c02
+        Si[0, 0] = c00 / det
+        Si[1, 0] = c01 / det
+        Si[2, 0] = c02 / det
+        Si[0, 1] = (S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]) / det
+        Si[1, 1] = (S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]) / det
+        Si[2, 1] = (S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]) / det
+        Si[0, 2] = (S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]) / det
+        Si[1, 2] = (S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]) / det
+        Si[2, 2] = (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]) / det
+    nis = 0.0
+    for i in range(m):
+        for j in range(m):
+            nis += y[i] * Si[i, j] * y[j]
+    threshold = prm[C.P_GATE3] if m == 3 else prm[C.P_GATE2]
+    if not nis <= threshold:  # also catches NaN
+        state[IS_CONSECUTIVE] += 1
+        if state[IS_CONSECUTIVE] >= int(prm[C.P_REINIT_N]):
+            # Stuck on a wrong position: restart position (and heading) from this fix.
+            state[IS_CONSECUTIVE] = 0
+            state[IS_REINITS] += 1
+            state[IS_FIXES_USED] += 1
+            x[0] = z_n
+            x[1] = z_e
+            _reset_rows(P, 0, r_pos)
+            _reset_rows(P, 1, r_pos)
+            if has_course:
+                x[2] = wrap_2pi(z_psi)
+                _reset_rows(P, 2, r_psi)
+            return FIX_REINITIALISED, nis, True
+        state[IS_OUTLIERS] += 1
+        return FIX_REJECTED, nis, chain_break
+    state[IS_CONSECUTIVE] = 0
+    state[IS_FIXES_USED] += 1
+    # K = P H^T S^-1 (5 x m); x += K y.
+    K = np.zeros((5, 3))
+    for i in range(5):
+        for j in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += P[i, k] * Si[k, j]
+            K[i, j] = acc
+    for i in range(5):
+        acc = 0.0
+        for j in range(m):
+            acc += K[i, j] * y[j]
+        x[i] += acc
+    x[2] = wrap_2pi(x[2])
+    # Joseph form with A = I - K H.
+    A = np.eye(5)
+    for i in range(5):
+        for j in range(m):
+            A[i, j] -= K[i, j]
+    AP = np.empty((5, 5))
+    for i in range(5):
+        for j in range(5):
+            acc = 0.0
+            for k in range(5):
+                acc += A[i, k] * P[k, j]
+            AP[i, j] = acc
+    for i in range(5):
+        for j in range(i, 5):
+            acc = 0.0
+            for k in range(5):
+                acc += AP[i, k] * A[j, k]
+            for k in range(m):
+                acc += K[i, k] * r[k] * K[j, k]
+            P[i, j] = acc
+            P[j, i] = acc
+    return FIX_ACCEPTED, nis, chain_break
+
+
+@njit(cache=True)
+def initialise(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
+    """First usable fix: x0 = [N, E, course or 0, 0, 0], P0 from the fix and config."""
+    x[0] = z_n
+    x[1] = z_e
+    x[2] = wrap_2pi(z_psi) if has_course else 0.0
+    x[3] = 0.0
+    x[4] = 0.0
+    for i in range(5):
+        for j in range(5):
+            P[i, j] = 0.0
+    P[0, 0] = r_pos
+    P[1, 1] = r_pos
+    P[2, 2] = r_psi if has_course else prm[C.P_P0_PSI_UNKNOWN]
+    P[3, 3] = prm[C.P_P0_BIAS]
+    P[4, 4] = prm[C.P_P0_DK]
+    state[IS_INITIALISED] = 1
+    state[IS_HEADING_KNOWN] = 1 if has_course else 0
+    state[IS_CONSECUTIVE] = 0
+    state[IS_FIXES_USED] += 1
+
+
+@njit(cache=True)
+def _emit(k, t, x, P, out_t, out_n, out_e, out_psi, out_acc,
+          record, xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break, brk):
+    out_t[k] = t
+    out_n[k] = x[0]
+    out_e[k] = x[1]
+    out_psi[k] = x[2]
+    out_acc[k] = radius95(P[0, 0], P[0, 1], P[1, 1])
+    if record:
+        for i in range(5):
+            h_xpred[k, i] = xpred[i]
+            h_xpost[k, i] = x[i]
+            for j in range(5):
+                h_ppred[k, i, j] = ppred[i, j]
+                h_ppost[k, i, j] = P[i, j]
+                h_f[k, i, j] = Facc[i, j]
+                Facc[i, j] = 1.0 if i == j else 0.0
+        h_break[k] = 1 if brk else 0
+
+
+@njit(cache=True)
+def _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi, fix_course, fix_rpos, fix_rpsi,
+         fix_status, fix_nis):
+    """Apply fix fi to badge b. Returns (emit_point, chain_break)."""
+    state[IS_FIXES_SEEN] += 1
+    has_course = fix_course[fi] != 0
+    if state[IS_INITIALISED] == 0:
+        initialise(x, P, state, fix_n[fi], fix_e[fi], fix_psi[fi], has_course,
+                   fix_rpos[fi], fix_rpsi[fi], prm)
+        fix_status[fi] = FIX_INITIALISED
+        fix_nis[fi] = math.nan
+        return True, True
+    status, nis, brk = update_fix(x, P, state, fix_n[fi], fix_e[fi], fix_psi[fi], has_course,
+                                  fix_rpos[fi], fix_rpsi[fi], prm)
+    fix_status[fi] = status
+    fix_nis[fi] = nis
+    return status != FIX_REJECTED, brk
+
+
+@njit(cache=True)
+def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
+        seg_steps, seg_dur, seg_amp4, seg_dpsi,
+        fix_t, fix_n, fix_e, fix_psi, fix_course, fix_rpos, fix_rpsi,
+        out_t, out_n, out_e, out_psi, out_acc, up_npts, up_gap, fix_status, fix_nis,
+        record, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break):
+    """Process uplinks badge_up[b]..badge_up[b+1] of every badge b, in order.
+
+    Outputs of uplink u go to rows up_out[u].. of the out_* (and h_*) arrays; up_npts[u] says how
+    many were written; up_gap[u] is the detected gap before it (0 = none).
+    """
+    own_time = prm[C.P_OWN_TIME] != 0.0
+    tolerance = prm[C.P_TOLERANCE]
+    Facc = np.eye(5)
+    xpred = np.empty(5)
+    ppred = np.empty((5, 5))
+    for b in range(badge_up.shape[0] - 1):
+        x = X[b]
+        P = PP[b]
+        state = IS[b]
+        for i in range(5):
+            for j in range(5):
+                Facc[i, j] = 1.0 if i == j else 0.0
+        for u in range(badge_up[b], badge_up[b + 1]):
+            t0 = up_t0[u]
+            end = up_end[u]
+            k = up_out[u]
+            up_gap[u] = 0.0
+            brk_pending = False
+            if state[IS_HAS_TIME] != 0:
+                dt = t0 - FS[b, FS_TIME]
+                if dt > tolerance:
+                    up_gap[u] = dt
+                    state[IS_GAPS] += 1
+                    FS[b, FS_GAP_SECONDS] += dt
+                    if state[IS_INITIALISED] != 0:
+                        inflate_gap(P, dt, prm)
+                    t_last = t0
+                else:
+                    if dt < -tolerance:
+                        state[IS_OVERLAPS] += 1
+                    t_last = FS[b, FS_TIME]
+            else:
+                t_last = t0
+            state[IS_HAS_TIME] = 1
+            fi = up_fix[u]
+            fix_pending = fi >= 0
+            t_fix = 0.0
+            if fix_pending:
+                t_fix = min(max(fix_t[fi], t0), end)
+            seg_t = t0
+            for s in range(up_seg[u], up_seg[u + 1]):
+                n = seg_steps[s]
+                dur = seg_dur[s]
+                seg_end = seg_t + dur
+                omega = seg_dpsi[s] / dur if dur > 0.0 else 0.0
+                here = fix_pending and t_fix <= seg_end + 1e-9
+                initialised = state[IS_INITIALISED] != 0
+                if n == 0:
+                    rest = dur
+                    if here:
+                        part = min(max(t_fix - seg_t, 0.0), dur) if own_time else 0.0
+                        if initialised:
+                            predict_time(x, P, part, omega, prm, record, Facc)
+                        rest = dur - part
+                        for i in range(5):
+                            xpred[i] = x[i]
+                            for j in range(5):
+                                ppred[i, j] = P[i, j]
+                        emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi,
+                                         fix_course, fix_rpos, fix_rpsi, fix_status, fix_nis)
+                        fix_pending = False
+                        if emit:
+                            t_last = max(t_fix if own_time else seg_t, t_last)
+                            _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
+                                  xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost,
+                                  h_break, brk)
+                            k += 1
+                        initialised = state[IS_INITIALISED] != 0
+                    if initialised:
+                        predict_time(x, P, rest, omega, prm, record, Facc)
+                        t_last = max(seg_end, t_last)
+                        _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
+                              x, P, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break,
+                              False)
+                        k += 1
+                else:
+                    dt_step = dur / n
+                    m = n + 1  # step index before which the fix goes (n + 1 = not here)
+                    if here:
+                        m = int(math.floor((t_fix - seg_t) / dt_step + 1e-9))
+                        m = min(max(m, 0), n)
+                    for step in range(n + 1):
+                        step_dt = dt_step
+                        if step == m:
+                            step_start = seg_t + m * dt_step
+                            part = 0.0
+                            if own_time:
+                                part = min(max(t_fix - step_start, 0.0), dt_step)
+                            if initialised:
+                                predict_time(x, P, part, omega, prm, record, Facc)
+                            step_dt = dt_step - part
+                            for i in range(5):
+                                xpred[i] = x[i]
+                                for j in range(5):
+                                    ppred[i, j] = P[i, j]
+                            emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi,
+                                             fix_course, fix_rpos, fix_rpsi, fix_status,
+                                             fix_nis)
+                            fix_pending = False
+                            if emit:
+                                t_last = max(step_start + part, t_last)
+                                _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc,
+                                      record, xpred, ppred, Facc, h_xpred, h_ppred, h_f,
+                                      h_xpost, h_ppost, h_break, brk)
+                                k += 1
+                            initialised = state[IS_INITIALISED] != 0
+                        if step == n:
+                            break
+                        if initialised:
+                            predict_step(x, P, seg_amp4[s], step_dt, omega,
+                                         state[IS_HEADING_KNOWN] != 0, prm, record, Facc)
+                            state[IS_STEPS] += 1
+                            t_last = max(seg_t + (step + 1) * dt_step, t_last)
+                            _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc,
+                                  record, x, P, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost,
+                                  h_break, False)
+                            k += 1
+                seg_t = seg_end
+            if fix_pending:
+                # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
+                for i in range(5):
+                    xpred[i] = x[i]
+                    for j in range(5):
+                        ppred[i, j] = P[i, j]
+                emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi, fix_course,
+                                 fix_rpos, fix_rpsi, fix_status, fix_nis)
+                if emit:
+                    t_last = max(end, t_last)
+                    _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
+                          xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break,
+                          brk)
+                    k += 1
+            up_npts[u] = k - up_out[u]
+            FS[b, FS_TIME] = max(end, t_last)

@@ -1,0 +1,151 @@
+"""Tuning of the per-badge EKF (FUSION.md): process noise, initial uncertainty, gating, timing.
+
+All numbers are 1-sigma values in the units their names say. They are meant to be honest for the
+badge's sensors (the simulator of ``fusion.simulator`` emulates at least these errors), so that the
+95 % circle the filter reports holds the true position about 95 % of the time.
+
+Process noise (Q, diagonal) has a per-step and a per-time part, so the covariance keeps growing
+while a wearer stands still (no steps) and a stale position is never reported as precise:
+- position: ``step_position_sigma_m`` per step (step-length scatter ~4 % and the walking direction
+  swaying around the badge heading, both not accumulating in the model otherwise) plus a random
+  walk ``position_sigma_m_per_sqrt_s`` per sqrt(second) (shuffling, leaning, undetected steps);
+- heading: ``step_heading_sigma_deg`` per step (gyro white noise integrated over a step) plus
+  ``heading_sigma_deg_per_sqrt_s`` per sqrt(second);
+- gyro bias b_z: random walk ``gyro_bias_sigma_deg_s_per_sqrt_s`` per sqrt(second);
+- step-constant error dK: random walk ``step_constant_sigma_per_step`` per step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+
+def chi2_quantile(probability: float, dof: int) -> float:
+    """Chi-square quantile for 2 or 3 degrees of freedom, without SciPy.
+
+    CDF(2 dof) = 1 - exp(-x/2) (closed form inverse); CDF(3 dof) = erf(sqrt(x/2)) -
+    sqrt(2x/pi)·exp(-x/2), inverted by bisection (monotone, 200 halvings reach float precision).
+    """
+    if not 0.0 < probability < 1.0:
+        raise ValueError("probability must be in (0, 1)")
+    if dof == 2:
+        return -2.0 * math.log1p(-probability)
+    if dof != 3:
+        raise ValueError("only 2 or 3 degrees of freedom are needed by the gate")
+    low, high = 0.0, 200.0
+    for _ in range(200):
+        mid = 0.5 * (low + high)
+        cdf = math.erf(math.sqrt(mid / 2.0)) - math.sqrt(2.0 * mid / math.pi) * math.exp(-mid / 2.0)
+        if cdf < probability:
+            low = mid
+        else:
+            high = mid
+    return 0.5 * (low + high)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Configuration of ``fusion.ekf.BadgeFilter`` (frozen: one config object per filter run)."""
+
+    # Weinberg step model d = (K - dK) * A^(1/4) (FUSION.md); the thesis' K for its data.
+    k_nominal: float = 0.5
+
+    # Process noise, see the module docstring.
+    step_position_sigma_m: float = 0.05
+    position_sigma_m_per_sqrt_s: float = 0.02
+    step_heading_sigma_deg: float = 0.08
+    heading_sigma_deg_per_sqrt_s: float = 0.02
+    gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.002
+    step_constant_sigma_per_step: float = 0.0003
+
+    # Initial uncertainty of the states no fix observes (FUSION.md: "large P0 for b_z and dK").
+    initial_gyro_bias_sigma_deg_s: float = 1.0
+    initial_step_constant_sigma: float = 0.1
+    # Heading variance while no course was ever seen; the filter does not linearise through it
+    # (see docs/fusion.md, "initialisation without a course").
+    unknown_heading_sigma_deg: float = 180.0
+
+    # Measurement guards: the receiver's own accuracies are used, floored so a zero never makes R
+    # singular or a fix infinitely trusted.
+    min_position_sigma_m: float = 0.5
+    min_course_sigma_deg: float = 1.0
+    course_sigma_when_unknown_deg: float = 20.0  # course given without cacc
+
+    # Chi-square innovation gate and re-initialisation after consecutive rejections.
+    gate_probability: float = 0.999
+    reinit_after_rejections: int = 3
+
+    # Timing (protocol v1: t0 is whole seconds, so up to 1 s of mismatch is continuity).
+    apply_fix_at_own_time: bool = True  # False = the thesis configuration
+    continuity_tolerance_s: float = 1.0
+    max_walking_speed_m_s: float = 2.0  # bound on movement during lost uplinks
+    gap_heading_sigma_deg_per_sqrt_s: float = 3.0  # unknown turns during lost uplinks
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if isinstance(value, float) and (not math.isfinite(value) or value < 0.0):
+                raise ValueError(f"{name} must be a finite non-negative number, got {value}")
+        if not 0.0 < self.gate_probability < 1.0:
+            raise ValueError("gate_probability must be in (0, 1)")
+        if self.reinit_after_rejections < 1:
+            raise ValueError("reinit_after_rejections must be >= 1")
+        if self.min_position_sigma_m <= 0.0 or self.min_course_sigma_deg <= 0.0:
+            raise ValueError("measurement sigma floors must be positive")
+
+    @property
+    def gate_threshold_3dof(self) -> float:
+        """NIS threshold for position + course fixes (p = 0.999 -> 16.27)."""
+        return chi2_quantile(self.gate_probability, 3)
+
+    @property
+    def gate_threshold_2dof(self) -> float:
+        """NIS threshold for position-only fixes (p = 0.999 -> 13.82)."""
+        return chi2_quantile(self.gate_probability, 2)
+
+    def kernel_parameters(self) -> npt.NDArray[np.float64]:
+        """The numbers the compiled kernel needs, in SI units and variances (see ``fusion._kernel``)."""
+        deg = math.pi / 180.0
+        params = np.zeros(N_PARAMS, dtype=np.float64)
+        params[P_K] = self.k_nominal
+        params[P_Q_POS_STEP] = self.step_position_sigma_m**2
+        params[P_Q_POS_S] = self.position_sigma_m_per_sqrt_s**2
+        params[P_Q_PSI_STEP] = (self.step_heading_sigma_deg * deg) ** 2
+        params[P_Q_PSI_S] = (self.heading_sigma_deg_per_sqrt_s * deg) ** 2
+        params[P_Q_BIAS_S] = (self.gyro_bias_sigma_deg_s_per_sqrt_s * deg) ** 2
+        params[P_Q_DK_STEP] = self.step_constant_sigma_per_step**2
+        params[P_P0_BIAS] = (self.initial_gyro_bias_sigma_deg_s * deg) ** 2
+        params[P_P0_DK] = self.initial_step_constant_sigma**2
+        params[P_P0_PSI_UNKNOWN] = (self.unknown_heading_sigma_deg * deg) ** 2
+        params[P_GATE3] = self.gate_threshold_3dof
+        params[P_GATE2] = self.gate_threshold_2dof
+        params[P_REINIT_N] = float(self.reinit_after_rejections)
+        params[P_OWN_TIME] = 1.0 if self.apply_fix_at_own_time else 0.0
+        params[P_TOLERANCE] = self.continuity_tolerance_s
+        params[P_VMAX] = self.max_walking_speed_m_s
+        params[P_Q_PSI_GAP_S] = (self.gap_heading_sigma_deg_per_sqrt_s * deg) ** 2
+        return params
+
+
+# Layout of FilterConfig.kernel_parameters() (shared with fusion._kernel).
+P_K = 0
+P_Q_POS_STEP = 1
+P_Q_POS_S = 2
+P_Q_PSI_STEP = 3
+P_Q_PSI_S = 4
+P_Q_BIAS_S = 5
+P_Q_DK_STEP = 6
+P_P0_BIAS = 7
+P_P0_DK = 8
+P_P0_PSI_UNKNOWN = 9
+P_GATE3 = 10
+P_GATE2 = 11
+P_REINIT_N = 12
+P_OWN_TIME = 13
+P_TOLERANCE = 14
+P_VMAX = 15
+P_Q_PSI_GAP_S = 16
+N_PARAMS = 17

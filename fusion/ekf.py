@@ -1,0 +1,374 @@
+"""The per-badge extended Kalman filter of FUSION.md: PDR predicted per step, corrected by GNSS.
+
+``BadgeFilter`` holds one badge's state and processes its uplinks in badge-time order. The
+arithmetic lives in the compiled kernel ``fusion._kernel`` (closed-form sparse predict, 2/3-row
+update); this module packs uplinks for it, keeps the state between calls, serialises it and turns
+the kernel's arrays back into records. ``process_batch`` runs many badges in one kernel call
+(fleet replay, reprocessing, the benchmark).
+
+Model summary (details and choices: docs/fusion.md):
+- state x = [N, E, psi, b_z, dK] in the facility's local NED frame;
+- per step: d = (K - dK) A^(1/4); N += d cos psi; E += d sin psi; psi += (omega_raw - b_z) dt;
+- a standing segment propagates heading and time only;
+- each fix is applied at its own time t0 + offset (segment split there), position always,
+  course when given; chi-square gate; re-initialisation after consecutive rejections;
+- lost uplinks inflate the position covariance by v_max * gap.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from fusion import _kernel as K
+from fusion._pack import Packed, pack
+from fusion.config import FilterConfig
+from fusion.geodesy import LocalFrame
+from fusion.track import TrackPoints
+from fusion.uplink import Uplink
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BadgeFilter", "FilterOutput", "FixOutcome", "Gap", "process_batch"]
+
+
+@dataclass(frozen=True, slots=True)
+class Gap:
+    """Lost uplinks: no data between ``start_s`` (previous end) and ``end_s`` (this t0)."""
+
+    start_s: float
+    end_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+
+@dataclass(frozen=True, slots=True)
+class FixOutcome:
+    """What the filter did with one fix.
+
+    ``accepted``: the fix passed the gate and updated the state (or initialised it, then
+    ``initialised`` is True and ``nis`` is 0). ``reinitialised``: it failed the gate as the
+    ``reinit_after_rejections``-th in a row and the position was restarted on it.
+    """
+
+    time_s: float
+    accepted: bool
+    nis: float
+    reinitialised: bool
+    initialised: bool = False
+
+
+@dataclass
+class FilterOutput:
+    points: TrackPoints
+    gaps: list[Gap] = field(default_factory=list)
+    fixes: list[FixOutcome] = field(default_factory=list)
+
+
+@dataclass
+class _History:
+    """Per output point, for the smoother (see fusion.smoother)."""
+
+    x_pred: npt.NDArray[np.float64]
+    p_pred: npt.NDArray[np.float64]
+    f: npt.NDArray[np.float64]
+    x_post: npt.NDArray[np.float64]
+    p_post: npt.NDArray[np.float64]
+    chain_break: npt.NDArray[np.int8]
+
+
+@dataclass
+class _RunResult:
+    packed: Packed
+    out: list[npt.NDArray[np.float64]]  # t, n, e, psi, acc (rows reserved per uplink)
+    up_npts: npt.NDArray[np.int64]
+    up_gap: npt.NDArray[np.float64]
+    fix_status: npt.NDArray[np.int64]
+    fix_nis: npt.NDArray[np.float64]
+    history: _History | None
+
+    def valid_rows(self) -> npt.NDArray[np.bool_]:
+        """Mask of the output rows the kernel actually wrote."""
+        reserved = np.diff(self.packed.up_out)
+        first = np.repeat(self.packed.up_out[:-1], reserved)
+        used = np.repeat(self.up_npts, reserved)
+        return (np.arange(self.packed.n_out) - first) < used
+
+    def output(self, badge: int, mask: npt.NDArray[np.bool_] | None = None) -> FilterOutput:
+        """FilterOutput of one badge of the run."""
+        p = self.packed
+        u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
+        r_lo, r_hi = int(p.up_out[u_lo]), int(p.up_out[u_hi])
+        valid = (self.valid_rows() if mask is None else mask)[r_lo:r_hi]
+        points = TrackPoints(*(column[r_lo:r_hi][valid] for column in self.out))
+        gaps = [
+            Gap(float(p.up_t0[u] - self.up_gap[u]), float(p.up_t0[u]))
+            for u in np.flatnonzero(self.up_gap[u_lo:u_hi] > 0.0) + u_lo
+        ]
+        fixes = []
+        for u in range(u_lo, u_hi):
+            fi = int(p.up_fix[u])
+            if fi < 0:
+                continue
+            status = int(self.fix_status[fi])
+            time_s = float(min(max(p.fix_t[fi], p.up_t0[u]), p.up_end[u]))
+            initialised = status == K.FIX_INITIALISED
+            fixes.append(
+                FixOutcome(
+                    time_s=time_s,
+                    accepted=status in (K.FIX_ACCEPTED, K.FIX_INITIALISED),
+                    nis=0.0 if initialised else float(self.fix_nis[fi]),
+                    reinitialised=status == K.FIX_REINITIALISED,
+                    initialised=initialised,
+                )
+            )
+        return FilterOutput(points=points, gaps=gaps, fixes=fixes)
+
+
+def _run(
+    X: npt.NDArray[np.float64],
+    P: npt.NDArray[np.float64],
+    FS: npt.NDArray[np.float64],
+    IS: npt.NDArray[np.int64],
+    params: npt.NDArray[np.float64],
+    packed: Packed,
+    record: bool,
+) -> _RunResult:
+    n_out = packed.n_out
+    out = [np.empty(n_out) for _ in range(5)]
+    n_up = packed.up_t0.shape[0]
+    up_npts = np.zeros(n_up, dtype=np.int64)
+    up_gap = np.zeros(n_up)
+    n_fix = packed.fix_t.shape[0]
+    fix_status = np.full(n_fix, K.FIX_NOT_PROCESSED, dtype=np.int64)
+    fix_nis = np.zeros(n_fix)
+    rows = n_out if record else 1
+    history = _History(
+        x_pred=np.zeros((rows, 5)),
+        p_pred=np.zeros((rows, 5, 5)),
+        f=np.zeros((rows, 5, 5)),
+        x_post=np.zeros((rows, 5)),
+        p_post=np.zeros((rows, 5, 5)),
+        chain_break=np.zeros(rows, dtype=np.int8),
+    )
+    K.run(
+        X, P, FS, IS, params, packed.badge_up, packed.up_t0, packed.up_end, packed.up_seg,
+        packed.up_fix, packed.up_out, packed.seg_steps, packed.seg_dur, packed.seg_amp4,
+        packed.seg_dpsi, packed.fix_t, packed.fix_n, packed.fix_e, packed.fix_psi,
+        packed.fix_course, packed.fix_rpos, packed.fix_rpsi,
+        out[0], out[1], out[2], out[3], out[4], up_npts, up_gap, fix_status, fix_nis,
+        record, history.x_pred, history.p_pred, history.f, history.x_post, history.p_post,
+        history.chain_break,
+    )
+    return _RunResult(packed, out, up_npts, up_gap, fix_status, fix_nis, history if record else None)
+
+
+# Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters.
+_CHECKPOINT_VERSION = 1
+_CHECKPOINT = struct.Struct("<BBdd5d15dQIIIIIIB")
+_UPPER = np.triu_indices(5)
+_FLAG_INITIALISED = 1
+_FLAG_HEADING_KNOWN = 2
+_FLAG_HAS_TIME = 4
+
+
+class BadgeFilter:
+    """One badge's EKF. Not thread-safe; one instance per badge, uplinks in badge-time order."""
+
+    def __init__(self, config: FilterConfig | None = None) -> None:
+        self.config = config if config is not None else FilterConfig()
+        self._params = self.config.kernel_parameters()
+        self._x = np.zeros((1, 5))
+        self._p = np.zeros((1, 5, 5))
+        self._fs = np.zeros((1, K.N_FS))
+        self._is = np.zeros((1, K.N_IS), dtype=np.int64)
+
+    # --- state -----------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        """False until the first usable fix."""
+        return bool(self._is[0, K.IS_INITIALISED])
+
+    @property
+    def heading_known(self) -> bool:
+        """False while initialised from fixes without a course only."""
+        return bool(self._is[0, K.IS_HEADING_KNOWN])
+
+    @property
+    def time_s(self) -> float | None:
+        """Badge time the state refers to (end of the last processed uplink)."""
+        return float(self._fs[0, K.FS_TIME]) if self._is[0, K.IS_HAS_TIME] else None
+
+    @property
+    def x(self) -> npt.NDArray[np.float64]:
+        """Copy of the state [N, E, psi, b_z, dK] (m, m, rad, rad/s, -)."""
+        return self._x[0].copy()
+
+    @property
+    def P(self) -> npt.NDArray[np.float64]:  # noqa: N802 - the covariance is P in every text
+        """Copy of the 5x5 state covariance."""
+        return self._p[0].copy()
+
+    # --- processing ------------------------------------------------------------------------
+    def process(self, uplink: Uplink, frame: LocalFrame | None) -> FilterOutput:
+        """Process one uplink (the next in badge time). ``frame`` may be None only while no fix
+        was ever seen; a fix arriving without a frame is ignored with a warning."""
+        packed = pack([[uplink]], [frame], self.config)
+        return _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
+
+    def process_many(self, uplinks: Sequence[Uplink], frame: LocalFrame | None) -> FilterOutput:
+        """Process several uplinks of this badge in one kernel call (same result as one by one)."""
+        packed = pack([uplinks], [frame], self.config)
+        return _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
+
+    def _replay_with_history(
+        self, uplinks: Sequence[Uplink], frame: LocalFrame | None
+    ) -> tuple[TrackPoints, _History]:
+        """Process uplinks recording what the RTS smoother needs, per output point."""
+        packed = pack([uplinks], [frame], self.config)
+        result = _run(self._x, self._p, self._fs, self._is, self._params, packed, True)
+        mask = result.valid_rows()
+        history = result.history
+        assert history is not None
+        points = result.output(0, mask).points
+        return points, _History(
+            history.x_pred[mask], history.p_pred[mask], history.f[mask],
+            history.x_post[mask], history.p_post[mask], history.chain_break[mask],
+        )
+
+    # --- checkpoint ------------------------------------------------------------------------
+    def to_bytes(self) -> bytes:
+        """Compact checkpoint (211 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        state = self._is[0]
+        flags = (
+            (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
+            | (_FLAG_HEADING_KNOWN if state[K.IS_HEADING_KNOWN] else 0)
+            | (_FLAG_HAS_TIME if state[K.IS_HAS_TIME] else 0)
+        )
+        return _CHECKPOINT.pack(
+            _CHECKPOINT_VERSION,
+            flags,
+            float(self._fs[0, K.FS_TIME]),
+            float(self._fs[0, K.FS_GAP_SECONDS]),
+            *self._x[0].tolist(),
+            *self._p[0][_UPPER].tolist(),
+            int(state[K.IS_STEPS]),
+            int(state[K.IS_FIXES_USED]),
+            int(state[K.IS_OUTLIERS]),
+            int(state[K.IS_REINITS]),
+            int(state[K.IS_GAPS]),
+            int(state[K.IS_OVERLAPS]),
+            int(state[K.IS_FIXES_SEEN]),
+            min(int(state[K.IS_CONSECUTIVE]), 255),
+        )
+
+    @classmethod
+    def from_bytes(cls, data: bytes, config: FilterConfig | None = None) -> BadgeFilter:
+        """Restore a checkpoint of ``to_bytes``; ValueError if it is not one."""
+        if len(data) != _CHECKPOINT.size:
+            raise ValueError(f"filter checkpoint must be {_CHECKPOINT.size} bytes, got {len(data)}")
+        fields_ = _CHECKPOINT.unpack(data)
+        if fields_[0] != _CHECKPOINT_VERSION:
+            raise ValueError(f"unknown filter checkpoint version {fields_[0]}")
+        flags = fields_[1]
+        self = cls(config)
+        self._fs[0, K.FS_TIME] = fields_[2]
+        self._fs[0, K.FS_GAP_SECONDS] = fields_[3]
+        self._x[0] = fields_[4:9]
+        upper = np.asarray(fields_[9:24])
+        p = np.zeros((5, 5))
+        p[_UPPER] = upper
+        p.T[_UPPER] = upper
+        self._p[0] = p
+        state = self._is[0]
+        state[K.IS_INITIALISED] = 1 if flags & _FLAG_INITIALISED else 0
+        state[K.IS_HEADING_KNOWN] = 1 if flags & _FLAG_HEADING_KNOWN else 0
+        state[K.IS_HAS_TIME] = 1 if flags & _FLAG_HAS_TIME else 0
+        (
+            state[K.IS_STEPS],
+            state[K.IS_FIXES_USED],
+            state[K.IS_OUTLIERS],
+            state[K.IS_REINITS],
+            state[K.IS_GAPS],
+            state[K.IS_OVERLAPS],
+            state[K.IS_FIXES_SEEN],
+            state[K.IS_CONSECUTIVE],
+        ) = fields_[24:32]
+        return self
+
+    def copy(self) -> BadgeFilter:
+        return BadgeFilter.from_bytes(self.to_bytes(), self.config)
+
+    def summary(self) -> dict[str, float | int | bool | None]:
+        """JSON-safe snapshot for the API (no NaN: unknown values are None)."""
+        state = self._is[0]
+        x = self._x[0]
+        p = self._p[0]
+        ready = bool(state[K.IS_INITIALISED])
+        return {
+            "initialised": ready,
+            "heading_known": bool(state[K.IS_HEADING_KNOWN]),
+            "time_s": self.time_s,
+            "heading_deg": math.degrees(float(x[2])) if ready else None,
+            "heading_sigma_deg": math.degrees(math.sqrt(p[2, 2])) if ready else None,
+            "gyro_bias_deg_s": math.degrees(x[3]) if ready else None,
+            "gyro_bias_sigma_deg_s": math.degrees(math.sqrt(p[3, 3])) if ready else None,
+            "step_constant_k": float(self.config.k_nominal - x[4]) if ready else None,
+            "step_constant_sigma": math.sqrt(p[4, 4]) if ready else None,
+            # RMS of the per-axis sigmas, and the 95 % circle the track reports.
+            "sigma_position_m": math.sqrt(0.5 * (p[0, 0] + p[1, 1])) if ready else None,
+            "accuracy_m": K.radius95(p[0, 0], p[0, 1], p[1, 1]) if ready else None,
+            "outliers_rejected": int(state[K.IS_OUTLIERS]),
+            "reinitialisations": int(state[K.IS_REINITS]),
+            "gaps": int(state[K.IS_GAPS]),
+            "gap_seconds": float(self._fs[0, K.FS_GAP_SECONDS]),
+            "overlaps": int(state[K.IS_OVERLAPS]),
+            "steps": int(state[K.IS_STEPS]),
+            "fixes_used": int(state[K.IS_FIXES_USED]),
+            "fixes_seen": int(state[K.IS_FIXES_SEEN]),
+        }
+
+
+def process_batch(
+    filters: Sequence[BadgeFilter],
+    uplinks: Sequence[Sequence[Uplink]],
+    frames: LocalFrame | Sequence[LocalFrame | None] | None,
+) -> list[FilterOutput]:
+    """Process uplinks[i] (badge-time order) with filters[i], all badges in one kernel call.
+
+    All filters must share one FilterConfig (the kernel takes one parameter vector). Results and
+    final states are identical to calling ``filters[i].process`` uplink by uplink.
+    """
+    if len(filters) != len(uplinks):
+        raise ValueError("one sequence of uplinks per filter")
+    if not filters:
+        return []
+    config = filters[0].config
+    if any(f.config != config for f in filters):
+        raise ValueError("process_batch needs filters sharing one FilterConfig")
+    frame_list: Sequence[LocalFrame | None]
+    if frames is None or isinstance(frames, LocalFrame):
+        frame_list = [frames] * len(filters)
+    else:
+        frame_list = frames
+    packed = pack(uplinks, frame_list, config)
+    X = np.concatenate([f._x for f in filters])
+    P = np.concatenate([f._p for f in filters])
+    FS = np.concatenate([f._fs for f in filters])
+    IS = np.concatenate([f._is for f in filters])
+    result = _run(X, P, FS, IS, filters[0]._params, packed, False)
+    for i, f in enumerate(filters):
+        f._x[0] = X[i]
+        f._p[0] = P[i]
+        f._fs[0] = FS[i]
+        f._is[0] = IS[i]
+    mask = result.valid_rows()
+    return [result.output(i, mask) for i in range(len(filters))]
