@@ -51,6 +51,7 @@ class IngestResult(BaseModel):
     )
     uplink_id: int | None = Field(default=None, description="id of the stored raw uplink")
     dev_eui: str | None = Field(default=None, description="16 lower-case hex digits")
+    error: str | None = Field(default=None, description="why the payload did not decode (decode_error)")
 
 
 class IngestError(BaseModel):
@@ -156,6 +157,7 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         status=str(outcome.status),
         uplink_id=getattr(outcome, "uplink_id", None),
         dev_eui=getattr(outcome, "dev_eui", None) or message.dev_eui,
+        error=getattr(outcome, "error", None),
     )
     log.info(
         "ingested",

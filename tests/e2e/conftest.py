@@ -1,0 +1,61 @@
+"""A real badgetrack server on loopback (uvicorn + create_app) over each test database."""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import pytest
+
+from app.settings import Settings
+from tests.live_server import live_server
+
+# Facility origin of the tests: fixed, so the local frame does not depend on delivery order
+# (without BADGETRACK_ORIGIN it would be the first fix seen, which a shuffle changes).
+ORIGIN = (-27.6008, -48.5187)
+
+
+@dataclass
+class Server:
+    base_url: str
+    app: Any
+    settings: Settings
+    ingest_token: str
+    admin_token: str
+    operator_token: str
+
+    def client(self, token: str | None) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        return httpx.Client(base_url=self.base_url, headers=headers, timeout=30.0)
+
+    def ingest(self) -> httpx.Client:
+        return self.client(self.ingest_token)
+
+    def admin(self) -> httpx.Client:
+        return self.client(self.admin_token)
+
+
+def make_settings(database_url: str, **overrides: Any) -> Settings:
+    values: dict[str, Any] = {
+        "DATABASE_URL": database_url,
+        "BADGETRACK_INGEST_TOKEN": f"ingest-{secrets.token_urlsafe(12)}",
+        "BADGETRACK_ADMIN_TOKEN": f"admin-{secrets.token_urlsafe(12)}",
+        "BADGETRACK_OPERATOR_TOKEN": f"operator-{secrets.token_urlsafe(12)}",
+        "BADGETRACK_ORIGIN": f"{ORIGIN[0]},{ORIGIN[1]}",
+    }
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def server(database_url: str) -> Iterator[Server]:
+    from app.main import create_app
+
+    settings = make_settings(database_url)
+    app = create_app(settings)
+    with live_server(app) as base_url:
+        assert settings.ingest_token and settings.admin_token and settings.operator_token
+        yield Server(base_url, app, settings, settings.ingest_token, settings.admin_token, settings.operator_token)

@@ -1,0 +1,233 @@
+"""The ingest webhooks and the downlink route over real HTTP: bad input first, then the happy paths."""
+
+from __future__ import annotations
+
+import base64
+import json
+import secrets
+import time
+from datetime import UTC, datetime
+
+import pytest
+
+from app.demo import chirpstack_up_body, ttn_uplink_body
+from app.downlinks import DownlinkSender
+from app.routes.ingest import MAX_BODY_BYTES
+from fusion.uplink import Segment, Uplink
+from ingest.codec import encode_uplink
+from tests.e2e.conftest import Server
+from tests.mqtt.broker import broker_options, subscriber, unique
+from tests.mqtt.stand_in import tts_push_endpoint
+
+TTN = "/api/v1/ingest/ttn"
+CHIRPSTACK = "/api/v1/ingest/chirpstack"
+
+
+def _eui() -> str:
+    return secrets.token_hex(8)
+
+
+def _payload() -> bytes:
+    # t0 near the reception time: the pipeline refuses badge clocks far from it.
+    return encode_uplink(Uplink(t0=int(time.time()) - 60, segments=(Segment(12, 6.3, 7.25, 3.5),)))
+
+
+def _ttn(dev_eui: str, f_cnt: int = 1, payload: bytes | None = None) -> dict:
+    return ttn_uplink_body(
+        dev_eui=dev_eui, f_cnt=f_cnt, payload=_payload() if payload is None else payload, received_at=datetime.now(UTC)
+    )
+
+
+# ----------------------------------------------------------------------------- auth
+
+
+def test_ingest_needs_the_ingest_token(server: Server) -> None:
+    body = _ttn(_eui())
+    with server.client(None) as anonymous:
+        assert anonymous.post(TTN, json=body).status_code == 401
+        assert anonymous.post(CHIRPSTACK, params={"event": "up"}, json=body).status_code == 401
+    with server.client("not-a-key") as wrong:
+        response = wrong.post(TTN, json=body)
+        assert response.status_code == 401 and response.headers["www-authenticate"].startswith("Bearer")
+    for token in (server.admin_token, server.operator_token):
+        with server.client(token) as other_role:
+            assert other_role.post(TTN, json=body).status_code == 403
+            assert other_role.post(CHIRPSTACK, params={"event": "up"}, json=body).status_code == 403
+
+
+# ----------------------------------------------------------------------------- bad bodies
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [
+        (b"", "empty body"),
+        (b"{not json", "not JSON"),
+        (b"\xff\xfe\x00garbage", "not JSON"),
+        (b"[1, 2, 3]", "JSON object"),
+        (b'"uplink"', "JSON object"),
+        (b'{"end_device_ids": {"dev_eui": NaN}}', "not JSON"),
+        (b'{"a": "\\u0000"}', "NUL"),
+        (b"[" * 100_000 + b"]" * 100_000, "JSON"),
+    ],
+)
+def test_a_body_that_is_not_a_json_object_is_400_with_a_reason(server: Server, content: bytes, reason: str) -> None:
+    with server.ingest() as client:
+        for path, params in ((TTN, {}), (CHIRPSTACK, {"event": "up"})):
+            response = client.post(path, params=params, content=content, headers={"Content-Type": "application/json"})
+            assert response.status_code in (400, 413), response.text
+            if response.status_code == 400:
+                assert reason in response.json()["detail"]
+
+
+def test_a_too_large_body_is_413_declared_or_streamed(server: Server) -> None:
+    big = json.dumps({"pad": "x" * (MAX_BODY_BYTES + 10)}).encode()
+    with server.ingest() as client:
+        assert client.post(TTN, content=big).status_code == 413
+
+        def chunks():  # no Content-Length: chunked transfer encoding
+            for start in range(0, len(big), 65536):
+                yield big[start : start + 65536]
+
+        assert client.post(CHIRPSTACK, params={"event": "up"}, content=chunks()).status_code == 413
+
+
+def test_json_that_is_not_a_network_server_message_is_422_with_a_reason(server: Server) -> None:
+    with server.ingest() as client:
+        response = client.post(TTN, json={"hello": "world"})
+        assert response.status_code == 422 and "end_device_ids" in response.json()["detail"]
+        bad_eui = _ttn("zz" * 8)
+        response = client.post(TTN, json=bad_eui)
+        assert response.status_code == 422 and "dev_eui" in response.json()["detail"]
+        response = client.post(CHIRPSTACK, params={"event": "up"}, json={"fCnt": 1})
+        assert response.status_code == 422 and "deviceInfo" in response.json()["detail"]
+
+
+def test_chirpstack_event_parameter_is_required_and_checked(server: Server) -> None:
+    body = chirpstack_up_body(dev_eui=_eui(), f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
+    with server.ingest() as client:
+        missing = client.post(CHIRPSTACK, json=body)
+        assert missing.status_code == 400 and "event" in missing.json()["detail"]
+        for bad in ("", "up/../x", "x" * 33):
+            assert client.post(CHIRPSTACK, params={"event": bad}, json=body).status_code == 400
+
+
+# ----------------------------------------------------------------------------- accepted messages
+
+
+def test_uplinks_events_duplicates_and_decode_errors_are_2xx(server: Server) -> None:
+    ttn_eui, cs_eui = _eui(), _eui()
+    with server.ingest() as client:
+        first = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0))
+        assert first.status_code == 200, first.text
+        assert first.json()["status"] == "processed" and first.json()["dev_eui"] == ttn_eui
+        assert isinstance(first.json()["uplink_id"], int)
+        again = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0))
+        assert again.status_code == 200 and again.json()["status"] == "duplicate"
+
+        broken = client.post(TTN, json=_ttn(ttn_eui, f_cnt=7, payload=bytes.fromhex("2065ad7a0000")))
+        assert broken.status_code == 200 and broken.json()["status"] == "decode_error"
+
+        up = chirpstack_up_body(dev_eui=cs_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
+        response = client.post(CHIRPSTACK, params={"event": "up"}, json=up)
+        assert response.status_code == 200 and response.json()["status"] == "processed"
+        status_event = {
+            "deduplicationId": "x",
+            "time": datetime.now(UTC).isoformat(),
+            "deviceInfo": up["deviceInfo"],
+            "margin": 7,
+            "batteryLevel": 55.0,
+        }
+        for event in ("status", "join", "log", "location"):
+            response = client.post(CHIRPSTACK, params={"event": event}, json=status_event)
+            assert response.status_code == 200, (event, response.text)
+            assert response.json()["status"] in ("event", "ignored")
+
+    with server.admin() as admin:
+        listed = admin.get("/api/v1/uplinks", params={"badge": ttn_eui, "status": "decode_error"})
+        assert listed.status_code == 200, listed.text
+        (item,) = listed.json()["items"]
+        assert item["payload_hex"] == "2065ad7a0000" and "version" in item["error"]
+        badge = admin.get(f"/api/v1/badges/{cs_eui}")
+        assert badge.status_code == 200 and badge.json()["battery_pct"] == 55
+
+
+# ----------------------------------------------------------------------------- downlinks
+
+
+def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server) -> None:
+    dev_eui = _eui()
+    with tts_push_endpoint() as tts:
+        push_url = f"{tts.base_url}/api/v3/as/applications/demo/webhooks/bt/devices/b1/down/push"
+        headers = {"X-Downlink-Push": push_url, "X-Downlink-Apikey": "NNSXS.E2EKEY"}
+        with server.ingest() as client:
+            assert client.post(TTN, json=_ttn(dev_eui), headers=headers).status_code == 200
+        with server.admin() as admin:
+            response = admin.post(
+                f"/api/v1/badges/{dev_eui.upper()}/downlink",
+                json={"commands": [{"cmd": "fix_now"}, {"cmd": "alert", "code": 1}]},
+            )
+    assert response.status_code == 202, response.text
+    assert response.json() == {"status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"}
+    (request,) = tts.requests
+    assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
+    (downlink,) = request.json()["downlinks"]
+    assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == bytes.fromhex("020401")
+
+
+def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> None:
+    options = broker_options()
+    server.app.state.downlink_sender = DownlinkSender(mqtt=options)
+    dev_eui, application_id = _eui(), unique("app")
+    up = chirpstack_up_body(
+        dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC), application_id=application_id
+    )
+    with server.ingest() as client:
+        assert client.post(CHIRPSTACK, params={"event": "up"}, json=up).status_code == 200
+    topic = f"application/{application_id}/device/{dev_eui}/command/down"
+    with subscriber(options, topic) as received, server.admin() as admin:
+        commands = [{"cmd": "uplink_interval", "seconds": 60}, {"cmd": "gnss_interval", "seconds": 900}]
+        response = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": commands})
+        assert response.status_code == 202, response.text
+        message = received.get(timeout=10)
+    body = json.loads(message.payload)
+    assert body["devEui"] == dev_eui and base64.b64decode(body["data"]) == bytes.fromhex("03003c010384")
+
+
+def test_downlink_bad_requests(server: Server) -> None:
+    server.app.state.downlink_sender = DownlinkSender()  # no broker configured
+    dev_eui = _eui()
+    up = chirpstack_up_body(dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
+    with server.ingest() as client:
+        assert client.post(CHIRPSTACK, params={"event": "up"}, json=up).status_code == 200
+        assert client.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code == 403
+    path = f"/api/v1/badges/{dev_eui}/downlink"
+    with server.client(None) as anonymous:
+        assert anonymous.post(path, json={"commands": [{"cmd": "fix_now"}]}).status_code == 401
+    with server.admin() as admin:
+        for bad in (
+            {},
+            {"commands": []},
+            {"commands": [{"cmd": "reboot"}]},
+            {"commands": [{"cmd": "alert", "code": 9}]},
+            {"commands": [{"cmd": "gnss_interval", "seconds": 70000}]},
+            {"commands": [{"cmd": "gnss_interval"}]},
+        ):
+            assert admin.post(path, json=bad).status_code == 422, bad
+        assert admin.post(f"/api/v1/badges/{_eui()}/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code == 404
+        assert admin.post("/api/v1/badges/nothex/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code in (404, 422)
+        unreachable = admin.post(path, json={"commands": [{"cmd": "fix_now"}]})
+        assert unreachable.status_code == 409 and "MQTT" in unreachable.json()["detail"]
+
+
+def test_downlink_push_failure_is_502(server: Server) -> None:
+    dev_eui = _eui()
+    with tts_push_endpoint() as tts:
+        tts.answer_status = 403
+        headers = {"X-Downlink-Push": f"{tts.base_url}/push", "X-Downlink-Apikey": "revoked"}
+        with server.ingest() as client:
+            assert client.post(TTN, json=_ttn(dev_eui), headers=headers).status_code == 200
+        with server.admin() as admin:
+            response = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": [{"cmd": "fix_now"}]})
+    assert response.status_code == 502 and "403" in response.json()["detail"]
+
