@@ -132,7 +132,8 @@ def decode_uplink(payload: bytes | bytearray | memoryview) -> Uplink:
         offset += FIX_SIZE
         if abs(lat_raw) > MAX_LAT_RAW or abs(lon_raw) > MAX_LON_RAW:
             raise DecodeError(
-                f"latitude/longitude out of range ({lat_raw / 1e7}, {lon_raw / 1e7})"
+                f"latitude/longitude out of range ({_degrees_text(lat_raw)}, "
+                f"{_degrees_text(lon_raw)})"
             )
         if course_raw > MAX_COURSE_RAW and course_raw != COURSE_UNAVAILABLE:
             raise DecodeError(
@@ -171,6 +172,13 @@ def decode_uplink(payload: bytes | bytearray | memoryview) -> Uplink:
         fix_failed=bool(header & FLAG_FIX_FAILED),
         version=version,
     )
+
+
+def _degrees_text(raw: int) -> str:
+    """1e-7-degree fixed point as exact decimal text, formatted the same way by badge.js."""
+    sign = "-" if raw < 0 else ""
+    whole, fraction = divmod(abs(raw), 10_000_000)
+    return f"{sign}{whole}.{fraction:07d}"
 
 
 def _fixed(value: float, scale: int | float, low: int, high: int, name: str) -> int:

@@ -1,0 +1,1 @@
+"""The network servers' JavaScript payload formatter (badge.js) and its generated codec YAML."""
