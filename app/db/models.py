@@ -148,9 +148,11 @@ class Badge(Base):
     position_lon: Mapped[float | None] = mapped_column(Float)
     position_accuracy_m: Mapped[float | None] = mapped_column(Float)
     position_heading_deg: Mapped[float | None] = mapped_column(Float)
-    # Filter state after the newest (by badge time) processed uplink, and that badge time.
+    # Filter state after the newest (by badge time) processed uplink, and that badge time (the
+    # uplink's end); with the uplink's t0, the ordering key that tells in-order from late uplinks.
     filter_state: Mapped[bytes | None] = mapped_column(LargeBinary)
     filter_time_s: Mapped[float | None] = mapped_column(Float)
+    filter_t0: Mapped[int | None] = mapped_column(BigInteger)
     filter_summary: Mapped[dict[str, Any] | None]
     downlink_push_url: Mapped[str | None] = mapped_column(Text)
     downlink_api_key: Mapped[str | None] = mapped_column(Text)

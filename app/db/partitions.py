@@ -137,3 +137,11 @@ def drop_partitions_before(engine: Engine, cutoff: date) -> list[str]:
     if dropped:
         log.info("expired partitions dropped", extra={"partitions": dropped})
     return dropped
+
+
+def iso(time_s: float) -> str:
+    """RFC 3339 text of a Unix time (for messages), tolerant of absurd values."""
+    try:
+        return datetime.fromtimestamp(time_s, tz=timezone.utc).isoformat().replace("+00:00", "Z")
+    except (OverflowError, OSError, ValueError):
+        return f"{time_s:.0f} (Unix seconds)"

@@ -90,6 +90,7 @@ def upgrade() -> None:
         sa.Column("position_heading_deg", sa.Float(), nullable=True),
         sa.Column("filter_state", sa.LargeBinary(), nullable=True),
         sa.Column("filter_time_s", sa.Float(), nullable=True),
+        sa.Column("filter_t0", sa.BigInteger(), nullable=True),
         sa.Column("filter_summary", sa.JSON(), nullable=True),
         sa.Column("downlink_push_url", sa.Text(), nullable=True),
         sa.Column("downlink_api_key", sa.Text(), nullable=True),

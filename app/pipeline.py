@@ -1,0 +1,283 @@
+"""The ingest pipeline: one network-server message in, stored and processed in ONE transaction.
+
+``Pipeline.ingest`` returns only after the commit, so an adapter that answers 2xx (or acks an
+MQTT message) afterwards never loses an uplink. Per uplink:
+
+1. Outside the transaction (no locks held): dedup key, payload decode, sanity check of t0, and
+   the PostgreSQL day partitions the rows will go to (``app.db.partitions``).
+2. In the transaction: the badge (get-or-create, then locked: ``SELECT ... FOR UPDATE`` on
+   PostgreSQL; SQLite's single writer lock, taken at ``BEGIN IMMEDIATE``, behind a process lock);
+   the raw row (``INSERT ... ON CONFLICT DO NOTHING`` on (dedup_key, day): a repeat is
+   'duplicate' and nothing else happens); then one of
+   - in order (ordering key past the badge's newest): filter restored from the badge row,
+     one step, one chunk, badge updated: cost independent of the history size;
+   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay
+     (``app.replay``), so that the track equals in-order processing bit for bit;
+   - late beyond the window: archived with status 'late', not in the track (``app.reprocess``
+     can put it in later).
+
+The dedup key is sha256(dev_eui | f_cnt | payload): a retry (or a second integration) repeats
+all three; a re-joined badge restarts its frame counter but its payloads differ (t0 is in them).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from datetime import date, datetime, timedelta
+from typing import Any, Literal
+
+from sqlalchemy import Engine, select
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.chunks import TrackArrays
+from app.db import partitions
+from app.db.engine import writer_engine
+from app.db.models import Badge, Facility, NetworkEventRecord
+from app.db.models import Uplink as UplinkRow
+from app.db.sql import insert_ignore
+from app.facilities import resolve_facility
+from app.replay import ArchivedUplink, BadgeRunner, apply_chain_end, archived_after, delete_chunks, find_checkpoint
+from app.settings import Settings
+from fusion.config import FilterConfig
+from fusion.uplink import Uplink
+from ingest.codec import DecodeError, decode_uplink
+from ingest.messages import NetworkEvent, NetworkUplink
+
+log = logging.getLogger(__name__)
+
+Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"]
+UPLINK_PORT = 1
+DAY_S = 86400.0
+MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
+
+# The track points an ingest produced, geodetic, for the WebSocket stream and alerting.
+LivePoints = TrackArrays
+
+
+@dataclass(frozen=True)
+class IngestOutcome:
+    status: Status
+    uplink_id: int | None
+    dev_eui: str | None
+    facility_id: int | None
+    decoded: Uplink | None = None
+    points: LivePoints = field(default_factory=TrackArrays.empty)
+    replayed: bool = False  # a late uplink was put in its place (points: its own, recomputed)
+    error: str | None = None
+    badge_id: int | None = None
+
+
+def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
+    """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload."""
+    return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """What can be decided about an uplink without the database."""
+
+    status: Status  # processed (= decoded; may still turn out late) | decode_error | ignored
+    decoded: Uplink | None
+    error: str | None
+    day: date
+    dedup_key: str
+    chunk_days: frozenset[date]
+
+
+def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
+    received_s = message.received_at.timestamp()
+    key = dedup_key(message.dev_eui, message.f_cnt, message.payload)
+    reception_day = partitions.utc_day(message.received_at)
+    if message.f_port != UPLINK_PORT or not message.payload:
+        return _Prepared("ignored", None, None, reception_day, key, frozenset())
+    try:
+        uplink = decode_uplink(message.payload)
+    except DecodeError as error:
+        return _Prepared("decode_error", None, str(error), reception_day, key, frozenset())
+    # A t0 far from the reception time is a broken badge clock (or a forged payload): storing it
+    # as a track would create absurd partitions (1970) and poison the badge's ordering key.
+    behind_limit_s = settings.replay_window_s + DAY_S
+    if uplink.t0 > received_s + DAY_S or uplink.t0 < received_s - behind_limit_s:
+        error = (
+            f"t0 {partitions.iso(uplink.t0)} is far from reception time {partitions.iso(received_s)}"
+            f" (allowed: 1 day ahead, {behind_limit_s / 3600:.0f} h behind)"
+        )
+        return _Prepared("decode_error", None, error, reception_day, key, frozenset())
+    first = partitions.utc_day(float(uplink.t0))
+    last = partitions.utc_day(max(uplink.end_s, uplink.fix_time_s or 0.0))
+    days = frozenset(first + timedelta(days=n) for n in range((last - first).days + 1))
+    return _Prepared("processed", uplink, None, first, key, days)
+
+
+class Pipeline:
+    """Stores and processes network-server messages; thread-safe, one instance per process."""
+
+    def __init__(
+        self, session_factory: sessionmaker[Session], settings: Settings, *, config: FilterConfig | None = None
+    ) -> None:
+        self._session_factory = session_factory
+        self._settings = settings
+        self._config = config
+        engine = session_factory.kw.get("bind")
+        if not isinstance(engine, Engine):
+            raise TypeError("Pipeline needs a sessionmaker bound to an Engine")
+        self._engine = engine
+        self._write_engine = writer_engine(engine)
+        # SQLite has one writer at a time anyway; queueing on a Python lock instead of SQLite's
+        # busy handler (sleep-and-retry) keeps latency low. PostgreSQL locks per badge row.
+        self._sqlite_lock = threading.Lock() if engine.dialect.name == "sqlite" else None
+
+    @property
+    def settings(self) -> Settings:
+        return self._settings
+
+    @contextmanager
+    def _transaction(self) -> Iterator[Session]:
+        with self._sqlite_lock or nullcontext():
+            with self._session_factory(bind=self._write_engine) as session, session.begin():
+                yield session
+
+    def _retrying(self, work: Any) -> IngestOutcome:
+        for attempt in range(1, MAX_ATTEMPTS + 1):
+            try:
+                with self._transaction() as session:
+                    return work(session)  # type: ignore[no-any-return]
+            except DBAPIError as error:
+                sqlstate = getattr(error.orig, "sqlstate", None)
+                if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
+                    log.warning("ingest transaction retried", extra={"sqlstate": sqlstate, "attempt": attempt})
+                    continue
+                raise
+        raise AssertionError("unreachable")
+
+    # ------------------------------------------------------------------ entry point
+
+    def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
+        if isinstance(message, NetworkEvent):
+            return self._retrying(lambda session: self._event(session, message, key_facility_id))
+        prepared = _prepare(message, self._settings)
+        partitions.ensure_days(self._engine, {prepared.day} | set(prepared.chunk_days))
+        outcome = self._retrying(lambda session: self._uplink(session, message, prepared, key_facility_id))
+        log.debug("uplink ingested", extra={"dev_eui": message.dev_eui, "status": outcome.status,
+                                            "uplink_id": outcome.uplink_id, "replayed": outcome.replayed})
+        return outcome
+
+    # ------------------------------------------------------------------ events
+
+    def _event(self, session: Session, message: NetworkEvent, key_facility_id: int | None) -> IngestOutcome:
+        badge = None
+        if message.dev_eui:
+            badge = session.scalars(
+                select(Badge).where(Badge.dev_eui == message.dev_eui.lower()).with_for_update()
+            ).one_or_none()
+        if badge is not None:
+            facility_id = badge.facility_id
+            if message.battery_pct is not None:
+                badge.battery_pct = message.battery_pct
+        else:
+            facility_id = resolve_facility(session, message.application_id, self._settings,
+                                           key_facility_id=key_facility_id).id
+        record = NetworkEventRecord(
+            network=message.network, event=message.event, dev_eui=message.dev_eui, facility_id=facility_id,
+            received_at=message.received_at, raw=message.raw,
+        )
+        session.add(record)
+        session.flush()
+        return IngestOutcome("event", None, message.dev_eui, facility_id, badge_id=badge.id if badge else None)
+
+    # ------------------------------------------------------------------ uplinks
+
+    def _lock_badge(self, session: Session, message: NetworkUplink, key_facility_id: int | None) -> Badge:
+        dev_eui = message.dev_eui.lower()
+        query = select(Badge).where(Badge.dev_eui == dev_eui).with_for_update()
+        badge = session.scalars(query).one_or_none()
+        if badge is None:
+            facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
+            session.execute(insert_ignore(session, Badge.__table__, {
+                "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
+                "application_id": message.application_id, "display_name": message.device_name,
+                "first_seen_at": message.received_at,
+            }, ["dev_eui"]))
+            badge = session.scalars(query).one()
+            log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
+        return badge
+
+    def _uplink(
+        self, session: Session, message: NetworkUplink, prepared: _Prepared, key_facility_id: int | None
+    ) -> IngestOutcome:
+        badge = self._lock_badge(session, message, key_facility_id)
+        dev_eui = badge.dev_eui
+        inserted = session.execute(
+            insert_ignore(session, UplinkRow.__table__, {
+                "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,
+                "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
+                "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
+                "radio": message.radio or None, "dedup_key": prepared.dedup_key, "status": prepared.status,
+                "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
+                "t_end": prepared.decoded.end_s if prepared.decoded else None,
+            }, ["dedup_key", "day"]).returning(UplinkRow.id)
+        ).scalar_one_or_none()
+        if inserted is None:
+            existing = session.scalars(
+                select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
+            ).one()
+            return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
+        uplink_id = int(inserted)
+
+        if badge.last_uplink_at is None or message.received_at > badge.last_uplink_at:
+            badge.last_uplink_at = message.received_at
+        badge.network = message.network
+        if message.application_id:
+            badge.application_id = message.application_id
+        if message.downlink is not None:
+            badge.downlink_push_url = message.downlink.push_url
+            badge.downlink_api_key = message.downlink.api_key
+
+        def outcome(status: Status, **extra: Any) -> IngestOutcome:
+            return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
+                                 error=prepared.error, badge_id=badge.id, **extra)
+
+        uplink = prepared.decoded
+        if uplink is None:
+            if prepared.status == "decode_error":
+                log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
+            return outcome(prepared.status)
+
+        facility = session.get(Facility, badge.facility_id)
+        assert facility is not None  # foreign key
+        runner = BadgeRunner(session, badge, facility, self._config)
+        archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
+        if badge.filter_t0 is None or badge.filter_time_s is None or \
+                (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
+            result = runner.step(badge.filter_state, uplink_id, uplink)
+            apply_chain_end(badge, [result], newest_status=True)
+            return outcome("processed", points=result.arrays)
+
+        behind_s = badge.filter_time_s - uplink.t0
+        if behind_s > self._settings.replay_window_s:
+            session.execute(
+                UplinkRow.__table__.update()
+                .where(UplinkRow.id == uplink_id, UplinkRow.day == prepared.day)
+                .values(status="late")
+            )
+            log.info("uplink too late to replay, archived", extra={"dev_eui": dev_eui, "behind_s": behind_s})
+            return outcome("late")
+
+        checkpoint, state = find_checkpoint(session, badge.id, archived.key)
+        following = [item for item in archived_after(session, badge.id, checkpoint.key if checkpoint else None)
+                     if item.id != uplink_id]
+        delete_chunks(session, badge.id, following)
+        steps: list[tuple[int, Uplink]] = []
+        for item in sorted([*following, archived], key=lambda item: item.key):
+            steps.append((item.id, uplink if item.id == uplink_id else decode_uplink(item.payload)))
+        results = runner.run(state, steps)
+        apply_chain_end(badge, results, newest_status=False)
+        own = next(result for result in results if result.uplink_id == uplink_id)
+        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results)})
+        return outcome("processed", points=own.arrays, replayed=True)

@@ -1,0 +1,227 @@
+"""Running one badge's filter over uplinks and storing what it produced: shared by the in-order
+path and the late-uplink replay of ``app.pipeline`` and by ``app.reprocess``.
+
+The stored track of a badge is, by construction, the result of processing its ``processed``
+uplinks one after another in the canonical order ``(t0, t_end, id)`` from a fresh filter:
+- the in-order path appends an uplink whose key is past the badge's newest (the badge row holds
+  that key and the filter state after it, so it never reads history);
+- a late uplink rewinds to the checkpoint stored with the newest uplink before it in that order
+  (its last chunk's ``state_after``), deletes the chunks of every uplink after it, and replays
+  those uplinks' stored raw payloads together with the late one.
+Every step, replayed or not, restores the filter from the previous step's bytes
+(``BadgeFilter.from_bytes(state)``), so both paths run the very same computation and the replayed
+track equals in-order processing bit for bit.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import date, datetime
+from typing import Any
+
+from sqlalchemy import delete, insert, select, tuple_
+from sqlalchemy.orm import Session
+
+from app.chunks import TrackArrays, chunk_rows, events_json, to_datetime
+from app.db.models import Badge, Facility, TrackChunk
+from app.db.models import Uplink as UplinkRow
+from app.facilities import facility_frame, set_origin
+from fusion.config import FilterConfig
+from fusion.ekf import BadgeFilter
+from fusion.geodesy import LocalFrame
+from fusion.uplink import Uplink
+
+log = logging.getLogger(__name__)
+
+OrderKey = tuple[int, float, int]
+
+
+@dataclass(frozen=True, slots=True)
+class ArchivedUplink:
+    """One stored raw uplink, as the replay needs it."""
+
+    id: int
+    day: date
+    t0: int
+    t_end: float
+    payload: bytes
+    status: str
+
+    @property
+    def key(self) -> OrderKey:
+        return (self.t0, self.t_end, self.id)
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    uplink_id: int
+    uplink: Uplink
+    state_after: bytes
+    arrays: TrackArrays
+    summary: dict[str, Any]
+
+
+_ARCHIVE_COLUMNS = (UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
+
+
+def find_checkpoint(session: Session, badge_id: int, before: OrderKey | None) -> tuple[ArchivedUplink | None, bytes | None]:
+    """The newest processed uplink ordered before ``before`` and the filter state stored after it.
+
+    ``before=None`` means "from scratch" (no checkpoint). Returns (None, None) when there is none,
+    or when its chunk is gone (then the caller replays from a fresh filter, which is still exact
+    as long as the uplinks before it are gone too, as retention does).
+    """
+    if before is None:
+        return None, None
+    row = session.execute(
+        select(*_ARCHIVE_COLUMNS)
+        .where(
+            UplinkRow.badge_id == badge_id,
+            UplinkRow.status == "processed",
+            UplinkRow.t0 <= before[0],
+            tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) < tuple_(*before),
+        )
+        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
+        .limit(1)
+    ).one_or_none()
+    if row is None:
+        return None, None
+    checkpoint = ArchivedUplink(*row)
+    state = session.scalars(
+        select(TrackChunk.state_after)
+        .where(
+            TrackChunk.badge_id == badge_id,
+            TrackChunk.uplink_id == checkpoint.id,
+            TrackChunk.t_start >= to_datetime(checkpoint.t0),
+            TrackChunk.t_start <= to_datetime(checkpoint.t_end),
+        )
+        .order_by(TrackChunk.t_start.desc())
+        .limit(1)
+    ).one_or_none()
+    if not state:
+        log.warning("checkpoint chunk missing, replaying from a fresh filter",
+                    extra={"badge_id": badge_id, "uplink_id": checkpoint.id})
+        return None, None
+    return checkpoint, state
+
+
+def archived_after(
+    session: Session, badge_id: int, after: OrderKey | None, statuses: Sequence[str] = ("processed",)
+) -> list[ArchivedUplink]:
+    """Stored uplinks of the badge with the given statuses ordered after ``after`` (None: all)."""
+    query = select(*_ARCHIVE_COLUMNS).where(
+        UplinkRow.badge_id == badge_id, UplinkRow.status.in_(list(statuses)), UplinkRow.t0.is_not(None)
+    )
+    if after is not None:
+        query = query.where(UplinkRow.t0 >= after[0], tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) > tuple_(*after))
+    query = query.order_by(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id)
+    return [ArchivedUplink(*row) for row in session.execute(query)]
+
+
+def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:
+    """Delete the chunk rows of these uplinks (bounded by their t0 range for index/partition use)."""
+    items = list(uplinks)
+    if not items:
+        return
+    low = min(item.t0 for item in items)
+    ids = [item.id for item in items]
+    for start in range(0, len(ids), 500):
+        session.execute(
+            delete(TrackChunk)
+            .where(
+                TrackChunk.badge_id == badge_id,
+                TrackChunk.t_start >= to_datetime(low),
+                TrackChunk.uplink_id.in_(ids[start:start + 500]),
+            )
+            .execution_options(synchronize_session=False)
+        )
+
+
+class BadgeRunner:
+    """Runs one badge's filter step by step in one transaction, writing a chunk per uplink."""
+
+    def __init__(self, session: Session, badge: Badge, facility: Facility, config: FilterConfig | None) -> None:
+        self._session = session
+        self._badge = badge
+        self._facility = facility
+        self._config = config
+        self._frame: LocalFrame | None = facility_frame(facility)
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        return self._frame
+
+    def _frame_for(self, uplink: Uplink) -> LocalFrame | None:
+        if self._frame is None and uplink.fix is not None:
+            # The facility's first fix ever sets its origin (FUSION.md: facility-wide origin).
+            self._frame = set_origin(self._session, self._facility, uplink.fix.lat, uplink.fix.lon, float(uplink.fix.alt_m))
+        return self._frame
+
+    def step(self, state: bytes | None, uplink_id: int, uplink: Uplink) -> StepResult:
+        """Process ``uplink`` from checkpoint ``state`` (None: fresh filter) and store its chunk."""
+        filt = BadgeFilter.from_bytes(state, self._config) if state else BadgeFilter(self._config)
+        frame = self._frame_for(uplink)
+        output = filt.process(uplink, frame)
+        state_after = filt.to_bytes()
+        arrays = TrackArrays.from_points(output.points, frame)
+        rows = chunk_rows(
+            badge_id=self._badge.id,
+            uplink_id=uplink_id,
+            t0_s=float(uplink.t0),
+            end_s=uplink.end_s,
+            arrays=arrays,
+            state_after=state_after,
+            events=events_json(output, uplink),
+        )
+        self._session.execute(insert(TrackChunk), rows)
+        return StepResult(uplink_id, uplink, state_after, arrays, filt.summary())
+
+    def run(self, state: bytes | None, steps: Sequence[tuple[int, Uplink]]) -> list[StepResult]:
+        results: list[StepResult] = []
+        for uplink_id, uplink in steps:
+            result = self.step(state, uplink_id, uplink)
+            state = result.state_after
+            results.append(result)
+        return results
+
+
+def apply_chain_end(badge: Badge, results: Sequence[StepResult], *, newest_status: bool) -> None:
+    """Update the badge row from the last steps of its (re)computed chain.
+
+    ``results`` end with the newest uplink of the badge in canonical order. ``newest_status``:
+    apply that uplink's status block (battery, firmware, temperature); False when the newest
+    uplink is not the one just received (a late uplink's status is stale).
+    """
+    if not results:
+        return
+    last = results[-1]
+    badge.filter_state = last.state_after
+    badge.filter_time_s = last.uplink.end_s
+    badge.filter_t0 = last.uplink.t0
+    badge.filter_summary = last.summary
+    for result in reversed(results):
+        if len(result.arrays):
+            arrays = result.arrays
+            badge.position_time = to_datetime(float(arrays.time_s[-1]))
+            badge.position_lat = float(arrays.lat_deg[-1])
+            badge.position_lon = float(arrays.lon_deg[-1])
+            badge.position_accuracy_m = float(arrays.accuracy_m[-1])
+            badge.position_heading_deg = float(arrays.heading_deg[-1])
+            break
+    fix_times = [r.uplink.fix_time_s for r in results if r.uplink.fix_time_s is not None]
+    if fix_times:
+        newest_fix = to_datetime(max(fix_times))
+        if badge.last_fix_at is None or newest_fix > badge.last_fix_at:
+            badge.last_fix_at = newest_fix
+    status = last.uplink.status
+    if newest_status and status is not None:
+        if status.battery_pct is not None:
+            badge.battery_pct = status.battery_pct
+        badge.firmware = status.firmware
+        badge.temperature_c = status.temperature_c
+
+
+def newer_than(value: datetime | None, other: datetime) -> bool:
+    return value is None or other > value
