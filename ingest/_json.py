@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import math
 import re
 from datetime import datetime, timedelta, timezone
 from typing import Any, Final
@@ -44,8 +45,10 @@ def parse_rfc3339(value: object, field: str) -> datetime:
                 raise ValueError("offset out of range")
     except ValueError as error:
         raise MessageError(f"{field} is not a valid time: {value[:64]!r} ({error})") from None
-    moment = base.replace(microsecond=int(fraction), tzinfo=timezone(offset))
-    return moment.astimezone(timezone.utc)
+    try:
+        return base.replace(microsecond=int(fraction), tzinfo=timezone(offset)).astimezone(timezone.utc)
+    except OverflowError:  # e.g. 0001-01-01T00:00:00+01:00 is before datetime.min in UTC
+        raise MessageError(f"{field} is out of the representable range: {value[:64]!r}") from None
 
 
 def decode_base64(value: object, field: str) -> bytes:
@@ -110,4 +113,8 @@ def number_or_none(value: object) -> float | None:
     """Radio metadata are informative: a missing or odd value is dropped, never an error."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return None
-    return float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the float range
+        return None
+    return number if math.isfinite(number) else None

@@ -52,10 +52,15 @@ CHIRPSTACK_SUBSCRIPTION: Final = "application/+/device/+/event/+"
 TTS_SUBSCRIPTION: Final = "v3/+/devices/+/#"
 
 
+def _reject_constant(name: str) -> None:
+    """NaN and Infinity are not JSON (RFC 8259), though Python's reader accepts them."""
+    raise ValueError(f"{name} is not a JSON value")
+
+
 def _json_object(payload: bytes, topic: str) -> dict:
     try:
-        body = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        body = json.loads(payload, parse_constant=_reject_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as error:
         raise MessageError(f"payload on {topic} is not JSON: {error}") from None
     if not isinstance(body, dict):
         raise MessageError(f"payload on {topic} must be a JSON object, not {type(body).__name__}")

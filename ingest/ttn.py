@@ -127,7 +127,7 @@ def _radio(message: dict[str, Any]) -> dict[str, Any]:
         if index is not None:
             radio["data_rate_index"] = int(index)
         frequency = settings.get("frequency")
-        if isinstance(frequency, str) and frequency.isdigit():
+        if isinstance(frequency, str) and frequency.isascii() and frequency.isdigit():
             radio["frequency_hz"] = int(frequency)
         elif number_or_none(frequency) is not None:
             radio["frequency_hz"] = int(frequency)
