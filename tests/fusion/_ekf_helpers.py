@@ -1,0 +1,373 @@
+"""Test support for the EKF tests: a small walk generator and the FilterPy oracle.
+
+The generator is deliberately simple (H2's ``fusion.simulator`` is the realistic one): random
+segments of steps or standing, raw gyro increments with a turn-on bias, fixes from the truth with
+hacc-sized noise, occasionally without course, occasionally multipath. The oracle runs the same
+model step by step with ``filterpy.kalman.ExtendedKalmanFilter`` (dense F, Q, FilterPy's update)
+around an independent, plain-Python rendering of the timing rules of docs/fusion.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from fusion.config import FilterConfig
+from fusion.geodesy import LocalFrame
+from fusion.uplink import Fix, Segment, Uplink
+
+FRAME = LocalFrame(-27.6, -48.5, 10.0)
+T_START = 1_760_000_000
+
+
+@dataclass
+class Walk:
+    uplinks: list[Uplink]
+    truth_t: np.ndarray
+    truth_n: np.ndarray
+    truth_e: np.ndarray
+
+    def truth_at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.interp(t, self.truth_t, self.truth_n), np.interp(t, self.truth_t, self.truth_e)
+
+
+def make_walk(
+    seed: int,
+    n_uplinks: int = 40,
+    *,
+    bias_deg_s: float = 0.5,
+    k_true: float = 0.46,
+    fix_every: int = 2,
+    multipath_prob: float = 0.0,
+    no_course_prob: float = 0.1,
+    gap_prob: float = 0.0,
+    first_fix_course: bool = True,
+) -> Walk:
+    rng = np.random.default_rng(seed)
+    t = float(T_START)
+    north = rng.uniform(-50, 50)
+    east = rng.uniform(-50, 50)
+    heading = rng.uniform(0, 2 * math.pi)
+    truth_t = [t]
+    truth_n = [north]
+    truth_e = [east]
+    truth_walking = [False]
+    truth_psi = [heading]
+    uplinks: list[Uplink] = []
+    for u in range(n_uplinks):
+        if u > 0 and rng.random() < gap_prob:
+            # lost uplink(s): the wearer keeps walking straight, nothing reported
+            lost = float(rng.integers(20, 90))
+            for _ in range(int(lost / 0.5)):
+                t += 0.5
+                north += 0.7 * math.cos(heading)
+                east += 0.7 * math.sin(heading)
+                truth_t.append(t)
+                truth_n.append(north)
+                truth_e.append(east)
+                truth_walking.append(True)
+                truth_psi.append(heading)
+        t0 = math.floor(t)
+        # The badge's segment 0 counts from t0 (whole seconds): it also covers the fraction of a
+        # second before the true start t, so segment 0's reported duration is longer by that.
+        lead = round(t - t0, 1)
+        segments = []
+        for _ in range(int(rng.integers(1, 4))):
+            if rng.random() < 0.2:
+                duration = round(float(rng.uniform(1.0, 8.0)), 1)
+                raw = bias_deg_s * duration + rng.normal(0, 0.05)
+                segments.append(Segment(0, round(duration + lead, 1), 0.0, round(raw, 2)))
+                lead = 0.0
+                t += duration
+                truth_t.append(t)
+                truth_n.append(north)
+                truth_e.append(east)
+                truth_walking.append(False)
+                truth_psi.append(heading)
+                continue
+            steps = int(rng.integers(1, 25))
+            duration = round(steps * float(rng.uniform(0.5, 0.65)), 1)
+            amplitude = round(float(rng.uniform(2.0, 5.0)), 2)
+            turn_deg = float(rng.uniform(-14, 14))
+            dt = duration / steps
+            for _ in range(steps):
+                length = k_true * amplitude**0.25 * (1 + rng.normal(0, 0.03))
+                north += length * math.cos(heading)
+                east += length * math.sin(heading)
+                heading = (heading + math.radians(turn_deg / steps)) % (2 * math.pi)
+                t += dt
+                truth_t.append(t)
+                truth_n.append(north)
+                truth_e.append(east)
+                truth_walking.append(True)
+                truth_psi.append(heading)
+            raw = turn_deg + bias_deg_s * duration + rng.normal(0, 0.05 * math.sqrt(steps))
+            segments.append(Segment(steps, round(duration + lead, 1), amplitude, round(raw, 2)))
+            lead = 0.0
+        end = t0 + sum(s.duration_s for s in segments)
+        assert abs(end - t) < 1e-4, (end, t, t0, segments)
+        fix = None
+        if u % fix_every == 0:
+            offset = round(float(rng.uniform(0, end - t0)), 1)
+            t_fix = t0 + offset
+            idx = int(np.searchsorted(truth_t, t_fix, side="right")) - 1
+            hacc = round(float(rng.uniform(2, 5)), 2)
+            fn = truth_n[idx] + rng.normal(0, hacc)
+            fe = truth_e[idx] + rng.normal(0, hacc)
+            if rng.random() < multipath_prob:
+                angle = rng.uniform(0, 2 * math.pi)
+                dist = rng.uniform(20, 50)
+                fn += dist * math.cos(angle)
+                fe += dist * math.sin(angle)
+            with_course = truth_walking[idx] and rng.random() >= no_course_prob
+            if u == 0:
+                with_course = first_fix_course
+            course = None
+            cacc = None
+            if with_course:
+                course = round(math.degrees(truth_psi[idx] + rng.normal(0, math.radians(4))) % 360, 2)
+                if course >= 360.0:
+                    course = 0.0
+                cacc = 4
+            lat, lon = FRAME.to_geodetic(fn, fe)
+            fix = Fix(offset, round(lat, 7), round(lon, 7), 10, hacc, course, cacc)
+        uplinks.append(Uplink(t0=t0, segments=tuple(segments), fix=fix))
+        t = end
+    return Walk(uplinks, np.array(truth_t), np.array(truth_n), np.array(truth_e))
+
+
+# ------------------------------------------------------------------------------------------
+# FilterPy oracle
+
+
+def _wrap_2pi(a: float) -> float:
+    w = a % (2 * math.pi)
+    return 0.0 if w >= 2 * math.pi else w
+
+
+def _wrap_pi(a: float) -> float:
+    w = a % (2 * math.pi)
+    return w - 2 * math.pi if w > math.pi else w
+
+
+class _EKF(ExtendedKalmanFilter):
+    def __init__(self) -> None:
+        super().__init__(dim_x=5, dim_z=3)
+        self.next_x = np.zeros((5, 1))
+
+    def predict_x(self, u=0) -> None:  # noqa: ANN001 - FilterPy's signature
+        self.x = self.next_x
+
+
+class Oracle:
+    """FUSION.md model on FilterPy, one step at a time. Records every output point."""
+
+    def __init__(self, config: FilterConfig | None = None) -> None:
+        self.c = config or FilterConfig()
+        self.kf = _EKF()
+        self.initialised = False
+        self.heading_known = False
+        self.time: float | None = None
+        self.consecutive = 0
+        self.counts = {"outliers": 0, "reinits": 0, "gaps": 0, "fixes_used": 0, "steps": 0}
+        self.points: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.nis: list[float] = []
+        d = math.pi / 180
+        c = self.c
+        self.q_pos_step = c.step_position_sigma_m**2
+        self.q_pos_s = c.position_sigma_m_per_sqrt_s**2
+        self.q_psi_step = (c.step_heading_sigma_deg * d) ** 2
+        self.q_psi_s = (c.heading_sigma_deg_per_sqrt_s * d) ** 2
+        self.q_b = (c.gyro_bias_sigma_deg_s_per_sqrt_s * d) ** 2
+        self.q_dk = c.step_constant_sigma_per_step**2
+
+    # propagation -------------------------------------------------------------------------
+    def _predict(self, x_next: np.ndarray, F: np.ndarray, q: list[float]) -> None:
+        self.kf.F = F
+        self.kf.Q = np.diag(q)
+        self.kf.next_x = x_next.reshape(5, 1)
+        self.kf.predict()
+
+    def step(self, amp4: float, dt: float, omega: float) -> None:
+        x = self.kf.x[:, 0]
+        psi = x[2]
+        d = (self.c.k_nominal - x[4]) * amp4
+        F = np.eye(5)
+        q_pos = self.q_pos_step + self.q_pos_s * dt
+        x_next = x.copy()
+        if self.heading_known:
+            x_next[0] += d * math.cos(psi)
+            x_next[1] += d * math.sin(psi)
+            F[0, 2] = -d * math.sin(psi)
+            F[1, 2] = d * math.cos(psi)
+            F[0, 4] = -amp4 * math.cos(psi)
+            F[1, 4] = -amp4 * math.sin(psi)
+        else:
+            q_pos += 0.5 * d * d
+        F[2, 3] = -dt
+        x_next[2] = _wrap_2pi(psi + (omega - x[3]) * dt)
+        self._predict(x_next, F, [q_pos, q_pos, self.q_psi_step + self.q_psi_s * dt, self.q_b * dt, self.q_dk])
+        self.counts["steps"] += 1
+
+    def time_only(self, dt: float, omega: float) -> None:
+        if dt <= 0:
+            return
+        x = self.kf.x[:, 0]
+        F = np.eye(5)
+        F[2, 3] = -dt
+        x_next = x.copy()
+        x_next[2] = _wrap_2pi(x[2] + (omega - x[3]) * dt)
+        self._predict(x_next, F, [self.q_pos_s * dt, self.q_pos_s * dt, self.q_psi_s * dt, self.q_b * dt, 0.0])
+
+    # fixes -------------------------------------------------------------------------------
+    def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None) -> bool:
+        c = self.c
+        r_pos = max(hacc, c.min_position_sigma_m) ** 2
+        has_course = course_deg is not None
+        psi_z = math.radians(course_deg) if has_course else 0.0
+        sig_c = c.course_sigma_when_unknown_deg if cacc is None else float(cacc)
+        r_psi = math.radians(max(sig_c, c.min_course_sigma_deg)) ** 2
+        if not self.initialised:
+            self.kf.x = np.array([[zn], [ze], [_wrap_2pi(psi_z) if has_course else 0.0], [0.0], [0.0]])
+            self.kf.P = np.diag([r_pos, r_pos, r_psi if has_course else math.radians(c.unknown_heading_sigma_deg) ** 2,
+                                 math.radians(c.initial_gyro_bias_sigma_deg_s) ** 2, c.initial_step_constant_sigma**2])
+            self.initialised = True
+            self.heading_known = has_course
+            self.counts["fixes_used"] += 1
+            return True
+        if has_course and not self.heading_known:
+            self.kf.x[2, 0] = _wrap_2pi(psi_z)
+            self.kf.P[2, :] = 0.0
+            self.kf.P[:, 2] = 0.0
+            self.kf.P[2, 2] = r_psi
+            self.heading_known = True
+            has_course = False
+        m = 3 if has_course else 2
+        H = np.zeros((m, 5))
+        H[np.arange(m), np.arange(m)] = 1.0
+        R = np.diag([r_pos, r_pos, r_psi][:m])
+        z = np.array([[zn], [ze], [psi_z]][:m])
+
+        def residual(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            y = a - b
+            if m == 3:
+                y[2, 0] = _wrap_pi(y[2, 0])
+            return y
+
+        y = residual(z, H @ self.kf.x)
+        S = H @ self.kf.P @ H.T + R
+        nis = float((y.T @ np.linalg.inv(S) @ y)[0, 0])
+        self.nis.append(nis)
+        threshold = c.gate_threshold_3dof if m == 3 else c.gate_threshold_2dof
+        if not nis <= threshold:
+            self.consecutive += 1
+            if self.consecutive >= c.reinit_after_rejections:
+                self.consecutive = 0
+                self.counts["reinits"] += 1
+                self.counts["fixes_used"] += 1
+                rows = [0, 1, 2] if has_course else [0, 1]
+                values = [zn, ze, _wrap_2pi(psi_z)]
+                variances = [r_pos, r_pos, r_psi]
+                for i in rows:
+                    self.kf.x[i, 0] = values[i]
+                    self.kf.P[i, :] = 0.0
+                    self.kf.P[:, i] = 0.0
+                    self.kf.P[i, i] = variances[i]
+                return True
+            self.counts["outliers"] += 1
+            return False
+        self.consecutive = 0
+        self.counts["fixes_used"] += 1
+        self.kf.update(z, lambda x: H, lambda x: H @ x, R=R, residual=residual)
+        self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
+        return True
+
+    def _emit(self, t: float) -> None:
+        self.points.append((t, self.kf.x[:, 0].copy(), self.kf.P.copy()))
+
+    # uplinks -----------------------------------------------------------------------------
+    def process(self, uplink: Uplink, frame: LocalFrame) -> None:
+        c = self.c
+        t0 = float(uplink.t0)
+        end = t0 + sum(s.duration_s for s in uplink.segments)
+        if self.time is not None:
+            dt = t0 - self.time
+            if dt > c.continuity_tolerance_s:
+                self.counts["gaps"] += 1
+                if self.initialised:
+                    bound = c.max_walking_speed_m_s * dt
+                    d = math.pi / 180
+                    self.kf.P = self.kf.P + np.diag(
+                        [bound**2, bound**2, (self.q_psi_s + (c.gap_heading_sigma_deg_per_sqrt_s * d) ** 2) * dt, self.q_b * dt, 0.0])
+                t_last = t0
+            else:
+                t_last = self.time
+        else:
+            t_last = t0
+        fix = uplink.fix
+        pending = fix is not None
+        t_fix = 0.0
+        if fix is not None:
+            t_fix = min(max(t0 + fix.offset_s, t0), end)
+            zn, ze = frame.to_ned(fix.lat, fix.lon, float(fix.alt_m))
+
+        def do_fix() -> bool:
+            assert fix is not None
+            return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg)
+
+        own = c.apply_fix_at_own_time
+        seg_t = t0
+        for seg in uplink.segments:
+            dur = seg.duration_s
+            seg_end = seg_t + dur
+            omega = math.radians(seg.dheading_deg) / dur
+            here = pending and t_fix <= seg_end + 1e-9
+            if seg.steps == 0:
+                rest = dur
+                if here:
+                    part = min(max(t_fix - seg_t, 0.0), dur) if own else 0.0
+                    if self.initialised:
+                        self.time_only(part, omega)
+                    rest = dur - part
+                    pending = False
+                    if do_fix():
+                        t_last = max(t_fix if own else seg_t, t_last)
+                        self._emit(t_last)
+                if self.initialised:
+                    self.time_only(rest, omega)
+                    t_last = max(seg_end, t_last)
+                    self._emit(t_last)
+            else:
+                n = seg.steps
+                dt_step = dur / n
+                amp4 = math.sqrt(math.sqrt(max(seg.amplitude_ms2, 0.0)))
+                m = n + 1
+                if here:
+                    m = min(max(int(math.floor((t_fix - seg_t) / dt_step + 1e-9)), 0), n)
+                for k in range(n + 1):
+                    step_dt = dt_step
+                    if k == m:
+                        start = seg_t + m * dt_step
+                        part = min(max(t_fix - start, 0.0), dt_step) if own else 0.0
+                        if self.initialised:
+                            self.time_only(part, omega)
+                        step_dt = dt_step - part
+                        pending = False
+                        if do_fix():
+                            t_last = max(start + part, t_last)
+                            self._emit(t_last)
+                    if k == n:
+                        break
+                    if self.initialised:
+                        self.step(amp4, step_dt, omega)
+                        t_last = max(seg_t + (k + 1) * dt_step, t_last)
+                        self._emit(t_last)
+            seg_t = seg_end
+        if pending:
+            if do_fix():
+                t_last = max(end, t_last)
+                self._emit(t_last)
+        self.time = max(end, t_last)

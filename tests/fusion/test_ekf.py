@@ -1,0 +1,330 @@
+"""Behaviour of the badge EKF on constructed situations (see docs/fusion.md)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fusion import _kernel as K
+from fusion.config import FilterConfig
+from fusion.ekf import BadgeFilter, process_batch
+from fusion.track import TrackPoints
+from fusion.uplink import Fix, Segment, Uplink
+from tests.fusion._ekf_helpers import FRAME, make_walk
+
+T0 = 1_760_000_000
+
+
+def _fix_at(north: float, east: float, offset_s: float = 0.0, course_deg: float | None = 0.0,
+            hacc_m: float = 3.0, cacc_deg: int | None = 4) -> Fix:
+    lat, lon = FRAME.to_geodetic(north, east)
+    return Fix(offset_s, lat, lon, int(FRAME.alt0_m), hacc_m, course_deg, cacc_deg)
+
+
+def _started(course_deg: float = 0.0) -> BadgeFilter:
+    f = BadgeFilter()
+    f.process(Uplink(t0=T0, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(0, 0, 0.0, course_deg)), FRAME)
+    assert f.initialised
+    return f
+
+
+# --- Jacobians ---------------------------------------------------------------------------
+
+def _transition(x: np.ndarray, amp4: float, dt: float, omega: float) -> np.ndarray:
+    x = x.copy()
+    K.predict_step(x, np.eye(5), amp4, dt, omega, True, FilterConfig().kernel_parameters(), False, np.eye(5))
+    return x
+
+
+@pytest.mark.parametrize("psi", [0.3, 1.9, 4.0, 5.5])
+def test_step_jacobian_matches_numerical_differentiation(psi: float) -> None:
+    x = np.array([12.0, -7.0, psi, math.radians(0.4), 0.03])
+    amp4, dt, omega = 3.2**0.25, 0.55, math.radians(8.0)
+    facc = np.eye(5)
+    K.predict_step(x.copy(), np.eye(5), amp4, dt, omega, True, FilterConfig().kernel_parameters(), True, facc)
+    numeric = np.empty((5, 5))
+    for j in range(5):
+        h = 1e-6
+        plus, minus = x.copy(), x.copy()
+        plus[j] += h
+        minus[j] -= h
+        diff = _transition(plus, amp4, dt, omega) - _transition(minus, amp4, dt, omega)
+        diff[2] = (diff[2] + math.pi) % (2 * math.pi) - math.pi
+        numeric[:, j] = diff / (2 * h)
+    np.testing.assert_allclose(facc, numeric, atol=1e-7)
+    # the non-trivial entries of FUSION.md
+    d = (0.5 - x[4]) * amp4
+    assert facc[0, 2] == pytest.approx(-d * math.sin(psi))
+    assert facc[1, 4] == pytest.approx(-amp4 * math.sin(psi))
+    assert facc[2, 3] == pytest.approx(-dt)
+
+
+def test_time_only_jacobian_matches_numerical_differentiation() -> None:
+    prm = FilterConfig().kernel_parameters()
+    x = np.array([1.0, 2.0, 1.0, 0.01, 0.0])
+    facc = np.eye(5)
+    K.predict_time(x.copy(), np.eye(5), 4.0, 0.02, prm, True, facc)
+    numeric = np.empty((5, 5))
+    for j in range(5):
+        plus, minus = x.copy(), x.copy()
+        plus[j] += 1e-6
+        minus[j] -= 1e-6
+        K.predict_time(plus, np.eye(5), 4.0, 0.02, prm, False, facc.copy())
+        K.predict_time(minus, np.eye(5), 4.0, 0.02, prm, False, facc.copy())
+        numeric[:, j] = (plus - minus) / 2e-6
+    np.testing.assert_allclose(facc, numeric, atol=1e-7)
+
+
+# --- heading wrap ------------------------------------------------------------------------
+
+def test_heading_wraps_when_walking_north_through_zero() -> None:
+    f = _started(course_deg=359.0)
+    # 10 steps turning +4 degrees in total: 359 -> 3 degrees (bias still ~0 in the estimate)
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(10, 5.0, 3.0, 4.0),)), FRAME)
+    headings = np.degrees(out.points.heading_rad)
+    assert np.all((out.points.heading_rad >= 0) & (out.points.heading_rad < 2 * math.pi))
+    assert headings[0] > 359.0 and headings[-1] == pytest.approx(3.0, abs=0.05)
+    assert np.all(out.points.north_m[1:] > out.points.north_m[:-1])  # still walking north
+    # A course of 1 degree against a state of ~3 degrees: residual -2 degrees, not +358.
+    north_now = f.x[0]
+    out = f.process(
+        Uplink(t0=T0 + 6, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(north_now, f.x[1], 0.5, 1.0)),
+        FRAME,
+    )
+    assert out.fixes[0].accepted and out.fixes[0].nis < 2.0
+    heading = math.degrees(f.x[2])
+    assert heading < 3.0 and heading > 0.5  # pulled towards 1 degree, across no wrap
+
+
+def test_course_of_359_against_a_state_of_1_degree() -> None:
+    f = _started(course_deg=1.0)
+    out = f.process(
+        Uplink(t0=T0 + 1, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(0, 0, 0.5, 359.0)), FRAME
+    )
+    assert out.fixes[0].accepted and out.fixes[0].nis < 1.0
+    assert math.degrees(f.x[2]) > 358.0 or math.degrees(f.x[2]) < 1.0
+
+
+# --- standing still ----------------------------------------------------------------------
+
+def test_stationary_wearer_position_stays_and_covariance_grows_with_time() -> None:
+    f = _started()
+    x_before = f.x
+    p_nn_before = f.P[0, 0]
+    accuracies = []
+    times = []
+    for k in range(20):  # 20 uplinks of 30 s standing (0-step segments)
+        out = f.process(Uplink(t0=T0 + 1 + 30 * k, segments=(Segment(0, 30.0, 0.0, 0.0),)), FRAME)
+        assert len(out.points) == 1  # one point at the end of each 0-step segment
+        accuracies.append(out.points.accuracy_m[0])
+        times.append(out.points.time_s[0])
+        assert out.points.north_m[0] == x_before[0] and out.points.east_m[0] == x_before[1]
+    assert np.all(np.diff(accuracies) > 0)
+    assert times == [T0 + 31.0 + 30 * k for k in range(20)]
+    # position variance grew by the random walk over 600 s, per axis
+    sigma = FilterConfig().position_sigma_m_per_sqrt_s
+    assert f.P[0, 0] == pytest.approx(p_nn_before + sigma**2 * 600.0, rel=1e-12)
+    assert f.summary()["steps"] == 0
+
+
+# --- gate and re-initialisation ----------------------------------------------------------
+
+def test_gate_rejects_a_50_m_multipath_fix() -> None:
+    f = _started()
+    f.process(Uplink(t0=T0 + 1, segments=(Segment(0, 30.0, 0.0, 0.0),), fix=_fix_at(1.0, -1.0, 20.0, None)), FRAME)
+    before = f.x
+    out = f.process(
+        Uplink(t0=T0 + 31, segments=(Segment(0, 30.0, 0.0, 0.0),), fix=_fix_at(35.0, 35.0, 10.0, None, hacc_m=3.0)),
+        FRAME,
+    )
+    assert not out.fixes[0].accepted and not out.fixes[0].reinitialised
+    assert out.fixes[0].nis > FilterConfig().gate_threshold_2dof
+    np.testing.assert_array_equal(f.x[:2], before[:2])
+    assert len(out.points) == 1  # the rejected fix emits no point
+    assert f.summary()["outliers_rejected"] == 1
+
+
+def test_reinitialises_after_three_consecutive_outliers() -> None:
+    f = _started()
+    outcomes = []
+    for k in range(3):
+        out = f.process(
+            Uplink(t0=T0 + 1 + 10 * k, segments=(Segment(0, 10.0, 0.0, 0.0),),
+                   fix=_fix_at(200.0, 100.0, 5.0, 90.0, hacc_m=2.0)),
+            FRAME,
+        )
+        outcomes.extend(out.fixes)
+    assert [o.accepted for o in outcomes] == [False, False, False]
+    assert [o.reinitialised for o in outcomes] == [False, False, True]
+    x = f.x
+    n_fix, e_fix = FRAME.to_ned(*FRAME.to_geodetic(200.0, 100.0), FRAME.alt0_m)
+    assert x[0] == pytest.approx(n_fix, abs=1e-6) and x[1] == pytest.approx(e_fix, abs=1e-6)
+    assert math.degrees(x[2]) == pytest.approx(90.0, abs=0.2)  # heading from the course too
+    s = f.summary()
+    assert s["outliers_rejected"] == 2 and s["reinitialisations"] == 1
+    # After re-initialisation the position covariance is the fix's, decoupled from the rest.
+    assert f.P[0, 0] == pytest.approx(4.0 + FilterConfig().position_sigma_m_per_sqrt_s**2 * 5.0)
+    # A following consistent fix is accepted again.
+    out = f.process(Uplink(t0=T0 + 31, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(201.0, 99.0, 1.0, None)), FRAME)
+    assert out.fixes[0].accepted
+
+
+def test_a_good_fix_between_outliers_resets_the_count() -> None:
+    f = _started()
+    fixes = [(100.0, 0.0), (100.0, 0.0), (0.5, 0.5), (100.0, 0.0), (100.0, 0.0)]
+    for k, (n, e) in enumerate(fixes):
+        f.process(Uplink(t0=T0 + 1 + 5 * k, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(n, e, 1.0, None)), FRAME)
+    s = f.summary()
+    assert s["reinitialisations"] == 0 and s["outliers_rejected"] == 4
+
+
+# --- lost uplinks ------------------------------------------------------------------------
+
+def test_gap_is_recorded_and_inflates_position_covariance() -> None:
+    f = _started()
+    p_before = f.P
+    out = f.process(Uplink(t0=T0 + 61, segments=(Segment(0, 1.0, 0.0, 0.0),)), FRAME)
+    assert [(g.start_s, g.end_s) for g in out.gaps] == [(T0 + 1.0, T0 + 61.0)]
+    v = FilterConfig().max_walking_speed_m_s
+    sigma_t = FilterConfig().position_sigma_m_per_sqrt_s
+    assert f.P[0, 0] == pytest.approx(p_before[0, 0] + (v * 60.0) ** 2 + sigma_t**2 * 1.0, rel=1e-12)
+    s = f.summary()
+    assert s["gaps"] == 1 and s["gap_seconds"] == pytest.approx(60.0)
+    assert out.points.accuracy_m[0] > 2.4 * v * 60.0
+
+
+def test_sub_second_mismatch_is_continuity_and_overlap_is_counted() -> None:
+    f = _started()  # state at T0 + 1
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(0, 2.4, 0.0, 0.0),)), FRAME)  # ends T0+3.4
+    out = f.process(Uplink(t0=T0 + 3, segments=(Segment(2, 1.0, 3.0, 0.0),)), FRAME)  # t0 floor(3.4)
+    assert out.gaps == [] and f.summary()["overlaps"] == 0
+    assert np.all(out.points.time_s >= T0 + 3.4)  # never before the previous output
+    out = f.process(Uplink(t0=T0 - 100, segments=(Segment(1, 0.5, 3.0, 0.0),)), FRAME)
+    assert f.summary()["overlaps"] == 1
+    assert np.all(out.points.time_s >= T0 + 4.0) and f.time_s == T0 + 4.0
+
+
+# --- fix timing --------------------------------------------------------------------------
+
+def test_fix_is_applied_at_its_own_time_inside_a_segment() -> None:
+    f = _started()
+    # 10 steps over 5 s from T0+1: step ends at T0+1.5, 2.0, ...; fix at offset 1.7 -> T0+2.7
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(10, 5.0, 3.0, 0.0),), fix=_fix_at(2.0, 0.0, 1.7, 0.0)), FRAME)
+    times = list(out.points.time_s - T0)
+    assert len(times) == 11
+    assert times[:4] == pytest.approx([1.5, 2.0, 2.5, 2.7])
+    assert times[4:] == pytest.approx([3.0, 3.5, 4.0, 4.5, 5.0, 5.5, 6.0])
+
+
+def test_thesis_configuration_applies_the_fix_at_the_last_step() -> None:
+    f = BadgeFilter(FilterConfig(apply_fix_at_own_time=False))
+    f.process(Uplink(t0=T0, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(0, 0, 0.0, 0.0)), FRAME)
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(10, 5.0, 3.0, 0.0),), fix=_fix_at(2.0, 0.0, 1.7, 0.0)), FRAME)
+    times = list(out.points.time_s - T0)
+    assert times[:4] == pytest.approx([1.5, 2.0, 2.5, 2.5])
+
+
+# --- robustness --------------------------------------------------------------------------
+
+def test_data_before_initialisation_only_advances_time() -> None:
+    f = BadgeFilter()
+    out = f.process(Uplink(t0=T0, segments=(Segment(20, 10.0, 3.0, 30.0), Segment(0, 5.0, 0.0, 0.0))), None)
+    assert len(out.points) == 0 and not f.initialised and f.time_s == T0 + 15.0
+    out = f.process(Uplink(t0=T0 + 15, segments=()), None)  # empty uplink
+    assert len(out.points) == 0
+    # A fix without any frame cannot be used, and does not crash.
+    out = f.process(Uplink(t0=T0 + 15, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(0, 0)), None)
+    assert not f.initialised and out.fixes == []
+    # first fix without course: position initialised, heading unknown until a course comes
+    out = f.process(Uplink(t0=T0 + 16, segments=(Segment(4, 2.0, 3.0, 0.0),), fix=_fix_at(5, 5, 0.0, None)), FRAME)
+    assert f.initialised and not f.heading_known
+    assert len(out.points) == 5 and np.all(out.points.north_m == out.points.north_m[0])
+    assert np.all(np.diff(out.points.accuracy_m) > 0)  # steps in an unknown direction
+    out = f.process(Uplink(t0=T0 + 18, segments=(Segment(4, 2.0, 3.0, 0.0),), fix=_fix_at(5, 5, 1.0, 45.0)), FRAME)
+    assert f.heading_known and math.degrees(f.x[2]) == pytest.approx(45.0, abs=0.01)
+    assert f.summary()["steps"] == 8
+
+
+def test_fix_only_uplink_and_degenerate_accuracies() -> None:
+    f = _started()
+    # no segments: the fix is applied at the end (= t0); hacc 0 and cacc 0 are floored
+    out = f.process(Uplink(t0=T0 + 2, fix=_fix_at(0.3, 0.0, 4.0, 10.0, hacc_m=0.0, cacc_deg=0)), FRAME)
+    assert out.fixes[0].accepted and np.isfinite(f.P).all()
+    assert out.points.time_s[0] == T0 + 2
+    assert f.P[0, 0] >= 0 and f.P[0, 0] < FilterConfig().min_position_sigma_m**2
+
+
+def test_checkpoint_rejects_garbage() -> None:
+    with pytest.raises(ValueError):
+        BadgeFilter.from_bytes(b"\x01" * 10)
+    data = bytearray(BadgeFilter().to_bytes())
+    data[0] = 99
+    with pytest.raises(ValueError):
+        BadgeFilter.from_bytes(bytes(data))
+
+
+# --- serialisation, determinism, batch ---------------------------------------------------
+
+def test_checkpoint_round_trip_continues_bit_exactly() -> None:
+    walk = make_walk(21, n_uplinks=50, multipath_prob=0.1, gap_prob=0.05)
+    straight = BadgeFilter()
+    straight_points = [straight.process(u, FRAME).points for u in walk.uplinks]
+    half = len(walk.uplinks) // 2
+    first = BadgeFilter()
+    points = [first.process(u, FRAME).points for u in walk.uplinks[:half]]
+    data = first.to_bytes()
+    assert len(data) <= 256
+    restored = BadgeFilter.from_bytes(data)
+    assert restored.to_bytes() == data
+    assert restored.summary() == first.summary()
+    points += [restored.process(u, FRAME).points for u in walk.uplinks[half:]]
+    a, b = TrackPoints.concat(straight_points), TrackPoints.concat(points)
+    for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert restored.to_bytes() == straight.to_bytes()
+
+
+def test_deterministic_bit_for_bit() -> None:
+    walk = make_walk(22, n_uplinks=30, multipath_prob=0.1)
+    runs = []
+    for _ in range(2):
+        f = BadgeFilter()
+        pts = TrackPoints.concat([f.process(u, FRAME).points for u in walk.uplinks])
+        runs.append((pts, f.to_bytes()))
+    assert runs[0][1] == runs[1][1]
+    np.testing.assert_array_equal(runs[0][0].north_m, runs[1][0].north_m)
+    np.testing.assert_array_equal(runs[0][0].accuracy_m, runs[1][0].accuracy_m)
+
+
+def test_batch_equals_one_by_one() -> None:
+    walks = [make_walk(30 + i, n_uplinks=20, multipath_prob=0.1, gap_prob=0.05) for i in range(4)]
+    singles = []
+    for w in walks:
+        f = BadgeFilter()
+        pts = TrackPoints.concat([f.process(u, FRAME).points for u in w.uplinks])
+        singles.append((pts, f.to_bytes()))
+    filters = [BadgeFilter() for _ in walks]
+    outputs = process_batch(filters, [w.uplinks for w in walks], FRAME)
+    for (pts, state), out, f in zip(singles, outputs, filters, strict=True):
+        assert f.to_bytes() == state
+        np.testing.assert_array_equal(out.points.time_s, pts.time_s)
+        np.testing.assert_array_equal(out.points.east_m, pts.east_m)
+    many = BadgeFilter()
+    out = many.process_many(walks[0].uplinks, FRAME)
+    assert many.to_bytes() == singles[0][1] and len(out.points) == len(singles[0][0])
+
+
+def test_filter_tracks_a_simulated_walk() -> None:
+    # Loose sanity bound: a broken filter (wrong sign, units) is off by tens of metres.
+    walk = make_walk(3, n_uplinks=80)
+    f = BadgeFilter()
+    pts = TrackPoints.concat([f.process(u, FRAME).points for u in walk.uplinks])
+    tn, te = walk.truth_at(pts.time_s)
+    err = np.hypot(pts.north_m - tn, pts.east_m - te)
+    assert np.percentile(err, 95) < 15.0
+    assert np.mean(err <= pts.accuracy_m) > 0.85
+    s = f.summary()
+    assert s["gyro_bias_deg_s"] == pytest.approx(0.5, abs=0.1)
+    assert s["step_constant_k"] == pytest.approx(0.46, abs=0.02)

@@ -1,0 +1,79 @@
+"""FilterPy's ExtendedKalmanFilter running the same model is the oracle: equal to 1e-9."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fusion.config import FilterConfig
+from fusion.ekf import BadgeFilter
+from tests.fusion._ekf_helpers import FRAME, Oracle, make_walk
+
+
+def _compare(walk_uplinks, config: FilterConfig | None = None) -> tuple[BadgeFilter, Oracle]:
+    ours = BadgeFilter(config)
+    points = []
+    fixes = []
+    for uplink in walk_uplinks:
+        output = ours.process(uplink, FRAME)
+        points.append(output.points)
+        fixes.extend(output.fixes)
+    oracle = Oracle(config)
+    for uplink in walk_uplinks:
+        oracle.process(uplink, FRAME)
+
+    t = np.concatenate([p.time_s for p in points])
+    n = np.concatenate([p.north_m for p in points])
+    e = np.concatenate([p.east_m for p in points])
+    psi = np.concatenate([p.heading_rad for p in points])
+    assert len(t) == len(oracle.points) > 100
+    o_t = np.array([p[0] for p in oracle.points])
+    o_x = np.array([p[1] for p in oracle.points])
+    np.testing.assert_array_equal(t, o_t)
+    np.testing.assert_allclose(n, o_x[:, 0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(e, o_x[:, 1], rtol=0, atol=1e-9)
+    dpsi = (psi - o_x[:, 2] + math.pi) % (2 * math.pi) - math.pi
+    assert np.max(np.abs(dpsi)) < 1e-9
+    # Final full state and covariance.
+    x_o, p_o = oracle.points[-1][1], oracle.points[-1][2]
+    np.testing.assert_allclose(ours.x[[0, 1, 3, 4]], x_o[[0, 1, 3, 4]], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ours.P, p_o, rtol=1e-9, atol=1e-12)
+    # Gate statistics.
+    nis = [f.nis for f in fixes if not f.initialised]
+    np.testing.assert_allclose(nis, oracle.nis, rtol=1e-9, atol=1e-12)
+    s = ours.summary()
+    assert s["outliers_rejected"] == oracle.counts["outliers"]
+    assert s["reinitialisations"] == oracle.counts["reinits"]
+    assert s["fixes_used"] == oracle.counts["fixes_used"]
+    assert s["steps"] == oracle.counts["steps"]
+    assert s["gaps"] == oracle.counts["gaps"]
+    return ours, oracle
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_equal_to_filterpy_over_whole_walks(seed: int) -> None:
+    walk = make_walk(seed, n_uplinks=60, multipath_prob=0.1, gap_prob=0.05)
+    ours, _ = _compare(walk.uplinks)
+    assert ours.summary()["fixes_used"] > 10
+
+
+def test_equal_to_filterpy_when_first_fix_has_no_course() -> None:
+    walk = make_walk(7, n_uplinks=40, first_fix_course=False, no_course_prob=0.5)
+    ours, oracle = _compare(walk.uplinks)
+    assert ours.heading_known and oracle.heading_known
+
+
+def test_equal_to_filterpy_in_thesis_configuration() -> None:
+    walk = make_walk(11, n_uplinks=40)
+    _compare(walk.uplinks, FilterConfig(apply_fix_at_own_time=False))
+
+
+def test_equal_to_filterpy_with_repeated_outliers() -> None:
+    # Many multipath fixes: rejections, and re-initialisations after three in a row.
+    walk = make_walk(5, n_uplinks=80, fix_every=1, multipath_prob=0.6)
+    ours, _ = _compare(walk.uplinks)
+    summary = ours.summary()
+    assert summary["outliers_rejected"] > 5
+    assert summary["reinitialisations"] >= 1

@@ -1,0 +1,47 @@
+"""Local NED frame: round trips and agreement with pymap3d."""
+
+from __future__ import annotations
+
+import numpy as np
+import pymap3d
+import pytest
+
+from fusion.geodesy import LocalFrame
+
+FRAME = LocalFrame(-27.6003, -48.5184, 12.0)
+
+
+def test_round_trip_arrays_within_a_millimetre() -> None:
+    rng = np.random.default_rng(0)
+    north = rng.uniform(-2000, 2000, 500)
+    east = rng.uniform(-2000, 2000, 500)
+    lat, lon = FRAME.to_geodetic(north, east)
+    back_n, back_e = FRAME.to_ned(lat, lon, FRAME.alt0_m)
+    # to_geodetic places points on the tangent plane; back at the origin's height the difference
+    # is the plane's curvature drop acting on the horizontal axes: far below a millimetre here.
+    assert np.max(np.abs(back_n - north)) < 1e-3
+    assert np.max(np.abs(back_e - east)) < 1e-3
+
+
+def test_scalars_stay_scalars_and_match_pymap3d() -> None:
+    n, e = FRAME.to_ned(-27.601, -48.517, 15.0)
+    assert isinstance(n, float) and isinstance(e, float)
+    ref_n, ref_e, _ = pymap3d.geodetic2ned(-27.601, -48.517, 15.0, -27.6003, -48.5184, 12.0)
+    assert n == pytest.approx(ref_n, abs=1e-9) and e == pytest.approx(ref_e, abs=1e-9)
+    # 0.0007 deg of latitude south is about 77.5 m south; east grows with longitude.
+    assert n == pytest.approx(-77.5, abs=0.5)
+    assert e > 0
+
+
+def test_origin_maps_to_zero() -> None:
+    n, e = FRAME.to_ned(FRAME.lat0_deg, FRAME.lon0_deg, FRAME.alt0_m)
+    assert abs(n) < 1e-9 and abs(e) < 1e-9
+    lat, lon = FRAME.to_geodetic(0.0, 0.0)
+    assert lat == pytest.approx(FRAME.lat0_deg, abs=1e-12)
+    assert lon == pytest.approx(FRAME.lon0_deg, abs=1e-12)
+
+
+@pytest.mark.parametrize("lat, lon", [(91.0, 0.0), (-90.5, 0.0), (0.0, 180.5)])
+def test_origin_out_of_range_is_rejected(lat: float, lon: float) -> None:
+    with pytest.raises(ValueError):
+        LocalFrame(lat, lon)
