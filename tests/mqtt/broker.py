@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import queue
 import socket
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -77,6 +78,18 @@ def publish(options: MqttOptions, messages: list[tuple[str, bytes]], timeout_s: 
         for info in infos:
             info.wait_for_publish(timeout=timeout_s)
             assert info.is_published()
+    finally:
+        client.disconnect()
+        client.loop_stop()
+
+
+def forget_session(options: MqttOptions) -> None:
+    """Drop the broker's persistent session of ``options.client_id`` (tests use fresh ids)."""
+    client = paho.Client(CallbackAPIVersion.VERSION2, client_id=options.client_id, clean_session=True)
+    client.connect(options.host, options.port)
+    client.loop_start()
+    try:
+        time.sleep(0.05)
     finally:
         client.disconnect()
         client.loop_stop()
