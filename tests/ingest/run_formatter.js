@@ -1,5 +1,5 @@
 // Runs badge.js the way a network server does: in a fresh V8 context with no require, module or
-// process (so the formatter cannot depend on node), one call per request.
+// process (so the formatter cannot depend on node), in strict mode, one call per request.
 //
 //   node run_formatter.js ingest/formatter/badge.js < requests.json > results.json
 //
@@ -11,7 +11,8 @@ var vm = require('vm');
 
 var source = fs.readFileSync(process.argv[2], 'utf8');
 var context = vm.createContext({});
-vm.runInContext(source, context, { filename: process.argv[2] });
+// Strict mode: ChirpStack v4 has evaluated formatters as ES modules, which are always strict.
+vm.runInContext("'use strict'; " + source, context, { filename: process.argv[2] });
 
 var requests = JSON.parse(fs.readFileSync(0, 'utf8'));
 var results = requests.map(function (request) {
