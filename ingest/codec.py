@@ -392,6 +392,12 @@ class Alert:
 
 Command: TypeAlias = GnssInterval | FixNow | UplinkInterval | Alert
 
+_ALERT_CODES: Final = frozenset(int(code) for code in AlertCode)
+
+
+def _is_alert_code(code: object) -> bool:
+    return isinstance(code, int) and not isinstance(code, bool) and code in _ALERT_CODES
+
 CMD_GNSS_INTERVAL: Final = 0x01
 CMD_FIX_NOW: Final = 0x02
 CMD_UPLINK_INTERVAL: Final = 0x03
@@ -446,10 +452,8 @@ def encode_downlink(commands: Iterable[Command]) -> bytes:
             parts.append(struct.pack(">BH", CMD_UPLINK_INTERVAL, seconds))
         elif isinstance(command, Alert):
             code = command.code
-            if isinstance(code, bool) or not isinstance(code, int) or code not in AlertCode._value2member_map_:
-                raise EncodeError(
-                    f"command {index} alert code {code!r} unknown (1..{max(AlertCode)})"
-                )
+            if not _is_alert_code(code):
+                raise EncodeError(f"command {index} alert code {code!r} unknown (1..{max(_ALERT_CODES)})")
             parts.append(struct.pack(">BB", CMD_ALERT, int(code)))
         else:
             raise EncodeError(f"command {index}: not a downlink command: {command!r}")
@@ -495,7 +499,7 @@ def decode_downlink(data: bytes | bytearray | memoryview) -> DownlinkCommands:
             commands.append(UplinkInterval(int.from_bytes(argument, "big")))
         else:
             code = argument[0]
-            if code in AlertCode._value2member_map_:
+            if _is_alert_code(code):
                 commands.append(Alert(AlertCode(code)))
             else:
                 warnings.append(f"alert code {code} at byte {position} unknown to the backend")
@@ -540,8 +544,8 @@ def command_from_json(data: Mapping[str, Any]) -> Command:
             return UplinkInterval(_integer(data["seconds"], 0, 0xFFFF, "uplink_interval seconds"))
         if name == "alert":
             code = data["code"]
-            if isinstance(code, bool) or not isinstance(code, int) or code not in AlertCode._value2member_map_:
-                raise EncodeError(f"alert code {code!r} unknown (1..{max(AlertCode)})")
+            if not _is_alert_code(code):
+                raise EncodeError(f"alert code {code!r} unknown (1..{max(_ALERT_CODES)})")
             return Alert(AlertCode(code))
     except KeyError as missing:
         raise EncodeError(f"command {name!r} needs {missing.args[0]!r}") from None

@@ -97,7 +97,9 @@ def _radio(message: dict[str, Any]) -> dict[str, Any]:
     gateways = [entry for entry in metadata if isinstance(entry, dict)] if isinstance(metadata, list) else []
     if gateways:
         radio["gateway_count"] = len(gateways)
-        rssi = [v for v in (number_or_none(g.get("rssi", g.get("channel_rssi"))) for g in gateways) if v is not None]
+        # rssi is the signal's, channel_rssi the channel's; older stacks send only the latter
+        readings = (number_or_none(g.get("rssi", g.get("channel_rssi"))) for g in gateways)
+        rssi = [v for v in readings if v is not None]
         snr = [v for v in (number_or_none(g.get("snr")) for g in gateways) if v is not None]
         if rssi:
             radio["rssi_dbm"] = max(rssi)
