@@ -108,12 +108,16 @@ def find_checkpoint(session: Session, badge_id: int, before: OrderKey | None) ->
 
 
 def archived_after(
-    session: Session, badge_id: int, after: OrderKey | None, statuses: Sequence[str] = ("processed",)
+    session: Session, badge_id: int, after: OrderKey | None, statuses: Sequence[str] = ("processed",),
+    *, before_t0: float | None = None,
 ) -> list[ArchivedUplink]:
-    """Stored uplinks of the badge with the given statuses ordered after ``after`` (None: all)."""
+    """Stored uplinks of the badge with the given statuses ordered after ``after`` (None: all),
+    in canonical order; ``before_t0``: only those with ``t0 < before_t0``."""
     query = select(*_ARCHIVE_COLUMNS).where(
         UplinkRow.badge_id == badge_id, UplinkRow.status.in_(list(statuses)), UplinkRow.t0.is_not(None)
     )
+    if before_t0 is not None:
+        query = query.where(UplinkRow.t0 < before_t0)
     if after is not None:
         query = query.where(UplinkRow.t0 >= after[0], tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) > tuple_(*after))
     query = query.order_by(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id)

@@ -1,0 +1,84 @@
+"""Facility resolution (mapping table, settings mapping, ingest key, default) and frame origin."""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+
+import pytest
+from sqlalchemy import select
+
+from app.db.engine import make_engine, make_session_factory
+from app.db.models import Badge, Facility, FacilityApplication
+from app.facilities import ensure_default_facility, facility_frame, resolve_facility
+from tests.storage.helpers import ORIGIN, badge_row, ingest_all, make_settings, messages, pipeline_for, walk
+
+
+def _badge_facility(factory, dev_eui: str) -> str:  # type: ignore[no-untyped-def]
+    with factory() as session:
+        return session.execute(
+            select(Facility.name).join(Badge, Badge.facility_id == Facility.id).where(Badge.dev_eui == dev_eui)
+        ).scalar_one()
+
+
+def test_resolution_order(database_url: str) -> None:
+    settings = make_settings(database_url, BADGETRACK_APPLICATIONS="env-app=From Env")
+    engine = make_engine(database_url)
+    factory = make_session_factory(engine)
+    try:
+        with factory() as session, session.begin():
+            mapped = Facility(name="Mapped", origin_alt_m=0.0, timezone="UTC", accuracy_target_m=10.0,
+                              offline_timeout_s=900, retention_days=90, created_at=datetime.now(timezone.utc))
+            keyed = Facility(name="Keyed", origin_alt_m=0.0, timezone="UTC", accuracy_target_m=10.0,
+                             offline_timeout_s=900, retention_days=90, created_at=datetime.now(timezone.utc))
+            session.add_all([mapped, keyed])
+            session.flush()
+            # The table wins over the settings mapping for the same application id.
+            session.add_all([FacilityApplication(application_id="table-app", facility_id=mapped.id),
+                             FacilityApplication(application_id="env-app", facility_id=mapped.id)])
+        with factory() as session, session.begin():
+            assert resolve_facility(session, "table-app", settings, key_facility_id=keyed.id).name == "Mapped"
+            assert resolve_facility(session, "env-app", settings).name == "Mapped"
+        settings_b = make_settings(database_url, BADGETRACK_APPLICATIONS="other-app=From Env")
+        with factory() as session, session.begin():
+            created = resolve_facility(session, "other-app", settings_b)
+            assert created.name == "From Env" and created.origin_lat is None
+            assert resolve_facility(session, "other-app", settings_b).id == created.id  # not twice
+            assert resolve_facility(session, "unknown-app", settings_b, key_facility_id=keyed.id).name == "Keyed"
+            default = resolve_facility(session, None, settings_b)
+            assert default.name == settings_b.default_facility_name
+            assert (default.origin_lat, default.origin_lon) == ORIGIN
+            assert facility_frame(default) is not None and facility_frame(created) is None
+            assert ensure_default_facility(session, settings_b).id == default.id
+    finally:
+        engine.dispose()
+
+
+def test_badges_get_their_facility_from_the_message(database_url: str) -> None:
+    with pipeline_for(database_url, BADGETRACK_APPLICATIONS="north-app=North") as (pipeline, factory, _engine):
+        pipeline.ingest(messages(walk(40, 60.0), "ee00000000000001", application_id="north-app")[0])
+        pipeline.ingest(messages(walk(41, 60.0), "ee00000000000002", application_id=None)[0])
+        with factory() as session:
+            north = session.scalars(select(Facility).where(Facility.name == "North")).one()
+        pipeline.ingest(messages(walk(42, 60.0), "ee00000000000003", application_id=None)[0],
+                        key_facility_id=north.id)
+        assert _badge_facility(factory, "ee00000000000001") == "North"
+        assert _badge_facility(factory, "ee00000000000002") == "default"
+        assert _badge_facility(factory, "ee00000000000003") == "North"
+
+
+def test_origin_comes_from_the_first_fix_when_not_configured(database_url: str) -> None:
+    sim = walk(43, 300.0)
+    items = messages(sim, "ee00000000000004")
+    first_fix = next(u.fix for u in sim.uplinks if u.fix is not None)
+    assert first_fix is not None
+    with pipeline_for(database_url, BADGETRACK_ORIGIN="") as (pipeline, factory, _engine):
+        assert pipeline.settings.origin is None
+        statuses = ingest_all(pipeline, items)
+        assert set(statuses) == {"processed"}
+        with factory() as session:
+            facility = session.scalars(select(Facility)).one()
+            assert (facility.origin_lat, facility.origin_lon) == (first_fix.lat, first_fix.lon)
+            assert facility.origin_alt_m == pytest.approx(first_fix.alt_m)
+        badge = badge_row(factory, "ee00000000000004")
+        assert badge.position_lat is not None
+        assert abs(badge.position_lat - first_fix.lat) < 0.01
