@@ -124,7 +124,7 @@ class SensorModel:
 
     gyro_bias_min_deg_s: float = 0.2  # turn-on bias |b|, uniform between min and max, either sign
     gyro_bias_max_deg_s: float = 0.8
-    gyro_bias_drift_deg_s_per_sqrt_s: float = 0.001  # slow random walk of the bias
+    gyro_bias_drift_deg_s_per_sqrt_s: float = 0.0003  # slow random walk: 0.018 deg/s per sqrt(h)
     # Gyro white noise as angle random walk: 0.05 deg per step at 2 steps/s (and while standing).
     gyro_arw_deg_per_sqrt_s: float = 0.05 * math.sqrt(2.0)
     sway_sigma_deg: float = 2.0  # walking direction vs badge heading, per step, not accumulating
