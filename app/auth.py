@@ -113,6 +113,8 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
         return principal
 
     dependency.__name__ = f"require_role_{'_'.join(sorted(allowed))}"
+    # Read by app.main to publish each operation's roles in the OpenAPI document (x-roles).
+    dependency.allowed_roles = tuple(sorted(allowed))  # type: ignore[attr-defined]
     return dependency
 
 

@@ -11,11 +11,19 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from typing import Any
+
+from fastapi import APIRouter, FastAPI
+from fastapi.dependencies.models import Dependant
+from fastapi.openapi.utils import get_openapi
+from fastapi.routing import APIRoute
 from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.db.engine import make_engine, make_session_factory
+from app.facilities import ensure_default_facility
 from app.keys import ensure_bootstrap_key
+from app.pipeline import Pipeline
 from app.retention import RetentionJob
 from app.settings import Settings, get_settings
 
@@ -37,8 +45,6 @@ OPENAPI_TAGS = [
 
 def bootstrap(app: FastAPI) -> None:
     """Default facility and bootstrap keys; idempotent, so every restart may run it."""
-    from app.facilities import ensure_default_facility
-
     settings: Settings = app.state.settings
     with app.state.session_factory() as session:
         facility = ensure_default_facility(session, settings)
@@ -67,15 +73,89 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.engine.dispose()
 
 
-async def _unhandled(request: Request, exc: Exception) -> JSONResponse:
-    # Only real bugs get here: every expected failure is an HTTPException or a validation error.
-    log.exception("unhandled error on %s %s", request.method, request.url.path)
-    return JSONResponse(status_code=500, content={"detail": "internal error"})
+class CatchAllMiddleware:
+    """Answers 500 for an unexpected exception and logs it once, keeping the connection usable.
+
+    Only real bugs get here: every expected failure is an HTTPException or a validation error.
+    (Starlette's own ``Exception`` handler re-raises after answering, which makes uvicorn log it
+    again and drop the keep-alive connection.) A failure after the response started can only be
+    logged: the status line is already sent.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
+            if started:
+                raise
+            response = JSONResponse(status_code=500, content={"detail": "internal error"})
+            await response(scope, receive, send)
+
+
+def _route_roles(dependant: Dependant) -> tuple[str, ...] | None:
+    """The roles of the ``require_role`` dependency somewhere in a route's dependency tree."""
+    roles = getattr(dependant.call, "allowed_roles", None)
+    if roles is not None:
+        return tuple(roles)
+    for sub in dependant.dependencies:
+        found = _route_roles(sub)
+        if found is not None:
+            return found
+    return None
+
+
+def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
+    """OpenAPI with each operation's allowed roles as ``x-roles`` (and in its description).
+
+    The auth matrix test reads ``x-roles``, so a route that forgets ``require_role`` has none
+    and fails that test instead of going unnoticed.
+    """
+
+    def annotate(schema: dict[str, Any], path: str, route: APIRoute) -> None:
+        roles = _route_roles(route.dependant)
+        if roles is None:
+            return
+        for method in route.methods:
+            operation = schema.get("paths", {}).get(path, {}).get(method.lower())
+            if operation is not None:
+                operation["x-roles"] = list(roles)
+                note = f"Roles: {', '.join(roles)}."
+                operation["description"] = f"{operation.get('description', '').strip()}\n\n{note}".strip()
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = get_openapi(
+            title=app.title, version=app.version, summary=app.summary, description=app.description,
+            routes=app.routes, tags=app.openapi_tags,
+        )
+        for router in routers:  # mounted under API_PREFIX; route paths include the router's own prefix
+            for route in router.routes:
+                if isinstance(route, APIRoute) and route.include_in_schema:
+                    annotate(schema, API_PREFIX + route.path_format, route)
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application for ``settings`` (default: from the environment)."""
-    from app.pipeline import Pipeline
     from app.routes import audit, badges, downlinks, facilities, ingest, keys, positions, tracks, uplinks
 
     settings = settings or get_settings()
@@ -99,9 +179,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = engine
     app.state.session_factory = session_factory
     app.state.pipeline = Pipeline(session_factory, settings)
-    app.add_exception_handler(Exception, _unhandled)
+    app.add_middleware(CatchAllMiddleware)
 
-    for module in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks):
-        app.include_router(module.router, prefix=API_PREFIX)
-    app.include_router(ingest.router, prefix=API_PREFIX)
+    routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest)]
+    for router in routers:
+        app.include_router(router, prefix=API_PREFIX)
+    _install_openapi(app, routers)
     return app

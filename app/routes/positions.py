@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, Field
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.audit import record_access
+from app.tracks import positions_at
 from app.auth import Principal, facility_scope, require_role
-from app.db.models import Facility
 from app.routes.badges import READERS
 from app.routes.deps import AUTH_ERRORS, error_responses, get_session
 from app.routes.timeutil import as_utc, bad_request
@@ -55,15 +54,6 @@ def parse_bbox(text: str | None) -> tuple[float, float, float, float] | None:
     return values
 
 
-def _field(item: Any, *names: str) -> Any:
-    for name in names:
-        if isinstance(item, dict) and name in item:
-            return item[name]
-        if hasattr(item, name):
-            return getattr(item, name)
-    return None
-
-
 @router.get(
     "/positions",
     response_model=PositionsOut,
@@ -80,33 +70,26 @@ def get_positions(
     at: Annotated[datetime | None, Query(description="RFC 3339 instant; default: latest")] = None,
     facility: Annotated[int | None, Query(description="operators: only this facility")] = None,
 ) -> PositionsOut:
-    from app.tracks import positions_at
-
     box = parse_bbox(bbox)
     at_utc = as_utc(at)
     scope = facility_scope(principal, facility)
-    if scope is not None:
-        facility_ids = [scope]
-    else:
-        facility_ids = list(session.scalars(select(Facility.id).order_by(Facility.id)))
-    positions: list[BadgePositionOut] = []
-    for facility_id in facility_ids:
-        for item in positions_at(session, facility_id, at_utc, box):
-            positions.append(
-                BadgePositionOut(
-                    badge=_field(item, "dev_eui", "badge"),
-                    facility_id=facility_id,
-                    time=as_utc(_field(item, "time")),  # type: ignore[arg-type]
-                    lat=_field(item, "lat", "lat_deg"),
-                    lon=_field(item, "lon", "lon_deg"),
-                    accuracy_m=_field(item, "accuracy_m"),
-                    heading_deg=_field(item, "heading_deg"),
-                )
-            )
+    positions = [
+        BadgePositionOut(
+            badge=item.dev_eui, facility_id=item.facility_id, time=as_utc(item.time),  # type: ignore[arg-type]
+            lat=item.lat, lon=item.lon, accuracy_m=item.accuracy_m, heading_deg=item.heading_deg,
+        )
+        for item in positions_at(session, scope, at_utc, box)
+    ]
     session.close()
-    record_access(
-        request.app.state.session_factory, principal, action="positions", facility_id=scope,
-        range_start=at_utc, range_end=at_utc,
-        detail={"bbox": list(box) if box else None, "latest": at_utc is None, "badges": len(positions)},
-    )
+    # One entry per facility whose data was read, so that each facility's admins see the reads
+    # of their workers' positions (an operator's all-facility read that found nothing: one entry).
+    counts: dict[int | None, int] = {}
+    for position in positions:
+        counts[position.facility_id] = counts.get(position.facility_id, 0) + 1
+    for facility_id, count in (counts or {scope: 0}).items():
+        record_access(
+            request.app.state.session_factory, principal, action="positions", facility_id=facility_id,
+            range_start=at_utc, range_end=at_utc,
+            detail={"bbox": list(box) if box else None, "latest": at_utc is None, "badges": count},
+        )
     return PositionsOut(at=at_utc, bbox=list(box) if box else None, positions=positions)

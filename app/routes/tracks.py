@@ -21,9 +21,11 @@ from app.audit import record_access
 from app.auth import Principal, require_role
 from app.db.models import Facility
 from app.export import FILE_SUFFIXES, MEDIA_TYPES, TrackColumns, csv_stream, geojson_stream, gpx_stream
+from app.facilities import facility_frame
 from app.routes.badges import READERS, DevEuiPath, find_badge
 from app.routes.deps import AUTH_ERRORS, error_responses, get_session
 from app.routes.timeutil import resolve_range, rfc3339
+from app.tracks import iter_track, smoothed_track
 
 router = APIRouter(tags=["tracks"], responses=AUTH_ERRORS)
 
@@ -63,18 +65,34 @@ def _track_chunks(
     session_factory: sessionmaker[Session], badge_id: int, facility_id: int, start: datetime, end: datetime,
     smooth: bool,
 ) -> Iterator[TrackColumns]:
-    from app.facilities import facility_frame
-    from app.tracks import iter_track, smoothed_track
-
-    with session_factory() as session:
-        if smooth:
+    """The points to export, chunk by chunk; the smoothed track is one array (computed up front)."""
+    if smooth:
+        with session_factory() as session:
             facility = session.get(Facility, facility_id)
             frame = facility_frame(facility) if facility is not None else None
             if frame is None:  # no origin yet: no fix was ever seen, hence no track
-                return
-            yield smoothed_track(session, badge_id, start, end, frame)
-            return
+                return iter(())
+            return iter([smoothed_track(session, badge_id, start, end, frame)])
+    return _stored_chunks(session_factory, badge_id, start, end)
+
+
+def _stored_chunks(
+    session_factory: sessionmaker[Session], badge_id: int, start: datetime, end: datetime
+) -> Iterator[TrackColumns]:
+    with session_factory() as session:
         yield from iter_track(session, badge_id, start, end)
+
+
+def _primed(body: Iterator[bytes]) -> Iterator[bytes]:
+    """Produce the first piece now, so that a failure to read surfaces as an HTTP error status
+    instead of a truncated 200 stream (after the status line is sent, nothing can be corrected)."""
+    first = next(body, b"")
+
+    def stream() -> Iterator[bytes]:
+        yield first
+        yield from body
+
+    return stream()
 
 
 TRACK_EXAMPLE = {
@@ -154,4 +172,4 @@ def get_track(
     if format != "geojson":
         stamp = range_start.strftime("%Y%m%dT%H%M%SZ")
         headers["Content-Disposition"] = f'attachment; filename="{dev_eui_lower}-{stamp}.{FILE_SUFFIXES[format]}"'
-    return StreamingResponse(body, media_type=MEDIA_TYPES[format], headers=headers)
+    return StreamingResponse(_primed(body), media_type=MEDIA_TYPES[format], headers=headers)

@@ -1,0 +1,127 @@
+"""Facility isolation matrix: two facilities, every operation, each facility-bound key.
+
+An object of the other facility (badge, its track, the facility itself, its keys) answers 404,
+never 403 and never its data; lists never contain the other facility's objects; an explicit
+``?facility=`` naming the other facility is 404. Operators see both.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import httpx
+
+from tests.api.conftest import Deployment
+
+# Valid bodies, so that the request reaches the handler (body validation precedes the lookup).
+BODIES: dict[tuple[str, str], Any] = {
+    ("put", "/api/v1/badges/{dev_eui}"): {"wearer": "should never be written"},
+    ("post", "/api/v1/badges/{dev_eui}/downlink"): {"commands": [{"cmd": "fix_now"}]},
+    ("put", "/api/v1/facilities/{facility_id}"): {"accuracy_target_m": 12.0},
+}
+
+FACILITY_KEYS = {"a": ["admin_a", "manager_a"], "b": ["admin_b", "manager_b"]}
+
+
+def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
+    return {
+        "dev_eui": api.badges[letter][0].upper(),  # case-insensitive lookup must not bypass scoping
+        "facility_id": str(api.facility_a if letter == "a" else api.facility_b),
+        "key_id": str(api.key_ids[f"manager_{letter}"]),
+    }
+
+
+def _operations(api: Deployment) -> list[tuple[str, str, dict[str, Any]]]:
+    document = httpx.get(f"{api.base_url}/openapi.json").json()
+    return [
+        (method, path, operation)
+        for path, item in document["paths"].items()
+        for method, operation in item.items()
+        if method in {"get", "post", "put", "patch", "delete"}
+    ]
+
+
+def test_objects_of_the_other_facility_are_404_on_every_operation(api: Deployment) -> None:
+    failures = []
+    checked = 0
+    for method, path, operation in _operations(api):
+        names = re.findall(r"\{(\w+)\}", path)
+        if not names:
+            continue
+        for own, other in (("a", "b"), ("b", "a")):
+            objects = _objects_of(api, other)
+            unknown = [name for name in names if name not in objects]
+            assert not unknown, f"{method} {path}: add its path parameters {unknown} to this matrix"
+            url = re.sub(r"\{(\w+)\}", lambda m: objects[m.group(1)], path)
+            for who in FACILITY_KEYS[own]:
+                role = who.split("_")[0]
+                if role not in operation["x-roles"]:
+                    continue  # 403 for every object alike: leaks nothing (test_auth covers it)
+                with api.client(who) as client:
+                    response = client.request(method.upper(), url, json=BODIES.get((method, path)))
+                checked += 1
+                if response.status_code != 404:
+                    failures.append((method, url, who, response.status_code, response.text[:120]))
+    assert checked >= 10
+    assert failures == []
+
+
+def test_badge_writes_of_the_other_facility_changed_nothing(api: Deployment) -> None:
+    with api.client("operator") as client:
+        for letter in ("a", "b"):
+            badge = client.get(f"/api/v1/badges/{api.badges[letter][0]}").json()
+            assert badge["wearer"] != "should never be written"
+
+
+def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
+    for letter, facility in (("a", api.facility_a), ("b", api.facility_b)):
+        own = set(api.badges[letter])
+        for who in FACILITY_KEYS[letter]:
+            with api.client(who) as client:
+                badges = client.get("/api/v1/badges").json()
+                assert {badge["dev_eui"] for badge in badges} == own
+                assert {badge["facility_id"] for badge in badges} == {facility}
+                positions = client.get("/api/v1/positions").json()["positions"]
+                assert positions and {p["badge"] for p in positions} <= own
+                facilities = client.get("/api/v1/facilities").json()
+                assert [f["id"] for f in facilities] == [facility]
+        with api.client(f"admin_{letter}") as client:
+            uplinks = client.get("/api/v1/uplinks", params={"limit": 1000}).json()["items"]
+            assert uplinks and {u["badge"] for u in uplinks} <= own
+            keys = client.get("/api/v1/keys").json()
+            assert keys and {k["facility_id"] for k in keys} == {facility}
+            audit = client.get("/api/v1/audit").json()["items"]
+            assert {entry["facility_id"] for entry in audit} <= {facility}
+
+
+def test_explicit_filter_for_the_other_facility_is_404(api: Deployment) -> None:
+    for own, other_id in (("a", api.facility_b), ("b", api.facility_a)):
+        with api.client(f"admin_{own}") as client:
+            for path in ("/api/v1/badges", "/api/v1/positions", "/api/v1/uplinks", "/api/v1/keys", "/api/v1/audit"):
+                response = client.get(path, params={"facility": other_id})
+                assert response.status_code == 404, (own, path, response.status_code)
+
+
+def test_other_facility_badge_in_query_filters_reveals_nothing(api: Deployment) -> None:
+    with api.client("admin_a") as client:
+        response = client.get("/api/v1/uplinks", params={"badge": api.badges["b"][0]})
+        assert response.status_code == 200 and response.json()["items"] == []
+
+
+def test_operator_sees_both_facilities_and_can_narrow(api: Deployment) -> None:
+    with api.client("operator") as client:
+        every = {badge["dev_eui"] for badge in client.get("/api/v1/badges").json()}
+        assert set(api.badges["a"]) | set(api.badges["b"]) <= every
+        only_b = {badge["dev_eui"] for badge in client.get("/api/v1/badges", params={"facility": api.facility_b}).json()}
+        assert only_b == set(api.badges["b"])
+        track = client.get(f"/api/v1/badges/{api.badges['b'][0]}/track")
+        assert track.status_code == 200 and track.json()["features"]
+
+
+def test_admin_cannot_create_keys_for_the_other_facility(api: Deployment) -> None:
+    with api.client("admin_a") as client:
+        response = client.post("/api/v1/keys", json={"role": "manager", "name": "x", "facility_id": api.facility_b})
+        assert response.status_code == 404
+        response = client.post("/api/v1/keys", json={"role": "operator", "name": "x"})
+        assert response.status_code == 403
