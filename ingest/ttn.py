@@ -191,6 +191,9 @@ def parse_ttn(
     if ids.get("dev_eui") is None:
         raise MessageError("end_device_ids.dev_eui missing: uplinks are identified by DevEUI")
     dev_eui = normalise_dev_eui(ids["dev_eui"], "end_device_ids.dev_eui")
+    radio = _radio(message)
+    if body.get("simulated") is True:  # sent from the console's "Simulate uplink", not a badge
+        radio["simulated"] = True
     frm_payload = message.get("frm_payload")
     payload = b"" if frm_payload is None else decode_base64(frm_payload, "uplink_message.frm_payload")
     return NetworkUplink(
@@ -204,5 +207,5 @@ def parse_ttn(
         raw=body,
         device_name=device_id,
         downlink=downlink_target(headers),
-        radio=_radio(message),
+        radio=radio,
     )

@@ -94,6 +94,13 @@ def test_extra_fields_ignored_and_best_radio() -> None:
     assert message.radio["gateway_ids"] == ["gw-quay-3", "gw-2", "gw-3"]
 
 
+def test_simulated_uplink_flagged() -> None:
+    body = _body()
+    assert "simulated" not in parse_ttn(body, {}).radio
+    body["simulated"] = True
+    assert parse_ttn(body, {}).radio["simulated"] is True
+
+
 def test_nanosecond_and_offset_times() -> None:
     body = _body()
     body["uplink_message"]["received_at"] = "2025-12-12T13:00:11.123456789+01:00"
