@@ -307,6 +307,7 @@ class MqttIngestService:
         if failed:
             log.error("mqtt subscription refused", extra={"reasons": ",".join(failed)})
             return
+        log.info("mqtt subscribed", extra={"topics": ",".join(self._topics)})
         self.subscribed.set()
 
     def _on_disconnect(
