@@ -53,6 +53,13 @@ def rfc3339_ms(time_s: npt.NDArray[np.float64]) -> list[str]:
     return np.datetime_as_string(millis, unit="ms", timezone="UTC").tolist()
 
 
+def headings_deg(heading_deg: npt.NDArray[np.floating]) -> list[float]:
+    """Headings rounded to the wire's 0.01 degree and kept in [0, 360): 359.996 becomes 0.00,
+    not "360.00"."""
+    rounded = np.round(np.asarray(heading_deg, dtype=np.float64), 2)
+    return np.where(rounded >= 360.0, rounded - 360.0, rounded).tolist()
+
+
 def _all_finite(*columns: npt.NDArray[np.floating]) -> bool:
     return all(bool(np.isfinite(column).all()) for column in columns)
 
@@ -79,13 +86,13 @@ def _geojson_features(chunk: TrackColumns) -> str:
         rows[:, 1] = chunk.lat_deg.tolist()
         rows[:, 2] = times
         rows[:, 3] = chunk.accuracy_m.astype(np.float64).tolist()
-        rows[:, 4] = chunk.heading_deg.astype(np.float64).tolist()
+        rows[:, 4] = headings_deg(chunk.heading_deg)
         return ",".join([_GEOJSON_FEATURE] * n) % tuple(rows.ravel().tolist())
     # Rare path: a point without heading or accuracy (null) or without a position (skipped).
     parts = []
     for lon, lat, time, accuracy, heading in zip(
         chunk.lon_deg.tolist(), chunk.lat_deg.tolist(), times, chunk.accuracy_m.tolist(),
-        chunk.heading_deg.tolist(), strict=True,
+        headings_deg(chunk.heading_deg), strict=True,
     ):
         if not (math.isfinite(lat) and math.isfinite(lon)):
             continue
@@ -154,13 +161,13 @@ def csv_stream(chunks: Iterable[TrackColumns]) -> Iterator[bytes]:
             rows[:, 1] = chunk.lat_deg.tolist()
             rows[:, 2] = chunk.lon_deg.tolist()
             rows[:, 3] = chunk.accuracy_m.astype(np.float64).tolist()
-            rows[:, 4] = chunk.heading_deg.astype(np.float64).tolist()
+            rows[:, 4] = headings_deg(chunk.heading_deg)
             text = (_CSV_ROW * n) % tuple(rows.ravel().tolist())
         else:
             lines = []
             for time, lat, lon, accuracy, heading in zip(
                 times, chunk.lat_deg.tolist(), chunk.lon_deg.tolist(), chunk.accuracy_m.tolist(),
-                chunk.heading_deg.tolist(), strict=True,
+                headings_deg(chunk.heading_deg), strict=True,
             ):
                 if not (math.isfinite(lat) and math.isfinite(lon)):
                     continue
@@ -226,7 +233,7 @@ def gpx_stream(chunks: Iterable[TrackColumns], *, name: str, description: str, c
         edges = sorted({0, n, *np.flatnonzero(gap).tolist()})
         fast = _all_finite(chunk.lat_deg, chunk.lon_deg, chunk.accuracy_m, chunk.heading_deg)
         lat, lon = chunk.lat_deg.tolist(), chunk.lon_deg.tolist()
-        acc, hdg = chunk.accuracy_m.astype(np.float64).tolist(), chunk.heading_deg.astype(np.float64).tolist()
+        acc, hdg = chunk.accuracy_m.astype(np.float64).tolist(), headings_deg(chunk.heading_deg)
         pieces: list[str] = []
         for lo, hi in zip(edges[:-1], edges[1:], strict=True):
             if gap[lo]:
