@@ -349,55 +349,94 @@ def initialise(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
     state[IS_FIXES_USED] += 1
 
 
+# Packed input/output column layouts (see fusion._pack).
+UP_T0 = 0  # up_f columns
+UP_END = 1
+UI_SEG = 0  # up_i columns: first segment, fix index (-1 none), first output row
+UI_FIX = 1
+UI_OUT = 2
+SEG_STEPS = 0  # seg columns
+SEG_DUR = 1
+SEG_AMP4 = 2
+SEG_DPSI = 3
+FIX_T = 0  # fix columns
+FIX_N = 1
+FIX_E = 2
+FIX_PSI = 3
+FIX_COURSE = 4  # 1.0 = course given
+FIX_RPOS = 5
+FIX_RPSI = 6
+N_FIX_COLS = 7
+OUT_T = 0  # out rows
+OUT_N = 1
+OUT_E = 2
+OUT_PSI = 3
+OUT_ACC = 4
+UR_NPTS = 0  # up_res columns
+UR_GAP = 1
+FR_STATUS = 0  # fix_res columns
+FR_NIS = 1
+HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
+HP_PRED = 0  # hp planes
+HP_F = 1
+HP_POST = 2
+
+
 @njit(cache=True)
-def _emit(k, t, x, P, out_t, out_n, out_e, out_psi, out_acc,
-          record, xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break, brk):
-    out_t[k] = t
-    out_n[k] = x[0]
-    out_e[k] = x[1]
-    out_psi[k] = x[2]
-    out_acc[k] = radius95(P[0, 0], P[0, 1], P[1, 1])
+def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, brk):
+    out[OUT_T, k] = t
+    out[OUT_N, k] = x[0]
+    out[OUT_E, k] = x[1]
+    out[OUT_PSI, k] = x[2]
+    out[OUT_ACC, k] = radius95(P[0, 0], P[0, 1], P[1, 1])
     if record:
         for i in range(5):
-            h_xpred[k, i] = xpred[i]
-            h_xpost[k, i] = x[i]
+            hx[k, i] = xpred[i]
+            hx[k, 5 + i] = x[i]
             for j in range(5):
-                h_ppred[k, i, j] = ppred[i, j]
-                h_ppost[k, i, j] = P[i, j]
-                h_f[k, i, j] = Facc[i, j]
+                hp[k, HP_PRED, i, j] = ppred[i, j]
+                hp[k, HP_POST, i, j] = P[i, j]
+                hp[k, HP_F, i, j] = Facc[i, j]
                 Facc[i, j] = 1.0 if i == j else 0.0
-        h_break[k] = 1 if brk else 0
+        hx[k, HX_BREAK] = 1.0 if brk else 0.0
 
 
 @njit(cache=True)
-def _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi, fix_course, fix_rpos, fix_rpsi,
-         fix_status, fix_nis):
-    """Apply fix fi to badge b. Returns (emit_point, chain_break)."""
+def _fix(fi, x, P, state, prm, fix, fix_res):
+    """Apply fix fi. Returns (emit_point, chain_break)."""
     state[IS_FIXES_SEEN] += 1
-    has_course = fix_course[fi] != 0
+    has_course = fix[fi, FIX_COURSE] != 0.0
     if state[IS_INITIALISED] == 0:
-        initialise(x, P, state, fix_n[fi], fix_e[fi], fix_psi[fi], has_course,
-                   fix_rpos[fi], fix_rpsi[fi], prm)
-        fix_status[fi] = FIX_INITIALISED
-        fix_nis[fi] = math.nan
+        initialise(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI], has_course,
+                   fix[fi, FIX_RPOS], fix[fi, FIX_RPSI], prm)
+        fix_res[fi, FR_STATUS] = FIX_INITIALISED
+        fix_res[fi, FR_NIS] = 0.0
         return True, True
-    status, nis, brk = update_fix(x, P, state, fix_n[fi], fix_e[fi], fix_psi[fi], has_course,
-                                  fix_rpos[fi], fix_rpsi[fi], prm)
-    fix_status[fi] = status
-    fix_nis[fi] = nis
+    status, nis, brk = update_fix(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI],
+                                  has_course, fix[fi, FIX_RPOS], fix[fi, FIX_RPSI], prm)
+    fix_res[fi, FR_STATUS] = status
+    fix_res[fi, FR_NIS] = nis
     return status != FIX_REJECTED, brk
 
 
 @njit(cache=True)
-def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
-        seg_steps, seg_dur, seg_amp4, seg_dpsi,
-        fix_t, fix_n, fix_e, fix_psi, fix_course, fix_rpos, fix_rpsi,
-        out_t, out_n, out_e, out_psi, out_acc, up_npts, up_gap, fix_status, fix_nis,
-        record, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break):
-    """Process uplinks badge_up[b]..badge_up[b+1] of every badge b, in order.
+def _snapshot(x, P, xpred, ppred):
+    for i in range(5):
+        xpred[i] = x[i]
+        for j in range(5):
+            ppred[i, j] = P[i, j]
 
-    Outputs of uplink u go to rows up_out[u].. of the out_* (and h_*) arrays; up_npts[u] says how
-    many were written; up_gap[u] is the detected gap before it (0 = none).
+
+@njit(cache=True)
+def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res, record, hx, hp):
+    """Process uplinks badge_up[b]..badge_up[b+1] of every badge b, in badge-time order.
+
+    Inputs: up_f[u] = (t0, end); up_i[u] = (first segment, fix index or -1, first output row),
+    with one extra row u = n_uplinks closing the segment/output ranges; seg[s] = (steps,
+    duration s, A^(1/4), dheading rad); fix[f] = (time, N, E, course rad, has course, R_pos,
+    R_psi). Outputs: out[:, k] = (t, N, E, psi, 95 % radius) for rows up_i[u, 2].. of uplink u;
+    up_res[u] = (points written, gap before it in s, 0 = none); fix_res[f] = (status, NIS).
+    With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, F, P_post.
     """
     own_time = prm[C.P_OWN_TIME] != 0.0
     tolerance = prm[C.P_TOLERANCE]
@@ -412,15 +451,14 @@ def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
             for j in range(5):
                 Facc[i, j] = 1.0 if i == j else 0.0
         for u in range(badge_up[b], badge_up[b + 1]):
-            t0 = up_t0[u]
-            end = up_end[u]
-            k = up_out[u]
-            up_gap[u] = 0.0
-            brk_pending = False
+            t0 = up_f[u, UP_T0]
+            end = up_f[u, UP_END]
+            k = up_i[u, UI_OUT]
+            up_res[u, UR_GAP] = 0.0
             if state[IS_HAS_TIME] != 0:
                 dt = t0 - FS[b, FS_TIME]
                 if dt > tolerance:
-                    up_gap[u] = dt
+                    up_res[u, UR_GAP] = dt
                     state[IS_GAPS] += 1
                     FS[b, FS_GAP_SECONDS] += dt
                     if state[IS_INITIALISED] != 0:
@@ -433,17 +471,18 @@ def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
             else:
                 t_last = t0
             state[IS_HAS_TIME] = 1
-            fi = up_fix[u]
+            fi = up_i[u, UI_FIX]
             fix_pending = fi >= 0
             t_fix = 0.0
             if fix_pending:
-                t_fix = min(max(fix_t[fi], t0), end)
+                t_fix = min(max(fix[fi, FIX_T], t0), end)
             seg_t = t0
-            for s in range(up_seg[u], up_seg[u + 1]):
-                n = seg_steps[s]
-                dur = seg_dur[s]
+            for s in range(up_i[u, UI_SEG], up_i[u + 1, UI_SEG]):
+                n = int(seg[s, SEG_STEPS])
+                dur = seg[s, SEG_DUR]
+                amp4 = seg[s, SEG_AMP4]
                 seg_end = seg_t + dur
-                omega = seg_dpsi[s] / dur if dur > 0.0 else 0.0
+                omega = seg[s, SEG_DPSI] / dur if dur > 0.0 else 0.0
                 here = fix_pending and t_fix <= seg_end + 1e-9
                 initialised = state[IS_INITIALISED] != 0
                 if n == 0:
@@ -453,30 +492,22 @@ def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
                         if initialised:
                             predict_time(x, P, part, omega, prm, record, Facc)
                         rest = dur - part
-                        for i in range(5):
-                            xpred[i] = x[i]
-                            for j in range(5):
-                                ppred[i, j] = P[i, j]
-                        emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi,
-                                         fix_course, fix_rpos, fix_rpsi, fix_status, fix_nis)
+                        _snapshot(x, P, xpred, ppred)
+                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
-                            _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
-                                  xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost,
-                                  h_break, brk)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk)
                             k += 1
                         initialised = state[IS_INITIALISED] != 0
                     if initialised:
                         predict_time(x, P, rest, omega, prm, record, Facc)
                         t_last = max(seg_end, t_last)
-                        _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
-                              x, P, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break,
-                              False)
+                        _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, False)
                         k += 1
                 else:
                     dt_step = dur / n
-                    m = n + 1  # step index before which the fix goes (n + 1 = not here)
+                    m = n + 1  # the fix goes before step m (n + 1: not in this segment)
                     if here:
                         m = int(math.floor((t_fix - seg_t) / dt_step + 1e-9))
                         m = min(max(m, 0), n)
@@ -490,46 +521,32 @@ def run(X, PP, FS, IS, prm, badge_up, up_t0, up_end, up_seg, up_fix, up_out,
                             if initialised:
                                 predict_time(x, P, part, omega, prm, record, Facc)
                             step_dt = dt_step - part
-                            for i in range(5):
-                                xpred[i] = x[i]
-                                for j in range(5):
-                                    ppred[i, j] = P[i, j]
-                            emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi,
-                                             fix_course, fix_rpos, fix_rpsi, fix_status,
-                                             fix_nis)
+                            _snapshot(x, P, xpred, ppred)
+                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
                             fix_pending = False
                             if emit:
                                 t_last = max(step_start + part, t_last)
-                                _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc,
-                                      record, xpred, ppred, Facc, h_xpred, h_ppred, h_f,
-                                      h_xpost, h_ppost, h_break, brk)
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp,
+                                      brk)
                                 k += 1
                             initialised = state[IS_INITIALISED] != 0
                         if step == n:
                             break
                         if initialised:
-                            predict_step(x, P, seg_amp4[s], step_dt, omega,
+                            predict_step(x, P, amp4, step_dt, omega,
                                          state[IS_HEADING_KNOWN] != 0, prm, record, Facc)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
-                            _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc,
-                                  record, x, P, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost,
-                                  h_break, False)
+                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, False)
                             k += 1
                 seg_t = seg_end
             if fix_pending:
                 # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
-                for i in range(5):
-                    xpred[i] = x[i]
-                    for j in range(5):
-                        ppred[i, j] = P[i, j]
-                emit, brk = _fix(b, fi, x, P, state, prm, fix_n, fix_e, fix_psi, fix_course,
-                                 fix_rpos, fix_rpsi, fix_status, fix_nis)
+                _snapshot(x, P, xpred, ppred)
+                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
                 if emit:
                     t_last = max(end, t_last)
-                    _emit(k, t_last, x, P, out_t, out_n, out_e, out_psi, out_acc, record,
-                          xpred, ppred, Facc, h_xpred, h_ppred, h_f, h_xpost, h_ppost, h_break,
-                          brk)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk)
                     k += 1
-            up_npts[u] = k - up_out[u]
+            up_res[u, UR_NPTS] = k - up_i[u, UI_OUT]
             FS[b, FS_TIME] = max(end, t_last)

@@ -1,9 +1,11 @@
 """Flattening of uplinks into the arrays ``fusion._kernel.run`` consumes.
 
-One pass over the domain records; the only per-fix work besides copying is the geodetic -> NED
-conversion, vectorised over all fixes of a call. Output rows are reserved per uplink with an
-upper bound (one per step, one per standing segment, one per fix); the kernel reports how many it
-used.
+Column layouts are the ``UP_*``, ``UI_*``, ``SEG_*`` and ``FIX_*`` constants of
+``fusion._kernel``. Output rows are reserved per uplink with an upper bound (one per step, one per
+standing segment, one per fix); the kernel reports how many it used. ``pack`` serves any number
+of badges, ``pack_one`` is the lean path for the real-time case of one uplink. Both convert each
+fix with ``LocalFrame.ned_of_fix`` (the same arithmetic, so replaying a fleet and processing
+uplink by uplink agree bit for bit).
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from fusion import _kernel as K
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
-from fusion.uplink import Uplink
+from fusion.uplink import Fix, Uplink
 
 log = logging.getLogger(__name__)
 
@@ -30,27 +33,73 @@ IntArray = npt.NDArray[np.int64]
 class Packed:
     """Uplinks of one or several badges as flat arrays (see ``fusion._kernel.run``)."""
 
-    badge_up: IntArray  # (badges + 1) offsets into the uplink arrays
-    up_t0: FloatArray
-    up_end: FloatArray
-    up_seg: IntArray  # (uplinks + 1) offsets into the segment arrays
-    up_fix: IntArray  # index into the fix arrays, -1 = none
-    up_out: IntArray  # (uplinks + 1) offsets into the output rows
-    seg_steps: IntArray
-    seg_dur: FloatArray
-    seg_amp4: FloatArray  # A^(1/4), the Weinberg factor
-    seg_dpsi: FloatArray  # rad
-    fix_t: FloatArray
-    fix_n: FloatArray
-    fix_e: FloatArray
-    fix_psi: FloatArray
-    fix_course: npt.NDArray[np.int8]
-    fix_rpos: FloatArray  # variance per position axis, m^2
-    fix_rpsi: FloatArray  # course variance, rad^2
+    badge_up: IntArray  # (badges + 1) offsets into the uplink rows
+    up_f: FloatArray  # (uplinks, 2): t0, end
+    up_i: IntArray  # (uplinks + 1, 3): first segment, fix index or -1, first output row
+    seg: FloatArray  # (segments, 4): steps, duration s, A^(1/4), dheading rad
+    fix: FloatArray  # (fixes, 7): time, N, E, course rad, has course, R_pos m^2, R_psi rad^2
 
     @property
     def n_out(self) -> int:
-        return int(self.up_out[-1])
+        return int(self.up_i[-1, K.UI_OUT])
+
+    @property
+    def n_uplinks(self) -> int:
+        return int(self.up_f.shape[0])
+
+
+def _fix_sigmas(fix: Fix, config: FilterConfig) -> tuple[float, float, float, float]:
+    """(has course, course rad, R_pos, R_psi) with the config's floors applied."""
+    hacc = max(fix.hacc_m, config.min_position_sigma_m)
+    if fix.course_deg is None:
+        has_course, course = 0.0, 0.0
+    else:
+        has_course, course = 1.0, math.radians(fix.course_deg)
+    cacc = config.course_sigma_when_unknown_deg if fix.cacc_deg is None else float(fix.cacc_deg)
+    cacc = max(cacc, config.min_course_sigma_deg)
+    return has_course, course, hacc * hacc, math.radians(cacc) ** 2
+
+
+def _segment_row(steps: int, duration_s: float, amplitude_ms2: float, dheading_deg: float) -> tuple[float, float, float, float]:
+    return (
+        float(steps),
+        duration_s,
+        math.sqrt(math.sqrt(amplitude_ms2)) if amplitude_ms2 > 0.0 else 0.0,
+        math.radians(dheading_deg),
+    )
+
+
+def pack_one(uplink: Uplink, frame: LocalFrame | None, config: FilterConfig) -> Packed:
+    """One uplink of one badge (the real-time path: kept free of per-call vectorisation cost)."""
+    segments = uplink.segments
+    rows = 0
+    total = 0.0
+    seg_rows = []
+    for segment in segments:
+        seg_rows.append(_segment_row(segment.steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
+        rows += segment.steps if segment.steps > 0 else 1
+        total += segment.duration_s
+    seg = np.array(seg_rows, dtype=np.float64).reshape(len(seg_rows), 4)
+    t0 = float(uplink.t0)
+    fix_index = -1
+    fix = _EMPTY_FIX
+    if uplink.fix is not None:
+        if frame is None:
+            log.warning("fix at t0=%s ignored: no local frame to convert it", uplink.t0)
+        else:
+            f = uplink.fix
+            north, east = frame.ned_of_fix(f.lat, f.lon, float(f.alt_m))
+            has_course, course, r_pos, r_psi = _fix_sigmas(f, config)
+            fix = np.array([[t0 + f.offset_s, north, east, course, has_course, r_pos, r_psi]])
+            fix_index = 0
+            rows += 1
+    up_f = np.array([[t0, t0 + total]])
+    up_i = np.array([[0, fix_index, 0], [len(seg_rows), -1, rows]], dtype=np.int64)
+    return Packed(_ONE_BADGE, up_f, up_i, seg, fix)
+
+
+_ONE_BADGE = np.array([0, 1], dtype=np.int64)
+_EMPTY_FIX = np.zeros((0, K.N_FIX_COLS))
 
 
 def pack(
@@ -61,102 +110,41 @@ def pack(
     """Pack the uplinks of each badge (badges[i] uses frames[i])."""
     n_up = sum(len(ups) for ups in badges)
     badge_up = np.zeros(len(badges) + 1, dtype=np.int64)
-    up_t0 = np.empty(n_up)
-    up_end = np.empty(n_up)
-    up_seg = np.zeros(n_up + 1, dtype=np.int64)
-    up_fix = np.full(n_up, -1, dtype=np.int64)
-    up_out = np.zeros(n_up + 1, dtype=np.int64)
-    steps: list[int] = []
-    durations: list[float] = []
-    amplitudes: list[float] = []
-    dheadings: list[float] = []
-    fix_t: list[float] = []
-    fix_lat: list[float] = []
-    fix_lon: list[float] = []
-    fix_alt: list[float] = []
-    fix_frame: list[int] = []
-    fix_hacc: list[float] = []
-    fix_course: list[float] = []
-    fix_cacc: list[float] = []
+    up_f = np.empty((n_up, 2))
+    up_i = np.zeros((n_up + 1, 3), dtype=np.int64)
+    up_i[:, K.UI_FIX] = -1
+    seg_raw: list[tuple[int, float, float, float]] = []
+    fix_rows: list[tuple[float, float, float, float, float, float, float]] = []
     u = 0
     rows = 0
     for b, uplinks in enumerate(badges):
         frame = frames[b]
         for uplink in uplinks:
             t0 = float(uplink.t0)
-            up_t0[u] = t0
             total = 0.0
             for segment in uplink.segments:
-                steps.append(segment.steps)
-                durations.append(segment.duration_s)
-                amplitudes.append(segment.amplitude_ms2)
-                dheadings.append(segment.dheading_deg)
+                seg_raw.append((segment.steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
                 total += segment.duration_s
                 rows += segment.steps if segment.steps > 0 else 1
-            up_end[u] = t0 + total
-            up_seg[u + 1] = len(steps)
+            up_f[u, K.UP_T0] = t0
+            up_f[u, K.UP_END] = t0 + total
             fix = uplink.fix
             if fix is not None:
                 if frame is None:
                     log.warning("fix at t0=%s ignored: no local frame to convert it", uplink.t0)
                 else:
-                    up_fix[u] = len(fix_t)
-                    fix_t.append(t0 + fix.offset_s)
-                    fix_lat.append(fix.lat)
-                    fix_lon.append(fix.lon)
-                    fix_alt.append(float(fix.alt_m))
-                    fix_frame.append(b)
-                    fix_hacc.append(fix.hacc_m)
-                    fix_course.append(math.nan if fix.course_deg is None else fix.course_deg)
-                    fix_cacc.append(math.nan if fix.cacc_deg is None else float(fix.cacc_deg))
+                    up_i[u, K.UI_FIX] = len(fix_rows)
+                    has_course, course, r_pos, r_psi = _fix_sigmas(fix, config)
+                    north, east = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
+                    fix_rows.append((t0 + fix.offset_s, north, east, course, has_course, r_pos, r_psi))
                     rows += 1
             u += 1
-            up_out[u] = rows
+            up_i[u, K.UI_SEG] = len(seg_raw)
+            up_i[u, K.UI_OUT] = rows
         badge_up[b + 1] = u
 
-    n_fix = len(fix_t)
-    fix_n = np.empty(n_fix)
-    fix_e = np.empty(n_fix)
-    if n_fix:
-        frame_index = np.asarray(fix_frame)
-        lat = np.asarray(fix_lat)
-        lon = np.asarray(fix_lon)
-        alt = np.asarray(fix_alt)
-        # Convert per distinct frame (usually one: a facility), vectorised.
-        distinct: dict[LocalFrame, list[int]] = {}
-        for b in np.unique(frame_index):
-            frame = frames[int(b)]
-            assert frame is not None
-            distinct.setdefault(frame, []).append(int(b))
-        for frame, members in distinct.items():
-            mask = np.isin(frame_index, members)
-            north, east = frame.to_ned(lat[mask], lon[mask], alt[mask])
-            fix_n[mask] = north
-            fix_e[mask] = east
-    course = np.asarray(fix_course, dtype=np.float64)
-    cacc = np.asarray(fix_cacc, dtype=np.float64)
-    has_course = np.isfinite(course)
-    cacc = np.where(np.isfinite(cacc), cacc, config.course_sigma_when_unknown_deg)
-    cacc = np.maximum(cacc, config.min_course_sigma_deg)
-    hacc = np.maximum(np.asarray(fix_hacc, dtype=np.float64), config.min_position_sigma_m)
-
-    amp = np.maximum(np.asarray(amplitudes, dtype=np.float64), 0.0)
-    return Packed(
-        badge_up=badge_up,
-        up_t0=up_t0,
-        up_end=up_end,
-        up_seg=up_seg,
-        up_fix=up_fix,
-        up_out=up_out,
-        seg_steps=np.asarray(steps, dtype=np.int64),
-        seg_dur=np.asarray(durations, dtype=np.float64),
-        seg_amp4=np.sqrt(np.sqrt(amp)),
-        seg_dpsi=np.radians(np.asarray(dheadings, dtype=np.float64)),
-        fix_t=np.asarray(fix_t, dtype=np.float64),
-        fix_n=fix_n,
-        fix_e=fix_e,
-        fix_psi=np.where(has_course, np.radians(np.nan_to_num(course)), 0.0),
-        fix_course=has_course.astype(np.int8),
-        fix_rpos=hacc * hacc,
-        fix_rpsi=np.radians(cacc) ** 2,
-    )
+    seg = np.array(seg_raw, dtype=np.float64).reshape(len(seg_raw), 4)
+    seg[:, K.SEG_AMP4] = np.sqrt(np.sqrt(np.maximum(seg[:, K.SEG_AMP4], 0.0)))
+    seg[:, K.SEG_DPSI] = np.radians(seg[:, K.SEG_DPSI])
+    fixes = np.array(fix_rows, dtype=np.float64).reshape(len(fix_rows), K.N_FIX_COLS)
+    return Packed(badge_up, up_f, up_i, seg, fixes)

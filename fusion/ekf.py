@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fusion import _kernel as K
-from fusion._pack import Packed, pack
+from fusion._pack import Packed, pack, pack_one
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from fusion.track import TrackPoints
@@ -77,60 +77,82 @@ class FilterOutput:
 class _History:
     """Per output point, for the smoother (see fusion.smoother)."""
 
-    x_pred: npt.NDArray[np.float64]
-    p_pred: npt.NDArray[np.float64]
-    f: npt.NDArray[np.float64]
+    x_pred: npt.NDArray[np.float64]  # (n, 5) state before the point's update (= x_post if none)
+    p_pred: npt.NDArray[np.float64]  # (n, 5, 5)
+    f: npt.NDArray[np.float64]  # (n, 5, 5) transition Jacobian from the previous point
     x_post: npt.NDArray[np.float64]
     p_post: npt.NDArray[np.float64]
-    chain_break: npt.NDArray[np.int8]
+    chain_break: npt.NDArray[np.bool_]  # (n,) the point does not follow from its predecessor
 
 
 @dataclass
 class _RunResult:
     packed: Packed
-    out: list[npt.NDArray[np.float64]]  # t, n, e, psi, acc (rows reserved per uplink)
-    up_npts: npt.NDArray[np.int64]
-    up_gap: npt.NDArray[np.float64]
-    fix_status: npt.NDArray[np.int64]
-    fix_nis: npt.NDArray[np.float64]
-    history: _History | None
+    out: npt.NDArray[np.float64]  # (5, rows): t, N, E, psi, 95 % radius; rows reserved per uplink
+    up_res: npt.NDArray[np.float64]  # (uplinks, 2): points written, gap s
+    fix_res: npt.NDArray[np.float64]  # (fixes, 2): status, NIS
+    hx: npt.NDArray[np.float64] | None
+    hp: npt.NDArray[np.float64] | None
 
     def valid_rows(self) -> npt.NDArray[np.bool_]:
         """Mask of the output rows the kernel actually wrote."""
-        reserved = np.diff(self.packed.up_out)
-        first = np.repeat(self.packed.up_out[:-1], reserved)
-        used = np.repeat(self.up_npts, reserved)
+        starts = self.packed.up_i[:, K.UI_OUT]
+        reserved = np.diff(starts)
+        first = np.repeat(starts[:-1], reserved)
+        used = np.repeat(self.up_res[:, K.UR_NPTS].astype(np.int64), reserved)
         return (np.arange(self.packed.n_out) - first) < used
 
     def output(self, badge: int, mask: npt.NDArray[np.bool_] | None = None) -> FilterOutput:
         """FilterOutput of one badge of the run."""
         p = self.packed
         u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
-        r_lo, r_hi = int(p.up_out[u_lo]), int(p.up_out[u_hi])
-        valid = (self.valid_rows() if mask is None else mask)[r_lo:r_hi]
-        points = TrackPoints(*(column[r_lo:r_hi][valid] for column in self.out))
-        gaps = [
-            Gap(float(p.up_t0[u] - self.up_gap[u]), float(p.up_t0[u]))
-            for u in np.flatnonzero(self.up_gap[u_lo:u_hi] > 0.0) + u_lo
-        ]
+        r_lo, r_hi = int(p.up_i[u_lo, K.UI_OUT]), int(p.up_i[u_hi, K.UI_OUT])
+        if mask is None and u_hi - u_lo == 1:
+            used = int(self.up_res[u_lo, K.UR_NPTS])
+            block = self.out[:, r_lo : r_lo + used]
+        else:
+            valid = (self.valid_rows() if mask is None else mask)[r_lo:r_hi]
+            block = self.out[:, r_lo:r_hi][:, valid]
+        points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
+        gaps = []
         fixes = []
         for u in range(u_lo, u_hi):
-            fi = int(p.up_fix[u])
+            gap = self.up_res[u, K.UR_GAP]
+            t0 = p.up_f[u, K.UP_T0]
+            if gap > 0.0:
+                gaps.append(Gap(float(t0 - gap), float(t0)))
+            fi = int(p.up_i[u, K.UI_FIX])
             if fi < 0:
                 continue
-            status = int(self.fix_status[fi])
-            time_s = float(min(max(p.fix_t[fi], p.up_t0[u]), p.up_end[u]))
+            status = int(self.fix_res[fi, K.FR_STATUS])
             initialised = status == K.FIX_INITIALISED
             fixes.append(
                 FixOutcome(
-                    time_s=time_s,
-                    accepted=status in (K.FIX_ACCEPTED, K.FIX_INITIALISED),
-                    nis=0.0 if initialised else float(self.fix_nis[fi]),
+                    time_s=float(min(max(p.fix[fi, K.FIX_T], t0), p.up_f[u, K.UP_END])),
+                    accepted=status == K.FIX_ACCEPTED or initialised,
+                    nis=float(self.fix_res[fi, K.FR_NIS]),
                     reinitialised=status == K.FIX_REINITIALISED,
                     initialised=initialised,
                 )
             )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
+
+    def history(self, mask: npt.NDArray[np.bool_]) -> _History:
+        assert self.hx is not None and self.hp is not None
+        hx = self.hx[mask]
+        hp = self.hp[mask]
+        return _History(
+            x_pred=np.ascontiguousarray(hx[:, 0:5]),
+            p_pred=np.ascontiguousarray(hp[:, K.HP_PRED]),
+            f=np.ascontiguousarray(hp[:, K.HP_F]),
+            x_post=np.ascontiguousarray(hx[:, 5:10]),
+            p_post=np.ascontiguousarray(hp[:, K.HP_POST]),
+            chain_break=hx[:, K.HX_BREAK] != 0.0,
+        )
+
+
+_NO_HX = np.zeros((1, 11))
+_NO_HP = np.zeros((1, 3, 5, 5))
 
 
 def _run(
@@ -143,32 +165,18 @@ def _run(
     record: bool,
 ) -> _RunResult:
     n_out = packed.n_out
-    out = [np.empty(n_out) for _ in range(5)]
-    n_up = packed.up_t0.shape[0]
-    up_npts = np.zeros(n_up, dtype=np.int64)
-    up_gap = np.zeros(n_up)
-    n_fix = packed.fix_t.shape[0]
-    fix_status = np.full(n_fix, K.FIX_NOT_PROCESSED, dtype=np.int64)
-    fix_nis = np.zeros(n_fix)
-    rows = n_out if record else 1
-    history = _History(
-        x_pred=np.zeros((rows, 5)),
-        p_pred=np.zeros((rows, 5, 5)),
-        f=np.zeros((rows, 5, 5)),
-        x_post=np.zeros((rows, 5)),
-        p_post=np.zeros((rows, 5, 5)),
-        chain_break=np.zeros(rows, dtype=np.int8),
-    )
-    K.run(
-        X, P, FS, IS, params, packed.badge_up, packed.up_t0, packed.up_end, packed.up_seg,
-        packed.up_fix, packed.up_out, packed.seg_steps, packed.seg_dur, packed.seg_amp4,
-        packed.seg_dpsi, packed.fix_t, packed.fix_n, packed.fix_e, packed.fix_psi,
-        packed.fix_course, packed.fix_rpos, packed.fix_rpsi,
-        out[0], out[1], out[2], out[3], out[4], up_npts, up_gap, fix_status, fix_nis,
-        record, history.x_pred, history.p_pred, history.f, history.x_post, history.p_post,
-        history.chain_break,
-    )
-    return _RunResult(packed, out, up_npts, up_gap, fix_status, fix_nis, history if record else None)
+    out = np.empty((5, n_out))
+    up_res = np.empty((packed.n_uplinks, 2))
+    fix_res = np.zeros((packed.fix.shape[0], 2))
+    fix_res[:, K.FR_STATUS] = K.FIX_NOT_PROCESSED
+    if record:
+        hx = np.zeros((n_out, 11))
+        hp = np.zeros((n_out, 3, 5, 5))
+    else:
+        hx, hp = _NO_HX, _NO_HP
+    K.run(X, P, FS, IS, params, packed.badge_up, packed.up_f, packed.up_i, packed.seg, packed.fix,
+          out, up_res, fix_res, record, hx, hp)
+    return _RunResult(packed, out, up_res, fix_res, hx if record else None, hp if record else None)
 
 
 # Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters.
@@ -221,7 +229,7 @@ class BadgeFilter:
     def process(self, uplink: Uplink, frame: LocalFrame | None) -> FilterOutput:
         """Process one uplink (the next in badge time). ``frame`` may be None only while no fix
         was ever seen; a fix arriving without a frame is ignored with a warning."""
-        packed = pack([[uplink]], [frame], self.config)
+        packed = pack_one(uplink, frame, self.config)
         return _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
 
     def process_many(self, uplinks: Sequence[Uplink], frame: LocalFrame | None) -> FilterOutput:
@@ -236,13 +244,7 @@ class BadgeFilter:
         packed = pack([uplinks], [frame], self.config)
         result = _run(self._x, self._p, self._fs, self._is, self._params, packed, True)
         mask = result.valid_rows()
-        history = result.history
-        assert history is not None
-        points = result.output(0, mask).points
-        return points, _History(
-            history.x_pred[mask], history.p_pred[mask], history.f[mask],
-            history.x_post[mask], history.p_post[mask], history.chain_break[mask],
-        )
+        return result.output(0, mask).points, result.history(mask)
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:

@@ -50,6 +50,28 @@ class TrackPoints:
         return int(self.time_s.shape[0])
 
     @classmethod
+    def trusted(
+        cls,
+        time_s: FloatArray,
+        north_m: FloatArray,
+        east_m: FloatArray,
+        heading_rad: FloatArray,
+        accuracy_m: FloatArray,
+    ) -> TrackPoints:
+        """Build from arrays already known to be 1-D float64 of equal length (filter output):
+        skips the validation copy of ``__init__``, which dominates for short per-uplink tracks."""
+        self = object.__new__(cls)
+        for name, value in (
+            ("time_s", time_s),
+            ("north_m", north_m),
+            ("east_m", east_m),
+            ("heading_rad", heading_rad),
+            ("accuracy_m", accuracy_m),
+        ):
+            object.__setattr__(self, name, value)
+        return self
+
+    @classmethod
     def empty(cls) -> TrackPoints:
         return cls(*(np.empty(0, dtype=np.float64) for _ in range(5)))
 

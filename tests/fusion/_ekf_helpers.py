@@ -312,7 +312,7 @@ class Oracle:
         t_fix = 0.0
         if fix is not None:
             t_fix = min(max(t0 + fix.offset_s, t0), end)
-            zn, ze = frame.to_ned(fix.lat, fix.lon, float(fix.alt_m))
+            zn, ze = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
 
         def do_fix() -> bool:
             assert fix is not None

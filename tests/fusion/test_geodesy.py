@@ -45,3 +45,15 @@ def test_origin_maps_to_zero() -> None:
 def test_origin_out_of_range_is_rejected(lat: float, lon: float) -> None:
     with pytest.raises(ValueError):
         LocalFrame(lat, lon)
+
+
+def test_scalar_fix_conversion_matches_pymap3d() -> None:
+    rng = np.random.default_rng(3)
+    for frame in (FRAME, LocalFrame(64.1, -21.9, 50.0), LocalFrame(0.0, 179.99)):
+        for _ in range(200):
+            lat = frame.lat0_deg + rng.uniform(-0.02, 0.02)
+            lon = min(max(frame.lon0_deg + rng.uniform(-0.02, 0.02), -180.0), 180.0)
+            alt = rng.uniform(-50, 100)
+            n, e = frame.ned_of_fix(lat, lon, alt)
+            ref_n, ref_e, _ = pymap3d.geodetic2ned(lat, lon, alt, frame.lat0_deg, frame.lon0_deg, frame.alt0_m)
+            assert abs(n - ref_n) < 1e-6 and abs(e - ref_e) < 1e-6
