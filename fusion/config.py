@@ -59,8 +59,8 @@ class FilterConfig:
     position_sigma_m_per_sqrt_s: float = 0.02
     step_heading_sigma_deg: float = 0.08
     heading_sigma_deg_per_sqrt_s: float = 0.02
-    gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.002
-    step_constant_sigma_per_step: float = 0.0003
+    gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.0005  # tuned by bench/accuracy.py (H2)
+    step_constant_sigma_per_step: float = 0.0012  # lets dK follow step-style changes (H2)
 
     # Initial uncertainty of the states no fix observes (FUSION.md: "large P0 for b_z and dK").
     initial_gyro_bias_sigma_deg_s: float = 1.0

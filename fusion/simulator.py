@@ -848,24 +848,24 @@ def thesis_scenario(style: str | None = None) -> Scenario:
     )
 
 
-# A loop through a warehouse (local metres): aisles with 90 deg corners, one 45 deg diagonal,
-# two stops (picking, a break at the desk).
+# A patrol loop through a logistics site (local metres, ~1.06 km): long aisles with 90 deg
+# corners, one 45 deg diagonal, two stops (loading dock, a desk); ~17 minutes per loop.
 _SHIFT_LOOP: tuple[Leg, ...] = (
-    Walk(80.0, 0.0),
-    Walk(80.0, 40.0),
-    Stand(45.0),
-    Walk(40.0, 80.0),
-    Walk(0.0, 80.0),
-    Stand(90.0),
-    Walk(0.0, 30.0),
-    Walk(-30.0, 30.0),
-    Walk(-30.0, 0.0),
+    Walk(250.0, 0.0),
+    Walk(250.0, 150.0),
+    Stand(60.0),
+    Walk(150.0, 250.0),
+    Walk(0.0, 250.0),
+    Walk(0.0, 120.0),
+    Stand(120.0),
+    Walk(-60.0, 120.0),
+    Walk(-60.0, 0.0),
     Walk(0.0, 0.0),
 )
 
 
 def shift_scenario() -> Scenario:
-    """A 60-minute shift: loops through a warehouse with stops, turns and style changes.
+    """A 60-minute shift: a patrol loop through a site, with stops, turns and style changes.
 
     Fixes every 5 s for the first 120 s, then every 240 s; uplinks every 5 s for the first 120 s,
     then every 30 s. Styles in 15-minute blocks: medium, short, medium, long.
