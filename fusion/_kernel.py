@@ -377,9 +377,16 @@ UR_GAP = 1
 FR_STATUS = 0  # fix_res columns
 FR_NIS = 1
 HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
-HP_PRED = 0  # hp planes
-HP_F = 1
-HP_POST = 2
+N_HX = 11
+# hp columns: upper triangles (row-major, i <= j) of P_pred and P_post, then the 7 entries of the
+# interval's transition Jacobian that can differ from the identity (a product of step Jacobians
+# I + E keeps rows 3, 4 and the diagonal of the identity, row 2 gains only (2, 3), rows 0 and 1
+# only columns 2..4).
+HP_PRED = 0
+HP_POST = 15
+HP_F = 30
+N_HP = 37
+F_ENTRIES = ((0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3))
 
 
 @njit(cache=True)
@@ -390,13 +397,23 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, brk):
     out[OUT_PSI, k] = x[2]
     out[OUT_ACC, k] = radius95(P[0, 0], P[0, 1], P[1, 1])
     if record:
+        c = 0
         for i in range(5):
             hx[k, i] = xpred[i]
             hx[k, 5 + i] = x[i]
+            for j in range(i, 5):
+                hp[k, HP_PRED + c] = ppred[i, j]
+                hp[k, HP_POST + c] = P[i, j]
+                c += 1
+        hp[k, HP_F + 0] = Facc[0, 2]
+        hp[k, HP_F + 1] = Facc[0, 3]
+        hp[k, HP_F + 2] = Facc[0, 4]
+        hp[k, HP_F + 3] = Facc[1, 2]
+        hp[k, HP_F + 4] = Facc[1, 3]
+        hp[k, HP_F + 5] = Facc[1, 4]
+        hp[k, HP_F + 6] = Facc[2, 3]
+        for i in range(5):
             for j in range(5):
-                hp[k, HP_PRED, i, j] = ppred[i, j]
-                hp[k, HP_POST, i, j] = P[i, j]
-                hp[k, HP_F, i, j] = Facc[i, j]
                 Facc[i, j] = 1.0 if i == j else 0.0
         hx[k, HX_BREAK] = 1.0 if brk else 0.0
 
@@ -436,7 +453,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
     duration s, A^(1/4), dheading rad); fix[f] = (time, N, E, course rad, has course, R_pos,
     R_psi). Outputs: out[:, k] = (t, N, E, psi, 95 % radius) for rows up_i[u, 2].. of uplink u;
     up_res[u] = (points written, gap before it in s, 0 = none); fix_res[f] = (status, NIS).
-    With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, F, P_post.
+    With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, P_post, F
+    (layouts HX_*, HP_*).
     """
     own_time = prm[C.P_OWN_TIME] != 0.0
     tolerance = prm[C.P_TOLERANCE]

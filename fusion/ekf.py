@@ -75,14 +75,16 @@ class FilterOutput:
 
 @dataclass
 class _History:
-    """Per output point, for the smoother (see fusion.smoother)."""
+    """Per output point, what the RTS smoother needs (layouts: fusion._kernel HX_*, HP_*).
 
-    x_pred: npt.NDArray[np.float64]  # (n, 5) state before the point's update (= x_post if none)
-    p_pred: npt.NDArray[np.float64]  # (n, 5, 5)
-    f: npt.NDArray[np.float64]  # (n, 5, 5) transition Jacobian from the previous point
-    x_post: npt.NDArray[np.float64]
-    p_post: npt.NDArray[np.float64]
-    chain_break: npt.NDArray[np.bool_]  # (n,) the point does not follow from its predecessor
+    hx[k] = x_pred (state before the point's update; equals x_post when there was none), x_post,
+    chain-break flag (the point does not follow from its predecessor by the model:
+    initialisation, re-initialisation, first course); hp[k] = upper triangles of P_pred and
+    P_post and the non-identity entries of the transition Jacobian from point k-1 to k.
+    """
+
+    hx: npt.NDArray[np.float64]  # (n, 11)
+    hp: npt.NDArray[np.float64]  # (n, 37)
 
 
 @dataclass
@@ -139,20 +141,11 @@ class _RunResult:
 
     def history(self, mask: npt.NDArray[np.bool_]) -> _History:
         assert self.hx is not None and self.hp is not None
-        hx = self.hx[mask]
-        hp = self.hp[mask]
-        return _History(
-            x_pred=np.ascontiguousarray(hx[:, 0:5]),
-            p_pred=np.ascontiguousarray(hp[:, K.HP_PRED]),
-            f=np.ascontiguousarray(hp[:, K.HP_F]),
-            x_post=np.ascontiguousarray(hx[:, 5:10]),
-            p_post=np.ascontiguousarray(hp[:, K.HP_POST]),
-            chain_break=hx[:, K.HX_BREAK] != 0.0,
-        )
+        return _History(hx=self.hx[mask], hp=self.hp[mask])
 
 
-_NO_HX = np.zeros((1, 11))
-_NO_HP = np.zeros((1, 3, 5, 5))
+_NO_HX = np.zeros((1, K.N_HX))
+_NO_HP = np.zeros((1, K.N_HP))
 
 
 def _run(
@@ -170,8 +163,8 @@ def _run(
     fix_res = np.zeros((packed.fix.shape[0], 2))
     fix_res[:, K.FR_STATUS] = K.FIX_NOT_PROCESSED
     if record:
-        hx = np.zeros((n_out, 11))
-        hp = np.zeros((n_out, 3, 5, 5))
+        hx = np.empty((n_out, K.N_HX))
+        hp = np.empty((n_out, K.N_HP))
     else:
         hx, hp = _NO_HX, _NO_HP
     K.run(X, P, FS, IS, params, packed.badge_up, packed.up_f, packed.up_i, packed.seg, packed.fix,
