@@ -23,7 +23,8 @@ log = logging.getLogger(__name__)
 # Attributes every LogRecord has; anything else on a record came in through ``extra=`` and is
 # printed as a key=value field of its own.
 _STANDARD_RECORD_ATTRS = frozenset(
-    vars(logging.LogRecord("", 0, "", 0, "", (), None)).keys() | {"message", "asctime", "taskName"}
+    vars(logging.LogRecord("", 0, "", 0, "", (), None)).keys()
+    | {"message", "asctime", "taskName", "color_message"}  # uvicorn's ANSI-coloured duplicate
 )
 
 
@@ -68,8 +69,10 @@ def configure_logging(level: str, stream: TextIO | None = None) -> None:
         named = logging.getLogger(name)
         named.handlers.clear()
         named.propagate = True
-    # One line per plugin alembic loads, on every start: noise.
-    logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)
+    # One line per plugin alembic loads, and one per HTTP request the demo and the downlink
+    # sender make: noise at INFO.
+    for name in ("alembic.runtime.plugins", "httpx", "httpcore"):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 # --------------------------------------------------------------------------- sub-commands

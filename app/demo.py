@@ -279,7 +279,10 @@ def _walk_fleet(
 ) -> None:
     if options.speed <= 0:
         raise ValueError("speed must be positive")
-    start_time_s = int(time.time())
+    # Badge time runs ``speed`` times faster than the wall clock; start the walks early enough
+    # that they end when the accelerated playback does, so badge time never runs ahead of the
+    # wall clock (an API reader asking for "the last hour" sees the points).
+    start_time_s = int(time.time() + options.duration_s / options.speed - options.duration_s)
     pending = _fleet_uplinks(options, start_time_s, origin)
     wall_start = time.monotonic()
     posted = failed = 0
@@ -314,4 +317,4 @@ def _walk_fleet(
                 )
             if (posted + failed) % 100 == 0:
                 log.info("demo fleet", extra={"posted": posted, "failed": failed})
-    log.info("demo fleet done", extra={"posted": posted, "failed": failed})
+    log.info("demo fleet stopped" if stop.is_set() else "demo fleet done", extra={"posted": posted, "failed": failed})

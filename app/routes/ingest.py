@@ -159,7 +159,7 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         dev_eui=getattr(outcome, "dev_eui", None) or message.dev_eui,
         error=getattr(outcome, "error", None),
     )
-    log.info(
+    log.debug(
         "ingested",
         extra={
             "network": message.network,

@@ -1,0 +1,69 @@
+"""``badgetrack demo`` as a user runs it: a subprocess that serves badges, then stops on Ctrl-C."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from tests.live_server import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_") and k != "DATABASE_URL"}
+    env["DATABASE_URL"] = f"sqlite:///{tmp_path / 'demo.db'}"  # a fresh file: the demo migrates it
+    command = [
+        sys.executable, "-m", "app.cli", "demo",
+        "--port", str(port), "--badges", "3", "--speed", "120", "--duration", "900",
+    ]
+    process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stderr_lines: list[str] = []
+    drain = threading.Thread(target=lambda: stderr_lines.extend(process.stderr or []), daemon=True)
+    drain.start()
+    try:
+        assert process.stdout is not None
+        banner = ""
+        for line in process.stdout:
+            banner += line
+            if "Ctrl-C" in line:
+                break
+        token_match = re.search(r"token\s+(\S+)", banner)
+        assert token_match, banner + "".join(stderr_lines)
+        assert f"http://127.0.0.1:{port}/api/v1" in banner and f"http://127.0.0.1:{port}/docs" in banner
+        assert "curl" in banner
+        headers = {"Authorization": f"Bearer {token_match.group(1)}"}
+        base = f"http://127.0.0.1:{port}/api/v1"
+
+        deadline = time.monotonic() + 40.0
+        badges: list[dict] = []
+        while time.monotonic() < deadline:
+            badges = httpx.get(f"{base}/badges", headers=headers, timeout=10).json()
+            if len(badges) == 3 and all(badge["position"] for badge in badges):
+                break
+            time.sleep(0.25)
+        assert len(badges) == 3 and all(badge["position"] for badge in badges), badges
+        track = httpx.get(f"{base}/badges/{badges[0]['dev_eui']}/track", headers=headers, timeout=10)
+        assert track.status_code == 200 and len(track.json()["features"]) > 10
+        assert httpx.get(f"{base}/badges", timeout=10).status_code == 401
+
+        process.send_signal(signal.SIGINT)
+        process.wait(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    drain.join(timeout=5)
+    stderr = "".join(stderr_lines)
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    assert (tmp_path / "demo.db").exists()
