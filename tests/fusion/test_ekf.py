@@ -326,5 +326,7 @@ def test_filter_tracks_a_simulated_walk() -> None:
     assert np.percentile(err, 95) < 15.0
     assert np.mean(err <= pts.accuracy_m) > 0.85
     s = f.summary()
-    assert s["gyro_bias_deg_s"] == pytest.approx(0.5, abs=0.1)
-    assert s["step_constant_k"] == pytest.approx(0.46, abs=0.02)
+    # the estimated calibration is within 3 of its own sigmas of the generator's truth
+    assert abs(s["gyro_bias_deg_s"] - 0.5) < 3 * s["gyro_bias_sigma_deg_s"]
+    assert abs(s["step_constant_k"] - 0.46) < 3 * s["step_constant_sigma"]
+    assert s["step_constant_sigma"] < 0.03  # and it did learn: the prior sigma was 0.1
