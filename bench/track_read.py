@@ -94,27 +94,54 @@ def database(kind: str, admin_url: str | None) -> Iterator[str]:
         admin.dispose()
 
 
-def ingest_day(url: str, walk: SimulatedWalk) -> list[float]:
+def _message(dev_eui: str, index: int, uplink) -> NetworkUplink:  # type: ignore[no-untyped-def]
+    return NetworkUplink(
+        network="ttn", dev_eui=dev_eui, application_id="bench", f_cnt=index, f_port=1,
+        payload=encode_uplink(uplink), received_at=datetime.fromtimestamp(uplink.end_s + 2, tz=timezone.utc),
+        raw={"bench": index},
+    )
+
+
+def _timed_ingest(pipeline: Pipeline, message: NetworkUplink) -> float:
+    started = time.perf_counter()
+    outcome = pipeline.ingest(message)
+    elapsed = time.perf_counter() - started
+    if outcome.status != "processed":
+        raise RuntimeError(f"{message.dev_eui} f_cnt {message.f_cnt}: {outcome.status} {outcome.error}")
+    return elapsed
+
+
+PROBE = 200  # uplinks per ingest-cost sample
+FRESH_EUI = "be0000000000fe00"
+
+
+def ingest_day(url: str, walk: SimulatedWalk) -> tuple[list[float], list[float], list[float]]:
+    """Ingest the day; returns (all costs, costs at history 0, costs at ~24 h history).
+
+    The two samples are taken interleaved, uplink by uplink, at the end of the run: the badge's
+    last PROBE uplinks (24 h of history stored) alternate with a fresh badge's first PROBE
+    uplinks after its 1 Hz start (no history), so both see the same database size, caches and
+    machine load; only the history differs.
+    """
     engine = make_engine(url)
     factory = make_session_factory(engine)
     settings = Settings(DATABASE_URL=url, BADGETRACK_ORIGIN=f"{ORIGIN[0]},{ORIGIN[1]}")  # type: ignore[call-arg]
     pipeline = Pipeline(factory, settings)
-    costs: list[float] = []
+    uplinks = walk.uplinks
+    head = len(uplinks) - PROBE
     try:
-        for index, uplink in enumerate(walk.uplinks):
-            message = NetworkUplink(
-                network="ttn", dev_eui=DEV_EUI, application_id="bench", f_cnt=index, f_port=1,
-                payload=encode_uplink(uplink), received_at=datetime.fromtimestamp(uplink.end_s + 2, tz=timezone.utc),
-                raw={"bench": index},
-            )
-            started = time.perf_counter()
-            outcome = pipeline.ingest(message)
-            costs.append(time.perf_counter() - started)
-            if outcome.status != "processed":
-                raise RuntimeError(f"uplink {index}: {outcome.status} {outcome.error}")
+        costs = [_timed_ingest(pipeline, _message(DEV_EUI, i, up)) for i, up in enumerate(uplinks[:head])]
+        for i, up in enumerate(uplinks[:120]):  # the fresh badge's 1 Hz start, not measured
+            pipeline.ingest(_message(FRESH_EUI, i, up))
+        fresh: list[float] = []
+        full: list[float] = []
+        for k in range(PROBE):
+            full.append(_timed_ingest(pipeline, _message(DEV_EUI, head + k, uplinks[head + k])))
+            fresh.append(_timed_ingest(pipeline, _message(FRESH_EUI, 120 + k, uplinks[120 + k])))
+        costs.extend(full)
     finally:
         engine.dispose()
-    return costs
+    return costs, fresh, full
 
 
 def add_other_badges(engine: Engine, count: int) -> None:
@@ -154,10 +181,7 @@ def build_baseline(engine: Engine, other_badges: int) -> None:
             connection.execute(statement, [{"b": badge_id, "t": t, "la": la, "lo": lo, "h": h, "a": a}
                                            for t, la, lo, h, a in columns])
     with engine.begin() as connection:
-        if engine.dialect.name == "postgresql":
-            connection.execute(text("ANALYZE"))
-        else:
-            connection.execute(text("ANALYZE"))
+        connection.execute(text("ANALYZE"))
 
 
 def time_reads(engine: Engine, repeat: int) -> tuple[float, float, int, int]:
@@ -169,8 +193,9 @@ def time_reads(engine: Engine, repeat: int) -> tuple[float, float, int, int]:
     ours: list[float] = []
     base: list[float] = []
     n_ours = n_base = 0
-    query = text("SELECT time_s, lat, lon, heading, accuracy FROM bench_points "
-                 "WHERE badge_id = :b AND time_s >= :s AND time_s < :e ORDER BY time_s")
+    marker = "%s" if engine.dialect.name == "postgresql" else "?"
+    query = ("SELECT time_s, lat, lon, heading, accuracy FROM bench_points "
+             f"WHERE badge_id = {marker} AND time_s >= {marker} AND time_s < {marker} ORDER BY time_s")
     for _ in range(repeat):
         with factory() as session:
             started = time.perf_counter()
@@ -178,10 +203,13 @@ def time_reads(engine: Engine, repeat: int) -> tuple[float, float, int, int]:
             ours.append(time.perf_counter() - started)
             n_ours = len(track)
         with engine.connect() as connection:
+            # The baseline's best case: the raw DB-API cursor (no SQLAlchemy rows) into numpy.
+            cursor = connection.connection.dbapi_connection.cursor()  # type: ignore[union-attr]
             started = time.perf_counter()
-            rows = connection.execute(query, {"b": badge_id, "s": START_S, "e": START_S + DAY_S}).all()
-            array = np.array(rows, dtype=np.float64)
+            cursor.execute(query, (badge_id, START_S, START_S + DAY_S))
+            array = np.array(cursor.fetchall(), dtype=np.float64)
             base.append(time.perf_counter() - started)
+            cursor.close()
             n_base = int(array.shape[0])
     return statistics.median(ours), statistics.median(base), n_ours, n_base
 
@@ -189,7 +217,7 @@ def time_reads(engine: Engine, repeat: int) -> tuple[float, float, int, int]:
 def run(kind: str, admin_url: str | None, walk: SimulatedWalk, repeat: int, other_badges: int) -> dict[str, float]:
     with database(kind, admin_url) as url:
         upgrade(url)
-        costs = ingest_day(url, walk)
+        costs, fresh, full = ingest_day(url, walk)
         engine = make_engine(url)
         try:
             add_other_badges(engine, other_badges)
@@ -199,10 +227,7 @@ def run(kind: str, admin_url: str | None, walk: SimulatedWalk, repeat: int, othe
             read_s, base_s, points, base_points = time_reads(engine, repeat)
         finally:
             engine.dispose()
-    # History 0: the first uplinks after the 1 Hz start (those are fix-heavy, like every start);
-    # large: the last uplinks of the day, with ~24 h of history stored for the badge.
-    early = costs[120:320]
-    late = costs[-200:]
+    early, late = fresh, full
     return {
         "points": points, "baseline_points": base_points, "chunks": chunks, "uplinks": len(costs),
         "read_ms": read_s * 1e3, "baseline_ms": base_s * 1e3,
@@ -254,7 +279,7 @@ def append_results(lines: list[str], args: argparse.Namespace) -> None:
         f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC). Read = the whole 24 h of one badge into numpy "
         "arrays (median); baseline = the same points from a one-row-per-point table (index on badge_id, "
         "time_s) in the same database; ingest = one uplink through the pipeline incl. commit (median), "
-        "early in the day vs. with 24 h of history.",
+        "for a badge without history vs. the badge with 24 h of history, interleaved in the same run.",
         "",
         "| backend | points | chunks | read_track | baseline | speed-up | ingest, history 0 | ingest, 24 h history |",
         "|---|---|---|---|---|---|---|---|",

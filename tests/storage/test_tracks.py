@@ -95,3 +95,33 @@ def test_facility_scoping_of_positions(database_url: str) -> None:
             assert [p.dev_eui for p in positions_at(session, ids["Site B"], at, None)] == ["dd00000000000002"]
             assert [p.dev_eui for p in positions_at(session, ids["default"], at, None)] == ["dd00000000000001"]
             assert len(positions_at(session, None, at, None)) == 2
+
+
+def test_smoothed_track_replays_the_archive_from_a_checkpoint(database_url: str) -> None:
+    from app.tracks import smoothed_track
+    from fusion.smoother import smooth
+    from tests.storage.helpers import FRAME
+
+    sim = walk(12, 900.0)
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        ingest_all(pipeline, messages(sim, "bb00000000000002"))
+        with factory() as session:
+            badge_id = session.scalars(select(Badge.id)).one()
+            # From before the first uplink: the whole archive from a fresh filter.
+            whole = smoothed_track(session, badge_id, _dt(START_S - 10), _dt(START_S + 2000), FRAME)
+            expected = smooth(None, sim.uplinks, FRAME)
+            np.testing.assert_array_equal(whole.time_s, expected.time_s)
+            lat, lon = FRAME.to_geodetic(expected.north_m, expected.east_m)
+            np.testing.assert_array_equal(whole.lat_deg, lat)
+            np.testing.assert_array_equal(whole.lon_deg, lon)
+            # A window in the middle starts at a stored checkpoint: same timestamps as the
+            # real-time track there, positions close to it, only the window's points.
+            start_s, end_s = sim.uplinks[-40].t0 + 0.5, sim.uplinks[-20].end_s
+            part = smoothed_track(session, badge_id, _dt(start_s), _dt(end_s), FRAME)
+            realtime = read_track(session, badge_id, _dt(start_s), _dt(end_s))
+            assert len(part) > 50
+            np.testing.assert_array_equal(part.time_s, realtime.time_s)
+            north, east = FRAME.to_ned(part.lat_deg, part.lon_deg)
+            north_rt, east_rt = FRAME.to_ned(realtime.lat_deg, realtime.lon_deg)
+            assert float(np.max(np.hypot(north - north_rt, east - east_rt))) < 30.0
+            assert len(smoothed_track(session, badge_id, _dt(end_s), _dt(start_s), FRAME)) == 0
