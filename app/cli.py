@@ -10,11 +10,15 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
+from types import FrameType
 from typing import Any, TextIO
+
+import uvicorn
 
 from app.settings import Settings, get_settings
 
@@ -86,15 +90,25 @@ def _cmd_migrate(args: argparse.Namespace, settings: Settings) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
-    import uvicorn
-
     from app.db.migrate import upgrade
     from app.main import create_app
 
     upgrade(settings.database_url)
     app = create_app(settings)
-    uvicorn.run(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
+    GracefulServer(config).run()
     return 0
+
+
+class GracefulServer(uvicorn.Server):
+    """uvicorn re-raises SIGINT/SIGTERM after its graceful shutdown, so the process dies by the
+    signal; a requested stop that completed cleanly should exit with status 0 instead."""
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if self.should_exit and sig == signal.SIGINT:
+            self.force_exit = True  # second Ctrl-C: do not wait for open connections
+        else:
+            self.should_exit = True
 
 
 def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
@@ -177,23 +191,36 @@ def _parse_since(text: str) -> datetime:
 def _cmd_reprocess(args: argparse.Namespace, settings: Settings) -> int:
     from app.db.engine import make_engine, make_session_factory
     from app.db.migrate import upgrade
-    from app.reprocess import reprocess
+    from app.reprocess import UnknownBadgeError, reprocess
 
     upgrade(settings.database_url)
     engine = make_engine(settings.database_url)
     bar = ProgressBar(sys.stderr, "reprocess")
     try:
-        result = reprocess(
+        report = reprocess(
             make_session_factory(engine),
             settings,
             badge=args.badge,
             since=args.since,
             progress=bar.update,
         )
-    finally:
+    except UnknownBadgeError as exc:
         bar.close()
+        sys.stderr.write(f"badgetrack reprocess: {exc}\n")
+        return 2
+    finally:
         engine.dispose()
-    log.info("reprocess finished", extra={"result": result})
+    bar.close()
+    log.info(
+        "reprocess finished",
+        extra={
+            "badges": report.badges,
+            "uplinks": report.uplinks,
+            "late_included": report.late_included,
+            "decode_errors": report.decode_errors,
+            "duration_s": round(report.duration_s, 3),
+        },
+    )
     return 0
 
 

@@ -58,26 +58,25 @@ def test_ingest_needs_the_ingest_token(server: Server) -> None:
 # ----------------------------------------------------------------------------- bad bodies
 
 
-@pytest.mark.parametrize(
-    ("content", "reason"),
-    [
-        (b"", "empty body"),
-        (b"{not json", "not JSON"),
-        (b"\xff\xfe\x00garbage", "not JSON"),
-        (b"[1, 2, 3]", "JSON object"),
-        (b'"uplink"', "JSON object"),
-        (b'{"end_device_ids": {"dev_eui": NaN}}', "not JSON"),
-        (b'{"a": "\\u0000"}', "NUL"),
-        (b"[" * 100_000 + b"]" * 100_000, "JSON"),
-    ],
-)
-def test_a_body_that_is_not_a_json_object_is_400_with_a_reason(server: Server, content: bytes, reason: str) -> None:
+BAD_BODIES = [
+    (b"", "empty body"),
+    (b"{not json", "not JSON"),
+    (b"\xff\xfe\x00garbage", "not JSON"),
+    (b"[1, 2, 3]", "JSON object"),
+    (b'"uplink"', "JSON object"),
+    (b'{"end_device_ids": {"dev_eui": NaN}}', "not JSON"),
+    (b'{"a": "\\u0000"}', "NUL"),
+    (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+]
+
+
+def test_a_body_that_is_not_a_json_object_is_400_with_a_reason(server: Server) -> None:
     with server.ingest() as client:
-        for path, params in ((TTN, {}), (CHIRPSTACK, {"event": "up"})):
-            response = client.post(path, params=params, content=content, headers={"Content-Type": "application/json"})
-            assert response.status_code in (400, 413), response.text
-            if response.status_code == 400:
-                assert reason in response.json()["detail"]
+        for content, reason in BAD_BODIES:
+            for path, params in ((TTN, {}), (CHIRPSTACK, {"event": "up"})):
+                response = client.post(path, params=params, content=content, headers={"Content-Type": "application/json"})
+                assert response.status_code == 400, (content[:20], response.text)
+                assert reason in response.json()["detail"], (content[:20], response.text)
 
 
 def test_a_too_large_body_is_413_declared_or_streamed(server: Server) -> None:

@@ -18,6 +18,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app.db.engine import make_engine, make_session_factory
+from app.db.migrate import upgrade
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.demo import chirpstack_up_body, ttn_uplink_body
@@ -144,7 +145,10 @@ def test_messages_published_while_stopped_arrive_after_restart(database_url: str
     assert _statuses(database_url, dev_eui) == {"processed": 5}
 
 
-def test_reconnects_with_backoff_when_the_broker_goes_away(database_url: str) -> None:
+def test_reconnects_with_backoff_when_the_broker_goes_away(tmp_path: Path) -> None:
+    # About the broker link only: one backend is enough.
+    database_url = f"sqlite:///{tmp_path / 'reconnect.db'}"
+    upgrade(database_url)
     real = broker_options()
     proxy = TcpProxy((real.host, real.port))
     options = MqttOptions(host="127.0.0.1", port=proxy.port, client_id=unique("bt-mqtt"), workers=2)
@@ -170,8 +174,9 @@ def test_reconnects_with_backoff_when_the_broker_goes_away(database_url: str) ->
     assert _statuses(database_url, dev_eui) == {"processed": 2}
 
 
-@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGINT])
-def test_cli_mqtt_runs_until_a_signal_and_exits_cleanly(database_url: str, stop_signal: signal.Signals) -> None:
+def test_cli_mqtt_runs_until_a_signal_and_exits_cleanly(database_url: str) -> None:
+    # Both stop signals, one per backend (each run is a subprocess start: keep the suite quick).
+    stop_signal = signal.SIGINT if database_url.startswith("sqlite") else signal.SIGTERM
     options = broker_options(client_id=unique("bt-cli"))
     app_id, dev_eui = unique("app"), secrets.token_hex(8)
     env = {**os.environ, "DATABASE_URL": database_url, "BADGETRACK_LOG_LEVEL": "INFO"}

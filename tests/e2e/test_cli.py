@@ -1,0 +1,109 @@
+"""The ``badgetrack`` console script as operators run it (subprocesses, real databases)."""
+
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import httpx
+from sqlalchemy import create_engine, inspect
+
+from app.demo import ttn_uplink_body
+from fusion.uplink import Segment, Uplink
+from ingest.codec import encode_uplink
+from tests.e2e.conftest import Server
+from tests.live_server import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+LOGFMT = re.compile(r"^ts=\S+Z level=[A-Z]+ logger=\S+ msg=")
+
+
+def _env(**values: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_") and k != "DATABASE_URL"}
+    env.update(values)
+    return env
+
+
+def _badgetrack(*args: str, env: dict[str, str], timeout_s: float = 60) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout_s
+    )
+
+
+def test_migrate_creates_the_schema_and_logs_key_value_lines(empty_database_url: str) -> None:
+    result = _badgetrack("migrate", env=_env(DATABASE_URL=empty_database_url))
+    assert result.returncode == 0, result.stderr
+    engine = create_engine(empty_database_url)
+    try:
+        assert {"badges", "uplinks", "track_chunks", "api_keys"} <= set(inspect(engine).get_table_names())
+    finally:
+        engine.dispose()
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines and all(LOGFMT.match(line) for line in lines), result.stderr
+    # Running it again is a no-op, not an error.
+    assert _badgetrack("migrate", env=_env(DATABASE_URL=empty_database_url)).returncode == 0
+
+
+def test_serve_migrates_then_serves_until_sigterm(tmp_path: Path) -> None:
+    port = free_port()
+    token = f"admin-{secrets.token_hex(8)}"
+    env = _env(DATABASE_URL=f"sqlite:///{tmp_path / 'serve.db'}", BADGETRACK_ADMIN_TOKEN=token)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--port", str(port)],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    stderr: list[str] = []
+    drain = threading.Thread(target=lambda: stderr.extend(process.stderr or []), daemon=True)
+    drain.start()
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                response = httpx.get(f"http://127.0.0.1:{port}/api/v1/badges", headers={"Authorization": f"Bearer {token}"})
+                break
+            except httpx.TransportError:
+                assert process.poll() is None, "".join(stderr)
+                assert time.monotonic() < deadline, "server did not come up"
+                time.sleep(0.1)
+        assert response.status_code == 200 and response.json() == []
+        assert httpx.get(f"http://127.0.0.1:{port}/openapi.json").status_code == 200
+        process.send_signal(signal.SIGTERM)
+        process.wait(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    drain.join(timeout=5)
+    assert process.returncode == 0, "".join(stderr)
+    assert "Traceback" not in "".join(stderr)
+
+
+def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> None:
+    dev_eui = secrets.token_hex(8)
+    t0 = int(time.time()) - 600
+    with server.ingest() as client:
+        for f_cnt in range(3):
+            uplink = Uplink(t0=t0 + 10 * f_cnt, segments=(Segment(10, 10.0, 7.0, 2.0),))
+            body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=f_cnt, payload=encode_uplink(uplink), received_at=datetime.now(UTC))
+            assert client.post("/api/v1/ingest/ttn", json=body).json()["status"] == "processed"
+    env = _env(DATABASE_URL=server.settings.database_url)
+
+    result = _badgetrack("reprocess", "--badge", dev_eui.upper(), env=env)
+    assert result.returncode == 0, result.stderr
+    assert "reprocess" in result.stderr and "1/1" in result.stderr
+    finished = [line for line in result.stderr.splitlines() if 'msg="reprocess finished"' in line]
+    assert finished and "badges=1" in finished[0] and "uplinks=3" in finished[0]
+
+    unknown = _badgetrack("reprocess", "--badge", "ffffffffffffffff", env=env)
+    assert unknown.returncode == 2 and "ffffffffffffffff" in unknown.stderr and "Traceback" not in unknown.stderr
+
+    bad_time = _badgetrack("reprocess", "--since", "yesterday", env=env)
+    assert bad_time.returncode == 2 and "RFC 3339" in bad_time.stderr
