@@ -451,8 +451,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
     Inputs: up_f[u] = (t0, end); up_i[u] = (first segment, fix index or -1, first output row),
     with one extra row u = n_uplinks closing the segment/output ranges; seg[s] = (steps,
     duration s, A^(1/4), dheading rad); fix[f] = (time, N, E, course rad, has course, R_pos,
-    R_psi). Outputs: out[:, k] = (t, N, E, psi, 95 % radius) for rows up_i[u, 2].. of uplink u;
-    up_res[u] = (points written, gap before it in s, 0 = none); fix_res[f] = (status, NIS).
+    R_psi). Outputs: out[:, k] = (t, N, E, psi, 95 % radius), each badge's points contiguous
+    from the first row reserved for its first uplink; up_res[u] = (points written for uplink u,
+    gap before it in s, 0 = none); fix_res[f] = (status, NIS).
     With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, P_post, F
     (layouts HX_*, HP_*).
     """
@@ -468,10 +469,12 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
         for i in range(5):
             for j in range(5):
                 Facc[i, j] = 1.0 if i == j else 0.0
+        # Points of a badge are written contiguously from its first reserved row.
+        k = up_i[badge_up[b], UI_OUT]
         for u in range(badge_up[b], badge_up[b + 1]):
             t0 = up_f[u, UP_T0]
             end = up_f[u, UP_END]
-            k = up_i[u, UI_OUT]
+            k_start = k
             up_res[u, UR_GAP] = 0.0
             if state[IS_HAS_TIME] != 0:
                 dt = t0 - FS[b, FS_TIME]
@@ -566,5 +569,5 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     t_last = max(end, t_last)
                     _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk)
                     k += 1
-            up_res[u, UR_NPTS] = k - up_i[u, UI_OUT]
+            up_res[u, UR_NPTS] = k - k_start
             FS[b, FS_TIME] = max(end, t_last)

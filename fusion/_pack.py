@@ -108,43 +108,49 @@ def pack(
     config: FilterConfig,
 ) -> Packed:
     """Pack the uplinks of each badge (badges[i] uses frames[i])."""
-    n_up = sum(len(ups) for ups in badges)
-    badge_up = np.zeros(len(badges) + 1, dtype=np.int64)
-    up_f = np.empty((n_up, 2))
-    up_i = np.zeros((n_up + 1, 3), dtype=np.int64)
-    up_i[:, K.UI_FIX] = -1
+    badge_up = [0]
+    up_f: list[tuple[float, float]] = []
+    up_i: list[tuple[int, int, int]] = []
     seg_raw: list[tuple[int, float, float, float]] = []
     fix_rows: list[tuple[float, float, float, float, float, float, float]] = []
-    u = 0
+    append_segment = seg_raw.append
     rows = 0
     for b, uplinks in enumerate(badges):
         frame = frames[b]
         for uplink in uplinks:
             t0 = float(uplink.t0)
+            first_segment = len(seg_raw)
+            first_row = rows
             total = 0.0
             for segment in uplink.segments:
-                seg_raw.append((segment.steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
+                steps = segment.steps
+                append_segment((steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
                 total += segment.duration_s
-                rows += segment.steps if segment.steps > 0 else 1
-            up_f[u, K.UP_T0] = t0
-            up_f[u, K.UP_END] = t0 + total
+                rows += steps if steps > 0 else 1
+            fix_index = -1
             fix = uplink.fix
             if fix is not None:
                 if frame is None:
                     log.warning("fix at t0=%s ignored: no local frame to convert it", uplink.t0)
                 else:
-                    up_i[u, K.UI_FIX] = len(fix_rows)
+                    fix_index = len(fix_rows)
                     has_course, course, r_pos, r_psi = _fix_sigmas(fix, config)
                     north, east = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
                     fix_rows.append((t0 + fix.offset_s, north, east, course, has_course, r_pos, r_psi))
                     rows += 1
-            u += 1
-            up_i[u, K.UI_SEG] = len(seg_raw)
-            up_i[u, K.UI_OUT] = rows
-        badge_up[b + 1] = u
+            up_f.append((t0, t0 + total))
+            up_i.append((first_segment, fix_index, first_row))
+        badge_up.append(len(up_f))
+    up_i.append((len(seg_raw), -1, rows))
 
     seg = np.array(seg_raw, dtype=np.float64).reshape(len(seg_raw), 4)
-    seg[:, K.SEG_AMP4] = np.sqrt(np.sqrt(np.maximum(seg[:, K.SEG_AMP4], 0.0)))
+    seg[:, K.SEG_AMP4] = np.sqrt(np.sqrt(np.fmax(seg[:, K.SEG_AMP4], 0.0)))  # as _segment_row
     seg[:, K.SEG_DPSI] = np.radians(seg[:, K.SEG_DPSI])
     fixes = np.array(fix_rows, dtype=np.float64).reshape(len(fix_rows), K.N_FIX_COLS)
-    return Packed(badge_up, up_f, up_i, seg, fixes)
+    return Packed(
+        np.array(badge_up, dtype=np.int64),
+        np.array(up_f, dtype=np.float64).reshape(len(up_f), 2),
+        np.array(up_i, dtype=np.int64),
+        seg,
+        fixes,
+    )

@@ -17,6 +17,7 @@ while a wearer stands still (no steps) and a stale position is never reported as
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -24,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 
+@functools.lru_cache(maxsize=64)
 def chi2_quantile(probability: float, dof: int) -> float:
     """Chi-square quantile for 2 or 3 degrees of freedom, without SciPy.
 
@@ -107,27 +109,36 @@ class FilterConfig:
         return chi2_quantile(self.gate_probability, 2)
 
     def kernel_parameters(self) -> npt.NDArray[np.float64]:
-        """The numbers the compiled kernel needs, in SI units and variances (see ``fusion._kernel``)."""
-        deg = math.pi / 180.0
-        params = np.zeros(N_PARAMS, dtype=np.float64)
-        params[P_K] = self.k_nominal
-        params[P_Q_POS_STEP] = self.step_position_sigma_m**2
-        params[P_Q_POS_S] = self.position_sigma_m_per_sqrt_s**2
-        params[P_Q_PSI_STEP] = (self.step_heading_sigma_deg * deg) ** 2
-        params[P_Q_PSI_S] = (self.heading_sigma_deg_per_sqrt_s * deg) ** 2
-        params[P_Q_BIAS_S] = (self.gyro_bias_sigma_deg_s_per_sqrt_s * deg) ** 2
-        params[P_Q_DK_STEP] = self.step_constant_sigma_per_step**2
-        params[P_P0_BIAS] = (self.initial_gyro_bias_sigma_deg_s * deg) ** 2
-        params[P_P0_DK] = self.initial_step_constant_sigma**2
-        params[P_P0_PSI_UNKNOWN] = (self.unknown_heading_sigma_deg * deg) ** 2
-        params[P_GATE3] = self.gate_threshold_3dof
-        params[P_GATE2] = self.gate_threshold_2dof
-        params[P_REINIT_N] = float(self.reinit_after_rejections)
-        params[P_OWN_TIME] = 1.0 if self.apply_fix_at_own_time else 0.0
-        params[P_TOLERANCE] = self.continuity_tolerance_s
-        params[P_VMAX] = self.max_walking_speed_m_s
-        params[P_Q_PSI_GAP_S] = (self.gap_heading_sigma_deg_per_sqrt_s * deg) ** 2
-        return params
+        """The numbers the compiled kernel needs, in SI units and variances (see ``fusion._kernel``).
+
+        Shared per config (cached): callers must not modify the returned array.
+        """
+        return _kernel_parameters(self)
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
+    """Body of FilterConfig.kernel_parameters (cached on the frozen, hashable config)."""
+    deg = math.pi / 180.0
+    params = np.zeros(N_PARAMS, dtype=np.float64)
+    params[P_K] = config.k_nominal
+    params[P_Q_POS_STEP] = config.step_position_sigma_m**2
+    params[P_Q_POS_S] = config.position_sigma_m_per_sqrt_s**2
+    params[P_Q_PSI_STEP] = (config.step_heading_sigma_deg * deg) ** 2
+    params[P_Q_PSI_S] = (config.heading_sigma_deg_per_sqrt_s * deg) ** 2
+    params[P_Q_BIAS_S] = (config.gyro_bias_sigma_deg_s_per_sqrt_s * deg) ** 2
+    params[P_Q_DK_STEP] = config.step_constant_sigma_per_step**2
+    params[P_P0_BIAS] = (config.initial_gyro_bias_sigma_deg_s * deg) ** 2
+    params[P_P0_DK] = config.initial_step_constant_sigma**2
+    params[P_P0_PSI_UNKNOWN] = (config.unknown_heading_sigma_deg * deg) ** 2
+    params[P_GATE3] = config.gate_threshold_3dof
+    params[P_GATE2] = config.gate_threshold_2dof
+    params[P_REINIT_N] = float(config.reinit_after_rejections)
+    params[P_OWN_TIME] = 1.0 if config.apply_fix_at_own_time else 0.0
+    params[P_TOLERANCE] = config.continuity_tolerance_s
+    params[P_VMAX] = config.max_walking_speed_m_s
+    params[P_Q_PSI_GAP_S] = (config.gap_heading_sigma_deg_per_sqrt_s * deg) ** 2
+    return params
 
 
 # Layout of FilterConfig.kernel_parameters() (shared with fusion._kernel).

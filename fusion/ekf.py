@@ -96,52 +96,51 @@ class _RunResult:
     hx: npt.NDArray[np.float64] | None
     hp: npt.NDArray[np.float64] | None
 
-    def valid_rows(self) -> npt.NDArray[np.bool_]:
-        """Mask of the output rows the kernel actually wrote."""
-        starts = self.packed.up_i[:, K.UI_OUT]
-        reserved = np.diff(starts)
-        first = np.repeat(starts[:-1], reserved)
-        used = np.repeat(self.up_res[:, K.UR_NPTS].astype(np.int64), reserved)
-        return (np.arange(self.packed.n_out) - first) < used
+    def rows(self, badge: int) -> slice:
+        """Output rows of one badge (the kernel writes them contiguously)."""
+        p = self.packed
+        u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
+        start = int(p.up_i[u_lo, K.UI_OUT])
+        return slice(start, start + int(self.up_res[u_lo:u_hi, K.UR_NPTS].sum()))
 
-    def output(self, badge: int, mask: npt.NDArray[np.bool_] | None = None) -> FilterOutput:
+    def output(self, badge: int) -> FilterOutput:
         """FilterOutput of one badge of the run."""
         p = self.packed
         u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
-        r_lo, r_hi = int(p.up_i[u_lo, K.UI_OUT]), int(p.up_i[u_hi, K.UI_OUT])
-        if mask is None and u_hi - u_lo == 1:
-            used = int(self.up_res[u_lo, K.UR_NPTS])
-            block = self.out[:, r_lo : r_lo + used]
-        else:
-            valid = (self.valid_rows() if mask is None else mask)[r_lo:r_hi]
-            block = self.out[:, r_lo:r_hi][:, valid]
+        block = self.out[:, self.rows(badge)]
         points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
-        gaps = []
-        fixes = []
-        for u in range(u_lo, u_hi):
-            gap = self.up_res[u, K.UR_GAP]
-            t0 = p.up_f[u, K.UP_T0]
-            if gap > 0.0:
-                gaps.append(Gap(float(t0 - gap), float(t0)))
-            fi = int(p.up_i[u, K.UI_FIX])
-            if fi < 0:
-                continue
-            status = int(self.fix_res[fi, K.FR_STATUS])
-            initialised = status == K.FIX_INITIALISED
-            fixes.append(
-                FixOutcome(
-                    time_s=float(min(max(p.fix[fi, K.FIX_T], t0), p.up_f[u, K.UP_END])),
-                    accepted=status == K.FIX_ACCEPTED or initialised,
-                    nis=float(self.fix_res[fi, K.FR_NIS]),
-                    reinitialised=status == K.FIX_REINITIALISED,
-                    initialised=initialised,
+        t0 = p.up_f[u_lo:u_hi, K.UP_T0]
+        gap = self.up_res[u_lo:u_hi, K.UR_GAP]
+        with_gap = np.flatnonzero(gap > 0.0)
+        gaps = [
+            Gap(start, end)
+            for start, end in zip((t0[with_gap] - gap[with_gap]).tolist(), t0[with_gap].tolist(), strict=True)
+        ]
+        fix_index = p.up_i[u_lo:u_hi, K.UI_FIX]
+        with_fix = np.flatnonzero(fix_index >= 0)
+        fixes: list[FixOutcome] = []
+        if with_fix.size:
+            fi = fix_index[with_fix]
+            times = np.minimum(np.maximum(p.fix[fi, K.FIX_T], t0[with_fix]), p.up_f[u_lo:u_hi, K.UP_END][with_fix])
+            for time_s, status, nis in zip(
+                times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(), strict=True
+            ):
+                initialised = status == K.FIX_INITIALISED
+                fixes.append(
+                    FixOutcome(
+                        time_s=time_s,
+                        accepted=status == K.FIX_ACCEPTED or initialised,
+                        nis=nis,
+                        reinitialised=status == K.FIX_REINITIALISED,
+                        initialised=initialised,
+                    )
                 )
-            )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
-    def history(self, mask: npt.NDArray[np.bool_]) -> _History:
+    def history(self, badge: int) -> _History:
         assert self.hx is not None and self.hp is not None
-        return _History(hx=self.hx[mask], hp=self.hp[mask])
+        rows = self.rows(badge)
+        return _History(hx=self.hx[rows], hp=self.hp[rows])
 
 
 _NO_HX = np.zeros((1, K.N_HX))
@@ -236,8 +235,7 @@ class BadgeFilter:
         """Process uplinks recording what the RTS smoother needs, per output point."""
         packed = pack([uplinks], [frame], self.config)
         result = _run(self._x, self._p, self._fs, self._is, self._params, packed, True)
-        mask = result.valid_rows()
-        return result.output(0, mask).points, result.history(mask)
+        return result.output(0).points, result.history(0)
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
@@ -365,5 +363,4 @@ def process_batch(
         f._p[0] = P[i]
         f._fs[0] = FS[i]
         f._is[0] = IS[i]
-    mask = result.valid_rows()
-    return [result.output(i, mask) for i in range(len(filters))]
+    return [result.output(i) for i in range(len(filters))]
