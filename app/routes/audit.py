@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, Field
@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import AuditEntry
 from app.routes.badges import DEV_EUI_PATTERN
-from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["audit"], responses=AUTH_ERRORS)
@@ -41,10 +41,10 @@ def list_audit(
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN)] = None,
-    action: Annotated[str | None, Query(max_length=32, examples=["track"])] = None,
+    action: Annotated[Literal["track", "positions"] | None, Query(description="what was read")] = None,
     key: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="only reads by this key")] = None,
     since: Annotated[datetime | None, Query()] = None,
-    facility: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="operators: only this facility")] = None,
+    facility: FacilityFilter = None,
     cursor: Annotated[int | None, Query(ge=0, le=2**62)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> AuditPage:

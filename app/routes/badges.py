@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge
-from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, FacilityFilter, Text, error_responses, get_session
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)
@@ -77,8 +77,8 @@ class BadgeUpdate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    display_name: str | None = Field(default=None, max_length=200, examples=["Badge 12"])
-    wearer: str | None = Field(default=None, max_length=200, examples=["night shift, dock 3"])
+    display_name: Text | None = Field(default=None, max_length=200, examples=["Badge 12"])
+    wearer: Text | None = Field(default=None, max_length=200, examples=["night shift, dock 3"])
     active: bool | None = Field(default=None, examples=[True])
 
 
@@ -132,11 +132,16 @@ def find_badge(session: Session, principal: Principal, dev_eui: str, *, for_upda
     return badge
 
 
-@router.get("/badges", response_model=list[BadgeOut], summary="List badges with their latest position")
+@router.get(
+    "/badges",
+    response_model=list[BadgeOut],
+    responses=error_responses(404, 422),
+    summary="List badges with their latest position",
+)
 def list_badges(
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
-    facility: Annotated[int | None, Query(description="operators: only this facility's badges")] = None,
+    facility: FacilityFilter = None,
     active: Annotated[bool | None, Query(description="only active (true) or inactive (false) badges")] = None,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
     offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,

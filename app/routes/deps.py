@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Request
-from pydantic import BaseModel, Field
+import unicodedata
+
+from fastapi import Query, Request
+from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy.orm import Session
 
 from app.settings import Settings
@@ -16,6 +18,17 @@ class ErrorResponse(BaseModel):
     """Every 4xx answer: a human-readable reason (422 validation errors carry a list instead)."""
 
     detail: Any = Field(examples=["badge not found"])
+
+
+def _text(value: str) -> str:
+    """Names and labels: no control characters (PostgreSQL text cannot even hold NUL)."""
+    if any(unicodedata.category(char) in ("Cc", "Cs") for char in value):
+        raise ValueError("must not contain control characters or unpaired surrogates")
+    return value
+
+
+# A str for names and labels stored in the database.
+Text = Annotated[str, AfterValidator(_text)]
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -43,3 +56,11 @@ def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 AUTH_ERRORS = error_responses(401, 403)
+
+# Database integer columns are 32-bit: bounding ids in the schema turns an absurd id into a 422
+# instead of a driver overflow.
+MAX_ID = 2**31 - 1
+FacilityFilter = Annotated[
+    int | None,
+    Query(ge=1, le=MAX_ID, description="operators: only this facility (others: their own, or 404)"),
+]

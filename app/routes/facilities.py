@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge, Facility, FacilityApplication
-from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, Text, error_responses, get_session
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
@@ -68,7 +68,7 @@ class FacilityBase(BaseModel):
     accuracy_target_m: float = Field(default=10.0, gt=0.0, le=10_000.0, examples=[10.0])
     offline_timeout_s: int = Field(default=900, ge=1, le=30 * 86400, examples=[900])
     retention_days: int = Field(default=90, ge=1, le=36500, description="raw uplinks and tracks kept this long")
-    applications: list[Annotated[str, Field(min_length=1, max_length=200)]] = Field(
+    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] = Field(
         default_factory=list, max_length=1000, description="network-server application ids mapped to this facility",
         examples=[["warehouse-badges"]],
     )
@@ -85,7 +85,7 @@ class FacilityBase(BaseModel):
 
 
 class FacilityCreate(FacilityBase):
-    name: str = Field(min_length=1, max_length=200, pattern=r"\S", examples=["sao-paulo-dc"])
+    name: Text = Field(min_length=1, max_length=200, pattern=r"\S", examples=["sao-paulo-dc"])
     retention_days: int | None = Field(  # type: ignore[assignment]
         default=None, ge=1, le=36500, description="null = the deployment default (BADGETRACK_RETENTION_DAYS)"
     )
@@ -96,13 +96,13 @@ class FacilityUpdate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str | None = Field(default=None, min_length=1, max_length=200, pattern=r"\S")
+    name: Text | None = Field(default=None, min_length=1, max_length=200, pattern=r"\S")
     origin: Origin | None = None
     timezone: str | None = Field(default=None, max_length=64)
     accuracy_target_m: float | None = Field(default=None, gt=0.0, le=10_000.0)
     offline_timeout_s: int | None = Field(default=None, ge=1, le=30 * 86400)
     retention_days: int | None = Field(default=None, ge=1, le=36500)
-    applications: list[Annotated[str, Field(min_length=1, max_length=200)]] | None = Field(default=None, max_length=1000)
+    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] | None = Field(default=None, max_length=1000)
 
     @field_validator("timezone")
     @classmethod

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import ApiKey
 from app.keys import InvalidKeyRequest, create_key, list_keys, revoke_key
-from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, FacilityFilter, Text, error_responses, get_session
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["keys"], responses=AUTH_ERRORS)
@@ -40,7 +40,7 @@ class KeyCreated(KeyOut):
 class KeyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    name: str = Field(min_length=1, max_length=200, pattern=r"\S", examples=["dashboard"])
+    name: Text = Field(min_length=1, max_length=200, pattern=r"\S", examples=["dashboard"])
     role: Literal["operator", "admin", "manager", "ingest"] = Field(examples=["manager"])
     facility_id: int | None = Field(
         default=None, ge=1, le=2**31 - 1, description="operators: the key's facility (admins: their own, may be omitted)"
@@ -66,7 +66,7 @@ def _visible_key(session: Session, principal: Principal, key_id: int) -> ApiKey:
 def get_keys(
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
-    facility: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="operators: only this facility")] = None,
+    facility: FacilityFilter = None,
 ) -> list[KeyOut]:
     scope = facility_scope(principal, facility)
     keys = list_keys(session, scope, all_facilities=scope is None)

@@ -13,7 +13,7 @@ from app.audit import record_access
 from app.tracks import positions_at
 from app.auth import Principal, facility_scope, require_role
 from app.routes.badges import READERS
-from app.routes.deps import AUTH_ERRORS, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.routes.timeutil import as_utc, bad_request
 
 router = APIRouter(tags=["positions"], responses=AUTH_ERRORS)
@@ -68,7 +68,7 @@ def get_positions(
         str | None, Query(description="min_lon,min_lat,max_lon,max_lat", examples=["-46.66,-23.57,-46.65,-23.56"])
     ] = None,
     at: Annotated[datetime | None, Query(description="RFC 3339 instant; default: latest")] = None,
-    facility: Annotated[int | None, Query(description="operators: only this facility")] = None,
+    facility: FacilityFilter = None,
 ) -> PositionsOut:
     box = parse_bbox(bbox)
     at_utc = as_utc(at)
