@@ -40,7 +40,7 @@ import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DataError, OperationalError
 
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
@@ -356,17 +356,27 @@ class MqttIngestService:
         except MessageError as exc:
             log.warning("invalid mqtt message", extra={"topic": topic, "reason": str(exc)})
             self._count("invalid")
-            return self._ingest(_invalid_event(topic, payload, str(exc)), topic, count=False)
+            return self._ingest(_invalid_event(topic, payload, str(exc)), topic, payload, count=False)
         if message is None:
             self._count("not_ours")
             return True
-        return self._ingest(message, topic)
+        return self._ingest(message, topic, payload)
 
-    def _ingest(self, message: NetworkUplink | NetworkEvent, topic: str, *, count: bool = True) -> bool:
+    def _ingest(
+        self, message: NetworkUplink | NetworkEvent, topic: str, payload: bytes = b"", *, count: bool = True
+    ) -> bool:
         delay_s = 0.5
         while True:
             try:
                 outcome = self._pipeline.ingest(message)
+            except DataError as exc:
+                # Parsed, but the schema cannot hold a value of it (an over-long id): keep it raw.
+                log.warning("mqtt message not storable", extra={"topic": topic, "error": str(exc.orig or exc)})
+                if not count:
+                    return True  # already the fallback record: nothing more to try
+                self._count("invalid")
+                error = f"not storable: {exc.orig or exc}"
+                return self._ingest(_invalid_event(topic, payload, error), topic, payload, count=False)
             except OperationalError as exc:
                 if self._stopping.is_set():
                     return False  # unacknowledged: redelivered after restart

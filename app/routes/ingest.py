@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import DataError, OperationalError
 
 from app.auth import Principal, require_role
 from ingest.chirpstack import parse_chirpstack
@@ -63,7 +63,7 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"description": "Missing or wrong bearer token"},
     403: {"description": "The token's role may not ingest"},
     413: {"model": IngestError, "description": "Body larger than 256 KiB"},
-    422: {"model": IngestError, "description": "JSON, but not a message of this network server"},
+    422: {"model": IngestError, "description": "JSON, but not a (storable) message of this network server"},
     503: {"model": IngestError, "description": "Database unavailable; the network server retries"},
 }
 
@@ -153,6 +153,11 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         # Connection refused, database restarting, lock timeout: worth a retry by the server.
         log.error("ingest failed: database unavailable", extra={"error": str(exc.orig or exc)})
         raise HTTPException(503, "database unavailable, retry later", headers={"Retry-After": "5"}) from None
+    except DataError as exc:
+        # A value the adapters let through but the schema cannot hold (an over-long id, say):
+        # the message cannot be stored as it is, and a retry would not change that.
+        log.warning("ingest refused: value not storable", extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
+        raise HTTPException(422, "message not storable: a field is too long or out of range") from None
     result = IngestResult(
         status=str(outcome.status),
         uplink_id=getattr(outcome, "uplink_id", None),

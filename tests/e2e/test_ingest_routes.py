@@ -102,6 +102,21 @@ def test_json_that_is_not_a_network_server_message_is_422_with_a_reason(server: 
         assert response.status_code == 422 and "deviceInfo" in response.json()["detail"]
 
 
+def test_values_the_schema_cannot_hold_are_4xx_never_5xx(server: Server) -> None:
+    long_ids = [
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), application_id="a" * 5000)),
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_id="d" * 5000)),
+        (CHIRPSTACK, {"event": "up"}, chirpstack_up_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_name="n" * 5000)),
+    ]
+    with server.ingest() as client:
+        for path, params, body in long_ids:
+            response = client.post(path, params=params, json=body)
+            # SQLite does not enforce VARCHAR lengths (stored: 200); PostgreSQL does (refused: 422).
+            assert response.status_code in (200, 422), response.text
+            if response.status_code == 422:
+                assert "too long" in response.json()["detail"] or "long" in response.json()["detail"]
+
+
 def test_chirpstack_event_parameter_is_required_and_checked(server: Server) -> None:
     body = chirpstack_up_body(dev_eui=_eui(), f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
     with server.ingest() as client:
