@@ -11,6 +11,7 @@ seeds; definitions in docs/simulator.md ("Accuracy benchmark"). Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import multiprocessing
 import sys
@@ -110,12 +111,12 @@ def _distances(
     return out
 
 
-def evaluate(args: tuple[str, int]) -> dict[str, tuple]:
+def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     """Run every method on one simulated walk (one worker task)."""
-    name, seed = args
+    name, seed, overrides = args
     scenario = SCENARIOS[name]()
     walk = simulate(scenario, seed, start_time_s=START_TIME_S, frame=FRAME)
-    config = FilterConfig()
+    config = FilterConfig(**overrides)
     results: dict[str, tuple] = {}
 
     ours = run_filter(walk.uplinks, FRAME, config)
@@ -128,7 +129,7 @@ def evaluate(args: tuple[str, int]) -> dict[str, tuple]:
     pdr = open_loop_pdr(walk.uplinks, FRAME, THESIS_K)
     fixed_k = np.full(len(walk.uplinks), THESIS_K)
     results["open_loop"] = (*_errors(walk, pdr), _distances(walk, fixed_k))
-    thesis_config = FilterConfig(apply_fix_at_own_time=False)
+    thesis_config = dataclasses.replace(config, apply_fix_at_own_time=False)
     thesis = run_filter(walk.uplinks, FRAME, thesis_config)
     results["thesis"] = (
         *_errors(walk, thesis.points), _distances(walk, thesis.step_constant_before)
@@ -161,10 +162,12 @@ def _distance_error(result: MethodResult, style: str) -> float | None:
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
-def run(name: str, seeds: Sequence[int], workers: int) -> list[tuple[str, bool]]:
+def run(
+    name: str, seeds: Sequence[int], workers: int, overrides: dict[str, float]
+) -> list[tuple[str, bool]]:
     started = time.perf_counter()
     with multiprocessing.Pool(workers) as pool:
-        per_seed = pool.map(evaluate, [(name, seed) for seed in seeds])
+        per_seed = pool.map(evaluate, [(name, seed, overrides) for seed in seeds])
     elapsed = time.perf_counter() - started
     combined = {method: MethodResult() for method in METHODS}
     for result in per_seed:
@@ -247,12 +250,22 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), action="append")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE",
+        help="override a FilterConfig number for this run (tuning), e.g. --set gate_probability=0.9999",
+    )
     options = parser.parse_args()
+    overrides = {}
+    for item in options.set:
+        key, _, value = item.partition("=")
+        overrides[key] = float(value)
+    FilterConfig(**overrides)  # fail early on an unknown field
+    config_text = ", ".join(f"{k}={v:g}" for k, v in overrides.items()) or "defaults"
     print(f"bench/accuracy.py: {options.seeds} seeds, {options.workers} workers, "
-          f"FilterConfig defaults; smoother {'present' if smooth else 'MISSING'}")
+          f"FilterConfig {config_text}; smoother {'present' if smooth else 'MISSING'}")
     verdicts: list[tuple[str, bool]] = []
     for name in options.scenario or ["thesis", "shift"]:
-        verdicts += run(name, range(options.seeds), options.workers)
+        verdicts += run(name, range(options.seeds), options.workers, overrides)
     failed = [text for text, ok in verdicts if not ok]
     print(f"\n{len(verdicts) - len(failed)}/{len(verdicts)} goals met")
     return 0

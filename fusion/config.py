@@ -57,7 +57,7 @@ class FilterConfig:
     k_nominal: float = 0.5
 
     # Process noise, see the module docstring.
-    step_position_sigma_m: float = 0.05
+    step_position_sigma_m: float = 0.1  # incl. 1 % missed + 1 % extra steps (~0.1 m/step, H2)
     position_sigma_m_per_sqrt_s: float = 0.02
     step_heading_sigma_deg: float = 0.08
     heading_sigma_deg_per_sqrt_s: float = 0.02
