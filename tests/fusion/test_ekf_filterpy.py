@@ -77,3 +77,15 @@ def test_equal_to_filterpy_with_repeated_outliers() -> None:
     summary = ours.summary()
     assert summary["outliers_rejected"] > 5
     assert summary["reinitialisations"] >= 1
+
+
+@pytest.mark.parametrize("scenario", ["thesis", "fleet"])
+def test_equal_to_filterpy_on_simulator_walks(scenario: str) -> None:
+    simulator = pytest.importorskip("fusion.simulator")
+    if scenario == "thesis":
+        sc = simulator.thesis_scenario()
+    else:
+        sc = simulator.fleet_scenario(3, 900.0)
+    walk = simulator.simulate(sc, 4, start_time_s=1_760_000_000, frame=FRAME)
+    ours, _ = _compare(walk.uplinks)
+    assert ours.summary()["steps"] > 300
