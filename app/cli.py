@@ -79,6 +79,10 @@ def configure_logging(level: str, stream: TextIO | None = None) -> None:
         logging.getLogger(name).setLevel(logging.WARNING)
 
 
+class UsageError(Exception):
+    """An option value the parser could not check; reported in one line, exit status 2."""
+
+
 # --------------------------------------------------------------------------- sub-commands
 
 
@@ -116,14 +120,17 @@ def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
     from app.mqtt import MqttOptions, MqttSettings, run_mqtt_service
 
     env = MqttSettings()
-    options = MqttOptions.from_url(
-        args.url or env.url or "mqtt://127.0.0.1:1883",
-        username=args.username or env.username,
-        password=args.password or env.password,
-        tls=args.tls,
-        client_id=args.client_id,
-        workers=args.workers,
-    )
+    try:
+        options = MqttOptions.from_url(
+            args.url or env.url or "mqtt://127.0.0.1:1883",
+            username=args.username or env.username,
+            password=args.password or env.password,
+            tls=args.tls,
+            client_id=args.client_id,
+            workers=args.workers,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     upgrade(settings.database_url)
     return run_mqtt_service(settings, options, topics=args.topic or None)
 
@@ -131,14 +138,17 @@ def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
 def _cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
     from app.demo import DemoOptions, run_demo
 
-    options = DemoOptions(
-        host=args.host,
-        port=args.port,
-        badges=args.badges,
-        duration_s=args.duration,
-        speed=args.speed,
-        seed=args.seed,
-    )
+    try:
+        options = DemoOptions(
+            host=args.host,
+            port=args.port,
+            badges=args.badges,
+            duration_s=args.duration,
+            speed=args.speed,
+            seed=args.seed,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     return run_demo(settings, options)
 
 
@@ -287,10 +297,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from pydantic import ValidationError
+    from sqlalchemy.exc import OperationalError
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    settings = get_settings()
-    configure_logging(args.log_level or settings.log_level)
+    try:
+        settings = get_settings()
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+        sys.stderr.write(f"badgetrack: invalid configuration: {problems}\n")
+        return 2
+    level = (args.log_level or settings.log_level).upper()
+    if level not in _LOG_LEVELS:
+        sys.stderr.write(f"badgetrack: unknown log level {level!r} (one of {', '.join(_LOG_LEVELS)})\n")
+        return 2
+    configure_logging(level)
     handler: Any = getattr(args, "handler", None) or getattr(args, "func", None)
     if handler is None:
         parser.error(f"{args.command}: nothing to run")
@@ -298,7 +320,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = handler(args, settings) if _takes_settings(handler) else handler(args)
     except KeyboardInterrupt:
         return 130
+    except OperationalError as exc:
+        # The usual first-run problem (server down, wrong host or password): say so, no traceback.
+        sys.stderr.write(f"badgetrack: cannot use the database: {str(exc.orig or exc).strip()}\n")
+        return 1
+    except UsageError as exc:
+        sys.stderr.write(f"badgetrack {args.command}: {exc}\n")
+        return 2
     return int(result or 0)
+
+
+_LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def _takes_settings(handler: Callable[..., Any]) -> bool:

@@ -142,6 +142,16 @@ class DemoOptions:
     speed: float = 1.0  # badge seconds per wall-clock second
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if self.badges < 1 or self.speed <= 0 or self.duration_s <= 0:
+            raise ValueError("--badges, --speed and --duration must be positive")
+        if not 0 <= self.port <= 65535:
+            raise ValueError("--port must be 0..65535")
+        # The walks start early enough that badge time catches up with the wall clock at their
+        # end (see _walk_fleet); the pipeline refuses uplinks whose t0 is over a day behind.
+        if self.duration_s - self.duration_s / self.speed > 86400.0:
+            raise ValueError("--duration x (1 - 1/--speed) must stay under a day of badge time")
+
 
 @dataclass(order=True)
 class _Pending:

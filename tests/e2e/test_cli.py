@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import secrets
@@ -14,6 +15,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
+import pytest
 from sqlalchemy import create_engine, inspect
 
 from app.demo import ttn_uplink_body
@@ -107,3 +109,42 @@ def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> 
 
     bad_time = _badgetrack("reprocess", "--since", "yesterday", env=env)
     assert bad_time.returncode == 2 and "RFC 3339" in bad_time.stderr
+
+
+def _main(monkeypatch: pytest.MonkeyPatch, argv: list[str], **env: str) -> int:
+    from app.cli import main
+    from app.settings import get_settings
+
+    for name in list(os.environ):
+        if name.startswith("BADGETRACK_") or name == "DATABASE_URL":
+            monkeypatch.delenv(name)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    get_settings.cache_clear()
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level  # main() configures logging: undo it after
+    try:
+        return main(argv)
+    finally:
+        get_settings.cache_clear()
+        root.handlers[:] = handlers
+        root.setLevel(level)
+
+
+def test_operator_mistakes_are_one_line_errors_not_tracebacks(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    monkeypatch.chdir(tmp_path)  # no .env, and nothing created in the repository
+    cases = [
+        (["migrate"], {"BADGETRACK_ORIGIN": "north pole"}, 2, "BADGETRACK_ORIGIN"),
+        (["migrate"], {"DATABASE_URL": f"postgresql+psycopg://nobody@127.0.0.1:{free_port()}/x"}, 1, "cannot use the database"),
+        (["--log-level", "chatty", "migrate"], {}, 2, "unknown log level"),
+        (["mqtt", "--url", "http://broker"], {}, 2, "mqtt://"),
+        (["demo", "--speed", "0"], {}, 2, "positive"),
+        (["demo", "--duration", "1000000", "--speed", "10"], {}, 2, "under a day"),
+    ]
+    for argv, env, code, message in cases:
+        assert _main(monkeypatch, argv, **env) == code, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+    assert not list(tmp_path.iterdir())  # none of them touched a database
