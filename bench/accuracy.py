@@ -31,6 +31,7 @@ from fusion.baselines import (  # noqa: E402
     last_fix_held,
     open_loop_pdr,
     run_filter,
+    track_length_m,
 )
 from fusion.config import FilterConfig  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
@@ -111,6 +112,15 @@ def _distances(
     return out
 
 
+def _track_distances(walk: SimulatedWalk, points: TrackPoints) -> dict[str, tuple[float, float]]:
+    out: dict[str, tuple[float, float]] = {}
+    for style, intervals in _style_intervals(walk).items():
+        estimated = sum(track_length_m(points, a, b) for a, b in intervals)
+        true = sum(walk.truth.walked_distance_m(a, b) for a, b in intervals)
+        out[style] = (estimated, true)
+    return out
+
+
 def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     """Run every method on one simulated walk (one worker task)."""
     name, seed, overrides = args
@@ -123,7 +133,7 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     results["filter"] = (*_errors(walk, ours.points), _distances(walk, ours.step_constant_before))
     if smooth is not None:
         smoothed = smooth(None, walk.uplinks, FRAME, config)
-        results["smoothed"] = (*_errors(walk, smoothed), None)
+        results["smoothed"] = (*_errors(walk, smoothed), _track_distances(walk, smoothed))
     held = last_fix_held(walk.uplinks, FRAME, ours.points.time_s)
     results["last_fix"] = (*_errors(walk, held), None)
     pdr = open_loop_pdr(walk.uplinks, FRAME, THESIS_K)
@@ -238,8 +248,13 @@ def run(
     for style in STYLE_NAMES:
         value = ours[f"dist_{style}"]
         if value is not None:
-            goal(f"walked-distance error {style} {_fmt(100 * value, ' %', 2)} <= 3 %",
+            goal(f"walked-distance error {style}, real-time K {_fmt(100 * value, ' %', 2)} <= 3 %",
                  value <= 0.03)
+    for style in STYLE_NAMES:
+        value = smoothed.get(f"dist_{style}") if smoothed else None
+        if value is not None:
+            goal(f"walked-distance error {style}, smoothed track length "
+                 f"{_fmt(100 * value, ' %', 2)} <= 3 %", value <= 0.03)
     ratio = held["p95"] / ours["p95"]
     goal(f"last-fix-held p95 {_fmt(held['p95'], ' m')} is {ratio:.1f}x ours (> 10x)", ratio > 10)
     return verdicts

@@ -185,3 +185,15 @@ def filter_walked_distance_m(
                     total += inside * k * seg.amplitude_ms2**0.25
             start += seg.duration_s
     return total
+
+
+def track_length_m(points: TrackPoints, start_s: float, end_s: float) -> float:
+    """Length of the polyline through the points with start_s < time <= end_s (each joined to
+    its predecessor, so a block's first step counts): the walked distance a stored track shows."""
+    inside = np.flatnonzero((points.time_s > start_s) & (points.time_s <= end_s))
+    inside = inside[inside > 0]
+    if inside.size == 0:
+        return 0.0
+    dn = points.north_m[inside] - points.north_m[inside - 1]
+    de = points.east_m[inside] - points.east_m[inside - 1]
+    return float(np.hypot(dn, de).sum())

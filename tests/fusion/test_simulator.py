@@ -96,6 +96,31 @@ def test_field_ranges_and_segment_rules(walks: list[SimulatedWalk]) -> None:
                 assert 0 <= uplink.status.battery_pct <= 100  # type: ignore[operator]
 
 
+def test_every_segment_closes_for_a_protocol_reason(walks: list[SimulatedWalk]) -> None:
+    """Inside an uplink, a segment ends only at +-15 deg, 255 steps or a start/stop of walking
+    (the uplink itself closes only its last segment, which is where the next uplink starts)."""
+    for walk in walks:
+        transitions = np.array([t for interval in walk.truth.walking_intervals_s for t in interval])
+        closures = {"heading": 0, "steps": 0, "walking": 0}
+        for uplink in walk.uplinks:
+            end = float(uplink.t0)
+            for seg in uplink.segments[:-1]:
+                end += seg.duration_s
+                if abs(seg.dheading_deg) >= 15.0 - 0.005:
+                    closures["heading"] += 1
+                elif seg.steps == 255:
+                    closures["steps"] += 1
+                else:
+                    # A walking transition lies within the 0.1 s tick before the boundary.
+                    assert np.any(np.abs(transitions - (end - 0.05)) <= 0.051 + 1e-6), (
+                        f"segment ending at {end - START:.1f} s closed without a reason: {seg}"
+                    )
+                    closures["walking"] += 1
+        assert closures["heading"] > 0
+        if walk.scenario.name == "shift":
+            assert closures["walking"] > 0
+
+
 def test_uplinks_are_contiguous_in_badge_time(walks: list[SimulatedWalk]) -> None:
     for walk in walks:
         uplinks = walk.uplinks
@@ -132,6 +157,7 @@ def test_back_to_back_uplinks_when_segments_do_not_fit() -> None:
 def test_truth_is_consistent_with_the_wearer(walks: list[SimulatedWalk]) -> None:
     for walk in walks:
         truth = walk.truth
+        assert 0.2 <= abs(walk.wearer.gyro_bias0_deg_s) <= 0.8
         assert np.all(np.diff(truth.time_s) >= 0.0)
         assert np.all((truth.step_k >= 0.44) & (truth.step_k <= 0.58))
         expected_k = [walk.wearer.k_by_style[STYLE_NAMES[i]] for i in truth.step_style]
