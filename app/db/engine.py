@@ -31,8 +31,10 @@ def make_engine(database_url: str) -> Engine:
         def _sqlite_begin(connection: Connection) -> None:
             # A deferred transaction that reads and then writes can fail with SQLITE_BUSY at once
             # (no busy wait) when another writer got there first; IMMEDIATE waits for the lock.
-            immediate = connection.get_execution_options().get(SQLITE_IMMEDIATE, False)
-            connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+            options = connection.get_execution_options()
+            if options.get("isolation_level") == "AUTOCOMMIT":
+                return
+            connection.exec_driver_sql("BEGIN IMMEDIATE" if options.get(SQLITE_IMMEDIATE) else "BEGIN")
 
         return engine
     return create_engine(database_url, pool_size=10, max_overflow=20, pool_pre_ping=True)
