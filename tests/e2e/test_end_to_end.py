@@ -233,3 +233,52 @@ def test_mqtt_end_to_end(server: Server) -> None:
     finally:
         check.dispose()
     assert len(invalid) == 1 and invalid[0].raw["topic"] == topic and invalid[0].raw["error"]
+
+
+@pytest.mark.slow
+def test_concurrent_webhooks_for_the_same_badges_end_to_end(server: Server) -> None:
+    """Network servers post in parallel (several webhook workers, two integrations): deliveries
+    of one badge race each other; per-badge serialisation must still give the in-order track."""
+    import itertools
+    import queue
+    import threading
+
+    walks = {secrets.token_hex(8): _clean_stream(10 + n) for n in range(2)}
+    work: queue.Queue[tuple[str, Delivery]] = queue.Queue()
+    rng = random.Random(_seed())
+    streams = [[(eui, d) for d in _deliveries(uplinks, rng)] for eui, uplinks in walks.items()]
+    for pair in itertools.zip_longest(*streams):  # the badges' deliveries interleaved
+        for item in pair:
+            if item is not None:
+                work.put(item)
+    statuses: list[tuple[Delivery, int, str]] = []
+    lock = threading.Lock()
+
+    def post() -> None:
+        with server.ingest() as client:
+            while True:
+                try:
+                    dev_eui, delivery = work.get_nowait()
+                except queue.Empty:
+                    return
+                body = ttn_uplink_body(
+                    dev_eui=dev_eui, f_cnt=delivery.f_cnt, payload=delivery.payload, received_at=datetime.now(UTC)
+                )
+                response = client.post("/api/v1/ingest/ttn", json=body)
+                with lock:
+                    statuses.append((delivery, response.status_code, response.json().get("status")))
+
+    threads = [threading.Thread(target=post) for _ in range(6)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert all(code == 200 for _, code, _ in statuses), [s for s in statuses if s[1] != 200][:3]
+    # A retry may overtake its original under concurrency: then the retry is stored and the
+    # original is the duplicate. Per (badge, f_cnt) exactly one delivery is stored.
+    assert len(statuses) == sum(len(s) for s in streams)
+    assert sum(1 for _, _, status in statuses if status == "duplicate") == sum(
+        1 for stream in streams for _, d in stream if d.expect == "duplicate"
+    )
+    for dev_eui, uplinks in walks.items():
+        _check_stored(server, dev_eui, uplinks)
