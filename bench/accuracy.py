@@ -144,6 +144,13 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     results["thesis"] = (
         *_errors(walk, thesis.points), _distances(walk, thesis.step_constant_before)
     )
+    # Split of our errors at the last fix: after it, no method has any GNSS left to use.
+    last_fix_s = max(u.fix_time_s for u in walk.uplinks if u.fix_time_s is not None)
+    results["_split"] = (
+        results["filter"][0][ours.points.time_s <= last_fix_s],
+        results["filter"][0][ours.points.time_s > last_fix_s],
+        None if smooth is None else results["smoothed"][0][smoothed.time_s <= last_fix_s],
+    )
     return results
 
 
@@ -180,7 +187,9 @@ def run(
         per_seed = pool.map(evaluate, [(name, seed, overrides) for seed in seeds])
     elapsed = time.perf_counter() - started
     combined = {method: MethodResult() for method in METHODS}
+    split: list[tuple] = []
     for result in per_seed:
+        split.append(result.pop("_split"))
         for method, (errors, covered, distances) in result.items():
             combined[method].errors_m.append(errors)
             if covered is not None:
@@ -222,6 +231,17 @@ def run(
         ] + [_fmt(None if v is None else 100 * v, " %", 2) for v in dist.values()]
         print("| " + " | ".join(row) + " |")
 
+    before = np.concatenate([b for b, _, _ in split])
+    after = np.concatenate([a for _, a, _ in split])
+    smoothed_before = [s for _, _, s in split if s is not None]
+    print(
+        f"\nour p95 up to the last fix: real-time {_fmt(float(np.percentile(before, 95)), ' m')}, "
+        "smoothed "
+        + (_fmt(float(np.percentile(np.concatenate(smoothed_before), 95)), " m")
+           if smoothed_before else DASH)
+        + f"; after the last fix ({100 * after.size / (after.size + before.size):.0f} % of "
+        f"points, open loop for every method): {_fmt(float(np.percentile(after, 95)), ' m')}"
+    )
     rt_goal, smooth_goal = GOALS[name]
     ours, smoothed, held = figures["filter"], figures["smoothed"], figures["last_fix"]
     verdicts: list[tuple[str, bool]] = []
