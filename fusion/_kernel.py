@@ -92,7 +92,16 @@ def radius95(p_nn: float, p_ne: float, p_ee: float) -> float:
 
 @njit(cache=True)
 def wrap_2pi(angle: float) -> float:
-    """Angle in [0, 2pi)."""
+    """Angle in [0, 2pi).
+
+    The common case (one step's increment past 0 or 2pi) is one exact subtraction (Sterbenz) or
+    the same addition Python's float % performs, so the result equals ``angle % 2pi`` bit for
+    bit; anything else takes the general modulo.
+    """
+    if 0.0 <= angle < TWO_PI:
+        return angle
+    if TWO_PI <= angle < 2.0 * TWO_PI:
+        return angle - TWO_PI
     wrapped = angle % TWO_PI
     if wrapped >= TWO_PI:  # -tiny % 2pi rounds to 2pi
         wrapped = 0.0

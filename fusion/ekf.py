@@ -107,6 +107,8 @@ class _RunResult:
         """FilterOutput of one badge of the run."""
         p = self.packed
         u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
+        if u_hi - u_lo == 1:
+            return self._output_one(u_lo)
         block = self.out[:, self.rows(badge)]
         points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
         t0 = p.up_f[u_lo:u_hi, K.UP_T0]
@@ -137,6 +139,31 @@ class _RunResult:
                 )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
+    def _output_one(self, u: int) -> FilterOutput:
+        """output() for a single uplink: scalar reads (numpy on 1-element arrays costs more)."""
+        p = self.packed
+        start = p.up_i.item(u, K.UI_OUT)
+        block = self.out[:, start : start + int(self.up_res.item(u, K.UR_NPTS))]
+        points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
+        t0 = p.up_f.item(u, K.UP_T0)
+        gap = self.up_res.item(u, K.UR_GAP)
+        gaps = [Gap(t0 - gap, t0)] if gap > 0.0 else []
+        fixes = []
+        fi = p.up_i.item(u, K.UI_FIX)
+        if fi >= 0:
+            status = int(self.fix_res.item(fi, K.FR_STATUS))
+            initialised = status == K.FIX_INITIALISED
+            fixes.append(
+                FixOutcome(
+                    time_s=min(max(p.fix.item(fi, K.FIX_T), t0), p.up_f.item(u, K.UP_END)),
+                    accepted=status == K.FIX_ACCEPTED or initialised,
+                    nis=self.fix_res.item(fi, K.FR_NIS),
+                    reinitialised=status == K.FIX_REINITIALISED,
+                    initialised=initialised,
+                )
+            )
+        return FilterOutput(points=points, gaps=gaps, fixes=fixes)
+
     def history(self, badge: int) -> _History:
         assert self.hx is not None and self.hp is not None
         rows = self.rows(badge)
@@ -159,8 +186,7 @@ def _run(
     n_out = packed.n_out
     out = np.empty((5, n_out))
     up_res = np.empty((packed.n_uplinks, 2))
-    fix_res = np.zeros((packed.fix.shape[0], 2))
-    fix_res[:, K.FR_STATUS] = K.FIX_NOT_PROCESSED
+    fix_res = np.empty((packed.fix.shape[0], 2))  # the kernel processes (and sets) every fix
     if record:
         hx = np.empty((n_out, K.N_HX))
         hp = np.empty((n_out, K.N_HP))
