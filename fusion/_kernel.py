@@ -207,21 +207,29 @@ def predict_time(x, P, dt_s, omega_rad_s, prm, record, Facc):
 
 
 @njit(cache=True)
-def inflate_gap(P, gap_s, prm):
-    """Lost uplinks: the wearer moved at most v_max * gap per axis and may have turned."""
-    bound = prm[C.P_VMAX] * gap_s
-    P[0, 0] += bound * bound
-    P[1, 1] += bound * bound
-    P[2, 2] += (prm[C.P_Q_PSI_S] + prm[C.P_Q_PSI_GAP_S]) * gap_s
-    P[3, 3] += prm[C.P_Q_BIAS_S] * gap_s
-
-
-@njit(cache=True)
 def _reset_rows(P, index, variance):
     for j in range(5):
         P[index, j] = 0.0
         P[j, index] = 0.0
     P[index, index] = variance
+
+
+@njit(cache=True)
+def inflate_gap(x, P, state, gap_s, prm):
+    """Lost uplinks: the wearer moved at most v_max * gap per axis and may have turned.
+
+    If the heading sigma grows past half the "unknown" sigma (90 deg by default) the heading is
+    declared lost: the filter stops linearising through it (as before the first course, see
+    ``predict_step``) until a fix with a course re-acquires it.
+    """
+    bound = prm[C.P_VMAX] * gap_s
+    P[0, 0] += bound * bound
+    P[1, 1] += bound * bound
+    P[2, 2] += (prm[C.P_Q_PSI_S] + prm[C.P_Q_PSI_GAP_S]) * gap_s
+    P[3, 3] += prm[C.P_Q_BIAS_S] * gap_s
+    if state[IS_HEADING_KNOWN] != 0 and P[2, 2] > 0.25 * prm[C.P_P0_PSI_UNKNOWN]:
+        state[IS_HEADING_KNOWN] = 0
+        _reset_rows(P, 2, prm[C.P_P0_PSI_UNKNOWN])
 
 
 @njit(cache=True)
@@ -492,7 +500,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     state[IS_GAPS] += 1
                     FS[b, FS_GAP_SECONDS] += dt
                     if state[IS_INITIALISED] != 0:
-                        inflate_gap(P, dt, prm)
+                        inflate_gap(x, P, state, dt, prm)
                     t_last = t0
                 else:
                     if dt < -tolerance:

@@ -48,6 +48,21 @@ class Packed:
         return int(self.up_f.shape[0])
 
 
+def _usable(fix: Fix, frame: LocalFrame | None, t0: int) -> bool:
+    """A fix the filter can use: a frame to convert it and finite numbers (decoded fixes always
+    are; this guards hand-built records, since one NaN would poison the state for good)."""
+    if frame is None:
+        log.warning("fix at t0=%s ignored: no local frame to convert it", t0)
+        return False
+    values = (fix.offset_s, fix.lat, fix.lon, float(fix.alt_m), fix.hacc_m)
+    if not all(math.isfinite(v) for v in values) or (
+        fix.course_deg is not None and not math.isfinite(fix.course_deg)
+    ):
+        log.warning("fix at t0=%s ignored: non-finite values", t0)
+        return False
+    return True
+
+
 def _fix_sigmas(fix: Fix, config: FilterConfig) -> tuple[float, float, float, float]:
     """(has course, course rad, R_pos, R_psi) with the config's floors applied."""
     hacc = max(fix.hacc_m, config.min_position_sigma_m)
@@ -83,16 +98,14 @@ def pack_one(uplink: Uplink, frame: LocalFrame | None, config: FilterConfig) -> 
     t0 = float(uplink.t0)
     fix_index = -1
     fix = _EMPTY_FIX
-    if uplink.fix is not None:
-        if frame is None:
-            log.warning("fix at t0=%s ignored: no local frame to convert it", uplink.t0)
-        else:
-            f = uplink.fix
-            north, east = frame.ned_of_fix(f.lat, f.lon, float(f.alt_m))
-            has_course, course, r_pos, r_psi = _fix_sigmas(f, config)
-            fix = np.array([[t0 + f.offset_s, north, east, course, has_course, r_pos, r_psi]])
-            fix_index = 0
-            rows += 1
+    f = uplink.fix
+    if f is not None and _usable(f, frame, uplink.t0):
+        assert frame is not None
+        north, east = frame.ned_of_fix(f.lat, f.lon, float(f.alt_m))
+        has_course, course, r_pos, r_psi = _fix_sigmas(f, config)
+        fix = np.array([[t0 + f.offset_s, north, east, course, has_course, r_pos, r_psi]])
+        fix_index = 0
+        rows += 1
     up_f = np.array([[t0, t0 + total]])
     up_i = np.array([[0, fix_index, 0], [len(seg_rows), -1, rows]], dtype=np.int64)
     return Packed(_ONE_BADGE, up_f, up_i, seg, fix)
@@ -129,15 +142,13 @@ def pack(
                 rows += steps if steps > 0 else 1
             fix_index = -1
             fix = uplink.fix
-            if fix is not None:
-                if frame is None:
-                    log.warning("fix at t0=%s ignored: no local frame to convert it", uplink.t0)
-                else:
-                    fix_index = len(fix_rows)
-                    has_course, course, r_pos, r_psi = _fix_sigmas(fix, config)
-                    north, east = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
-                    fix_rows.append((t0 + fix.offset_s, north, east, course, has_course, r_pos, r_psi))
-                    rows += 1
+            if fix is not None and _usable(fix, frame, uplink.t0):
+                assert frame is not None
+                fix_index = len(fix_rows)
+                has_course, course, r_pos, r_psi = _fix_sigmas(fix, config)
+                north, east = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
+                fix_rows.append((t0 + fix.offset_s, north, east, course, has_course, r_pos, r_psi))
+                rows += 1
             up_f.append((t0, t0 + total))
             up_i.append((first_segment, fix_index, first_row))
         badge_up.append(len(up_f))

@@ -45,6 +45,7 @@ def make_walk(
     no_course_prob: float = 0.1,
     gap_prob: float = 0.0,
     first_fix_course: bool = True,
+    gap_range_s: tuple[int, int] = (20, 90),
 ) -> Walk:
     rng = np.random.default_rng(seed)
     t = float(T_START)
@@ -60,7 +61,7 @@ def make_walk(
     for u in range(n_uplinks):
         if u > 0 and rng.random() < gap_prob:
             # lost uplink(s): the wearer keeps walking straight, nothing reported
-            lost = float(rng.integers(20, 90))
+            lost = float(rng.integers(*gap_range_s))
             for _ in range(int(lost / 0.5)):
                 t += 0.5
                 north += 0.7 * math.cos(heading)
@@ -302,6 +303,12 @@ class Oracle:
                     d = math.pi / 180
                     self.kf.P = self.kf.P + np.diag(
                         [bound**2, bound**2, (self.q_psi_s + (c.gap_heading_sigma_deg_per_sqrt_s * d) ** 2) * dt, self.q_b * dt, 0.0])
+                    unknown = math.radians(c.unknown_heading_sigma_deg) ** 2
+                    if self.heading_known and self.kf.P[2, 2] > 0.25 * unknown:
+                        self.heading_known = False
+                        self.kf.P[2, :] = 0.0
+                        self.kf.P[:, 2] = 0.0
+                        self.kf.P[2, 2] = unknown
                 t_last = t0
             else:
                 t_last = self.time

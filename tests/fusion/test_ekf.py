@@ -330,3 +330,24 @@ def test_filter_tracks_a_simulated_walk() -> None:
     assert abs(s["gyro_bias_deg_s"] - 0.5) < 3 * s["gyro_bias_sigma_deg_s"]
     assert abs(s["step_constant_k"] - 0.46) < 3 * s["step_constant_sigma"]
     assert s["step_constant_sigma"] < 0.03  # and it did learn: the prior sigma was 0.1
+
+
+def test_long_gap_loses_the_heading_until_a_course_comes() -> None:
+    f = _started(course_deg=90.0)
+    f.process(Uplink(t0=T0 + 1, segments=(Segment(10, 5.0, 3.0, 0.0),)), FRAME)
+    assert f.heading_known
+    out = f.process(Uplink(t0=T0 + 1206, segments=(Segment(10, 5.0, 3.0, 0.0),)), FRAME)  # 20 min lost
+    assert out.gaps and not f.heading_known
+    assert np.all(out.points.east_m == out.points.east_m[0])  # no direction to move along
+    out = f.process(Uplink(t0=T0 + 1211, segments=(Segment(2, 1.0, 3.0, 0.0),), fix=_fix_at(0, 2400, 0.5, 180.0)), FRAME)
+    assert f.heading_known and math.degrees(f.x[2]) == pytest.approx(180.0, abs=0.01)
+
+
+def test_non_finite_fix_is_ignored_not_poisoning_the_state() -> None:
+    f = _started()
+    bad = Fix(0.5, float("nan"), 0.0, 0, 3.0, None, None)
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=bad), FRAME)
+    assert out.fixes == [] and np.isfinite(f.x).all() and np.isfinite(f.P).all()
+    fresh = BadgeFilter()
+    fresh.process(Uplink(t0=T0, fix=Fix(0.0, 0.0, float("inf"), 0, 3.0, 10.0, 4)), FRAME)
+    assert not fresh.initialised

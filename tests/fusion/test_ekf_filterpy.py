@@ -59,6 +59,12 @@ def test_equal_to_filterpy_over_whole_walks(seed: int) -> None:
     assert ours.summary()["fixes_used"] > 10
 
 
+def test_equal_to_filterpy_with_long_gaps_that_lose_the_heading() -> None:
+    walk = make_walk(13, n_uplinks=50, gap_prob=0.1, gap_range_s=(700, 1500))
+    ours, oracle = _compare(walk.uplinks)
+    assert ours.summary()["gaps"] >= 2
+
+
 def test_equal_to_filterpy_when_first_fix_has_no_course() -> None:
     walk = make_walk(7, n_uplinks=40, first_fix_course=False, no_course_prob=0.5)
     ours, oracle = _compare(walk.uplinks)
