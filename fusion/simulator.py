@@ -28,9 +28,10 @@ a true length ``K_style * A^(1/4) * (1 + 4 % noise)`` along the badge heading pl
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -358,13 +359,14 @@ def _legs(scenario: Scenario) -> Iterator[Leg]:
             return
 
 
-def _style_at(scenario: Scenario, wearer: Wearer, t_s: float) -> str:
-    for phase in scenario.styles:
-        if t_s < phase.until_s:
-            return phase.style
-    if scenario.styles:
-        return scenario.styles[-1].style
-    return wearer.default_style
+def _style_lookup(scenario: Scenario, wearer: Wearer) -> Callable[[float], str]:
+    """Step style at a walk time: the first StylePhase with ``t_s < until_s`` (else the last)."""
+    if not scenario.styles:
+        return lambda _t_s: wearer.default_style
+    bounds = [phase.until_s for phase in scenario.styles]
+    names = [phase.style for phase in scenario.styles]
+    last = len(names) - 1
+    return lambda t_s: names[min(bisect.bisect_right(bounds, t_s), last)]
 
 
 def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk:
@@ -378,6 +380,7 @@ def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk
     out = _TrueWalk([t], [n], [e], [psi % (2 * math.pi)], [], [], [], [], [], [], [], [])
     walk_start: float | None = None
     duration = scenario.duration_s
+    style_at = _style_lookup(scenario, wearer)
 
     def stop_walking() -> None:
         nonlocal walk_start
@@ -400,7 +403,7 @@ def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk
             out.heading.append(psi % (2 * math.pi))
         else:
             while True:
-                style = STEP_STYLES[_style_at(scenario, wearer, t)]
+                style = STEP_STYLES[style_at(t)]
                 remaining = math.hypot(leg.north_m - n, leg.east_m - e)
                 # Arrived when the next step would reach the waypoint: no overshoot, no circling.
                 if remaining < 0.8 * style.length_m:
@@ -657,6 +660,7 @@ def simulate(
     segments = _segments(theta, step_ticks, amplitudes, forced)
 
     walking_ticks = [(_ceil_tick(a), _ceil_tick(b)) for a, b in walk.walking]
+    track = (np.asarray(walk.time), truth.north_m, truth.east_m)
     uplinks: list[Uplink] = []
     fix_truths: list[FixTruth] = []
     seg_index = 0
@@ -675,7 +679,7 @@ def simulate(
         while attempt_index < len(attempts) and attempts[attempt_index].tick <= slot:
             attempt = attempts[attempt_index]
             attempt_index += 1
-            outcome = _gnss_fix(attempt, walk, walking_ticks, start_time_s, frame, s, rng)
+            outcome = _gnss_fix(attempt, track, walking_ticks, start_time_s, frame, s, rng)
             fix_truths.append(outcome[1])
             if outcome[0] is None:
                 pending_failed = True
@@ -768,7 +772,7 @@ def _status(wearer: Wearer, t_s: float) -> Status:
 
 def _gnss_fix(
     attempt: _Attempt,
-    walk: _TrueWalk,
+    track: tuple[FloatArray, FloatArray, FloatArray],
     walking_ticks: Sequence[tuple[int, int]],
     start_time_s: int,
     frame: LocalFrame,
@@ -777,8 +781,9 @@ def _gnss_fix(
 ) -> tuple[Fix | None, FixTruth]:
     """One GNSS attempt: the true position plus an error whose sigma is the reported hacc."""
     t = attempt.tick / TICKS_PER_S
-    true_n = float(np.interp(t, walk.time, walk.north))
-    true_e = float(np.interp(t, walk.time, walk.east))
+    rel_time, north, east = track  # truth samples, time relative to the walk start
+    true_n = float(np.interp(t, rel_time, north))
+    true_e = float(np.interp(t, rel_time, east))
     hacc = _quantise(float(rng.uniform(s.hacc_min_m, s.hacc_max_m)), 100)
     err_n, err_e = hacc * rng.standard_normal(2)
     if attempt.outlier:
@@ -794,8 +799,8 @@ def _gnss_fix(
         )
     # Course over ground: direction of the true motion over the last second, while moving.
     walking = any(a < attempt.tick <= b for a, b in walking_ticks)
-    back_n = float(np.interp(t - 1.0, walk.time, walk.north))
-    back_e = float(np.interp(t - 1.0, walk.time, walk.east))
+    back_n = float(np.interp(t - 1.0, rel_time, north))
+    back_e = float(np.interp(t - 1.0, rel_time, east))
     moved = math.hypot(true_n - back_n, true_e - back_e)
     course: float | None = None
     cacc: int | None = None
