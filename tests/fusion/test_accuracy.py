@@ -105,3 +105,76 @@ def test_smoothed_thesis_track_is_accurate(thesis_walks: list[SimulatedWalk]) ->
     smoothed_p95 = float(np.percentile(np.concatenate(smoothed_errors), 95))
     assert smoothed_p95 <= 2 * 5.0
     assert smoothed_p95 < float(np.percentile(np.concatenate(real_time_errors), 95))
+
+
+# --- the baselines themselves, on hand-made uplinks -----------------------------------------
+
+from fusion.baselines import (  # noqa: E402
+    CIRCLE95_PER_SIGMA,
+    expand_steps,
+    filter_walked_distance_m,
+    track_length_m,
+)
+from fusion.uplink import Fix, Segment, Uplink  # noqa: E402
+
+
+def _fix(offset_s: float, north_m: float, east_m: float, course_deg: float | None) -> Fix:
+    lat, lon = FRAME.to_geodetic(north_m, east_m)
+    return Fix(offset_s, round(lat * 1e7) / 1e7, round(lon * 1e7) / 1e7, 10, 2.0, course_deg,
+               None if course_deg is None else 4)
+
+
+def _hand_made() -> list[Uplink]:
+    return [
+        Uplink(t0=START, segments=(Segment(4, 2.0, 16.0, 0.0),), fix=_fix(1.0, 10.0, 20.0, None)),
+        Uplink(t0=START + 2, segments=(Segment(10, 5.0, 16.0, 90.0),),
+               fix=_fix(0.0, 12.0, 20.0, 0.0)),
+        Uplink(t0=START + 7, segments=(Segment(0, 3.0, 0.0, 0.0),)),
+    ]
+
+
+def test_expand_steps_spreads_steps_and_heading_evenly() -> None:
+    steps = expand_steps(_hand_made())
+    assert len(steps.time_s) == 14
+    assert np.allclose(steps.time_s[:4] - START, [0.5, 1.0, 1.5, 2.0])
+    assert np.allclose(steps.time_s[4:] - START, 2.0 + 0.5 * np.arange(1, 11))
+    assert np.allclose(steps.dheading_deg, [0.0] * 4 + [9.0] * 10)
+
+
+def test_open_loop_pdr_starts_at_the_first_fix_with_a_course() -> None:
+    track = open_loop_pdr(_hand_made(), FRAME, k=0.5)
+    assert len(track) == 10  # the steps after the fix at START + 2 (the first had no course)
+    north, east = FRAME.to_ned(*FRAME.to_geodetic(12.0, 20.0))
+    # 10 steps of 0.5 * 16^(1/4) = 1 m, turning 9 deg per step (mid-step heading 4.5 + 9 i deg).
+    headings = np.radians(4.5 + 9.0 * np.arange(10))
+    assert track.north_m[-1] == pytest.approx(north + np.cos(headings).sum(), abs=0.02)
+    assert track.east_m[-1] == pytest.approx(east + np.sin(headings).sum(), abs=0.02)
+    assert np.degrees(track.heading_rad[-1]) == pytest.approx(90.0)
+    assert np.all(np.isnan(track.accuracy_m))
+
+
+def test_last_fix_held_shows_the_latest_fix_with_the_receivers_circle() -> None:
+    times = START + np.array([0.5, 1.0, 1.5, 2.5, 9.0])
+    held = last_fix_held(_hand_made(), FRAME, times)
+    assert np.allclose(held.time_s - START, [1.0, 1.5, 2.5, 9.0])  # nothing before the first fix
+    assert np.allclose(held.north_m, [10.0, 10.0, 12.0, 12.0], atol=0.02)
+    assert np.allclose(held.east_m, [20.0, 20.0, 20.0, 20.0], atol=0.02)
+    assert np.allclose(held.accuracy_m, CIRCLE95_PER_SIGMA * 2.0)
+    assert CIRCLE95_PER_SIGMA == pytest.approx(2.4477, abs=1e-4)
+
+
+def test_walked_distance_figures() -> None:
+    uplinks = _hand_made()
+    k = np.array([np.nan, 0.5, 0.5])
+    # Steps of the second uplink: 10 x 0.5 * 16^(1/4) = 10 m; an uninitialised K gives NaN.
+    assert filter_walked_distance_m(uplinks, k, START + 2.0, START + 10.0) == pytest.approx(10.0)
+    assert np.isnan(filter_walked_distance_m(uplinks, k, START, START + 10.0))
+    points = TrackPoints(
+        time_s=np.array([0.0, 1.0, 2.0, 3.0]) + START,
+        north_m=np.array([0.0, 3.0, 3.0, 6.0]),
+        east_m=np.array([0.0, 4.0, 4.0, 8.0]),
+        heading_rad=np.zeros(4),
+        accuracy_m=np.ones(4),
+    )
+    assert track_length_m(points, START + 0.5, START + 3.0) == pytest.approx(10.0)
+    assert track_length_m(points, START + 3.0, START + 9.0) == 0.0
