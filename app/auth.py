@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import update
 from sqlalchemy.exc import SQLAlchemyError
@@ -61,11 +61,9 @@ def _unauthorized(detail: str) -> HTTPException:
 
 
 def token_from_request(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str | None:
-    """The bearer token of a request; WebSockets may also pass it as ``?token=``."""
+    """The bearer token of an HTTP request (WebSockets: :func:`authenticate_websocket`)."""
     if credentials is not None and credentials.credentials:
         return credentials.credentials
-    if request.scope.get("type") == "websocket":
-        return request.query_params.get("token") or None
     return None
 
 
@@ -116,6 +114,27 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     # Read by app.main to publish each operation's roles in the OpenAPI document (x-roles).
     dependency.allowed_roles = tuple(sorted(allowed))  # type: ignore[attr-defined]
     return dependency
+
+
+def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = True) -> Principal:
+    """The Principal of a WebSocket handshake (``Authorization: Bearer`` or ``?token=``).
+
+    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
+    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
+    violation) before the handshake is accepted, which clients see as a rejected upgrade.
+    """
+    header = websocket.headers.get("authorization", "")
+    scheme, _, credentials = header.partition(" ")
+    token = credentials.strip() if scheme.lower() == "bearer" else ""
+    token = token or websocket.query_params.get("token", "")
+    allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
+    try:
+        principal = authenticate(websocket.app.state.session_factory, token or None)
+    except HTTPException as error:
+        raise WebSocketException(code=status.WS_1008_POLICY_VIOLATION, reason=str(error.detail)) from None
+    if principal.role not in allowed:
+        raise WebSocketException(code=status.WS_1008_POLICY_VIOLATION, reason=f"role {principal.role!r} may not do this")
+    return principal
 
 
 def facility_scope(principal: Principal, requested_facility_id: int | None = None) -> int | None:
