@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -32,6 +32,13 @@ class AuditOut(BaseModel):
 
 
 class AuditPage(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "items": [{"id": 99, "at": "2026-12-12T05:10:00Z", "key_id": 7, "facility_id": 1, "action": "track",
+                   "badge": "70b3d57ed0001a2b", "range_start": "2026-12-11T05:00:00Z",
+                   "range_end": "2026-12-12T05:00:00Z", "detail": {"format": "gpx", "smooth": False}}],
+        "next_cursor": None,
+    }]})
+
     items: list[AuditOut]
     next_cursor: int | None = Field(description="pass as `cursor` for the next (older) page; null at the end")
 

@@ -55,6 +55,18 @@ class FilterHealth(BaseModel):
 
 
 class BadgeOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "dev_eui": "70b3d57ed0001a2b", "facility_id": 1, "display_name": "Badge 12", "wearer": "night shift, dock 3",
+        "active": True, "network": "ttn", "application_id": "warehouse-badges",
+        "first_seen_at": "2026-12-01T08:00:00Z", "last_uplink_at": "2026-12-12T05:06:30.120Z",
+        "last_fix_at": "2026-12-12T05:02:10Z", "battery_pct": 81, "firmware": 3, "temperature_c": 24,
+        "position": {"time": "2026-12-12T05:06:24.500Z", "lat": -23.5614, "lon": -46.6559, "accuracy_m": 4.2,
+                     "heading_deg": 87.5},
+        "filter": {"gyro_bias_deg_s": 0.42, "step_constant_k": 0.51, "sigma_position_m": 2.1,
+                   "outliers_rejected": 1, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
+                   "steps": 5321, "fixes_used": 37},
+    }]})
+
     dev_eui: str = Field(examples=["70b3d57ed0001a2b"])
     facility_id: int = Field(examples=[1])
     display_name: str | None = Field(default=None, examples=["Badge 12"])

@@ -116,7 +116,11 @@ class FacilityUpdate(BaseModel):
 
 
 class FacilityOut(FacilityBase):
-    model_config = ConfigDict(extra="ignore")
+    model_config = ConfigDict(extra="ignore", json_schema_extra={"examples": [{
+        "id": 1, "name": "sao-paulo-dc", "origin": {"lat": -23.5614, "lon": -46.6559}, "timezone": "America/Sao_Paulo",
+        "accuracy_target_m": 10.0, "offline_timeout_s": 900, "retention_days": 90,
+        "applications": ["warehouse-badges"], "created_at": "2026-12-01T08:00:00Z", "badges": 120,
+    }]})
 
     id: int = Field(examples=[1])
     name: str = Field(examples=["sao-paulo-dc"])

@@ -22,6 +22,11 @@ KeyId = Annotated[int, Path(ge=1, le=2**31 - 1, description="key id")]
 
 
 class KeyOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 7, "name": "dashboard", "role": "manager", "facility_id": 1, "prefix": "bt_3f9a0c1d",
+        "created_at": "2026-12-01T08:00:00Z", "last_used_at": "2026-12-12T05:00:00Z", "revoked_at": None,
+    }]})
+
     id: int = Field(examples=[7])
     name: str = Field(examples=["dashboard"])
     role: str = Field(examples=["manager"])
@@ -33,6 +38,12 @@ class KeyOut(BaseModel):
 
 
 class KeyCreated(KeyOut):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 8, "name": "dashboard", "role": "manager", "facility_id": 1, "prefix": "bt_3f9a0c1d",
+        "created_at": "2026-12-12T05:10:00Z", "last_used_at": None, "revoked_at": None,
+        "token": "bt_3f9a0c1d_q3J8w0c2y5Zr1hK7uLmN4pXvB6tE9sAaD0fG2iHjKlM",
+    }]})
+
     token: str = Field(description="the secret: shown this once, stored only as a hash",
                        examples=["bt_3f9a0c1d_7Qm2...."])
 

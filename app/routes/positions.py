@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
 from app.audit import record_access
@@ -30,6 +30,12 @@ class BadgePositionOut(BaseModel):
 
 
 class PositionsOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "at": "2026-12-12T14:05:00Z", "bbox": [-46.66, -23.57, -46.65, -23.56],
+        "positions": [{"badge": "70b3d57ed0001a2b", "facility_id": 1, "time": "2026-12-12T14:04:58.500Z",
+                       "lat": -23.5614, "lon": -46.6559, "accuracy_m": 3.4, "heading_deg": 181.0}],
+    }]})
+
     at: datetime | None = Field(description="the instant asked for; null = latest positions")
     bbox: list[float] | None = Field(default=None, examples=[[-46.66, -23.57, -46.65, -23.56]])
     positions: list[BadgePositionOut]

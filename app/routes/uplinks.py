@@ -6,7 +6,7 @@ from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -37,6 +37,14 @@ class UplinkOut(BaseModel):
 
 
 class UplinkPage(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "items": [{"id": 1234, "badge": "70b3d57ed0001a2b", "facility_id": 1, "network": "ttn",
+                   "received_at": "2026-12-12T05:06:30.120Z", "f_cnt": 42, "f_port": 1, "payload_hex": "ff00",
+                   "status": "decode_error", "error": "payload shorter than the 6-byte header (2 bytes)",
+                   "t0": None}],
+        "next_cursor": 1234,
+    }]})
+
     items: list[UplinkOut]
     next_cursor: int | None = Field(description="pass as `cursor` for the next (older) page; null at the end")
 
