@@ -89,7 +89,7 @@ def main() -> int:
         for uplink in one:
             oracle.process(uplink, FRAME)
 
-    filterpy_s = best_of(3, run_filterpy)
+    filterpy_s = best_of(5, run_filterpy)
 
     # Ours, one badge, real time.
     def run_realtime() -> None:
@@ -97,7 +97,7 @@ def main() -> int:
         for uplink in one:
             flt.process(uplink, FRAME)
 
-    realtime_s = best_of(5, run_realtime)
+    realtime_s = best_of(10, run_realtime)
 
     # Ours, one badge, replay.
     replayed = BadgeFilter()

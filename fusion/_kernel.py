@@ -588,3 +588,45 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     k += 1
             up_res[u, UR_NPTS] = k - k_start
             FS[b, FS_TIME] = max(end, t_last)
+
+
+# Flat layout of one uplink for run_one (built by fusion._pack.flat_one).
+FLAT_T0 = 0
+FLAT_END = 1
+FLAT_N_SEG = 2
+FLAT_HAS_FIX = 3
+FLAT_FIX = 4  # N_FIX_COLS values
+FLAT_SEG = FLAT_FIX + N_FIX_COLS  # then 4 values per segment
+
+
+@njit(cache=True)
+def run_one(X, PP, FS, IS, prm, flat, out, res):
+    """``run`` for one uplink of one badge given as one flat array (the real-time path, where
+    building five small arrays in Python would cost more than the filtering). res receives
+    (points written, gap s, fix status, fix NIS)."""
+    n_seg = int(flat[FLAT_N_SEG])
+    up_f = np.empty((1, 2))
+    up_f[0, UP_T0] = flat[FLAT_T0]
+    up_f[0, UP_END] = flat[FLAT_END]
+    up_i = np.empty((2, 3), dtype=np.int64)
+    up_i[0, UI_SEG] = 0
+    up_i[0, UI_FIX] = 0 if flat[FLAT_HAS_FIX] != 0.0 else -1
+    up_i[0, UI_OUT] = 0
+    up_i[1, UI_SEG] = n_seg
+    up_i[1, UI_FIX] = -1
+    up_i[1, UI_OUT] = out.shape[1]
+    seg = np.ascontiguousarray(flat[FLAT_SEG:FLAT_SEG + 4 * n_seg]).reshape((n_seg, 4))
+    fix = np.ascontiguousarray(flat[FLAT_FIX:FLAT_FIX + N_FIX_COLS]).reshape((1, N_FIX_COLS))
+    up_res = np.empty((1, 2))
+    fix_res = np.zeros((1, 2))
+    # (Local, writable arrays: the same argument types as the Python-level calls of run, so the
+    # one compiled specialisation serves both.)
+    badge_up = np.empty(2, dtype=np.int64)
+    badge_up[0] = 0
+    badge_up[1] = 1
+    run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res, False,
+        np.zeros((1, N_HX)), np.zeros((1, N_HP)))
+    res[0] = up_res[0, UR_NPTS]
+    res[1] = up_res[0, UR_GAP]
+    res[2] = fix_res[0, FR_STATUS]
+    res[3] = fix_res[0, FR_NIS]

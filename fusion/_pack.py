@@ -3,7 +3,7 @@
 Column layouts are the ``UP_*``, ``UI_*``, ``SEG_*`` and ``FIX_*`` constants of
 ``fusion._kernel``. Output rows are reserved per uplink with an upper bound (one per step, one per
 standing segment, one per fix); the kernel reports how many it used. ``pack`` serves any number
-of badges, ``pack_one`` is the lean path for the real-time case of one uplink. Both convert each
+of badges, ``flat_one`` is the lean path for the real-time case of one uplink. Both convert each
 fix with ``LocalFrame.ned_of_fix`` (the same arithmetic, so replaying a fleet and processing
 uplink by uplink agree bit for bit).
 """
@@ -84,35 +84,32 @@ def _segment_row(steps: int, duration_s: float, amplitude_ms2: float, dheading_d
     )
 
 
-def pack_one(uplink: Uplink, frame: LocalFrame | None, config: FilterConfig) -> Packed:
-    """One uplink of one badge (the real-time path: kept free of per-call vectorisation cost)."""
-    segments = uplink.segments
+def flat_one(
+    uplink: Uplink, frame: LocalFrame | None, config: FilterConfig
+) -> tuple[list[float], int, bool]:
+    """One uplink as the flat list ``fusion._kernel.run_one`` takes (layout FLAT_*), with the
+    number of output rows to reserve and whether a usable fix is present."""
+    t0 = float(uplink.t0)
+    flat = [t0, 0.0, float(len(uplink.segments)), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     rows = 0
     total = 0.0
-    seg_rows = []
-    for segment in segments:
-        seg_rows.append(_segment_row(segment.steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
+    for segment in uplink.segments:
+        flat.extend(_segment_row(segment.steps, segment.duration_s, segment.amplitude_ms2, segment.dheading_deg))
         rows += segment.steps if segment.steps > 0 else 1
         total += segment.duration_s
-    seg = np.array(seg_rows, dtype=np.float64).reshape(len(seg_rows), 4)
-    t0 = float(uplink.t0)
-    fix_index = -1
-    fix = _EMPTY_FIX
+    flat[K.FLAT_END] = t0 + total
     f = uplink.fix
-    if f is not None and _usable(f, frame, uplink.t0):
-        assert frame is not None
+    has_fix = f is not None and _usable(f, frame, uplink.t0)
+    if has_fix:
+        assert f is not None and frame is not None
         north, east = frame.ned_of_fix(f.lat, f.lon, float(f.alt_m))
         has_course, course, r_pos, r_psi = _fix_sigmas(f, config)
-        fix = np.array([[t0 + f.offset_s, north, east, course, has_course, r_pos, r_psi]])
-        fix_index = 0
+        flat[K.FLAT_HAS_FIX] = 1.0
+        flat[K.FLAT_FIX : K.FLAT_FIX + K.N_FIX_COLS] = [
+            t0 + f.offset_s, north, east, course, has_course, r_pos, r_psi
+        ]
         rows += 1
-    up_f = np.array([[t0, t0 + total]])
-    up_i = np.array([[0, fix_index, 0], [len(seg_rows), -1, rows]], dtype=np.int64)
-    return Packed(_ONE_BADGE, up_f, up_i, seg, fix)
-
-
-_ONE_BADGE = np.array([0, 1], dtype=np.int64)
-_EMPTY_FIX = np.zeros((0, K.N_FIX_COLS))
+    return flat, rows, has_fix
 
 
 def pack(

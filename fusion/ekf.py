@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from fusion import _kernel as K
-from fusion._pack import Packed, pack, pack_one
+from fusion._pack import Packed, flat_one, pack
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from fusion.track import TrackPoints
@@ -107,8 +107,6 @@ class _RunResult:
         """FilterOutput of one badge of the run."""
         p = self.packed
         u_lo, u_hi = int(p.badge_up[badge]), int(p.badge_up[badge + 1])
-        if u_hi - u_lo == 1:
-            return self._output_one(u_lo)
         block = self.out[:, self.rows(badge)]
         points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
         t0 = p.up_f[u_lo:u_hi, K.UP_T0]
@@ -137,31 +135,6 @@ class _RunResult:
                         initialised=initialised,
                     )
                 )
-        return FilterOutput(points=points, gaps=gaps, fixes=fixes)
-
-    def _output_one(self, u: int) -> FilterOutput:
-        """output() for a single uplink: scalar reads (numpy on 1-element arrays costs more)."""
-        p = self.packed
-        start = p.up_i.item(u, K.UI_OUT)
-        block = self.out[:, start : start + int(self.up_res.item(u, K.UR_NPTS))]
-        points = TrackPoints.trusted(block[0], block[1], block[2], block[3], block[4])
-        t0 = p.up_f.item(u, K.UP_T0)
-        gap = self.up_res.item(u, K.UR_GAP)
-        gaps = [Gap(t0 - gap, t0)] if gap > 0.0 else []
-        fixes = []
-        fi = p.up_i.item(u, K.UI_FIX)
-        if fi >= 0:
-            status = int(self.fix_res.item(fi, K.FR_STATUS))
-            initialised = status == K.FIX_INITIALISED
-            fixes.append(
-                FixOutcome(
-                    time_s=min(max(p.fix.item(fi, K.FIX_T), t0), p.up_f.item(u, K.UP_END)),
-                    accepted=status == K.FIX_ACCEPTED or initialised,
-                    nis=self.fix_res.item(fi, K.FR_NIS),
-                    reinitialised=status == K.FIX_REINITIALISED,
-                    initialised=initialised,
-                )
-            )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
     def history(self, badge: int) -> _History:
@@ -247,8 +220,28 @@ class BadgeFilter:
     def process(self, uplink: Uplink, frame: LocalFrame | None) -> FilterOutput:
         """Process one uplink (the next in badge time). ``frame`` may be None only while no fix
         was ever seen; a fix arriving without a frame is ignored with a warning."""
-        packed = pack_one(uplink, frame, self.config)
-        return _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
+        flat, rows, has_fix = flat_one(uplink, frame, self.config)
+        out = np.empty((5, rows))
+        res = np.empty(4)
+        K.run_one(self._x, self._p, self._fs, self._is, self._params, np.array(flat), out, res)
+        n_points, gap_s, status, nis = res.tolist()
+        used = out[:, : int(n_points)]
+        points = TrackPoints.trusted(used[0], used[1], used[2], used[3], used[4])
+        t0 = float(uplink.t0)
+        gaps = [Gap(t0 - gap_s, t0)] if gap_s > 0.0 else []
+        fixes = []
+        if has_fix:
+            initialised = status == K.FIX_INITIALISED
+            fixes.append(
+                FixOutcome(
+                    time_s=min(max(flat[K.FLAT_FIX + K.FIX_T], t0), flat[K.FLAT_END]),
+                    accepted=status == K.FIX_ACCEPTED or initialised,
+                    nis=nis,
+                    reinitialised=status == K.FIX_REINITIALISED,
+                    initialised=initialised,
+                )
+            )
+        return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
     def process_many(self, uplinks: Sequence[Uplink], frame: LocalFrame | None) -> FilterOutput:
         """Process several uplinks of this badge in one kernel call (same result as one by one)."""
