@@ -28,7 +28,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
-from datetime import date, datetime, timedelta
+from datetime import date, timedelta
 from typing import Any, Literal
 
 from sqlalchemy import Engine, select
@@ -42,7 +42,15 @@ from app.db.models import Badge, Facility, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore
 from app.facilities import resolve_facility
-from app.replay import ArchivedUplink, BadgeRunner, apply_chain_end, archived_after, delete_chunks, find_checkpoint
+from app.replay import (
+    ArchivedUplink,
+    BadgeRunner,
+    apply_chain_end,
+    archived_after,
+    decode_archived,
+    delete_chunks,
+    find_checkpoint,
+)
 from app.settings import Settings
 from fusion.config import FilterConfig
 from fusion.uplink import Uplink
@@ -273,9 +281,10 @@ class Pipeline:
         following = [item for item in archived_after(session, badge.id, checkpoint.key if checkpoint else None)
                      if item.id != uplink_id]
         delete_chunks(session, badge.id, following)
-        steps: list[tuple[int, Uplink]] = []
-        for item in sorted([*following, archived], key=lambda item: item.key):
-            steps.append((item.id, uplink if item.id == uplink_id else decode_uplink(item.payload)))
+        steps, _failed = decode_archived(session, following)
+        steps.append((uplink_id, uplink))
+        order = {item.id: item.key for item in [*following, archived]}
+        steps.sort(key=lambda step: order[step[0]])
         results = runner.run(state, steps)
         apply_chain_end(badge, results, newest_status=False)
         own = next(result for result in results if result.uplink_id == uplink_id)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from datetime import date, datetime
 from typing import Any
 
-from sqlalchemy import delete, insert, select, tuple_
+from sqlalchemy import delete, insert, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from app.chunks import TrackArrays, chunk_rows, events_json, to_datetime
@@ -32,6 +32,7 @@ from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Uplink
+from ingest.codec import DecodeError, decode_uplink
 
 log = logging.getLogger(__name__)
 
@@ -141,6 +142,25 @@ def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUpl
             )
             .execution_options(synchronize_session=False)
         )
+
+
+def decode_archived(session: Session, items: Sequence[ArchivedUplink]) -> tuple[list[tuple[int, Uplink]], int]:
+    """Decode stored payloads again for a replay; returns the steps and how many failed.
+
+    A stored 'processed' payload that no longer decodes (the codec became stricter) is marked
+    'decode_error' with the codec's message and left out, instead of failing the whole replay.
+    """
+    steps: list[tuple[int, Uplink]] = []
+    failed = 0
+    for item in items:
+        try:
+            steps.append((item.id, decode_uplink(item.payload)))
+        except DecodeError as error:
+            failed += 1
+            log.warning("stored uplink no longer decodes", extra={"uplink_id": item.id, "error": str(error)})
+            session.execute(update(UplinkRow).where(UplinkRow.id == item.id, UplinkRow.day == item.day)
+                            .values(status="decode_error", error=str(error)))
+    return steps, failed
 
 
 class BadgeRunner:

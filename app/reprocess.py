@@ -24,11 +24,17 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
-from app.replay import ArchivedUplink, BadgeRunner, apply_chain_end, archived_after, delete_chunks, find_checkpoint
+from app.replay import (
+    ArchivedUplink,
+    BadgeRunner,
+    apply_chain_end,
+    archived_after,
+    decode_archived,
+    delete_chunks,
+    find_checkpoint,
+)
 from app.settings import Settings
 from fusion.config import FilterConfig
-from fusion.uplink import Uplink
-from ingest.codec import DecodeError, decode_uplink
 
 log = logging.getLogger(__name__)
 
@@ -112,16 +118,11 @@ def _reprocess_badge(
                         .execution_options(synchronize_session=False))
     else:
         delete_chunks(session, badge_id, replay)
-    steps: list[tuple[int, Uplink]] = []
+    steps, failed = decode_archived(session, replay)
+    report.decode_errors += failed
+    decoded_ids = {uplink_id for uplink_id, _uplink in steps}
     for item in replay:
-        try:
-            steps.append((item.id, decode_uplink(item.payload)))
-        except DecodeError as error:  # the codec changed under a stored payload
-            report.decode_errors += 1
-            session.execute(update(UplinkRow).where(UplinkRow.id == item.id, UplinkRow.day == item.day)
-                            .values(status="decode_error", error=str(error)))
-            continue
-        if item.status == "late":
+        if item.status == "late" and item.id in decoded_ids:
             report.late_included += 1
             session.execute(update(UplinkRow).where(UplinkRow.id == item.id, UplinkRow.day == item.day)
                             .values(status="processed"))

@@ -227,3 +227,27 @@ def test_long_uplinks_are_split_into_chunks_of_at_most_an_hour(database_url: str
         assert all(end - start <= timedelta(hours=1) for start, end, _n, _s in rows)
         assert sum(n for _s, _e, n, _st in rows) == len(outcome.points)
         assert [bool(state) for *_rest, state in rows] == [False] * (len(rows) - 1) + [True]
+
+
+def test_t0_a_day_ahead_of_reception_is_refused(database_url: str) -> None:
+    payload = encode_uplink(walk(13, 60.0, start_s=START_S + 2 * 86400).uplinks[0])
+    with pipeline_for(database_url) as (pipeline, _factory, _engine):
+        outcome = pipeline.ingest(uplink_message(DEV, payload, received_at=datetime.fromtimestamp(START_S, tz=timezone.utc)))
+        assert outcome.status == "decode_error" and "far from reception time" in (outcome.error or "")
+
+
+def test_replay_survives_a_stored_payload_that_no_longer_decodes(database_url: str) -> None:
+    sim = walk(14, 400.0)
+    items = messages(sim, DEV)
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        ingest_all(pipeline, items[:100] + items[101:])
+        with factory() as session, session.begin():
+            victim = session.scalars(select(Uplink).where(Uplink.t0 == sim.uplinks[110].t0)).first()
+            assert victim is not None
+            victim.payload = b"\x10\x00"  # as if the codec had become stricter
+        outcome = pipeline.ingest(later(items[100], 600.0))
+        assert outcome.status == "processed" and outcome.replayed
+        with factory() as session:
+            refreshed = session.get(Uplink, (victim.id, victim.day))
+            assert refreshed is not None and refreshed.status == "decode_error" and refreshed.error
+        assert len(stored_chunks(factory, DEV)) == len(items) - 1
