@@ -215,7 +215,7 @@ def _reset_rows(P, index, variance):
 
 
 @njit(cache=True)
-def inflate_gap(x, P, state, gap_s, prm):
+def inflate_gap(x, P, state, gap_s, prm) -> bool:
     """Lost uplinks: the wearer moved at most v_max * gap per axis and may have turned.
 
     If the heading sigma grows past half the "unknown" sigma (90 deg by default) the heading is
@@ -230,6 +230,8 @@ def inflate_gap(x, P, state, gap_s, prm):
     if state[IS_HEADING_KNOWN] != 0 and P[2, 2] > 0.25 * prm[C.P_P0_PSI_UNKNOWN]:
         state[IS_HEADING_KNOWN] = 0
         _reset_rows(P, 2, prm[C.P_P0_PSI_UNKNOWN])
+        return True
+    return False
 
 
 @njit(cache=True)
@@ -488,6 +490,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                 Facc[i, j] = 1.0 if i == j else 0.0
         # Points of a badge are written contiguously from its first reserved row.
         k = up_i[badge_up[b], UI_OUT]
+        cut = False  # the next point does not follow from the previous one by the model
         for u in range(badge_up[b], badge_up[b + 1]):
             t0 = up_f[u, UP_T0]
             end = up_f[u, UP_END]
@@ -500,7 +503,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     state[IS_GAPS] += 1
                     FS[b, FS_GAP_SECONDS] += dt
                     if state[IS_INITIALISED] != 0:
-                        inflate_gap(x, P, state, dt, prm)
+                        # a lost heading is reset, not propagated: the smoother must cut there
+                        cut = inflate_gap(x, P, state, dt, prm)
                     t_last = t0
                 else:
                     if dt < -tolerance:
@@ -535,14 +539,16 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk or cut)
                             k += 1
+                            cut = False
                         initialised = state[IS_INITIALISED] != 0
                     if initialised:
                         predict_time(x, P, rest, omega, prm, record, Facc)
                         t_last = max(seg_end, t_last)
-                        _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, False)
+                        _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
                         k += 1
+                        cut = False
                 else:
                     dt_step = dur / n
                     m = n + 1  # the fix goes before step m (n + 1: not in this segment)
@@ -565,8 +571,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             if emit:
                                 t_last = max(step_start + part, t_last)
                                 _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp,
-                                      brk)
+                                      brk or cut)
                                 k += 1
+                                cut = False
                             initialised = state[IS_INITIALISED] != 0
                         if step == n:
                             break
@@ -575,8 +582,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                          state[IS_HEADING_KNOWN] != 0, prm, record, Facc)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
-                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, False)
+                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
                             k += 1
+                            cut = False
                 seg_t = seg_end
             if fix_pending:
                 # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
@@ -584,8 +592,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                 emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
                 if emit:
                     t_last = max(end, t_last)
-                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk or cut)
                     k += 1
+                    cut = False
             up_res[u, UR_NPTS] = k - k_start
             FS[b, FS_TIME] = max(end, t_last)
 

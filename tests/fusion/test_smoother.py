@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from fusion import _kernel as K
 from fusion._kernel import radius95
@@ -56,9 +57,14 @@ def _dense_rts(hx: np.ndarray, hp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xs, ps
 
 
-def test_backward_pass_equals_dense_textbook_rts() -> None:
-    # many multipath fixes: re-initialisations cut the chain, which the pass must honour
-    walk = make_walk(5, n_uplinks=60, fix_every=1, multipath_prob=0.5)
+@pytest.mark.parametrize("case", ["outliers", "long_gaps"])
+def test_backward_pass_equals_dense_textbook_rts(case: str) -> None:
+    # Re-initialisations (many multipath fixes) and lost headings (long gaps) cut the chain,
+    # which the pass must honour.
+    if case == "outliers":
+        walk = make_walk(5, n_uplinks=60, fix_every=1, multipath_prob=0.5)
+    else:
+        walk = make_walk(13, n_uplinks=50, gap_prob=0.1, gap_range_s=(700, 1500))
     points, history = BadgeFilter()._replay_with_history(walk.uplinks, FRAME)
     smoothed = smooth(None, walk.uplinks, FRAME)
     xs, ps = _dense_rts(history.hx, history.hp)
