@@ -170,6 +170,13 @@ def _run(
     return _RunResult(packed, out, up_res, fix_res, hx if record else None, hp if record else None)
 
 
+def _log_reinitialised(outcome: FixOutcome) -> None:
+    log.info(
+        "filter re-initialised on a fix after consecutive gate rejections",
+        extra={"fix_time_s": outcome.time_s, "nis": outcome.nis},
+    )
+
+
 # Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters.
 _CHECKPOINT_VERSION = 1
 _CHECKPOINT = struct.Struct("<BBdd5d15dQIIIIIIB")
@@ -241,12 +248,18 @@ class BadgeFilter:
                     initialised=initialised,
                 )
             )
+            if status == K.FIX_REINITIALISED:
+                _log_reinitialised(fixes[0])
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
     def process_many(self, uplinks: Sequence[Uplink], frame: LocalFrame | None) -> FilterOutput:
         """Process several uplinks of this badge in one kernel call (same result as one by one)."""
         packed = pack([uplinks], [frame], self.config)
-        return _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
+        output = _run(self._x, self._p, self._fs, self._is, self._params, packed, False).output(0)
+        for outcome in output.fixes:
+            if outcome.reinitialised:
+                _log_reinitialised(outcome)
+        return output
 
     def _replay_with_history(
         self, uplinks: Sequence[Uplink], frame: LocalFrame | None
