@@ -351,3 +351,19 @@ def test_non_finite_fix_is_ignored_not_poisoning_the_state() -> None:
     fresh = BadgeFilter()
     fresh.process(Uplink(t0=T0, fix=Fix(0.0, 0.0, float("inf"), 0, 3.0, 10.0, 4)), FRAME)
     assert not fresh.initialised
+
+
+def test_summary_is_json_safe_before_and_after_initialisation() -> None:
+    import json
+
+    f = BadgeFilter()
+    before = json.loads(json.dumps(f.summary(), allow_nan=False))
+    assert before["initialised"] is False and before["heading_deg"] is None and before["time_s"] is None
+    walk = make_walk(2, n_uplinks=10)
+    for u in walk.uplinks:
+        f.process(u, FRAME)
+    after = json.loads(json.dumps(f.summary(), allow_nan=False))
+    for key in ("heading_deg", "gyro_bias_deg_s", "step_constant_k", "sigma_position_m", "outliers_rejected",
+                "reinitialisations", "gaps", "gap_seconds", "steps", "fixes_used"):
+        assert after[key] is not None
+    assert 0.0 <= after["heading_deg"] < 360.0
