@@ -40,35 +40,42 @@ class StepArrays:
     """The steps of a sequence of uplinks as the filter expands them (protocol v1 semantics).
 
     Within a segment of n steps and duration D starting at t_s, step i (1..n) ends at
-    t_s + i*D/n and the segment's heading increment is spread evenly over its steps.
+    t_s + i*D/n and the segment's heading increment is spread evenly over its steps. A segment
+    with no steps still turns the heading: it appears as one entry at its end with
+    ``is_step`` False, amplitude 0 and the whole increment.
     """
 
     time_s: FloatArray
     amplitude_ms2: FloatArray
-    dheading_deg: FloatArray  # raw gyro increment attributed to this step
-    segment_start_s: FloatArray
-    segment_end_s: FloatArray
+    dheading_deg: FloatArray  # raw gyro increment attributed to this entry
+    is_step: npt.NDArray[np.bool_]
 
 
 def expand_steps(uplinks: Sequence[Uplink]) -> StepArrays:
     times: list[float] = []
     amplitudes: list[float] = []
     dheadings: list[float] = []
-    starts: list[float] = []
-    ends: list[float] = []
+    is_step: list[bool] = []
     for uplink in uplinks:
         start = float(uplink.t0)
         for seg in uplink.segments:
-            end = start + seg.duration_s
+            if seg.steps == 0:
+                times.append(start + seg.duration_s)
+                amplitudes.append(0.0)
+                dheadings.append(seg.dheading_deg)
+                is_step.append(False)
             for i in range(1, seg.steps + 1):
                 times.append(start + i * seg.duration_s / seg.steps)
                 amplitudes.append(seg.amplitude_ms2)
                 dheadings.append(seg.dheading_deg / seg.steps)
-                starts.append(start)
-                ends.append(end)
-            start = end
-    return StepArrays(*(np.asarray(v, dtype=np.float64) for v in
-                        (times, amplitudes, dheadings, starts, ends)))
+                is_step.append(True)
+            start += seg.duration_s
+    return StepArrays(
+        np.asarray(times, dtype=np.float64),
+        np.asarray(amplitudes, dtype=np.float64),
+        np.asarray(dheadings, dtype=np.float64),
+        np.asarray(is_step, dtype=bool),
+    )
 
 
 def _fixes(uplinks: Sequence[Uplink], frame: LocalFrame) -> tuple[FloatArray, ...]:
@@ -113,9 +120,10 @@ def open_loop_pdr(
 ) -> TrackPoints:
     """Dead reckoning from the first fix with a course; K fixed, no bias; never corrected.
 
-    One point per step after that fix. Each step moves ``k * A^(1/4)`` along the heading at the
-    middle of the step (half of the step's heading increment before, half after). Accuracy is NaN:
-    open-loop PDR has no error model.
+    One point per step (and per standing segment) after that fix. Each step moves
+    ``k * A^(1/4)`` along the heading at the middle of the step (half of the step's heading
+    increment before, half after); segments without steps only turn. Accuracy is NaN: open-loop
+    PDR has no error model.
     """
     t_fix, north, east, _hacc, course = _fixes(uplinks, frame)
     with_course = np.flatnonzero(~np.isnan(course))

@@ -422,7 +422,9 @@ def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk
                 )
                 k = wearer.k_by_style[style.name]
                 length = k * amplitude**0.25 * (1.0 + s.step_length_sigma * rng.standard_normal())
-                direction = psi + s.sway_sigma_deg * deg * rng.standard_normal()
+                # The body turns during the step (the gyro sees the turn spread over it), so the
+                # step goes along the mid-step heading, plus the sway.
+                direction = psi - 0.5 * turn + s.sway_sigma_deg * deg * rng.standard_normal()
                 if walk_start is None:
                     walk_start = t
                 out.step_start.append(t)

@@ -12,7 +12,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-from fusion.baselines import last_fix_held, open_loop_pdr, run_filter
+from fusion.baselines import filter_walked_distance_m, last_fix_held, open_loop_pdr, run_filter
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from fusion.simulator import SimulatedWalk, shift_scenario, simulate, thesis_scenario
@@ -44,9 +44,11 @@ def test_thesis_scenario_real_time_accuracy_and_coverage(
         covered.append(error <= run.points.accuracy_m)
         held.append(_errors(walk, last_fix_held(walk.uplinks, FRAME, run.points.time_s)))
         pdr.append(_errors(walk, open_loop_pdr(walk.uplinks, FRAME)))
-        # The step constant learnt in the 1 Hz phase is the wearer's K for the style.
-        true_k = walk.wearer.k_by_style[walk.wearer.default_style]
-        assert run.summary["step_constant_k"] == pytest.approx(true_k, rel=0.03)
+        # The step constant learnt in the 1 Hz phase is the wearer's K for the style: the walked
+        # distance after it (real-time K x A^(1/4) per step) within 2x the 3 % goal.
+        end = START + walk.scenario.duration_s
+        walked = filter_walked_distance_m(walk.uplinks, run.step_constant_before, START + 120, end)
+        assert walked == pytest.approx(walk.truth.walked_distance_m(START + 120, end), rel=0.06)
         assert run.summary["gyro_bias_deg_s"] == pytest.approx(
             walk.wearer.gyro_bias0_deg_s, abs=0.05
         )
@@ -109,12 +111,7 @@ def test_smoothed_thesis_track_is_accurate(thesis_walks: list[SimulatedWalk]) ->
 
 # --- the baselines themselves, on hand-made uplinks -----------------------------------------
 
-from fusion.baselines import (  # noqa: E402
-    CIRCLE95_PER_SIGMA,
-    expand_steps,
-    filter_walked_distance_m,
-    track_length_m,
-)
+from fusion.baselines import CIRCLE95_PER_SIGMA, expand_steps, track_length_m  # noqa: E402
 from fusion.uplink import Fix, Segment, Uplink  # noqa: E402
 
 
@@ -134,16 +131,24 @@ def _hand_made() -> list[Uplink]:
 
 
 def test_expand_steps_spreads_steps_and_heading_evenly() -> None:
-    steps = expand_steps(_hand_made())
-    assert len(steps.time_s) == 14
+    uplinks = _hand_made()
+    uplinks[2] = Uplink(t0=START + 7, segments=(Segment(0, 3.0, 0.0, -12.5),))
+    steps = expand_steps(uplinks)
+    assert len(steps.time_s) == 15
     assert np.allclose(steps.time_s[:4] - START, [0.5, 1.0, 1.5, 2.0])
-    assert np.allclose(steps.time_s[4:] - START, 2.0 + 0.5 * np.arange(1, 11))
-    assert np.allclose(steps.dheading_deg, [0.0] * 4 + [9.0] * 10)
+    assert np.allclose(steps.time_s[4:14] - START, 2.0 + 0.5 * np.arange(1, 11))
+    assert np.allclose(steps.dheading_deg, [0.0] * 4 + [9.0] * 10 + [-12.5])
+    # A segment without steps still turns (the badge cuts turns into ~15 deg segments, some of
+    # them between two step detections).
+    assert steps.time_s[14] - START == 10.0 and not steps.is_step[14]
+    assert steps.amplitude_ms2[14] == 0.0 and steps.is_step[:14].all()
 
 
 def test_open_loop_pdr_starts_at_the_first_fix_with_a_course() -> None:
     track = open_loop_pdr(_hand_made(), FRAME, k=0.5)
-    assert len(track) == 10  # the steps after the fix at START + 2 (the first had no course)
+    assert len(track) == 11  # the steps after the fix at START + 2 (the first had no course)
+    assert np.array_equal(track.north_m[-1:], track.north_m[-2:-1])  # standing: no motion
+    track = track.take(slice(0, 10))
     north, east = FRAME.to_ned(*FRAME.to_geodetic(12.0, 20.0))
     # 10 steps of 0.5 * 16^(1/4) = 1 m, turning 9 deg per step (mid-step heading 4.5 + 9 i deg).
     headings = np.radians(4.5 + 9.0 * np.arange(10))
@@ -178,3 +183,29 @@ def test_walked_distance_figures() -> None:
     )
     assert track_length_m(points, START + 0.5, START + 3.0) == pytest.approx(10.0)
     assert track_length_m(points, START + 3.0, START + 9.0) == 0.0
+
+
+def test_noise_free_walk_is_reproduced_by_dead_reckoning_with_the_true_k() -> None:
+    """Simulator and protocol semantics agree: without sensor errors, PDR from the uplinks with
+    the wearer's true K and no bias ends with the true heading and follows the true walk. What
+    remains is protocol v1's own loss: a segment spreads its heading increment evenly over its
+    steps, so the segment in which a turn starts bends the track early (~1-2 m per 90 deg
+    turn)."""
+    from fusion.simulator import SensorModel
+
+    quiet = SensorModel(
+        gyro_bias_min_deg_s=0.0, gyro_bias_max_deg_s=0.0, gyro_bias_drift_deg_s_per_sqrt_s=0.0,
+        gyro_arw_deg_per_sqrt_s=0.0, sway_sigma_deg=0.0, step_length_sigma=0.0,
+        amplitude_variation_sigma=0.0, amplitude_noise_sigma=0.0, step_period_sigma=0.0,
+        missed_step_rate=0.0, extra_step_rate=0.0, hacc_min_m=0.5, hacc_max_m=0.5,
+        course_sigma_deg=0.0, outlier_rate=0.0, fix_failure_rate=0.0,
+    )
+    for style in ("short", "long"):
+        scenario = dataclasses.replace(thesis_scenario(style), sensors=quiet)
+        walk = simulate(scenario, 0, start_time_s=START, frame=FRAME)
+        track = open_loop_pdr(walk.uplinks, FRAME, k=walk.wearer.k_by_style[style])
+        error = _errors(walk, track)
+        assert len(track) > 700
+        true_heading = walk.truth.heading_rad[-1]
+        assert abs((track.heading_rad[-1] - true_heading + np.pi) % (2 * np.pi) - np.pi) < 0.005
+        assert float(error.max()) < 5.0
