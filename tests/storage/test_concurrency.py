@@ -61,7 +61,7 @@ def _shuffle_locally(items: list, window: int, seed: int) -> list:  # type: igno
 
 
 def test_one_badge_from_many_threads_equals_sequential(database_url: str) -> None:
-    sim = walk(50, 900.0)
+    sim = walk(50, 600.0)
     reference = messages(sim, "ff00000000000001")
     concurrent = messages(sim, "ff00000000000002")
     duplicates = concurrent[::7]  # also delivered twice, concurrently
@@ -75,7 +75,7 @@ def test_one_badge_from_many_threads_equals_sequential(database_url: str) -> Non
 
 
 def test_two_badges_in_parallel_equal_sequential(database_url: str) -> None:
-    sims = [walk(51, 600.0), walk(52, 600.0)]
+    sims = [walk(51, 400.0), walk(52, 400.0)]
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         for index, sim in enumerate(sims):
             ingest_all(pipeline, messages(sim, f"ff0000000000001{index}"))

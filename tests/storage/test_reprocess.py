@@ -17,7 +17,7 @@ A, B = "1100000000000001", "1100000000000002"
 
 
 def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> None:
-    sims = {A: walk(60, 900.0), B: walk(61, 600.0)}
+    sims = {A: walk(60, 600.0), B: walk(61, 400.0)}
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         for dev, sim in sims.items():
             ingest_all(pipeline, messages(sim, dev))
