@@ -18,6 +18,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -99,7 +100,7 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
 
     def dependency(
-        request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)
+        request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
     ) -> Principal:
         principal = authenticate(request.app.state.session_factory, token_from_request(request, credentials))
         if principal.role not in allowed:
@@ -133,7 +134,9 @@ def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = T
     except HTTPException as error:
         raise WebSocketException(code=status.WS_1008_POLICY_VIOLATION, reason=str(error.detail)) from None
     if principal.role not in allowed:
-        raise WebSocketException(code=status.WS_1008_POLICY_VIOLATION, reason=f"role {principal.role!r} may not do this")
+        raise WebSocketException(
+            code=status.WS_1008_POLICY_VIOLATION, reason=f"role {principal.role!r} may not do this"
+        )
     return principal
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator
-from typing import Protocol
+from typing import Any, Protocol
 from xml.sax.saxutils import escape
 
 import numpy as np
@@ -40,11 +40,18 @@ FILE_SUFFIXES = {"geojson": "geojson", "gpx": "gpx", "csv": "csv"}
 
 
 class TrackColumns(Protocol):
-    time_s: npt.NDArray[np.float64]
-    lat_deg: npt.NDArray[np.float64]
-    lon_deg: npt.NDArray[np.float64]
-    heading_deg: npt.NDArray[np.floating]
-    accuracy_m: npt.NDArray[np.floating]
+    """What the writers read: equal-length arrays (``app.chunks.TrackArrays`` is one)."""
+
+    @property
+    def time_s(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def lat_deg(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def lon_deg(self) -> npt.NDArray[np.float64]: ...
+    @property
+    def heading_deg(self) -> npt.NDArray[Any]: ...
+    @property
+    def accuracy_m(self) -> npt.NDArray[Any]: ...
 
 
 def rfc3339_ms(time_s: npt.NDArray[np.float64]) -> list[str]:

@@ -26,7 +26,9 @@ def register(subparsers: Any) -> None:
 
     create = commands.add_parser("create", help="create a key and print its secret (shown once)")
     create.add_argument("--role", required=True, choices=ROLES)
-    create.add_argument("--facility", metavar="NAME", help="facility name (default: the default facility; not for operator)")
+    create.add_argument(
+        "--facility", metavar="NAME", help="facility name (default: the default facility; not for operator)"
+    )
     create.add_argument("--name", required=True, help="what the key is for, e.g. 'dashboard'")
     create.add_argument("--quiet", action="store_true", help="print only the secret")
     create.set_defaults(handler=_cmd_create)
@@ -62,7 +64,9 @@ def _fail(message: str, err: TextIO) -> int:
     return 2
 
 
-def _cmd_create(args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
+def _cmd_create(
+    args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr
+) -> int:
     with _session(settings) as session:
         facility_id: int | None = None
         if args.role == "operator":
@@ -88,7 +92,9 @@ def _cmd_create(args: argparse.Namespace, settings: Settings, out: TextIO = sys.
     return 0
 
 
-def _cmd_list(args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
+def _cmd_list(
+    args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr
+) -> int:
     with _session(settings) as session:
         names = dict(session.execute(select(Facility.id, Facility.name)).all())
         if args.facility is not None:
@@ -106,12 +112,15 @@ def _cmd_list(args: argparse.Namespace, settings: Settings, out: TextIO = sys.st
             state = "revoked" if key.revoked_at is not None else "active"
             last_used = key.last_used_at.strftime("%Y-%m-%dT%H:%M:%SZ") if key.last_used_at else "never"
             out.write(
-                f"{key.id:>5}  {key.role:<8}  {facility_name:<20}  {key.prefix:<12}  {state:<8}  {last_used:<20}  {key.name}\n"
+                f"{key.id:>5}  {key.role:<8}  {facility_name:<20}  {key.prefix:<12}  {state:<8}  "
+                f"{last_used:<20}  {key.name}\n"
             )
     return 0
 
 
-def _cmd_revoke(args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr) -> int:
+def _cmd_revoke(
+    args: argparse.Namespace, settings: Settings, out: TextIO = sys.stdout, err: TextIO = sys.stderr
+) -> int:
     with _session(settings) as session:
         key = session.get(ApiKey, args.key_id)
         if key is None:

@@ -10,14 +10,13 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-
 from typing import Any
 
 from fastapi import APIRouter, FastAPI
 from fastapi.dependencies.models import Dependant
 from fastapi.openapi.utils import get_openapi
-from fastapi.routing import APIRoute
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.db.engine import make_engine, make_session_factory
@@ -130,7 +129,7 @@ def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
         roles = _route_roles(route.dependant)
         if roles is None:
             return
-        for method in route.methods:
+        for method in route.methods or ():
             operation = schema.get("paths", {}).get(path, {}).get(method.lower())
             if operation is not None:
                 operation["x-roles"] = list(roles)

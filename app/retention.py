@@ -52,7 +52,7 @@ def _batched(session_factory: sessionmaker[Session], statement_for_batch, batch_
         with session_factory() as session:
             result = session.execute(statement_for_batch(batch_rows))
             session.commit()
-        count = int(result.rowcount or 0)
+        count = int(getattr(result, "rowcount", 0) or 0)  # DML results are CursorResults
         deleted += count
         if count < batch_rows:
             return deleted
@@ -108,7 +108,7 @@ def _purge_facility(
             .execution_options(synchronize_session=False)
         )
         session.commit()
-        report.positions_cleared += int(result.rowcount or 0)
+        report.positions_cleared += int(getattr(result, "rowcount", 0) or 0)
 
 
 def _drop_partitions(session_factory: sessionmaker[Session], before: datetime, report: PurgeReport) -> None:

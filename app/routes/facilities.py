@@ -102,7 +102,9 @@ class FacilityUpdate(BaseModel):
     accuracy_target_m: float | None = Field(default=None, gt=0.0, le=10_000.0)
     offline_timeout_s: int | None = Field(default=None, ge=1, le=30 * 86400)
     retention_days: int | None = Field(default=None, ge=1, le=36500)
-    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] | None = Field(default=None, max_length=1000)
+    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] | None = Field(
+        default=None, max_length=1000
+    )
 
     @field_validator("timezone")
     @classmethod

@@ -6,12 +6,12 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Query, status
+from fastapi import APIRouter, Depends, HTTPException, Path, status
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
-from app.db.models import ApiKey
+from app.db.models import ApiKey, Facility
 from app.keys import InvalidKeyRequest, create_key, list_keys, revoke_key
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, Text, error_responses, get_session
 from app.routes.timeutil import as_utc
@@ -54,7 +54,8 @@ class KeyCreate(BaseModel):
     name: Text = Field(min_length=1, max_length=200, pattern=r"\S", examples=["dashboard"])
     role: Literal["operator", "admin", "manager", "ingest"] = Field(examples=["manager"])
     facility_id: int | None = Field(
-        default=None, ge=1, le=2**31 - 1, description="operators: the key's facility (admins: their own, may be omitted)"
+        default=None, ge=1, le=2**31 - 1,
+        description="operators: the key's facility (admins: their own, may be omitted)",
     )
 
 
@@ -106,12 +107,13 @@ def post_key(
         if body.role == "operator":
             raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail="admins may not create operator keys")
         facility_id = facility_scope(principal, body.facility_id)  # another facility -> 404
+    if facility_id is not None and session.get(Facility, facility_id) is None:
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="facility not found")
     try:
         created = create_key(session, role=body.role, facility_id=facility_id, name=body.name.strip())
     except InvalidKeyRequest as error:
         session.rollback()
-        code = status.HTTP_404_NOT_FOUND if "does not exist" in str(error) else status.HTTP_400_BAD_REQUEST
-        raise HTTPException(status_code=code, detail=str(error)) from None
+        raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail=str(error)) from None
     session.commit()
     return KeyCreated(**key_out(created.key).model_dump(), token=created.token)
 

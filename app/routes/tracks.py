@@ -18,8 +18,8 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.audit import record_access
-from app.chunks import TrackArrays
 from app.auth import Principal, require_role
+from app.chunks import TrackArrays
 from app.db.models import Facility
 from app.export import FILE_SUFFIXES, MEDIA_TYPES, TrackColumns, csv_stream, geojson_stream, gpx_stream
 from app.facilities import facility_frame
@@ -138,7 +138,10 @@ TRACK_EXAMPLE = {
                 "application/gpx+xml": {"schema": {"type": "string"}},
                 "text/csv": {
                     "schema": {"type": "string"},
-                    "example": "time,lat,lon,accuracy_m,heading_deg\n2026-12-11T08:00:00.500Z,-23.5614000,-46.6559000,3.20,87.25\n",
+                    "example": (
+                        "time,lat,lon,accuracy_m,heading_deg\n"
+                        "2026-12-11T08:00:00.500Z,-23.5614000,-46.6559000,3.20,87.25\n"
+                    ),
                 },
             },
         },

@@ -66,7 +66,10 @@ def list_uplinks(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> UplinkPage:
     query = (
-        select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id).order_by(Uplink.id.desc()).limit(limit + 1)
+        select(Uplink, Badge.dev_eui)
+        .join(Badge, Badge.id == Uplink.badge_id)
+        .order_by(Uplink.id.desc())
+        .limit(limit + 1)
     )
     scope = facility_scope(principal, facility)
     if scope is not None:

@@ -167,7 +167,8 @@ def _seed(app: Any, settings: Settings, base_url: str, database_url: str, backen
     for letter, application, origin in (("a", "app-a", ORIGIN_A), ("b", "app-b", ORIGIN_B)):
         for index, dev_eui in enumerate(deployment.badges[letter]):
             seed = (1 if letter == "a" else 11) + index
-            for message in simulated_messages(dev_eui, application, origin, seed=seed, start_time_s=deployment.walk_start_s):
+            messages = simulated_messages(dev_eui, application, origin, seed=seed, start_time_s=deployment.walk_start_s)
+            for message in messages:
                 outcome = pipeline.ingest(message)
                 assert outcome.status == "processed", (outcome.status, outcome.error)
         broken = pipeline.ingest(broken_message(deployment.badges[letter][0], application, datetime.now(UTC)))

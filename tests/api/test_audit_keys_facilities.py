@@ -25,8 +25,8 @@ def test_track_and_position_reads_are_audited(api: Deployment) -> None:
     end = start + timedelta(hours=1)
     key_id = api.key_ids["manager_a"]
     with api.client("manager_a") as client:
-        assert client.get(f"/api/v1/badges/{dev_eui.upper()}/track",
-                          params={"start": start.isoformat(), "end": end.isoformat(), "format": "csv"}).status_code == 200
+        track_params = {"start": start.isoformat(), "end": end.isoformat(), "format": "csv"}
+        assert client.get(f"/api/v1/badges/{dev_eui.upper()}/track", params=track_params).status_code == 200
         assert client.get("/api/v1/positions", params={"bbox": "-47,-24,-46,-23"}).status_code == 200
     with api.client("admin_a") as client:
         entries = client.get("/api/v1/audit", params={"key": key_id}).json()["items"]
@@ -129,7 +129,8 @@ def test_bootstrap_keys_are_idempotent_and_rotate(api: Deployment) -> None:
     finally:
         # Put the session's admin token back for the other tests.
         with live_server(create_app(make_settings(api.database_url))) as base_url:
-            assert httpx.get(f"{base_url}/api/v1/keys", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}).status_code == 200
+            restored = httpx.get(f"{base_url}/api/v1/keys", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
+            assert restored.status_code == 200
 
 
 def _cli(api: Deployment, *args: str) -> subprocess.CompletedProcess[str]:
@@ -175,13 +176,14 @@ def test_facility_crud(api: Deployment) -> None:
         facility = created.json()
         assert facility["origin"] == {"lat": 10.5, "lon": -20.25} and facility["applications"] == ["crud-app"]
         facility_id = facility["id"]
-        changed = operator.put(f"/api/v1/facilities/{facility_id}",
-                               json={"name": "crud-renamed", "retention_days": 45, "applications": ["crud-2", "crud-3"]})
+        changes = {"name": "crud-renamed", "retention_days": 45, "applications": ["crud-2", "crud-3"]}
+        changed = operator.put(f"/api/v1/facilities/{facility_id}", json=changes)
         assert changed.status_code == 200
         got = operator.get(f"/api/v1/facilities/{facility_id}").json()
         assert got["name"] == "crud-renamed" and got["retention_days"] == 45
         assert got["applications"] == ["crud-2", "crud-3"] and got["timezone"] == "Europe/Lisbon"
-        assert operator.put(f"/api/v1/facilities/{facility_id}", json={"origin": {"lat": 1, "lon": 2}}).status_code == 200
+        moved = operator.put(f"/api/v1/facilities/{facility_id}", json={"origin": {"lat": 1, "lon": 2}})
+        assert moved.status_code == 200  # no badge has filter state here, so the origin may move
         assert operator.delete(f"/api/v1/facilities/{facility_id}").status_code == 204
         assert operator.get(f"/api/v1/facilities/{facility_id}").status_code == 404
         # Its application ids are free again.

@@ -111,6 +111,7 @@ def test_facility_b_keys_are_authenticated_too(api: Deployment) -> None:
 
 
 def test_basic_scheme_and_malformed_header_are_401(api: Deployment) -> None:
-    for header in (f"Basic {api.tokens['operator']}", "Bearer", api.tokens["operator"], f"Token {api.tokens['operator']}"):
+    token = api.tokens["operator"]
+    for header in (f"Basic {token}", "Bearer", token, f"Token {token}"):
         response = httpx.get(f"{api.base_url}/api/v1/badges", headers={"Authorization": header})
         assert response.status_code == 401, header

@@ -53,7 +53,7 @@ def test_objects_of_the_other_facility_are_404_on_every_operation(api: Deploymen
             objects = _objects_of(api, other)
             unknown = [name for name in names if name not in objects]
             assert not unknown, f"{method} {path}: add its path parameters {unknown} to this matrix"
-            url = re.sub(r"\{(\w+)\}", lambda m: objects[m.group(1)], path)
+            url = re.sub(r"\{(\w+)\}", lambda m, objects=objects: objects[m.group(1)], path)
             for who in FACILITY_KEYS[own]:
                 role = who.split("_")[0]
                 if role not in operation["x-roles"]:
@@ -113,7 +113,8 @@ def test_operator_sees_both_facilities_and_can_narrow(api: Deployment) -> None:
     with api.client("operator") as client:
         every = {badge["dev_eui"] for badge in client.get("/api/v1/badges").json()}
         assert set(api.badges["a"]) | set(api.badges["b"]) <= every
-        only_b = {badge["dev_eui"] for badge in client.get("/api/v1/badges", params={"facility": api.facility_b}).json()}
+        listed_b = client.get("/api/v1/badges", params={"facility": api.facility_b}).json()
+        only_b = {badge["dev_eui"] for badge in listed_b}
         assert only_b == set(api.badges["b"])
         track = client.get(f"/api/v1/badges/{api.badges['b'][0]}/track")
         assert track.status_code == 200 and track.json()["features"]

@@ -18,7 +18,7 @@ from app.db.models import Badge, Facility, TrackChunk, Uplink
 from app.main import create_app
 from app.pipeline import Pipeline
 from app.retention import RetentionJob, purge_expired
-from tests.api.conftest import ORIGIN_A, OPERATOR_TOKEN, make_settings, simulated_messages
+from tests.api.conftest import OPERATOR_TOKEN, ORIGIN_A, make_settings, simulated_messages
 from tests.live_server import live_server
 
 DAY_S = 86400

@@ -21,7 +21,12 @@ from hypothesis import HealthCheck, given, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from tests.api.conftest import (
-    ADMIN_TOKEN, OPERATOR_TOKEN, ORIGIN_A, _database, make_settings, simulated_messages,
+    ADMIN_TOKEN,
+    OPERATOR_TOKEN,
+    ORIGIN_A,
+    _database,
+    make_settings,
+    simulated_messages,
 )
 from tests.conftest import BACKENDS
 from tests.live_server import live_server

@@ -223,13 +223,18 @@ def long_track(api: Deployment) -> tuple[str, datetime, datetime]:
     with api.app.state.session_factory() as session:
         seeded = session.scalars(select(Badge.id).where(Badge.dev_eui == LONG_BADGE)).first() is not None
     if not seeded:
-        for message in simulated_messages(LONG_BADGE, "app-a", ORIGIN_A, seed=5, start_time_s=start_s, duration_s=LONG_WALK_S):
+        messages = simulated_messages(
+            LONG_BADGE, "app-a", ORIGIN_A, seed=5, start_time_s=start_s, duration_s=LONG_WALK_S
+        )
+        for message in messages:
             assert api.app.state.pipeline.ingest(message).status == "processed"
     start = datetime.fromtimestamp(start_s - 60, UTC)
     return LONG_BADGE, start, start + timedelta(hours=6)
 
 
-def test_long_track_streams_in_pieces_and_is_complete(api: Deployment, long_track: tuple[str, datetime, datetime]) -> None:
+def test_long_track_streams_in_pieces_and_is_complete(
+    api: Deployment, long_track: tuple[str, datetime, datetime]
+) -> None:
     dev_eui, start, end = long_track
     stored = stored_track(api, dev_eui, start, end)
     assert len(stored) > 5000
