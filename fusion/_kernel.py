@@ -1,8 +1,8 @@
 """Compiled EKF kernel: the FUSION.md model in closed form, for one or many badges.
 
-Python (``fusion.ekf``) packs uplinks into flat arrays (``fusion._pack``) and calls ``run`` once
-per uplink (real time), once per badge history (replay, smoothing) or once for a whole fleet
-(batch replay). Everything per step happens here, with no allocation: the sparse Jacobian
+Python (``fusion.ekf``) packs uplinks into arrays (``fusion._pack``) and calls ``run`` once per
+badge history (replay, smoothing) or once for a whole fleet (batch replay), and ``run_one`` once
+per uplink (real time). Everything per step happens here, with no allocation: the sparse Jacobian
 F = I + E (E has only the entries dN/dpsi, dE/dpsi, dN/ddK, dE/ddK, dpsi/db_z) is applied to P by
 row and column operations instead of dense 5x5 products, and P is kept exactly symmetric
 (upper triangle computed, mirrored) so a checkpoint of its upper triangle restores bit-exactly.
