@@ -37,7 +37,6 @@ from fusion.config import FilterConfig  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import (  # noqa: E402
     STYLE_NAMES,
-    Scenario,
     SimulatedWalk,
     shift_scenario,
     simulate,

@@ -473,7 +473,7 @@ def _ceil_tick(t_s: float) -> int:
 
 
 def _detected_steps(
-    walk: _TrueWalk, wearer: Wearer, scenario: Scenario, rng: Generator
+    walk: _TrueWalk, scenario: Scenario, rng: Generator
 ) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """Ticks and measured amplitudes of the steps the badge detects (missed and extra steps)."""
     s = scenario.sensors
@@ -616,7 +616,7 @@ def simulate(
     wearer = _draw_wearer(scenario, seed, rng)
     walk = _walk_truth(scenario, wearer, rng)
     n_ticks = int(math.ceil(scenario.duration_s - 1e-9)) * TICKS_PER_S  # ends on a whole second
-    step_ticks, amplitudes = _detected_steps(walk, wearer, scenario, rng)
+    step_ticks, amplitudes = _detected_steps(walk, scenario, rng)
     theta = _gyro_angle(walk, wearer, scenario, n_ticks, rng)
 
     truth = Truth(
