@@ -89,15 +89,12 @@ def main() -> int:
         for uplink in one:
             oracle.process(uplink, FRAME)
 
-    filterpy_s = best_of(5, run_filterpy)
 
     # Ours, one badge, real time.
     def run_realtime() -> None:
         flt = BadgeFilter()
         for uplink in one:
             flt.process(uplink, FRAME)
-
-    realtime_s = best_of(10, run_realtime)
 
     # Ours, one badge, replay.
     replayed = BadgeFilter()
@@ -107,7 +104,13 @@ def main() -> int:
         replayed = BadgeFilter()
         replayed.process_many(one, FRAME)
 
-    replay_s = best_of(20, run_replay)
+    # Interleaved rounds, best of each: load bursts on a shared machine then hit all three alike
+    # instead of biasing one ratio.
+    filterpy_s = realtime_s = replay_s = float("inf")
+    for _ in range(7):
+        filterpy_s = min(filterpy_s, best_of(1, run_filterpy))
+        realtime_s = min(realtime_s, best_of(3, run_realtime))
+        replay_s = min(replay_s, best_of(5, run_replay))
     dx = float(np.max(np.abs(replayed.x[[0, 1, 3, 4]] - oracle.points[-1][1][[0, 1, 3, 4]])))
     dp = float(np.max(np.abs(replayed.P - oracle.points[-1][2])))
 
