@@ -20,8 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -35,14 +35,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.db.migrate import upgrade  # noqa: E402
 from app.db.models import Badge  # noqa: E402
-from app.main import create_app  # noqa: E402
+from app.main import (
+    bootstrap,  # noqa: E402
+    create_app,  # noqa: E402
+)
 from app.settings import Settings  # noqa: E402
 from app.tracks import read_track  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import fleet_scenario, simulate  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
 from ingest.messages import NetworkUplink  # noqa: E402
-from app.main import bootstrap  # noqa: E402
 from tests.live_server import free_port  # noqa: E402
 
 ORIGIN = (-23.5614, -46.6559)

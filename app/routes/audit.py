@@ -14,7 +14,7 @@ from app.auth import Principal, facility_scope, require_role
 from app.db.models import AuditEntry
 from app.routes.badges import DEV_EUI_PATTERN
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
-from app.routes.timeutil import as_utc
+from app.routes.timeutil import QueryTime, as_utc
 
 router = APIRouter(tags=["audit"], responses=AUTH_ERRORS)
 
@@ -50,7 +50,7 @@ def list_audit(
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN)] = None,
     action: Annotated[Literal["track", "positions"] | None, Query(description="what was read")] = None,
     key: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="only reads by this key")] = None,
-    since: Annotated[datetime | None, Query()] = None,
+    since: Annotated[QueryTime | None, Query()] = None,
     facility: FacilityFilter = None,
     cursor: Annotated[int | None, Query(ge=0, le=2**62)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,

@@ -12,7 +12,13 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge
-from app.routes.deps import AUTH_ERRORS, FacilityFilter, Text, error_responses, get_session
+from app.routes.deps import (
+    AUTH_ERRORS,
+    FacilityFilter,
+    Text,
+    error_responses,
+    get_session,
+)
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)

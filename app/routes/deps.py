@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import unicodedata
 from collections.abc import Iterator
 from typing import Annotated, Any
-
-import unicodedata
 
 from fastapi import Query, Request
 from pydantic import AfterValidator, BaseModel, Field

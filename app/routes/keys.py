@@ -13,7 +13,13 @@ from sqlalchemy.orm import Session
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import ApiKey, Facility
 from app.keys import InvalidKeyRequest, create_key, list_keys, revoke_key
-from app.routes.deps import AUTH_ERRORS, FacilityFilter, Text, error_responses, get_session
+from app.routes.deps import (
+    AUTH_ERRORS,
+    FacilityFilter,
+    Text,
+    error_responses,
+    get_session,
+)
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["keys"], responses=AUTH_ERRORS)

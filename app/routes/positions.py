@@ -10,11 +10,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
 from app.audit import record_access
-from app.tracks import positions_at
 from app.auth import Principal, facility_scope, require_role
 from app.routes.badges import READERS
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
-from app.routes.timeutil import as_utc, bad_request
+from app.routes.timeutil import QueryTime, as_utc, bad_request
+from app.tracks import positions_at
 
 router = APIRouter(tags=["positions"], responses=AUTH_ERRORS)
 
@@ -73,7 +73,7 @@ def get_positions(
     bbox: Annotated[
         str | None, Query(description="min_lon,min_lat,max_lon,max_lat", examples=["-46.66,-23.57,-46.65,-23.56"])
     ] = None,
-    at: Annotated[datetime | None, Query(description="RFC 3339 instant; default: latest")] = None,
+    at: Annotated[QueryTime | None, Query(description="RFC 3339 instant; default: latest")] = None,
     facility: FacilityFilter = None,
 ) -> PositionsOut:
     box = parse_bbox(bbox)

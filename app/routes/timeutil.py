@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime, timedelta
+from typing import Annotated
 
 from fastapi import HTTPException, status
+from pydantic import AfterValidator
 
 
 def as_utc(value: datetime | None) -> datetime | None:
@@ -14,6 +16,27 @@ def as_utc(value: datetime | None) -> datetime | None:
     if value.tzinfo is None:
         return value.replace(tzinfo=UTC)
     return value.astimezone(UTC)
+
+
+# Badge clocks are Unix seconds (uint32 in the protocol): nothing exists before 1970, and a bound
+# far ahead keeps every derived time (start = end - 24 h, at - timeout) inside datetime's range.
+EARLIEST = datetime(1970, 1, 1, tzinfo=UTC)
+LATEST = datetime(2200, 1, 1, tzinfo=UTC)
+
+
+def _query_time(value: datetime) -> datetime:
+    try:
+        utc = as_utc(value)
+    except OverflowError:  # e.g. 0001-01-01T00:00+14:00 has no UTC representation
+        raise ValueError("time out of range") from None
+    assert utc is not None
+    if not EARLIEST <= utc < LATEST:
+        raise ValueError("time must be between 1970-01-01 and 2200-01-01 (UTC)")
+    return utc
+
+
+# A time in a query string: RFC 3339 (no offset = UTC), returned aware in UTC, 1970 to 2200.
+QueryTime = Annotated[datetime, AfterValidator(_query_time)]
 
 
 def bad_request(detail: str) -> HTTPException:

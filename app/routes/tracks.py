@@ -21,11 +21,18 @@ from app.audit import record_access
 from app.auth import Principal, require_role
 from app.chunks import TrackArrays
 from app.db.models import Facility
-from app.export import FILE_SUFFIXES, MEDIA_TYPES, TrackColumns, csv_stream, geojson_stream, gpx_stream
+from app.export import (
+    FILE_SUFFIXES,
+    MEDIA_TYPES,
+    TrackColumns,
+    csv_stream,
+    geojson_stream,
+    gpx_stream,
+)
 from app.facilities import facility_frame
 from app.routes.badges import READERS, DevEuiPath, find_badge
 from app.routes.deps import AUTH_ERRORS, error_responses, get_session
-from app.routes.timeutil import resolve_range, rfc3339
+from app.routes.timeutil import QueryTime, resolve_range, rfc3339
 from app.tracks import iter_track, smoothed_track
 
 router = APIRouter(tags=["tracks"], responses=AUTH_ERRORS)
@@ -154,8 +161,8 @@ def get_track(
     dev_eui: DevEuiPath,
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
-    start: Annotated[datetime | None, Query(description="RFC 3339; default end - 24 h")] = None,
-    end: Annotated[datetime | None, Query(description="RFC 3339; default now")] = None,
+    start: Annotated[QueryTime | None, Query(description="RFC 3339; default end - 24 h")] = None,
+    end: Annotated[QueryTime | None, Query(description="RFC 3339; default now")] = None,
     smooth: Annotated[bool, Query(description="fixed-interval (RTS) smoothed track instead of real-time")] = False,
     format: Annotated[Literal["geojson", "gpx", "csv"], Query(description="output format")] = "geojson",
 ) -> StreamingResponse:

@@ -14,7 +14,7 @@ from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge, Uplink
 from app.routes.badges import DEV_EUI_PATTERN
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
-from app.routes.timeutil import as_utc
+from app.routes.timeutil import QueryTime, as_utc
 
 router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
 
@@ -60,7 +60,7 @@ def list_uplinks(
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
     status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
-    since: Annotated[datetime | None, Query(description="received at or after (RFC 3339)")] = None,
+    since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
     facility: FacilityFilter = None,
     cursor: Annotated[int | None, Query(ge=0, le=2**62, description="from `next_cursor`")] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
