@@ -19,7 +19,7 @@ from fastapi import (
     status,
 )
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from sqlalchemy import delete, exists, select
+from sqlalchemy import delete, exists, func, select
 from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
@@ -151,7 +151,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
             .order_by(FacilityApplication.application_id)
         )
     )
-    badge_count = len(list(session.scalars(select(Badge.id).where(Badge.facility_id == facility.id))))
+    badge_count = session.scalar(select(func.count()).select_from(Badge).where(Badge.facility_id == facility.id)) or 0
     origin = None
     if facility.origin_lat is not None and facility.origin_lon is not None:
         origin = Origin(lat=facility.origin_lat, lon=facility.origin_lon)
