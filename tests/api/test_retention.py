@@ -123,3 +123,46 @@ def test_retention_job_runs_periodically_and_stops(database_url: str) -> None:
     time.sleep(0.5)
     assert job.runs == runs  # stopped
     engine.dispose()
+
+
+def test_purge_runs_alongside_ingestion(database_url: str) -> None:
+    """Small batches interleave with the ingest writer: neither fails (no SQLITE_BUSY, no deadlock)."""
+    import threading
+
+    settings = make_settings(database_url)
+    engine = make_engine(database_url)
+    session_factory = make_session_factory(engine)
+    pipeline = Pipeline(session_factory, settings)
+    with session_factory() as session:
+        from app.facilities import ensure_default_facility
+
+        ensure_default_facility(session, settings)
+        session.commit()
+    now_s = int(time.time())
+    for index in range(3):
+        _ingest_walk(pipeline, f"e00000000000000{index}", "app-x", now_s - 120 * DAY_S + index * 3600, seed=50 + index)
+    errors: list[BaseException] = []
+    reports = []
+
+    def purge() -> None:
+        try:
+            reports.append(purge_expired(session_factory, settings, batch_rows=3))
+        except BaseException as error:  # noqa: BLE001 - reported below
+            errors.append(error)
+
+    worker = threading.Thread(target=purge)
+    worker.start()
+    fresh = simulated_messages(
+        "e0000000000000ff", "app-x", ORIGIN_A, seed=59, start_time_s=now_s - 3600, duration_s=600.0
+    )
+    statuses = [pipeline.ingest(message).status for message in fresh]
+    worker.join(timeout=120)
+    assert not worker.is_alive() and errors == []
+    assert set(statuses) == {"processed"}
+    # SQLite deletes rows in batches; PostgreSQL drops the old day's partitions (DROP takes a
+    # lock on the parent table that the concurrent ingest waits out).
+    assert reports[0].uplinks > 0 or reports[0].partitions_dropped
+    for index in range(3):
+        assert _counts(session_factory, f"e00000000000000{index}") == (0, 0)
+    assert _counts(session_factory, "e0000000000000ff")[0] == len(fresh)
+    engine.dispose()
