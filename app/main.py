@@ -17,6 +17,7 @@ from fastapi.dependencies.models import Dependant
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from sqlalchemy.exc import IntegrityError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.db.engine import make_engine, make_session_factory
@@ -35,7 +36,7 @@ OPENAPI_TAGS = [
     {"name": "tracks", "description": "Fused tracks as GeoJSON, GPX 1.1 or CSV (streamed)."},
     {"name": "positions", "description": "Where every badge was at an instant."},
     {"name": "uplinks", "description": "The raw uplink archive and decode errors."},
-    {"name": "facilities", "description": "Facilities (tenants); operator only."},
+    {"name": "facilities", "description": "Facilities (tenants): operators manage them, members read their own."},
     {"name": "keys", "description": "API keys of a facility (admin) or of the deployment (operator)."},
     {"name": "audit", "description": "Who read whose location, and when."},
     {"name": "ingest", "description": "Network-server webhooks."},
@@ -43,7 +44,19 @@ OPENAPI_TAGS = [
 
 
 def bootstrap(app: FastAPI) -> None:
-    """Default facility and bootstrap keys; idempotent, so every restart may run it."""
+    """Default facility and bootstrap keys; idempotent, so every restart may run it.
+
+    Two processes starting at once (several workers) may both insert the same bootstrap key;
+    the loser's unique violation is retried once, and then finds the winner's row.
+    """
+    try:
+        _bootstrap_once(app)
+    except IntegrityError:
+        log.info("bootstrap raced another process; retrying")
+        _bootstrap_once(app)
+
+
+def _bootstrap_once(app: FastAPI) -> None:
     settings: Settings = app.state.settings
     with app.state.session_factory() as session:
         facility = ensure_default_facility(session, settings)
