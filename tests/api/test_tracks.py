@@ -14,11 +14,13 @@ import math
 import re
 import xml.etree.ElementTree as ET
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+import xmlschema
 from sqlalchemy import select
 
 from app.db.models import Badge
@@ -27,6 +29,7 @@ from app.tracks import read_track
 from tests.api.conftest import ORIGIN_A, Deployment, simulated_messages
 
 GPX_NS = "http://www.topografix.com/GPX/1/1"
+GPX_XSD = str(Path(__file__).parent / "data" / "gpx-1.1.xsd")
 RFC3339_UTC = re.compile(r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d+)?Z$")
 
 # GPX 1.1 XSD (gpx.xsd) sequences of the elements we emit, in schema order. An element may be
@@ -164,6 +167,40 @@ def test_gpx_is_gpx_1_1_in_schema_order(api: Deployment) -> None:
         assert values["accuracy_m"] == pytest.approx(accuracy, abs=0.006)
         assert abs(angle_diff_deg(values["heading_deg"], heading)) < 0.006
         assert 0 <= values["heading_deg"] < 360
+
+
+def test_gpx_is_valid_against_the_gpx_1_1_xsd(api: Deployment) -> None:
+    """The official schema (tests/api/data/gpx-1.1.xsd), on a seeded track and on an empty one."""
+    dev_eui = api.badges["a"][1]
+    start, end = window(api)
+    with api.client("operator") as client:
+        response = client.get(f"/api/v1/badges/{dev_eui}/track", params=params(start, end, format="gpx"))
+        empty = client.get(f"/api/v1/badges/{dev_eui}/track", params=params(start - timedelta(days=2),
+                                                                           start - timedelta(days=1), format="gpx"))
+    schema = xmlschema.XMLSchema(GPX_XSD)
+    errors = [str(error)[:300] for error in schema.iter_errors(response.text)]
+    assert errors == []
+    assert schema.is_valid(empty.text)
+    # The validator is not vacuous: a misplaced element is an error.
+    broken = response.text.replace("<trk><name>", "<trk><number>x</number><name>", 1)
+    assert not schema.is_valid(broken)
+
+
+def test_gpx_segments_split_at_long_silences() -> None:
+    from app.chunks import TrackArrays
+    from app.export import GPX_SEGMENT_GAP_S, gpx_stream
+
+    time_s = np.array([0.0, 1.0, 2.0, 2.0 + GPX_SEGMENT_GAP_S + 1.0, 4.0 + GPX_SEGMENT_GAP_S])
+    chunk = TrackArrays(time_s + 1.7e9, np.full(5, -23.5), np.full(5, -46.6), np.full(5, 10.0, np.float32),
+                        np.full(5, 3.0, np.float32))
+    second = TrackArrays(np.array([1.7e9 + 10_000.0]), np.array([-23.5]), np.array([-46.6]),
+                         np.array([359.999], np.float32), np.array([2.0], np.float32))
+    text = b"".join(gpx_stream([chunk, second], name="n", description="d", created="2026-01-01T00:00:00Z"))
+    root = ET.fromstring(text)
+    segments = root.findall(f"{{{GPX_NS}}}trk/{{{GPX_NS}}}trkseg")
+    assert [len(segment) for segment in segments] == [3, 2, 1]
+    assert xmlschema.XMLSchema(GPX_XSD).is_valid(text.decode())
+    assert "<bt:heading_deg>0.00</bt:heading_deg>" in text.decode()
 
 
 def test_csv_parses_with_header_and_same_points(api: Deployment) -> None:
