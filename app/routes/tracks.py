@@ -141,7 +141,10 @@ TRACK_EXAMPLE = {
         200: {
             "description": "The track points in [start, end), oldest first.",
             "content": {
-                "application/geo+json": {"example": TRACK_EXAMPLE},
+                "application/geo+json": {
+                    "schema": {"$ref": "#/components/schemas/TrackCollection"},
+                    "example": TRACK_EXAMPLE,
+                },
                 "application/gpx+xml": {"schema": {"type": "string"}},
                 "text/csv": {
                     "schema": {"type": "string"},

@@ -42,6 +42,13 @@ FIXED = {("DELETE", "/api/v1/keys/{key_id}"): {"key_id": 999999},
          ("DELETE", "/api/v1/facilities/{facility_id}"): {"facility_id": 999999}}
 
 
+# Operations run a second time on the seeded badge, so that responses with real data (not only
+# 404s for random DevEUIs) are validated against their schemas too.
+SEEDED_BADGE = "e0000000000000e1"
+ON_SEEDED_BADGE = [("GET", "/api/v1/badges/{dev_eui}"), ("GET", "/api/v1/badges/{dev_eui}/track"),
+                   ("PUT", "/api/v1/badges/{dev_eui}")]
+
+
 @pytest.fixture(scope="module", params=BACKENDS)
 def fuzz_target(request: pytest.FixtureRequest) -> Iterator[str]:
     from app.db.migrate import upgrade
@@ -53,14 +60,14 @@ def fuzz_target(request: pytest.FixtureRequest) -> Iterator[str]:
             app = create_app(make_settings(database_url))
             with live_server(app) as base_url:
                 start_s = int(datetime.now(UTC).timestamp()) - 3600
-                for message in simulated_messages("e0000000000000e1", "app-a", ORIGIN_A, seed=41,
+                for message in simulated_messages(SEEDED_BADGE, "app-a", ORIGIN_A, seed=41,
                                                   start_time_s=start_s, duration_s=300.0):
                     app.state.pipeline.ingest(message)
                 yield base_url
 
 
-def _run_operation(operation: Any, base_url: str, token: str) -> None:
-    fixed = FIXED.get((operation.method.upper(), operation.path))
+def _run_operation(operation: Any, base_url: str, token: str, fixed: dict[str, Any] | None = None) -> None:
+    fixed = fixed or FIXED.get((operation.method.upper(), operation.path))
     strategy = operation.as_strategy(path_parameters=fixed) if fixed else operation.as_strategy()
 
     @settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, database=None,
@@ -85,5 +92,12 @@ def test_no_server_errors_or_schema_violations(fuzz_target: str) -> None:
                 _run_operation(operation, fuzz_target, token)
             except (Exception, BaseExceptionGroup) as error:  # collect all, report together  # noqa: BLE001
                 failures.append(f"{operation.method.upper()} {operation.path}: {str(error)[:1500]}")
+        for operation in operations:
+            if (operation.method.upper(), operation.path) not in ON_SEEDED_BADGE:
+                continue
+            try:
+                _run_operation(operation, fuzz_target, token, fixed={"dev_eui": SEEDED_BADGE})
+            except (Exception, BaseExceptionGroup) as error:  # noqa: BLE001
+                failures.append(f"{operation.method.upper()} {operation.path} (seeded): {str(error)[:1500]}")
     assert not failures, "\n\n".join(failures)
 
