@@ -55,6 +55,7 @@ DEFAULT_TOPICS: tuple[str, ...] = (CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION)
 _RECONNECT_MIN_DELAY_S = 1
 _RECONNECT_MAX_DELAY_S = 60
 _DB_RETRY_MAX_DELAY_S = 30.0
+_STATS_INTERVAL_S = 60.0
 _STOP = object()
 
 
@@ -415,8 +416,8 @@ def run_mqtt_service(settings: Any, options: MqttOptions, topics: Iterable[str] 
     previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         service.start()
-        while not stop.wait(1.0):
-            pass
+        while not stop.wait(_STATS_INTERVAL_S):
+            log.info("mqtt stats", extra=service.counters())
     finally:
         service.stop()
         engine.dispose()
