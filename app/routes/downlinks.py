@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.audit import record_access
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge
 from app.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
@@ -96,6 +97,7 @@ def downlink_sender(request: Request) -> DownlinkSender:
     },
 )
 def send_downlink(
+    request: Request,
     body: DownlinkRequest,
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
@@ -113,6 +115,7 @@ def send_downlink(
     except EncodeError as exc:
         raise HTTPException(422, str(exc)) from None
     route = DownlinkRoute.from_badge(badge)
+    facility_id = badge.facility_id
     session.close()  # do not hold a pooled connection while waiting on the network server
     try:
         result = sender.send(route, payload)
@@ -121,6 +124,19 @@ def send_downlink(
     except DownlinkDeliveryError as exc:
         log.warning("downlink failed", extra={"dev_eui": route.dev_eui, "reason": str(exc)})
         raise HTTPException(502, str(exc)) from None
+    # What was sent to whose badge, and by which key (an alert reaches a person).
+    record_access(
+        request.app.state.session_factory,
+        principal,
+        action="downlink",
+        facility_id=facility_id,
+        badge=result.dev_eui,
+        detail={
+            "network": result.network,
+            "payload_hex": result.payload_hex,
+            "commands": [command.model_dump() for command in body.commands],
+        },
+    )
     return DownlinkResponse(
         dev_eui=result.dev_eui, network=result.network, f_port=result.f_port, payload_hex=result.payload_hex
     )

@@ -185,6 +185,9 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
     assert response.json() == {"status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"}
     (request,) = tts.requests
     assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
+    with server.admin() as admin:
+        audit = admin.get("/api/v1/audit", params={"badge": dev_eui}).json()["items"]
+    assert [(entry["action"], entry["detail"]["payload_hex"]) for entry in audit] == [("downlink", "020401")]
     (downlink,) = request.json()["downlinks"]
     assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == bytes.fromhex("020401")
 
