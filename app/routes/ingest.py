@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
@@ -23,6 +23,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.auth import Principal, require_role
+from app.pipeline import IngestOutcome
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
@@ -46,8 +47,8 @@ IngestPrincipal = Annotated[Principal, Depends(require_role("ingest", operator=F
 class IngestResult(BaseModel):
     """What the network server gets back; it only looks at the status code."""
 
-    status: Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"] | str = Field(
-        description="processed | duplicate | decode_error | ignored | late | event"
+    status: str = Field(
+        description="processed | duplicate | decode_error | ignored | late | event", examples=["processed"]
     )
     uplink_id: int | None = Field(default=None, description="id of the stored raw uplink")
     dev_eui: str | None = Field(default=None, description="16 lower-case hex digits")
@@ -148,7 +149,7 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
     pipeline = request.app.state.pipeline
     facility_id = principal.facility_id
     try:
-        outcome = await run_in_threadpool(pipeline.ingest, message, key_facility_id=facility_id)
+        outcome: IngestOutcome = await run_in_threadpool(pipeline.ingest, message, key_facility_id=facility_id)
     except OperationalError as exc:
         # Connection refused, database restarting, lock timeout: worth a retry by the server.
         log.error("ingest failed: database unavailable", extra={"error": str(exc.orig or exc)})
@@ -159,10 +160,10 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         log.warning("ingest refused: value not storable", extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
         raise HTTPException(422, "message not storable: a field is too long or out of range") from None
     result = IngestResult(
-        status=str(outcome.status),
-        uplink_id=getattr(outcome, "uplink_id", None),
-        dev_eui=getattr(outcome, "dev_eui", None) or message.dev_eui,
-        error=getattr(outcome, "error", None),
+        status=outcome.status,
+        uplink_id=outcome.uplink_id,
+        dev_eui=outcome.dev_eui or message.dev_eui,
+        error=outcome.error,
     )
     log.debug(
         "ingested",
