@@ -8,7 +8,6 @@ import secrets
 import time
 from datetime import UTC, datetime
 
-import pytest
 
 from app.demo import chirpstack_up_body, ttn_uplink_body
 from app.downlinks import DownlinkSender
