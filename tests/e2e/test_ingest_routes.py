@@ -8,7 +8,6 @@ import secrets
 import time
 from datetime import UTC, datetime
 
-
 from app.demo import chirpstack_up_body, ttn_uplink_body
 from app.downlinks import DownlinkSender
 from app.routes.ingest import MAX_BODY_BYTES
