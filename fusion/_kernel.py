@@ -26,7 +26,8 @@ from fusion import config as C
 # Float state layout.
 FS_TIME = 0  # badge time of the state (end of the last processed uplink), s
 FS_GAP_SECONDS = 1  # total duration of detected gaps, s
-N_FS = 2
+FS_AMP_REF = 2  # reference A^(1/4) of the recent walking (step-style change), 0 = none yet
+N_FS = 3
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -39,7 +40,12 @@ IS_GAPS = 7
 IS_OVERLAPS = 8
 IS_CONSECUTIVE = 9
 IS_FIXES_SEEN = 10
-N_IS = 11
+IS_ZARU_USED = 11  # zero-angular-rate updates applied
+IS_ZARU_REJECTED = 12  # standing segments the ZARU gate rejected (turns in place)
+IS_STYLE_CHANGES = 13  # step-style changes detected
+IS_COURSES_REJECTED = 14  # courses dropped from fixes whose position passed the gate
+IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised after N)
+N_IS = 16
 
 # Fix outcome codes (fix_status).
 FIX_NOT_PROCESSED = -1
@@ -47,6 +53,7 @@ FIX_ACCEPTED = 0
 FIX_REJECTED = 1
 FIX_REINITIALISED = 2
 FIX_INITIALISED = 3
+FIX_COURSE_REJECTED = 4  # position accepted, course failed its gate (dropped)
 
 TWO_PI = 2.0 * math.pi
 
@@ -153,19 +160,21 @@ def _accumulate_jacobian(Facc, f02, f12, f04, f14, f23):
 
 
 @njit(cache=True)
-def predict_step(x, P, amp4, dt_s, omega_rad_s, heading_known, prm, record, Facc):
+def predict_step(x, P, amp4, dt_s, omega_rad_s, heading_known, prm, record, Facc, q_turn_m2=0.0):
     """One step: Weinberg length, position along the heading before the step, then heading.
 
     d = (K - dK) A^(1/4); N += d cos psi; E += d sin psi; psi += (omega - b_z) dt (FUSION.md).
     While no course was ever seen the heading is meaningless: the position then stays put and
     the step's length goes into the position variance isotropically (d^2/2 per axis, the
     covariance of a step in a uniformly random direction) instead of being linearised.
+    ``q_turn_m2``: this step's share of the segment's turn-induced position variance (per axis,
+    see ``turn_variance_per_step``).
     """
     psi = x[2]
     cos_psi = math.cos(psi)
     sin_psi = math.sin(psi)
     length = (prm[C.P_K] - x[4]) * amp4
-    q_pos = prm[C.P_Q_POS_STEP] + prm[C.P_Q_POS_S] * dt_s
+    q_pos = prm[C.P_Q_POS_STEP] + prm[C.P_Q_POS_S] * dt_s + q_turn_m2
     if heading_known:
         f02 = -length * sin_psi
         f12 = length * cos_psi
@@ -207,6 +216,80 @@ def predict_time(x, P, dt_s, omega_rad_s, prm, record, Facc):
 
 
 @njit(cache=True)
+def turn_variance_per_step(x, n_steps, amp4, dpsi_raw_rad, duration_s, prm):
+    """Per-step share of the position variance protocol v1's even spreading of a segment's
+    turn leaves unmodelled: (net turn * L)^2 / 12 per axis for a segment of length L = n d and
+    net turn dpsi_raw - b_z D (the turn's position uniform within the segment: a sharp turn at
+    fraction u of the segment moves the end sideways by L (1/2 - u) dpsi against the even
+    spread, and Var(1/2 - u) = 1/12), spread evenly over the n steps."""
+    net = dpsi_raw_rad - x[3] * duration_s
+    length = (prm[C.P_K] - x[4]) * amp4
+    return prm[C.P_TURN_SCALE] * net * net * n_steps * length * length / 12.0
+
+
+@njit(cache=True)
+def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
+    """Zero-angular-rate update at the end of a standing segment of duration D.
+
+    A standing wearer's raw gyro integral is b_z D plus the body's rotation in place, so
+    z = dpsi_raw is a measurement of b_z with H = [0, 0, 0, D, 0] and R = sigma_rot^2 + the
+    config's own heading noise over D. The chi-square gate (1 dof) rejects segments in which the
+    wearer turned in place (counted, state unchanged). Heading follows through P's psi-b_z
+    cross term (the propagation over the segment used the old b_z). Joseph form, like the fix
+    update. Returns whether the update was applied.
+    """
+    h = duration_s
+    y = dpsi_raw_rad - x[3] * h
+    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h
+    s = h * h * P[3, 3] + r
+    if not y * y <= prm[C.P_ZARU_GATE] * s:  # NIS = y^2 / s; also catches NaN
+        state[IS_ZARU_REJECTED] += 1
+        return False
+    state[IS_ZARU_USED] += 1
+    gain = np.empty(5)
+    for i in range(5):
+        gain[i] = P[i, 3] * h / s
+        x[i] += gain[i] * y
+    x[2] = wrap_2pi(x[2])
+    # (I - K H) P (I - K H)^T + K r K^T with (K H)[i, j] = K_i h [j == 3].
+    AP = np.empty((5, 5))
+    for i in range(5):
+        for j in range(5):
+            AP[i, j] = P[i, j] - gain[i] * h * P[3, j]
+    for i in range(5):
+        for j in range(i, 5):
+            value = AP[i, j] - AP[i, 3] * h * gain[j] + gain[i] * r * gain[j]
+            P[i, j] = value
+            P[j, i] = value
+    return True
+
+
+@njit(cache=True)
+def track_step_style(P, state, fs, amp4, n_steps, initialised, prm):
+    """Step-style change: compare a walking segment's mean A^(1/4) with the reference of the
+    recent walking (fs[FS_AMP_REF]). A relative change beyond the threshold, on a segment of at
+    least ``style_change_min_steps`` steps, is a new step style: dK gets process noise of
+    sigma = gain * K * relative change and the reference restarts at the new amplitude; anything
+    else moves the reference towards the segment (weight n / ``style_reference_steps``)."""
+    if amp4 <= 0.0:
+        return
+    ref = fs[FS_AMP_REF]
+    if ref <= 0.0:
+        fs[FS_AMP_REF] = amp4
+        return
+    relative = abs(amp4 / ref - 1.0)
+    if n_steps >= prm[C.P_STYLE_MIN_STEPS] and relative > prm[C.P_STYLE_THRESHOLD] \
+            and prm[C.P_STYLE_SIGMA_PER_REL] > 0.0:
+        if initialised:
+            sigma = prm[C.P_STYLE_SIGMA_PER_REL] * relative
+            P[4, 4] += sigma * sigma
+            state[IS_STYLE_CHANGES] += 1
+        fs[FS_AMP_REF] = amp4
+        return
+    fs[FS_AMP_REF] = ref + (amp4 - ref) * min(1.0, n_steps / prm[C.P_STYLE_REF_STEPS])
+
+
+@njit(cache=True)
 def _reset_rows(P, index, variance):
     for j in range(5):
         P[index, j] = 0.0
@@ -235,35 +318,16 @@ def inflate_gap(x, P, state, gap_s, prm) -> bool:
 
 
 @njit(cache=True)
-def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
-    """Gate, then update, re-initialise or reject one fix. Returns (status, nis, chain_break).
-
-    H selects [N, E] or [N, E, psi]; the heading residual is wrapped to (-pi, pi]. P uses the
-    Joseph form (I-KH) P (I-KH)^T + K R K^T (as FilterPy does; stable for any gain).
-    """
-    chain_break = False
-    if has_course and state[IS_HEADING_KNOWN] == 0:
-        # First course ever: take it as the heading (there is nothing to linearise about yet).
-        x[2] = wrap_2pi(z_psi)
-        _reset_rows(P, 2, r_psi)
-        state[IS_HEADING_KNOWN] = 1
-        has_course = False
-        chain_break = True
-    m = 3 if has_course else 2
-    y = np.empty(3)
-    y[0] = z_n - x[0]
-    y[1] = z_e - x[1]
-    y[2] = wrap_pi(z_psi - x[2]) if has_course else 0.0
-    r = np.empty(3)
-    r[0] = r_pos
-    r[1] = r_pos
-    r[2] = r_psi
+def _gate_statistic(P, y, r, m, Si):
+    """NIS = y^T S^-1 y of the first m measurement rows (S = P[:m, :m] + diag(r)); fills Si."""
     S = np.empty((3, 3))
     for i in range(m):
         for j in range(m):
             S[i, j] = P[i, j]
         S[i, i] += r[i]
-    Si = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Si[i, j] = 0.0
     if m == 2:
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         Si[0, 0] = S[1, 1] / det
@@ -288,8 +352,57 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
     for i in range(m):
         for j in range(m):
             nis += y[i] * Si[i, j] * y[j]
+    return nis
+
+
+@njit(cache=True)
+def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
+    """Gate, then update, re-initialise or reject one fix. Returns (status, nis, chain_break).
+
+    H selects [N, E] or [N, E, psi]; the heading residual is wrapped to (-pi, pi]. P uses the
+    Joseph form (I-KH) P (I-KH)^T + K R K^T (as FilterPy does; stable for any gain).
+    A fix with a course that fails the 3-dof gate while its position passes the 2-dof gate is
+    applied without its course (position and course errors are independent; a course taken in
+    a turn, or against a drifted heading, must not throw a good position away). After
+    ``reinit_after_rejections`` such courses in a row the heading is re-initialised on the
+    course (as the position is after consecutive position rejections).
+    """
+    chain_break = False
+    if has_course and state[IS_HEADING_KNOWN] == 0:
+        # First course ever: take it as the heading (there is nothing to linearise about yet).
+        x[2] = wrap_2pi(z_psi)
+        _reset_rows(P, 2, r_psi)
+        state[IS_HEADING_KNOWN] = 1
+        has_course = False
+        chain_break = True
+    m = 3 if has_course else 2
+    y = np.empty(3)
+    y[0] = z_n - x[0]
+    y[1] = z_e - x[1]
+    y[2] = wrap_pi(z_psi - x[2]) if has_course else 0.0
+    r = np.empty(3)
+    r[0] = r_pos
+    r[1] = r_pos
+    r[2] = r_psi
+    Si = np.zeros((3, 3))
+    nis = _gate_statistic(P, y, r, m, Si)
     threshold = prm[C.P_GATE3] if m == 3 else prm[C.P_GATE2]
-    if not nis <= threshold:  # also catches NaN
+    course_dropped = False
+    if m == 3 and not nis <= threshold:
+        if _gate_statistic(P, y, r, 2, Si) <= prm[C.P_GATE_COURSE_DROP]:
+            course_dropped = True
+            m = 2
+            state[IS_COURSES_REJECTED] += 1
+            state[IS_COURSE_CONSECUTIVE] += 1
+            if state[IS_COURSE_CONSECUTIVE] >= int(prm[C.P_REINIT_N]):
+                # The heading disagrees with every recent course: restart it from this one.
+                state[IS_COURSE_CONSECUTIVE] = 0
+                x[2] = wrap_2pi(z_psi)
+                _reset_rows(P, 2, r_psi)
+                chain_break = True
+    elif m == 3:
+        state[IS_COURSE_CONSECUTIVE] = 0
+    if not course_dropped and not nis <= threshold:  # also catches NaN
         state[IS_CONSECUTIVE] += 1
         if state[IS_CONSECUTIVE] >= int(prm[C.P_REINIT_N]):
             # Stuck on a wrong position: restart position (and heading) from this fix.
@@ -343,7 +456,7 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
                 acc += K[i, k] * r[k] * K[j, k]
             P[i, j] = acc
             P[j, i] = acc
-    return FIX_ACCEPTED, nis, chain_break
+    return (FIX_COURSE_REJECTED if course_dropped else FIX_ACCEPTED), nis, chain_break
 
 
 @njit(cache=True)
@@ -478,6 +591,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
     """
     own_time = prm[C.P_OWN_TIME] != 0.0
     tolerance = prm[C.P_TOLERANCE]
+    zaru = prm[C.P_ZARU_ON] != 0.0
+    zaru_min_s = prm[C.P_ZARU_MIN_S]
     Facc = np.eye(5)
     xpred = np.empty(5)
     ppred = np.empty((5, 5))
@@ -546,11 +661,20 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     if initialised:
                         predict_time(x, P, rest, omega, prm, record, Facc)
                         t_last = max(seg_end, t_last)
-                        _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
+                        if zaru and dur >= zaru_min_s:
+                            _snapshot(x, P, xpred, ppred)
+                            update_zero_rate(x, P, state, seg[s, SEG_DPSI], dur, prm)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, cut)
+                        else:
+                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
                         k += 1
                         cut = False
                 else:
                     dt_step = dur / n
+                    track_step_style(P, state, FS[b], amp4, n, initialised, prm)
+                    q_turn = 0.0
+                    if initialised and prm[C.P_TURN_SCALE] > 0.0:
+                        q_turn = turn_variance_per_step(x, n, amp4, seg[s, SEG_DPSI], dur, prm)
                     m = n + 1  # the fix goes before step m (n + 1: not in this segment)
                     if here:
                         m = int(math.floor((t_fix - seg_t) / dt_step + 1e-9))
@@ -579,7 +703,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             break
                         if initialised:
                             predict_step(x, P, amp4, step_dt, omega,
-                                         state[IS_HEADING_KNOWN] != 0, prm, record, Facc)
+                                         state[IS_HEADING_KNOWN] != 0, prm, record, Facc, q_turn)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
                             _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)

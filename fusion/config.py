@@ -13,6 +13,20 @@ while a wearer stands still (no steps) and a stale position is never reported as
   ``heading_sigma_deg_per_sqrt_s`` per sqrt(second);
 - gyro bias b_z: random walk ``gyro_bias_sigma_deg_s_per_sqrt_s`` per sqrt(second);
 - step-constant error dK: random walk ``step_constant_sigma_per_step`` per step.
+
+Three additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model additions"):
+- zero-angular-rate update (ZARU): a standing (0-step) segment's raw gyro integral is
+  b_z * duration plus the body's rotation in place, so it is a pseudo-measurement of b_z with
+  the body-rotation variance ``zaru_rotation_sigma_deg``^2; a chi-square gate (1 dof,
+  ``zaru_gate_probability``) rejects segments in which the wearer turned in place;
+- step-style change: when a walking segment's mean A^(1/4) differs from the recent walking by
+  more than ``style_change_threshold`` (relative), dK gets process noise
+  ``style_change_k_gain * K * relative change`` (1 sigma): the Weinberg constant changes with
+  the step style (FUSION.md), so the next fix may re-learn it fast;
+- turn-induced position noise: protocol v1 spreads a segment's heading increment evenly over
+  its steps although the turn may sit anywhere in it; per segment the position variance grows
+  by ``turn_position_noise_scale * (net turn * segment length)^2 / 12`` per axis (the turn's
+  position uniform within the segment), spread over the segment's steps.
 """
 
 from __future__ import annotations
@@ -27,21 +41,24 @@ import numpy.typing as npt
 
 @functools.lru_cache(maxsize=64)
 def chi2_quantile(probability: float, dof: int) -> float:
-    """Chi-square quantile for 2 or 3 degrees of freedom, without SciPy.
+    """Chi-square quantile for 1, 2 or 3 degrees of freedom, without SciPy.
 
-    CDF(2 dof) = 1 - exp(-x/2) (closed form inverse); CDF(3 dof) = erf(sqrt(x/2)) -
-    sqrt(2x/pi)·exp(-x/2), inverted by bisection (monotone, 200 halvings reach float precision).
+    CDF(2 dof) = 1 - exp(-x/2) (closed form inverse); CDF(1 dof) = erf(sqrt(x/2)) and
+    CDF(3 dof) = erf(sqrt(x/2)) - sqrt(2x/pi)·exp(-x/2), inverted by bisection (monotone, 200
+    halvings reach float precision).
     """
     if not 0.0 < probability < 1.0:
         raise ValueError("probability must be in (0, 1)")
     if dof == 2:
         return -2.0 * math.log1p(-probability)
-    if dof != 3:
-        raise ValueError("only 2 or 3 degrees of freedom are needed by the gate")
+    if dof not in (1, 3):
+        raise ValueError("only 1, 2 or 3 degrees of freedom are needed by the gates")
     low, high = 0.0, 200.0
     for _ in range(200):
         mid = 0.5 * (low + high)
-        cdf = math.erf(math.sqrt(mid / 2.0)) - math.sqrt(2.0 * mid / math.pi) * math.exp(-mid / 2.0)
+        cdf = math.erf(math.sqrt(mid / 2.0))
+        if dof == 3:
+            cdf -= math.sqrt(2.0 * mid / math.pi) * math.exp(-mid / 2.0)
         if cdf < probability:
             low = mid
         else:
@@ -80,6 +97,26 @@ class FilterConfig:
     # Chi-square innovation gate and re-initialisation after consecutive rejections.
     gate_probability: float = 0.999
     reinit_after_rejections: int = 3
+    # A fix failing the gate with its course is applied without it when its position alone
+    # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
+    course_drop_position_gate_probability: float = 0.99
+
+    # Zero-angular-rate update on standing segments (see the module docstring). The sigma is the
+    # body's rotation in place over one segment (trunk sway, shifting weight), not the gyro noise
+    # (the config's own heading noise over the segment is added to it).
+    zero_rate_update: bool = True
+    zaru_rotation_sigma_deg: float = 3.0
+    zaru_min_duration_s: float = 2.0  # shorter 0-step segments: pauses between steps, no info
+    zaru_gate_probability: float = 0.99
+
+    # Step-style change (see the module docstring); gain 0 disables it.
+    style_change_k_gain: float = 2.0  # dK sigma per relative change of A^(1/4), times K
+    style_change_threshold: float = 0.04  # relative change of A^(1/4) that marks a new style
+    style_change_min_steps: int = 4  # shorter segments only feed the reference
+    style_reference_steps: float = 20.0  # the reference A^(1/4) follows about this many steps
+
+    # Turn-induced position noise (see the module docstring); 0 disables it.
+    turn_position_noise_scale: float = 1.0
 
     # Timing (protocol v1: t0 is whole seconds, so up to 1 s of mismatch is continuity).
     apply_fix_at_own_time: bool = True  # False = the thesis configuration
@@ -97,6 +134,14 @@ class FilterConfig:
             raise ValueError("reinit_after_rejections must be >= 1")
         if self.min_position_sigma_m <= 0.0 or self.min_course_sigma_deg <= 0.0:
             raise ValueError("measurement sigma floors must be positive")
+        if not 0.0 <= self.course_drop_position_gate_probability < 1.0:
+            raise ValueError("course_drop_position_gate_probability must be in [0, 1)")
+        if not 0.0 < self.zaru_gate_probability < 1.0:
+            raise ValueError("zaru_gate_probability must be in (0, 1)")
+        if self.zaru_rotation_sigma_deg <= 0.0:
+            raise ValueError("zaru_rotation_sigma_deg must be positive")
+        if self.style_change_min_steps < 1 or self.style_reference_steps <= 0.0:
+            raise ValueError("style_change_min_steps and style_reference_steps must be positive")
 
     @property
     def gate_threshold_3dof(self) -> float:
@@ -138,6 +183,19 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_TOLERANCE] = config.continuity_tolerance_s
     params[P_VMAX] = config.max_walking_speed_m_s
     params[P_Q_PSI_GAP_S] = (config.gap_heading_sigma_deg_per_sqrt_s * deg) ** 2
+    params[P_ZARU_ON] = 1.0 if config.zero_rate_update else 0.0
+    params[P_ZARU_VAR] = (config.zaru_rotation_sigma_deg * deg) ** 2
+    params[P_ZARU_MIN_S] = config.zaru_min_duration_s
+    params[P_ZARU_GATE] = chi2_quantile(config.zaru_gate_probability, 1)
+    params[P_STYLE_SIGMA_PER_REL] = config.style_change_k_gain * config.k_nominal
+    params[P_STYLE_THRESHOLD] = config.style_change_threshold
+    params[P_STYLE_MIN_STEPS] = float(config.style_change_min_steps)
+    params[P_STYLE_REF_STEPS] = config.style_reference_steps
+    params[P_TURN_SCALE] = config.turn_position_noise_scale
+    params[P_GATE_COURSE_DROP] = (
+        chi2_quantile(config.course_drop_position_gate_probability, 2)
+        if config.course_drop_position_gate_probability > 0.0 else -1.0
+    )
     return params
 
 
@@ -159,4 +217,14 @@ P_OWN_TIME = 13
 P_TOLERANCE = 14
 P_VMAX = 15
 P_Q_PSI_GAP_S = 16
-N_PARAMS = 17
+P_ZARU_ON = 17
+P_ZARU_VAR = 18
+P_ZARU_MIN_S = 19
+P_ZARU_GATE = 20
+P_STYLE_SIGMA_PER_REL = 21
+P_STYLE_THRESHOLD = 22
+P_STYLE_MIN_STEPS = 23
+P_STYLE_REF_STEPS = 24
+P_TURN_SCALE = 25
+P_GATE_COURSE_DROP = 26  # < 0: never drop a course, reject the whole fix
+N_PARAMS = 27

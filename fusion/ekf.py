@@ -57,6 +57,8 @@ class FixOutcome:
     ``accepted``: the fix passed the gate and updated the state (or initialised it, then
     ``initialised`` is True and ``nis`` is 0). ``reinitialised``: it failed the gate as the
     ``reinit_after_rejections``-th in a row and the position was restarted on it.
+    ``course_rejected``: the fix failed the gate with its course but passed without it, and was
+    applied as a position-only fix (``nis`` is the failed 3-dof statistic).
     """
 
     time_s: float
@@ -64,6 +66,7 @@ class FixOutcome:
     nis: float
     reinitialised: bool
     initialised: bool = False
+    course_rejected: bool = False  # accepted, but its course failed the gate and was dropped
 
 
 @dataclass
@@ -129,10 +132,11 @@ class _RunResult:
                 fixes.append(
                     FixOutcome(
                         time_s=time_s,
-                        accepted=status == K.FIX_ACCEPTED or initialised,
+                        accepted=status in _ACCEPTED or initialised,
                         nis=nis,
                         reinitialised=status == K.FIX_REINITIALISED,
                         initialised=initialised,
+                        course_rejected=status == K.FIX_COURSE_REJECTED,
                     )
                 )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
@@ -143,6 +147,7 @@ class _RunResult:
         return _History(hx=self.hx[rows], hp=self.hp[rows])
 
 
+_ACCEPTED = (float(K.FIX_ACCEPTED), float(K.FIX_COURSE_REJECTED))
 _NO_HX = np.zeros((1, K.N_HX))
 _NO_HP = np.zeros((1, K.N_HP))
 
@@ -177,9 +182,15 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
     )
 
 
-# Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters.
-_CHECKPOINT_VERSION = 1
-_CHECKPOINT = struct.Struct("<BBdd5d15dQIIIIIIB")
+# Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters; version
+# 2 appends the reference A^(1/4) of the step-style detector, the ZARU / style / dropped-course
+# counters and the consecutive dropped-course count.
+# Version 1 checkpoints (written before those existed) still load: no reference amplitude yet
+# (the next walking segment sets it) and zero counters.
+_CHECKPOINT_VERSION = 2
+_CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
+_CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
 _FLAG_HEADING_KNOWN = 2
@@ -242,10 +253,11 @@ class BadgeFilter:
             fixes.append(
                 FixOutcome(
                     time_s=min(max(flat[K.FLAT_FIX + K.FIX_T], t0), flat[K.FLAT_END]),
-                    accepted=status == K.FIX_ACCEPTED or initialised,
+                    accepted=status in _ACCEPTED or initialised,
                     nis=nis,
                     reinitialised=status == K.FIX_REINITIALISED,
                     initialised=initialised,
+                    course_rejected=status == K.FIX_COURSE_REJECTED,
                 )
             )
             if status == K.FIX_REINITIALISED:
@@ -271,7 +283,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (211 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (236 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
@@ -293,16 +305,32 @@ class BadgeFilter:
             int(state[K.IS_OVERLAPS]),
             int(state[K.IS_FIXES_SEEN]),
             min(int(state[K.IS_CONSECUTIVE]), 255),
+            float(self._fs[0, K.FS_AMP_REF]),
+            int(state[K.IS_ZARU_USED]),
+            int(state[K.IS_ZARU_REJECTED]),
+            int(state[K.IS_STYLE_CHANGES]),
+            int(state[K.IS_COURSES_REJECTED]),
+            min(int(state[K.IS_COURSE_CONSECUTIVE]), 255),
         )
 
     @classmethod
     def from_bytes(cls, data: bytes, config: FilterConfig | None = None) -> BadgeFilter:
-        """Restore a checkpoint of ``to_bytes``; ValueError if it is not one."""
-        if len(data) != _CHECKPOINT.size:
-            raise ValueError(f"filter checkpoint must be {_CHECKPOINT.size} bytes, got {len(data)}")
-        fields_ = _CHECKPOINT.unpack(data)
-        if fields_[0] != _CHECKPOINT_VERSION:
-            raise ValueError(f"unknown filter checkpoint version {fields_[0]}")
+        """Restore a checkpoint of ``to_bytes`` (this version or version 1); ValueError if it is
+        not one."""
+        if not data:
+            raise ValueError("empty filter checkpoint")
+        version = data[0]
+        expected = {1: _CHECKPOINT_V1.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+        if expected is None:
+            raise ValueError(f"unknown filter checkpoint version {version}")
+        if len(data) != expected:
+            raise ValueError(
+                f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
+            )
+        if version == 1:
+            fields_ = _CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0)
+        else:
+            fields_ = _CHECKPOINT.unpack(data)
         flags = fields_[1]
         self = cls(config)
         self._fs[0, K.FS_TIME] = fields_[2]
@@ -327,6 +355,14 @@ class BadgeFilter:
             state[K.IS_FIXES_SEEN],
             state[K.IS_CONSECUTIVE],
         ) = fields_[24:32]
+        self._fs[0, K.FS_AMP_REF] = fields_[32]
+        (
+            state[K.IS_ZARU_USED],
+            state[K.IS_ZARU_REJECTED],
+            state[K.IS_STYLE_CHANGES],
+            state[K.IS_COURSES_REJECTED],
+            state[K.IS_COURSE_CONSECUTIVE],
+        ) = fields_[33:38]
         return self
 
     def copy(self) -> BadgeFilter:
@@ -359,6 +395,10 @@ class BadgeFilter:
             "steps": int(state[K.IS_STEPS]),
             "fixes_used": int(state[K.IS_FIXES_USED]),
             "fixes_seen": int(state[K.IS_FIXES_SEEN]),
+            "zero_rate_updates": int(state[K.IS_ZARU_USED]),
+            "zero_rate_rejected": int(state[K.IS_ZARU_REJECTED]),
+            "step_style_changes": int(state[K.IS_STYLE_CHANGES]),
+            "courses_rejected": int(state[K.IS_COURSES_REJECTED]),
         }
 
 

@@ -171,6 +171,16 @@ class Scenario:
     panic_at_s: tuple[float, ...] = ()
     sensors: SensorModel = field(default_factory=SensorModel)
     max_turn_deg_per_step: float = 35.0
+    # The wearer's body while standing (a chest badge's gyro sees it): a share of the stops
+    # include a turn in place (to face a shelf, a colleague), spread over a few seconds, and the
+    # trunk sways a little all the time around the stance heading (not accumulating). Behaviour,
+    # not a sensor error: it is what a zero-angular-rate update of the filter must survive.
+    stand_turn_probability: float = 0.5
+    stand_turn_min_deg: float = 10.0
+    stand_turn_max_deg: float = 180.0
+    stand_turn_min_s: float = 2.0
+    stand_turn_max_s: float = 6.0
+    stand_sway_sigma_deg: float = 1.5  # offset from the stance heading, redrawn every 2-5 s
 
     def __post_init__(self) -> None:
         if self.duration_s <= 0.0:
@@ -182,6 +192,11 @@ class Scenario:
             raise ValueError(f"unknown step style {self.style!r}")
         if not self.legs:
             raise ValueError("a scenario needs at least one leg")
+        if not 0.0 <= self.stand_turn_probability <= 1.0:
+            raise ValueError("stand_turn_probability must be in [0, 1]")
+        if not (0.0 <= self.stand_turn_min_deg <= self.stand_turn_max_deg
+                and 0.0 < self.stand_turn_min_s <= self.stand_turn_max_s):
+            raise ValueError("stand turn ranges must be non-negative and ordered")
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,6 +343,7 @@ class _TrueWalk:
     step_amplitude: list[float]
     step_dheading: list[float]  # badge heading change during the step (rad)
     walking: list[tuple[float, float]]
+    rotations: list[tuple[float, float, float]]  # in place while standing: start, end, rad
 
 
 def _draw_wearer(scenario: Scenario, seed: int, rng: Generator) -> Wearer:
@@ -369,15 +385,18 @@ def _style_lookup(scenario: Scenario, wearer: Wearer) -> Callable[[float], str]:
     return lambda t_s: names[min(bisect.bisect_right(bounds, t_s), last)]
 
 
-def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk:
-    """Steer the wearer along the legs, one true step at a time."""
+def _walk_truth(
+    scenario: Scenario, wearer: Wearer, rng: Generator, stand_rng: Generator
+) -> _TrueWalk:
+    """Steer the wearer along the legs, one true step at a time (``stand_rng``: the body's
+    rotations while standing, a stream of their own so the walking draws do not depend on them)."""
     s = scenario.sensors
     deg = math.pi / 180.0
     max_turn = scenario.max_turn_deg_per_step * deg
     n, e, t = scenario.start_north_m, scenario.start_east_m, 0.0
     first_walk = next((leg for leg in scenario.legs if isinstance(leg, Walk)), None)
     psi = 0.0 if first_walk is None else math.atan2(first_walk.east_m - e, first_walk.north_m - n)
-    out = _TrueWalk([t], [n], [e], [psi % (2 * math.pi)], [], [], [], [], [], [], [], [])
+    out = _TrueWalk([t], [n], [e], [psi % (2 * math.pi)], [], [], [], [], [], [], [], [], [])
     walk_start: float | None = None
     duration = scenario.duration_s
     style_at = _style_lookup(scenario, wearer)
@@ -396,7 +415,9 @@ def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk
         t_before = t
         if isinstance(leg, Stand):
             stop_walking()
-            t = min(t + leg.duration_s, duration)
+            t_end = min(t + leg.duration_s, duration)
+            psi = _stand_rotations(scenario, t, t_end, psi, out.rotations, stand_rng)
+            t = t_end
             out.time.append(t)
             out.north.append(n)
             out.east.append(e)
@@ -452,6 +473,46 @@ def _walk_truth(scenario: Scenario, wearer: Wearer, rng: Generator) -> _TrueWalk
         out.east.append(e)
         out.heading.append(psi % (2 * math.pi))
     return out
+
+
+def _stand_rotations(
+    scenario: Scenario,
+    start_s: float,
+    end_s: float,
+    psi_rad: float,
+    rotations: list[tuple[float, float, float]],
+    rng: Generator,
+) -> float:
+    """Body rotation in place during a stand from ``start_s`` to ``end_s``: appends the
+    rotations (start, end, angle rad) the gyro will see and returns the heading at the end.
+
+    Sway: the trunk's offset from the stance heading is redrawn from N(0, sway sigma) every
+    2-5 s and reached over 1 s (so it never accumulates). Turn: with ``stand_turn_probability``
+    one turn of 10-180 deg (either sign) over 2-6 s at a random time of the stand.
+    """
+    deg = math.pi / 180.0
+    duration = end_s - start_s
+    if duration <= 0.0:
+        return psi_rad
+    offset = 0.0
+    t = start_s
+    while True:
+        t += float(rng.uniform(2.0, 5.0))
+        if t + 1.0 > end_s:
+            break
+        target = scenario.stand_sway_sigma_deg * deg * float(rng.standard_normal())
+        rotations.append((t, t + 1.0, target - offset))
+        offset = target
+        t += 1.0
+    turn = 0.0
+    if rng.random() < scenario.stand_turn_probability:
+        turn_s = min(float(rng.uniform(scenario.stand_turn_min_s, scenario.stand_turn_max_s)),
+                     duration)
+        turn = float(rng.uniform(scenario.stand_turn_min_deg, scenario.stand_turn_max_deg)) * deg
+        turn *= 1.0 if rng.random() < 0.5 else -1.0
+        begin = start_s + float(rng.uniform(0.0, duration - turn_s))
+        rotations.append((begin, begin + turn_s, turn))
+    return psi_rad + turn + offset
 
 
 # --------------------------------------------------------------------------------------------
@@ -514,9 +575,11 @@ def _gyro_angle(
     theta = np.zeros(n_ticks + 1)
     theta[1:] = np.cumsum(increments)
     # The body turns during the step, not at its end: spread each step's heading change evenly
-    # over the ticks of the step, so the +-15 deg rule can close a segment in mid-turn.
+    # over the ticks of the step, so the +-15 deg rule can close a segment in mid-turn. The same
+    # for the in-place rotations while standing (sway, turns).
     rate_change = np.zeros(n_ticks + 2)
-    for t_start, t_end, turn_rad in zip(walk.step_start, walk.step_time, walk.step_dheading):
+    turns = list(zip(walk.step_start, walk.step_time, walk.step_dheading)) + walk.rotations
+    for t_start, t_end, turn_rad in turns:
         first, last = _ceil_tick(t_start), min(_ceil_tick(t_end), n_ticks)
         if turn_rad == 0.0 or last <= first:
             continue
@@ -614,7 +677,7 @@ def simulate(
     rng = Generator(PCG64(seed))
     s = scenario.sensors
     wearer = _draw_wearer(scenario, seed, rng)
-    walk = _walk_truth(scenario, wearer, rng)
+    walk = _walk_truth(scenario, wearer, rng, Generator(PCG64([seed, 0x57A2D])))
     n_ticks = int(math.ceil(scenario.duration_s - 1e-9)) * TICKS_PER_S  # ends on a whole second
     step_ticks, amplitudes = _detected_steps(walk, scenario, rng)
     theta = _gyro_angle(walk, wearer, scenario, n_ticks, rng)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from fusion.config import FilterConfig
+from fusion.config import FilterConfig, chi2_quantile
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Fix, Segment, Uplink
 
@@ -46,7 +46,11 @@ def make_walk(
     gap_prob: float = 0.0,
     first_fix_course: bool = True,
     gap_range_s: tuple[int, int] = (20, 90),
+    amplitude_range: tuple[float, float] = (2.0, 5.0),
 ) -> Walk:
+    """A random walk. The default amplitude range changes the segment amplitude by up to 12 %
+    in A^(1/4) at a constant K (many step-style detections: good for the oracle tests); a narrow
+    range is one steady step style."""
     rng = np.random.default_rng(seed)
     t = float(T_START)
     north = rng.uniform(-50, 50)
@@ -91,7 +95,7 @@ def make_walk(
                 continue
             steps = int(rng.integers(1, 25))
             duration = round(steps * float(rng.uniform(0.5, 0.65)), 1)
-            amplitude = round(float(rng.uniform(2.0, 5.0)), 2)
+            amplitude = round(float(rng.uniform(*amplitude_range)), 2)
             turn_deg = float(rng.uniform(-14, 14))
             dt = duration / steps
             for _ in range(steps):
@@ -173,7 +177,11 @@ class Oracle:
         self.heading_known = False
         self.time: float | None = None
         self.consecutive = 0
-        self.counts = {"outliers": 0, "reinits": 0, "gaps": 0, "fixes_used": 0, "steps": 0}
+        self.counts = {"outliers": 0, "reinits": 0, "gaps": 0, "fixes_used": 0, "steps": 0,
+                       "zaru_used": 0, "zaru_rejected": 0, "style_changes": 0,
+                       "courses_rejected": 0}
+        self.course_consecutive = 0
+        self.amp_ref = 0.0  # reference A^(1/4) of the step-style detector
         self.points: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.nis: list[float] = []
         d = math.pi / 180
@@ -192,12 +200,12 @@ class Oracle:
         self.kf.next_x = x_next.reshape(5, 1)
         self.kf.predict()
 
-    def step(self, amp4: float, dt: float, omega: float) -> None:
+    def step(self, amp4: float, dt: float, omega: float, q_turn: float = 0.0) -> None:
         x = self.kf.x[:, 0]
         psi = x[2]
         d = (self.c.k_nominal - x[4]) * amp4
         F = np.eye(5)
-        q_pos = self.q_pos_step + self.q_pos_s * dt
+        q_pos = self.q_pos_step + self.q_pos_s * dt + q_turn
         x_next = x.copy()
         if self.heading_known:
             x_next[0] += d * math.cos(psi)
@@ -222,6 +230,49 @@ class Oracle:
         x_next = x.copy()
         x_next[2] = _wrap_2pi(x[2] + (omega - x[3]) * dt)
         self._predict(x_next, F, [self.q_pos_s * dt, self.q_pos_s * dt, self.q_psi_s * dt, self.q_b * dt, 0.0])
+
+    # model additions (docs/fusion.md, "Model additions") ---------------------------------
+    def zero_rate(self, dpsi_raw: float, duration: float) -> None:
+        """ZARU: z = raw gyro integral of a standing segment = b_z * D + body rotation."""
+        c = self.c
+        H = np.zeros((1, 5))
+        H[0, 3] = duration
+        R = np.array([[math.radians(c.zaru_rotation_sigma_deg) ** 2 + self.q_psi_s * duration]])
+        z = np.array([[dpsi_raw]])
+        y = z - H @ self.kf.x
+        S = H @ self.kf.P @ H.T + R
+        nis = float(y[0, 0] ** 2 / S[0, 0])
+        if not nis <= chi2_quantile(c.zaru_gate_probability, 1):
+            self.counts["zaru_rejected"] += 1
+            return
+        self.counts["zaru_used"] += 1
+        self.kf.update(z, lambda x: H, lambda x: H @ x, R=R)
+        self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
+
+    def style(self, amp4: float, n: int) -> None:
+        """Step-style change: dK process noise when the segment's A^(1/4) departs from the
+        reference of the recent walking."""
+        c = self.c
+        if amp4 <= 0.0:
+            return
+        if self.amp_ref <= 0.0:
+            self.amp_ref = amp4
+            return
+        relative = abs(amp4 / self.amp_ref - 1.0)
+        if n >= c.style_change_min_steps and relative > c.style_change_threshold and c.style_change_k_gain > 0:
+            if self.initialised:
+                self.kf.P[4, 4] += (c.style_change_k_gain * c.k_nominal * relative) ** 2
+                self.counts["style_changes"] += 1
+            self.amp_ref = amp4
+            return
+        self.amp_ref += (amp4 - self.amp_ref) * min(1.0, n / c.style_reference_steps)
+
+    def turn_variance(self, n: int, amp4: float, dpsi_raw: float, duration: float) -> float:
+        """Per-step share of (net turn * segment length)^2 / 12."""
+        x = self.kf.x[:, 0]
+        net = dpsi_raw - x[3] * duration
+        d = (self.c.k_nominal - x[4]) * amp4
+        return self.c.turn_position_noise_scale * (net * n * d) ** 2 / 12.0 / n
 
     # fixes -------------------------------------------------------------------------------
     def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None) -> bool:
@@ -263,7 +314,29 @@ class Oracle:
         nis = float((y.T @ np.linalg.inv(S) @ y)[0, 0])
         self.nis.append(nis)
         threshold = c.gate_threshold_3dof if m == 3 else c.gate_threshold_2dof
-        if not nis <= threshold:
+        course_dropped = False
+        if m == 3 and not nis <= threshold:
+            # Position alone passes its 2-dof gate: apply the fix without its course.
+            nis2 = float((y[:2].T @ np.linalg.inv(S[:2, :2]) @ y[:2])[0, 0])
+            drop_gate = (chi2_quantile(c.course_drop_position_gate_probability, 2)
+                         if c.course_drop_position_gate_probability > 0 else -1.0)
+            if nis2 <= drop_gate:
+                course_dropped = True
+                self.counts["courses_rejected"] += 1
+                self.course_consecutive += 1
+                if self.course_consecutive >= c.reinit_after_rejections:
+                    self.course_consecutive = 0
+                    self.kf.x[2, 0] = _wrap_2pi(psi_z)
+                    self.kf.P[2, :] = 0.0
+                    self.kf.P[:, 2] = 0.0
+                    self.kf.P[2, 2] = r_psi
+                m = 2
+                H = H[:2]
+                R = R[:2, :2]
+                z = z[:2]
+        elif m == 3:
+            self.course_consecutive = 0
+        if not course_dropped and not nis <= threshold:
             self.consecutive += 1
             if self.consecutive >= c.reinit_after_rejections:
                 self.consecutive = 0
@@ -346,11 +419,17 @@ class Oracle:
                 if self.initialised:
                     self.time_only(rest, omega)
                     t_last = max(seg_end, t_last)
+                    if c.zero_rate_update and dur >= c.zaru_min_duration_s:
+                        self.zero_rate(math.radians(seg.dheading_deg), dur)
                     self._emit(t_last)
             else:
                 n = seg.steps
                 dt_step = dur / n
                 amp4 = math.sqrt(math.sqrt(max(seg.amplitude_ms2, 0.0)))
+                self.style(amp4, n)
+                q_turn = 0.0
+                if self.initialised and c.turn_position_noise_scale > 0:
+                    q_turn = self.turn_variance(n, amp4, math.radians(seg.dheading_deg), dur)
                 m = n + 1
                 if here:
                     m = min(max(int(math.floor((t_fix - seg_t) / dt_step + 1e-9)), 0), n)
@@ -369,7 +448,7 @@ class Oracle:
                     if k == n:
                         break
                     if self.initialised:
-                        self.step(amp4, step_dt, omega)
+                        self.step(amp4, step_dt, omega, q_turn)
                         t_last = max(seg_t + (k + 1) * dt_step, t_last)
                         self._emit(t_last)
             seg_t = seg_end

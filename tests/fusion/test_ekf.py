@@ -317,8 +317,9 @@ def test_batch_equals_one_by_one() -> None:
 
 
 def test_filter_tracks_a_simulated_walk() -> None:
-    # Loose sanity bound: a broken filter (wrong sign, units) is off by tens of metres.
-    walk = make_walk(3, n_uplinks=80)
+    # Loose sanity bound: a broken filter (wrong sign, units) is off by tens of metres. One steady
+    # step style (the amplitude within +-1.3 % in A^(1/4)), so dK can settle.
+    walk = make_walk(3, n_uplinks=80, amplitude_range=(3.7, 4.1))
     f = BadgeFilter()
     pts = TrackPoints.concat([f.process(u, FRAME).points for u in walk.uplinks])
     tn, te = walk.truth_at(pts.time_s)

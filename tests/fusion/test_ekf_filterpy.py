@@ -49,6 +49,10 @@ def _compare(walk_uplinks, config: FilterConfig | None = None) -> tuple[BadgeFil
     assert s["fixes_used"] == oracle.counts["fixes_used"]
     assert s["steps"] == oracle.counts["steps"]
     assert s["gaps"] == oracle.counts["gaps"]
+    assert s["zero_rate_updates"] == oracle.counts["zaru_used"]
+    assert s["zero_rate_rejected"] == oracle.counts["zaru_rejected"]
+    assert s["step_style_changes"] == oracle.counts["style_changes"]
+    assert s["courses_rejected"] == oracle.counts["courses_rejected"]
     return ours, oracle
 
 

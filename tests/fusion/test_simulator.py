@@ -233,7 +233,9 @@ def test_gnss_error_statistics_as_specified() -> None:
             if np.hypot(*error) > 20.0:
                 continue  # outlier (checked by rate below)
             normalised.extend(error / uplink.fix.hacc_m)
-            standing = not any(a < t <= b for a, b in walk.truth.walking_intervals_s)
+            # (the badge sees the walk end at the next 0.1 s tick: a fix on that tick still
+            # has a course over the last second)
+            standing = not any(a < t <= b + 0.1 for a, b in walk.truth.walking_intervals_s)
             if uplink.fix.course_deg is not None:
                 standing_with_course += standing
                 if not standing:
