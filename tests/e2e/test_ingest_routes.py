@@ -246,3 +246,31 @@ def test_downlink_push_failure_is_502(server: Server) -> None:
             response = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": [{"cmd": "fix_now"}]})
     assert response.status_code == 502 and "403" in response.json()["detail"]
 
+
+
+# ----------------------------------------------------------------------------- facilities
+
+
+def test_a_facility_ingest_key_and_an_application_mapping_place_badges_in_their_facility(server: Server) -> None:
+    with server.client(server.operator_token) as operator:
+        site_b = operator.post("/api/v1/facilities", json={"name": unique("site-b"), "origin": {"lat": -23.56, "lon": -46.65}})
+        assert site_b.status_code == 201, site_b.text
+        site_c = operator.post("/api/v1/facilities", json={"name": unique("site-c"), "applications": ["app-of-c"]})
+        assert site_c.status_code == 201, site_c.text
+        key_b = operator.post("/api/v1/keys", json={"name": "ns-b", "role": "ingest", "facility_id": site_b.json()["id"]})
+        assert key_b.status_code == 201, key_b.text
+    by_key, by_application = _eui(), _eui()
+    with server.client(key_b.json()["token"]) as ingest_b:
+        assert ingest_b.post(TTN, json=_ttn(by_key)).json()["status"] == "processed"
+    with server.ingest() as bootstrap_ingest:
+        body = ttn_uplink_body(dev_eui=by_application, f_cnt=1, payload=_payload(), received_at=datetime.now(UTC),
+                               application_id="app-of-c")
+        assert bootstrap_ingest.post(TTN, json=body).json()["status"] == "processed"
+    with server.client(server.operator_token) as operator:
+        assert operator.get(f"/api/v1/badges/{by_key}").json()["facility_id"] == site_b.json()["id"]
+        assert operator.get(f"/api/v1/badges/{by_application}").json()["facility_id"] == site_c.json()["id"]
+    with server.admin() as admin_of_default:  # another facility's badges do not exist for it
+        assert admin_of_default.get(f"/api/v1/badges/{by_key}").status_code == 404
+        assert admin_of_default.post(
+            f"/api/v1/badges/{by_key}/downlink", json={"commands": [{"cmd": "fix_now"}]}
+        ).status_code == 404
