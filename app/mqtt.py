@@ -205,7 +205,7 @@ class MqttStats:
     processed: int = 0  # committed by the pipeline (any outcome status)
     invalid: int = 0  # MessageError: not a valid message of the server
     not_ours: int = 0  # parse_mqtt returned None
-    failed: int = 0  # unexpected errors (bugs): logged with traceback, acknowledged
+    failed: int = 0  # unexpected errors (bugs): logged with traceback, kept raw, acknowledged
     statuses: dict[str, int] = field(default_factory=dict)
 
 
@@ -337,12 +337,25 @@ class MqttIngestService:
             topic, payload, mid, qos = item
             try:
                 acknowledge = self._handle(topic, payload)
-            except Exception:  # noqa: BLE001 - the loop must survive any one message
+            except Exception as exc:  # noqa: BLE001 - the loop must survive any one message
                 log.exception("mqtt message failed", extra={"topic": topic})
                 self._count("failed")
-                acknowledge = True
+                acknowledge = self._keep_raw(topic, payload, f"processing failed: {exc!r}")
             if acknowledge and qos > 0:
                 self._client.ack(mid, qos)
+
+    def _keep_raw(self, topic: str, payload: bytes, error: str) -> bool:
+        """After a bug hit one message: keep it as an ``invalid`` event (reprocessable by hand)
+        and acknowledge it, so that one poison message cannot stall the loop. If even that
+        cannot be stored, something systemic is wrong: leave it unacknowledged (the broker
+        redelivers it after a reconnect, and stops sending once its in-flight window is full -
+        a pause, not a loss)."""
+        try:
+            self._pipeline.ingest(_invalid_event(topic, payload, error))
+        except Exception:  # noqa: BLE001
+            log.exception("mqtt message left unacknowledged", extra={"topic": topic})
+            return False
+        return True
 
     def _count(self, name: str, status: str | None = None) -> None:
         with self._stats_lock:

@@ -22,11 +22,12 @@ from app.db.migrate import upgrade
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.demo import chirpstack_up_body, ttn_uplink_body
-from app.mqtt import MqttIngestService, MqttOptions
+from app.mqtt import MqttIngestService, MqttOptions, Parser
 from app.pipeline import Pipeline
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.mqtt_topics import parse_mqtt
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
 from tests.mqtt.proxy import TcpProxy
 
@@ -58,9 +59,12 @@ def _wait(condition: Callable[[], bool], timeout_s: float = 20.0) -> None:
 
 
 @contextmanager
-def _service(database_url: str, options: MqttOptions, topics: list[str], *, cleanup: bool = True) -> Iterator[MqttIngestService]:
+def _service(
+    database_url: str, options: MqttOptions, topics: list[str], *, cleanup: bool = True, parser: Parser | None = None
+) -> Iterator[MqttIngestService]:
     engine = make_engine(database_url)
-    service = MqttIngestService(Pipeline(make_session_factory(engine), Settings(DATABASE_URL=database_url)), options, topics)
+    pipeline = Pipeline(make_session_factory(engine), Settings(DATABASE_URL=database_url))
+    service = MqttIngestService(pipeline, options, topics, parser=parser)
     service.start()
     try:
         yield service
@@ -130,6 +134,39 @@ def test_bad_messages_are_logged_and_kept_and_the_loop_goes_on(database_url: str
     assert len(invalid) == 4
     assert {event.raw["topic"] for event in invalid} == {up_topic, tts_topic}
     assert any("payload_base64" in event.raw for event in invalid)  # the non-UTF-8 one, kept losslessly
+
+
+def test_a_message_that_hits_a_bug_is_kept_raw_and_does_not_stall_the_loop(database_url: str) -> None:
+    options = broker_options(client_id=unique("bt-mqtt"))
+    app_id, dev_eui = unique("app"), secrets.token_hex(8)
+    poison_topic, poison = _chirpstack(app_id, dev_eui, 0)
+
+    def parser_with_a_bug(topic: str, payload: bytes):  # fault injection into the real parser
+        if payload == poison:
+            raise RuntimeError("bug triggered by this message")
+        return parse_mqtt(topic, payload)
+
+    with _service(database_url, options, [f"application/{app_id}/device/+/event/+"], parser=parser_with_a_bug) as service:
+        assert service.wait_subscribed(10.0)
+        publish(options, [(poison_topic, poison), _chirpstack(app_id, dev_eui, 1)])
+        _wait(lambda: service.counters()["failed"] == 1 and service.counters()["processed"] == 1)
+    assert _statuses(database_url, dev_eui) == {"processed": 1}
+    (kept,) = _invalid_events(database_url, app_id)
+    assert "bug triggered" in kept.raw["error"] and json.loads(kept.raw["payload_text"])["fCnt"] == 0
+
+
+def test_a_database_that_is_not_ready_is_waited_for(tmp_path: Path) -> None:
+    database_url = f"sqlite:///{tmp_path / 'late.db'}"  # no schema yet: every insert fails
+    options = broker_options(client_id=unique("bt-mqtt"))
+    app_id, dev_eui = unique("app"), secrets.token_hex(8)
+    with _service(database_url, options, [f"application/{app_id}/device/+/event/+"]) as service:
+        assert service.wait_subscribed(10.0)
+        publish(options, [_chirpstack(app_id, dev_eui, 0)])
+        time.sleep(1.0)
+        assert service.counters()["processed"] == 0 and service.counters()["received"] == 1
+        upgrade(database_url)  # the database comes up: the retry (with backoff) gets through
+        _wait(lambda: service.counters()["processed"] == 1, 15.0)
+    assert _statuses(database_url, dev_eui) == {"processed": 1}
 
 
 def test_messages_published_while_stopped_arrive_after_restart(database_url: str) -> None:
