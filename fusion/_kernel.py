@@ -551,8 +551,14 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, brk):
 
 
 @njit(cache=True)
-def _fix(fi, x, P, state, prm, fix, fix_res):
-    """Apply fix fi. Returns (emit_point, chain_break)."""
+def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s):
+    """Apply fix fi; omega_rad_s = raw gyro rate of the segment it falls in. Returns
+    (emit_point, chain_break).
+
+    The receiver's course is the direction of motion over the last second, so in a turn it lags
+    the badge heading by about ``course_lag_s`` times the turn rate: its variance grows by
+    (course_lag_s * (omega - b_z))^2 (the turn rate from the segment's gyro rate and b_z).
+    """
     state[IS_FIXES_SEEN] += 1
     has_course = fix[fi, FIX_COURSE] != 0.0
     if state[IS_INITIALISED] == 0:
@@ -561,8 +567,9 @@ def _fix(fi, x, P, state, prm, fix, fix_res):
         fix_res[fi, FR_STATUS] = FIX_INITIALISED
         fix_res[fi, FR_NIS] = 0.0
         return True, True
+    lag = prm[C.P_COURSE_LAG_S] * (omega_rad_s - x[3])
     status, nis, brk = update_fix(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI],
-                                  has_course, fix[fi, FIX_RPOS], fix[fi, FIX_RPSI], prm)
+                                  has_course, fix[fi, FIX_RPOS], fix[fi, FIX_RPSI] + lag * lag, prm)
     fix_res[fi, FR_STATUS] = status
     fix_res[fi, FR_NIS] = nis
     return status != FIX_REJECTED, brk
@@ -650,7 +657,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             predict_time(x, P, part, omega, prm, record, Facc)
                         rest = dur - part
                         _snapshot(x, P, xpred, ppred)
-                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
+                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega)
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
@@ -690,7 +697,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 predict_time(x, P, part, omega, prm, record, Facc)
                             step_dt = dt_step - part
                             _snapshot(x, P, xpred, ppred)
-                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
+                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega)
                             fix_pending = False
                             if emit:
                                 t_last = max(step_start + part, t_last)
@@ -713,7 +720,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
             if fix_pending:
                 # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
                 _snapshot(x, P, xpred, ppred)
-                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res)
+                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, x[3])  # no segment: no turn
                 if emit:
                     t_last = max(end, t_last)
                     _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk or cut)

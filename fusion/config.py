@@ -100,6 +100,9 @@ class FilterConfig:
     # A fix failing the gate with its course is applied without it when its position alone
     # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
     course_drop_position_gate_probability: float = 0.99
+    # The receiver's course is the motion over the last second: in a turn it lags the heading by
+    # about this much times the turn rate (added to the course variance; 0 disables).
+    course_lag_s: float = 0.5
 
     # Zero-angular-rate update on standing segments (see the module docstring). The sigma is the
     # body's rotation in place over one segment (trunk sway, shifting weight), not the gyro noise
@@ -192,6 +195,7 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_STYLE_MIN_STEPS] = float(config.style_change_min_steps)
     params[P_STYLE_REF_STEPS] = config.style_reference_steps
     params[P_TURN_SCALE] = config.turn_position_noise_scale
+    params[P_COURSE_LAG_S] = config.course_lag_s
     params[P_GATE_COURSE_DROP] = (
         chi2_quantile(config.course_drop_position_gate_probability, 2)
         if config.course_drop_position_gate_probability > 0.0 else -1.0
@@ -227,4 +231,5 @@ P_STYLE_MIN_STEPS = 23
 P_STYLE_REF_STEPS = 24
 P_TURN_SCALE = 25
 P_GATE_COURSE_DROP = 26  # < 0: never drop a course, reject the whole fix
-N_PARAMS = 27
+P_COURSE_LAG_S = 27
+N_PARAMS = 28

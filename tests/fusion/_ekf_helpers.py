@@ -275,13 +275,18 @@ class Oracle:
         return self.c.turn_position_noise_scale * (net * n * d) ** 2 / 12.0 / n
 
     # fixes -------------------------------------------------------------------------------
-    def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None) -> bool:
+    def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None,
+            omega: float | None = None) -> bool:
         c = self.c
         r_pos = max(hacc, c.min_position_sigma_m) ** 2
         has_course = course_deg is not None
         psi_z = math.radians(course_deg) if has_course else 0.0
         sig_c = c.course_sigma_when_unknown_deg if cacc is None else float(cacc)
         r_psi = math.radians(max(sig_c, c.min_course_sigma_deg)) ** 2
+        if self.initialised:
+            # course lag in a turn: (lag * (omega - b_z))^2; no segment: no turn
+            turn = 0.0 if omega is None else omega - self.kf.x[3, 0]
+            r_psi = r_psi + (c.course_lag_s * turn) ** 2
         if not self.initialised:
             self.kf.x = np.array([[zn], [ze], [_wrap_2pi(psi_z) if has_course else 0.0], [0.0], [0.0]])
             self.kf.P = np.diag([r_pos, r_pos, r_psi if has_course else math.radians(c.unknown_heading_sigma_deg) ** 2,
@@ -394,9 +399,9 @@ class Oracle:
             t_fix = min(max(t0 + fix.offset_s, t0), end)
             zn, ze = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
 
-        def do_fix() -> bool:
+        def do_fix(omega: float | None = None) -> bool:
             assert fix is not None
-            return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg)
+            return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg, omega)
 
         own = c.apply_fix_at_own_time
         seg_t = t0
@@ -413,7 +418,7 @@ class Oracle:
                         self.time_only(part, omega)
                     rest = dur - part
                     pending = False
-                    if do_fix():
+                    if do_fix(omega):
                         t_last = max(t_fix if own else seg_t, t_last)
                         self._emit(t_last)
                 if self.initialised:
@@ -442,7 +447,7 @@ class Oracle:
                             self.time_only(part, omega)
                         step_dt = dt_step - part
                         pending = False
-                        if do_fix():
+                        if do_fix(omega):
                             t_last = max(start + part, t_last)
                             self._emit(t_last)
                     if k == n:
