@@ -105,6 +105,9 @@ def test_values_the_schema_cannot_hold_are_4xx_never_5xx(server: Server) -> None
         (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), application_id="a" * 5000)),
         (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_id="d" * 5000)),
         (CHIRPSTACK, {"event": "up"}, chirpstack_up_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_name="n" * 5000)),
+        # A network server whose clock says the end of the calendar (or its beginning).
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime(9999, 12, 31, 23, 59, tzinfo=UTC))),
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime(1, 1, 1, tzinfo=UTC))),
     ]
     with server.ingest() as client:
         for path, params, body in long_ids:
@@ -112,7 +115,7 @@ def test_values_the_schema_cannot_hold_are_4xx_never_5xx(server: Server) -> None
             # SQLite does not enforce VARCHAR lengths (stored: 200); PostgreSQL does (refused: 422).
             assert response.status_code in (200, 422), response.text
             if response.status_code == 422:
-                assert "too long" in response.json()["detail"] or "long" in response.json()["detail"]
+                assert "not storable" in response.json()["detail"] or "out of" in response.json()["detail"]
 
 
 def test_chirpstack_event_parameter_is_required_and_checked(server: Server) -> None:
