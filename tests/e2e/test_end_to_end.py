@@ -53,7 +53,9 @@ def _clean_stream(index: int) -> list[Uplink]:
 
 def _deliveries(uplinks: list[Uplink], rng: random.Random) -> list[Delivery]:
     """The clean stream as a network server might deliver it: reordered, repeated, one broken."""
-    clean = [Delivery(f_cnt, encode_uplink(uplink), "processed") for f_cnt, uplink in enumerate(uplinks)]
+    # The badge re-joins after 90 uplinks: its frame counter starts again at 0 (same counters,
+    # different payloads: not duplicates).
+    clean = [Delivery(n if n < 90 else n - 90, encode_uplink(uplink), "processed") for n, uplink in enumerate(uplinks)]
     order = list(clean)
     # Local reordering: within blocks of 5, any order (a few uplinks up to minutes late).
     for start in range(0, len(order), 5):
