@@ -269,7 +269,7 @@ def track_step_style(P, state, fs, amp4, n_steps, initialised, prm):
     """Step-style change: compare a walking segment's mean A^(1/4) with the reference of the
     recent walking (fs[FS_AMP_REF]). A relative change beyond the threshold, on a segment of at
     least ``style_change_min_steps`` steps, is a new step style: dK gets process noise of
-    sigma = gain * K * relative change and the reference restarts at the new amplitude; anything
+    sigma = min(gain * K * relative change, cap) and the reference restarts at the new amplitude; anything
     else moves the reference towards the segment (weight n / ``style_reference_steps``)."""
     if amp4 <= 0.0:
         return
@@ -281,7 +281,7 @@ def track_step_style(P, state, fs, amp4, n_steps, initialised, prm):
     if n_steps >= prm[C.P_STYLE_MIN_STEPS] and relative > prm[C.P_STYLE_THRESHOLD] \
             and prm[C.P_STYLE_SIGMA_PER_REL] > 0.0:
         if initialised:
-            sigma = prm[C.P_STYLE_SIGMA_PER_REL] * relative
+            sigma = min(prm[C.P_STYLE_SIGMA_PER_REL] * relative, prm[C.P_STYLE_MAX_SIGMA])
             P[4, 4] += sigma * sigma
             state[IS_STYLE_CHANGES] += 1
         fs[FS_AMP_REF] = amp4
@@ -551,13 +551,17 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, brk):
 
 
 @njit(cache=True)
-def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s):
-    """Apply fix fi; omega_rad_s = raw gyro rate of the segment it falls in. Returns
-    (emit_point, chain_break).
+def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s, duration_s, fraction):
+    """Apply fix fi, which falls at ``fraction`` (0..1) of a segment of ``duration_s`` with raw
+    gyro rate ``omega_rad_s``. Returns (emit_point, chain_break).
 
-    The receiver's course is the direction of motion over the last second, so in a turn it lags
-    the badge heading by about ``course_lag_s`` times the turn rate: its variance grows by
-    (course_lag_s * (omega - b_z))^2 (the turn rate from the segment's gyro rate and b_z).
+    The course variance grows by two turn terms (both 0 on a straight segment):
+    - lag: the receiver's course is the direction of motion over the last second, so in a turn
+      it lags the badge heading by about ``course_lag_s`` times the turn rate:
+      (course_lag_s * (omega - b_z))^2;
+    - spread: protocol v1 spreads the segment's net turn D = (omega - b_z) * duration evenly,
+      while the true turn may sit anywhere in it; for a sharp turn at a uniform position the
+      heading at fraction u is off by D * (1[u > v] - u), of variance D^2 u (1 - u).
     """
     state[IS_FIXES_SEEN] += 1
     has_course = fix[fi, FIX_COURSE] != 0.0
@@ -567,9 +571,13 @@ def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s):
         fix_res[fi, FR_STATUS] = FIX_INITIALISED
         fix_res[fi, FR_NIS] = 0.0
         return True, True
-    lag = prm[C.P_COURSE_LAG_S] * (omega_rad_s - x[3])
+    rate = omega_rad_s - x[3]
+    lag = prm[C.P_COURSE_LAG_S] * rate
+    turn = rate * duration_s
+    spread = prm[C.P_TURN_COURSE_SCALE] * turn * turn * fraction * (1.0 - fraction)
     status, nis, brk = update_fix(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI],
-                                  has_course, fix[fi, FIX_RPOS], fix[fi, FIX_RPSI] + lag * lag, prm)
+                                  has_course, fix[fi, FIX_RPOS],
+                                  fix[fi, FIX_RPSI] + lag * lag + spread, prm)
     fix_res[fi, FR_STATUS] = status
     fix_res[fi, FR_NIS] = nis
     return status != FIX_REJECTED, brk
@@ -657,7 +665,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             predict_time(x, P, part, omega, prm, record, Facc)
                         rest = dur - part
                         _snapshot(x, P, xpred, ppred)
-                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega)
+                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega, dur,
+                                         part / dur if dur > 0.0 else 0.0)
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
@@ -697,7 +706,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 predict_time(x, P, part, omega, prm, record, Facc)
                             step_dt = dt_step - part
                             _snapshot(x, P, xpred, ppred)
-                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega)
+                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega, dur,
+                                             (m * dt_step + part) / dur)
                             fix_pending = False
                             if emit:
                                 t_last = max(step_start + part, t_last)
@@ -720,7 +730,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
             if fix_pending:
                 # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
                 _snapshot(x, P, xpred, ppred)
-                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, x[3])  # no segment: no turn
+                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
                 if emit:
                     t_last = max(end, t_last)
                     _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk or cut)

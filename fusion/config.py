@@ -103,6 +103,9 @@ class FilterConfig:
     # The receiver's course is the motion over the last second: in a turn it lags the heading by
     # about this much times the turn rate (added to the course variance; 0 disables).
     course_lag_s: float = 0.5
+    # Course variance from protocol v1's even spreading of a segment's turn (net turn^2 u (1-u)
+    # at fraction u of the segment; docs/fusion.md); 0 disables.
+    turn_course_noise_scale: float = 1.0
 
     # Zero-angular-rate update on standing segments (see the module docstring). The sigma is the
     # body's rotation in place over one segment (trunk sway, shifting weight), not the gyro noise
@@ -115,6 +118,7 @@ class FilterConfig:
     # Step-style change (see the module docstring); gain 0 disables it.
     style_change_k_gain: float = 2.0  # dK sigma per relative change of A^(1/4), times K
     style_change_threshold: float = 0.04  # relative change of A^(1/4) that marks a new style
+    style_change_max_k_sigma: float = 0.07  # cap: K differs by at most ~0.11 between styles
     style_change_min_steps: int = 4  # shorter segments only feed the reference
     style_reference_steps: float = 20.0  # the reference A^(1/4) follows about this many steps
 
@@ -192,10 +196,12 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_ZARU_GATE] = chi2_quantile(config.zaru_gate_probability, 1)
     params[P_STYLE_SIGMA_PER_REL] = config.style_change_k_gain * config.k_nominal
     params[P_STYLE_THRESHOLD] = config.style_change_threshold
+    params[P_STYLE_MAX_SIGMA] = config.style_change_max_k_sigma
     params[P_STYLE_MIN_STEPS] = float(config.style_change_min_steps)
     params[P_STYLE_REF_STEPS] = config.style_reference_steps
     params[P_TURN_SCALE] = config.turn_position_noise_scale
     params[P_COURSE_LAG_S] = config.course_lag_s
+    params[P_TURN_COURSE_SCALE] = config.turn_course_noise_scale
     params[P_GATE_COURSE_DROP] = (
         chi2_quantile(config.course_drop_position_gate_probability, 2)
         if config.course_drop_position_gate_probability > 0.0 else -1.0
@@ -232,4 +238,6 @@ P_STYLE_REF_STEPS = 24
 P_TURN_SCALE = 25
 P_GATE_COURSE_DROP = 26  # < 0: never drop a course, reject the whole fix
 P_COURSE_LAG_S = 27
-N_PARAMS = 28
+P_TURN_COURSE_SCALE = 28
+P_STYLE_MAX_SIGMA = 29
+N_PARAMS = 30

@@ -261,7 +261,8 @@ class Oracle:
         relative = abs(amp4 / self.amp_ref - 1.0)
         if n >= c.style_change_min_steps and relative > c.style_change_threshold and c.style_change_k_gain > 0:
             if self.initialised:
-                self.kf.P[4, 4] += (c.style_change_k_gain * c.k_nominal * relative) ** 2
+                sigma = min(c.style_change_k_gain * c.k_nominal * relative, c.style_change_max_k_sigma)
+                self.kf.P[4, 4] += sigma**2
                 self.counts["style_changes"] += 1
             self.amp_ref = amp4
             return
@@ -276,7 +277,7 @@ class Oracle:
 
     # fixes -------------------------------------------------------------------------------
     def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None,
-            omega: float | None = None) -> bool:
+            omega: float | None = None, duration: float = 0.0, fraction: float = 0.0) -> bool:
         c = self.c
         r_pos = max(hacc, c.min_position_sigma_m) ** 2
         has_course = course_deg is not None
@@ -285,8 +286,9 @@ class Oracle:
         r_psi = math.radians(max(sig_c, c.min_course_sigma_deg)) ** 2
         if self.initialised:
             # course lag in a turn: (lag * (omega - b_z))^2; no segment: no turn
-            turn = 0.0 if omega is None else omega - self.kf.x[3, 0]
-            r_psi = r_psi + (c.course_lag_s * turn) ** 2
+            rate = 0.0 if omega is None else omega - self.kf.x[3, 0]
+            spread = c.turn_course_noise_scale * (rate * duration) ** 2 * fraction * (1.0 - fraction)
+            r_psi = r_psi + (c.course_lag_s * rate) ** 2 + spread
         if not self.initialised:
             self.kf.x = np.array([[zn], [ze], [_wrap_2pi(psi_z) if has_course else 0.0], [0.0], [0.0]])
             self.kf.P = np.diag([r_pos, r_pos, r_psi if has_course else math.radians(c.unknown_heading_sigma_deg) ** 2,
@@ -399,9 +401,9 @@ class Oracle:
             t_fix = min(max(t0 + fix.offset_s, t0), end)
             zn, ze = frame.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
 
-        def do_fix(omega: float | None = None) -> bool:
+        def do_fix(omega: float | None = None, duration: float = 0.0, fraction: float = 0.0) -> bool:
             assert fix is not None
-            return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg, omega)
+            return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg, omega, duration, fraction)
 
         own = c.apply_fix_at_own_time
         seg_t = t0
@@ -418,7 +420,7 @@ class Oracle:
                         self.time_only(part, omega)
                     rest = dur - part
                     pending = False
-                    if do_fix(omega):
+                    if do_fix(omega, dur, part / dur if dur > 0.0 else 0.0):
                         t_last = max(t_fix if own else seg_t, t_last)
                         self._emit(t_last)
                 if self.initialised:
@@ -447,7 +449,7 @@ class Oracle:
                             self.time_only(part, omega)
                         step_dt = dt_step - part
                         pending = False
-                        if do_fix(omega):
+                        if do_fix(omega, dur, (m * dt_step + part) / dur):
                             t_last = max(start + part, t_last)
                             self._emit(t_last)
                     if k == n:
