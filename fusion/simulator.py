@@ -416,7 +416,19 @@ def _walk_truth(
         if isinstance(leg, Stand):
             stop_walking()
             t_end = min(t + leg.duration_s, duration)
+            first_rotation = len(out.rotations)
+            psi_start = psi
             psi = _stand_rotations(scenario, t, t_end, psi, out.rotations, stand_rng)
+            # Heading samples at every rotation start and end (piecewise linear between them).
+            added = out.rotations[first_rotation:]
+            for knot in sorted({k for a, b, _ in added for k in (a, b)}):
+                out.time.append(knot)
+                out.north.append(n)
+                out.east.append(e)
+                heading = psi_start + sum(
+                    angle * min(max((knot - a) / (b - a), 0.0), 1.0) for a, b, angle in added
+                )
+                out.heading.append(heading % (2 * math.pi))
             t = t_end
             out.time.append(t)
             out.north.append(n)
