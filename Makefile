@@ -26,6 +26,7 @@ bench: install
 	$(PY) bench/ekf.py
 	$(PY) bench/accuracy.py
 	$(PY) bench/track_read.py
+	$(PY) bench/track_api.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache badgetrack.db
