@@ -81,6 +81,15 @@ class IngestOutcome:
     badge_id: int | None = None
 
 
+class ForeignDeviceError(PermissionError):
+    """An ingest key of one facility presented a device that belongs, or maps, to another.
+
+    Keys of the default facility (the bootstrap ``BADGETRACK_INGEST_TOKEN`` among them) stand for
+    the deployment's own network-server integration and route by application mapping; any other
+    facility's ingest key may only feed that facility, so one tenant cannot write another's tracks.
+    """
+
+
 def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
     """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload."""
     return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
@@ -178,6 +187,13 @@ class Pipeline:
 
     # ------------------------------------------------------------------ events
 
+    def _check_key_scope(self, session: Session, facility_id: int, key_facility_id: int | None) -> None:
+        if key_facility_id is None or key_facility_id == facility_id:
+            return
+        default_id = session.scalar(select(Facility.id).where(Facility.name == self._settings.default_facility_name))
+        if key_facility_id != default_id:
+            raise ForeignDeviceError("this ingest key's facility does not own the device")
+
     def _event(self, session: Session, message: NetworkEvent, key_facility_id: int | None) -> IngestOutcome:
         badge = None
         if message.dev_eui:
@@ -186,11 +202,12 @@ class Pipeline:
             ).one_or_none()
         if badge is not None:
             facility_id = badge.facility_id
-            if message.battery_pct is not None:
-                badge.battery_pct = message.battery_pct
         else:
             facility_id = resolve_facility(session, message.application_id, self._settings,
                                            key_facility_id=key_facility_id).id
+        self._check_key_scope(session, facility_id, key_facility_id)
+        if badge is not None and message.battery_pct is not None:
+            badge.battery_pct = message.battery_pct
         record = NetworkEventRecord(
             network=message.network, event=message.event, dev_eui=message.dev_eui, facility_id=facility_id,
             received_at=message.received_at, raw=message.raw,
@@ -205,8 +222,11 @@ class Pipeline:
         dev_eui = message.dev_eui.lower()
         query = select(Badge).where(Badge.dev_eui == dev_eui).with_for_update()
         badge = session.scalars(query).one_or_none()
-        if badge is None:
+        if badge is not None:
+            self._check_key_scope(session, badge.facility_id, key_facility_id)
+        else:
             facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
+            self._check_key_scope(session, facility.id, key_facility_id)
             session.execute(insert_ignore(session, Badge.__table__, {
                 "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
                 "application_id": message.application_id, "display_name": message.device_name,

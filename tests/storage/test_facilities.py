@@ -10,6 +10,7 @@ from sqlalchemy import select
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Facility, FacilityApplication
 from app.facilities import ensure_default_facility, facility_frame, resolve_facility
+from app.pipeline import ForeignDeviceError
 from tests.storage.helpers import ORIGIN, badge_row, ingest_all, make_settings, messages, pipeline_for, walk
 
 
@@ -82,3 +83,31 @@ def test_origin_comes_from_the_first_fix_when_not_configured(database_url: str) 
         badge = badge_row(factory, "ee00000000000004")
         assert badge.position_lat is not None
         assert abs(badge.position_lat - first_fix.lat) < 0.01
+
+
+def test_an_ingest_key_of_one_facility_cannot_write_another_facilitys_badges(database_url: str) -> None:
+    """Tenant isolation on the write side: only the default facility's keys route by mapping."""
+    with pipeline_for(database_url, BADGETRACK_APPLICATIONS="north-app=North,south-app=South") as (
+        pipeline, factory, _engine
+    ):
+        north_first = messages(walk(44, 120.0), "ee00000000000011", application_id="north-app")
+        assert pipeline.ingest(north_first[0]).status == "processed"  # no key: deployment integration
+        with factory() as session, session.begin():
+            settings = pipeline.settings
+            north_id, south_id = (resolve_facility(session, app, settings).id for app in ("north-app", "south-app"))
+            default_id = ensure_default_facility(session, settings).id
+        # South's key presents North's existing badge, and a new device of an application mapped to North.
+        with pytest.raises(ForeignDeviceError):
+            pipeline.ingest(north_first[1], key_facility_id=south_id)
+        stranger = messages(walk(45, 60.0), "ee00000000000012", application_id="north-app")[0]
+        with pytest.raises(ForeignDeviceError):
+            pipeline.ingest(stranger, key_facility_id=south_id)
+        with factory() as session:
+            assert session.scalars(select(Badge).where(Badge.dev_eui == "ee00000000000012")).one_or_none() is None
+            assert badge_row(factory, "ee00000000000011").last_uplink_at == north_first[0].received_at
+        # The default facility's key routes by mapping; South's key feeds its own badges.
+        assert pipeline.ingest(stranger, key_facility_id=default_id).status == "processed"
+        assert _badge_facility(factory, "ee00000000000012") == "North"
+        own = messages(walk(46, 60.0), "ee00000000000013", application_id="south-app")[0]
+        assert pipeline.ingest(own, key_facility_id=south_id).status == "processed"
+        assert pipeline.ingest(north_first[1], key_facility_id=north_id).status == "processed"
