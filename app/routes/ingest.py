@@ -23,7 +23,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.auth import Principal, require_role
-from app.pipeline import IngestOutcome
+from app.pipeline import ForeignDeviceError, IngestOutcome
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
@@ -62,7 +62,7 @@ class IngestError(BaseModel):
 _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: {"model": IngestError, "description": "Body is not a JSON object, or a bad query"},
     401: {"description": "Missing or wrong bearer token"},
-    403: {"description": "The token's role may not ingest"},
+    403: {"description": "The token's role may not ingest, or its facility does not own the device"},
     413: {"model": IngestError, "description": "Body larger than 256 KiB"},
     422: {"model": IngestError, "description": "JSON, but not a (storable) message of this network server"},
     503: {"model": IngestError, "description": "Database unavailable; the network server retries"},
@@ -150,6 +150,10 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
     facility_id = principal.facility_id
     try:
         outcome: IngestOutcome = await run_in_threadpool(pipeline.ingest, message, key_facility_id=facility_id)
+    except ForeignDeviceError as exc:
+        log.warning("ingest refused: device of another facility", extra={"dev_eui": message.dev_eui,
+                                                                          "key_facility_id": facility_id})
+        raise HTTPException(403, str(exc)) from None
     except OperationalError as exc:
         # Connection refused, database restarting, lock timeout: worth a retry by the server.
         log.error("ingest failed: database unavailable", extra={"error": str(exc.orig or exc)})

@@ -272,6 +272,12 @@ def test_a_facility_ingest_key_and_an_application_mapping_place_badges_in_their_
     with server.client(server.operator_token) as operator:
         assert operator.get(f"/api/v1/badges/{by_key}").json()["facility_id"] == site_b.json()["id"]
         assert operator.get(f"/api/v1/badges/{by_application}").json()["facility_id"] == site_c.json()["id"]
+    with server.client(key_b.json()["token"]) as ingest_b:  # site B's key cannot write site C's devices
+        refused = ingest_b.post(TTN, json=ttn_uplink_body(
+            dev_eui=by_application, f_cnt=2, payload=_payload(), received_at=datetime.now(UTC),
+            application_id="app-of-c"))
+        assert refused.status_code == 403, refused.text
+        assert "does not own the device" in refused.json()["detail"]
     with server.admin() as admin_of_default:  # another facility's badges do not exist for it
         assert admin_of_default.get(f"/api/v1/badges/{by_key}").status_code == 404
         assert admin_of_default.post(
