@@ -79,7 +79,7 @@ class FilterConfig:
     step_heading_sigma_deg: float = 0.08
     heading_sigma_deg_per_sqrt_s: float = 0.02
     gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.0005  # tuned by bench/accuracy.py (H2)
-    step_constant_sigma_per_step: float = 0.0012  # lets dK follow step-style changes (H2)
+    step_constant_sigma_per_step: float = 0.0006  # H2: 0.0012; 0.0006 with the style detector (H7)
 
     # Initial uncertainty of the states no fix observes (FUSION.md: "large P0 for b_z and dK").
     initial_gyro_bias_sigma_deg_s: float = 1.0
@@ -123,7 +123,7 @@ class FilterConfig:
     style_reference_steps: float = 20.0  # the reference A^(1/4) follows about this many steps
 
     # Turn-induced position noise (see the module docstring); 0 disables it.
-    turn_position_noise_scale: float = 1.0
+    turn_position_noise_scale: float = 0.5
 
     # Timing (protocol v1: t0 is whole seconds, so up to 1 s of mismatch is continuity).
     apply_fix_at_own_time: bool = True  # False = the thesis configuration

@@ -91,7 +91,8 @@ def test_turn_in_a_segment_adds_position_variance() -> None:
     turning.process(Uplink(t0=T0 + 1, segments=(Segment(20, 10.0, 4.0, 15.0),)), FRAME)
     off.process(Uplink(t0=T0 + 1, segments=(Segment(20, 10.0, 4.0, 15.0),)), FRAME)
     length = 20 * 0.5 * 4.0**0.25
-    extra = (math.radians(15.0) * length) ** 2 / 12.0  # b_z estimate 0 at the start
+    scale = FilterConfig().turn_position_noise_scale
+    extra = scale * (math.radians(15.0) * length) ** 2 / 12.0  # b_z estimate 0 at the start
     trace = lambda flt: flt.P[0, 0] + flt.P[1, 1]  # noqa: E731
     assert trace(turning) - trace(off) == pytest.approx(2 * extra, rel=1e-9)
     assert trace(straight) == pytest.approx(trace(off), rel=0.01)  # no turn, no extra noise
