@@ -117,14 +117,13 @@ class GracefulServer(uvicorn.Server):
 
 def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
     from app.db.migrate import upgrade
-    from app.mqtt import MqttOptions, MqttSettings, run_mqtt_service
+    from app.mqtt import MqttOptions, run_mqtt_service
 
-    env = MqttSettings()
     try:
         options = MqttOptions.from_url(
-            args.url or env.url or "mqtt://127.0.0.1:1883",
-            username=args.username or env.username,
-            password=args.password or env.password,
+            args.url or settings.mqtt_url or "mqtt://127.0.0.1:1883",
+            username=args.username or settings.mqtt_username,
+            password=args.password or settings.mqtt_password,
             tls=args.tls,
             client_id=args.client_id,
             workers=args.workers,

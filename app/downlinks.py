@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -71,6 +72,10 @@ class DownlinkResult:
     f_port: int
     payload_hex: str
     destination: str  # push URL without query string, or the MQTT topic
+
+
+# The Things Stack's webhook downlink queue: /api/v3/as/applications/{app}/webhooks/{id}/devices/{dev}/down/push
+_TTS_PUSH_PATH = re.compile(r"/api/v3/as/applications/[^/]+/webhooks/[^/]+/devices/[^/]+/down/(push|replace)")
 
 
 def _redacted(url: str) -> str:
@@ -133,8 +138,13 @@ class DownlinkSender:
                 f"badge {route.dev_eui}: no X-Downlink-Push URL received yet "
                 "(enable downlinks on the The Things Stack webhook)"
             )
-        if urlsplit(route.push_url).scheme not in ("http", "https"):
+        parts = urlsplit(route.push_url)
+        if parts.scheme not in ("http", "https"):
             raise NoDownlinkRoute(f"badge {route.dev_eui}: stored push URL is not http(s)")
+        if not _TTS_PUSH_PATH.fullmatch(parts.path):
+            # The URL comes from a webhook header: only ever POST to a TTS push endpoint, so an
+            # ingest key cannot turn the server into a client of arbitrary internal URLs.
+            raise NoDownlinkRoute(f"badge {route.dev_eui}: stored push URL is not a The Things Stack push endpoint")
         headers = {"Content-Type": "application/json"}
         if route.api_key:
             headers["Authorization"] = f"Bearer {route.api_key}"

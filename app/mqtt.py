@@ -38,10 +38,9 @@ from urllib.parse import unquote, urlsplit
 
 import paho.mqtt.client as paho
 from paho.mqtt.enums import CallbackAPIVersion
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.exc import DataError, OperationalError
 
+from app.settings import Settings
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
 
@@ -57,16 +56,6 @@ _RECONNECT_MAX_DELAY_S = 60
 _DB_RETRY_MAX_DELAY_S = 30.0
 _STATS_INTERVAL_S = 60.0
 _STOP = object()
-
-
-class MqttSettings(BaseSettings):
-    """Broker settings from the environment (used by ``badgetrack mqtt`` and the downlink sender)."""
-
-    model_config = SettingsConfigDict(env_file=".env", env_file_encoding="utf-8", extra="ignore")
-
-    url: str | None = Field(default=None, alias="BADGETRACK_MQTT_URL")
-    username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
-    password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,11 +102,11 @@ class MqttOptions:
         )
 
     @classmethod
-    def from_settings(cls, settings: MqttSettings | None = None) -> MqttOptions | None:
-        settings = settings or MqttSettings()
-        if not settings.url:
+    def from_settings(cls, settings: Settings) -> MqttOptions | None:
+        """The broker of BADGETRACK_MQTT_URL, or None when none is configured."""
+        if not settings.mqtt_url:
             return None
-        return cls.from_url(settings.url, username=settings.username, password=settings.password)
+        return cls.from_url(settings.mqtt_url, username=settings.mqtt_username, password=settings.mqtt_password)
 
 
 def make_client(options: MqttOptions, *, client_id: str, clean_session: bool, manual_ack: bool) -> paho.Client:
@@ -412,14 +401,22 @@ class MqttIngestService:
             return True
 
 
-def run_mqtt_service(settings: Any, options: MqttOptions, topics: Iterable[str] | None = None) -> int:
+def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[str] | None = None) -> int:
     """``badgetrack mqtt``: run until SIGINT/SIGTERM, then stop gracefully; returns the exit code."""
     from app.db.engine import make_engine, make_session_factory
+    from app.live import LiveHub
     from app.pipeline import Pipeline
 
     engine = make_engine(settings.database_url)
     pipeline = Pipeline(make_session_factory(engine), settings)
-    service = MqttIngestService(pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS)
+    # Positions reach `badgetrack serve`'s /api/v1/live only through Redis (another process).
+    live = LiveHub.from_settings(settings)
+    if live.redis_url is None:
+        log.info("BADGETRACK_REDIS_URL not set: positions ingested over MQTT are not streamed on /api/v1/live")
+    live.start()
+    service = MqttIngestService(
+        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=live.publish_outcome
+    )
     stop = threading.Event()
 
     def _request_stop(signum: int, _frame: object) -> None:
@@ -433,6 +430,7 @@ def run_mqtt_service(settings: Any, options: MqttOptions, topics: Iterable[str] 
             log.info("mqtt stats", extra=service.counters())
     finally:
         service.stop()
+        live.stop()
         engine.dispose()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

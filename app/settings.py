@@ -31,6 +31,15 @@ class Settings(BaseSettings):
     # How often the retention job (app/retention.py) purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
+    # Redis pub/sub fan-out of the live stream (app/live.py) between processes (`badgetrack mqtt`
+    # and every `serve` worker); None = in-process only. The channel separates deployments that
+    # share one Redis.
+    redis_url: str | None = Field(default=None, alias="BADGETRACK_REDIS_URL")
+    redis_channel: str = Field(default="badgetrack:live", alias="BADGETRACK_REDIS_CHANNEL")
+    # Broker of `badgetrack mqtt` (when --url is not given) and of ChirpStack downlinks.
+    mqtt_url: str | None = Field(default=None, alias="BADGETRACK_MQTT_URL")
+    mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
+    mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
 
     @field_validator("origin", mode="before")
     @classmethod

@@ -23,6 +23,10 @@ _RFC3339: Final = re.compile(
 _DEV_EUI: Final = re.compile(r"[0-9a-fA-F]{16}")
 
 
+PLAUSIBLE_FROM = datetime(2000, 1, 1, tzinfo=timezone.utc)
+PLAUSIBLE_UNTIL = datetime(2200, 1, 1, tzinfo=timezone.utc)
+
+
 def parse_rfc3339(value: object, field: str) -> datetime:
     """An RFC 3339 timestamp (any number of fraction digits, e.g. TTS's nanoseconds) as an aware
     UTC datetime. Fractions beyond microseconds are truncated, never rounded, so a time never
@@ -46,9 +50,14 @@ def parse_rfc3339(value: object, field: str) -> datetime:
     except ValueError as error:
         raise MessageError(f"{field} is not a valid time: {value[:64]!r} ({error})") from None
     try:
-        return base.replace(microsecond=int(fraction), tzinfo=timezone(offset)).astimezone(timezone.utc)
+        parsed = base.replace(microsecond=int(fraction), tzinfo=timezone(offset)).astimezone(timezone.utc)
     except OverflowError:  # e.g. 0001-01-01T00:00:00+01:00 is before datetime.min in UTC
         raise MessageError(f"{field} is out of the representable range: {value[:64]!r}") from None
+    if not PLAUSIBLE_FROM <= parsed < PLAUSIBLE_UNTIL:
+        # A network server's clock this far off is broken; such a time would also name an absurd
+        # day partition of the archive.
+        raise MessageError(f"{field} is not a plausible network-server time: {value[:64]!r}")
+    return parsed
 
 
 def decode_base64(value: object, field: str) -> bytes:

@@ -78,7 +78,7 @@ def downlink_sender(request: Request) -> DownlinkSender:
     """The app's sender, created on first use from BADGETRACK_MQTT_URL (tests may set their own)."""
     sender: DownlinkSender | None = getattr(request.app.state, "downlink_sender", None)
     if sender is None:
-        sender = DownlinkSender(mqtt=MqttOptions.from_settings())
+        sender = DownlinkSender(mqtt=MqttOptions.from_settings(request.app.state.settings))
         request.app.state.downlink_sender = sender
     return sender
 

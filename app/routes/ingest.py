@@ -163,11 +163,7 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         # the message cannot be stored as it is, and a retry would not change that.
         log.warning("ingest refused: value not storable", extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
         raise HTTPException(422, "message not storable: a field is too long or out of range") from None
-    except OverflowError as exc:
-        # A time at the end of the calendar (a network server with a broken clock): no date
-        # arithmetic of the archive can hold it.
-        log.warning("ingest refused: time out of range", extra={"dev_eui": message.dev_eui, "error": str(exc)})
-        raise HTTPException(422, "message not storable: a time is out of range") from None
+    request.app.state.live.publish_outcome(outcome)  # non-blocking, never raises (app/live.py)
     result = IngestResult(
         status=outcome.status,
         uplink_id=outcome.uplink_id,

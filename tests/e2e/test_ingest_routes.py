@@ -105,17 +105,21 @@ def test_values_the_schema_cannot_hold_are_4xx_never_5xx(server: Server) -> None
         (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), application_id="a" * 5000)),
         (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_id="d" * 5000)),
         (CHIRPSTACK, {"event": "up"}, chirpstack_up_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_name="n" * 5000)),
-        # A network server whose clock says the end of the calendar (or its beginning).
-        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime(9999, 12, 31, 23, 59, tzinfo=UTC))),
-        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime(1, 1, 1, tzinfo=UTC))),
     ]
+    # A network server whose clock says the end of the calendar (or its beginning).
+    broken_clocks = [datetime(9999, 12, 31, 23, 59, tzinfo=UTC), datetime(1, 1, 1, tzinfo=UTC)]
     with server.ingest() as client:
         for path, params, body in long_ids:
             response = client.post(path, params=params, json=body)
             # SQLite does not enforce VARCHAR lengths (stored: 200); PostgreSQL does (refused: 422).
             assert response.status_code in (200, 422), response.text
             if response.status_code == 422:
-                assert "not storable" in response.json()["detail"] or "out of" in response.json()["detail"]
+                assert "not storable" in response.json()["detail"]
+        for received_at in broken_clocks:
+            body = ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=received_at)
+            response = client.post(TTN, json=body)
+            assert response.status_code == 422, response.text
+            assert "not a plausible network-server time" in response.json()["detail"]
 
 
 def test_chirpstack_event_parameter_is_required_and_checked(server: Server) -> None:
@@ -242,7 +246,8 @@ def test_downlink_push_failure_is_502(server: Server) -> None:
     dev_eui = _eui()
     with tts_push_endpoint() as tts:
         tts.answer_status = 403
-        headers = {"X-Downlink-Push": f"{tts.base_url}/push", "X-Downlink-Apikey": "revoked"}
+        headers = {"X-Downlink-Push": f"{tts.base_url}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push",
+                   "X-Downlink-Apikey": "revoked"}
         with server.ingest() as client:
             assert client.post(TTN, json=_ttn(dev_eui), headers=headers).status_code == 200
         with server.admin() as admin:

@@ -183,3 +183,12 @@ def test_bad_bodies(make_body: Any, reason: str) -> None:
     with pytest.raises(MessageError) as caught:
         parse_ttn(_mutated(make_body), EXAMPLE["headers"])
     assert reason in str(caught.value)
+
+
+@pytest.mark.parametrize("received_at", ["0001-01-01T00:00:00Z", "1999-12-31T23:59:59Z", "9999-12-31T23:59:59Z"])
+def test_implausible_reception_times_are_refused(received_at: str) -> None:
+    body = _body()
+    body["received_at"] = received_at
+    body["uplink_message"]["received_at"] = received_at
+    with pytest.raises(MessageError, match="not a plausible network-server time"):
+        parse_ttn(body, {})

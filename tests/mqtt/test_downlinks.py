@@ -27,6 +27,8 @@ def test_bad_routes_are_refused_before_anything_is_sent() -> None:
             sender.send(DownlinkRoute(DEV_EUI, "ttn", "site-badges"), PAYLOAD)
         with pytest.raises(NoDownlinkRoute, match="not http"):
             sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url="file:///etc/passwd"), PAYLOAD)
+        with pytest.raises(NoDownlinkRoute, match="not a The Things Stack push endpoint"):
+            sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url="http://169.254.169.254/latest/meta-data"), PAYLOAD)
         with pytest.raises(NoDownlinkRoute, match="MQTT broker"):
             sender.send(DownlinkRoute(DEV_EUI, "chirpstack", "app-1"), PAYLOAD)
         with pytest.raises(NoDownlinkRoute, match="application id"):
@@ -61,8 +63,8 @@ def test_ttn_refusal_and_unreachable_server_are_delivery_errors() -> None:
         sender = DownlinkSender()
         try:
             with pytest.raises(DownlinkDeliveryError, match="HTTP 403"):
-                sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=f"{tts.base_url}/push", api_key="k"), PAYLOAD)
-            closed = f"http://127.0.0.1:{free_port()}/push"
+                sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=f"{tts.base_url}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push", api_key="k"), PAYLOAD)
+            closed = f"http://127.0.0.1:{free_port()}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push"
             with pytest.raises(DownlinkDeliveryError, match="unreachable"):
                 sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=closed, api_key="k"), PAYLOAD)
         finally:
