@@ -7,6 +7,7 @@ default facility and the bootstrap keys of the environment exist, and starts the
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -23,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.db.engine import make_engine, make_session_factory
 from app.facilities import ensure_default_facility
 from app.keys import ensure_bootstrap_key
+from app.live import LiveHub
 from app.pipeline import Pipeline
 from app.retention import RetentionJob
 from app.settings import Settings, get_settings
@@ -78,9 +80,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     job = RetentionJob(app.state.session_factory, app.state.settings)
     app.state.retention_job = job
     job.start()
+    app.state.live.start(asyncio.get_running_loop())
     try:
         yield
     finally:
+        app.state.live.stop()
         job.stop()
         app.state.engine.dispose()
 
@@ -168,7 +172,7 @@ def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application for ``settings`` (default: from the environment)."""
-    from app.routes import audit, badges, downlinks, facilities, ingest, keys, positions, tracks, uplinks
+    from app.routes import audit, badges, downlinks, facilities, ingest, keys, live, positions, tracks, uplinks
 
     settings = settings or get_settings()
     engine = make_engine(settings.database_url)
@@ -191,9 +195,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = engine
     app.state.session_factory = session_factory
     app.state.pipeline = Pipeline(session_factory, settings)
+    app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
     app.add_middleware(CatchAllMiddleware)
 
-    routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest)]
+    routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)

@@ -1,0 +1,566 @@
+"""``GET /api/v1/live`` over real WebSockets, with positions ingested through the TTS webhook.
+
+A real uvicorn server on loopback, real ``websockets`` clients, uplinks encoded by the codec and
+posted to ``/api/v1/ingest/ttn`` with the ingest key, so each position travels the production
+path: webhook -> pipeline -> ``LiveHub`` -> socket. Two facilities (A: the default facility,
+mapped from application ``app-a``; B: ``app-b``) check the facility scoping of issue #4. The
+cross-process test runs two apps on one database, fanned out through the Redis of the machine
+(127.0.0.1:6379; under ``CI`` a Redis that is down fails the test instead of skipping it). The
+hub itself (drop-oldest counter, filters, Redis outage) is tested directly at the end.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+from sqlalchemy import select
+
+from app.db.models import Badge
+from app.demo import ttn_uplink_body
+from app.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
+from app.main import create_app
+from app.tracks import read_track
+from fusion.uplink import Fix, Segment, Uplink
+from ingest.codec import encode_uplink
+from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, OPERATOR_TOKEN, ORIGIN_A, ORIGIN_B, _database, make_settings
+from tests.conftest import BACKENDS
+from tests.live_server import free_port, live_server
+
+TTN = "/api/v1/ingest/ttn"
+REDIS_URL = os.environ.get("TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+RECV_TIMEOUT_S = 10.0
+M_PER_DEG_LAT = 111_320.0
+
+
+# ----------------------------------------------------------------------------- deployment
+
+
+@dataclass
+class LiveDeployment:
+    base_url: str
+    app: Any
+    settings: Any
+    database_url: str
+    facility_a: int
+    facility_b: int
+    tokens: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ws_url(self) -> str:
+        return self.base_url.replace("http://", "ws://") + "/api/v1/live"
+
+
+def _setup_facilities(base_url: str, app: Any) -> tuple[int, int, dict[str, str]]:
+    """Facility B (application app-b), A mapped from app-a, manager keys of both, B's ingest key."""
+    operator = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}, timeout=30)
+    admin_a = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=30)
+    with operator, admin_a:
+        facility_a = app.state.default_facility_id
+        created = operator.post("/api/v1/facilities", json={
+            "name": f"live-b-{uuid.uuid4().hex[:6]}", "origin": {"lat": ORIGIN_B[0], "lon": ORIGIN_B[1]},
+            "timezone": "America/Sao_Paulo", "applications": ["app-b"],
+        })
+        assert created.status_code == 201, created.text
+        facility_b = created.json()["id"]
+        assert operator.put(f"/api/v1/facilities/{facility_a}", json={"applications": ["app-a"]}).status_code == 200
+        tokens = {"operator": OPERATOR_TOKEN, "admin_a": ADMIN_TOKEN, "ingest_a": INGEST_TOKEN}
+        for name, client, role, facility in [
+            ("manager_a", admin_a, "manager", None),
+            ("manager_b", operator, "manager", facility_b),
+            ("ingest_b", operator, "ingest", facility_b),
+            ("revoked", operator, "manager", facility_a),
+        ]:
+            body: dict[str, Any] = {"role": role, "name": f"live-{name}"}
+            if facility is not None:
+                body["facility_id"] = facility
+            response = client.post("/api/v1/keys", json=body)
+            assert response.status_code == 201, response.text
+            tokens[name] = response.json()["token"]
+            if name == "revoked":
+                assert operator.delete(f"/api/v1/keys/{response.json()['id']}").status_code == 200
+    return facility_a, facility_b, tokens
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
+    from app.db.migrate import upgrade
+
+    with tempfile.TemporaryDirectory(prefix="bt-live-") as tmp:
+        for database_url in _database(request.param, Path(tmp)):
+            upgrade(database_url)
+            settings = make_settings(database_url)
+            app = create_app(settings)
+            with live_server(app) as base_url:
+                facility_a, facility_b, tokens = _setup_facilities(base_url, app)
+                yield LiveDeployment(base_url, app, settings, database_url, facility_a, facility_b, tokens)
+
+
+# ----------------------------------------------------------------------------- walks and clients
+
+
+def _eui(prefix: str) -> str:
+    return prefix + secrets.token_hex(7)
+
+
+def _walk(origin: tuple[float, float], count: int, *, start_s: int | None = None) -> list[Uplink]:
+    """``count`` 30-s uplinks walking north, each with a fix 1 s in (so every one yields points)."""
+    start_s = start_s if start_s is not None else int(time.time()) - 40 * count - 60
+    uplinks = []
+    for index in range(count):
+        lat = round(origin[0] + index * 20.0 / M_PER_DEG_LAT, 7)
+        fix = Fix(offset_s=1.0, lat=lat, lon=origin[1], alt_m=10, hacc_m=3.0, course_deg=0.0, cacc_deg=10)
+        segments = (Segment(20, 15.0, 6.0, 0.5), Segment(0, 15.0, 0.0, 0.0))
+        uplinks.append(Uplink(t0=start_s + 30 * index, segments=segments, fix=fix))
+    return uplinks
+
+
+def _ttn_bodies(dev_eui: str, application_id: str, uplinks: list[Uplink], first_f_cnt: int = 0) -> list[dict]:
+    return [
+        ttn_uplink_body(
+            dev_eui=dev_eui, f_cnt=first_f_cnt + index, payload=encode_uplink(uplink),
+            received_at=datetime.fromtimestamp(uplink.end_s + 1.5, UTC), application_id=application_id,
+        )
+        for index, uplink in enumerate(uplinks)
+    ]
+
+
+async def _post(base_url: str, token: str, bodies: list[dict]) -> None:
+    async with httpx.AsyncClient(base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as client:
+        for body in bodies:
+            response = await client.post(TTN, json=body)
+            assert response.status_code == 200 and response.json()["status"] == "processed", response.text
+
+
+class Stream:
+    """A connected client that records everything it receives."""
+
+    def __init__(self, connection: Any) -> None:
+        self.connection = connection
+        self.received: list[dict[str, Any]] = []
+
+    async def until(self, predicate: Callable[[dict[str, Any]], bool], timeout_s: float = RECV_TIMEOUT_S) -> dict:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise AssertionError(f"no matching message within {timeout_s} s; got {self.received[-5:]}")
+            message = json.loads(await asyncio.wait_for(self.connection.recv(), remaining))
+            self.received.append(message)
+            if predicate(message):
+                return message
+
+    async def request(self, body: Any, reply_type: str) -> dict[str, Any]:
+        await self.connection.send(body if isinstance(body, str | bytes) else json.dumps(body))
+        return await self.until(lambda message: message["type"] in (reply_type, "error"))
+
+    def positions(self) -> list[dict[str, Any]]:
+        return [message for message in self.received if message["type"] == POSITION]
+
+
+def _connect(url: str, token: str | None = None, *, query: str = "", header: bool = True) -> Any:
+    headers = {"Authorization": f"Bearer {token}"} if token and header else None
+    if token and not header:
+        query = f"token={token}" + (f"&{query}" if query else "")
+    return websockets.connect(url + (f"?{query}" if query else ""), additional_headers=headers)
+
+
+def _position_of(badge: str, uplink: Uplink) -> Callable[[dict[str, Any]], bool]:
+    stamp = rfc3339_ms(uplink.end_s)
+    return lambda message: message["type"] == POSITION and message["badge"] == badge and message["time"] == stamp
+
+
+def _stored_track(app: Any, dev_eui: str) -> Any:
+    with app.state.session_factory() as session:
+        badge = session.scalar(select(Badge).where(Badge.dev_eui == dev_eui))
+        assert badge is not None
+        now = datetime.now(UTC)
+        return read_track(session, badge.id, now - timedelta(days=1), now + timedelta(hours=1))
+
+
+def _assert_positions_match_track(app: Any, stream: Stream, dev_eui: str, uplinks: list[Uplink],
+                                  facility_id: int) -> None:
+    """One message per uplink, at its last new point, equal to the stored track point there."""
+    messages = [message for message in stream.positions() if message["badge"] == dev_eui]
+    assert [message["time"] for message in messages] == [rfc3339_ms(uplink.end_s) for uplink in uplinks]
+    track = _stored_track(app, dev_eui)
+    for message, uplink in zip(messages, uplinks, strict=True):
+        (index,) = np.flatnonzero(np.abs(track.time_s - uplink.end_s) < 1e-6)
+        assert message["lat"] == pytest.approx(float(track.lat_deg[index]), abs=1e-9)
+        assert message["lon"] == pytest.approx(float(track.lon_deg[index]), abs=1e-9)
+        assert message["accuracy_m"] == pytest.approx(float(track.accuracy_m[index]), abs=0.01)
+        assert message["heading_deg"] == pytest.approx(float(track.heading_deg[index]), abs=0.01)
+        assert message["facility_id"] == facility_id
+
+
+# ----------------------------------------------------------------------------- facility scoping
+
+
+def test_each_facility_sees_its_own_badges_only(deployment: LiveDeployment) -> None:
+    a_badge, b_badge = _eui("a1"), _eui("b1")
+    a_walk, b_walk = _walk(ORIGIN_A, 4), _walk(ORIGIN_B, 3)
+    a_bodies, b_bodies = _ttn_bodies(a_badge, "app-a", a_walk), _ttn_bodies(b_badge, "app-b", b_walk)
+    url, tokens = deployment.ws_url, deployment.tokens
+
+    async def run() -> dict[str, Stream]:
+        async with (
+            _connect(url, tokens["manager_a"]) as manager_a,
+            _connect(url, tokens["manager_b"], header=False) as manager_b,  # ?token= (browsers)
+            _connect(url, tokens["admin_a"]) as admin_a,
+            _connect(url, tokens["operator"]) as operator,
+            _connect(url, tokens["operator"], query=f"facility={deployment.facility_b}") as operator_b,
+        ):
+            streams = {name: Stream(connection) for name, connection in [
+                ("manager_a", manager_a), ("manager_b", manager_b), ("admin_a", admin_a),
+                ("operator", operator), ("operator_b", operator_b)]}
+            # A's walk but its last uplink, B's walk, then A's last uplink: anything of the other
+            # facility that leaked would arrive before the message each client waits for.
+            await _post(deployment.base_url, INGEST_TOKEN, a_bodies[:-1])
+            await _post(deployment.base_url, INGEST_TOKEN, b_bodies)
+            await _post(deployment.base_url, INGEST_TOKEN, a_bodies[-1:])
+            await streams["manager_a"].until(_position_of(a_badge, a_walk[-1]))
+            await streams["admin_a"].until(_position_of(a_badge, a_walk[-1]))
+            await streams["manager_b"].until(_position_of(b_badge, b_walk[-1]))
+            await streams["operator_b"].until(_position_of(b_badge, b_walk[-1]))
+            await streams["operator"].until(_position_of(a_badge, a_walk[-1]))
+            return streams
+
+    streams = asyncio.run(run())
+    badges_seen = {name: {message["badge"] for message in stream.positions()} for name, stream in streams.items()}
+    assert badges_seen["manager_a"] == {a_badge}
+    assert badges_seen["admin_a"] == {a_badge}
+    assert badges_seen["manager_b"] == {b_badge}
+    assert badges_seen["operator_b"] == {b_badge}
+    assert {a_badge, b_badge} <= badges_seen["operator"]
+    _assert_positions_match_track(deployment.app, streams["manager_a"], a_badge, a_walk, deployment.facility_a)
+    _assert_positions_match_track(deployment.app, streams["manager_b"], b_badge, b_walk, deployment.facility_b)
+    _assert_positions_match_track(deployment.app, streams["operator"], b_badge, b_walk, deployment.facility_b)
+
+
+def test_opening_a_stream_is_audited(deployment: LiveDeployment) -> None:
+    async def run() -> None:
+        async with _connect(deployment.ws_url, deployment.tokens["manager_b"]) as connection:
+            assert (await Stream(connection).request({"ping": 1}, "pong"))["type"] == "pong"
+
+    asyncio.run(run())
+    with httpx.Client(base_url=deployment.base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}) as client:
+        items = client.get("/api/v1/audit", params={"facility": deployment.facility_b}).json()["items"]
+    assert any(entry["action"] == "live" and entry["facility_id"] == deployment.facility_b for entry in items), items
+
+
+# ----------------------------------------------------------------------------- subscribe
+
+
+def test_subscribe_narrows_by_badge_case_insensitively(deployment: LiveDeployment) -> None:
+    wanted, other = _eui("a2"), _eui("a3")
+    wanted_walk, other_walk = _walk(ORIGIN_A, 3), _walk(ORIGIN_A, 2)
+    wanted_bodies, other_bodies = _ttn_bodies(wanted, "app-a", wanted_walk), _ttn_bodies(other, "app-a", other_walk)
+
+    async def run() -> tuple[Stream, Stream, dict, list[Uplink]]:
+        async with (
+            _connect(deployment.ws_url, deployment.tokens["manager_a"]) as narrowed_connection,
+            _connect(deployment.ws_url, deployment.tokens["manager_a"]) as alerts_connection,
+        ):
+            narrowed, alerts_only = Stream(narrowed_connection), Stream(alerts_connection)
+            ack = await narrowed.request({"subscribe": {"badges": [wanted.upper()]}}, "subscribed")
+            assert (await alerts_only.request({"subscribe": {"types": ["alert"]}}, "subscribed"))["types"] == ["alert"]
+            await _post(deployment.base_url, INGEST_TOKEN, wanted_bodies[:-1])
+            await _post(deployment.base_url, INGEST_TOKEN, other_bodies)
+            await _post(deployment.base_url, INGEST_TOKEN, wanted_bodies[-1:])
+            await narrowed.until(_position_of(wanted, wanted_walk[-1]))
+            # Back to every badge: the other badge's next uplink arrives.
+            await narrowed.request({"subscribe": {"badges": None}}, "subscribed")
+            extra = _walk(ORIGIN_A, 1, start_s=int(other_walk[-1].end_s))
+            await _post(deployment.base_url, INGEST_TOKEN, _ttn_bodies(other, "app-a", extra, first_f_cnt=10))
+            await narrowed.until(_position_of(other, extra[0]))
+            # The positions-free stream answers a ping after all of that, with nothing before it.
+            await alerts_only.request({"ping": "after"}, "pong")
+            return narrowed, alerts_only, ack, extra
+
+    narrowed, alerts_only, ack, extra = asyncio.run(run())
+    assert ack == {"type": "subscribed", "facility_id": deployment.facility_a, "badges": [wanted],
+                   "types": [ALERT, POSITION]}
+    assert [(m["badge"], m["time"]) for m in narrowed.positions()] == (
+        [(wanted, rfc3339_ms(u.end_s)) for u in wanted_walk] + [(other, rfc3339_ms(extra[0].end_s))]
+    )
+    assert alerts_only.positions() == []
+
+
+BAD_CLIENT_MESSAGES: list[tuple[str | bytes, str]] = [
+    ("not json", "not JSON"),
+    ("[]", "one key"),
+    ('{"subscribe": {}, "ping": 1}', "one key"),
+    ('{"unsubscribe": {}}', "unknown message"),
+    ('{"subscribe": 1}', "must be an object"),
+    ('{"subscribe": {"badge": ["a000000000000001"]}}', "unknown subscribe field"),
+    ('{"subscribe": {"badges": "a000000000000001"}}', "must be a list"),
+    ('{"subscribe": {"badges": ["a0000000000001"]}}', "16 hex digits"),
+    ('{"subscribe": {"badges": [12]}}', "16 hex digits"),
+    ('{"subscribe": {"types": ["positions"]}}', "unknown type"),
+    ('{"subscribe": {"types": "position"}}', "must be a list"),
+    (b'{"ping": 1}', "not binary"),
+    ("x" * 70_000, "longer than"),
+]
+
+
+def test_bad_client_messages_get_an_error_and_keep_the_connection(deployment: LiveDeployment) -> None:
+    badge = _eui("a4")
+    walk = _walk(ORIGIN_A, 2)
+
+    async def run() -> tuple[list[dict], Stream]:
+        async with _connect(deployment.ws_url, deployment.tokens["manager_a"]) as connection:
+            stream = Stream(connection)
+            await stream.request({"subscribe": {"badges": [badge]}}, "subscribed")
+            replies = [await stream.request(text, "error") for text, _ in BAD_CLIENT_MESSAGES]
+            # Still connected, still subscribed to the badge as before the bad messages.
+            await _post(deployment.base_url, INGEST_TOKEN, _ttn_bodies(badge, "app-a", walk))
+            await stream.until(_position_of(badge, walk[-1]))
+            return replies, stream
+
+    replies, stream = asyncio.run(run())
+    for reply, (text, expected) in zip(replies, BAD_CLIENT_MESSAGES, strict=True):
+        assert reply["type"] == "error" and expected in reply["detail"], (text[:60], reply)
+    assert [m["badge"] for m in stream.positions()] == [badge] * len(walk)
+
+
+# ----------------------------------------------------------------------------- auth
+
+
+async def _rejection(url: str, token: str | None, *, query: str = "", header: bool = True) -> int | str:
+    try:
+        async with _connect(url, token, query=query, header=header) as connection:
+            return f"accepted: {await connection.recv()}"
+    except websockets.InvalidStatus as error:
+        return error.response.status_code
+
+
+def test_handshake_rejections(deployment: LiveDeployment) -> None:
+    url, tokens = deployment.ws_url, deployment.tokens
+    cases = {
+        "no token": (None, ""),
+        "wrong token": ("bt_00000000_" + "0" * 43, ""),
+        "revoked key": (tokens["revoked"], ""),
+        "ingest key": (tokens["ingest_a"], ""),
+        "ingest key of B": (tokens["ingest_b"], ""),
+        "manager of B asking for A": (tokens["manager_b"], f"facility={deployment.facility_a}"),
+        "facility not an integer": (tokens["operator"], "facility=abc"),
+        "facility zero": (tokens["operator"], "facility=0"),
+    }
+
+    async def run() -> dict[str, int | str]:
+        return {name: await _rejection(url, token, query=query) for name, (token, query) in cases.items()}
+
+    results = asyncio.run(run())
+    assert all(isinstance(code, int) and 400 <= code < 500 for code in results.values()), results
+
+
+def test_own_facility_named_explicitly_is_accepted(deployment: LiveDeployment) -> None:
+    async def run() -> dict:
+        async with _connect(deployment.ws_url, deployment.tokens["manager_b"],
+                            query=f"facility={deployment.facility_b}", header=False) as connection:
+            return await Stream(connection).request({"subscribe": {}}, "subscribed")
+
+    ack = asyncio.run(run())
+    assert ack["facility_id"] == deployment.facility_b and ack["badges"] is None
+
+
+# ----------------------------------------------------------------------------- shutdown
+
+
+def test_server_shutdown_closes_streams_cleanly(database_url: str) -> None:
+    app = create_app(make_settings(database_url))
+    server = live_server(app)
+    base_url = server.__enter__()
+    url = base_url.replace("http://", "ws://") + "/api/v1/live"
+
+    async def run() -> tuple[int | None, float]:
+        async with _connect(url, OPERATOR_TOKEN) as connection:
+            await Stream(connection).request({"ping": 0}, "pong")
+            started = time.monotonic()
+            await asyncio.to_thread(server.__exit__, None, None, None)
+            await asyncio.wait_for(connection.wait_closed(), 10)
+            return connection.close_code, time.monotonic() - started
+
+    close_code, elapsed_s = asyncio.run(run())
+    assert close_code in (1001, 1012), close_code  # going away / service restart
+    assert elapsed_s < 5.0
+    assert app.state.live.subscriber_count == 0
+
+
+# ----------------------------------------------------------------------------- across processes (Redis)
+
+
+def _redis_available() -> bool:
+    import redis
+
+    try:
+        client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=1)
+        try:
+            return bool(client.ping())
+        finally:
+            client.close()
+    except redis.RedisError:
+        return False
+
+
+@pytest.fixture
+def redis_url() -> str:
+    if not _redis_available():
+        if os.environ.get("CI"):
+            pytest.fail(f"Redis at {REDIS_URL} is down; CI must provide it (.ci/run starts it)")
+        pytest.skip(f"Redis at {REDIS_URL} not reachable")
+    return REDIS_URL
+
+
+def test_positions_cross_app_instances_through_redis(database_url: str, redis_url: str) -> None:
+    channel = f"badgetrack-test:{uuid.uuid4().hex}"  # parallel test runs share the Redis
+    overrides = {"BADGETRACK_REDIS_URL": redis_url, "BADGETRACK_REDIS_CHANNEL": channel}
+    viewer_app = create_app(make_settings(database_url, **overrides))
+    ingest_app = create_app(make_settings(database_url, **overrides))  # e.g. another worker or host
+    badge, local_badge = _eui("a5"), _eui("a6")
+    walk, local_walk = _walk(ORIGIN_A, 3), _walk(ORIGIN_A, 1)
+
+    with live_server(viewer_app) as viewer_url, live_server(ingest_app, port=free_port()) as ingest_url:
+        assert viewer_app.state.live.wait_listening(10), "viewer's Redis listener did not subscribe"
+        url = viewer_url.replace("http://", "ws://") + "/api/v1/live"
+
+        async def run() -> Stream:
+            async with _connect(url, ADMIN_TOKEN) as connection:
+                stream = Stream(connection)
+                await _post(ingest_url, INGEST_TOKEN, _ttn_bodies(badge, "site-badges", walk))
+                await stream.until(_position_of(badge, walk[-1]))
+                # The viewer's own ingests go through Redis too, and arrive once.
+                await _post(viewer_url, INGEST_TOKEN, _ttn_bodies(local_badge, "site-badges", local_walk))
+                await stream.until(_position_of(local_badge, local_walk[-1]))
+                await stream.request({"ping": "done"}, "pong")
+                return stream
+
+        stream = asyncio.run(run())
+        ingest_stats, viewer_stats = ingest_app.state.live.stats(), viewer_app.state.live.stats()
+    assert [(m["badge"], m["time"]) for m in stream.positions()] == (
+        [(badge, rfc3339_ms(u.end_s)) for u in walk] + [(local_badge, rfc3339_ms(u.end_s)) for u in local_walk]
+    )
+    assert ingest_stats["redis_published"] == len(walk) and ingest_stats["redis_errors"] == 0
+    assert viewer_stats["redis_received"] >= len(walk) + len(local_walk)
+
+
+def test_redis_outage_does_not_stop_ingest_or_the_local_stream(database_url: str) -> None:
+    dead_redis = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
+    app = create_app(make_settings(database_url, BADGETRACK_REDIS_URL=dead_redis))
+    badge = _eui("a7")
+    walk = _walk(ORIGIN_A, 2)
+    with live_server(app) as base_url:
+        url = base_url.replace("http://", "ws://") + "/api/v1/live"
+
+        async def run() -> tuple[Stream, float]:
+            async with _connect(url, ADMIN_TOKEN) as connection:
+                stream = Stream(connection)
+                started = time.monotonic()
+                await _post(base_url, INGEST_TOKEN, _ttn_bodies(badge, "site-badges", walk))
+                ingest_s = time.monotonic() - started
+                await stream.until(_position_of(badge, walk[-1]))
+                return stream, ingest_s
+
+        stream, ingest_s = asyncio.run(run())
+        stats = app.state.live.stats()
+    assert [m["time"] for m in stream.positions()] == [rfc3339_ms(u.end_s) for u in walk]
+    assert stats["redis_errors"] >= 1 and stats["redis_published"] == 0
+    assert ingest_s < 5.0  # not waiting for Redis timeouts per uplink
+
+
+# ----------------------------------------------------------------------------- the hub itself
+
+
+def _message(facility_id: int | None, badge: str, index: int, type_: str = POSITION) -> LiveMessage:
+    return LiveMessage.make(type_, facility_id, badge, {"time": rfc3339_ms(1.7e9 + index), "index": index})
+
+
+def test_slow_subscriber_drops_oldest_and_counts_without_holding_up_others() -> None:
+    async def run() -> tuple[list[int], list[int], int, int, dict]:
+        hub = LiveHub()
+        hub.start(asyncio.get_running_loop())
+        slow = hub.subscribe(LiveFilter(facility_id=1), max_queued=4)
+        fast = hub.subscribe(LiveFilter(facility_id=1), max_queued=100)
+        publisher = threading.Thread(target=lambda: [hub.publish(_message(1, "a" * 16, i)) for i in range(10)])
+        publisher.start()
+        publisher.join()
+        for _ in range(100):  # deliveries are scheduled on this loop by the publishing thread
+            if len(fast) == 10:
+                break
+            await asyncio.sleep(0.01)
+        fast_got = [json.loads((await fast.get()).text)["index"] for _ in range(10)]  # type: ignore[union-attr]
+        slow_got = []
+        while (message := slow.get_nowait()) is not None:
+            slow_got.append(json.loads(message.text)["index"])
+        stats = hub.stats()
+        hub.stop()
+        return fast_got, slow_got, slow.dropped, fast.dropped, stats
+
+    fast_got, slow_got, slow_dropped, fast_dropped, stats = asyncio.run(run())
+    assert fast_got == list(range(10)) and fast_dropped == 0
+    assert slow_got == [6, 7, 8, 9] and slow_dropped == 6  # the newest kept, the oldest counted
+    assert stats["dropped"] == 6 and stats["published"] == 10 and stats["delivered"] == 20
+
+
+def test_hub_routes_by_facility_badge_and_type_and_closes_on_stop() -> None:
+    async def run() -> tuple[dict[str, list[str]], bool]:
+        hub = LiveHub()
+        hub.start(asyncio.get_running_loop())
+        subscriptions = {
+            "facility 1": hub.subscribe(LiveFilter(facility_id=1)),
+            "facility 2": hub.subscribe(LiveFilter(facility_id=2)),
+            "all": hub.subscribe(LiveFilter(facility_id=None)),
+            "badge b of 1": hub.subscribe(LiveFilter(facility_id=1).narrowed(["B" * 16], None)),
+            "alerts of 1": hub.subscribe(LiveFilter(facility_id=1).narrowed(None, [ALERT])),
+            "nothing": hub.subscribe(LiveFilter(facility_id=1).narrowed([], None)),
+        }
+        hub.publish(_message(1, "a" * 16, 0))
+        hub.publish(_message(1, "b" * 16, 1))
+        hub.publish(_message(2, "a" * 16, 2))
+        hub.publish_alert(1, "a" * 16, {"kind": "panic", "time": rfc3339_ms(1.7e9)})
+        await asyncio.sleep(0.05)
+        got = {}
+        for name, subscription in subscriptions.items():
+            got[name] = []
+            while (message := subscription.get_nowait()) is not None:
+                got[name].append(f"{message.type}:{message.facility_id}:{message.badge[0]}")  # type: ignore[index]
+        waiter = asyncio.create_task(subscriptions["all"].get())
+        await asyncio.sleep(0)
+        hub.stop()
+        return got, await asyncio.wait_for(waiter, 1) is None
+
+    got, closed = asyncio.run(run())
+    assert got["facility 1"] == ["position:1:a", "position:1:b", "alert:1:a"]
+    assert got["facility 2"] == ["position:2:a"]
+    assert got["all"] == ["position:1:a", "position:1:b", "position:2:a", "alert:1:a"]
+    assert got["badge b of 1"] == ["position:1:b"]
+    assert got["alerts of 1"] == ["alert:1:a"]
+    assert got["nothing"] == []
+    assert closed  # a waiting sender sees the end of its subscription at shutdown
+
+
+def test_wire_format_round_trips_and_rejects_garbage() -> None:
+    message = LiveMessage.make(POSITION, 3, "ABCDEF0123456789", {"time": "2026-12-12T14:04:58.500Z", "lat": 1.5})
+    assert LiveMessage.from_wire(message.text.encode()) == message
+    assert json.loads(message.text)["badge"] == "abcdef0123456789"
+    for garbage in (b"\xff", b"[]", b'{"type": "nope"}', b'{"type": "position", "facility_id": "1"}',
+                    b'{"type": "position", "facility_id": true}', b'{"type": "alert", "badge": 5}'):
+        with pytest.raises(ValueError):
+            LiveMessage.from_wire(garbage)
+    with pytest.raises(ValueError):
+        LiveMessage.make(POSITION, 1, None, {"lat": float("nan")})
