@@ -14,19 +14,24 @@ while a wearer stands still (no steps) and a stale position is never reported as
 - gyro bias b_z: random walk ``gyro_bias_sigma_deg_s_per_sqrt_s`` per sqrt(second);
 - step-constant error dK: random walk ``step_constant_sigma_per_step`` per step.
 
-Three additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model additions"):
+Additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model additions"):
 - zero-angular-rate update (ZARU): a standing (0-step) segment's raw gyro integral is
   b_z * duration plus the body's rotation in place, so it is a pseudo-measurement of b_z with
   the body-rotation variance ``zaru_rotation_sigma_deg``^2; a chi-square gate (1 dof,
   ``zaru_gate_probability``) rejects segments in which the wearer turned in place;
 - step-style change: when a walking segment's mean A^(1/4) differs from the recent walking by
   more than ``style_change_threshold`` (relative), dK gets process noise
-  ``style_change_k_gain * K * relative change`` (1 sigma): the Weinberg constant changes with
-  the step style (FUSION.md), so the next fix may re-learn it fast;
+  ``min(style_change_k_gain * K * relative change, style_change_max_k_sigma)`` (1 sigma): the
+  Weinberg constant changes with the step style (FUSION.md), so the next fix may re-learn it;
 - turn-induced position noise: protocol v1 spreads a segment's heading increment evenly over
   its steps although the turn may sit anywhere in it; per segment the position variance grows
   by ``turn_position_noise_scale * (net turn * segment length)^2 / 12`` per axis (the turn's
-  position uniform within the segment), spread over the segment's steps.
+  position uniform within the segment), spread over the segment's steps;
+- a fix's course in a turn: its variance grows by (``course_lag_s`` * turn rate)^2 (the
+  receiver's course is the motion over the last second) and by net turn^2 * u (1 - u) at
+  fraction u of the segment (the even spreading again, ``turn_course_noise_scale``);
+- a fix whose course alone fails the gate is applied without its course when its position
+  passes the 2-dof gate of ``course_drop_position_gate_probability``.
 """
 
 from __future__ import annotations

@@ -12,7 +12,10 @@ Model summary (details and choices: docs/fusion.md):
 - a standing segment propagates heading and time only;
 - each fix is applied at its own time t0 + offset (segment split there), position always,
   course when given; chi-square gate; re-initialisation after consecutive rejections;
-- lost uplinks inflate the position covariance by v_max * gap.
+- lost uplinks inflate the position covariance by v_max * gap;
+- additions (docs/fusion.md, "Model additions"): zero-angular-rate update on standing segments,
+  dK noise at step-style changes, turn-induced position and course noise, a fix's course dropped
+  when only the course fails the gate.
 """
 
 from __future__ import annotations
