@@ -15,6 +15,9 @@ import asyncio
 import json
 import os
 import secrets
+import signal
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -457,6 +460,67 @@ def test_positions_cross_app_instances_through_redis(database_url: str, redis_ur
     )
     assert ingest_stats["redis_published"] == len(walk) and ingest_stats["redis_errors"] == 0
     assert viewer_stats["redis_received"] >= len(walk) + len(local_walk)
+
+
+def test_positions_from_a_badgetrack_mqtt_process_reach_serve_through_redis(database_url: str, redis_url: str) -> None:
+    """The production split: ``badgetrack mqtt`` (a real subprocess) ingests, serve streams."""
+    from app.demo import chirpstack_up_body
+    from tests.mqtt.broker import broker_options, forget_session, publish, unique
+
+    options = broker_options(client_id=unique("bt-live-mqtt"))
+    channel = f"badgetrack-test:{uuid.uuid4().hex}"
+    overrides = {"BADGETRACK_REDIS_URL": redis_url, "BADGETRACK_REDIS_CHANNEL": channel}
+    settings = make_settings(database_url, **overrides)
+    application_id = unique("live-app")
+    badge = _eui("a8")
+    walk = _walk(ORIGIN_A, 3)
+    topic = f"application/{application_id}/device/{badge}/event/up"
+    messages = [
+        (topic, json.dumps(chirpstack_up_body(
+            dev_eui=badge, f_cnt=index, payload=encode_uplink(uplink),
+            received_at=datetime.fromtimestamp(uplink.end_s + 1.5, UTC), application_id=application_id,
+        )).encode())
+        for index, uplink in enumerate(walk)
+    ]
+    env = {**os.environ, "DATABASE_URL": database_url, "BADGETRACK_ORIGIN": f"{ORIGIN_A[0]},{ORIGIN_A[1]}",
+           "BADGETRACK_LOG_LEVEL": "WARNING", **overrides}
+    command = [str(Path(sys.executable).with_name("badgetrack")), "mqtt", "--url", f"mqtt://{options.host}:{options.port}",
+               "--client-id", options.client_id, "--workers", "1", "--topic", f"application/{application_id}/device/+/event/+"]
+    app = create_app(settings)
+    with live_server(app) as base_url:
+        assert app.state.live.wait_listening(10), "serve's Redis listener did not subscribe"
+        url = base_url.replace("http://", "ws://") + "/api/v1/live"
+        process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            async def run() -> Stream:
+                async with _connect(url, OPERATOR_TOKEN) as connection:
+                    stream = Stream(connection)
+                    # Until the subprocess has subscribed, the broker drops what we publish; a
+                    # repeat is a duplicate to the pipeline, so the first uplink is resent.
+                    deadline = time.monotonic() + 30.0
+                    while True:
+                        assert process.poll() is None, process.stderr.read().decode()  # type: ignore[union-attr]
+                        await asyncio.to_thread(publish, options, messages[:1])
+                        try:
+                            await stream.until(_position_of(badge, walk[0]), timeout_s=0.5)
+                            break
+                        except (AssertionError, TimeoutError):
+                            assert time.monotonic() < deadline, "badgetrack mqtt never streamed a position"
+                    await asyncio.to_thread(publish, options, messages[1:])
+                    await stream.until(_position_of(badge, walk[-1]))
+                    return stream
+
+            stream = asyncio.run(run())
+        finally:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+            forget_session(options)
+    assert [m["time"] for m in stream.positions() if m["badge"] == badge] == [rfc3339_ms(u.end_s) for u in walk]
+    assert process.returncode == 0
 
 
 def test_redis_outage_does_not_stop_ingest_or_the_local_stream(database_url: str) -> None:
