@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -89,13 +90,33 @@ def test_equal_to_filterpy_with_repeated_outliers() -> None:
     assert summary["reinitialisations"] >= 1
 
 
-@pytest.mark.parametrize("scenario", ["thesis", "fleet"])
+@pytest.mark.parametrize("scenario", ["thesis", "fleet", "shift"])
 def test_equal_to_filterpy_on_simulator_walks(scenario: str) -> None:
     simulator = pytest.importorskip("fusion.simulator")
     if scenario == "thesis":
         sc = simulator.thesis_scenario()
-    else:
+    elif scenario == "fleet":
         sc = simulator.fleet_scenario(3, 900.0)
-    walk = simulator.simulate(sc, 4, start_time_s=1_760_000_000, frame=FRAME)
+    else:  # stops with turns in place (ZARU rejections) and a step-style change
+        sc = dataclasses.replace(simulator.shift_scenario(), duration_s=1200.0)
+    walk = simulator.simulate(sc, 4 if scenario != "shift" else 0, start_time_s=1_760_000_000, frame=FRAME)
     ours, _ = _compare(walk.uplinks)
     assert ours.summary()["steps"] > 300
+    if scenario != "thesis":
+        assert ours.summary()["zero_rate_rejected"] >= 1 and ours.summary()["zero_rate_updates"] >= 5
+    if scenario == "shift":
+        assert ours.summary()["step_style_changes"] >= 1
+
+
+def test_equal_to_filterpy_when_courses_disagree_with_the_heading() -> None:
+    """Courses 60 deg off for a while: dropped at the gate, then the heading restarts on them."""
+    walk = make_walk(9, n_uplinks=60, fix_every=1, no_course_prob=0.0)
+    uplinks = []
+    for i, uplink in enumerate(walk.uplinks):
+        fix = uplink.fix
+        if 20 <= i < 27 and fix is not None and fix.course_deg is not None:
+            course = round((fix.course_deg + 60.0) % 360.0, 2) % 360.0
+            uplink = dataclasses.replace(uplink, fix=dataclasses.replace(fix, course_deg=course))
+        uplinks.append(uplink)
+    ours, _ = _compare(uplinks)
+    assert ours.summary()["courses_rejected"] >= 3
