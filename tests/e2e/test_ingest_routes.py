@@ -137,11 +137,12 @@ def test_chirpstack_event_parameter_is_required_and_checked(server: Server) -> N
 def test_uplinks_events_duplicates_and_decode_errors_are_2xx(server: Server) -> None:
     ttn_eui, cs_eui = _eui(), _eui()
     with server.ingest() as client:
-        first = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0))
+        payload = _payload()  # once: a retry carries the same bytes
+        first = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0, payload=payload))
         assert first.status_code == 200, first.text
         assert first.json()["status"] == "processed" and first.json()["dev_eui"] == ttn_eui
         assert isinstance(first.json()["uplink_id"], int)
-        again = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0))
+        again = client.post(TTN, json=_ttn(ttn_eui, f_cnt=0, payload=payload))
         assert again.status_code == 200 and again.json()["status"] == "duplicate"
 
         broken = client.post(TTN, json=_ttn(ttn_eui, f_cnt=7, payload=bytes.fromhex("2065ad7a0000")))
