@@ -52,6 +52,7 @@ from app.settings import Settings  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import fleet_scenario, simulate  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
+from tests.databases import fresh_postgres_database  # noqa: E402
 
 ORIGIN = (-27.6008, -48.5187)
 TARGET_UPLINKS_S = 10_000 / 30.0
@@ -82,21 +83,9 @@ def _database(admin_url: str | None, tmp: Path, name: str) -> Iterator[str]:
         upgrade(url)
         yield url
         return
-    from sqlalchemy import create_engine, text
-    from sqlalchemy.engine import make_url
-
-    db = f"bt_bench_{name}_{uuid.uuid4().hex[:8]}"
-    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'CREATE DATABASE "{db}"'))
-    url = make_url(admin_url).set(database=db).render_as_string(hide_password=False)
-    try:
+    with fresh_postgres_database(admin_url, prefix=f"bt_bench_{name}") as url:
         upgrade(url)
         yield url
-    finally:
-        with admin.connect() as connection:
-            connection.execute(text(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)'))
-        admin.dispose()
 
 
 def _settings(url: str, ingest_token: str) -> Settings:

@@ -28,15 +28,13 @@ import statistics
 import sys
 import tempfile
 import time
-import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import Engine, create_engine, insert, select, text
-from sqlalchemy.engine import make_url
+from sqlalchemy import Engine, insert, select, text
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -51,6 +49,7 @@ from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import SimulatedWalk, fleet_scenario, simulate  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
 from ingest.messages import NetworkUplink  # noqa: E402
+from tests.databases import fresh_postgres_database  # noqa: E402
 
 ORIGIN = (-27.6008, -48.5194)
 START_S = 1_781_000_000
@@ -82,16 +81,8 @@ def database(kind: str, admin_url: str | None) -> Iterator[str]:
             yield f"sqlite:///{directory}/bench.db"
         return
     assert admin_url is not None
-    name = f"bt_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(admin_url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as connection:
-            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+    with fresh_postgres_database(admin_url, prefix="bt_bench") as url:
+        yield url
 
 
 def _message(dev_eui: str, index: int, uplink) -> NetworkUplink:  # type: ignore[no-untyped-def]

@@ -8,13 +8,12 @@ afterwards. Without it the PostgreSQL variant is skipped, except under CI, where
 from __future__ import annotations
 
 import os
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
+
+from tests.databases import fresh_postgres_database
 
 BACKENDS = ["sqlite", "postgresql"]
 
@@ -26,19 +25,6 @@ def _postgres_admin_url() -> str | None:
     return url
 
 
-def _fresh_postgres_database(admin_url: str) -> Iterator[str]:
-    name = f"bt_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as connection:
-        connection.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(admin_url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as connection:
-            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
-
-
 @pytest.fixture(params=BACKENDS)
 def empty_database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """A URL of an empty database of each backend (no schema yet)."""
@@ -48,7 +34,8 @@ def empty_database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterat
     admin_url = _postgres_admin_url()
     if admin_url is None:
         pytest.skip("TEST_DATABASE_URL not set: PostgreSQL variant skipped outside CI")
-    yield from _fresh_postgres_database(admin_url)
+    with fresh_postgres_database(admin_url) as url:
+        yield url
 
 
 @pytest.fixture
