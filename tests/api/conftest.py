@@ -22,7 +22,8 @@ import pytest
 from app.settings import Settings
 from fusion.geodesy import LocalFrame
 from ingest.messages import NetworkUplink
-from tests.conftest import BACKENDS, _fresh_postgres_database, _postgres_admin_url
+from tests.conftest import BACKENDS, _postgres_admin_url
+from tests.databases import fresh_postgres_database
 from tests.live_server import live_server
 
 ORIGIN_A = (-23.5614, -46.6559)  # default facility (BADGETRACK_ORIGIN)
@@ -94,7 +95,8 @@ def _database(backend: str, tmp: Path) -> Iterator[str]:
     admin_url = _postgres_admin_url()
     if admin_url is None:
         pytest.skip("TEST_DATABASE_URL not set: PostgreSQL variant skipped outside CI")
-    yield from _fresh_postgres_database(admin_url)
+    with fresh_postgres_database(admin_url) as database_url:
+        yield database_url
 
 
 def make_settings(database_url: str, **overrides: Any) -> Settings:
