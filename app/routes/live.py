@@ -13,6 +13,8 @@ Protocol (docs/api.md "Live stream"):
   for clients that cannot send protocol pings (browsers). uvicorn's protocol pings keep idle
   connections alive through proxies.
 * Opening a stream is recorded in the audit log (action ``live``): it reads positions.
+* The key is re-checked every :data:`KEY_RECHECK_S`: a stream of a key revoked meanwhile is
+  closed with 1008, so revoking a key ends its access to live positions too.
 """
 
 from __future__ import annotations
@@ -27,9 +29,12 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, WebSocketException, status
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.audit import record_access
 from app.auth import Principal, authenticate_websocket, facility_scope
+from app.db.models import ApiKey
 from app.live import MESSAGE_TYPES, LiveFilter, LiveHub, Subscription
 
 log = logging.getLogger(__name__)
@@ -42,6 +47,8 @@ _DEV_EUI_RE = re.compile(r"^[0-9a-fA-F]{16}$")
 _SUBSCRIBE_KEYS = frozenset({"badges", "types"})
 # Sent when the server shuts down or the hub closes a subscription (RFC 6455 7.4.1).
 _GOING_AWAY = status.WS_1001_GOING_AWAY
+# How often an open stream checks that its key is still active (one primary-key read).
+KEY_RECHECK_S = 60.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,6 +122,12 @@ def _requested_facility(websocket: WebSocket) -> int | None:
     return value
 
 
+def key_is_active(session_factory: sessionmaker[Session], key_id: int) -> bool:
+    with session_factory() as session:
+        key = session.get(ApiKey, key_id)
+        return key is not None and key.revoked_at is None
+
+
 def _scope(principal: Principal, requested: int | None) -> int | None:
     try:
         return facility_scope(principal, requested)
@@ -125,10 +138,11 @@ def _scope(principal: Principal, requested: int | None) -> int | None:
 class _Connection:
     """One accepted stream: a sender draining the subscription and a receiver handling requests."""
 
-    def __init__(self, websocket: WebSocket, hub: LiveHub, subscription: Subscription) -> None:
+    def __init__(self, websocket: WebSocket, hub: LiveHub, subscription: Subscription, principal: Principal) -> None:
         self.websocket = websocket
         self.hub = hub
         self.subscription = subscription
+        self.principal = principal
         self._send_lock = asyncio.Lock()  # positions and replies come from two tasks
 
     async def send(self, text: str) -> None:
@@ -171,11 +185,23 @@ class _Connection:
                 "types": sorted(new_filter.types),
             })
 
-    async def run(self) -> bool:
-        """Serve until either side ends; True when the hub ended it (the socket must be closed)."""
+    async def watch_key(self) -> None:
+        """Return once the key has been revoked (or deleted); a database hiccup keeps the stream."""
+        session_factory = self.websocket.app.state.session_factory
+        while True:
+            await asyncio.sleep(KEY_RECHECK_S)
+            try:
+                if not await run_in_threadpool(key_is_active, session_factory, self.principal.key_id):
+                    return
+            except SQLAlchemyError:
+                log.warning("live: key re-check failed; keeping the stream", exc_info=True)
+
+    async def run(self) -> tuple[int, str] | None:
+        """Serve until one side ends; the close (code, reason) still to send, None if the client left."""
         sender = asyncio.create_task(self.send_messages(), name="live-send")
         receiver = asyncio.create_task(self.receive_requests(), name="live-receive")
-        done, pending = await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+        watcher = asyncio.create_task(self.watch_key(), name="live-key")
+        done, pending = await asyncio.wait({sender, receiver, watcher}, return_when=asyncio.FIRST_COMPLETED)
         for task in pending:
             task.cancel()
         for task in pending:
@@ -185,7 +211,14 @@ class _Connection:
             error = task.exception()
             if error is not None and not isinstance(error, WebSocketDisconnect | RuntimeError | OSError):
                 raise error  # a bug: let Starlette log it and close the socket
-        return sender in done and sender.exception() is None
+            if error is not None:
+                return None  # the socket is gone
+        if watcher in done:
+            log.info("live stream of a revoked key closed", extra={"key_id": self.principal.key_id})
+            return status.WS_1008_POLICY_VIOLATION, "API key revoked"
+        if sender in done:
+            return _GOING_AWAY, "server shutting down"
+        return None
 
 
 @router.websocket("/live")
@@ -204,10 +237,10 @@ async def live_stream(websocket: WebSocket) -> None:
     try:
         await websocket.accept()
         log.info("live stream opened", extra={"key_id": principal.key_id, "facility_id": facility_id})
-        hub_closed = await _Connection(websocket, hub, subscription).run()
-        if hub_closed:
+        close = await _Connection(websocket, hub, subscription, principal).run()
+        if close is not None:
             with suppress(RuntimeError, OSError, WebSocketDisconnect):
-                await websocket.close(code=_GOING_AWAY, reason="server shutting down")
+                await websocket.close(code=close[0], reason=close[1])
     finally:
         hub.unsubscribe(subscription)
         log.info(

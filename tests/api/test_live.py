@@ -382,6 +382,29 @@ def test_own_facility_named_explicitly_is_accepted(deployment: LiveDeployment) -
     assert ack["facility_id"] == deployment.facility_b and ack["badges"] is None
 
 
+def test_revoking_a_key_closes_its_open_stream(deployment: LiveDeployment, monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.routes.live as live_route
+
+    monkeypatch.setattr(live_route, "KEY_RECHECK_S", 0.1)  # production: a minute
+    with httpx.Client(base_url=deployment.base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
+        created = admin.post("/api/v1/keys", json={"role": "manager", "name": "live-to-revoke"})
+        assert created.status_code == 201, created.text
+
+        async def run() -> tuple[int | None, str | None, dict]:
+            async with _connect(deployment.ws_url, created.json()["token"]) as connection:
+                pong = await Stream(connection).request({"ping": "before"}, "pong")
+                await asyncio.sleep(0.3)  # still open after a few re-checks of an active key
+                assert (await Stream(connection).request({"ping": "still"}, "pong"))["ping"] == "still"
+                revoked = await asyncio.to_thread(admin.delete, f"/api/v1/keys/{created.json()['id']}")
+                assert revoked.status_code == 200, revoked.text
+                await asyncio.wait_for(connection.wait_closed(), 5)
+                return connection.close_code, connection.close_reason, pong
+
+        code, reason, pong = asyncio.run(run())
+    assert pong["ping"] == "before"
+    assert code == 1008 and reason == "API key revoked"
+
+
 # ----------------------------------------------------------------------------- shutdown
 
 
