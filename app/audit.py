@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Literal
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -18,12 +18,15 @@ from app.db.models import AuditEntry
 
 log = logging.getLogger(__name__)
 
+#: What is audited: reads of tracks, of positions, opened live streams, downlinks sent.
+AuditAction = Literal["track", "positions", "live", "downlink"]
+
 
 def record_access(
     session_factory: sessionmaker[Session],
     principal: Principal,
     *,
-    action: str,
+    action: AuditAction,
     facility_id: int | None,
     badge: str | None = None,
     range_start: datetime | None = None,

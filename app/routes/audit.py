@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.audit import AuditAction
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import AuditEntry
 from app.routes.badges import DEV_EUI_PATTERN
@@ -24,7 +25,7 @@ class AuditOut(BaseModel):
     at: datetime = Field(description="when the read happened")
     key_id: int | None = Field(description="the API key that read", examples=[7])
     facility_id: int | None = Field(description="facility of the data read (null: every facility)", examples=[1])
-    action: str = Field(examples=["track"])
+    action: AuditAction = Field(examples=["track"])
     badge: str | None = Field(default=None, examples=["70b3d57ed0001a2b"])
     range_start: datetime | None = None
     range_end: datetime | None = None
@@ -48,7 +49,7 @@ def list_audit(
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN)] = None,
-    action: Annotated[Literal["track", "positions"] | None, Query(description="what was read")] = None,
+    action: Annotated[AuditAction | None, Query(description="what was accessed")] = None,
     key: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="only reads by this key")] = None,
     since: Annotated[QueryTime | None, Query()] = None,
     facility: FacilityFilter = None,

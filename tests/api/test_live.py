@@ -262,8 +262,9 @@ def test_opening_a_stream_is_audited(deployment: LiveDeployment) -> None:
 
     asyncio.run(run())
     with httpx.Client(base_url=deployment.base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}) as client:
-        items = client.get("/api/v1/audit", params={"facility": deployment.facility_b}).json()["items"]
-    assert any(entry["action"] == "live" and entry["facility_id"] == deployment.facility_b for entry in items), items
+        items = client.get("/api/v1/audit", params={"facility": deployment.facility_b, "action": "live"}).json()["items"]
+    assert items and all(entry["action"] == "live" for entry in items), items
+    assert any(entry["facility_id"] == deployment.facility_b for entry in items), items
 
 
 # ----------------------------------------------------------------------------- subscribe
