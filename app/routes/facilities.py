@@ -69,61 +69,59 @@ def _check_applications(value: list[str] | None) -> list[str] | None:
     return cleaned
 
 
-class FacilityBase(BaseModel):
+# Bounds shared by the create/read and the update models.
+Timezone = Annotated[str, Field(max_length=64)]
+AccuracyTargetM = Annotated[float, Field(gt=0.0, le=10_000.0)]
+OfflineTimeoutS = Annotated[int, Field(ge=1, le=30 * 86400)]
+RetentionDays = Annotated[int, Field(ge=1, le=36500)]
+ApplicationIds = Annotated[list[Annotated[Text, Field(min_length=1, max_length=200)]], Field(max_length=1000)]
+
+
+class _FacilityFields(BaseModel):
+    """The checks pydantic's bounds cannot express, for the full and the partial (update) models."""
+
     model_config = ConfigDict(extra="forbid")
 
-    origin: Origin | None = Field(default=None, description="null = set from the first GNSS fix")
-    timezone: str = Field(default="UTC", max_length=64, examples=["America/Sao_Paulo"])
-    accuracy_target_m: float = Field(default=10.0, gt=0.0, le=10_000.0, examples=[10.0])
-    offline_timeout_s: int = Field(default=900, ge=1, le=30 * 86400, examples=[900])
-    retention_days: int = Field(default=90, ge=1, le=36500, description="raw uplinks and tracks kept this long")
-    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] = Field(
-        default_factory=list, max_length=1000, description="network-server application ids mapped to this facility",
-        examples=[["warehouse-badges"]],
-    )
-
-    @field_validator("timezone")
+    @field_validator("timezone", check_fields=False)
     @classmethod
     def _valid_timezone(cls, value: str | None) -> str | None:
         return _check_timezone(value)
 
-    @field_validator("applications")
+    @field_validator("applications", check_fields=False)
     @classmethod
     def _valid_applications(cls, value: list[str] | None) -> list[str] | None:
         return _check_applications(value)
+
+
+class FacilityBase(_FacilityFields):
+    origin: Origin | None = Field(default=None, description="null = set from the first GNSS fix")
+    timezone: Timezone = Field(default="UTC", examples=["America/Sao_Paulo"])
+    accuracy_target_m: AccuracyTargetM = Field(default=10.0, examples=[10.0])
+    offline_timeout_s: OfflineTimeoutS = Field(default=900, examples=[900])
+    retention_days: RetentionDays = Field(default=90, description="raw uplinks and tracks kept this long")
+    applications: ApplicationIds = Field(
+        default_factory=list, description="network-server application ids mapped to this facility",
+        examples=[["warehouse-badges"]],
+    )
 
 
 class FacilityCreate(FacilityBase):
     name: Text = Field(min_length=1, max_length=200, pattern=r"\S", examples=["sao-paulo-dc"])
-    retention_days: int | None = Field(  # type: ignore[assignment]
-        default=None, ge=1, le=36500, description="null = the deployment default (BADGETRACK_RETENTION_DAYS)"
+    retention_days: RetentionDays | None = Field(  # type: ignore[assignment]
+        default=None, description="null = the deployment default (BADGETRACK_RETENTION_DAYS)"
     )
 
 
-class FacilityUpdate(BaseModel):
+class FacilityUpdate(_FacilityFields):
     """Fields left out stay as they are."""
-
-    model_config = ConfigDict(extra="forbid")
 
     name: Text | None = Field(default=None, min_length=1, max_length=200, pattern=r"\S")
     origin: Origin | None = None
-    timezone: str | None = Field(default=None, max_length=64)
-    accuracy_target_m: float | None = Field(default=None, gt=0.0, le=10_000.0)
-    offline_timeout_s: int | None = Field(default=None, ge=1, le=30 * 86400)
-    retention_days: int | None = Field(default=None, ge=1, le=36500)
-    applications: list[Annotated[Text, Field(min_length=1, max_length=200)]] | None = Field(
-        default=None, max_length=1000
-    )
-
-    @field_validator("timezone")
-    @classmethod
-    def _valid_timezone(cls, value: str | None) -> str | None:
-        return _check_timezone(value)
-
-    @field_validator("applications")
-    @classmethod
-    def _valid_applications(cls, value: list[str] | None) -> list[str] | None:
-        return _check_applications(value)
+    timezone: Timezone | None = None
+    accuracy_target_m: AccuracyTargetM | None = None
+    offline_timeout_s: OfflineTimeoutS | None = None
+    retention_days: RetentionDays | None = None
+    applications: ApplicationIds | None = None
 
 
 class FacilityOut(FacilityBase):
@@ -137,6 +135,10 @@ class FacilityOut(FacilityBase):
     name: str = Field(examples=["sao-paulo-dc"])
     created_at: datetime
     badges: int = Field(description="badges in this facility", examples=[120])
+
+
+# Columns copied as they are from an update; none of them may be set to null.
+_PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days")
 
 
 def _conflict(detail: str) -> HTTPException:
@@ -268,7 +270,7 @@ def update_facility(
 ) -> FacilityOut:
     facility = _get_visible(session, principal, facility_id)
     changes = body.model_fields_set
-    for field in ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days"):
+    for field in _PLAIN_FIELDS:
         if field in changes and getattr(body, field) is None:
             raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=f"{field} must not be null")
     if "name" in changes and body.name is not None:
@@ -287,7 +289,7 @@ def update_facility(
             if has_state:
                 raise _conflict("the origin cannot change once badges have filter state (reprocess instead)")
             facility.origin_lat, facility.origin_lon = new
-    for field in ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days"):
+    for field in _PLAIN_FIELDS:
         if field in changes:
             setattr(facility, field, getattr(body, field))
     if "applications" in changes:
