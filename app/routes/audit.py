@@ -14,7 +14,8 @@ from app.audit import AuditAction
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import AuditEntry
 from app.routes.badges import DEV_EUI_PATTERN
-from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, error_responses, get_session
+from app.routes.paging import Cursor, PageLimit, newest_first
 from app.routes.timeutil import QueryTime, as_utc
 
 router = APIRouter(tags=["audit"], responses=AUTH_ERRORS)
@@ -50,13 +51,13 @@ def list_audit(
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN)] = None,
     action: Annotated[AuditAction | None, Query(description="what was accessed")] = None,
-    key: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="only reads by this key")] = None,
+    key: Annotated[int | None, Query(ge=1, le=MAX_ID, description="only reads by this key")] = None,
     since: Annotated[QueryTime | None, Query()] = None,
     facility: FacilityFilter = None,
-    cursor: Annotated[int | None, Query(ge=0, le=2**62)] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    cursor: Cursor = None,
+    limit: PageLimit = 100,
 ) -> AuditPage:
-    query = select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit + 1)
+    query = select(AuditEntry)
     scope = facility_scope(principal, facility)
     if scope is not None:
         query = query.where(AuditEntry.facility_id == scope)
@@ -68,15 +69,13 @@ def list_audit(
         query = query.where(AuditEntry.key_id == key)
     if since is not None:
         query = query.where(AuditEntry.at >= as_utc(since))
-    if cursor is not None:
-        query = query.where(AuditEntry.id < cursor)
-    rows = list(session.scalars(query))
+    rows, more = newest_first(session, query, AuditEntry.id, cursor=cursor, limit=limit)
     items = [
         AuditOut(
             id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,  # type: ignore[arg-type]
             action=entry.action, badge=entry.badge, range_start=as_utc(entry.range_start),
             range_end=as_utc(entry.range_end), detail=entry.detail,
         )
-        for entry in rows[:limit]
+        for (entry,) in rows
     ]
-    return AuditPage(items=items, next_cursor=items[-1].id if len(rows) > limit else None)
+    return AuditPage(items=items, next_cursor=items[-1].id if more else None)

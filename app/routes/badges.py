@@ -19,6 +19,7 @@ from app.routes.deps import (
     error_responses,
     get_session,
 )
+from app.routes.paging import ListLimit, ListOffset
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)
@@ -161,8 +162,8 @@ def list_badges(
     session: Annotated[Session, Depends(get_session)],
     facility: FacilityFilter = None,
     active: Annotated[bool | None, Query(description="only active (true) or inactive (false) badges")] = None,
-    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
+    limit: ListLimit = 1000,
+    offset: ListOffset = 0,
 ) -> list[BadgeOut]:
     query = select(Badge).order_by(Badge.dev_eui).limit(limit).offset(offset)
     scope = facility_scope(principal, facility)

@@ -13,7 +13,6 @@ from fastapi import (
     Depends,
     HTTPException,
     Path,
-    Query,
     Request,
     Response,
     status,
@@ -24,12 +23,13 @@ from sqlalchemy.orm import Session
 
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge, Facility, FacilityApplication
-from app.routes.deps import AUTH_ERRORS, Text, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, MAX_ID, Text, error_responses, get_session
+from app.routes.paging import ListLimit, ListOffset
 from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
 
-FacilityId = Annotated[int, Path(ge=1, le=2**31 - 1, description="facility id")]
+FacilityId = Annotated[int, Path(ge=1, le=MAX_ID, description="facility id")]
 
 
 class Origin(BaseModel):
@@ -202,8 +202,8 @@ def _set_applications(session: Session, facility_id: int, applications: list[str
 def list_facilities(
     principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
     session: Annotated[Session, Depends(get_session)],
-    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
-    offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
+    limit: ListLimit = 1000,
+    offset: ListOffset = 0,
 ) -> list[FacilityOut]:
     query = select(Facility).order_by(Facility.id).limit(limit).offset(offset)
     scope = facility_scope(principal)

@@ -15,6 +15,7 @@ from app.db.models import ApiKey, Facility
 from app.keys import InvalidKeyRequest, create_key, list_keys, revoke_key
 from app.routes.deps import (
     AUTH_ERRORS,
+    MAX_ID,
     FacilityFilter,
     Text,
     error_responses,
@@ -24,7 +25,7 @@ from app.routes.timeutil import as_utc
 
 router = APIRouter(tags=["keys"], responses=AUTH_ERRORS)
 
-KeyId = Annotated[int, Path(ge=1, le=2**31 - 1, description="key id")]
+KeyId = Annotated[int, Path(ge=1, le=MAX_ID, description="key id")]
 
 
 class KeyOut(BaseModel):
@@ -60,7 +61,7 @@ class KeyCreate(BaseModel):
     name: Text = Field(min_length=1, max_length=200, pattern=r"\S", examples=["dashboard"])
     role: Literal["operator", "admin", "manager", "ingest"] = Field(examples=["manager"])
     facility_id: int | None = Field(
-        default=None, ge=1, le=2**31 - 1,
+        default=None, ge=1, le=MAX_ID,
         description="operators: the key's facility (admins: their own, may be omitted)",
     )
 

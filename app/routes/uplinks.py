@@ -14,6 +14,7 @@ from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge, Uplink
 from app.routes.badges import DEV_EUI_PATTERN
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.routes.paging import Cursor, PageLimit, newest_first
 from app.routes.timeutil import QueryTime, as_utc
 
 router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
@@ -62,15 +63,10 @@ def list_uplinks(
     status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
     since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
     facility: FacilityFilter = None,
-    cursor: Annotated[int | None, Query(ge=0, le=2**62, description="from `next_cursor`")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    cursor: Cursor = None,
+    limit: PageLimit = 100,
 ) -> UplinkPage:
-    query = (
-        select(Uplink, Badge.dev_eui)
-        .join(Badge, Badge.id == Uplink.badge_id)
-        .order_by(Uplink.id.desc())
-        .limit(limit + 1)
-    )
+    query = select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id)
     scope = facility_scope(principal, facility)
     if scope is not None:
         query = query.where(Uplink.facility_id == scope)
@@ -80,9 +76,7 @@ def list_uplinks(
         query = query.where(Uplink.status == status)
     if since is not None:
         query = query.where(Uplink.received_at >= as_utc(since))
-    if cursor is not None:
-        query = query.where(Uplink.id < cursor)
-    rows = session.execute(query).all()
+    rows, more = newest_first(session, query, Uplink.id, cursor=cursor, limit=limit)
     items = [
         UplinkOut(
             id=uplink.id,
@@ -97,7 +91,6 @@ def list_uplinks(
             error=uplink.error,
             t0=datetime.fromtimestamp(uplink.t0, UTC) if uplink.t0 is not None else None,
         )
-        for uplink, dev_eui in rows[:limit]
+        for uplink, dev_eui in rows
     ]
-    next_cursor = items[-1].id if len(rows) > limit else None
-    return UplinkPage(items=items, next_cursor=next_cursor)
+    return UplinkPage(items=items, next_cursor=items[-1].id if more else None)

@@ -1,0 +1,31 @@
+"""Pagination shared by the list routes.
+
+Archives that grow while they are read (uplinks, audit log) page newest first by keyset on their
+increasing id: a cursor stays valid while rows are added, where an offset would shift. Small,
+stable lists (facilities, badges) use limit/offset.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import Query
+from sqlalchemy import Row, Select
+from sqlalchemy.orm import InstrumentedAttribute, Session
+
+Cursor = Annotated[int | None, Query(ge=0, le=2**62, description="from `next_cursor`")]
+PageLimit = Annotated[int, Query(ge=1, le=1000)]
+ListLimit = Annotated[int, Query(ge=1, le=10_000)]
+ListOffset = Annotated[int, Query(ge=0, le=1_000_000)]
+
+
+def newest_first(
+    session: Session, query: Select[Any], id_column: InstrumentedAttribute[int], *, cursor: int | None, limit: int
+) -> tuple[list[Row[Any]], bool]:
+    """At most ``limit`` rows of ``query`` with id below ``cursor``, highest id first, and whether
+    more follow (one extra row is fetched to know, instead of a count)."""
+    query = query.order_by(id_column.desc()).limit(limit + 1)
+    if cursor is not None:
+        query = query.where(id_column < cursor)
+    rows = list(session.execute(query).all())
+    return rows[:limit], len(rows) > limit
