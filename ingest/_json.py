@@ -127,3 +127,25 @@ def number_or_none(value: object) -> float | None:
     except OverflowError:  # an integer beyond the float range
         return None
     return number if math.isfinite(number) else None
+
+
+def lora_data_rate(lora: object, spreading_factor_key: str) -> dict[str, Any]:
+    """``spreading_factor``, ``bandwidth_hz`` and ``data_rate`` ("SF7BW125") of a LoRa modulation
+    object; both servers send it, under their own spelling of the spreading-factor key."""
+    if not isinstance(lora, dict):
+        return {}
+    rate: dict[str, Any] = {}
+    spreading_factor = number_or_none(lora.get(spreading_factor_key))
+    bandwidth_hz = number_or_none(lora.get("bandwidth"))
+    if spreading_factor is not None:
+        rate["spreading_factor"] = int(spreading_factor)
+    if bandwidth_hz is not None:
+        rate["bandwidth_hz"] = int(bandwidth_hz)
+    if spreading_factor is not None and bandwidth_hz is not None:
+        rate["data_rate"] = f"SF{int(spreading_factor)}BW{int(bandwidth_hz) // 1000}"
+    return rate
+
+
+def reception_time(now: datetime | None) -> datetime:
+    """The fallback when a message carries no network time: the caller's reception time, in UTC."""
+    return now.astimezone(timezone.utc) if now is not None else datetime.now(timezone.utc)

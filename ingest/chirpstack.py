@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-from datetime import datetime, timezone
+from datetime import datetime
 from typing import Any, Final
 
 from ingest._json import (
@@ -25,9 +25,11 @@ from ingest._json import (
     get_int,
     get_object,
     get_str,
+    lora_data_rate,
     normalise_dev_eui,
     number_or_none,
     parse_rfc3339,
+    reception_time,
 )
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 
@@ -41,7 +43,7 @@ KNOWN_EVENTS: Final = frozenset({"join", "status", "ack", "txack", "log", "locat
 def _received_at(body: dict[str, Any], now: datetime | None) -> datetime:
     if body.get("time") is not None:
         return parse_rfc3339(body["time"], "time")
-    return now.astimezone(timezone.utc) if now is not None else datetime.now(timezone.utc)
+    return reception_time(now)
 
 
 def _radio(body: dict[str, Any]) -> dict[str, Any]:
@@ -70,16 +72,8 @@ def _radio(body: dict[str, Any]) -> dict[str, Any]:
         if frequency is not None:
             radio["frequency_hz"] = int(frequency)
         modulation = tx_info.get("modulation")
-        lora = modulation.get("lora") if isinstance(modulation, dict) else None
-        if isinstance(lora, dict):
-            spreading_factor = number_or_none(lora.get("spreadingFactor"))
-            bandwidth_hz = number_or_none(lora.get("bandwidth"))
-            if spreading_factor is not None:
-                radio["spreading_factor"] = int(spreading_factor)
-            if bandwidth_hz is not None:
-                radio["bandwidth_hz"] = int(bandwidth_hz)
-            if spreading_factor is not None and bandwidth_hz is not None:
-                radio["data_rate"] = f"SF{int(spreading_factor)}BW{int(bandwidth_hz) // 1000}"
+        if isinstance(modulation, dict):
+            radio.update(lora_data_rate(modulation.get("lora"), "spreadingFactor"))
     return radio
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from datetime import datetime, timezone
+from datetime import datetime
 from typing import Any, Final
 
 from ingest._json import (
@@ -25,9 +25,11 @@ from ingest._json import (
     get_int,
     get_object,
     get_str,
+    lora_data_rate,
     normalise_dev_eui,
     number_or_none,
     parse_rfc3339,
+    reception_time,
 )
 from ingest.messages import DownlinkTarget, MessageError, NetworkEvent, NetworkUplink
 
@@ -87,7 +89,7 @@ def _received_at(body: dict[str, Any], message: dict[str, Any] | None, now: date
         if container is not None and container.get("received_at") is not None:
             return parse_rfc3339(container["received_at"], field)
     logger.debug("TTS message without received_at (field mask?); using the reception time")
-    return now.astimezone(timezone.utc) if now is not None else datetime.now(timezone.utc)
+    return reception_time(now)
 
 
 def _radio(message: dict[str, Any]) -> dict[str, Any]:
@@ -115,16 +117,8 @@ def _radio(message: dict[str, Any]) -> dict[str, Any]:
     settings = message.get("settings")
     if isinstance(settings, dict):
         data_rate = settings.get("data_rate")
-        lora = data_rate.get("lora") if isinstance(data_rate, dict) else None
-        if isinstance(lora, dict):
-            spreading_factor = number_or_none(lora.get("spreading_factor"))
-            bandwidth_hz = number_or_none(lora.get("bandwidth"))
-            if spreading_factor is not None:
-                radio["spreading_factor"] = int(spreading_factor)
-            if bandwidth_hz is not None:
-                radio["bandwidth_hz"] = int(bandwidth_hz)
-            if spreading_factor is not None and bandwidth_hz is not None:
-                radio["data_rate"] = f"SF{int(spreading_factor)}BW{int(bandwidth_hz) // 1000}"
+        if isinstance(data_rate, dict):
+            radio.update(lora_data_rate(data_rate.get("lora"), "spreading_factor"))
         index = number_or_none(settings.get("data_rate_index"))
         if index is not None:
             radio["data_rate_index"] = int(index)
