@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import random
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from datetime import datetime, timedelta, timezone
+from typing import TypeVar
 
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -21,6 +23,8 @@ from ingest.messages import NetworkUplink
 ORIGIN = (-27.6008, -48.5194)
 FRAME = LocalFrame(*ORIGIN)
 START_S = 1_781_000_000  # 2026-06-09T10:13:20Z
+
+T = TypeVar("T")
 
 
 def make_settings(database_url: str, **overrides: object) -> Settings:
@@ -97,3 +101,15 @@ def badge_row(factory: sessionmaker[Session], dev_eui: str) -> Badge:
 
 def ingest_all(pipeline: Pipeline, items: Sequence[NetworkUplink]) -> list[str]:
     return [pipeline.ingest(item).status for item in items]
+
+
+def shuffle_locally(items: Sequence[T], window: int, seed: int) -> list[T]:
+    """``items`` reordered within consecutive blocks of ``window``: the reordering a network
+    server and concurrent webhook requests produce (near, never far, from the sending order)."""
+    rng = random.Random(seed)
+    out: list[T] = []
+    for start in range(0, len(items), window):
+        block = list(items[start:start + window])
+        rng.shuffle(block)
+        out.extend(block)
+    return out

@@ -4,7 +4,6 @@ processing; different badges do not wait for each other on PostgreSQL."""
 from __future__ import annotations
 
 import queue
-import random
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -14,7 +13,7 @@ import pytest
 from sqlalchemy import select
 
 from app.db.models import Badge
-from tests.storage.helpers import ingest_all, messages, pipeline_for, stored_chunks, walk
+from tests.storage.helpers import ingest_all, messages, pipeline_for, shuffle_locally, stored_chunks, walk
 
 
 def _drain(pipeline, items, threads: int) -> list[str]:  # type: ignore[no-untyped-def]
@@ -50,16 +49,6 @@ def _drain(pipeline, items, threads: int) -> list[str]:  # type: ignore[no-untyp
     return statuses
 
 
-def _shuffle_locally(items: list, window: int, seed: int) -> list:  # type: ignore[type-arg]
-    rng = random.Random(seed)
-    out = []
-    for start in range(0, len(items), window):
-        block = items[start:start + window]
-        rng.shuffle(block)
-        out.extend(block)
-    return out
-
-
 def test_one_badge_from_many_threads_equals_sequential(database_url: str) -> None:
     sim = walk(50, 600.0)
     reference = messages(sim, "ff00000000000001")
@@ -67,7 +56,7 @@ def test_one_badge_from_many_threads_equals_sequential(database_url: str) -> Non
     duplicates = concurrent[::7]  # also delivered twice, concurrently
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         assert set(ingest_all(pipeline, reference)) == {"processed"}
-        delivery = _shuffle_locally(concurrent + duplicates, 5, seed=50)
+        delivery = shuffle_locally(concurrent + duplicates, 5, seed=50)
         statuses = _drain(pipeline, delivery, threads=4)
         assert statuses.count("duplicate") == len(duplicates)
         assert statuses.count("processed") == len(concurrent)

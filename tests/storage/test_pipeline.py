@@ -20,6 +20,7 @@ from tests.storage.helpers import (
     later,
     messages,
     pipeline_for,
+    shuffle_locally,
     stored_chunks,
     uplink_message,
     walk,
@@ -108,16 +109,6 @@ def test_frame_counter_reset_after_rejoin_is_processed(database_url: str) -> Non
         assert len(stored_chunks(factory, DEV)) == len(first) + len(second)
 
 
-def _local_shuffle(items: list, window: int, seed: int) -> list:  # type: ignore[type-arg]
-    rng = random.Random(seed)
-    out = []
-    for start in range(0, len(items), window):
-        block = items[start:start + window]
-        rng.shuffle(block)
-        out.extend(block)
-    return out
-
-
 def test_shuffled_deliveries_equal_in_order_bit_for_bit(database_url: str) -> None:
     """Local reordering plus a few uplinks held back for an hour: the stored track (every chunk's
     packed arrays and checkpoint) and the badge state equal those of in-order processing."""
@@ -127,7 +118,7 @@ def test_shuffled_deliveries_equal_in_order_bit_for_bit(database_url: str) -> No
     held_back_index = [150, 151, 170]  # around 45-55 min of the walk, delivered at its end
     held = [later(shuffled_source[i], 3600.0) for i in held_back_index]
     rest = [m for i, m in enumerate(shuffled_source) if i not in held_back_index]
-    delivery = _local_shuffle(rest, 6, seed=5) + held
+    delivery = shuffle_locally(rest, 6, seed=5) + held
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         assert set(ingest_all(pipeline, in_order)) == {"processed"}
         outcomes = [pipeline.ingest(message) for message in delivery]
