@@ -7,21 +7,49 @@ partitions are dropped whole.
 
 from __future__ import annotations
 
+import threading
 import time
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
+from typing import NamedTuple
 
 import httpx
+import pytest
 from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Facility, TrackChunk, Uplink
+from app.facilities import ensure_default_facility
 from app.main import create_app
 from app.pipeline import Pipeline
 from app.retention import RetentionJob, purge_expired
+from app.settings import Settings
 from tests.api.conftest import OPERATOR_TOKEN, ORIGIN_A, make_settings, simulated_messages
 from tests.live_server import live_server
 
 DAY_S = 86400
+
+
+class IngestSetup(NamedTuple):
+    settings: Settings
+    session_factory: sessionmaker[Session]
+    pipeline: Pipeline
+
+
+@pytest.fixture
+def ingest_setup(database_url: str) -> Iterator[IngestSetup]:
+    """A pipeline on the migrated database, with the default facility the walks are ingested into."""
+    settings = make_settings(database_url)
+    engine = make_engine(database_url)
+    session_factory = make_session_factory(engine)
+    with session_factory() as session:
+        ensure_default_facility(session, settings)
+        session.commit()
+    try:
+        yield IngestSetup(settings, session_factory, Pipeline(session_factory, settings))
+    finally:
+        engine.dispose()
 
 
 def _counts(session_factory, dev_eui: str) -> tuple[int, int]:  # type: ignore[no-untyped-def]
@@ -97,16 +125,8 @@ def test_purge_deletes_old_and_keeps_new_per_facility(database_url: str) -> None
         operator.close()
 
 
-def test_retention_job_runs_periodically_and_stops(database_url: str) -> None:
-    settings = make_settings(database_url)
-    engine = make_engine(database_url)
-    session_factory = make_session_factory(engine)
-    pipeline = Pipeline(session_factory, settings)
-    with session_factory() as session:
-        from app.facilities import ensure_default_facility
-
-        ensure_default_facility(session, settings)
-        session.commit()
+def test_retention_job_runs_periodically_and_stops(ingest_setup: IngestSetup) -> None:
+    settings, session_factory, pipeline = ingest_setup
     now_s = int(time.time())
     _ingest_walk(pipeline, "d0000000000000d1", "app-x", now_s - 95 * DAY_S, seed=31)
     job = RetentionJob(session_factory, settings, interval_s=0.2, first_delay_s=0.0)
@@ -122,22 +142,11 @@ def test_retention_job_runs_periodically_and_stops(database_url: str) -> None:
     runs = job.runs
     time.sleep(0.5)
     assert job.runs == runs  # stopped
-    engine.dispose()
 
 
-def test_purge_runs_alongside_ingestion(database_url: str) -> None:
+def test_purge_runs_alongside_ingestion(ingest_setup: IngestSetup) -> None:
     """Small batches interleave with the ingest writer: neither fails (no SQLITE_BUSY, no deadlock)."""
-    import threading
-
-    settings = make_settings(database_url)
-    engine = make_engine(database_url)
-    session_factory = make_session_factory(engine)
-    pipeline = Pipeline(session_factory, settings)
-    with session_factory() as session:
-        from app.facilities import ensure_default_facility
-
-        ensure_default_facility(session, settings)
-        session.commit()
+    settings, session_factory, pipeline = ingest_setup
     now_s = int(time.time())
     for index in range(3):
         _ingest_walk(pipeline, f"e00000000000000{index}", "app-x", now_s - 120 * DAY_S + index * 3600, seed=50 + index)
@@ -165,4 +174,3 @@ def test_purge_runs_alongside_ingestion(database_url: str) -> None:
     for index in range(3):
         assert _counts(session_factory, f"e00000000000000{index}") == (0, 0)
     assert _counts(session_factory, "e0000000000000ff")[0] == len(fresh)
-    engine.dispose()
