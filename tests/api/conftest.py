@@ -57,6 +57,16 @@ class Deployment:
             headers["Authorization"] = f"Bearer {token}"
         return httpx.Client(base_url=self.base_url, headers=headers, timeout=30.0)
 
+    def operations(self) -> list[tuple[str, str, dict[str, Any]]]:
+        """Every (method, path, operation) the served OpenAPI document publishes."""
+        document = httpx.get(f"{self.base_url}/openapi.json").json()
+        return [
+            (method, path, operation)
+            for path, item in document["paths"].items()
+            for method, operation in item.items()
+            if method in {"get", "post", "put", "patch", "delete"}
+        ]
+
 
 def simulated_messages(
     dev_eui: str, application_id: str, origin: tuple[float, float], *, seed: int, start_time_s: int,

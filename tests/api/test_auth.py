@@ -41,16 +41,6 @@ CALLERS = {"operator": "operator", "admin_a": "admin", "manager_a": "manager", "
 PLACEHOLDERS = {"dev_eui": "ffffffffffffff01", "facility_id": "999999", "key_id": "999999"}
 
 
-def operations(api: Deployment) -> list[tuple[str, str, dict[str, Any]]]:
-    document = httpx.get(f"{api.base_url}/openapi.json").json()
-    return [
-        (method, path, operation)
-        for path, item in document["paths"].items()
-        for method, operation in item.items()
-        if method in {"get", "post", "put", "patch", "delete"}
-    ]
-
-
 def concrete(path: str) -> str:
     return re.sub(r"\{(\w+)\}", lambda m: PLACEHOLDERS.get(m.group(1), "999999"), path)
 
@@ -65,14 +55,14 @@ def call(api: Deployment, method: str, path: str, token: str | None) -> httpx.Re
 
 
 def test_every_operation_declares_roles_and_bearer_security(api: Deployment) -> None:
-    missing = [(m, p) for m, p, op in operations(api) if not op.get("x-roles")]
+    missing = [(m, p) for m, p, op in api.operations() if not op.get("x-roles")]
     assert missing == [], f"operations without require_role: {missing}"
-    unsecured = [(m, p) for m, p, op in operations(api) if {"bearer": []} not in op.get("security", [])]
+    unsecured = [(m, p) for m, p, op in api.operations() if {"bearer": []} not in op.get("security", [])]
     assert unsecured == []
 
 
 def test_published_roles_match_the_contract(api: Deployment) -> None:
-    published = {(m, p): set(op["x-roles"]) for m, p, op in operations(api)}
+    published = {(m, p): set(op["x-roles"]) for m, p, op in api.operations()}
     for key, roles in PINNED_POLICY.items():
         assert key in published, f"{key} missing from the OpenAPI document"
         assert published[key] == roles, key
@@ -80,7 +70,7 @@ def test_published_roles_match_the_contract(api: Deployment) -> None:
 
 def test_401_without_wrong_or_revoked_key_on_every_operation(api: Deployment) -> None:
     failures = []
-    for method, path, _ in operations(api):
+    for method, path, _ in api.operations():
         for label, token in [("none", None), ("wrong", "bt_00000000_not-a-key"), ("revoked", api.tokens["revoked"])]:
             response = call(api, method, path, token)
             if response.status_code != 401 or response.headers.get("www-authenticate") != "Bearer":
@@ -90,7 +80,7 @@ def test_401_without_wrong_or_revoked_key_on_every_operation(api: Deployment) ->
 
 def test_403_for_roles_that_may_not_act_and_never_for_those_that_may(api: Deployment) -> None:
     failures = []
-    for method, path, operation in operations(api):
+    for method, path, operation in api.operations():
         allowed = set(operation["x-roles"])
         for who, role in CALLERS.items():
             response = call(api, method, path, api.tokens[who])

@@ -10,7 +10,6 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import httpx
 
 from tests.api.conftest import Deployment
 
@@ -32,20 +31,10 @@ def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
     }
 
 
-def _operations(api: Deployment) -> list[tuple[str, str, dict[str, Any]]]:
-    document = httpx.get(f"{api.base_url}/openapi.json").json()
-    return [
-        (method, path, operation)
-        for path, item in document["paths"].items()
-        for method, operation in item.items()
-        if method in {"get", "post", "put", "patch", "delete"}
-    ]
-
-
 def test_objects_of_the_other_facility_are_404_on_every_operation(api: Deployment) -> None:
     failures = []
     checked = 0
-    for method, path, operation in _operations(api):
+    for method, path, operation in api.operations():
         names = re.findall(r"\{(\w+)\}", path)
         if not names:
             continue
