@@ -12,7 +12,6 @@ window are put in their place now and become ``processed``.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,15 +24,14 @@ from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
 from app.replay import (
-    ArchivedUplink,
     BadgeRunner,
     apply_chain_end,
     archived_after,
     decode_archived,
     delete_chunks,
-    find_checkpoint,
 )
 from app.settings import Settings
+from app.tracks import checkpoint_ending_by
 from fusion.config import FilterConfig
 
 log = logging.getLogger(__name__)
@@ -89,29 +87,13 @@ def reprocess(
     return report
 
 
-def _checkpoint_ending_by(session: Session, badge_id: int, since_s: float) -> tuple[ArchivedUplink | None, bytes | None]:
-    """Checkpoint after the newest processed uplink that ended at or before ``since_s``."""
-    row = session.execute(
-        select(UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
-        .where(UplinkRow.badge_id == badge_id, UplinkRow.status == "processed",
-               UplinkRow.t0 <= math.floor(since_s), UplinkRow.t_end <= since_s)
-        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
-        .limit(1)
-    ).one_or_none()
-    if row is None:
-        return None, None
-    found = ArchivedUplink(*row)
-    # find_checkpoint(before = just after it) returns exactly it, with its stored state.
-    return find_checkpoint(session, badge_id, (found.t0, found.t_end, found.id + 1))
-
-
 def _reprocess_badge(
     session: Session, badge_id: int, since_s: float | None, config: FilterConfig | None, report: ReprocessReport
 ) -> None:
     badge = session.scalars(select(Badge).where(Badge.id == badge_id).with_for_update()).one()
     facility = session.get(Facility, badge.facility_id)
     assert facility is not None  # foreign key
-    checkpoint, state = (None, None) if since_s is None else _checkpoint_ending_by(session, badge_id, since_s)
+    checkpoint, state = (None, None) if since_s is None else checkpoint_ending_by(session, badge_id, since_s)
     replay = archived_after(session, badge_id, checkpoint.key if checkpoint else None, ("processed", "late"))
     if checkpoint is None:
         session.execute(delete(TrackChunk).where(TrackChunk.badge_id == badge_id)

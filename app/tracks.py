@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session
 from app.chunks import MAX_CHUNK_SPAN_S, TrackArrays, decode_chunk, to_datetime
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
-from app.replay import ArchivedUplink, archived_after
+from app.replay import ArchivedUplink, archived_after, find_checkpoint
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from ingest.codec import decode_uplink
@@ -84,29 +84,31 @@ def smoothed_track(
     if end <= start:
         return TrackArrays.empty()
     start_s, end_s = start.timestamp(), end.timestamp()
-    checkpoint = session.execute(
-        select(UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
-        .where(UplinkRow.badge_id == badge_id, UplinkRow.status == "processed",
-               UplinkRow.t0 <= math.floor(start_s), UplinkRow.t_end <= start_s)
-        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
-        .limit(1)
-    ).one_or_none()
-    state: bytes | None = None
-    after = None
-    if checkpoint is not None:
-        archived = ArchivedUplink(*checkpoint)
-        state = session.scalars(
-            select(TrackChunk.state_after)
-            .where(TrackChunk.badge_id == badge_id, TrackChunk.uplink_id == archived.id,
-                   TrackChunk.t_start >= to_datetime(archived.t0), TrackChunk.t_start <= to_datetime(archived.t_end))
-            .order_by(TrackChunk.t_start.desc()).limit(1)
-        ).one_or_none() or None
-        after = archived.key if state else None
+    checkpoint, state = checkpoint_ending_by(session, badge_id, start_s)
+    after = checkpoint.key if checkpoint is not None else None
     uplinks = [decode_uplink(item.payload) for item in archived_after(session, badge_id, after, before_t0=end_s)]
     if not uplinks:
         return TrackArrays.empty()
     points = smooth(state, uplinks, frame, config)
     return TrackArrays.from_points(points.between(start_s, end_s), frame)
+
+
+def checkpoint_ending_by(session: Session, badge_id: int, time_s: float) -> tuple[ArchivedUplink | None, bytes | None]:
+    """The newest processed uplink that ended at or before ``time_s`` and the filter state stored
+    after it: where a replay from ``time_s`` on starts (smoothing a range, reprocessing since).
+    (None, None) when there is none or its chunk is gone: replay from a fresh filter."""
+    row = session.execute(
+        select(UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
+        .where(UplinkRow.badge_id == badge_id, UplinkRow.status == "processed",
+               UplinkRow.t0 <= math.floor(time_s), UplinkRow.t_end <= time_s)
+        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
+        .limit(1)
+    ).one_or_none()
+    if row is None:
+        return None, None
+    found = ArchivedUplink(*row)
+    # find_checkpoint(before = just after it) returns exactly it, with its stored state.
+    return find_checkpoint(session, badge_id, (found.t0, found.t_end, found.id + 1))
 
 
 @dataclass(frozen=True, slots=True)
