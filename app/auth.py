@@ -61,7 +61,7 @@ def _unauthorized(detail: str) -> HTTPException:
     )
 
 
-def token_from_request(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str | None:
+def token_from_request(credentials: HTTPAuthorizationCredentials | None) -> str | None:
     """The bearer token of an HTTP request (WebSockets: :func:`authenticate_websocket`)."""
     if credentials is not None and credentials.credentials:
         return credentials.credentials
@@ -102,7 +102,7 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     def dependency(
         request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
     ) -> Principal:
-        principal = authenticate(request.app.state.session_factory, token_from_request(request, credentials))
+        principal = authenticate(request.app.state.session_factory, token_from_request(credentials))
         if principal.role not in allowed:
             raise HTTPException(
                 status_code=status.HTTP_403_FORBIDDEN,

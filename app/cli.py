@@ -208,7 +208,6 @@ def _cmd_reprocess(args: argparse.Namespace, settings: Settings) -> int:
     try:
         report = reprocess(
             make_session_factory(engine),
-            settings,
             badge=args.badge,
             since=args.since,
             progress=bar.update,

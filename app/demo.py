@@ -262,7 +262,7 @@ def run_demo(settings: Settings, options: DemoOptions, *, stdout: TextIO | None 
         try:
             if not stop.is_set():
                 _banner(out, base_url, admin_token, options, origin)
-                _walk_fleet(base_url, ingest_token, options, origin, stop, out)
+                _walk_fleet(base_url, ingest_token, options, origin, stop)
                 if not stop.is_set():
                     out.write("badgetrack demo: the fleet's walks are over; the server keeps running (Ctrl-C)\n")
                     out.flush()
@@ -285,7 +285,6 @@ def _walk_fleet(
     options: DemoOptions,
     origin: tuple[float, float],
     stop: threading.Event,
-    out: TextIO,
 ) -> None:
     if options.speed <= 0:
         raise ValueError("speed must be positive")

@@ -110,7 +110,7 @@ def create_key(session: Session, *, role: str, facility_id: int | None, name: st
     return CreatedKey(key=key, token=token)
 
 
-def revoke_key(session: Session, key: ApiKey) -> ApiKey:
+def revoke_key(key: ApiKey) -> ApiKey:
     """Mark ``key`` revoked (idempotent; not committed). Revoked keys stay listed for the audit."""
     if key.revoked_at is None:
         key.revoked_at = _now()
@@ -159,5 +159,5 @@ def ensure_bootstrap_key(session: Session, *, role: str, token: str, facility_id
         select(ApiKey).where(ApiKey.name == name, ApiKey.id != key.id, ApiKey.revoked_at.is_(None))
     )
     for old in stale:
-        revoke_key(session, old)
+        revoke_key(old)
     return key

@@ -125,7 +125,7 @@ def _cmd_revoke(
         key = session.get(ApiKey, args.key_id)
         if key is None:
             return _fail(f"no key with id {args.key_id}", err)
-        revoke_key(session, key)
+        revoke_key(key)
         session.commit()
         out.write(f"revoked key {key.id} ({key.role}, {key.name!r})\n")
     return 0

@@ -30,7 +30,6 @@ from app.replay import (
     decode_archived,
     delete_chunks,
 )
-from app.settings import Settings
 from app.tracks import checkpoint_ending_by
 from fusion.config import FilterConfig
 
@@ -53,7 +52,6 @@ class ReprocessReport:
 
 def reprocess(
     session_factory: sessionmaker[Session],
-    settings: Settings,
     *,
     badge: str | None = None,
     since: datetime | None = None,

@@ -139,7 +139,7 @@ def badge_out(badge: Badge) -> BadgeOut:
     )
 
 
-def find_badge(session: Session, principal: Principal, dev_eui: str, *, for_update: bool = False) -> Badge:
+def find_badge(session: Session, principal: Principal, dev_eui: str) -> Badge:
     """The badge ``dev_eui`` visible to ``principal``, else 404 (also for another facility's)."""
     query = select(Badge).where(Badge.dev_eui == dev_eui.lower())
     scope = facility_scope(principal)

@@ -133,6 +133,6 @@ def delete_key(
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
 ) -> KeyOut:
-    key = revoke_key(session, _visible_key(session, principal, key_id))
+    key = revoke_key(_visible_key(session, principal, key_id))
     session.commit()
     return key_out(key)

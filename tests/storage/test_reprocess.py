@@ -24,7 +24,7 @@ def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> 
         stored = {dev: stored_chunks(factory, dev) for dev in sims}
         state = {dev: badge_row(factory, dev).filter_state for dev in sims}
         calls: list[tuple[int, int]] = []
-        report = reprocess(factory, pipeline.settings, progress=lambda done, total: calls.append((done, total)))
+        report = reprocess(factory, progress=lambda done, total: calls.append((done, total)))
         assert calls == [(0, 2), (1, 2), (2, 2)]
         assert report.badges == 2 and report.uplinks == sum(len(s.uplinks) for s in sims.values())
         for dev in sims:
@@ -34,7 +34,7 @@ def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> 
         # A tuning change, applied from a point in time on, for one badge only.
         since_s = sims[A].uplinks[100].end_s
         thesis = FilterConfig(apply_fix_at_own_time=False, step_position_sigma_m=0.08)
-        report = reprocess(factory, pipeline.settings, badge=A.upper(), since=datetime.fromtimestamp(since_s, tz=timezone.utc),
+        report = reprocess(factory, badge=A.upper(), since=datetime.fromtimestamp(since_s, tz=timezone.utc),
                            config=thesis)
         assert report.badges == 1 and 0 < report.uplinks < len(sims[A].uplinks)
         changed = stored_chunks(factory, A)
@@ -44,10 +44,10 @@ def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> 
         assert changed[len(before):] != stored[A][len(before):]
         assert stored_chunks(factory, B) == stored[B]
         # Going back to the defaults from scratch restores the original track exactly.
-        reprocess(factory, pipeline.settings, badge=A)
+        reprocess(factory, badge=A)
         assert stored_chunks(factory, A) == stored[A]
         with pytest.raises(UnknownBadgeError):
-            reprocess(factory, pipeline.settings, badge="ffffffffffffffff")
+            reprocess(factory, badge="ffffffffffffffff")
 
 
 def test_reprocess_includes_uplinks_that_were_too_late(database_url: str) -> None:
@@ -59,7 +59,7 @@ def test_reprocess_includes_uplinks_that_were_too_late(database_url: str) -> Non
         ingest_all(pipeline, items[:120] + items[121:])
         assert pipeline.ingest(later(items[120], 1500.0)).status == "late"
         assert stored_chunks(factory, B) != stored_chunks(factory, A)
-        report = reprocess(factory, pipeline.settings, badge=B)
+        report = reprocess(factory, badge=B)
         assert report.late_included == 1
         assert stored_chunks(factory, B) == stored_chunks(factory, A)
         with factory() as session:
