@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from datetime import datetime, timezone
+from functools import lru_cache
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
@@ -100,11 +101,21 @@ def resolve_facility(
     return ensure_default_facility(session, settings)
 
 
+@lru_cache(maxsize=1024)
+def local_frame(lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame:
+    """The (immutable) frame of an origin, built once per process and origin.
+
+    Keyed by the origin values themselves, so it can never go stale: a facility whose origin
+    moves simply maps to another entry.
+    """
+    return LocalFrame(lat_deg, lon_deg, alt_m)
+
+
 def facility_frame(facility: Facility) -> LocalFrame | None:
     """The facility's local NED frame, or None while it has no origin."""
     if facility.origin_lat is None or facility.origin_lon is None:
         return None
-    return LocalFrame(facility.origin_lat, facility.origin_lon, facility.origin_alt_m or 0.0)
+    return local_frame(facility.origin_lat, facility.origin_lon, facility.origin_alt_m or 0.0)
 
 
 def set_origin(session: Session, facility: Facility, lat_deg: float, lon_deg: float, alt_m: float) -> LocalFrame:

@@ -28,10 +28,10 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
-from datetime import date, timedelta
+from datetime import date, datetime, timedelta
 from typing import Any, Literal
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -40,19 +40,20 @@ from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import insert_ignore
-from app.facilities import resolve_facility
+from app.db.sql import insert_ignore, next_uplink_id
+from app.facilities import local_frame, resolve_facility
 from app.replay import (
     ArchivedUplink,
     BadgeRunner,
-    apply_chain_end,
     archived_after,
+    chain_end_values,
     decode_archived,
     delete_chunks,
     find_checkpoint,
 )
 from app.settings import Settings
 from fusion.config import FilterConfig
+from fusion.geodesy import LocalFrame
 from fusion.uplink import Uplink
 from ingest.codec import DecodeError, decode_uplink
 from ingest.messages import NetworkEvent, NetworkUplink
@@ -93,6 +94,44 @@ class ForeignDeviceError(PermissionError):
 def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
     """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload."""
     return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
+
+
+@dataclass(frozen=True, slots=True)
+class LockedBadge:
+    """The columns of a locked badge row the ingest needs, plus its facility's origin (Core row:
+    no ORM identity map or attribute instrumentation on the hot path)."""
+
+    id: int
+    dev_eui: str
+    facility_id: int
+    last_uplink_at: datetime | None
+    last_fix_at: datetime | None
+    filter_state: bytes | None
+    filter_t0: int | None
+    filter_time_s: float | None
+    origin_lat: float | None
+    origin_lon: float | None
+    origin_alt_m: float | None
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        """The facility's frame as of the lock (None while it has no origin)."""
+        if self.origin_lat is None or self.origin_lon is None:
+            return None
+        return local_frame(self.origin_lat, self.origin_lon, self.origin_alt_m or 0.0)
+
+
+_BADGES = Badge.__table__
+_UPLINKS = UplinkRow.__table__
+_LOCK_BADGE = (
+    select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
+           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m)
+    .join(Facility, Facility.id == Badge.facility_id)
+    .where(Badge.dev_eui == bindparam("lock_dev_eui"))
+    .with_for_update(of=Badge)
+)
+# Executed with the changed columns as parameters (the SET list follows the dictionary's keys).
+_UPDATE_BADGE = update(_BADGES).where(_BADGES.c.id == bindparam("update_badge_id"))
 
 
 @dataclass(frozen=True)
@@ -149,6 +188,11 @@ class Pipeline:
         # SQLite has one writer at a time anyway; queueing on a Python lock instead of SQLite's
         # busy handler (sleep-and-retry) keeps latency low. PostgreSQL locks per badge row.
         self._sqlite_lock = threading.Lock() if engine.dialect.name == "sqlite" else None
+        # Built once: executed with a parameter dictionary per uplink (no per-call statement
+        # construction); the id comes from inside the INSERT (no separate nextval round trip).
+        self._insert_uplink = insert_ignore(
+            engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
+        ).returning(_UPLINKS.c.id)
 
     @property
     def settings(self) -> Settings:
@@ -218,22 +262,30 @@ class Pipeline:
 
     # ------------------------------------------------------------------ uplinks
 
-    def _lock_badge(self, session: Session, message: NetworkUplink, key_facility_id: int | None) -> Badge:
+    def _lock_badge(self, session: Session, message: NetworkUplink, key_facility_id: int | None) -> LockedBadge:
+        """Get-or-create the badge and lock its row, with its facility's origin, in one query.
+
+        ``FOR UPDATE OF badges``: only the badge row is locked (the joined facility row is shared
+        by every badge of the facility and must not serialise them). Reading the origin here, in
+        the same round trip, keeps the frame exact without any cache to invalidate (the facilities
+        API may move an origin while no badge has filter state).
+        """
         dev_eui = message.dev_eui.lower()
-        query = select(Badge).where(Badge.dev_eui == dev_eui).with_for_update()
-        badge = session.scalars(query).one_or_none()
-        if badge is not None:
+        connection = session.connection()
+        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
+        if row is not None:
+            badge = LockedBadge(*row)
             self._check_key_scope(session, badge.facility_id, key_facility_id)
-        else:
-            facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
-            self._check_key_scope(session, facility.id, key_facility_id)
-            session.execute(insert_ignore(session, Badge.__table__, {
-                "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
-                "application_id": message.application_id, "display_name": message.device_name,
-                "first_seen_at": message.received_at,
-            }, ["dev_eui"]))
-            badge = session.scalars(query).one()
-            log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
+            return badge
+        facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
+        self._check_key_scope(session, facility.id, key_facility_id)
+        session.execute(insert_ignore(session, Badge.__table__, {
+            "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
+            "application_id": message.application_id, "display_name": message.device_name,
+            "first_seen_at": message.received_at,
+        }, ["dev_eui"]))
+        badge = LockedBadge(*connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one())
+        log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
 
     def _uplink(
@@ -241,33 +293,36 @@ class Pipeline:
     ) -> IngestOutcome:
         badge = self._lock_badge(session, message, key_facility_id)
         dev_eui = badge.dev_eui
-        inserted = session.execute(
-            insert_ignore(session, UplinkRow.__table__, {
+        connection = session.connection()
+        inserted = connection.execute(
+            self._insert_uplink, {
                 "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,
                 "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
                 "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
                 "radio": message.radio or None, "dedup_key": prepared.dedup_key, "status": prepared.status,
                 "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
                 "t_end": prepared.decoded.end_s if prepared.decoded else None,
-            }, ["dedup_key", "day"]).returning(UplinkRow.id)
+            }
         ).scalar_one_or_none()
         if inserted is None:
-            existing = session.scalars(
+            existing = connection.execute(
                 select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
-            ).one()
+            ).scalar_one()
             return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
         uplink_id = int(inserted)
 
+        # Every column the badge row gets for this uplink, written by ONE UPDATE at the end.
+        changes: dict[str, Any] = {"network": message.network}
         if badge.last_uplink_at is None or message.received_at > badge.last_uplink_at:
-            badge.last_uplink_at = message.received_at
-        badge.network = message.network
+            changes["last_uplink_at"] = message.received_at
         if message.application_id:
-            badge.application_id = message.application_id
+            changes["application_id"] = message.application_id
         if message.downlink is not None:
-            badge.downlink_push_url = message.downlink.push_url
-            badge.downlink_api_key = message.downlink.api_key
+            changes["downlink_push_url"] = message.downlink.push_url
+            changes["downlink_api_key"] = message.downlink.api_key
 
         def outcome(status: Status, **extra: Any) -> IngestOutcome:
+            connection.execute(_UPDATE_BADGE, {**changes, "update_badge_id": badge.id})
             return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
                                  error=prepared.error, badge_id=badge.id, **extra)
 
@@ -277,22 +332,18 @@ class Pipeline:
                 log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
             return outcome(prepared.status)
 
-        facility = session.get(Facility, badge.facility_id)
-        assert facility is not None  # foreign key
-        runner = BadgeRunner(session, badge, facility, self._config)
+        runner = BadgeRunner(session, badge, None, self._config, frame=badge.frame)
         archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
         if badge.filter_t0 is None or badge.filter_time_s is None or \
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
             result = runner.step(badge.filter_state, uplink_id, uplink)
-            apply_chain_end(badge, [result], newest_status=True)
+            changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
             return outcome("processed", points=result.arrays)
 
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:
-            session.execute(
-                UplinkRow.__table__.update()
-                .where(UplinkRow.id == uplink_id, UplinkRow.day == prepared.day)
-                .values(status="late")
+            connection.execute(
+                update(_UPLINKS).where(_UPLINKS.c.id == uplink_id, _UPLINKS.c.day == prepared.day).values(status="late")
             )
             log.info("uplink too late to replay, archived", extra={"dev_eui": dev_eui, "behind_s": behind_s})
             return outcome("late")
@@ -306,7 +357,7 @@ class Pipeline:
         order = {item.id: item.key for item in [*following, archived]}
         steps.sort(key=lambda step: order[step[0]])
         results = runner.run(state, steps)
-        apply_chain_end(badge, results, newest_status=False)
+        changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
         own = next(result for result in results if result.uplink_id == uplink_id)
         log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results)})
         return outcome("processed", points=own.arrays, replayed=True)

@@ -19,7 +19,7 @@ import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import date, datetime
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy import delete, insert, select, tuple_, update
 from sqlalchemy.orm import Session
@@ -64,6 +64,17 @@ class StepResult:
     summary: dict[str, Any]
 
 
+class BadgeKey(Protocol):
+    """What the runner needs of a badge: an ORM ``Badge`` or the pipeline's locked row."""
+
+    @property
+    def id(self) -> int: ...
+
+    @property
+    def facility_id(self) -> int: ...
+
+
+_CHUNK_INSERT = insert(TrackChunk.__table__)
 _ARCHIVE_COLUMNS = (UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
 
 
@@ -164,14 +175,30 @@ def decode_archived(session: Session, items: Sequence[ArchivedUplink]) -> tuple[
 
 
 class BadgeRunner:
-    """Runs one badge's filter step by step in one transaction, writing a chunk per uplink."""
+    """Runs one badge's filter step by step in one transaction, writing a chunk per uplink.
 
-    def __init__(self, session: Session, badge: Badge, facility: Facility, config: FilterConfig | None) -> None:
+    ``frame`` (the facility's frame, if the caller read it already, e.g. with the badge lock)
+    spares loading the facility; the ``Facility`` row is then only loaded when a fix must set a
+    still-missing origin. Chunks are written with Core on the session's connection (no ORM
+    bulk-insert machinery: this is the hot path of every uplink).
+    """
+
+    def __init__(
+        self,
+        session: Session,
+        badge: BadgeKey,
+        facility: Facility | None,
+        config: FilterConfig | None,
+        *,
+        frame: LocalFrame | None = None,
+    ) -> None:
         self._session = session
-        self._badge = badge
+        self._badge_id = badge.id
+        self._facility_id = badge.facility_id
         self._facility = facility
         self._config = config
-        self._frame: LocalFrame | None = facility_frame(facility)
+        self._frame: LocalFrame | None = frame if frame is not None else (
+            facility_frame(facility) if facility is not None else None)
 
     @property
     def frame(self) -> LocalFrame | None:
@@ -180,7 +207,10 @@ class BadgeRunner:
     def _frame_for(self, uplink: Uplink) -> LocalFrame | None:
         if self._frame is None and uplink.fix is not None:
             # The facility's first fix ever sets its origin (FUSION.md: facility-wide origin).
-            self._frame = set_origin(self._session, self._facility, uplink.fix.lat, uplink.fix.lon, float(uplink.fix.alt_m))
+            facility = self._facility or self._session.get(Facility, self._facility_id)
+            assert facility is not None  # foreign key
+            self._facility = facility
+            self._frame = set_origin(self._session, facility, uplink.fix.lat, uplink.fix.lon, float(uplink.fix.alt_m))
         return self._frame
 
     def step(self, state: bytes | None, uplink_id: int, uplink: Uplink) -> StepResult:
@@ -191,7 +221,7 @@ class BadgeRunner:
         state_after = filt.to_bytes()
         arrays = TrackArrays.from_points(output.points, frame)
         rows = chunk_rows(
-            badge_id=self._badge.id,
+            badge_id=self._badge_id,
             uplink_id=uplink_id,
             t0_s=float(uplink.t0),
             end_s=uplink.end_s,
@@ -199,7 +229,8 @@ class BadgeRunner:
             state_after=state_after,
             events=events_json(output, uplink),
         )
-        self._session.execute(insert(TrackChunk), rows)
+        # One row (the usual case) as a single execute; several as one executemany.
+        self._session.connection().execute(_CHUNK_INSERT, rows[0] if len(rows) == 1 else rows)
         return StepResult(uplink_id, uplink, state_after, arrays, filt.summary())
 
     def run(self, state: bytes | None, steps: Sequence[tuple[int, Uplink]]) -> list[StepResult]:
@@ -211,40 +242,52 @@ class BadgeRunner:
         return results
 
 
-def apply_chain_end(badge: Badge, results: Sequence[StepResult], *, newest_status: bool) -> None:
-    """Update the badge row from the last steps of its (re)computed chain.
+def chain_end_values(
+    last_fix_at: datetime | None, results: Sequence[StepResult], *, newest_status: bool
+) -> dict[str, Any]:
+    """The badge columns to set after the last steps of its (re)computed chain.
 
     ``results`` end with the newest uplink of the badge in canonical order. ``newest_status``:
     apply that uplink's status block (battery, firmware, temperature); False when the newest
-    uplink is not the one just received (a late uplink's status is stale).
+    uplink is not the one just received (a late uplink's status is stale). ``last_fix_at`` is the
+    badge's current value (only ever moved forward).
     """
     if not results:
-        return
+        return {}
     last = results[-1]
-    badge.filter_state = last.state_after
-    badge.filter_time_s = last.uplink.end_s
-    badge.filter_t0 = last.uplink.t0
-    badge.filter_summary = last.summary
+    values: dict[str, Any] = {
+        "filter_state": last.state_after,
+        "filter_time_s": last.uplink.end_s,
+        "filter_t0": last.uplink.t0,
+        "filter_summary": last.summary,
+    }
     for result in reversed(results):
         if len(result.arrays):
             arrays = result.arrays
-            badge.position_time = to_datetime(float(arrays.time_s[-1]))
-            badge.position_lat = float(arrays.lat_deg[-1])
-            badge.position_lon = float(arrays.lon_deg[-1])
-            badge.position_accuracy_m = float(arrays.accuracy_m[-1])
-            badge.position_heading_deg = float(arrays.heading_deg[-1])
+            values["position_time"] = to_datetime(float(arrays.time_s[-1]))
+            values["position_lat"] = float(arrays.lat_deg[-1])
+            values["position_lon"] = float(arrays.lon_deg[-1])
+            values["position_accuracy_m"] = float(arrays.accuracy_m[-1])
+            values["position_heading_deg"] = float(arrays.heading_deg[-1])
             break
     fix_times = [r.uplink.fix_time_s for r in results if r.uplink.fix_time_s is not None]
     if fix_times:
         newest_fix = to_datetime(max(fix_times))
-        if badge.last_fix_at is None or newest_fix > badge.last_fix_at:
-            badge.last_fix_at = newest_fix
+        if last_fix_at is None or newest_fix > last_fix_at:
+            values["last_fix_at"] = newest_fix
     status = last.uplink.status
     if newest_status and status is not None:
         if status.battery_pct is not None:
-            badge.battery_pct = status.battery_pct
-        badge.firmware = status.firmware
-        badge.temperature_c = status.temperature_c
+            values["battery_pct"] = status.battery_pct
+        values["firmware"] = status.firmware
+        values["temperature_c"] = status.temperature_c
+    return values
+
+
+def apply_chain_end(badge: Badge, results: Sequence[StepResult], *, newest_status: bool) -> None:
+    """``chain_end_values`` applied to an ORM ``Badge`` (``app.reprocess``)."""
+    for name, value in chain_end_values(badge.last_fix_at, results, newest_status=newest_status).items():
+        setattr(badge, name, value)
 
 
 def newer_than(value: datetime | None, other: datetime) -> bool:

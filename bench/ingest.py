@@ -4,7 +4,9 @@ The target: 10,000 badges uplinking every 30 s is 333 uplinks/s sustained. The s
 fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 
 1. ``pipeline``: ``Pipeline.ingest`` called in this process, one thread - the cost of storing
-   and filtering, no transport (the baseline the transports are compared against);
+   and filtering, no transport (the baseline the transports are compared against); with
+   ``--threads 1,2,4`` also with several worker threads sharing one Pipeline, each owning a
+   subset of the badges (different badges in parallel, every badge in order);
 2. ``webhook xN``: ``badgetrack serve`` in a subprocess, N client threads POSTing TTS webhook
    bodies (each badge's uplinks in order from one thread, badges spread over threads), with
    per-request latency;
@@ -14,6 +16,7 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 Each mode gets a fresh database. Usage::
 
     .venv/bin/python bench/ingest.py [--badges 24] [--database-url postgresql+psycopg://postgres@127.0.0.1/test]
+        [--modes pipeline,webhook,mqtt] [--threads 1,2,4] [--repeat 1]
 
 ``--database-url`` names an admin URL on PostgreSQL (a database per mode is created and
 dropped) or is omitted for SQLite files in a temporary directory.
@@ -114,29 +117,50 @@ def _counter(url: str) -> tuple[Callable[[], int], Callable[[], None]]:
     return stored, engine.dispose
 
 
-def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]]) -> dict[str, float]:
+def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]], threads: int = 1) -> dict[str, float]:
+    """``Pipeline.ingest`` in this process; ``threads`` workers share one Pipeline, each owning a
+    fixed subset of the badges (badge k -> worker k mod threads), each badge's uplinks in order."""
     from app.pipeline import Pipeline
     from ingest.ttn import parse_ttn
 
     engine = make_engine(url)
     pipeline = Pipeline(make_session_factory(engine), _settings(url, "unused"))
-    messages = [
-        parse_ttn(ttn_uplink_body(dev_eui=eui, f_cnt=n, payload=payload, received_at=datetime.now(UTC)), {})
-        for eui, n, payload in _interleaved(fleet)
-    ]
+    owner = {eui: index % threads for index, (eui, _uplinks) in enumerate(fleet)}
+    work: list[list[object]] = [[] for _ in range(threads)]
+    for eui, n, payload in _interleaved(fleet):
+        work[owner[eui]].append(parse_ttn(ttn_uplink_body(dev_eui=eui, f_cnt=n, payload=payload,
+                                                          received_at=datetime.now(UTC)), {}))
     # Warm-up (numba compiles the filter kernel on first use; the servers get the same warm-up).
     warm_eui = secrets.token_hex(8)
     pipeline.ingest(parse_ttn(ttn_uplink_body(dev_eui=warm_eui, f_cnt=0, payload=fleet[0][1][0],
                                               received_at=datetime.now(UTC)), {}))
-    latencies = []
+    latencies: list[float] = []
+    lock = threading.Lock()
+    failures: list[BaseException] = []
+
+    def run(messages: list[object]) -> None:
+        local = []
+        try:
+            for message in messages:
+                t = time.perf_counter()
+                pipeline.ingest(message)  # type: ignore[arg-type]
+                local.append(time.perf_counter() - t)
+        except BaseException as error:  # noqa: BLE001 - reported after join
+            failures.append(error)
+        with lock:
+            latencies.extend(local)
+
+    workers = [threading.Thread(target=run, args=(messages,)) for messages in work]
     started = time.perf_counter()
-    for message in messages:
-        t = time.perf_counter()
-        pipeline.ingest(message)
-        latencies.append(time.perf_counter() - t)
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
     elapsed = time.perf_counter() - started
     engine.dispose()
-    return _figures(len(messages), elapsed, latencies)
+    if failures:
+        raise failures[0]
+    return _figures(len(latencies), elapsed, latencies)
 
 
 def _figures(count: int, elapsed_s: float, latencies_s: list[float]) -> dict[str, float]:
@@ -291,24 +315,36 @@ def main() -> None:
     parser.add_argument("--database-url", default=os.environ.get("BENCH_DATABASE_URL"))
     parser.add_argument("--broker", default=os.environ.get("TEST_MQTT_URL", "mqtt://127.0.0.1:1883"))
     parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--threads", default="1",
+                        help="comma-separated worker-thread counts for the pipeline mode, e.g. 1,2,4")
+    parser.add_argument("--modes", default="pipeline,webhook,mqtt", help="comma-separated subset to run")
+    parser.add_argument("--repeat", type=int, default=1, help="pipeline rows per thread count (run alternately)")
     args = parser.parse_args()
+    modes = set(args.modes.split(","))
+    thread_counts = [int(n) for n in args.threads.split(",")]
 
     fleet = _fleet(args.badges, args.duration)
     total = sum(len(u) for _, u in fleet)
     backend = "postgresql" if args.database_url else "sqlite"
     print(f"bench/ingest.py: {args.badges} badges x {args.duration:.0f} s walks = {total} uplinks, "
           f"backend {backend}, {os.cpu_count()} CPUs; target {TARGET_UPLINKS_S:.0f} uplinks/s "
-          f"(10,000 badges, one uplink per 30 s)\n")
+          f"(10,000 badges, one uplink per 30 s); code from {REPO}\n")
     print("| mode | uplinks | seconds | uplinks/s | vs pipeline | p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(prefix="bt-bench-") as tmp:
         results: list[tuple[str, dict[str, float]]] = []
-        with _database(args.database_url, Path(tmp), "pipeline") as url:
-            results.append(("pipeline (in-process, 1 thread)", bench_pipeline(url, fleet)))
-        with _database(args.database_url, Path(tmp), "webhook") as url:
-            results.append((f"TTS webhook, {args.clients} clients", bench_webhook(url, fleet, args.clients)))
-        with _database(args.database_url, Path(tmp), "mqtt") as url:
-            results.append(("MQTT (4 workers)", bench_mqtt(url, fleet, args.broker)))
+        if "pipeline" in modes:
+            for run in range(args.repeat):
+                for threads in thread_counts:
+                    with _database(args.database_url, Path(tmp), f"pipeline{threads}_{run}") as url:
+                        label = f"pipeline (in-process, {threads} thread{'s' if threads > 1 else ''})"
+                        results.append((label, bench_pipeline(url, fleet, threads)))
+        if "webhook" in modes:
+            with _database(args.database_url, Path(tmp), "webhook") as url:
+                results.append((f"TTS webhook, {args.clients} clients", bench_webhook(url, fleet, args.clients)))
+        if "mqtt" in modes:
+            with _database(args.database_url, Path(tmp), "mqtt") as url:
+                results.append(("MQTT (4 workers)", bench_mqtt(url, fleet, args.broker)))
     base_rate = results[0][1]["rate"]
     for name, figures in results:
         print(f"| {name} | {figures['uplinks']:.0f} | {figures['seconds']:.2f} | {figures['rate']:.0f} | "

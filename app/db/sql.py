@@ -5,23 +5,43 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import Table
+from sqlalchemy import ColumnElement, Dialect, Table, func, select
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.dml import Insert
 
 
 def insert_ignore(
-    session: Session, table: Table, values: Mapping[str, Any], conflict_columns: Sequence[str]
+    session: Session | Dialect, table: Table, values: Mapping[str, Any], conflict_columns: Sequence[str]
 ) -> Insert:
     """``INSERT ... ON CONFLICT (conflict_columns) DO NOTHING`` for the session's dialect.
 
     The race-safe half of get-or-create: concurrent creators do not fail, the loser inserts
     nothing (on PostgreSQL it waits for the winner's commit on the unique index first) and then
-    selects the winner's row.
+    selects the winner's row. ``values`` may be empty (or hold only SQL expressions): a statement
+    built once and executed with parameter dictionaries skips SQLAlchemy's per-call statement
+    construction and cache-key work on the hot path.
     """
-    name = session.get_bind().dialect.name
+    name = (session.get_bind().dialect if isinstance(session, Session) else session).name
     module = postgresql if name == "postgresql" else sqlite
     if name not in ("postgresql", "sqlite"):
         raise NotImplementedError(f"unsupported database dialect {name!r}")
-    return module.insert(table).values(**values).on_conflict_do_nothing(index_elements=list(conflict_columns))
+    statement = module.insert(table)
+    if values:
+        statement = statement.values(**values)
+    return statement.on_conflict_do_nothing(index_elements=list(conflict_columns))
+
+
+def next_uplink_id(dialect: Dialect) -> ColumnElement[int]:
+    """SQL expression for a new ``uplinks.id``, evaluated inside the INSERT itself.
+
+    The model's Python-side default (``app.db.models._next_uplink_id``) costs a round trip of its
+    own on PostgreSQL (``SELECT nextval`` before the INSERT); inlined, the INSERT ... RETURNING id
+    is the only statement. Same values: the BIGSERIAL sequence on PostgreSQL; on SQLite max + 1,
+    race-free under the writer lock every ingest transaction holds (BEGIN IMMEDIATE).
+    """
+    if dialect.name == "postgresql":
+        return func.nextval("uplinks_id_seq")
+    from app.db.models import Uplink  # noqa: PLC0415 - keeps this helper module free of model imports
+
+    return select(func.coalesce(func.max(Uplink.id), 0) + 1).scalar_subquery()
