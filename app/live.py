@@ -463,6 +463,7 @@ class LiveHub:
     def _redis_client(self, *, socket_timeout_s: float | None) -> Any:
         import redis  # imported here: only deployments that configure Redis need the package
 
+        assert self.redis_url is not None  # the Redis threads run only when it is configured
         return redis.Redis.from_url(
             self.redis_url,
             socket_connect_timeout=_REDIS_TIMEOUT_S,

@@ -106,7 +106,7 @@ def checkpoint_ending_by(session: Session, badge_id: int, time_s: float) -> tupl
     ).one_or_none()
     if row is None:
         return None, None
-    found = ArchivedUplink(*row)
+    found = ArchivedUplink(*row)  # type: ignore[arg-type]  # processed uplinks have t0 and t_end
     # find_checkpoint(before = just after it) returns exactly it, with its stored state.
     return find_checkpoint(session, badge_id, (found.t0, found.t_end, found.id + 1))
 
@@ -151,7 +151,7 @@ def positions_at(
         return [
             BadgePosition(dev_eui, badge_id, fac_id, time, lat, lon, accuracy or 0.0, heading or 0.0)
             for dev_eui, badge_id, fac_id, time, lat, lon, accuracy, heading in rows
-            if _inside(bbox, lat, lon)
+            if time is not None and lat is not None and lon is not None and _inside(bbox, lat, lon)
         ]
     at = _utc(at)
     at_s = at.timestamp()
@@ -163,7 +163,7 @@ def positions_at(
     if not windows:
         return []
     widest = timedelta(seconds=max(windows.values()))
-    rows = session.execute(
+    chunk_rows = session.execute(
         select(Badge.dev_eui, Badge.id, Badge.facility_id, TrackChunk.time_s, TrackChunk.lat_deg,
                TrackChunk.lon_deg, TrackChunk.heading_deg, TrackChunk.accuracy_m)
         .join(Badge, Badge.id == TrackChunk.badge_id)
@@ -178,8 +178,8 @@ def positions_at(
         .execution_options(yield_per=CHUNKS_PER_FETCH)
     )
     best: dict[int, BadgePosition] = {}
-    for dev_eui, badge_id, fac_id, *blobs in rows:
-        arrays = decode_chunk(*blobs)
+    for dev_eui, badge_id, fac_id, time_blob, lat_blob, lon_blob, heading_blob, accuracy_blob in chunk_rows:
+        arrays = decode_chunk(time_blob, lat_blob, lon_blob, heading_blob, accuracy_blob)
         index = int(arrays.time_s.searchsorted(at_s, side="right")) - 1
         if index < 0:
             continue

@@ -122,10 +122,10 @@ def _radio(message: dict[str, Any]) -> dict[str, Any]:
         index = number_or_none(settings.get("data_rate_index"))
         if index is not None:
             radio["data_rate_index"] = int(index)
-        frequency = settings.get("frequency")
+        frequency = settings.get("frequency")  # a decimal string in TTS JSON (uint64)
         if isinstance(frequency, str) and frequency.isascii() and frequency.isdigit():
             radio["frequency_hz"] = int(frequency)
-        elif number_or_none(frequency) is not None:
+        elif isinstance(frequency, (int, float)) and number_or_none(frequency) is not None:
             radio["frequency_hz"] = int(frequency)
     return radio
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, ConfigDict, Field
@@ -73,7 +73,7 @@ def list_audit(
     items = [
         AuditOut(
             id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,  # type: ignore[arg-type]
-            action=entry.action, badge=entry.badge, range_start=as_utc(entry.range_start),
+            action=cast(AuditAction, entry.action), badge=entry.badge, range_start=as_utc(entry.range_start),
             range_end=as_utc(entry.range_end), detail=entry.detail,
         )
         for (entry,) in rows

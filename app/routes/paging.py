@@ -7,7 +7,7 @@ stable lists (facilities, badges) use limit/offset.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, TypeVarTuple, Unpack
 
 from fastapi import Query
 from sqlalchemy import Row, Select
@@ -18,10 +18,17 @@ PageLimit = Annotated[int, Query(ge=1, le=1000)]
 ListLimit = Annotated[int, Query(ge=1, le=10_000)]
 ListOffset = Annotated[int, Query(ge=0, le=1_000_000)]
 
+_Columns = TypeVarTuple("_Columns")
+
 
 def newest_first(
-    session: Session, query: Select[Any], id_column: InstrumentedAttribute[int], *, cursor: int | None, limit: int
-) -> tuple[list[Row[Any]], bool]:
+    session: Session,
+    query: Select[Unpack[_Columns]],
+    id_column: InstrumentedAttribute[int],
+    *,
+    cursor: int | None,
+    limit: int,
+) -> tuple[list[Row[Unpack[_Columns]]], bool]:
     """At most ``limit`` rows of ``query`` with id below ``cursor``, highest id first, and whether
     more follow (one extra row is fetched to know, instead of a count)."""
     query = query.order_by(id_column.desc()).limit(limit + 1)

@@ -82,7 +82,7 @@ def test_a_locked_badge_does_not_block_another_on_postgres(database_url: str) ->
     sims = {"ff00000000000031": walk(53, 60.0), "ff00000000000032": walk(54, 60.0)}
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         first = {dev: messages(sim, dev) for dev, sim in sims.items()}
-        for dev, items in first.items():
+        for items in first.values():
             pipeline.ingest(items[0])
         with factory() as holder, holder.begin():
             holder.scalars(select(Badge).where(Badge.dev_eui == "ff00000000000031").with_for_update()).one()
