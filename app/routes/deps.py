@@ -1,4 +1,4 @@
-"""Dependencies shared by the routers: database sessions, the settings, common error responses."""
+"""Dependencies shared by the routers: database sessions, common error responses, bounded types."""
 
 from __future__ import annotations
 
@@ -9,8 +9,6 @@ from typing import Annotated, Any
 from fastapi import Query, Request
 from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy.orm import Session
-
-from app.settings import Settings
 
 
 class ErrorResponse(BaseModel):
@@ -34,11 +32,6 @@ def get_session(request: Request) -> Iterator[Session]:
     """One session per request; routes commit what they change, the rest is rolled back."""
     with request.app.state.session_factory() as session:
         yield session
-
-
-def get_settings_dep(request: Request) -> Settings:
-    settings: Settings = request.app.state.settings
-    return settings
 
 
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
