@@ -1,8 +1,10 @@
-"""The access audit log: who (API key) read whose location (badge, range), and when.
+"""The access audit log: who (API key) read whose location (badge, range), and when; also the
+live streams opened and the downlinks sent to badges.
 
-Worker locations are personal data (LGPD, GDPR); every read of a track or of positions is
-recorded *before* the data is sent, in its own committed transaction, so that a read whose
-response is interrupted is still on record.
+Worker locations are personal data (LGPD, GDPR); every read of a track or of positions, and
+every live stream, is recorded *before* the data is sent, in its own committed transaction, so
+that a read whose response is interrupted is still on record. A downlink is recorded once the
+network server has accepted it (a refused one changed nothing on the badge).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""``/audit``: the access log of location reads (admins: their facility; operators: all)."""
+"""``/audit``: the access log of location reads, live streams and downlinks (admins: their
+facility; operators: all)."""
 
 from __future__ import annotations
 
@@ -23,8 +24,8 @@ router = APIRouter(tags=["audit"], responses=AUTH_ERRORS)
 
 class AuditOut(BaseModel):
     id: int = Field(examples=[99])
-    at: datetime = Field(description="when the read happened")
-    key_id: int | None = Field(description="the API key that read", examples=[7])
+    at: datetime = Field(description="when the access happened")
+    key_id: int | None = Field(description="the API key that read (or sent the downlink)", examples=[7])
     facility_id: int | None = Field(description="facility of the data read (null: every facility)", examples=[1])
     action: AuditAction = Field(examples=["track"])
     badge: str | None = Field(default=None, examples=["70b3d57ed0001a2b"])
