@@ -1,7 +1,7 @@
 """A seeded deployment for the API tests: a real server on loopback, two facilities, keys of
 every role in each, and badges whose tracks came through the real ingest path.
 
-Seeding goes through ``app.state.pipeline`` (H4's Pipeline) with ``NetworkUplink`` records whose
+Seeding goes through ``app.state.pipeline`` (the real Pipeline) with ``NetworkUplink`` records whose
 payloads are the simulator's uplinks encoded by ``ingest.codec``: the database holds exactly
 what ingestion would have stored. One deployment per backend per test session (seeding is the
 slow part); tests that change things create their own objects.

@@ -232,7 +232,6 @@ def test_empty_range_gives_valid_empty_documents(api: Deployment) -> None:
 
 
 def test_smoothed_track_has_the_real_time_timestamps(api: Deployment) -> None:
-    pytest.importorskip("fusion.smoother", reason="H1's smoother not in the tree yet")
     dev_eui = api.badges["a"][0]
     start, end = window(api)
     with api.client("manager_a") as client:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from fusion import simulator
 from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
 from tests.fusion._ekf_helpers import FRAME, Oracle, make_walk
@@ -92,7 +93,6 @@ def test_equal_to_filterpy_with_repeated_outliers() -> None:
 
 @pytest.mark.parametrize("scenario", ["thesis", "fleet", "shift"])
 def test_equal_to_filterpy_on_simulator_walks(scenario: str) -> None:
-    simulator = pytest.importorskip("fusion.simulator")
     if scenario == "thesis":
         sc = simulator.thesis_scenario()
     elif scenario == "fleet":
