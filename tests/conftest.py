@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -25,16 +26,25 @@ def _postgres_admin_url() -> str | None:
     return url
 
 
-@pytest.fixture(params=BACKENDS)
-def empty_database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    """A URL of an empty database of each backend (no schema yet)."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'badgetrack.db'}"
+@contextmanager
+def backend_database(backend: str, directory: Path) -> Iterator[str]:
+    """A URL of an empty database of ``backend`` (one of :data:`BACKENDS`): a file in
+    ``directory`` for SQLite, a PostgreSQL database of its own (dropped afterwards) otherwise.
+    Skips the PostgreSQL variant without ``TEST_DATABASE_URL`` (under CI that is an error)."""
+    if backend == "sqlite":
+        yield f"sqlite:///{directory / 'badgetrack.db'}"
         return
     admin_url = _postgres_admin_url()
     if admin_url is None:
         pytest.skip("TEST_DATABASE_URL not set: PostgreSQL variant skipped outside CI")
     with fresh_postgres_database(admin_url) as url:
+        yield url
+
+
+@pytest.fixture(params=BACKENDS)
+def empty_database_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A URL of an empty database of each backend (no schema yet)."""
+    with backend_database(request.param, tmp_path) as url:
         yield url
 
 

@@ -22,8 +22,7 @@ import pytest
 from app.settings import Settings
 from fusion.geodesy import LocalFrame
 from ingest.messages import NetworkUplink
-from tests.conftest import BACKENDS, _postgres_admin_url
-from tests.databases import fresh_postgres_database
+from tests.conftest import BACKENDS, backend_database
 from tests.live_server import live_server
 
 ORIGIN_A = (-23.5614, -46.6559)  # default facility (BADGETRACK_ORIGIN)
@@ -98,17 +97,6 @@ def broken_message(dev_eui: str, application_id: str, received_at: datetime) -> 
     )
 
 
-def _database(backend: str, tmp: Path) -> Iterator[str]:
-    if backend == "sqlite":
-        yield f"sqlite:///{tmp / 'api.db'}"
-        return
-    admin_url = _postgres_admin_url()
-    if admin_url is None:
-        pytest.skip("TEST_DATABASE_URL not set: PostgreSQL variant skipped outside CI")
-    with fresh_postgres_database(admin_url) as database_url:
-        yield database_url
-
-
 def make_settings(database_url: str, **overrides: Any) -> Settings:
     values: dict[str, Any] = {
         "DATABASE_URL": database_url,
@@ -137,7 +125,7 @@ def api(request: pytest.FixtureRequest) -> Iterator[Deployment]:
     from app.main import create_app
 
     with tempfile.TemporaryDirectory(prefix="bt-api-") as tmp:
-        for database_url in _database(request.param, Path(tmp)):
+        with backend_database(request.param, Path(tmp)) as database_url:
             upgrade(database_url)
             settings = make_settings(database_url)
             app = create_app(settings)

@@ -41,8 +41,8 @@ from app.main import create_app
 from app.tracks import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
-from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, OPERATOR_TOKEN, ORIGIN_A, ORIGIN_B, _database, make_settings
-from tests.conftest import BACKENDS
+from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, OPERATOR_TOKEN, ORIGIN_A, ORIGIN_B, make_settings
+from tests.conftest import BACKENDS, backend_database
 from tests.live_server import free_port, live_server
 
 TTN = "/api/v1/ingest/ttn"
@@ -105,7 +105,7 @@ def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
     from app.db.migrate import upgrade
 
     with tempfile.TemporaryDirectory(prefix="bt-live-") as tmp:
-        for database_url in _database(request.param, Path(tmp)):
+        with backend_database(request.param, Path(tmp)) as database_url:
             upgrade(database_url)
             settings = make_settings(database_url)
             app = create_app(settings)

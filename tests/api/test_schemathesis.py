@@ -24,11 +24,10 @@ from tests.api.conftest import (
     ADMIN_TOKEN,
     OPERATOR_TOKEN,
     ORIGIN_A,
-    _database,
     make_settings,
     simulated_messages,
 )
-from tests.conftest import BACKENDS
+from tests.conftest import BACKENDS, backend_database
 from tests.live_server import live_server
 
 # Bounded for the suite (~5 s per backend); BADGETRACK_FUZZ_EXAMPLES=200 for a deeper run.
@@ -55,7 +54,7 @@ def fuzz_target(request: pytest.FixtureRequest) -> Iterator[str]:
     from app.main import create_app
 
     with tempfile.TemporaryDirectory(prefix="bt-fuzz-") as tmp:
-        for database_url in _database(request.param, Path(tmp)):
+        with backend_database(request.param, Path(tmp)) as database_url:
             upgrade(database_url)
             app = create_app(make_settings(database_url))
             with live_server(app) as base_url:
