@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import secrets
-from collections.abc import Iterator
-from dataclasses import dataclass
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -16,6 +21,38 @@ from tests.live_server import live_server
 # Facility origin of the tests: fixed, so the local frame does not depend on delivery order
 # (without BADGETRACK_ORIGIN it would be the first fix seen, which a shuffle changes).
 ORIGIN = (-27.6008, -48.5187)
+
+
+@dataclass
+class CliRun:
+    """A ``badgetrack`` subprocess; its stderr (the log) is collected by a thread as it comes."""
+
+    process: subprocess.Popen[str]
+    stderr_lines: list[str] = field(default_factory=list)
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.stderr_lines)
+
+
+@contextmanager
+def badgetrack_cli(args: list[str], *, cwd: Path, env: Mapping[str, str]) -> Iterator[CliRun]:
+    """``python -m app.cli <args>``, killed on the way out if the test did not stop it; the caller
+    checks ``run.process.returncode`` and ``run.stderr`` afterwards."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", *args],
+        cwd=cwd, env=dict(env), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    run = CliRun(process)
+    drain = threading.Thread(target=lambda: run.stderr_lines.extend(process.stderr or []), daemon=True)
+    drain.start()
+    try:
+        yield run
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        drain.join(timeout=5)
 
 
 @dataclass

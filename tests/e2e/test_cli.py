@@ -9,7 +9,6 @@ import secrets
 import signal
 import subprocess
 import sys
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -21,7 +20,7 @@ from sqlalchemy import create_engine, inspect
 from app.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
-from tests.e2e.conftest import Server
+from tests.e2e.conftest import Server, badgetrack_cli
 from tests.live_server import free_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -58,34 +57,22 @@ def test_serve_migrates_then_serves_until_sigterm(tmp_path: Path) -> None:
     port = free_port()
     token = f"admin-{secrets.token_hex(8)}"
     env = _env(DATABASE_URL=f"sqlite:///{tmp_path / 'serve.db'}", BADGETRACK_ADMIN_TOKEN=token)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--port", str(port)],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    stderr: list[str] = []
-    drain = threading.Thread(target=lambda: stderr.extend(process.stderr or []), daemon=True)
-    drain.start()
-    try:
+    with badgetrack_cli(["serve", "--port", str(port)], cwd=REPO, env=env) as run:
         deadline = time.monotonic() + 30
         while True:
             try:
                 response = httpx.get(f"http://127.0.0.1:{port}/api/v1/badges", headers={"Authorization": f"Bearer {token}"})
                 break
             except httpx.TransportError:
-                assert process.poll() is None, "".join(stderr)
+                assert run.process.poll() is None, run.stderr
                 assert time.monotonic() < deadline, "server did not come up"
                 time.sleep(0.1)
         assert response.status_code == 200 and response.json() == []
         assert httpx.get(f"http://127.0.0.1:{port}/openapi.json").status_code == 200
-        process.send_signal(signal.SIGTERM)
-        process.wait(timeout=20)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    drain.join(timeout=5)
-    assert process.returncode == 0, "".join(stderr)
-    assert "Traceback" not in "".join(stderr)
+        run.process.send_signal(signal.SIGTERM)
+        run.process.wait(timeout=20)
+    assert run.process.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr
 
 
 def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> None:

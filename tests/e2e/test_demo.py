@@ -5,14 +5,12 @@ from __future__ import annotations
 import os
 import re
 import signal
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import httpx
 
+from tests.e2e.conftest import badgetrack_cli
 from tests.live_server import free_port
 
 REPO = Path(__file__).resolve().parents[2]
@@ -22,23 +20,16 @@ def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_") and k != "DATABASE_URL"}
     env["DATABASE_URL"] = f"sqlite:///{tmp_path / 'demo.db'}"  # a fresh file: the demo migrates it
-    command = [
-        sys.executable, "-m", "app.cli", "demo",
-        "--port", str(port), "--badges", "3", "--speed", "120", "--duration", "900",
-    ]
-    process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    stderr_lines: list[str] = []
-    drain = threading.Thread(target=lambda: stderr_lines.extend(process.stderr or []), daemon=True)
-    drain.start()
-    try:
-        assert process.stdout is not None
+    args = ["demo", "--port", str(port), "--badges", "3", "--speed", "120", "--duration", "900"]
+    with badgetrack_cli(args, cwd=tmp_path, env=env) as run:
+        assert run.process.stdout is not None
         banner = ""
-        for line in process.stdout:
+        for line in run.process.stdout:
             banner += line
             if "Ctrl-C" in line:
                 break
         token_match = re.search(r"token\s+(\S+)", banner)
-        assert token_match, banner + "".join(stderr_lines)
+        assert token_match, banner + run.stderr
         assert f"http://127.0.0.1:{port}/api/v1" in banner and f"http://127.0.0.1:{port}/docs" in banner
         assert "curl" in banner
         headers = {"Authorization": f"Bearer {token_match.group(1)}"}
@@ -56,14 +47,8 @@ def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
         assert track.status_code == 200 and len(track.json()["features"]) > 10
         assert httpx.get(f"{base}/badges", timeout=10).status_code == 401
 
-        process.send_signal(signal.SIGINT)
-        process.wait(timeout=20)
-    finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait()
-    drain.join(timeout=5)
-    stderr = "".join(stderr_lines)
-    assert process.returncode == 0, stderr
-    assert "Traceback" not in stderr
+        run.process.send_signal(signal.SIGINT)
+        run.process.wait(timeout=20)
+    assert run.process.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr
     assert (tmp_path / "demo.db").exists()
