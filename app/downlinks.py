@@ -24,11 +24,10 @@ from urllib.parse import urlsplit, urlunsplit
 import httpx
 
 from app.mqtt import MqttOptions, publish_once
+from ingest.codec import DOWNLINK_F_PORT
 from ingest.downlink import chirpstack_command_topic_and_body, ttn_push_body
 
 log = logging.getLogger(__name__)
-
-DOWNLINK_F_PORT = 2
 
 
 class DownlinkError(Exception):
