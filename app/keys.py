@@ -29,7 +29,6 @@ from app.db.models import ApiKey, Facility
 log = logging.getLogger(__name__)
 
 ROLES: tuple[str, ...] = ("operator", "admin", "manager", "ingest")
-FACILITY_ROLES: tuple[str, ...] = ("admin", "manager", "ingest")
 BOOTSTRAP_NAME_PREFIX = "bootstrap:"
 _PREFIX_HEX_DIGITS = 8
 _SECRET_BYTES = 32
