@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 # Execution option: begin SQLite transactions with BEGIN IMMEDIATE (take the writer lock up front).
@@ -37,7 +37,18 @@ def make_engine(database_url: str) -> Engine:
             connection.exec_driver_sql("BEGIN IMMEDIATE" if options.get(SQLITE_IMMEDIATE) else "BEGIN")
 
         return engine
-    return create_engine(database_url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+    # psycopg 3 prepares a statement server-side after ``prepare_threshold`` executions on a
+    # connection (its default, made explicit here): the ingest statements are built once with
+    # constant SQL text, so each pooled connection plans them once (measured: ~0.4 ms of ~2.5 ms
+    # per uplink on PostgreSQL; bench/RESULTS.md). Behind PgBouncer in transaction mode this needs
+    # PgBouncer >= 1.21 (max_prepared_statements) or ``prepare_threshold=None``.
+    # Pool: 10 + 20 overflow covers serve's thread pool and mqtt's workers per process; the
+    # pre-ping (one empty query per checkout, ~0.05 ms on loopback) is kept: it turns a database
+    # restart into a reconnect instead of a failed ingest.
+    connect_args: dict[str, Any] = {}
+    if make_url(database_url).get_driver_name() == "psycopg":
+        connect_args["prepare_threshold"] = 5
+    return create_engine(database_url, pool_size=10, max_overflow=20, pool_pre_ping=True, connect_args=connect_args)
 
 
 def writer_engine(engine: Engine) -> Engine:
