@@ -110,7 +110,8 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
     return Settings(_env_file=None, **values)  # type: ignore[call-arg]
 
 
-def _create_key(client: httpx.Client, role: str, name: str, facility_id: int | None = None) -> tuple[int, str]:
+def create_key(client: httpx.Client, role: str, name: str, facility_id: int | None = None) -> tuple[int, str]:
+    """A key created over the API by ``client``'s key: (id, token)."""
     body: dict[str, Any] = {"role": role, "name": name}
     if facility_id is not None:
         body["facility_id"] = facility_id
@@ -133,19 +134,25 @@ def api(request: pytest.FixtureRequest) -> Iterator[Deployment]:
                 yield _seed(app, settings, base_url, database_url, request.param)
 
 
-def _seed(app: Any, settings: Settings, base_url: str, database_url: str, backend: str) -> Deployment:
-    operator = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}, timeout=30)
-    admin_a = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=30)
+def two_facilities(operator: httpx.Client, app: Any, name_b: str) -> tuple[int, int]:
+    """Facility A = the default facility, mapped from application ``app-a``; facility B a new one
+    (origin ORIGIN_B, application ``app-b``). Returns their ids."""
     facility_a = app.state.default_facility_id
     created = operator.post(
         "/api/v1/facilities",
-        json={"name": "facility-b", "origin": {"lat": ORIGIN_B[0], "lon": ORIGIN_B[1]},
+        json={"name": name_b, "origin": {"lat": ORIGIN_B[0], "lon": ORIGIN_B[1]},
               "timezone": "America/Sao_Paulo", "applications": ["app-b"]},
     )
     assert created.status_code == 201, created.text
-    facility_b = created.json()["id"]
     mapped = operator.put(f"/api/v1/facilities/{facility_a}", json={"applications": ["app-a"]})
     assert mapped.status_code == 200, mapped.text
+    return facility_a, created.json()["id"]
+
+
+def _seed(app: Any, settings: Settings, base_url: str, database_url: str, backend: str) -> Deployment:
+    operator = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}, timeout=30)
+    admin_a = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=30)
+    facility_a, facility_b = two_facilities(operator, app, "facility-b")
 
     deployment = Deployment(base_url, app, settings, database_url, backend, facility_a, facility_b)
     deployment.tokens = {"operator": OPERATOR_TOKEN, "admin_a": ADMIN_TOKEN, "ingest_a": INGEST_TOKEN}
@@ -156,7 +163,7 @@ def _seed(app: Any, settings: Settings, base_url: str, database_url: str, backen
         ("ingest_b", operator, "ingest", facility_b),
         ("revoked", operator, "admin", facility_a),
     ]:
-        key_id, token = _create_key(client, role, f"test-{name}", facility)
+        key_id, token = create_key(client, role, f"test-{name}", facility)
         deployment.tokens[name], deployment.key_ids[name] = token, key_id
     assert operator.delete(f"/api/v1/keys/{deployment.key_ids['revoked']}").status_code == 200
 

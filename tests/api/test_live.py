@@ -41,7 +41,16 @@ from app.main import create_app
 from app.tracks import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
-from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, OPERATOR_TOKEN, ORIGIN_A, ORIGIN_B, make_settings
+from tests.api.conftest import (
+    ADMIN_TOKEN,
+    INGEST_TOKEN,
+    OPERATOR_TOKEN,
+    ORIGIN_A,
+    ORIGIN_B,
+    create_key,
+    make_settings,
+    two_facilities,
+)
 from tests.conftest import BACKENDS, backend_database
 from tests.live_server import free_port, live_server
 
@@ -74,14 +83,7 @@ def _setup_facilities(base_url: str, app: Any) -> tuple[int, int, dict[str, str]
     operator = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}, timeout=30)
     admin_a = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=30)
     with operator, admin_a:
-        facility_a = app.state.default_facility_id
-        created = operator.post("/api/v1/facilities", json={
-            "name": f"live-b-{uuid.uuid4().hex[:6]}", "origin": {"lat": ORIGIN_B[0], "lon": ORIGIN_B[1]},
-            "timezone": "America/Sao_Paulo", "applications": ["app-b"],
-        })
-        assert created.status_code == 201, created.text
-        facility_b = created.json()["id"]
-        assert operator.put(f"/api/v1/facilities/{facility_a}", json={"applications": ["app-a"]}).status_code == 200
+        facility_a, facility_b = two_facilities(operator, app, f"live-b-{uuid.uuid4().hex[:6]}")
         tokens = {"operator": OPERATOR_TOKEN, "admin_a": ADMIN_TOKEN, "ingest_a": INGEST_TOKEN}
         for name, client, role, facility in [
             ("manager_a", admin_a, "manager", None),
@@ -89,14 +91,9 @@ def _setup_facilities(base_url: str, app: Any) -> tuple[int, int, dict[str, str]
             ("ingest_b", operator, "ingest", facility_b),
             ("revoked", operator, "manager", facility_a),
         ]:
-            body: dict[str, Any] = {"role": role, "name": f"live-{name}"}
-            if facility is not None:
-                body["facility_id"] = facility
-            response = client.post("/api/v1/keys", json=body)
-            assert response.status_code == 201, response.text
-            tokens[name] = response.json()["token"]
+            key_id, tokens[name] = create_key(client, role, f"live-{name}", facility)
             if name == "revoked":
-                assert operator.delete(f"/api/v1/keys/{response.json()['id']}").status_code == 200
+                assert operator.delete(f"/api/v1/keys/{key_id}").status_code == 200
     return facility_a, facility_b, tokens
 
 
