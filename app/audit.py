@@ -51,7 +51,8 @@ def record_access(
         session.commit()
         entry_id = int(entry.id)
     log.info(
-        "audit %s by key %s (%s) badge=%s", action, principal.key_id, principal.role, badge,
-        extra={"audit_id": entry_id, "facility_id": facility_id},
+        "audit",
+        extra={"audit_id": entry_id, "action": action, "key_id": principal.key_id, "role": principal.role,
+               "badge": badge, "facility_id": facility_id},
     )
     return entry_id

@@ -88,7 +88,7 @@ def authenticate(session_factory: sessionmaker[Session], token: str | None) -> P
                 session.commit()
             except SQLAlchemyError:  # best effort: a busy database must not fail the request
                 session.rollback()
-                log.debug("last_used_at not updated for key %s", principal.key_id, exc_info=True)
+                log.debug("last_used_at not updated", extra={"key_id": principal.key_id}, exc_info=True)
     return principal
 
 

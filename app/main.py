@@ -116,7 +116,7 @@ class CatchAllMiddleware:
         try:
             await self.app(scope, receive, tracking_send)
         except Exception:
-            log.exception("unhandled error on %s %s", scope.get("method"), scope.get("path"))
+            log.exception("unhandled error", extra={"method": scope.get("method"), "path": scope.get("path")})
             if started:
                 raise
             response = JSONResponse(status_code=500, content={"detail": "internal error"})

@@ -116,7 +116,7 @@ def parse_chirpstack(
 
     if event != UP:
         if event not in KNOWN_EVENTS:
-            logger.info("ChirpStack event %r unknown to this adapter: recorded", event)
+            logger.info("ChirpStack event unknown to this adapter: recorded", extra={"event": event})
         return NetworkEvent(
             network="chirpstack",
             event=event,

@@ -506,7 +506,9 @@ def decode_downlink(data: bytes | bytearray | memoryview) -> DownlinkCommands:
                 commands.append(Alert(code))
         position += 1 + size
     if warnings:
-        logger.debug("downlink %s: %s", raw.hex(), "; ".join(warnings))
+        logger.debug(
+            "downlink decoded with warnings", extra={"payload_hex": raw.hex(), "warnings": "; ".join(warnings)}
+        )
     return DownlinkCommands(commands, warnings=warnings)
 
 
