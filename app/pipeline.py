@@ -268,7 +268,8 @@ class Pipeline:
         ``FOR UPDATE OF badges``: only the badge row is locked (the joined facility row is shared
         by every badge of the facility and must not serialise them). Reading the origin here, in
         the same round trip, keeps the frame exact without any cache to invalidate (the facilities
-        API may move an origin while no badge has filter state).
+        API may move an origin while no badge has filter state). A NULL origin is read again by
+        the caller (see ``_uplink``: the join is not re-read after a lock wait).
         """
         dev_eui = message.dev_eui.lower()
         connection = session.connection()
@@ -332,7 +333,15 @@ class Pipeline:
                 log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
             return outcome(prepared.status)
 
-        runner = BadgeRunner(session, badge, None, self._config, frame=badge.frame)
+        frame = badge.frame
+        facility = None
+        if frame is None:
+            # Read again, in a statement of its own: the lock query's snapshot predates its wait
+            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
+            # wait, not the joined facility. The transaction that held the lock may just have set
+            # the facility's first origin. Only while the facility has no origin (rare).
+            facility = session.get(Facility, badge.facility_id, populate_existing=True)
+        runner = BadgeRunner(session, badge, facility, self._config, frame=frame)
         archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
         if badge.filter_t0 is None or badge.filter_time_s is None or \
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
