@@ -41,7 +41,7 @@ from paho.mqtt.enums import CallbackAPIVersion
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.settings import Settings
-from ingest.messages import MessageError, NetworkEvent, NetworkUplink
+from ingest.messages import MessageError, Network, NetworkEvent, NetworkUplink
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
 
 log = logging.getLogger(__name__)
@@ -156,7 +156,7 @@ def _shard_key(topic: str) -> str:
     return "/".join(levels[:4]) if len(levels) > 3 else topic
 
 
-def _network_of(topic: str) -> str:
+def _network_of(topic: str) -> Network:
     return "ttn" if topic.startswith("v3/") else "chirpstack"
 
 
@@ -177,7 +177,7 @@ def _invalid_event(topic: str, payload: bytes, error: str) -> NetworkEvent:
     except UnicodeDecodeError:
         raw["payload_base64"] = base64.b64encode(payload).decode("ascii")
     return NetworkEvent(
-        network=_network_of(topic),  # type: ignore[arg-type]
+        network=_network_of(topic),
         event="invalid",
         dev_eui=dev_eui,
         application_id=levels[1] if len(levels) > 1 else None,

@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import Engine, and_, delete, select, tuple_, update
+from sqlalchemy import Delete, Engine, and_, delete, select, tuple_, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -45,7 +46,9 @@ class PurgeReport:
         return self.uplinks + self.track_chunks + self.network_events
 
 
-def _batched(session_factory: sessionmaker[Session], statement_for_batch, batch_rows: int) -> int:  # type: ignore[no-untyped-def]
+def _batched(
+    session_factory: sessionmaker[Session], statement_for_batch: Callable[[int], Delete], batch_rows: int
+) -> int:
     """Run ``statement_for_batch(batch_rows)`` in its own transaction until it deletes nothing."""
     deleted = 0
     while True:
@@ -61,7 +64,7 @@ def _batched(session_factory: sessionmaker[Session], statement_for_batch, batch_
 def _purge_facility(
     session_factory: sessionmaker[Session], facility_id: int, cutoff: datetime, batch_rows: int, report: PurgeReport
 ) -> None:
-    def uplinks_batch(limit: int):  # type: ignore[no-untyped-def]
+    def uplinks_batch(limit: int) -> Delete:
         ids = (
             select(Uplink.id)
             .where(Uplink.facility_id == facility_id, Uplink.received_at < cutoff)
@@ -72,7 +75,7 @@ def _purge_facility(
 
     badge_ids = select(Badge.id).where(Badge.facility_id == facility_id).scalar_subquery()
 
-    def chunks_batch(limit: int):  # type: ignore[no-untyped-def]
+    def chunks_batch(limit: int) -> Delete:
         # t_start <= t_end, so the t_start bound lets the primary key (badge_id, t_start, ...) range-scan.
         keys = (
             select(TrackChunk.badge_id, TrackChunk.t_start, TrackChunk.uplink_id)
@@ -85,7 +88,7 @@ def _purge_facility(
             .execution_options(synchronize_session=False)
         )
 
-    def events_batch(limit: int):  # type: ignore[no-untyped-def]
+    def events_batch(limit: int) -> Delete:
         ids = (
             select(NetworkEventRecord.id)
             .where(NetworkEventRecord.facility_id == facility_id, NetworkEventRecord.received_at < cutoff)

@@ -73,7 +73,7 @@ def list_audit(
     rows, more = newest_first(session, query, AuditEntry.id, cursor=cursor, limit=limit)
     items = [
         AuditOut(
-            id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,  # type: ignore[arg-type]
+            id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,
             action=cast(AuditAction, entry.action), badge=entry.badge, range_start=as_utc(entry.range_start),
             range_end=as_utc(entry.range_end), detail=entry.detail,
         )

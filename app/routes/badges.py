@@ -110,7 +110,7 @@ def badge_out(badge: Badge) -> BadgeOut:
     position = None
     if badge.position_time is not None and badge.position_lat is not None and badge.position_lon is not None:
         position = Position(
-            time=as_utc(badge.position_time),  # type: ignore[arg-type]
+            time=as_utc(badge.position_time),
             lat=badge.position_lat,
             lon=badge.position_lon,
             accuracy_m=badge.position_accuracy_m,
@@ -128,7 +128,7 @@ def badge_out(badge: Badge) -> BadgeOut:
         active=bool(badge.active),
         network=badge.network,
         application_id=badge.application_id,
-        first_seen_at=as_utc(badge.first_seen_at),  # type: ignore[arg-type]
+        first_seen_at=as_utc(badge.first_seen_at),
         last_uplink_at=as_utc(badge.last_uplink_at),
         last_fix_at=as_utc(badge.last_fix_at),
         battery_pct=badge.battery_pct,

@@ -166,7 +166,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         offline_timeout_s=facility.offline_timeout_s,
         retention_days=facility.retention_days,
         applications=applications,
-        created_at=as_utc(facility.created_at),  # type: ignore[arg-type]
+        created_at=as_utc(facility.created_at),
         badges=badge_count,
     )
 

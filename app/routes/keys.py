@@ -69,7 +69,7 @@ class KeyCreate(BaseModel):
 def key_out(key: ApiKey) -> KeyOut:
     return KeyOut(
         id=key.id, name=key.name, role=key.role, facility_id=key.facility_id, prefix=key.prefix,
-        created_at=as_utc(key.created_at),  # type: ignore[arg-type]
+        created_at=as_utc(key.created_at),
         last_used_at=as_utc(key.last_used_at), revoked_at=as_utc(key.revoked_at),
     )
 

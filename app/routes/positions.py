@@ -81,7 +81,7 @@ def get_positions(
     scope = facility_scope(principal, facility)
     positions = [
         BadgePositionOut(
-            badge=item.dev_eui, facility_id=item.facility_id, time=as_utc(item.time),  # type: ignore[arg-type]
+            badge=item.dev_eui, facility_id=item.facility_id, time=as_utc(item.time),
             lat=item.lat, lon=item.lon, accuracy_m=item.accuracy_m, heading_deg=item.heading_deg,
         )
         for item in positions_at(session, scope, at_utc, box)

@@ -83,7 +83,7 @@ def list_uplinks(
             badge=dev_eui,
             facility_id=uplink.facility_id,
             network=uplink.network,
-            received_at=as_utc(uplink.received_at),  # type: ignore[arg-type]
+            received_at=as_utc(uplink.received_at),
             f_cnt=uplink.f_cnt,
             f_port=uplink.f_port,
             payload_hex=bytes(uplink.payload).hex(),
