@@ -29,9 +29,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
-from sqlalchemy import Engine, bindparam, select, update
+from sqlalchemy import Engine, Table, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -121,8 +121,8 @@ class LockedBadge:
         return local_frame(self.origin_lat, self.origin_lon, self.origin_alt_m or 0.0)
 
 
-_BADGES = Badge.__table__
-_UPLINKS = UplinkRow.__table__
+_BADGES = cast(Table, Badge.__table__)
+_UPLINKS = cast(Table, UplinkRow.__table__)
 _LOCK_BADGE = (
     select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m)
@@ -160,11 +160,11 @@ def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
     # as a track would create absurd partitions (1970) and poison the badge's ordering key.
     behind_limit_s = settings.replay_window_s + DAY_S
     if uplink.t0 > received_s + DAY_S or uplink.t0 < received_s - behind_limit_s:
-        error = (
+        far = (
             f"t0 {partitions.iso(uplink.t0)} is far from reception time {partitions.iso(received_s)}"
             f" (allowed: 1 day ahead, {behind_limit_s / 3600:.0f} h behind)"
         )
-        return _Prepared("decode_error", None, error, reception_day, key, frozenset())
+        return _Prepared("decode_error", None, far, reception_day, key, frozenset())
     first = partitions.utc_day(float(uplink.t0))
     last = partitions.utc_day(max(uplink.end_s, uplink.fix_time_s or 0.0))
     days = frozenset(first + timedelta(days=n) for n in range((last - first).days + 1))
@@ -280,7 +280,7 @@ class Pipeline:
             return badge
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
         self._check_key_scope(session, facility.id, key_facility_id)
-        session.execute(insert_ignore(session, Badge.__table__, {
+        session.execute(insert_ignore(session, _BADGES, {
             "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
             "application_id": message.application_id, "display_name": message.device_name,
             "first_seen_at": message.received_at,

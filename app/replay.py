@@ -19,9 +19,9 @@ import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import date, datetime
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
-from sqlalchemy import delete, insert, select, tuple_, update
+from sqlalchemy import Table, delete, insert, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from app.chunks import TrackArrays, chunk_rows, events_json, to_datetime
@@ -74,7 +74,7 @@ class BadgeKey(Protocol):
     def facility_id(self) -> int: ...
 
 
-_CHUNK_INSERT = insert(TrackChunk.__table__)
+_CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
 _ARCHIVE_COLUMNS = (UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
 
 

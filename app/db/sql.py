@@ -42,6 +42,6 @@ def next_uplink_id(dialect: Dialect) -> ColumnElement[int]:
     """
     if dialect.name == "postgresql":
         return func.nextval("uplinks_id_seq")
-    from app.db.models import Uplink  # noqa: PLC0415 - keeps this helper module free of model imports
+    from app.db.models import Uplink  # here, not at the top: keeps this helper module free of model imports
 
     return select(func.coalesce(func.max(Uplink.id), 0) + 1).scalar_subquery()
