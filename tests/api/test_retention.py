@@ -52,7 +52,7 @@ def ingest_setup(database_url: str) -> Iterator[IngestSetup]:
         engine.dispose()
 
 
-def _counts(session_factory, dev_eui: str) -> tuple[int, int]:  # type: ignore[no-untyped-def]
+def _counts(session_factory: sessionmaker[Session], dev_eui: str) -> tuple[int, int]:
     with session_factory() as session:
         badge_id = session.scalars(select(Badge.id).where(Badge.dev_eui == dev_eui)).one()
         uplinks = session.scalar(select(func.count()).select_from(Uplink).where(Uplink.badge_id == badge_id))

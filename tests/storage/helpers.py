@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import random
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -74,11 +75,7 @@ def uplink_message(
 
 def later(message: NetworkUplink, seconds: float) -> NetworkUplink:
     """The same message received ``seconds`` later (a late delivery)."""
-    return NetworkUplink(**{**_fields(message), "received_at": message.received_at + timedelta(seconds=seconds)})
-
-
-def _fields(message: NetworkUplink) -> dict[str, object]:
-    return {name: getattr(message, name) for name in message.__dataclass_fields__}
+    return dataclasses.replace(message, received_at=message.received_at + timedelta(seconds=seconds))
 
 
 def stored_chunks(factory: sessionmaker[Session], dev_eui: str) -> list[tuple[object, ...]]:

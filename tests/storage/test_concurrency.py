@@ -13,13 +13,15 @@ import pytest
 from sqlalchemy import select
 
 from app.db.models import Badge
+from app.pipeline import Pipeline
+from ingest.messages import NetworkUplink
 from tests.storage.helpers import ingest_all, messages, pipeline_for, shuffle_locally, stored_chunks, walk
 
 
-def _drain(pipeline, items, threads: int) -> list[str]:  # type: ignore[no-untyped-def]
+def _drain(pipeline: Pipeline, items: list[NetworkUplink], threads: int) -> list[str]:
     """``threads`` workers take messages from one queue: arrival order is the queue's, but
     commits interleave (and reorder) freely, as with concurrent webhook requests."""
-    work: queue.Queue = queue.Queue()  # type: ignore[type-arg]
+    work: queue.Queue[NetworkUplink] = queue.Queue()
     for item in items:
         work.put(item)
     statuses: list[str] = []

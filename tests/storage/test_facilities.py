@@ -6,6 +6,7 @@ from datetime import datetime, timezone
 
 import pytest
 from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Facility, FacilityApplication
@@ -14,7 +15,7 @@ from app.pipeline import ForeignDeviceError
 from tests.storage.helpers import ORIGIN, badge_row, ingest_all, make_settings, messages, pipeline_for, walk
 
 
-def _badge_facility(factory, dev_eui: str) -> str:  # type: ignore[no-untyped-def]
+def _badge_facility(factory: sessionmaker[Session], dev_eui: str) -> str:
     with factory() as session:
         return session.execute(
             select(Facility.name).join(Badge, Badge.facility_id == Facility.id).where(Badge.dev_eui == dev_eui)

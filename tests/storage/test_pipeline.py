@@ -7,6 +7,7 @@ from datetime import datetime, timedelta, timezone
 
 import pytest
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import partitions
 from app.db.models import Badge, NetworkEventRecord, TrackChunk, Uplink
@@ -29,7 +30,7 @@ from tests.storage.helpers import (
 DEV = "70b3d57ed0000001"
 
 
-def _uplink_rows(factory, dev_eui: str) -> list[Uplink]:  # type: ignore[no-untyped-def]
+def _uplink_rows(factory: sessionmaker[Session], dev_eui: str) -> list[Uplink]:
     with factory() as session:
         badge = session.scalars(select(Badge).where(Badge.dev_eui == dev_eui)).one()
         return list(session.scalars(select(Uplink).where(Uplink.badge_id == badge.id).order_by(Uplink.id)))
