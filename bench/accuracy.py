@@ -42,12 +42,8 @@ from fusion.simulator import (  # noqa: E402
     simulate,
     thesis_scenario,
 )
+from fusion.smoother import smooth  # noqa: E402
 from fusion.track import TrackPoints  # noqa: E402
-
-try:  # H1's smoother; the benchmark still runs (smoothed figures "—") while it is missing.
-    from fusion.smoother import smooth
-except ImportError:  # pragma: no cover - depends on the state of the tree
-    smooth = None  # type: ignore[assignment]
 
 FRAME = LocalFrame(-27.6, -48.52, 10.0)
 START_TIME_S = 1_765_540_800
@@ -130,9 +126,8 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
 
     ours = run_filter(walk.uplinks, FRAME, config)
     results["filter"] = (*_errors(walk, ours.points), _distances(walk, ours.step_constant_before))
-    if smooth is not None:
-        smoothed = smooth(None, walk.uplinks, FRAME, config)
-        results["smoothed"] = (*_errors(walk, smoothed), _track_distances(walk, smoothed))
+    smoothed = smooth(None, walk.uplinks, FRAME, config)
+    results["smoothed"] = (*_errors(walk, smoothed), _track_distances(walk, smoothed))
     held = last_fix_held(walk.uplinks, FRAME, ours.points.time_s)
     results["last_fix"] = (*_errors(walk, held), None)
     pdr = open_loop_pdr(walk.uplinks, FRAME, THESIS_K)
@@ -148,7 +143,7 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     results["_split"] = (
         results["filter"][0][ours.points.time_s <= last_fix_s],
         results["filter"][0][ours.points.time_s > last_fix_s],
-        None if smooth is None else results["smoothed"][0][smoothed.time_s <= last_fix_s],
+        results["smoothed"][0][smoothed.time_s <= last_fix_s],
     )
     return results
 
@@ -296,7 +291,7 @@ def main() -> int:
     FilterConfig(**overrides)  # fail early on an unknown field
     config_text = ", ".join(f"{k}={v:g}" for k, v in overrides.items()) or "defaults"
     print(f"bench/accuracy.py: {options.seeds} seeds, {options.workers} workers, "
-          f"FilterConfig {config_text}; smoother {'present' if smooth else 'MISSING'}")
+          f"FilterConfig {config_text}")
     verdicts: list[tuple[str, bool]] = []
     for name in options.scenario or ["thesis", "shift"]:
         verdicts += run(name, range(options.seeds), options.workers, overrides)

@@ -79,12 +79,12 @@ class FilterConfig:
     k_nominal: float = 0.5
 
     # Process noise, see the module docstring.
-    step_position_sigma_m: float = 0.1  # incl. 1 % missed + 1 % extra steps (~0.1 m/step, H2)
+    step_position_sigma_m: float = 0.1  # incl. 1 % missed + 1 % extra steps (~0.1 m/step)
     position_sigma_m_per_sqrt_s: float = 0.02
     step_heading_sigma_deg: float = 0.08
     heading_sigma_deg_per_sqrt_s: float = 0.02
-    gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.0005  # tuned by bench/accuracy.py (H2)
-    step_constant_sigma_per_step: float = 0.0006  # H2: 0.0012; 0.0006 with the style detector (H7)
+    gyro_bias_sigma_deg_s_per_sqrt_s: float = 0.0005  # tuned with bench/accuracy.py
+    step_constant_sigma_per_step: float = 0.0006  # 0.0012 before the step-style detector took style changes
 
     # Initial uncertainty of the states no fix observes (FUSION.md: "large P0 for b_z and dK").
     initial_gyro_bias_sigma_deg_s: float = 1.0

@@ -1,6 +1,6 @@
 """Test support for the EKF tests: a small walk generator and the FilterPy oracle.
 
-The generator is deliberately simple (H2's ``fusion.simulator`` is the realistic one): random
+The generator is deliberately simple (``fusion.simulator`` is the realistic one): random
 segments of steps or standing, raw gyro increments with a turn-on bias, fixes from the truth with
 hacc-sized noise, occasionally without course, occasionally multipath. The oracle runs the same
 model step by step with ``filterpy.kalman.ExtendedKalmanFilter`` (dense F, Q, FilterPy's update)
