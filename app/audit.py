@@ -20,8 +20,9 @@ from app.db.models import AuditEntry
 
 log = logging.getLogger(__name__)
 
-#: What is audited: reads of tracks, of positions, opened live streams, downlinks sent.
-AuditAction = Literal["track", "positions", "live", "downlink"]
+#: What is audited: reads of tracks, of positions, of badges (which carry their latest
+#: position), opened live streams, downlinks sent.
+AuditAction = Literal["track", "positions", "badges", "live", "downlink"]
 
 
 def record_access(

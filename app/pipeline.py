@@ -55,13 +55,12 @@ from app.settings import Settings
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Uplink
-from ingest.codec import DecodeError, decode_uplink
+from ingest.codec import UPLINK_F_PORT, DecodeError, decode_uplink
 from ingest.messages import NetworkEvent, NetworkUplink
 
 log = logging.getLogger(__name__)
 
 Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"]
-UPLINK_PORT = 1
 DAY_S = 86400.0
 MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
 
@@ -150,7 +149,7 @@ def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
     received_s = message.received_at.timestamp()
     key = dedup_key(message.dev_eui, message.f_cnt, message.payload)
     reception_day = partitions.utc_day(message.received_at)
-    if message.f_port != UPLINK_PORT or not message.payload:
+    if message.f_port != UPLINK_F_PORT or not message.payload:
         return _Prepared("ignored", None, None, reception_day, key, frozenset())
     try:
         uplink = decode_uplink(message.payload)

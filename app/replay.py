@@ -288,7 +288,3 @@ def apply_chain_end(badge: Badge, results: Sequence[StepResult], *, newest_statu
     """``chain_end_values`` applied to an ORM ``Badge`` (``app.reprocess``)."""
     for name, value in chain_end_values(badge.last_fix_at, results, newest_status=newest_status).items():
         setattr(badge, name, value)
-
-
-def newer_than(value: datetime | None, other: datetime) -> bool:
-    return value is None or other > value

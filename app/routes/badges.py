@@ -5,11 +5,12 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Query, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.audit import record_access
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge
 from app.routes.deps import (
@@ -158,6 +159,7 @@ def find_badge(session: Session, principal: Principal, dev_eui: str) -> Badge:
     summary="List badges with their latest position",
 )
 def list_badges(
+    request: Request,
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
     facility: FacilityFilter = None,
@@ -171,7 +173,15 @@ def list_badges(
         query = query.where(Badge.facility_id == scope)
     if active is not None:
         query = query.where(Badge.active.is_(active))
-    return [badge_out(badge) for badge in session.scalars(query)]
+    badges = list(session.scalars(query))
+    # Each badge carries its wearer's latest position: a location read, audited per facility.
+    counts: dict[int, int] = {}
+    for badge in badges:
+        counts[badge.facility_id] = counts.get(badge.facility_id, 0) + 1
+    for facility_id, count in counts.items():
+        record_access(request.app.state.session_factory, principal, action="badges", facility_id=facility_id,
+                      detail={"badges": count})
+    return [badge_out(badge) for badge in badges]
 
 
 @router.get(
@@ -181,11 +191,15 @@ def list_badges(
     summary="One badge: latest position, battery, last uplink, filter health",
 )
 def get_badge(
+    request: Request,
     dev_eui: DevEuiPath,
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
 ) -> BadgeOut:
-    return badge_out(find_badge(session, principal, dev_eui))
+    badge = find_badge(session, principal, dev_eui)
+    record_access(request.app.state.session_factory, principal, action="badges", facility_id=badge.facility_id,
+                  badge=badge.dev_eui)
+    return badge_out(badge)
 
 
 @router.put(

@@ -28,8 +28,14 @@ def test_track_and_position_reads_are_audited(api: Deployment) -> None:
         track_params = {"start": start.isoformat(), "end": end.isoformat(), "format": "csv"}
         assert client.get(f"/api/v1/badges/{dev_eui.upper()}/track", params=track_params).status_code == 200
         assert client.get("/api/v1/positions", params={"bbox": "-47,-24,-46,-23"}).status_code == 200
+        assert client.get(f"/api/v1/badges/{dev_eui}").status_code == 200
+        listed = client.get("/api/v1/badges").json()
     with api.client("admin_a") as client:
         entries = client.get("/api/v1/audit", params={"key": key_id}).json()["items"]
+    badge_reads = [e for e in entries if e["action"] == "badges"]
+    assert {e["badge"] for e in badge_reads} == {dev_eui, None}
+    assert next(e for e in badge_reads if e["badge"] is None)["detail"] == {"badges": len(listed)}
+    assert all(e["facility_id"] == api.facility_a for e in badge_reads)
     track = next(e for e in entries if e["action"] == "track")
     assert track["badge"] == dev_eui and track["facility_id"] == api.facility_a
     assert datetime.fromisoformat(track["range_start"]) == start
