@@ -16,8 +16,9 @@ from __future__ import annotations
 import logging
 from datetime import datetime, timezone
 from functools import lru_cache
+from typing import Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import CursorResult, Table, select, update
 from sqlalchemy.orm import Session
 
 from app.db.models import Facility, FacilityApplication
@@ -48,7 +49,7 @@ def get_or_create_facility(session: Session, name: str, settings: Settings | Non
     values = _facility_defaults(name)
     if settings is not None:
         values["retention_days"] = settings.retention_days
-    session.execute(insert_ignore(session, Facility.__table__, values, ["name"]))
+    session.execute(insert_ignore(session, cast(Table, Facility.__table__), values, ["name"]))
     facility = session.scalars(select(Facility).where(Facility.name == name)).one()
     log.info("facility created", extra={"facility": name, "facility_id": facility.id})
     return facility
@@ -126,12 +127,12 @@ def set_origin(session: Session, facility: Facility, lat_deg: float, lon_deg: fl
     winner's origin.
     """
     LocalFrame(lat_deg, lon_deg, alt_m)  # validates the range before anything is written
-    result = session.execute(
+    result = cast(CursorResult[Any], session.execute(  # an UPDATE: a cursor result with a rowcount
         update(Facility)
         .where(Facility.id == facility.id, Facility.origin_lat.is_(None))
         .values(origin_lat=lat_deg, origin_lon=lon_deg, origin_alt_m=alt_m)
         .execution_options(synchronize_session=False)
-    )
+    ))
     session.refresh(facility, ["origin_lat", "origin_lon", "origin_alt_m"])
     if result.rowcount:
         log.info("facility origin set", extra={"facility_id": facility.id, "lat": lat_deg, "lon": lon_deg})
