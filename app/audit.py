@@ -10,6 +10,8 @@ network server has accepted it (a refused one changed nothing on the badge).
 from __future__ import annotations
 
 import logging
+from collections import Counter
+from collections.abc import Iterable
 from datetime import UTC, datetime
 from typing import Any, Literal
 
@@ -57,3 +59,25 @@ def record_access(
                "badge": badge, "facility_id": facility_id},
     )
     return entry_id
+
+
+def record_access_per_facility(
+    session_factory: sessionmaker[Session],
+    principal: Principal,
+    *,
+    action: AuditAction,
+    facility_ids: Iterable[int | None],
+    scope: int | None,
+    detail: dict[str, Any] | None = None,
+    range_start: datetime | None = None,
+    range_end: datetime | None = None,
+) -> None:
+    """One entry per facility whose badges a read returned (``detail.badges``: how many), so that
+    each facility's admins see the reads of their workers; a read that found nothing is one entry
+    for the ``scope`` it asked about."""
+    counts = Counter(facility_ids) or Counter({scope: 0})
+    for facility_id, count in counts.items():
+        record_access(
+            session_factory, principal, action=action, facility_id=facility_id,
+            range_start=range_start, range_end=range_end, detail={**(detail or {}), "badges": count},
+        )

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.audit import record_access
+from app.audit import record_access, record_access_per_facility
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Badge
 from app.routes.deps import (
@@ -174,13 +174,9 @@ def list_badges(
     if active is not None:
         query = query.where(Badge.active.is_(active))
     badges = list(session.scalars(query))
-    # Each badge carries its wearer's latest position: a location read, audited per facility.
-    counts: dict[int, int] = {}
-    for badge in badges:
-        counts[badge.facility_id] = counts.get(badge.facility_id, 0) + 1
-    for facility_id, count in counts.items():
-        record_access(request.app.state.session_factory, principal, action="badges", facility_id=facility_id,
-                      detail={"badges": count})
+    # Each badge carries its wearer's latest position: a location read.
+    record_access_per_facility(request.app.state.session_factory, principal, action="badges",
+                               facility_ids=(badge.facility_id for badge in badges), scope=scope)
     return [badge_out(badge) for badge in badges]
 
 

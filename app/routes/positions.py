@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
-from app.audit import record_access
+from app.audit import record_access_per_facility
 from app.auth import Principal, facility_scope, require_role
 from app.routes.badges import READERS
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
@@ -87,15 +87,9 @@ def get_positions(
         for item in positions_at(session, scope, at_utc, box)
     ]
     session.close()
-    # One entry per facility whose data was read, so that each facility's admins see the reads
-    # of their workers' positions (an operator's all-facility read that found nothing: one entry).
-    counts: dict[int | None, int] = {}
-    for position in positions:
-        counts[position.facility_id] = counts.get(position.facility_id, 0) + 1
-    for facility_id, count in (counts or {scope: 0}).items():
-        record_access(
-            request.app.state.session_factory, principal, action="positions", facility_id=facility_id,
-            range_start=at_utc, range_end=at_utc,
-            detail={"bbox": list(box) if box else None, "latest": at_utc is None, "badges": count},
-        )
+    record_access_per_facility(
+        request.app.state.session_factory, principal, action="positions",
+        facility_ids=(position.facility_id for position in positions), scope=scope,
+        range_start=at_utc, range_end=at_utc, detail={"bbox": list(box) if box else None, "latest": at_utc is None},
+    )
     return PositionsOut(at=at_utc, bbox=list(box) if box else None, positions=positions)
