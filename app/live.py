@@ -19,8 +19,10 @@ Why it looks the way it does:
   the outage is logged once, and reconnection is retried with backoff.
 * **One message per badge per ingest.** An uplink carries ~30 s of motion, i.e. tens of track
   points; a dashboard only needs where the badge is now, so a position message is the latest
-  new point of an ingest. Full tracks are the REST API's job. Late uplinks replayed into the
-  past publish nothing: their points are older than what the stream already showed.
+  new point of an ingest. Full tracks are the REST API's job. A late uplink replayed into the
+  past recomputes every point after it, the badge's newest included: it publishes that newest
+  point (never its own, older ones), and only when the replay changed it, so a dashboard does not
+  keep a stale position until the next in-order uplink.
 * **Alerts are one call** (:meth:`LiveHub.publish_alert`) once alerting exists: the hub routes
   by (type, facility, badge) and does not care what else a message holds.
 
@@ -122,16 +124,21 @@ class _Outcome(Protocol):
     facility_id: int | None
     replayed: bool
     points: Any  # app.chunks.TrackArrays
+    newest: Any  # app.chunks.TrackArrays | None: a replay's recomputed newest point, if it changed
 
 
 def position_message(outcome: _Outcome) -> LiveMessage | None:
-    """The position message of an ingest: its latest NEW track point; None if there is none.
+    """The position message of an ingest; None if it has none.
 
-    Only in-order ``processed`` outcomes with points qualify (a badge before its first fix has
-    none; a replayed late uplink lies in the past).
+    In order: the uplink's latest new track point (a badge before its first fix has none). A
+    replayed late uplink: the badge's recomputed newest point (``outcome.newest``), not the late
+    uplink's own points, which lie in the past; None when the replay left it unchanged. Either
+    way the message is the badge's newest point as committed, in the same shape.
     """
-    points = outcome.points
-    if outcome.status != "processed" or outcome.replayed or not outcome.dev_eui or points is None or len(points) == 0:
+    if outcome.status != "processed" or not outcome.dev_eui:
+        return None
+    points = outcome.newest if outcome.replayed else outcome.points
+    if points is None or len(points) == 0:
         return None
     latest = int(np.argmax(points.time_s))
     body = {

@@ -12,7 +12,8 @@ MQTT message) afterwards never loses an uplink. Per uplink:
    - in order (ordering key past the badge's newest): filter restored from the badge row,
      one step, one chunk, badge updated: cost independent of the history size;
    - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay
-     (``app.replay``), so that the track equals in-order processing bit for bit;
+     (``app.replay``), so that the track equals in-order processing bit for bit; the outcome
+     carries the badge's recomputed newest point (``IngestOutcome.newest``) when that changed;
    - late beyond the window: archived with status 'late', not in the track (``app.reprocess``
      can put it in later).
 
@@ -50,6 +51,8 @@ from app.replay import (
     decode_archived,
     delete_chunks,
     find_checkpoint,
+    newest_point,
+    position_values,
 )
 from app.settings import Settings
 from fusion.config import FilterConfig
@@ -77,6 +80,10 @@ class IngestOutcome:
     decoded: Uplink | None = None
     points: LivePoints = field(default_factory=TrackArrays.empty)
     replayed: bool = False  # a late uplink was put in its place (points: its own, recomputed)
+    # Replays only: the badge's recomputed newest track point (one point) when the replay changed
+    # it, else None; the live stream publishes it (app.live.position_message). Never older than
+    # the badge's newest point, because it IS the badge's newest point once this commits.
+    newest: LivePoints | None = None
     error: str | None = None
     badge_id: int | None = None
 
@@ -364,8 +371,36 @@ class Pipeline:
         steps.append((uplink_id, uplink))
         order = {item.id: item.key for item in [*following, archived]}
         steps.sort(key=lambda step: order[step[0]])
+        shown = _stored_position(session, badge.id)
         results = runner.run(state, steps)
         changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
+        newest = _changed_newest(shown, newest_point(results))
         own = next(result for result in results if result.uplink_id == uplink_id)
-        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results)})
-        return outcome("processed", points=own.arrays, replayed=True)
+        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
+                                                "newest_changed": newest is not None})
+        return outcome("processed", points=own.arrays, replayed=True, newest=newest)
+
+
+_POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
+                     Badge.position_heading_deg)
+
+
+def _stored_position(session: Session, badge_id: int) -> tuple[Any, ...]:
+    """The badge row's position columns before this uplink's update (what the live stream last
+    showed as the badge's newest point). Read only on the replay path, under the badge lock, so
+    the in-order hot path keeps its single lock query."""
+    return tuple(session.execute(select(*_POSITION_COLUMNS).where(Badge.id == badge_id)).one())
+
+
+def _changed_newest(before: tuple[Any, ...], newest: LivePoints | None) -> LivePoints | None:
+    """``newest`` if it differs from the stored position ``before``, else None.
+
+    Compared in stored form (``position_values``) on every published field: a replay that leaves
+    the newest point exactly as it was (bit-exact replay of unchanged history) publishes nothing,
+    and one that moves it, re-times it or changes its accuracy or heading publishes it once.
+    """
+    if newest is None:
+        return None
+    values = position_values(newest)
+    after = tuple(values[column.key] for column in _POSITION_COLUMNS)
+    return None if after == before else newest

@@ -242,6 +242,31 @@ class BadgeRunner:
         return results
 
 
+def newest_point(results: Sequence[StepResult]) -> TrackArrays | None:
+    """The newest track point of a (re)computed chain, as a one-point ``TrackArrays``.
+
+    It is the last point of the last step that produced any (steps before a badge's first fix
+    produce none); None when no step did. This is what the badge row stores as its position and
+    what a replay publishes on the live stream, so both use this one definition.
+    """
+    for result in reversed(results):
+        if len(result.arrays):
+            return result.arrays.take(slice(-1, None))
+    return None
+
+
+def position_values(point: TrackArrays) -> dict[str, Any]:
+    """The badge's ``position_*`` columns for a one-point ``TrackArrays``, exactly as stored
+    (so that a value read back from the row compares equal to one computed here)."""
+    return {
+        "position_time": to_datetime(float(point.time_s[-1])),
+        "position_lat": float(point.lat_deg[-1]),
+        "position_lon": float(point.lon_deg[-1]),
+        "position_accuracy_m": float(point.accuracy_m[-1]),
+        "position_heading_deg": float(point.heading_deg[-1]),
+    }
+
+
 def chain_end_values(
     last_fix_at: datetime | None, results: Sequence[StepResult], *, newest_status: bool
 ) -> dict[str, Any]:
@@ -261,15 +286,9 @@ def chain_end_values(
         "filter_t0": last.uplink.t0,
         "filter_summary": last.summary,
     }
-    for result in reversed(results):
-        if len(result.arrays):
-            arrays = result.arrays
-            values["position_time"] = to_datetime(float(arrays.time_s[-1]))
-            values["position_lat"] = float(arrays.lat_deg[-1])
-            values["position_lon"] = float(arrays.lon_deg[-1])
-            values["position_accuracy_m"] = float(arrays.accuracy_m[-1])
-            values["position_heading_deg"] = float(arrays.heading_deg[-1])
-            break
+    newest = newest_point(results)
+    if newest is not None:
+        values.update(position_values(newest))
     fix_times = [r.uplink.fix_time_s for r in results if r.uplink.fix_time_s is not None]
     if fix_times:
         newest_fix = to_datetime(max(fix_times))

@@ -339,6 +339,107 @@ def test_bad_client_messages_get_an_error_and_keep_the_connection(deployment: Li
     assert [m["badge"] for m in stream.positions()] == [badge] * len(walk)
 
 
+# ----------------------------------------------------------------------------- late uplinks
+
+
+def _parse_time(text: str) -> datetime:
+    return datetime.fromisoformat(text.replace("Z", "+00:00"))
+
+
+def _rest_newest(base_url: str, token: str, dev_eui: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The badge's newest point as the REST API has it: ``position`` of the badge and the last
+    feature of its GeoJSON track."""
+    with httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as client:
+        badge = client.get(f"/api/v1/badges/{dev_eui}")
+        track = client.get(f"/api/v1/badges/{dev_eui}/track")
+    assert badge.status_code == 200 and track.status_code == 200, (badge.text, track.text[:300])
+    return badge.json()["position"], track.json()["features"][-1]
+
+
+async def _post_one(base_url: str, token: str, body: dict) -> str:
+    """Post one webhook body; its ingest status (``processed``, ``late``, ...)."""
+    async with httpx.AsyncClient(base_url=base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30) as client:
+        response = await client.post(TTN, json=body)
+    assert response.status_code == 200, response.text
+    return str(response.json()["status"])
+
+
+def _between(stream: Stream, badge: str, after: Uplink, before: Uplink) -> list[dict[str, Any]]:
+    """The badge's position messages received after the one of ``after`` and before ``before``'s."""
+    messages = [message for message in stream.positions() if message["badge"] == badge]
+    times = [message["time"] for message in messages]
+    first, last = times.index(rfc3339_ms(after.end_s)), times.index(rfc3339_ms(before.end_s))
+    return messages[first + 1:last]
+
+
+def test_replayed_late_uplink_publishes_the_badges_recomputed_newest_position(deployment: LiveDeployment) -> None:
+    """Uplink 1 of A's walk arrives after 2-4: the replay recomputes every point after it, and the
+    stream gets exactly one position, the badge's new newest point as stored (REST), before the
+    next in-order uplink (5) is posted; facility B's stream gets none of it."""
+    a_badge, b_badge = _eui("a9"), _eui("b9")
+    a_walk, b_walk = _walk(ORIGIN_A, 6), _walk(ORIGIN_B, 1)
+    a_bodies, b_bodies = _ttn_bodies(a_badge, "app-a", a_walk), _ttn_bodies(b_badge, "app-b", b_walk)
+    base_url, tokens = deployment.base_url, deployment.tokens
+
+    async def run() -> tuple[Stream, Stream, dict, dict, dict]:
+        async with (
+            _connect(deployment.ws_url, tokens["manager_a"]) as a_connection,
+            _connect(deployment.ws_url, tokens["manager_b"]) as b_connection,
+        ):
+            manager_a, manager_b = Stream(a_connection), Stream(b_connection)
+            await _post(base_url, INGEST_TOKEN, [a_bodies[0], *a_bodies[2:5]])
+            await manager_a.until(_position_of(a_badge, a_walk[4]))
+            shown, _ = await asyncio.to_thread(_rest_newest, base_url, tokens["manager_a"], a_badge)
+            await _post(base_url, INGEST_TOKEN, [a_bodies[1]])  # late: replayed, answered 'processed'
+            stored, last_feature = await asyncio.to_thread(_rest_newest, base_url, tokens["manager_a"], a_badge)
+            # Sentinels: the next in-order uplink of A, and one of B (what B's stream would get
+            # after anything of A's that leaked).
+            await _post(base_url, INGEST_TOKEN, a_bodies[5:] + b_bodies)
+            await manager_a.until(_position_of(a_badge, a_walk[5]))
+            await manager_b.until(_position_of(b_badge, b_walk[0]))
+            return manager_a, manager_b, shown, stored, last_feature
+
+    manager_a, manager_b, shown, stored, last_feature = asyncio.run(run())
+    assert stored != shown, "the replay did not change the newest point: nothing to check"
+    (message,) = _between(manager_a, a_badge, a_walk[4], a_walk[5])
+    assert set(message) == {"type", "badge", "time", "lat", "lon", "accuracy_m", "heading_deg", "facility_id"}
+    assert message["facility_id"] == deployment.facility_a
+    assert abs((_parse_time(message["time"]) - _parse_time(stored["time"])).total_seconds()) < 1e-3
+    assert message["time"] == rfc3339_ms(_parse_time(last_feature["properties"]["time"]).timestamp())
+    assert message["lat"] == pytest.approx(stored["lat"], abs=1e-9)
+    assert message["lon"] == pytest.approx(stored["lon"], abs=1e-9)
+    assert [message["lon"], message["lat"]] == pytest.approx(last_feature["geometry"]["coordinates"], abs=1e-7)
+    assert message["accuracy_m"] == pytest.approx(stored["accuracy_m"], abs=0.01)
+    assert message["heading_deg"] == pytest.approx(stored["heading_deg"], abs=0.01)
+    assert {m["badge"] for m in manager_b.positions()} == {b_badge}
+
+
+def test_late_uplink_outside_the_replay_window_publishes_nothing(deployment: LiveDeployment) -> None:
+    """An uplink older than ``replay_window_s`` behind the badge's newest is archived as 'late':
+    no track change, so no position message (checked against the next in-order uplink)."""
+    badge = _eui("aa")
+    walk = _walk(ORIGIN_A, 3)
+    start_s = int(walk[1].end_s - deployment.settings.replay_window_s - 600)
+    (too_old,) = _walk(ORIGIN_A, 1, start_s=start_s)
+    bodies = _ttn_bodies(badge, "app-a", walk)
+    late_body = ttn_uplink_body(dev_eui=badge, f_cnt=10, payload=encode_uplink(too_old),
+                                received_at=datetime.now(UTC), application_id="app-a")
+
+    async def run() -> tuple[Stream, str]:
+        async with _connect(deployment.ws_url, deployment.tokens["manager_a"]) as connection:
+            stream = Stream(connection)
+            await _post(deployment.base_url, INGEST_TOKEN, bodies[:2])
+            await stream.until(_position_of(badge, walk[1]))
+            status = await _post_one(deployment.base_url, INGEST_TOKEN, late_body)
+            await _post(deployment.base_url, INGEST_TOKEN, bodies[2:])
+            await stream.until(_position_of(badge, walk[2]))
+            return stream, status
+
+    stream, status = asyncio.run(run())
+    assert status == "late"
+    assert [m["time"] for m in stream.positions() if m["badge"] == badge] == [rfc3339_ms(u.end_s) for u in walk]
+
+
 # ----------------------------------------------------------------------------- auth
 
 
@@ -482,6 +583,37 @@ def test_positions_cross_app_instances_through_redis(database_url: str, redis_ur
     assert ingest_stats["redis_published"] == len(walk) and ingest_stats["redis_errors"] == 0
     assert viewer_stats["redis_received"] >= len(walk) + len(local_walk)
 
+
+def test_replayed_position_crosses_app_instances_through_redis(database_url: str, redis_url: str) -> None:
+    """A replay's newest position takes the in-order positions' path: another app instance's
+    stream gets it through Redis, once, equal to the badge's stored position."""
+    channel = f"badgetrack-test:{uuid.uuid4().hex}"
+    overrides = {"BADGETRACK_REDIS_URL": redis_url, "BADGETRACK_REDIS_CHANNEL": channel}
+    viewer_app = create_app(make_settings(database_url, **overrides))
+    ingest_app = create_app(make_settings(database_url, **overrides))
+    badge = _eui("ab")
+    walk = _walk(ORIGIN_A, 5)
+    bodies = _ttn_bodies(badge, "site-badges", walk)
+
+    with live_server(viewer_app) as viewer_url, live_server(ingest_app, port=free_port()) as ingest_url:
+        assert viewer_app.state.live.wait_listening(10), "viewer's Redis listener did not subscribe"
+        url = viewer_url.replace("http://", "ws://") + "/api/v1/live"
+
+        async def run() -> tuple[Stream, dict]:
+            async with _connect(url, ADMIN_TOKEN) as connection:
+                stream = Stream(connection)
+                await _post(ingest_url, INGEST_TOKEN, [bodies[0], *bodies[2:4]])
+                await stream.until(_position_of(badge, walk[3]))
+                await _post(ingest_url, INGEST_TOKEN, [bodies[1]])  # late: replayed
+                stored, _ = await asyncio.to_thread(_rest_newest, viewer_url, ADMIN_TOKEN, badge)
+                await _post(ingest_url, INGEST_TOKEN, bodies[4:])
+                await stream.until(_position_of(badge, walk[4]))
+                return stream, stored
+
+        stream, stored = asyncio.run(run())
+    (message,) = _between(stream, badge, walk[3], walk[4])
+    assert abs((_parse_time(message["time"]) - _parse_time(stored["time"])).total_seconds()) < 1e-3
+    assert (message["lat"], message["lon"]) == pytest.approx((stored["lat"], stored["lon"]), abs=1e-9)
 
 def test_positions_from_a_badgetrack_mqtt_process_reach_serve_through_redis(database_url: str, redis_url: str) -> None:
     """The production split: ``badgetrack mqtt`` (a real subprocess) ingests, serve streams."""

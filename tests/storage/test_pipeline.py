@@ -12,6 +12,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db import partitions
 from app.db.models import Badge, NetworkEventRecord, TrackChunk, Uplink
 from app.pipeline import dedup_key
+from fusion.uplink import Segment
+from fusion.uplink import Uplink as FusionUplink
 from ingest.codec import encode_uplink
 from ingest.messages import NetworkEvent
 from tests.storage.helpers import (
@@ -243,3 +245,43 @@ def test_replay_survives_a_stored_payload_that_no_longer_decodes(database_url: s
             refreshed = session.get(Uplink, (victim.id, victim.day))
             assert refreshed is not None and refreshed.status == "decode_error" and refreshed.error
         assert len(stored_chunks(factory, DEV)) == len(items) - 1
+
+
+def _stored_position(factory: sessionmaker[Session], dev_eui: str) -> tuple[object, ...]:
+    badge = badge_row(factory, dev_eui)
+    return (badge.position_time, badge.position_lat, badge.position_lon, badge.position_accuracy_m,
+            badge.position_heading_deg)
+
+
+def test_replay_reports_the_badges_new_newest_point_for_the_live_stream(database_url: str) -> None:
+    """A replayed late uplink carries the badge's recomputed newest point (``newest``), equal in
+    stored form to the badge row after the commit; compared with that row again it is 'unchanged'
+    (the stored-form comparison is exact on both backends, so an unchanged replay stays silent)."""
+    from app.pipeline import _changed_newest
+    from app.replay import position_values
+
+    sim = walk(15, 600.0)
+    items = messages(sim, DEV)
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        assert set(ingest_all(pipeline, items[:5] + items[6:])) == {"processed"}
+        shown = _stored_position(factory, DEV)
+        outcome = pipeline.ingest(later(items[5], 300.0))
+        assert outcome.status == "processed" and outcome.replayed
+        assert outcome.newest is not None and len(outcome.newest) == 1
+        after = _stored_position(factory, DEV)
+        assert after != shown
+        assert tuple(position_values(outcome.newest).values()) == after
+        assert _changed_newest(after, outcome.newest) is None
+
+
+def test_replay_before_the_first_fix_has_no_newest_point(database_url: str) -> None:
+    """Uplinks without any fix make no track: replaying one of them has nothing to publish."""
+    segments = (Segment(20, 15.0, 6.0, 0.5), Segment(0, 15.0, 0.0, 0.0))
+    uplinks = [FusionUplink(t0=START_S + 30 * index, segments=segments) for index in range(3)]
+    items = [uplink_message(DEV, encode_uplink(uplink), f_cnt=index,
+                            received_at=datetime.fromtimestamp(uplink.end_s + 3.0, tz=timezone.utc))
+             for index, uplink in enumerate(uplinks)]
+    with pipeline_for(database_url) as (pipeline, _factory, _engine):
+        assert ingest_all(pipeline, [items[0], items[2]]) == ["processed", "processed"]
+        outcome = pipeline.ingest(items[1])
+        assert outcome.status == "processed" and outcome.replayed and outcome.newest is None
