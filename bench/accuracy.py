@@ -37,6 +37,7 @@ from fusion.config import FilterConfig  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import (  # noqa: E402
     STYLE_NAMES,
+    Scenario,
     SimulatedWalk,
     shift_scenario,
     simulate,
@@ -138,6 +139,7 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
     results["thesis"] = (
         *_errors(walk, thesis.points), _distances(walk, thesis.step_constant_before)
     )
+    results["_bound"] = _known_bias_bound(scenario, seed, config)
     # Split of our errors at the last fix: after it, no method has any GNSS left to use.
     last_fix_s = max(u.fix_time_s for u in walk.uplinks if u.fix_time_s is not None)
     results["_split"] = (
@@ -146,6 +148,28 @@ def evaluate(args: tuple[str, int, dict[str, float]]) -> dict[str, tuple]:
         results["smoothed"][0][smoothed.time_s <= last_fix_s],
     )
     return results
+
+
+def _known_bias_bound(
+    scenario: Scenario, seed: int, config: FilterConfig
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Errors (real-time, smoothed) of our filter on the same walk with the gyro bias known.
+
+    The badge's gyro gets no turn-on bias and no drift (every other draw of the seed is the same,
+    so the walk, steps and fixes are too) and the filter is told so (b_z = 0, P0 and Q of b_z
+    ~0). What remains is the information the fixes and the other sensor errors leave: a bound on
+    what any better bias estimation could reach.
+    """
+    sensors = dataclasses.replace(
+        scenario.sensors, gyro_bias_min_deg_s=0.0, gyro_bias_max_deg_s=0.0,
+        gyro_bias_drift_deg_s_per_sqrt_s=0.0,
+    )
+    walk = simulate(dataclasses.replace(scenario, sensors=sensors), seed,
+                    start_time_s=START_TIME_S, frame=FRAME)
+    known = dataclasses.replace(config, initial_gyro_bias_sigma_deg_s=1e-6,
+                                gyro_bias_sigma_deg_s_per_sqrt_s=1e-9)
+    real_time = run_filter(walk.uplinks, FRAME, known).points
+    return _errors(walk, real_time)[0], _errors(walk, smooth(None, walk.uplinks, FRAME, known))[0]
 
 
 SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario}
@@ -182,8 +206,10 @@ def run(
     elapsed = time.perf_counter() - started
     combined = {method: MethodResult() for method in METHODS}
     split: list[tuple] = []
+    bound: list[tuple] = []
     for result in per_seed:
         split.append(result.pop("_split"))
+        bound.append(result.pop("_bound"))
         for method, (errors, covered, distances) in result.items():
             combined[method].errors_m.append(errors)
             if covered is not None:
@@ -236,6 +262,10 @@ def run(
         + f"; after the last fix ({100 * after.size / (after.size + before.size):.0f} % of "
         f"points, open loop for every method): {_fmt(float(np.percentile(after, 95)), ' m')}"
     )
+    bound_rt = float(np.percentile(np.concatenate([b for b, _ in bound]), 95))
+    bound_sm = float(np.percentile(np.concatenate([b for _, b in bound]), 95))
+    print(f"bound with the gyro bias known (same walks, no gyro bias, the filter told so): "
+          f"p95 real-time {_fmt(bound_rt, ' m')}, smoothed {_fmt(bound_sm, ' m')}")
     rt_goal, smooth_goal = GOALS[name]
     ours, smoothed, held = figures["filter"], figures["smoothed"], figures["last_fix"]
     verdicts: list[tuple[str, bool]] = []
