@@ -76,7 +76,9 @@ def smoothed_track(
 
     Replays the stored raw uplinks from the checkpoint of the newest processed uplink that ended
     at or before ``start`` (a fresh filter if none) up to ``end`` through ``fusion.smoother.smooth``;
-    the smoothed points use the same timestamps as the real-time ones of that replay.
+    the smoothed points use the timestamps of the real-time ones of that replay, except where the
+    smoother dropped a multipath fix in hindsight (its point goes; a fix the real-time gate had
+    rejected may then pass and add one). Only ``between(start, end)`` is relied on here.
     """
     from fusion.smoother import smooth  # heavy (numba) and only needed here
 

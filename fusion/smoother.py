@@ -18,25 +18,39 @@ Where the filter state does not follow from its predecessor by the model (initia
 re-initialisation after outliers, first course), the chain is cut: points before the cut are
 smoothed only from what precedes it. The backward pass is compiled (numba): a 24 h track of
 ~170,000 points smooths in well under a second.
+
+Outliers in hindsight (``smooth`` = ``smooth_outliers(...).points``): the replay repeats the
+real-time gate's decisions, and after long dead reckoning that gate can accept multipath (and
+then reject the good fix after it). With the whole stretch known, every fix gets its deletion
+statistic against the smoothed track, in closed form from the smoothed residual and P^s (de
+Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``); a candidate is confirmed by an
+actual deletion (replay without it) and dropped if still beyond the chi-square threshold. No
+candidate, no re-run: a clean track costs one replay and equals the plain RTS result exactly.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 from numba import njit
 
 from fusion import _kernel as K
+from fusion._pack import Packed, pack
 from fusion.config import FilterConfig
-from fusion.ekf import BadgeFilter
+from fusion.ekf import BadgeFilter, _run
 from fusion.geodesy import LocalFrame
 from fusion.track import TrackPoints
 from fusion.uplink import Uplink
 
-__all__ = ["smooth", "smooth_history"]
+log = logging.getLogger(__name__)
+
+__all__ = ["FixCheck", "SmoothedTrack", "smooth", "smooth_history", "smooth_outliers"]
 
 
 @njit(cache=True)
@@ -47,6 +61,13 @@ def _unpack_upper(row, offset, out):
             out[i, j] = row[c]
             out[j, i] = row[c]
             c += 1
+
+
+@njit(cache=True)
+def _store_position_block(ps, ps_pos, k):
+    ps_pos[k, 0] = ps[0, 0]
+    ps_pos[k, 1] = ps[0, 1]
+    ps_pos[k, 2] = ps[1, 1]
 
 
 @njit(cache=True)
@@ -80,8 +101,9 @@ def _cholesky_solve(A, B, L, out):
 
 
 @njit(cache=True)
-def _rts_backward(hx, hp, xs, accuracy):
-    """Backward pass over the recorded history; writes smoothed states and 95 % radii."""
+def _rts_backward(hx, hp, xs, accuracy, ps_pos):
+    """Backward pass over the recorded history; writes smoothed states, 95 % radii and the
+    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) per point."""
     n = hx.shape[0]
     if n == 0:
         return
@@ -99,6 +121,7 @@ def _rts_backward(hx, hp, xs, accuracy):
     for i in range(5):
         xs[last, i] = hx[last, 5 + i]
     accuracy[last] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
+    _store_position_block(ps, ps_pos, last)
     for k in range(n - 2, -1, -1):
         _unpack_upper(hp[k], K.HP_POST, p_post)
         ok = hx[k + 1, K.HX_BREAK] == 0.0
@@ -123,6 +146,7 @@ def _rts_backward(hx, hp, xs, accuracy):
                 for j in range(5):
                     ps[i, j] = p_post[i, j]
             accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
+            _store_position_block(ps, ps_pos, k)
             continue
         for i in range(5):
             dx[i] = xs[k + 1, i] - hx[k + 1, i]
@@ -151,17 +175,319 @@ def _rts_backward(hx, hp, xs, accuracy):
                 ps[i, j] = acc
                 ps[j, i] = acc
         accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
+        _store_position_block(ps, ps_pos, k)
+
+
+def _rts(
+    hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(smoothed states (n, 5), 95 % radii (n,), smoothed position covariances (n, 3))."""
+    n = hx.shape[0]
+    xs = np.empty((n, 5))
+    accuracy = np.empty(n)
+    ps_pos = np.empty((n, 3))
+    _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos)
+    return xs, accuracy, ps_pos
+
+
+def _points(
+    time_s: npt.NDArray[np.float64], xs: npt.NDArray[np.float64], accuracy: npt.NDArray[np.float64]
+) -> TrackPoints:
+    return TrackPoints(time_s.copy(), xs[:, 0].copy(), xs[:, 1].copy(), xs[:, 2].copy(), accuracy)
 
 
 def smooth_history(
     points: TrackPoints, hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64]
 ) -> TrackPoints:
-    """RTS-smooth a recorded replay (``points`` and its history rows, same length)."""
-    n = len(points)
-    xs = np.empty((n, 5))
-    accuracy = np.empty(n)
-    _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy)
-    return TrackPoints(points.time_s.copy(), xs[:, 0].copy(), xs[:, 1].copy(), xs[:, 2].copy(), accuracy)
+    """RTS-smooth a recorded replay (``points`` and its history rows, same length); no outlier
+    decisions (those need the fixes: ``smooth``)."""
+    xs, accuracy, _ = _rts(hx, hp)
+    return _points(points.time_s, xs, accuracy)
+
+
+# --- hindsight outlier decisions ---------------------------------------------------------------
+
+#: A fix is an outlier in hindsight when its deletion statistic (chi-square with 2 dof if the fix
+#: is good) exceeds the quantile of this probability, -2 ln(1 - p) = 18.42. Stricter than the
+#: real-time gate (0.999, 13.82): dropping a good sparse fix is expensive (the dead reckoning on
+#: both sides loses its anchor: one good fix at 17.9 dropped doubled a shift walk's p95), while
+#: on bench/accuracy.py's walks the good applied fixes follow chi-square(2) closely (0.999
+#: quantile 13-14, max 17.9 of 3,000) and multipath is 20-50 m.
+OUTLIER_PROBABILITY = 0.9999
+#: The applied fix just before a masked fix (a gate-rejected fix beyond the threshold in
+#: hindsight) is tested if its own statistic exceeds this quantile (5.99).
+SUSPECT_PROBABILITY = 0.95
+#: At most this many re-runs (replay + RTS pass without the fix under test). Nothing is re-run
+#: while no fix is a candidate (``_next_candidate``); 0 = the plain RTS smoother over the
+#: real-time decisions.
+MAX_OUTLIER_ITERATIONS = 4
+#: The deletion covariance R - H P^s H^T of an applied fix must keep at least this share of R on
+#: its diagonal, or the statistic is not computed (NaN): a fix whose smoothed position is
+#: (numerically) the fix itself has nothing else to be tested against.
+_MIN_DELETION_SHARE = 1e-9
+_DROPPED = -2.0  # fix status of a fix this module removed (not a kernel code)
+
+
+@dataclass(frozen=True, slots=True)
+class FixCheck:
+    """The hindsight test of one fix, in the replay ``smooth_outliers`` kept.
+
+    ``statistic``: the fix's deletion statistic against the smoothed track (chi-square, 2 dof,
+    if the fix is good; ``_hindsight_statistics``), NaN when not computable; ``residual_m`` the
+    length of its deletion residual. ``applied``: the fix produced a point in that replay
+    (accepted, course dropped, initialising or re-initialising); otherwise the real-time gate
+    rejected it (``nis`` its gate statistic) or, ``dropped``, this smoother removed it.
+    """
+
+    uplink_index: int  # index into the uplinks given to ``smooth_outliers``
+    time_s: float  # the fix time as the filter applies it (clamped to its uplink)
+    applied: bool
+    dropped: bool
+    nis: float  # the real-time gate's statistic (0 for the initialising, NaN for a dropped fix)
+    statistic: float
+    residual_m: float
+
+
+@dataclass(frozen=True)
+class SmoothedTrack:
+    """``smooth_outliers``' result: the smoothed points of the replay kept, the uplinks whose fix
+    was removed (in removal order), the hindsight test of every fix and the re-runs made."""
+
+    points: TrackPoints
+    dropped: tuple[int, ...]
+    fixes: tuple[FixCheck, ...]
+    reruns: int
+
+
+@dataclass
+class _Fixes:
+    """The usable fixes of the uplinks, as packed (index = packed fix index)."""
+
+    uplink: npt.NDArray[np.intp]  # uplink index of each fix
+    time_s: npt.NDArray[np.float64]  # clamped to the uplink, as the kernel applies it
+    ne_m: npt.NDArray[np.float64]  # (fixes, 2) position in the local frame
+    r_m2: npt.NDArray[np.float64]  # per-axis variance R_pos (floors applied)
+
+
+@dataclass
+class _Replay:
+    """One replay with history, RTS-smoothed, with what the kernel did with each fix."""
+
+    time_s: npt.NDArray[np.float64]
+    xs: npt.NDArray[np.float64]
+    accuracy: npt.NDArray[np.float64]
+    ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE) per point, m^2
+    status: npt.NDArray[np.float64]  # per fix: kernel FIX_* code, or _DROPPED
+    nis: npt.NDArray[np.float64]
+
+
+def _packed_fixes(packed: Packed) -> _Fixes:
+    up_fix = packed.up_i[:-1, K.UI_FIX]
+    uplink = np.flatnonzero(up_fix >= 0)
+    fix = packed.fix[up_fix[uplink]]  # pack numbers the fixes in uplink order: the identity
+    time_s = np.minimum(np.maximum(fix[:, K.FIX_T], packed.up_f[uplink, K.UP_T0]),
+                        packed.up_f[uplink, K.UP_END])
+    return _Fixes(uplink, time_s, fix[:, K.FIX_N:K.FIX_E + 1], fix[:, K.FIX_RPOS])
+
+
+def _replay(
+    state: bytes | None, config: FilterConfig | None, packed: Packed, fixes: _Fixes,
+    dropped: Sequence[int],
+) -> _Replay:
+    """Replay with history from a fresh copy of the checkpoint, the ``dropped`` fixes removed,
+    and RTS-smooth it.
+
+    Removing a fix at the packing level (its uplink's fix index set to -1) is exactly the
+    replay of that uplink with ``fix=None`` (the kernel only reaches a fix through that index;
+    the one output row reserved for it stays unused), without packing the uplinks again. Same
+    kernel call as ``BadgeFilter._replay_with_history``, which returns neither the fix
+    outcomes nor the packed fixes this module needs.
+    """
+    flt = BadgeFilter(config) if state is None else BadgeFilter.from_bytes(state, config)
+    up_i = packed.up_i
+    if dropped:
+        up_i = up_i.copy()
+        up_i[fixes.uplink[list(dropped)], K.UI_FIX] = -1
+    run = _run(flt._x, flt._p, flt._fs, flt._is, flt._params,
+               dataclasses.replace(packed, up_i=up_i), True)
+    history = run.history(0)
+    time_s = run.out[K.OUT_T, run.rows(0)]
+    xs, accuracy, ps_pos = _rts(history.hx, history.hp)
+    status = run.fix_res[:, K.FR_STATUS].copy()
+    nis = run.fix_res[:, K.FR_NIS].copy()
+    status[list(dropped)] = _DROPPED  # never processed: fix_res holds garbage there
+    nis[list(dropped)] = math.nan
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis)
+
+
+def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+    return (status != float(K.FIX_REJECTED)) & (status != _DROPPED)
+
+
+def _hindsight_statistics(
+    replay: _Replay, fixes: _Fixes
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Per fix: (deletion statistic, length of the deletion residual in m); NaN: not computable.
+
+    Position only (2 dof): multipath displaces the position; the course has model mismatch of
+    its own (turn lag, the protocol's even spread of a turn) and its own real-time handling
+    (dropped at the gate), and a third degree of freedom would only dilute a position error.
+
+    Applied fix (it has a point k: the last point at or before the fix time; points at the same
+    time are joined by zero-length intervals and share x^s and P^s): the smoothed residual
+    e = z - H x^s_k with Var(e) = C = R - H P^s_k H^T, the smoothed measurement disturbance of
+    de Jong (1989, "Smoothing and interpolation with the state-space model", JASA 84:1085-1088)
+    whose standardisation Harvey & Koopman (1992, "Diagnostic checking of unobserved-components
+    time series models", JBES 10:377-389) call the auxiliary residual. In a linear Gaussian
+    model, with M = H P^s_(-k) H^T the covariance of the smoothed estimate from all the other
+    data, e = R (M + R)^-1 d and C = R (M + R)^-1 R for the deletion residual
+    d = z - H x^s_(-k); hence e^T C^-1 e = d^T (M + R)^-1 d, chi-square with 2 dof when the fix
+    is good whatever the real-time gate saw, and d = R C^-1 e.
+
+    Fix without a point (rejected by the gate, or dropped): the smoothed track never saw it, so
+    its deletion residual is the prediction residual d = z - H x^s_k at the last point before it
+    (the model position at the fix time: only time passes in between), Var(d) = R + H P^s_k H^T.
+    """
+    n_fix = fixes.uplink.shape[0]
+    statistic = np.full(n_fix, np.nan)
+    residual_m = np.full(n_fix, np.nan)
+    if n_fix == 0 or replay.time_s.size == 0:
+        return statistic, residual_m
+    applied = _applied(replay.status)
+    k = np.searchsorted(replay.time_s, fixes.time_s, side="right") - 1
+    has_point = k >= 0
+    k = np.maximum(k, 0)
+    e_n = fixes.ne_m[:, 0] - replay.xs[k, 0]
+    e_e = fixes.ne_m[:, 1] - replay.xs[k, 1]
+    sign = np.where(applied, -1.0, 1.0)
+    r = fixes.r_m2
+    c_nn = r + sign * replay.ps_pos[k, 0]
+    c_ne = sign * replay.ps_pos[k, 1]
+    c_ee = r + sign * replay.ps_pos[k, 2]
+    det = c_nn * c_ee - c_ne * c_ne
+    floor = _MIN_DELETION_SHARE * r
+    ok = has_point & (c_nn > floor) & (c_ee > floor) & (det > floor * floor)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w_n = (c_ee * e_n - c_ne * e_e) / det  # C^-1 e
+        w_e = (c_nn * e_e - c_ne * e_n) / det
+        quadratic = e_n * w_n + e_e * w_e
+        deletion = np.where(applied, r * np.hypot(w_n, w_e), np.hypot(e_n, e_e))
+    statistic[ok] = quadratic[ok]
+    residual_m[ok] = deletion[ok]
+    return statistic, residual_m
+
+
+def _next_candidate(
+    replay: _Replay, statistic: npt.NDArray[np.float64], threshold: float, suspect: float,
+    tested: set[int],
+) -> int | None:
+    """The next fix to test by deletion (each at most once), or None; screened by the
+    closed-form statistics, most evident first.
+
+    1. Applied fixes beyond ``threshold``, largest statistic first.
+    2. Masking: the applied fix just before a gate-rejected fix beyond ``threshold``, if it is
+       suspect itself (beyond ``suspect``); largest rejected statistic first. Two outliers in a
+       row after long dead reckoning both pass the gate, agree with each other and pull the
+       track; the good fix after them fails the gate, and the track then disagrees with the
+       rejected fix rather than with the outliers. The applied fix just before it is the prior
+       the gate judged it against; once it is gone the gate decides the rejected fix again and
+       rule 1 can take the other outlier.
+    """
+    applied = _applied(replay.status)
+    known = ~np.isnan(statistic)
+    beyond = np.flatnonzero(applied & known & (statistic > threshold))
+    for i in beyond[np.argsort(-statistic[beyond], kind="stable")].tolist():
+        if i not in tested:
+            return int(i)
+    rejected = replay.status == float(K.FIX_REJECTED)
+    masked = np.flatnonzero(rejected & known & (statistic > threshold))
+    applied_index = np.flatnonzero(applied)
+    for j in masked[np.argsort(-statistic[masked], kind="stable")].tolist():
+        before = applied_index[applied_index < j]
+        if before.size:
+            i = int(before[-1])
+            if i not in tested and statistic[i] > suspect:
+                return i
+    return None
+
+
+def _chi2_2dof_quantile(probability: float) -> float:
+    """Quantile of chi-square with 2 dof (the exponential law): -2 ln(1 - p)."""
+    return -2.0 * math.log1p(-probability)
+
+
+def smooth_outliers(
+    state: bytes | None,
+    uplinks: Sequence[Uplink],
+    frame: LocalFrame,
+    config: FilterConfig | None = None,
+    *,
+    outlier_probability: float = OUTLIER_PROBABILITY,
+    suspect_probability: float = SUSPECT_PROBABILITY,
+    max_outlier_iterations: int = MAX_OUTLIER_ITERATIONS,
+) -> SmoothedTrack:
+    """``smooth`` with its outlier decisions: the fixes dropped and every fix's statistic.
+
+    The real-time gate decides each fix against the prediction alone; after a long stretch of
+    dead reckoning that prediction is wide, multipath can pass it, and the good fix after it
+    then fails against the pulled estimate. The smoother sees the whole stretch. After the
+    replay + RTS pass it computes every fix's deletion statistic in closed form
+    (``_hindsight_statistics``) and picks a candidate (``_next_candidate``). Because the gate
+    makes the replay depend non-linearly on its fixes (removing one re-decides the others), the
+    test itself is exact: replay without the candidate (its uplink's fix removed), RTS-smooth,
+    and compute its statistic against that track. It is dropped iff that statistic exceeds the
+    chi-square (2 dof) quantile of ``outlier_probability``, and the re-run becomes the current
+    replay; otherwise the re-run is discarded. Each fix is tested at most once, with at most
+    ``max_outlier_iterations`` re-runs in all. Deterministic (ties: the earliest fix).
+    """
+    if not 0.0 < outlier_probability < 1.0 or not 0.0 < suspect_probability < 1.0:
+        raise ValueError("outlier_probability and suspect_probability must be in (0, 1)")
+    if max_outlier_iterations < 0:
+        raise ValueError("max_outlier_iterations must be >= 0")
+    threshold = _chi2_2dof_quantile(outlier_probability)
+    suspect = _chi2_2dof_quantile(suspect_probability)
+    packed = pack([uplinks], [frame], config if config is not None else FilterConfig())
+    fixes = _packed_fixes(packed)
+    dropped: list[int] = []
+    tested: set[int] = set()
+    replay = _replay(state, config, packed, fixes, dropped)
+    statistic, residual = _hindsight_statistics(replay, fixes)
+    reruns = 0
+    while reruns < max_outlier_iterations:
+        candidate = _next_candidate(replay, statistic, threshold, suspect, tested)
+        if candidate is None:
+            break
+        tested.add(candidate)
+        rerun = _replay(state, config, packed, fixes, [*dropped, candidate])
+        rerun_statistic, rerun_residual = _hindsight_statistics(rerun, fixes)
+        reruns += 1
+        outlier = bool(rerun_statistic[candidate] > threshold)  # NaN: False
+        log.debug(
+            "hindsight deletion test",
+            extra={"fix_time_s": float(fixes.time_s[candidate]),
+                   "screen": float(statistic[candidate]),
+                   "deleted": float(rerun_statistic[candidate]),
+                   "residual_m": float(rerun_residual[candidate]), "dropped": outlier},
+        )
+        if outlier:
+            dropped.append(candidate)
+            replay, statistic, residual = rerun, rerun_statistic, rerun_residual
+    applied = _applied(replay.status)
+    checks = tuple(
+        FixCheck(uplink_index=u, time_s=t, applied=a, dropped=s == _DROPPED, nis=nis,
+                 statistic=d, residual_m=m)
+        for u, t, a, s, nis, d, m in zip(
+            fixes.uplink.tolist(), fixes.time_s.tolist(), applied.tolist(),
+            replay.status.tolist(), replay.nis.tolist(), statistic.tolist(), residual.tolist(),
+            strict=True,
+        )
+    )
+    return SmoothedTrack(
+        points=_points(replay.time_s, replay.xs, replay.accuracy),
+        dropped=tuple(int(fixes.uplink[i]) for i in dropped),
+        fixes=checks,
+        reruns=reruns,
+    )
 
 
 def smooth(
@@ -169,10 +495,22 @@ def smooth(
     uplinks: Sequence[Uplink],
     frame: LocalFrame,
     config: FilterConfig | None = None,
+    *,
+    outlier_probability: float = OUTLIER_PROBABILITY,
+    suspect_probability: float = SUSPECT_PROBABILITY,
+    max_outlier_iterations: int = MAX_OUTLIER_ITERATIONS,
 ) -> TrackPoints:
     """Replay from checkpoint ``state`` (None = fresh filter) over ``uplinks`` (badge-time order)
-    and return the RTS-smoothed points: same timestamps as the real-time points of that replay;
-    the last point equals the real-time one (nothing comes after it)."""
-    flt = BadgeFilter(config) if state is None else BadgeFilter.from_bytes(state, config)
-    points, history = flt._replay_with_history(uplinks, frame)
-    return smooth_history(points, history.hx, history.hp)
+    and return the RTS-smoothed points, outlier fixes decided in hindsight (``smooth_outliers``;
+    ``max_outlier_iterations=0``: plain RTS over the real-time decisions).
+
+    The points are those of the real-time replay of the uplinks *without the dropped fixes*:
+    when none is dropped (the usual case), exactly the timestamps of the real-time points of the
+    replay of ``uplinks``; a dropped fix removes its post-fix point, and a fix the real-time gate
+    had rejected may pass in the re-run and add one. The last point equals the real-time one of
+    the replay kept (nothing comes after it).
+    """
+    return smooth_outliers(
+        state, uplinks, frame, config, outlier_probability=outlier_probability,
+        suspect_probability=suspect_probability, max_outlier_iterations=max_outlier_iterations,
+    ).points

@@ -9,10 +9,15 @@ import numpy as np
 import pytest
 
 from fusion import _kernel as K
+from fusion import smoother
+from fusion._pack import pack
 from fusion._kernel import radius95
+from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
-from fusion.smoother import smooth
-from fusion.uplink import Uplink
+from fusion.geodesy import LocalFrame
+from fusion.simulator import SimulatedWalk, shift_scenario, simulate
+from fusion.smoother import smooth, smooth_history, smooth_outliers
+from fusion.uplink import Fix, Uplink
 from tests.fusion._ekf_helpers import FRAME, make_walk
 
 
@@ -66,7 +71,7 @@ def test_backward_pass_equals_dense_textbook_rts(case: str) -> None:
     else:
         walk = make_walk(13, n_uplinks=50, gap_prob=0.1, gap_range_s=(700, 1500))
     points, history = BadgeFilter()._replay_with_history(walk.uplinks, FRAME)
-    smoothed = smooth(None, walk.uplinks, FRAME)
+    smoothed = smooth(None, walk.uplinks, FRAME, max_outlier_iterations=0)  # the bare RTS pass
     xs, ps = _dense_rts(history.hx, history.hp)
     np.testing.assert_allclose(smoothed.north_m, xs[:, 0], atol=1e-7)
     np.testing.assert_allclose(smoothed.east_m, xs[:, 1], atol=1e-7)
@@ -141,3 +146,168 @@ def test_smoothing_nothing_or_uninitialised_data() -> None:
     assert len(smooth(None, no_fixes, FRAME)) == 0
     single = [Uplink(t0=walk.uplinks[0].t0, segments=walk.uplinks[0].segments[:1], fix=walk.uplinks[0].fix)]
     assert len(smooth(None, single, FRAME)) >= 1
+
+
+# --- outliers decided in hindsight -------------------------------------------------------------
+
+SIM_FRAME = LocalFrame(-27.6, -48.52, 10.0)
+SIM_START_S = 1_765_540_800
+
+
+def _clean_shift(seed: int) -> SimulatedWalk:
+    """The 60-minute shift walk without the simulator's own multipath (the draws are unchanged:
+    the outlier test still consumes its random number)."""
+    scenario = shift_scenario()
+    scenario = dataclasses.replace(scenario, sensors=dataclasses.replace(scenario.sensors, outlier_rate=0.0))
+    return simulate(scenario, seed, start_time_s=SIM_START_S, frame=SIM_FRAME)
+
+
+def _displaced(fix: Fix, north_m: float, east_m: float) -> Fix:
+    north, east = SIM_FRAME.ned_of_fix(fix.lat, fix.lon, float(fix.alt_m))
+    lat, lon = SIM_FRAME.to_geodetic(np.array([north + north_m]), np.array([east + east_m]))
+    return dataclasses.replace(fix, lat=float(lat[0]), lon=float(lon[0]))
+
+
+def _with_two_late_outliers(walk: SimulatedWalk) -> tuple[list[Uplink], tuple[int, int]]:
+    """The walk's uplinks with its first two sparse fixes after 1900 s (240 s apart, each after
+    240 s of dead reckoning) moved by 30 m and 42 m in one direction: consecutive multipath."""
+    late = [i for i, u in enumerate(walk.uplinks) if u.fix is not None and u.fix_time_s - SIM_START_S > 1900]
+    a, b = late[0], late[1]
+    uplinks = list(walk.uplinks)
+    angle = 1.2
+    for index, distance in ((a, 30.0), (b, 42.0)):
+        fix = uplinks[index].fix
+        assert fix is not None
+        moved = _displaced(fix, distance * math.cos(angle), distance * math.sin(angle))
+        uplinks[index] = dataclasses.replace(uplinks[index], fix=moved)
+    return uplinks, (a, b)
+
+
+def _sim_errors(points, walk: SimulatedWalk) -> np.ndarray:
+    north, east = walk.truth.position_at(points.time_s)
+    return np.hypot(points.north_m - north, points.east_m - east)
+
+
+def test_two_consecutive_late_outliers_are_dropped_in_hindsight() -> None:
+    walk = _clean_shift(4)
+    uplinks, (a, b) = _with_two_late_outliers(walk)
+    plain = smooth_outliers(None, uplinks, SIM_FRAME, max_outlier_iterations=0)
+    robust = smooth_outliers(None, uplinks, SIM_FRAME)
+    # The real-time gate took the first outlier (240 s of dead reckoning made its prior wide)
+    # and then rejected the second one and the good fix after it: the masked case.
+    outcome = {check.uplink_index: check for check in plain.fixes}
+    assert outcome[a].applied and not outcome[b].applied
+    assert sorted(robust.dropped) == [a, b]
+    assert robust.reruns <= 4
+    start, end = uplinks[a].fix_time_s - 240.0, uplinks[b].fix_time_s + 240.0
+
+    def window_errors(points) -> np.ndarray:
+        inside = (points.time_s >= start) & (points.time_s <= end)
+        return _sim_errors(points.take(inside), walk)
+
+    e_plain, e_robust = window_errors(plain.points), window_errors(robust.points)
+    print("error around the outliers (mean, max), plain:", e_plain.mean(), e_plain.max(),
+          "robust:", e_robust.mean(), e_robust.max())
+    assert e_plain.max() > 40.0  # the plain smoother follows the multipath
+    assert e_robust.max() < 15.0
+    assert e_robust.mean() < 0.25 * e_plain.mean()
+    # Over the whole walk too, and the 95 % circles stay honest around the outliers.
+    p95_plain = np.percentile(_sim_errors(plain.points, walk), 95)
+    assert np.percentile(_sim_errors(robust.points, walk), 95) < 0.5 * p95_plain
+    inside = (robust.points.time_s >= start) & (robust.points.time_s <= end)
+    assert np.mean(e_robust <= robust.points.accuracy_m[inside]) > 0.9
+
+
+def test_smoothed_track_is_the_plain_smoothing_of_the_uplinks_without_the_dropped_fixes() -> None:
+    # Contract of smooth(): the points (and their timestamps) are those of the replay of the
+    # uplinks with the dropped fixes removed (dataclasses.replace(uplink, fix=None)).
+    walk = _clean_shift(4)
+    uplinks, _ = _with_two_late_outliers(walk)
+    robust = smooth_outliers(None, uplinks, SIM_FRAME)
+    assert robust.dropped
+    cleaned = [dataclasses.replace(u, fix=None) if i in robust.dropped else u for i, u in enumerate(uplinks)]
+    expected = smooth(None, cleaned, SIM_FRAME, max_outlier_iterations=0)
+    for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
+        np.testing.assert_array_equal(getattr(robust.points, name), getattr(expected, name))
+    real_time = BadgeFilter().process_many(cleaned, SIM_FRAME).points
+    np.testing.assert_array_equal(robust.points.time_s, real_time.time_s)
+    assert robust.points.north_m[-1] == real_time.north_m[-1]
+    assert [c.dropped for c in robust.fixes].count(True) == len(robust.dropped)
+
+
+def test_clean_walk_drops_nothing_and_equals_the_plain_rts_exactly() -> None:
+    for walk in (_clean_shift(1), _clean_shift(7)):
+        robust = smooth_outliers(None, walk.uplinks, SIM_FRAME)
+        assert robust.dropped == ()
+        assert robust.reruns == 0  # nothing suspicious: no re-run at all
+        points, history = BadgeFilter()._replay_with_history(walk.uplinks, SIM_FRAME)
+        plain = smooth_history(points, history.hx, history.hp)
+        for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
+            np.testing.assert_array_equal(getattr(robust.points, name), getattr(plain, name))
+        statistics = np.array([c.statistic for c in robust.fixes if c.applied])
+        statistics = statistics[~np.isnan(statistics)]
+        assert statistics.size > 15 and statistics.max() < 18.42
+        assert 1.0 < statistics.mean() < 3.5  # chi-square with 2 dof has mean 2
+
+
+def test_natural_multipath_pair_of_the_shift_benchmark_is_dropped() -> None:
+    # bench/accuracy.py, shift scenario, seed 3: the simulator's own multipath at ~2043 s (24 m)
+    # and ~2284 s (46 m) both pass the real-time gate; the good fix at ~2522 s is rejected.
+    walk = simulate(shift_scenario(), 3, start_time_s=SIM_START_S, frame=SIM_FRAME)
+    robust = smooth_outliers(None, walk.uplinks, SIM_FRAME)
+    truth = {round(f.time_s): f.outlier for f in walk.fixes if not f.failed}
+    dropped_times = sorted(round(walk.uplinks[i].fix_time_s - SIM_START_S) for i in robust.dropped)
+    assert dropped_times == [2043, 2284]
+    assert all(truth[round(walk.uplinks[i].fix_time_s)] for i in robust.dropped)
+    plain = smooth(None, walk.uplinks, SIM_FRAME, max_outlier_iterations=0)
+    assert np.percentile(_sim_errors(plain, walk), 95) > 30.0
+    assert np.percentile(_sim_errors(robust.points, walk), 95) < 10.0
+
+
+def test_hindsight_outlier_decisions_are_deterministic() -> None:
+    walk = _clean_shift(4)
+    uplinks, _ = _with_two_late_outliers(walk)
+    first = smooth_outliers(None, uplinks, SIM_FRAME)
+    second = smooth_outliers(None, list(uplinks), SIM_FRAME)
+    assert first.dropped == second.dropped and first.reruns == second.reruns
+    for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
+        assert getattr(first.points, name).tobytes() == getattr(second.points, name).tobytes()
+    for x, y in zip(first.fixes, second.fixes, strict=True):
+        assert x.applied == y.applied and x.dropped == y.dropped
+        assert np.array([x.statistic]).tobytes() == np.array([y.statistic]).tobytes()  # NaN too
+
+
+def test_hindsight_statistic_is_the_deletion_residual_statistic() -> None:
+    # de Jong (1989): for fixed decisions, e^T (R - H P^s H^T)^-1 e of an applied fix equals the
+    # statistic of that fix against the smoothing of all the other data, d^T (R + H P^s_(-k)
+    # H^T)^-1 d (the replay without it). Exact in a linear model; the EKF relinearises around a
+    # slightly different track without the fix: in the 5 s phase (heading still being learnt
+    # right after initialisation) within 10 %, over 240 s of dead reckoning a few tenths.
+    walk = _clean_shift(2)
+    packed = pack([walk.uplinks], [SIM_FRAME], FilterConfig())
+    fixes = smoother._packed_fixes(packed)
+    replay = smoother._replay(None, None, packed, fixes, [])
+    closed, closed_m = smoother._hindsight_statistics(replay, fixes)
+    applied = smoother._applied(replay.status)
+    compared = 0
+    for i in np.flatnonzero(applied & ~np.isnan(closed)).tolist():
+        without = smoother._replay(None, None, packed, fixes, [i])
+        if not np.array_equal(np.delete(without.status, i), np.delete(replay.status, i)):
+            continue  # another gate decision changed (or the next fix initialises): another model
+        deleted, deleted_m = smoother._hindsight_statistics(without, fixes)
+        if fixes.time_s[i] - SIM_START_S <= 120.0:
+            assert deleted[i] == pytest.approx(closed[i], rel=0.1, abs=0.05)
+            assert deleted_m[i] == pytest.approx(closed_m[i], rel=0.1, abs=0.05)
+        else:
+            assert abs(deleted[i] - closed[i]) < 0.6
+            assert abs(deleted_m[i] - closed_m[i]) < 1.6
+        compared += 1
+    assert compared > 30
+
+
+def test_outlier_options_are_validated() -> None:
+    walk = make_walk(4, n_uplinks=5)
+    with pytest.raises(ValueError):
+        smooth(None, walk.uplinks, FRAME, outlier_probability=1.0)
+    with pytest.raises(ValueError):
+        smooth(None, walk.uplinks, FRAME, max_outlier_iterations=-1)
