@@ -255,3 +255,70 @@ class AuditEntry(Base):
     range_start: Mapped[datetime | None]
     range_end: Mapped[datetime | None]
     detail: Mapped[dict[str, Any] | None]
+
+
+class Geofence(Base):
+    """A zone of a facility: ``restricted`` (entering it raises an alert) or ``permitted`` (leaving
+    it does). ``geometry`` is the GeoJSON Polygon as given (WGS84 [lon, lat] rings)."""
+
+    __tablename__ = "geofences"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(16))  # restricted | permitted
+    geometry: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime]
+    updated_at: Mapped[datetime]
+
+
+class BadgeGeofenceState(Base):
+    """Whether a badge was last inside a geofence (enter/exit alerts fire on changes only)."""
+
+    __tablename__ = "badge_geofence_state"
+
+    badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"), primary_key=True)
+    geofence_id: Mapped[int] = mapped_column(ForeignKey("geofences.id", ondelete="CASCADE"), primary_key=True)
+    inside: Mapped[bool] = mapped_column(Boolean)
+    since: Mapped[datetime]  # badge time of the track point that established ``inside``
+
+
+class Alert(Base):
+    """Something a facility must know about a badge: geofence_enter/exit, panic, low_battery,
+    offline, ... ``time`` is when it happened (badge time), ``created_at`` when it was raised.
+    The id orders alerts as raised; webhook subscriptions deliver by it (a cursor per
+    subscription), so it is also the delivery order."""
+
+    __tablename__ = "alerts"
+    __table_args__ = (
+        Index("ix_alerts_facility_id", "facility_id", "id"),
+        Index("ix_alerts_badge_id", "badge_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+    badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"))
+    type: Mapped[str] = mapped_column(String(32))
+    geofence_id: Mapped[int | None] = mapped_column(ForeignKey("geofences.id", ondelete="SET NULL"))
+    time: Mapped[datetime]
+    created_at: Mapped[datetime]
+    details: Mapped[dict[str, Any] | None]
+
+
+class Subscription(Base):
+    """An outgoing alert webhook of a facility. Deliveries go in alert-id order; ``cursor`` is
+    the id of the last alert delivered (or skipped as not matching ``types``)."""
+
+    __tablename__ = "subscriptions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"), index=True)
+    url: Mapped[str] = mapped_column(Text)
+    secret: Mapped[str] = mapped_column(Text)
+    types: Mapped[list[str] | None] = mapped_column(JSON)  # alert types delivered; null = all
+    active: Mapped[bool] = mapped_column(Boolean, default=True)
+    cursor: Mapped[int] = mapped_column(BigInteger, default=0)
+    failures: Mapped[int] = mapped_column(Integer, default=0)  # consecutive failed attempts
+    next_attempt_at: Mapped[datetime | None]
+    last_error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime]
