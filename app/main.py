@@ -28,6 +28,7 @@ from app.live import LiveHub
 from app.pipeline import Pipeline
 from app.retention import RetentionJob
 from app.settings import Settings, get_settings
+from app.webhooks.worker import WebhookWorker
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,7 @@ OPENAPI_TAGS = [
     {"name": "keys", "description": "API keys of a facility (admin) or of the deployment (operator)."},
     {"name": "audit", "description": "Who read whose location, and when."},
     {"name": "ingest", "description": "Network-server webhooks."},
+    {"name": "subscriptions", "description": "Outgoing alert webhooks of a facility, signed (admin)."},
 ]
 
 
@@ -80,11 +82,15 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     job = RetentionJob(app.state.session_factory, app.state.settings)
     app.state.retention_job = job
     job.start()
+    webhooks = WebhookWorker(app.state.session_factory, app.state.settings)  # outgoing alert webhooks
+    app.state.webhook_worker = webhooks
+    webhooks.start()
     app.state.live.start(asyncio.get_running_loop())
     try:
         yield
     finally:
         app.state.live.stop()
+        app.state.webhook_worker.stop()  # the current one (tests may swap it)
         job.stop()
         app.state.engine.dispose()
 
@@ -173,6 +179,7 @@ def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application for ``settings`` (default: from the environment)."""
     from app.routes import audit, badges, downlinks, facilities, ingest, keys, live, positions, tracks, uplinks
+    from app.routes import subscriptions
 
     settings = settings or get_settings()
     engine = make_engine(settings.database_url)
@@ -199,6 +206,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(CatchAllMiddleware)
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
+    routers.append(subscriptions.router)
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)

@@ -41,6 +41,35 @@ class Settings(BaseSettings):
     mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
     mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
 
+    # Outgoing alert webhooks (app/webhooks/): how often the delivery worker looks for new alerts
+    # (0 disables the worker in this process), the per-request timeout, the backoff cap after
+    # failures, how long a gap in alert ids (a transaction still open, or rolled back) holds
+    # delivery back, and the non-public networks webhook URLs may reach (comma-separated CIDRs;
+    # empty = public addresses only, the SSRF guard of app/webhooks/urlpolicy.py).
+    webhook_poll_interval_s: float = Field(default=1.0, ge=0.0, alias="BADGETRACK_WEBHOOK_POLL_INTERVAL_S")
+    webhook_timeout_s: float = Field(default=10.0, gt=0.0, le=120.0, alias="BADGETRACK_WEBHOOK_TIMEOUT_S")
+    webhook_max_backoff_s: float = Field(default=3600.0, gt=0.0, alias="BADGETRACK_WEBHOOK_MAX_BACKOFF_S")
+    webhook_gap_grace_s: float = Field(default=15.0, ge=0.0, alias="BADGETRACK_WEBHOOK_GAP_GRACE_S")
+    webhook_allow_networks: Annotated[tuple[str, ...], NoDecode] = Field(
+        default=(), alias="BADGETRACK_WEBHOOK_ALLOW_NETWORKS"
+    )
+
+    @field_validator("webhook_allow_networks", mode="before")
+    @classmethod
+    def _parse_networks(cls, value: object) -> object:
+        import ipaddress
+
+        if isinstance(value, str):
+            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        if isinstance(value, (list, tuple)):
+            for item in value:
+                try:
+                    ipaddress.ip_network(str(item), strict=False)
+                except ValueError:
+                    raise ValueError(f"BADGETRACK_WEBHOOK_ALLOW_NETWORKS: {item!r} is not a CIDR") from None
+            return tuple(str(item) for item in value)
+        return value
+
     @field_validator("origin", mode="before")
     @classmethod
     def _parse_origin(cls, value: object) -> object:

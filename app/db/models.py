@@ -322,3 +322,8 @@ class Subscription(Base):
     next_attempt_at: Mapped[datetime | None]
     last_error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime]
+    # Migration 0003: the delivering worker's claim (one worker per subscription at a time, no
+    # transaction held during the HTTP call), and bookkeeping shown by GET /subscriptions.
+    leased_until: Mapped[datetime | None]
+    last_success_at: Mapped[datetime | None]
+    updated_at: Mapped[datetime | None]

@@ -33,6 +33,11 @@ PINNED_POLICY: dict[tuple[str, str], set[str]] = {
     ("get", "/api/v1/audit"): {"operator", "admin"},
     ("post", "/api/v1/ingest/ttn"): {"ingest"},
     ("post", "/api/v1/ingest/chirpstack"): {"ingest"},
+    ("get", "/api/v1/subscriptions"): {"operator", "admin"},
+    ("post", "/api/v1/subscriptions"): {"operator", "admin"},
+    ("get", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
+    ("put", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
+    ("delete", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
 }
 
 CALLERS = {"operator": "operator", "admin_a": "admin", "manager_a": "manager", "ingest_a": "ingest"}

@@ -18,13 +18,30 @@ BODIES: dict[tuple[str, str], Any] = {
     ("put", "/api/v1/badges/{dev_eui}"): {"wearer": "should never be written"},
     ("post", "/api/v1/badges/{dev_eui}/downlink"): {"commands": [{"cmd": "fix_now"}]},
     ("put", "/api/v1/facilities/{facility_id}"): {"accuracy_target_m": 12.0},
+    ("put", "/api/v1/subscriptions/{subscription_id}"): {"active": False},
 }
 
 FACILITY_KEYS = {"a": ["admin_a", "manager_a"], "b": ["admin_b", "manager_b"]}
 
 
+_SUBSCRIPTIONS: dict[tuple[str, str], int] = {}  # (base_url, letter) -> a subscription of that facility
+
+
+def _subscription_of(api: Deployment, letter: str) -> int:
+    """A webhook subscription of facility ``letter`` (created once per deployment)."""
+    key = (api.base_url, letter)
+    if key not in _SUBSCRIPTIONS:
+        with api.client(f"admin_{letter}") as client:
+            response = client.post("/api/v1/subscriptions", json={
+                "url": "https://hooks.example.com/isolation", "secret": "isolation-secret-0123456789"})
+            assert response.status_code == 201, response.text
+            _SUBSCRIPTIONS[key] = response.json()["id"]
+    return _SUBSCRIPTIONS[key]
+
+
 def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
     return {
+        "subscription_id": str(_subscription_of(api, letter)),
         "dev_eui": api.badges[letter][0].upper(),  # case-insensitive lookup must not bypass scoping
         "facility_id": str(api.facility_a if letter == "a" else api.facility_b),
         "key_id": str(api.key_ids[f"manager_{letter}"]),
@@ -80,6 +97,9 @@ def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
             assert uplinks and {u["badge"] for u in uplinks} <= own
             keys = client.get("/api/v1/keys").json()
             assert keys and {k["facility_id"] for k in keys} == {facility}
+            _subscription_of(api, letter)
+            subscriptions = client.get("/api/v1/subscriptions").json()
+            assert subscriptions and {s["facility_id"] for s in subscriptions} == {facility}
             audit = client.get("/api/v1/audit").json()["items"]
             assert {entry["facility_id"] for entry in audit} <= {facility}
 
@@ -87,7 +107,8 @@ def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
 def test_explicit_filter_for_the_other_facility_is_404(api: Deployment) -> None:
     for own, other_id in (("a", api.facility_b), ("b", api.facility_a)):
         with api.client(f"admin_{own}") as client:
-            for path in ("/api/v1/badges", "/api/v1/positions", "/api/v1/uplinks", "/api/v1/keys", "/api/v1/audit"):
+            for path in ("/api/v1/badges", "/api/v1/positions", "/api/v1/uplinks", "/api/v1/keys", "/api/v1/audit",
+                         "/api/v1/subscriptions"):
                 response = client.get(path, params={"facility": other_id})
                 assert response.status_code == 404, (own, path, response.status_code)
 
