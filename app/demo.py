@@ -185,6 +185,34 @@ def _fleet_uplinks(options: DemoOptions, start_time_s: int, origin: tuple[float,
     return heapq.merge(*per_badge)
 
 
+# The demo facility's zones, in local metres around the origin (the fleet walks a 20 m aisle grid
+# within +-150 m, fusion.simulator.fleet_scenario): a restricted tank farm inside, and a
+# permitted area that the outermost aisles (+-150 m) leave, so the fleet raises alerts of both.
+DEMO_GEOFENCES: tuple[tuple[str, str, tuple[float, float], tuple[float, float]], ...] = (
+    ("tank farm (restricted)", "restricted", (30.0, 90.0), (30.0, 90.0)),
+    ("site perimeter (permitted)", "permitted", (-135.0, 135.0), (-135.0, 135.0)),
+)
+
+
+def _ensure_demo_geofences(base_url: str, admin_token: str, origin: tuple[float, float]) -> None:
+    """Create the demo zones through the API (admin key), unless a zone of that name exists
+    (the demo database persists between runs)."""
+    from app.alerts.geometry import local_rectangle
+    from fusion.geodesy import LocalFrame
+
+    frame = LocalFrame(origin[0], origin[1])
+    with httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {admin_token}"}, timeout=30.0) as client:
+        existing = {fence["name"] for fence in client.get("/api/v1/geofences").json()}
+        for name, kind, north, east in DEMO_GEOFENCES:
+            if name in existing:
+                continue
+            response = client.post("/api/v1/geofences", json={
+                "name": name, "kind": kind, "geometry": local_rectangle(frame, north, east)})
+            if response.status_code != 201:
+                log.warning("demo geofence not created", extra={"name": name, "status_code": response.status_code,
+                                                                "body": response.text[:200]})
+
+
 def _bind(host: str, port: int) -> socket.socket:
     sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -208,6 +236,8 @@ def _banner(stream: TextIO, base_url: str, token: str, options: DemoOptions, ori
         f'  curl -s -H "Authorization: Bearer {token}" {api}/badges/{demo_dev_eui(0)}',
         f'  curl -s -H "Authorization: Bearer {token}" "{api}/badges/{demo_dev_eui(0)}/track?format=geojson"',
         f'  curl -s -H "Authorization: Bearer {token}" "{api}/badges/{demo_dev_eui(0)}/track?smooth=true&format=gpx"',
+        f'  curl -s -H "Authorization: Bearer {token}" {api}/geofences',
+        f'  curl -s -H "Authorization: Bearer {token}" {api}/alerts',
         "",
         "Ctrl-C stops the demo.",
         "",
@@ -261,6 +291,7 @@ def run_demo(settings: Settings, options: DemoOptions, *, stdout: TextIO | None 
         base_url = f"http://{host}:{port}"
         try:
             if not stop.is_set():
+                _ensure_demo_geofences(base_url, admin_token, origin)
                 _banner(out, base_url, admin_token, options, origin)
                 _walk_fleet(base_url, ingest_token, options, origin, stop)
                 if not stop.is_set():

@@ -21,6 +21,8 @@ from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.alerts.dispatch import AlertDispatcher
+from app.alerts.offline import OfflineChecker
 from app.db.engine import make_engine, make_session_factory
 from app.facilities import ensure_default_facility
 from app.keys import ensure_bootstrap_key
@@ -43,6 +45,8 @@ OPENAPI_TAGS = [
     {"name": "keys", "description": "API keys of a facility (admin) or of the deployment (operator)."},
     {"name": "audit", "description": "Who read whose location, and when."},
     {"name": "ingest", "description": "Network-server webhooks."},
+    {"name": "geofences", "description": "Restricted and permitted zones of a facility."},
+    {"name": "alerts", "description": "Geofence, panic, battery and offline alerts, newest first."},
     {"name": "subscriptions", "description": "Outgoing alert webhooks of a facility, signed (admin)."},
 ]
 
@@ -86,10 +90,16 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.webhook_worker = webhooks
     webhooks.start()
     app.state.live.start(asyncio.get_running_loop())
+    checker = OfflineChecker(app.state.session_factory, app.state.settings.offline_check_interval_s,
+                             app.state.alert_dispatcher.dispatch)  # offline alerts (app/alerts/offline.py)
+    app.state.offline_checker = checker
+    checker.start()
     try:
         yield
     finally:
+        checker.stop()
         app.state.live.stop()
+        app.state.alert_dispatcher.close()
         app.state.webhook_worker.stop()  # the current one (tests may swap it)
         job.stop()
         app.state.engine.dispose()
@@ -179,6 +189,7 @@ def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application for ``settings`` (default: from the environment)."""
     from app.routes import audit, badges, downlinks, facilities, ingest, keys, live, positions, tracks, uplinks
+    from app.routes import alerts, geofences
     from app.routes import subscriptions
 
     settings = settings or get_settings()
@@ -203,9 +214,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.session_factory = session_factory
     app.state.pipeline = Pipeline(session_factory, settings)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
+    # After-commit side of alerts: live messages and wearer downlinks (app/alerts/dispatch.py).
+    app.state.alert_dispatcher = AlertDispatcher(
+        app.state.live, session_factory, lambda: downlinks.sender_of(app), downlinks=settings.alert_downlinks
+    )
     app.add_middleware(CatchAllMiddleware)
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
+    routers += [geofences.router, alerts.router]
     routers.append(subscriptions.router)
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)

@@ -414,8 +414,14 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     if live.redis_url is None:
         log.info("BADGETRACK_REDIS_URL not set: positions ingested over MQTT are not streamed on /api/v1/live")
     live.start()
+    from app.alerts.dispatch import AlertDispatcher
+    from app.downlinks import DownlinkSender
+
+    sender = DownlinkSender(mqtt=options)
+    dispatcher = AlertDispatcher(live, make_session_factory(engine), lambda: sender,
+                                 downlinks=settings.alert_downlinks)
     service = MqttIngestService(
-        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=live.publish_outcome
+        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=dispatcher.publish_outcome
     )
     stop = threading.Event()
 
@@ -431,6 +437,8 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     finally:
         service.stop()
         live.stop()
+        dispatcher.close()
+        sender.close()
         engine.dispose()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

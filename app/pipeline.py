@@ -36,6 +36,8 @@ from sqlalchemy import Engine, Table, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.alerts.engine import AlertEngine
+from app.alerts.records import RaisedAlert
 from app.chunks import TrackArrays
 from app.db import partitions
 from app.db.engine import writer_engine
@@ -86,6 +88,9 @@ class IngestOutcome:
     newest: LivePoints | None = None
     error: str | None = None
     badge_id: int | None = None
+    # Alerts this uplink raised, committed with it; published and sent after the commit
+    # (app.alerts.dispatch).
+    alerts: tuple[RaisedAlert, ...] = ()
 
 
 class ForeignDeviceError(PermissionError):
@@ -118,6 +123,13 @@ class LockedBadge:
     origin_lat: float | None
     origin_lon: float | None
     origin_alt_m: float | None
+    # Alert state (app.alerts.engine): the badge's newest point time, its reported flags, and
+    # its facility's offline timeout and geofence version (read through the same join).
+    position_time: datetime | None
+    offline_alerted: bool
+    low_battery_alerted: bool
+    offline_timeout_s: int | None
+    geofence_version: int | None
 
     @property
     def frame(self) -> LocalFrame | None:
@@ -131,7 +143,9 @@ _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
 _LOCK_BADGE = (
     select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
-           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m)
+           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
+           Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
+           Facility.geofence_version)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -186,6 +200,7 @@ class Pipeline:
         self._session_factory = session_factory
         self._settings = settings
         self._config = config
+        self.alerts = AlertEngine(settings)
         engine = session_factory.kw.get("bind")
         if not isinstance(engine, Engine):
             raise TypeError("Pipeline needs a sessionmaker bound to an Engine")
@@ -328,10 +343,16 @@ class Pipeline:
             changes["downlink_push_url"] = message.downlink.push_url
             changes["downlink_api_key"] = message.downlink.api_key
 
-        def outcome(status: Status, **extra: Any) -> IngestOutcome:
+        def outcome(status: Status, *, alert_points: TrackArrays | None = None, in_order: bool = False,
+                    **extra: Any) -> IngestOutcome:
+            raised = self.alerts.on_uplink(
+                connection, badge, received_at=message.received_at, changes=changes,
+                uplink=prepared.decoded if status in ("processed", "late") else None,
+                points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
+            )
             connection.execute(_UPDATE_BADGE, {**changes, "update_badge_id": badge.id})
             return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
-                                 error=prepared.error, badge_id=badge.id, **extra)
+                                 error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
 
         uplink = prepared.decoded
         if uplink is None:
@@ -353,7 +374,7 @@ class Pipeline:
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
             result = runner.step(badge.filter_state, uplink_id, uplink)
             changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
-            return outcome("processed", points=result.arrays)
+            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True)
 
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:
@@ -378,7 +399,8 @@ class Pipeline:
         own = next(result for result in results if result.uplink_id == uplink_id)
         log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
                                                 "newest_changed": newest is not None})
-        return outcome("processed", points=own.arrays, replayed=True, newest=newest)
+        return outcome("processed", points=own.arrays, replayed=True, newest=newest,
+                       alert_points=TrackArrays.concat([result.arrays for result in results]))
 
 
 _POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,

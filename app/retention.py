@@ -1,4 +1,4 @@
-"""Privacy retention: raw uplinks, track chunks and network events older than each facility's
+"""Privacy retention: raw uplinks, track chunks, network events and alerts older than each facility's
 ``retention_days`` are deleted by a periodic background job.
 
 Deletion is batched (``batch_rows`` rows per transaction, one DELETE statement each) so that the
@@ -8,7 +8,8 @@ lock, on PostgreSQL a short set of row locks. On PostgreSQL, day partitions of `
 row by row (``app.db.partitions.drop_partitions_before``).
 
 What counts as "older": an uplink by its reception time (``received_at``), a track chunk by the
-badge time of its last point (``t_end``), a network event by ``received_at``. A badge's latest
+badge time of its last point (``t_end``), a network event by ``received_at``, an alert by when it was raised (``created_at``: server time,
+like reception, so a badge's wrong clock cannot keep or drop it). A badge's latest
 position is cleared when it is older than the cutoff too (it is a track point like any other).
 The audit log is kept: it is the record of who accessed the data, not the data itself.
 """
@@ -16,16 +17,15 @@ The audit log is kept: it is the record of who accessed the data, not the data i
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import Delete, Engine, and_, delete, select, tuple_, update
-from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db.models import Badge, Facility, NetworkEventRecord, TrackChunk, Uplink
+from app.db.models import Alert, Badge, Facility, NetworkEventRecord, TrackChunk, Uplink
+from app.periodic import PeriodicJob
 from app.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -38,12 +38,13 @@ class PurgeReport:
     uplinks: int = 0
     track_chunks: int = 0
     network_events: int = 0
+    alerts: int = 0
     positions_cleared: int = 0
     partitions_dropped: list[str] = field(default_factory=list)
 
     @property
     def total(self) -> int:
-        return self.uplinks + self.track_chunks + self.network_events
+        return self.uplinks + self.track_chunks + self.network_events + self.alerts
 
 
 def _batched(
@@ -99,6 +100,16 @@ def _purge_facility(
             synchronize_session=False
         )
 
+    def alerts_batch(limit: int) -> Delete:
+        ids = (
+            select(Alert.id)
+            .where(Alert.facility_id == facility_id, Alert.created_at < cutoff)
+            .limit(limit)
+            .scalar_subquery()
+        )
+        return delete(Alert).where(Alert.id.in_(ids)).execution_options(synchronize_session=False)
+
+    report.alerts += _batched(session_factory, alerts_batch, batch_rows)
     report.uplinks += _batched(session_factory, uplinks_batch, batch_rows)
     report.track_chunks += _batched(session_factory, chunks_batch, batch_rows)
     report.network_events += _batched(session_factory, events_batch, batch_rows)
@@ -151,51 +162,26 @@ def purge_expired(
         _purge_facility(session_factory, facility_id, cutoff, batch_rows, report)
     if report.total or report.partitions_dropped or report.positions_cleared:
         log.info(
-            "retention purge: %d uplinks, %d track chunks, %d network events, %d positions, partitions %s",
-            report.uplinks, report.track_chunks, report.network_events, report.positions_cleared,
+            "retention purge: %d uplinks, %d track chunks, %d network events, %d alerts, %d positions, partitions %s",
+            report.uplinks, report.track_chunks, report.network_events, report.alerts, report.positions_cleared,
             report.partitions_dropped,
         )
     return report
 
 
-class RetentionJob:
-    """Runs :func:`purge_expired` every ``interval_s`` in a daemon thread until :meth:`stop`.
+class RetentionJob(PeriodicJob):
+    """Runs :func:`purge_expired` every ``interval_s`` (default ``retention_interval_s``)."""
 
-    The first run happens ``first_delay_s`` after start (not at once, so that startup and short
-    test servers are not slowed), then every ``interval_s``. ``interval_s <= 0`` disables it.
-    """
+    name = "retention"
 
     def __init__(
         self, session_factory: sessionmaker[Session], settings: Settings, *,
         interval_s: float | None = None, first_delay_s: float | None = None,
     ) -> None:
+        super().__init__(interval_s if interval_s is not None else settings.retention_interval_s, first_delay_s)
         self._session_factory = session_factory
         self._settings = settings
-        self.interval_s = float(interval_s if interval_s is not None else settings.retention_interval_s)
-        self.first_delay_s = float(first_delay_s if first_delay_s is not None else min(60.0, self.interval_s))
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.runs = 0
         self.last_report: PurgeReport | None = None
 
-    def start(self) -> None:
-        if self.interval_s <= 0 or self._thread is not None:
-            return
-        self._thread = threading.Thread(target=self._run, name="retention", daemon=True)
-        self._thread.start()
-
-    def stop(self, timeout_s: float = 10.0) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=timeout_s)
-            self._thread = None
-
-    def _run(self) -> None:
-        delay_s = self.first_delay_s
-        while not self._stop.wait(delay_s):
-            try:
-                self.last_report = purge_expired(self._session_factory, self._settings)
-            except SQLAlchemyError:
-                log.exception("retention purge failed; retrying at the next interval")
-            self.runs += 1
-            delay_s = self.interval_s
+    def run_once(self) -> None:
+        self.last_report = purge_expired(self._session_factory, self._settings)

@@ -30,6 +30,16 @@ class Settings(BaseSettings):
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
     # How often the retention job (app/retention.py) purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
+    # Alerts (app/alerts): low battery below this percentage, re-armed once back at or above
+    # threshold + hysteresis; the offline checker runs every interval (0 disables it); the
+    # geofence hysteresis margin is each point's 95 % radius clipped to [min, max] metres; alert
+    # downlinks (protocol command 0x04) go to wearers when enabled.
+    low_battery_pct: int = Field(default=20, ge=0, le=100, alias="BADGETRACK_LOW_BATTERY_PCT")
+    low_battery_hysteresis_pct: int = Field(default=5, ge=0, le=100, alias="BADGETRACK_LOW_BATTERY_HYSTERESIS_PCT")
+    offline_check_interval_s: float = Field(default=30.0, ge=0, alias="BADGETRACK_OFFLINE_CHECK_INTERVAL_S")
+    geofence_margin_min_m: float = Field(default=2.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MIN_M")
+    geofence_margin_max_m: float = Field(default=25.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MAX_M")
+    alert_downlinks: bool = Field(default=True, alias="BADGETRACK_ALERT_DOWNLINKS")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
     # Redis pub/sub fan-out of the live stream (app/live.py) between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that

@@ -98,6 +98,9 @@ class Facility(Base):
     offline_timeout_s: Mapped[int] = mapped_column(Integer, default=900)
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
     created_at: Mapped[datetime]
+    # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
+    # the badge lock and reloads its cached fences only when it changed (app.alerts.fences).
+    geofence_version: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
 
 
 class FacilityApplication(Base):
@@ -127,6 +130,8 @@ class ApiKey(Base):
 
 class Badge(Base):
     __tablename__ = "badges"
+    # The offline checker's one query per tick: badges not yet reported whose due time passed.
+    __table_args__ = (Index("ix_badges_offline_due", "offline_alerted", "offline_due_at"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     dev_eui: Mapped[str] = mapped_column(String(16), unique=True)  # lower-case hex
@@ -156,6 +161,12 @@ class Badge(Base):
     filter_summary: Mapped[dict[str, Any] | None]
     downlink_push_url: Mapped[str | None] = mapped_column(Text)
     downlink_api_key: Mapped[str | None] = mapped_column(Text)
+    # Alert state (app.alerts): when the badge is due to be reported offline (newest uplink +
+    # its facility's offline_timeout_s, set by each uplink), whether that was reported, and
+    # whether low battery was reported (re-armed above threshold + hysteresis).
+    offline_due_at: Mapped[datetime | None]
+    offline_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
+    low_battery_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
 
 
 class Uplink(Base):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import re
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request
 from pydantic import BaseModel, Field
@@ -74,13 +74,18 @@ class DownlinkResponse(BaseModel):
     payload_hex: str = Field(examples=["020401"])
 
 
-def downlink_sender(request: Request) -> DownlinkSender:
-    """The app's sender, created on first use from BADGETRACK_MQTT_URL (tests may set their own)."""
-    sender: DownlinkSender | None = getattr(request.app.state, "downlink_sender", None)
+def sender_of(app: Any) -> DownlinkSender:
+    """The app's sender, created on first use from BADGETRACK_MQTT_URL (tests may set their own);
+    shared by this route and the alert downlinks (app/alerts/dispatch.py)."""
+    sender: DownlinkSender | None = getattr(app.state, "downlink_sender", None)
     if sender is None:
-        sender = DownlinkSender(mqtt=MqttOptions.from_settings(request.app.state.settings))
-        request.app.state.downlink_sender = sender
+        sender = DownlinkSender(mqtt=MqttOptions.from_settings(app.state.settings))
+        app.state.downlink_sender = sender
     return sender
+
+
+def downlink_sender(request: Request) -> DownlinkSender:
+    return sender_of(request.app)
 
 
 @router.post(

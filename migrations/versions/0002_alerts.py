@@ -1,5 +1,8 @@
 """Alerts: geofences, per-badge geofence state, alerts, outgoing alert webhook subscriptions.
 
+Also the alert state of ``badges`` (offline due time and reported flags, low-battery flag) and
+``facilities.geofence_version`` (the ingest's fence cache key).
+
 Alerts are few (events, not points): plain tables on both backends, indexed for "a facility's
 alerts, newest first" and "a badge's alerts". Subscriptions deliver alerts in id order with a
 cursor each (no per-delivery rows: a failing endpoint holds back only its own subscription).
@@ -29,6 +32,12 @@ def _ts(name: str, nullable: bool) -> sa.Column:  # type: ignore[type-arg]
 
 
 def upgrade() -> None:
+    op.add_column("facilities", sa.Column("geofence_version", sa.Integer(), server_default=sa.text("0"), nullable=False))
+    op.add_column("badges", _ts("offline_due_at", True))
+    op.add_column("badges", sa.Column("offline_alerted", sa.Boolean(), server_default=sa.text("false"), nullable=False))
+    op.add_column("badges", sa.Column("low_battery_alerted", sa.Boolean(), server_default=sa.text("false"),
+                                      nullable=False))
+    op.create_index("ix_badges_offline_due", "badges", ["offline_alerted", "offline_due_at"])
     op.create_table(
         "geofences",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -91,3 +100,9 @@ def upgrade() -> None:
 def downgrade() -> None:
     for table in ("subscriptions", "alerts", "badge_geofence_state", "geofences"):
         op.drop_table(table)
+    op.drop_index("ix_badges_offline_due", table_name="badges")
+    with op.batch_alter_table("badges") as batch:
+        for column in ("low_battery_alerted", "offline_alerted", "offline_due_at"):
+            batch.drop_column(column)
+    with op.batch_alter_table("facilities") as batch:
+        batch.drop_column("geofence_version")

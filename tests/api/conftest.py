@@ -22,6 +22,7 @@ import pytest
 from app.settings import Settings
 from fusion.geodesy import LocalFrame
 from ingest.messages import NetworkUplink
+from tests.alert_walks import box
 from tests.conftest import BACKENDS, backend_database
 from tests.live_server import live_server
 
@@ -46,6 +47,7 @@ class Deployment:
     tokens: dict[str, str] = field(default_factory=dict)  # operator, admin_a, manager_a, ingest_a, admin_b, ...
     key_ids: dict[str, int] = field(default_factory=dict)
     badges: dict[str, list[str]] = field(default_factory=dict)  # "a"/"b" -> DevEUIs
+    geofences: dict[str, int] = field(default_factory=dict)  # "a"/"b" -> a restricted zone's id
     walk_start_s: float = 0.0
 
     def client(self, who: str | None = None, token: str | None = None) -> httpx.Client:
@@ -105,6 +107,7 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
         "BADGETRACK_INGEST_TOKEN": INGEST_TOKEN,
         "BADGETRACK_ORIGIN": f"{ORIGIN_A[0]},{ORIGIN_A[1]}",
         "BADGETRACK_RETENTION_INTERVAL_S": 0,  # the retention tests run it explicitly
+        "BADGETRACK_OFFLINE_CHECK_INTERVAL_S": 0,  # so does the offline test (app/alerts/offline.py)
     }
     values.update(overrides)
     return Settings(_env_file=None, **values)  # type: ignore[call-arg]
@@ -166,6 +169,16 @@ def _seed(app: Any, settings: Settings, base_url: str, database_url: str, backen
         key_id, token = create_key(client, role, f"test-{name}", facility)
         deployment.tokens[name], deployment.key_ids[name] = token, key_id
     assert operator.delete(f"/api/v1/keys/{deployment.key_ids['revoked']}").status_code == 200
+
+    # A restricted zone in each facility, where the seeded walks go (+-150 m around the origin):
+    # they raise geofence alerts of both facilities.
+    for letter, origin in (("a", ORIGIN_A), ("b", ORIGIN_B)):
+        with deployment.client(f"admin_{letter}") as client:
+            created = client.post("/api/v1/geofences", json={
+                "name": f"zone {letter}", "kind": "restricted",
+                "geometry": box(LocalFrame(*origin), (-60.0, 60.0), (-60.0, 60.0))})
+            assert created.status_code == 201, created.text
+            deployment.geofences[letter] = created.json()["id"]
 
     now_s = int(datetime.now(UTC).timestamp())
     deployment.walk_start_s = now_s - WALK_AGO_S

@@ -31,13 +31,19 @@ PINNED_POLICY: dict[tuple[str, str], set[str]] = {
     ("post", "/api/v1/keys"): {"operator", "admin"},
     ("delete", "/api/v1/keys/{key_id}"): {"operator", "admin"},
     ("get", "/api/v1/audit"): {"operator", "admin"},
-    ("post", "/api/v1/ingest/ttn"): {"ingest"},
-    ("post", "/api/v1/ingest/chirpstack"): {"ingest"},
+    ("get", "/api/v1/geofences"): {"operator", "admin", "manager"},
+    ("post", "/api/v1/geofences"): {"operator", "admin"},
+    ("get", "/api/v1/geofences/{geofence_id}"): {"operator", "admin", "manager"},
+    ("put", "/api/v1/geofences/{geofence_id}"): {"operator", "admin"},
+    ("delete", "/api/v1/geofences/{geofence_id}"): {"operator", "admin"},
+    ("get", "/api/v1/alerts"): {"operator", "admin", "manager"},
     ("get", "/api/v1/subscriptions"): {"operator", "admin"},
     ("post", "/api/v1/subscriptions"): {"operator", "admin"},
     ("get", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
     ("put", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
     ("delete", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},
+    ("post", "/api/v1/ingest/ttn"): {"ingest"},
+    ("post", "/api/v1/ingest/chirpstack"): {"ingest"},
 }
 
 CALLERS = {"operator": "operator", "admin_a": "admin", "manager_a": "manager", "ingest_a": "ingest"}

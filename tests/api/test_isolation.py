@@ -19,6 +19,9 @@ BODIES: dict[tuple[str, str], Any] = {
     ("post", "/api/v1/badges/{dev_eui}/downlink"): {"commands": [{"cmd": "fix_now"}]},
     ("put", "/api/v1/facilities/{facility_id}"): {"accuracy_target_m": 12.0},
     ("put", "/api/v1/subscriptions/{subscription_id}"): {"active": False},
+    ("put", "/api/v1/geofences/{geofence_id}"): {
+        "name": "should never be written", "kind": "permitted",
+        "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [0.001, 0], [0.001, 0.001], [0, 0]]]}},
 }
 
 FACILITY_KEYS = {"a": ["admin_a", "manager_a"], "b": ["admin_b", "manager_b"]}
@@ -45,6 +48,7 @@ def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
         "dev_eui": api.badges[letter][0].upper(),  # case-insensitive lookup must not bypass scoping
         "facility_id": str(api.facility_a if letter == "a" else api.facility_b),
         "key_id": str(api.key_ids[f"manager_{letter}"]),
+        "geofence_id": str(api.geofences[letter]),
     }
 
 
@@ -78,6 +82,8 @@ def test_badge_writes_of_the_other_facility_changed_nothing(api: Deployment) -> 
         for letter in ("a", "b"):
             badge = client.get(f"/api/v1/badges/{api.badges[letter][0]}").json()
             assert badge["wearer"] != "should never be written"
+            fence = client.get(f"/api/v1/geofences/{api.geofences[letter]}").json()
+            assert fence["name"] == f"zone {letter}" and fence["kind"] == "restricted"
 
 
 def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
@@ -92,6 +98,10 @@ def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
                 assert positions and {p["badge"] for p in positions} <= own
                 facilities = client.get("/api/v1/facilities").json()
                 assert [f["id"] for f in facilities] == [facility]
+                fences = client.get("/api/v1/geofences").json()
+                assert [f["id"] for f in fences] == [api.geofences[letter]]
+                listed = client.get("/api/v1/alerts", params={"limit": 1000}).json()["items"]
+                assert listed and {a["badge"] for a in listed} <= own and {a["facility_id"] for a in listed} == {facility}
         with api.client(f"admin_{letter}") as client:
             uplinks = client.get("/api/v1/uplinks", params={"limit": 1000}).json()["items"]
             assert uplinks and {u["badge"] for u in uplinks} <= own
@@ -108,15 +118,16 @@ def test_explicit_filter_for_the_other_facility_is_404(api: Deployment) -> None:
     for own, other_id in (("a", api.facility_b), ("b", api.facility_a)):
         with api.client(f"admin_{own}") as client:
             for path in ("/api/v1/badges", "/api/v1/positions", "/api/v1/uplinks", "/api/v1/keys", "/api/v1/audit",
-                         "/api/v1/subscriptions"):
+                         "/api/v1/geofences", "/api/v1/alerts", "/api/v1/subscriptions"):
                 response = client.get(path, params={"facility": other_id})
                 assert response.status_code == 404, (own, path, response.status_code)
 
 
 def test_other_facility_badge_in_query_filters_reveals_nothing(api: Deployment) -> None:
     with api.client("admin_a") as client:
-        response = client.get("/api/v1/uplinks", params={"badge": api.badges["b"][0]})
-        assert response.status_code == 200 and response.json()["items"] == []
+        for path in ("/api/v1/uplinks", "/api/v1/alerts"):
+            response = client.get(path, params={"badge": api.badges["b"][0]})
+            assert response.status_code == 200 and response.json()["items"] == [], path
 
 
 def test_operator_sees_both_facilities_and_can_narrow(api: Deployment) -> None:

@@ -1,0 +1,265 @@
+"""The alert engine of the ingest pipeline: decides, inside the uplink's transaction, which
+alerts an uplink raises, inserts them and updates the badge's alert state.
+
+Runs in the pipeline's transaction, under the badge's row lock, after fusion: the alerts commit
+with the uplink or not at all. A retried delivery is a duplicate (the pipeline stops before this
+engine), so nothing is raised twice; a rolled-back transaction raises nothing.
+
+**Geofences.** Only the badge's *new* points are evaluated: those later (badge time) than the
+badge's newest point before this uplink. An in-order uplink's points all are; a late uplink
+replayed into the past recomputes history but adds no newer point, so a replay never re-raises
+(or invents) past transitions. Per fence the badge is ``inside`` or not (``badge_geofence_state``,
+unknown before its first evaluated point), and a transition is decided point by point with a
+safety-biased hysteresis on the point's signed depth ``d`` (metres, > 0 inside; see
+``app.alerts.geometry``) and margin ``h`` = its 95 % accuracy radius clipped to
+[``geofence_margin_min_m``, ``geofence_margin_max_m``]:
+
+* restricted: enters as soon as ``d > 0`` (no missed entry), leaves only once ``d < -h`` (the
+  whole accuracy circle is outside);
+* permitted: leaves as soon as ``d < 0``, re-enters only once ``d > h``.
+
+So the transition into the alarming state fires at the boundary, and the way back needs the
+position to clear the boundary by its own uncertainty: a position jittering on a boundary raises
+one alert, not one per uplink. Every transition raises an alert: ``geofence_enter`` or
+``geofence_exit`` with ``details.alarm`` true for the alarming ones (entering a restricted zone,
+leaving the permitted area; those also alert the wearer by downlink, codes 1 and 2) and false for
+the all-clear ones. A badge's first evaluated point establishes its state; that raises an alert
+only when the state is alarming (a badge switched on inside a restricted zone is reported).
+``time`` is the badge time of the first point past the threshold.
+
+**Panic.** The protocol's flag means "pressed since the last uplink", so every uplink that
+carries it is one press: one ``panic`` alert (time = the uplink's t0), with the badge's newest
+position in ``details``. Late uplinks too (a panic is never dropped); duplicates are not
+uplinks. **Low battery**: the in-order uplink's status below ``low_battery_pct`` raises once,
+re-armed at ``low_battery_pct + low_battery_hysteresis_pct``. **Offline**: each uplink sets
+the badge's due time (newest reception + the facility's ``offline_timeout_s``) and re-arms it;
+the checker (``app.alerts.offline``) raises; the first uplink after an ``offline`` alert raises
+``back_online``, unless it was itself overdue on arrival (received longer than the timeout ago:
+a network server's backlog), which leaves the badge reported offline.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Any, Protocol, cast
+
+import numpy as np
+from sqlalchemy import Connection, Table, select
+from sqlalchemy.dialects import postgresql, sqlite
+
+from app.alerts.fences import RESTRICTED, Fence, FenceCache
+from app.alerts.records import (
+    BACK_ONLINE,
+    GEOFENCE_ENTER,
+    GEOFENCE_EXIT,
+    LOW_BATTERY,
+    PANIC,
+    WEARER_ENTERED_RESTRICTED,
+    WEARER_LEFT_PERMITTED,
+    RaisedAlert,
+    insert_alert,
+)
+from app.chunks import TrackArrays, to_datetime
+from app.db.models import Badge, BadgeGeofenceState
+from app.settings import Settings
+from fusion.uplink import Uplink
+
+log = logging.getLogger(__name__)
+
+_STATE = cast(Table, BadgeGeofenceState.__table__)
+
+
+class AlertBadge(Protocol):
+    """What the engine reads of the locked badge row (``app.pipeline.LockedBadge``)."""
+
+    @property
+    def id(self) -> int: ...
+    @property
+    def dev_eui(self) -> str: ...
+    @property
+    def facility_id(self) -> int: ...
+    @property
+    def last_uplink_at(self) -> datetime | None: ...
+    @property
+    def position_time(self) -> datetime | None: ...
+    @property
+    def offline_alerted(self) -> bool: ...
+    @property
+    def low_battery_alerted(self) -> bool: ...
+    @property
+    def offline_timeout_s(self) -> int | None: ...
+    @property
+    def geofence_version(self) -> int | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    index: int  # of the point that crossed
+    inside: bool  # the new state
+    initial: bool  # the first state ever established for this badge and fence
+
+
+def is_alarm(kind: str, inside: bool) -> bool:
+    """Inside a restricted zone, or outside the permitted area."""
+    return inside if kind == RESTRICTED else not inside
+
+
+def transitions(kind: str, inside: bool | None, depth_m: np.ndarray, margin_m: np.ndarray) -> list[Transition]:
+    """The state changes along the points (see the module docstring for the rule)."""
+    n = len(depth_m)
+    if n == 0:
+        return []
+    restricted = kind == RESTRICTED
+    enter = depth_m > 0.0 if restricted else depth_m > margin_m
+    leave = depth_m < -margin_m if restricted else depth_m < 0.0
+    found: list[Transition] = []
+    start = 0
+    if inside is None:
+        inside = bool(depth_m[0] > 0.0)
+        found.append(Transition(0, inside, True))
+        start = 1
+    while start < n:
+        hits = np.flatnonzero((leave if inside else enter)[start:])
+        if hits.size == 0:
+            break
+        index = start + int(hits[0])
+        inside = not inside
+        found.append(Transition(index, inside, False))
+        start = index + 1
+    return found
+
+
+def _point(points: TrackArrays, index: int) -> dict[str, Any]:
+    accuracy = float(points.accuracy_m[index])
+    return {"lat": float(points.lat_deg[index]), "lon": float(points.lon_deg[index]),
+            "accuracy_m": round(accuracy, 2) if math.isfinite(accuracy) else None}
+
+
+class AlertEngine:
+    """One per pipeline (it holds the process's fence cache)."""
+
+    def __init__(self, settings: Settings) -> None:
+        self._settings = settings
+        self.fences = FenceCache()
+
+    def on_uplink(
+        self,
+        connection: Connection,
+        badge: AlertBadge,
+        *,
+        received_at: datetime,
+        changes: dict[str, Any],
+        uplink: Uplink | None,
+        points: TrackArrays,
+        in_order: bool,
+    ) -> list[RaisedAlert]:
+        """Alerts of one stored (non-duplicate) uplink; badge columns go into ``changes``.
+
+        ``points``: every track point this uplink's processing produced or recomputed (empty if
+        none); ``in_order``: its status block is the badge's newest. Called before the badge
+        row's single UPDATE (``changes`` already holds the uplink's position columns).
+        """
+        now = datetime.now(UTC)
+        raised: list[RaisedAlert] = []
+
+        def alert(type_: str, time: datetime, **kwargs: Any) -> None:
+            raised.append(insert_alert(connection, facility_id=badge.facility_id, badge_id=badge.id,
+                                       dev_eui=badge.dev_eui, type_=type_, time=time, created_at=now, **kwargs))
+
+        # Liveness: every stored message, whatever its payload, shows the badge is alive.
+        if "last_uplink_at" in changes:
+            timeout_s = badge.offline_timeout_s or 900
+            due = changes["last_uplink_at"] + timedelta(seconds=timeout_s)
+            changes["offline_due_at"] = due
+            # A message that was already overdue when it arrived (a network server flushing its
+            # queue after an outage) does not end the silence: no back_online, no second offline.
+            if badge.offline_alerted and due > now:
+                changes["offline_alerted"] = False
+                back = to_datetime(float(uplink.t0)) if uplink is not None else received_at
+                alert(BACK_ONLINE, back, details={"last_uplink_at": received_at.isoformat()})
+        if uplink is None:
+            return raised
+
+        cut_s = badge.position_time.timestamp() if badge.position_time is not None else -math.inf
+        new = points if len(points) == 0 or points.time_s[0] > cut_s else points.take(points.time_s > cut_s)
+        if len(new):
+            self._geofences(connection, badge, new, alert)
+
+        if uplink.panic:
+            alert(PANIC, to_datetime(float(uplink.t0)), details=self._latest_position(connection, badge, new, changes))
+
+        status = uplink.status
+        if in_order and status is not None and status.battery_pct is not None:
+            battery = status.battery_pct
+            threshold = self._settings.low_battery_pct
+            if battery < threshold and not badge.low_battery_alerted:
+                changes["low_battery_alerted"] = True
+                alert(LOW_BATTERY, to_datetime(uplink.end_s), details={"battery_pct": battery,
+                                                                      "threshold_pct": threshold})
+            elif battery >= threshold + self._settings.low_battery_hysteresis_pct and badge.low_battery_alerted:
+                changes["low_battery_alerted"] = False
+        return raised
+
+    def _latest_position(self, connection: Connection, badge: AlertBadge, new: TrackArrays,
+                         changes: dict[str, Any]) -> dict[str, Any]:
+        """The badge's newest position after this uplink: its newest new point, else the row's."""
+        if len(new):
+            index = int(np.argmax(new.time_s))
+            return {"time": to_datetime(float(new.time_s[index])).isoformat(), **_point(new, index)}
+        if "position_time" in changes:
+            time, lat, lon, accuracy = (changes[name] for name in (
+                "position_time", "position_lat", "position_lon", "position_accuracy_m"))
+        else:
+            time, lat, lon, accuracy = connection.execute(
+                select(Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m)
+                .where(Badge.id == badge.id)
+            ).one()
+        if time is None:
+            return {"time": None, "lat": None, "lon": None, "accuracy_m": None}
+        return {"time": time.isoformat(), "lat": lat, "lon": lon,
+                "accuracy_m": round(accuracy, 2) if accuracy is not None else None}
+
+    def _geofences(self, connection: Connection, badge: AlertBadge, points: TrackArrays, alert: Any) -> None:
+        fences: Sequence[Fence] = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
+        if not fences:
+            return
+        states = dict(connection.execute(
+            select(BadgeGeofenceState.geofence_id, BadgeGeofenceState.inside)
+            .where(BadgeGeofenceState.badge_id == badge.id)
+        ).all())
+        accuracy = np.asarray(points.accuracy_m, dtype=np.float64)
+        low, high = self._settings.geofence_margin_min_m, self._settings.geofence_margin_max_m
+        margin = np.clip(np.where(np.isfinite(accuracy), accuracy, high), low, max(low, high))
+        updates = []
+        for fence in fences:
+            depth = fence.polygon.depth_m(points.lat_deg, points.lon_deg)
+            found = transitions(fence.kind, states.get(fence.id), depth, margin)
+            if not found:
+                continue
+            for change in found:
+                alarm = is_alarm(fence.kind, change.inside)
+                if change.initial and not alarm:
+                    continue
+                code = None
+                if alarm:
+                    code = WEARER_ENTERED_RESTRICTED if fence.kind == RESTRICTED else WEARER_LEFT_PERMITTED
+                details = {"geofence_name": fence.name, "kind": fence.kind, "alarm": alarm,
+                           "initial": change.initial, "depth_m": round(float(depth[change.index]), 2),
+                           **_point(points, change.index)}
+                alert(GEOFENCE_ENTER if change.inside else GEOFENCE_EXIT,
+                      to_datetime(float(points.time_s[change.index])), geofence_id=fence.id,
+                      details=details, downlink_code=code)
+            last = found[-1]
+            updates.append({"badge_id": badge.id, "geofence_id": fence.id, "inside": last.inside,
+                            "since": to_datetime(float(points.time_s[last.index]))})
+        if updates:
+            module = postgresql if connection.dialect.name == "postgresql" else sqlite
+            statement = module.insert(_STATE)
+            connection.execute(statement.on_conflict_do_update(
+                index_elements=["badge_id", "geofence_id"],
+                set_={"inside": statement.excluded.inside, "since": statement.excluded.since},
+            ), updates)

@@ -1,0 +1,68 @@
+"""The geofences of a facility, compiled for the ingest and cached per process by version.
+
+Every geofence write bumps ``facilities.geofence_version`` in its own transaction, and the
+ingest reads that version together with the badge lock (no extra round trip). The cache reloads
+a facility's fences (one query, polygons compiled once) only when the version it read is newer
+than the cached one, so an uplink's geofence cost is the new points against the compiled fences,
+independent of how many uplinks came before. A facility that never had a fence (version 0)
+costs nothing at all.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+
+from sqlalchemy import Connection, select
+
+from app.alerts.geometry import GeometryError, Polygon, parse_polygon
+from app.db.models import Geofence
+
+log = logging.getLogger(__name__)
+
+RESTRICTED = "restricted"
+PERMITTED = "permitted"
+KINDS = (RESTRICTED, PERMITTED)
+
+
+@dataclass(frozen=True, slots=True)
+class Fence:
+    id: int
+    name: str
+    kind: str  # restricted | permitted
+    polygon: Polygon
+
+
+class FenceCache:
+    """facility id -> (version, fences); thread-safe (ingest runs on many threads)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._entries: dict[int, tuple[int, tuple[Fence, ...]]] = {}
+
+    def fences(self, connection: Connection, facility_id: int, version: int) -> tuple[Fence, ...]:
+        if version <= 0:
+            return ()
+        with self._lock:
+            cached = self._entries.get(facility_id)
+        # A version older than the cached one was read through a stale join (see the pipeline's
+        # lock query); the cached fences are at least as new, and correct.
+        if cached is not None and cached[0] >= version:
+            return cached[1]
+        rows = connection.execute(
+            select(Geofence.id, Geofence.name, Geofence.kind, Geofence.geometry)
+            .where(Geofence.facility_id == facility_id).order_by(Geofence.id)
+        ).all()
+        fences = []
+        for fence_id, name, kind, geometry in rows:
+            try:
+                fences.append(Fence(fence_id, name, kind, parse_polygon(geometry)))
+            except GeometryError as exc:  # validated on write; only a hand-edited row gets here
+                log.error("stored geofence is invalid; ignored", extra={"geofence_id": fence_id, "error": str(exc)})
+        loaded = tuple(fences)
+        with self._lock:
+            current = self._entries.get(facility_id)
+            if current is None or current[0] < version:
+                self._entries[facility_id] = (version, loaded)
+        return loaded

@@ -1,0 +1,182 @@
+"""Alerts end to end on the real server: a simulated walk (``fusion.simulator``) posted through
+the The Things Stack webhook crosses a restricted zone; a real WebSocket client of the facility
+receives the ``geofence_enter`` alert, ``GET /alerts`` lists it, the wearer's badge gets the
+0x04 downlink (code 1) at a real HTTP receiver standing in for the TTS push endpoint, and the
+other facility's client receives nothing. The offline checker of ``serve`` raises and re-arms."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from app.demo import ttn_uplink_body
+from app.main import create_app
+from fusion.geodesy import LocalFrame
+from ingest.codec import encode_uplink
+from tests.alert_walks import box, straight_walk
+from tests.api.conftest import ORIGIN_A, make_settings
+from tests.api.test_live import TTN, LiveDeployment, Stream, _connect, _eui, _setup_facilities
+from tests.conftest import BACKENDS, backend_database
+from tests.live_server import free_port, live_server
+
+FRAME_A = LocalFrame(*ORIGIN_A)
+
+
+class PushReceiver:
+    """A loopback HTTP server recording what is POSTed to it (a TTS downlink queue stand-in)."""
+
+    def __init__(self) -> None:
+        self.requests: list[tuple[str, dict[str, str], Any]] = []
+        received = self.requests
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 - http.server's name
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                received.append((self.path, dict(self.headers), body))
+                self.send_response(200)
+                self.send_header("Content-Length", "2")
+                self.end_headers()
+                self.wfile.write(b"{}")
+
+            def log_message(self, *args: Any) -> None:
+                pass
+
+        self.port = free_port()
+        self.server = ThreadingHTTPServer(("127.0.0.1", self.port), Handler)
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+
+    def push_url(self, dev: str) -> str:
+        return f"http://127.0.0.1:{self.port}/api/v3/as/applications/app-a/webhooks/bt/devices/{dev}/down/push"
+
+    def __enter__(self) -> PushReceiver:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
+    from app.db.migrate import upgrade
+
+    with tempfile.TemporaryDirectory(prefix="bt-alerts-") as tmp:
+        with backend_database(request.param, Path(tmp)) as database_url:
+            upgrade(database_url)
+            settings = make_settings(database_url, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0.2)
+            app = create_app(settings)
+            with live_server(app) as base_url:
+                facility_a, facility_b, tokens = _setup_facilities(base_url, app)
+                yield LiveDeployment(base_url, app, settings, database_url, facility_a, facility_b, tokens)
+
+
+def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: LiveDeployment) -> None:
+    dev = _eui("c1")
+    with httpx.Client(base_url=deployment.base_url,
+                      headers={"Authorization": f"Bearer {deployment.tokens['admin_a']}"}) as admin:
+        created = admin.post("/api/v1/geofences", json={
+            "name": "crane swing", "kind": "restricted", "geometry": box(FRAME_A, (60.0, 120.0), (-30.0, 30.0))})
+        assert created.status_code == 201, created.text
+        fence_id = created.json()["id"]
+    duration_s = 300.0
+    start_s = int(time.time() - duration_s - 120)
+    walk = straight_walk(FRAME_A, start=(0.0, 0.0), legs=[(200.0, 0.0)], seed=3, start_time_s=start_s,
+                         duration_s=duration_s)
+
+    with PushReceiver() as receiver:
+        headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}",
+                   "X-Downlink-Push": receiver.push_url(dev), "X-Downlink-Apikey": "tts-key"}
+        bodies = [ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(u), application_id="app-a",
+                                  received_at=datetime.fromtimestamp(u.end_s + 1.5, UTC))
+                  for i, u in enumerate(walk.uplinks)]
+
+        async def run() -> tuple[dict[str, Any], dict[str, Any], Stream]:
+            async with _connect(deployment.ws_url, deployment.tokens["manager_a"]) as own, \
+                    _connect(deployment.ws_url, deployment.tokens["manager_b"]) as other_connection:
+                alerts_a, other = Stream(own), Stream(other_connection)
+                await alerts_a.request({"subscribe": {"types": ["alert"]}}, "subscribed")
+                async with httpx.AsyncClient(base_url=deployment.base_url, headers=headers, timeout=30) as client:
+                    for body in bodies:
+                        response = await client.post(TTN, json=body)
+                        assert response.status_code == 200 and response.json()["status"] == "processed"
+                enter = await alerts_a.until(lambda m: m.get("alert_type") == "geofence_enter")
+                leave = await alerts_a.until(lambda m: m.get("alert_type") == "geofence_exit")
+                await other.request({"ping": "done"}, "pong")
+                return enter, leave, other
+
+        enter, leave, other = asyncio.run(run())
+        assert enter["type"] == "alert" and enter["badge"] == dev and enter["geofence"] == fence_id
+        assert enter["facility_id"] == deployment.facility_a and enter["details"]["alarm"] is True
+        assert leave["details"]["alarm"] is False and leave["id"] > enter["id"]
+        assert [m for m in other.received if m["type"] == "alert"] == []
+
+        with httpx.Client(base_url=deployment.base_url,
+                          headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
+            listed = manager.get("/api/v1/alerts", params={"badge": dev}).json()["items"]
+        assert [a["type"] for a in listed] == ["geofence_exit", "geofence_enter"]
+        api_enter = listed[1]
+        assert {k: v for k, v in enter.items() if k not in ("type", "alert_type")} == \
+            {k: v for k, v in api_enter.items() if k != "type"}
+
+        deadline = time.monotonic() + 10
+        while not receiver.requests and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # nothing else may follow (the all-clear exit sends no downlink)
+        assert len(receiver.requests) == 1, receiver.requests
+        path, sent_headers, body = receiver.requests[0]
+        assert path.endswith(f"/devices/{dev}/down/push") and sent_headers["Authorization"] == "Bearer tts-key"
+        downlink = body["downlinks"][0]
+        assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x01"
+
+
+def test_the_serve_offline_checker_raises_once_and_rearms(deployment: LiveDeployment) -> None:
+    """A badge heard 20 minutes ago (timeout 900 s) is reported by the running checker, once."""
+    dev = _eui("c2")
+    walk = straight_walk(FRAME_A, start=(0.0, 0.0), legs=[(20.0, 0.0)], seed=4,
+                         start_time_s=int(time.time() - 1300), duration_s=60.0)
+    headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}"}
+    manager = httpx.Client(base_url=deployment.base_url,
+                           headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"})
+
+    def offline() -> list[dict[str, Any]]:
+        return manager.get("/api/v1/alerts", params={"badge": dev, "type": "offline"}).json()["items"]
+
+    with httpx.Client(base_url=deployment.base_url, headers=headers) as ingest, manager:
+        for i, uplink in enumerate(walk.uplinks):
+            body = ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(uplink), application_id="app-a",
+                                   received_at=datetime.fromtimestamp(uplink.end_s + 1.5, UTC))
+            assert ingest.post(TTN, json=body).status_code == 200
+        deadline = time.monotonic() + 15
+        while not offline() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        first = offline()
+        assert len(first) == 1
+        # Due 900 s after the reception of one of the walk's uplinks (the checker may tick between
+        # two posts; a message already overdue on arrival does not re-arm it).
+        dues = {datetime.fromtimestamp(u.end_s + 1.5 + 900, UTC) for u in walk.uplinks}
+        assert datetime.fromisoformat(first[0]["time"]) in dues
+        time.sleep(1.0)  # several more ticks
+        assert len(offline()) == 1
+        # The next uplink (received now) re-arms: back_online, and no offline until 900 s from now.
+        fresh = straight_walk(FRAME_A, start=(20.0, 0.0), legs=[(30.0, 0.0)], seed=5,
+                              start_time_s=int(time.time() - 40), duration_s=30.0).uplinks[0]
+        body = ttn_uplink_body(dev_eui=dev, f_cnt=100, payload=encode_uplink(fresh), application_id="app-a",
+                               received_at=datetime.now(UTC))
+        assert ingest.post(TTN, json=body).status_code == 200
+        back = manager.get("/api/v1/alerts", params={"badge": dev, "type": "back_online"}).json()["items"]
+        assert len(back) == 1
+        time.sleep(1.0)
+        assert len(offline()) == 1
