@@ -3,8 +3,9 @@ updates after an attempt. Every function is one short transaction; none is open 
 
 A subscription is delivered by one worker at a time: :func:`claim_due` sets ``leased_until`` on
 rows that are due and not leased (``SELECT ... FOR UPDATE SKIP LOCKED`` on PostgreSQL so that
-concurrent workers skip each other's rows instead of waiting; SQLite has one writer), and the
-UPDATE repeats the "not leased" condition, so a row is claimed by whoever's UPDATE matched it.
+concurrent workers skip each other's rows instead of waiting; on SQLite the claiming transaction
+holds the one writer lock), and the UPDATE repeats the "not leased" condition, so a row is
+claimed by whoever's UPDATE matched it.
 After the HTTP calls, :func:`record_success` / :func:`record_failure` move the cursor only if it
 still has the value the worker started from (a lease that expired during a very slow delivery,
 and another worker that took over, make the late one's update a no-op instead of a rewind).
@@ -15,9 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import ColumnElement, Engine, and_, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db.engine import writer_engine
 from app.db.models import Alert, Subscription
 
 
@@ -39,7 +41,7 @@ def current_max_alert_id(session: Session) -> int:
     return int(session.scalar(select(func.coalesce(func.max(Alert.id), 0))) or 0)
 
 
-def _due(now: datetime):  # type: ignore[no-untyped-def]
+def _due(now: datetime) -> ColumnElement[bool]:
     return and_(
         Subscription.active.is_(True),
         or_(Subscription.next_attempt_at.is_(None), Subscription.next_attempt_at <= now),
@@ -51,17 +53,29 @@ def claim_due(
     session_factory: sessionmaker[Session], *, now: datetime, lease_s: float, horizon: int, limit: int
 ) -> list[Claimed]:
     """Claim up to ``limit`` due subscriptions that have an alert of their facility after their
-    cursor and at or below ``horizon`` (ids above it may still be filled in below, see the worker)."""
+    cursor and at or below ``horizon`` (ids above it may still be filled in below, see the worker).
+
+    The candidates are read first without any lock (the common case, every poll: nothing due);
+    only when there are some does a writing transaction claim them. On SQLite that transaction
+    takes the writer lock at BEGIN (``writer_engine``): a deferred one that read and then wrote
+    would fail at once with SQLITE_BUSY whenever the ingest wrote in between.
+    """
     pending = select(Alert.id).where(
         Alert.facility_id == Subscription.facility_id, Alert.id > Subscription.cursor, Alert.id <= horizon
     ).exists()
+    candidates_query = select(Subscription.id).where(_due(now), pending).order_by(Subscription.id).limit(limit)
     with session_factory() as session:
-        query = (
-            select(Subscription).where(_due(now), pending).order_by(Subscription.id).limit(limit)
-            .with_for_update(skip_locked=True, of=Subscription)
-        )
-        rows = list(session.scalars(query))
-        claimed = []
+        candidates = list(session.scalars(candidates_query))
+        engine = session.get_bind()
+    if not candidates:
+        return []
+    assert isinstance(engine, Engine)
+    claimed = []
+    with Session(writer_engine(engine), expire_on_commit=False) as session:
+        rows = list(session.scalars(
+            select(Subscription).where(Subscription.id.in_(candidates), _due(now)).order_by(Subscription.id)
+            .with_for_update(skip_locked=True)
+        ))
         for row in rows:
             result = session.execute(
                 update(Subscription)
