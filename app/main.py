@@ -2,7 +2,8 @@
 
 ``create_app`` applies no migrations (``badgetrack serve``/``demo`` do, before starting it), so
 that tests and tools can point it at any already-migrated database. Startup makes sure the
-default facility and the bootstrap keys of the environment exist, and starts the retention job.
+default facility and the bootstrap keys of the environment exist, and starts the retention job
+and the webhook delivery worker.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ after the newest existing alert (no history flood).
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Annotated, Literal, get_args
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request, Response, status
 from pydantic import BaseModel, ConfigDict, Field
@@ -30,8 +30,8 @@ from app.webhooks.urlpolicy import MAX_URL_LENGTH, UrlPolicy, parse_networks
 router = APIRouter(tags=["subscriptions"], responses=AUTH_ERRORS)
 
 SubscriptionId = Annotated[int, Path(ge=1, le=MAX_ID, description="subscription id")]
-AlertType = Literal["geofence_enter", "geofence_exit", "panic", "low_battery", "offline", "back_online"]
-assert get_args(AlertType) == ALERT_TYPES
+# The engine's list (app/alerts/records.py): a type it learns to raise is accepted here at once.
+AlertType = Literal[ALERT_TYPES]  # type: ignore[valid-type]
 
 Url = Annotated[Text, Field(min_length=1, max_length=MAX_URL_LENGTH, examples=["https://hooks.example.com/badgetrack"])]
 Secret = Annotated[Text, Field(min_length=16, max_length=256, description="HMAC-SHA256 key; write-only")]

@@ -475,3 +475,36 @@ def test_horizon_waits_for_a_gap_then_passes_it(hooks: Hooks) -> None:
         for alert in session.scalars(select(Alert).where(Alert.id > base + 999)):
             session.delete(alert)
         session.commit()
+
+
+# ----------------------------------------------------------------------------- with the real engine
+
+
+def test_a_panic_raised_by_the_ingest_reaches_the_webhook_as_get_alerts_lists_it(
+    hooks: Hooks, receiver: Receiver
+) -> None:
+    """The whole path: uplink with the panic flag -> pipeline -> alert engine (alerts row in the
+    ingest transaction) -> worker -> receiver; the body equals the ``GET /alerts`` item."""
+    from fusion.uplink import Fix, Segment, Uplink
+    from ingest.codec import encode_uplink
+    from ingest.messages import NetworkUplink
+    from tests.api.conftest import ORIGIN_A
+
+    with hooks.client("admin_a") as client:
+        sub = create(client, receiver.url("/engine"), types=["panic"])
+        t0 = int(time.time()) - 120
+        fix = Fix(offset_s=1.0, lat=ORIGIN_A[0], lon=ORIGIN_A[1], alt_m=10, hacc_m=3.0, course_deg=None, cacc_deg=None)
+        for f_cnt, panic in enumerate((False, True)):
+            uplink = Uplink(t0=t0 + 30 * f_cnt, segments=(Segment(10, 15.0, 6.0, 0.0),), fix=fix, panic=panic)
+            outcome = hooks.app.state.pipeline.ingest(NetworkUplink(
+                network="ttn", dev_eui="a0000000000000e9", application_id="app-a", f_cnt=f_cnt, f_port=1,
+                payload=encode_uplink(uplink), received_at=datetime.fromtimestamp(uplink.end_s + 1.5, UTC),
+                raw={"test": "webhook"},
+            ))
+            assert outcome.status == "processed", (outcome.status, outcome.error)
+        wait_for(lambda: len(receiver.on("/engine")) == 1)
+        delivered = receiver.on("/engine")[0].json()
+        listed = client.get("/api/v1/alerts", params={"badge": "a0000000000000e9", "type": "panic"}).json()["items"]
+        assert [delivered] == listed
+        assert delivered["type"] == "panic" and delivered["badge"] == "a0000000000000e9"
+        assert client.delete(f"{SUBS}/{sub['id']}").status_code == 204
