@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import json
+import math
 import os
 import secrets
 import signal
@@ -80,14 +81,16 @@ def _interleaved(fleet: list[tuple[str, list[bytes]]]) -> list[tuple[str, int, b
 
 
 @contextmanager
-def _database(admin_url: str | None, tmp: Path, name: str) -> Iterator[str]:
+def _database(admin_url: str | None, tmp: Path, name: str, geofences: int) -> Iterator[str]:
     if admin_url is None:
         url = f"sqlite:///{tmp / (name + '.db')}"
         upgrade(url)
+        add_geofences(url, geofences)
         yield url
         return
     with fresh_postgres_database(admin_url, prefix=f"bt_bench_{name}") as url:
         upgrade(url)
+        add_geofences(url, geofences)
         yield url
 
 
@@ -115,6 +118,36 @@ def _counter(url: str) -> tuple[Callable[[], int], Callable[[], None]]:
             return int(session.scalar(select(func.count()).select_from(Uplink)) or 0)
 
     return stored, engine.dispose
+
+
+def add_geofences(url: str, count: int) -> None:
+    """``count`` restricted 20 m x 20 m zones on a grid over the fleet's area (the facility's
+    alert engine then evaluates every new point against all of them, and badges cross some)."""
+    if count <= 0:
+        return
+    from app.alerts.geometry import local_rectangle
+    from app.db.models import Facility, Geofence
+    from app.facilities import ensure_default_facility
+    from fusion.geodesy import LocalFrame
+
+    engine = make_engine(url)
+    frame = LocalFrame(*ORIGIN)
+    side = max(1, math.ceil(math.sqrt(count)))
+    step_m = 300.0 / side
+    with make_session_factory(engine)() as session:
+        facility = ensure_default_facility(session, _settings(url, "unused"))
+        now = datetime.now(UTC)
+        for k in range(count):
+            north = -150.0 + step_m * (k // side) + 0.5 * step_m
+            east = -150.0 + step_m * (k % side) + 0.5 * step_m
+            session.add(Geofence(facility_id=facility.id, name=f"zone {k}", kind="restricted",
+                                 geometry=local_rectangle(frame, (north - 10.0, north + 10.0),
+                                                          (east - 10.0, east + 10.0)),
+                                 created_at=now, updated_at=now))
+        session.query(Facility).filter(Facility.id == facility.id).update(
+            {Facility.geofence_version: Facility.geofence_version + 1})
+        session.commit()
+    engine.dispose()
 
 
 def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]], threads: int = 1) -> dict[str, float]:
@@ -319,6 +352,8 @@ def main() -> None:
                         help="comma-separated worker-thread counts for the pipeline mode, e.g. 1,2,4")
     parser.add_argument("--modes", default="pipeline,webhook,mqtt", help="comma-separated subset to run")
     parser.add_argument("--repeat", type=int, default=1, help="pipeline rows per thread count (run alternately)")
+    parser.add_argument("--geofences", type=int, default=0,
+                        help="restricted zones on a grid over the fleet's area (alert engine cost)")
     args = parser.parse_args()
     modes = set(args.modes.split(","))
     thread_counts = [int(n) for n in args.threads.split(",")]
@@ -328,7 +363,7 @@ def main() -> None:
     backend = "postgresql" if args.database_url else "sqlite"
     print(f"bench/ingest.py: {args.badges} badges x {args.duration:.0f} s walks = {total} uplinks, "
           f"backend {backend}, {os.cpu_count()} CPUs; target {TARGET_UPLINKS_S:.0f} uplinks/s "
-          f"(10,000 badges, one uplink per 30 s); code from {REPO}\n")
+          f"(10,000 badges, one uplink per 30 s); {args.geofences} geofences; code from {REPO}\n")
     print("| mode | uplinks | seconds | uplinks/s | vs pipeline | p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory(prefix="bt-bench-") as tmp:
@@ -336,14 +371,14 @@ def main() -> None:
         if "pipeline" in modes:
             for run in range(args.repeat):
                 for threads in thread_counts:
-                    with _database(args.database_url, Path(tmp), f"pipeline{threads}_{run}") as url:
+                    with _database(args.database_url, Path(tmp), f"pipeline{threads}_{run}", args.geofences) as url:
                         label = f"pipeline (in-process, {threads} thread{'s' if threads > 1 else ''})"
                         results.append((label, bench_pipeline(url, fleet, threads)))
         if "webhook" in modes:
-            with _database(args.database_url, Path(tmp), "webhook") as url:
+            with _database(args.database_url, Path(tmp), "webhook", args.geofences) as url:
                 results.append((f"TTS webhook, {args.clients} clients", bench_webhook(url, fleet, args.clients)))
         if "mqtt" in modes:
-            with _database(args.database_url, Path(tmp), "mqtt") as url:
+            with _database(args.database_url, Path(tmp), "mqtt", args.geofences) as url:
                 results.append(("MQTT (4 workers)", bench_mqtt(url, fleet, args.broker)))
     base_rate = results[0][1]["rate"]
     for name, figures in results:

@@ -42,16 +42,15 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any, Protocol, cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, select
+from sqlalchemy import Connection, Table, bindparam, select
 from sqlalchemy.dialects import postgresql, sqlite
 
-from app.alerts.fences import RESTRICTED, Fence, FenceCache
+from app.alerts.fences import RESTRICTED, FenceCache
 from app.alerts.records import (
     BACK_ONLINE,
     GEOFENCE_ENTER,
@@ -71,6 +70,19 @@ from fusion.uplink import Uplink
 log = logging.getLogger(__name__)
 
 _STATE = cast(Table, BadgeGeofenceState.__table__)
+
+
+def _upsert_state(module: Any) -> Any:
+    statement = module.insert(_STATE)
+    return statement.on_conflict_do_update(
+        index_elements=["badge_id", "geofence_id"],
+        set_={"inside": statement.excluded.inside, "since": statement.excluded.since},
+    )
+
+
+# Built once (the ingest's hot path executes them with parameters, like app.pipeline's).
+_STATES_OF_BADGE = select(_STATE.c.geofence_id, _STATE.c.inside).where(_STATE.c.badge_id == bindparam("badge_id"))
+_UPSERT_STATE = {"postgresql": _upsert_state(postgresql), "sqlite": _upsert_state(sqlite)}
 
 
 class AlertBadge(Protocol):
@@ -224,20 +236,23 @@ class AlertEngine:
                 "accuracy_m": round(accuracy, 2) if accuracy is not None else None}
 
     def _geofences(self, connection: Connection, badge: AlertBadge, points: TrackArrays, alert: Any) -> None:
-        fences: Sequence[Fence] = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
-        if not fences:
+        fence_set = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
+        if not fence_set.fences:
             return
-        states = dict(connection.execute(
-            select(BadgeGeofenceState.geofence_id, BadgeGeofenceState.inside)
-            .where(BadgeGeofenceState.badge_id == badge.id)
-        ).all())
+        states = dict(connection.execute(_STATES_OF_BADGE, {"badge_id": badge.id}).all())
         accuracy = np.asarray(points.accuracy_m, dtype=np.float64)
         low, high = self._settings.geofence_margin_min_m, self._settings.geofence_margin_max_m
         margin = np.clip(np.where(np.isfinite(accuracy), accuracy, high), low, max(low, high))
         updates = []
-        for fence in fences:
+        near = fence_set.any_in_bounds(points.lat_deg, points.lon_deg)
+        for fence, is_near in zip(fence_set.fences, near.tolist()):
+            inside = states.get(fence.id)
+            # Outside a zone, the only transition is entering it, which needs a point inside it
+            # (depth > 0 for restricted, > margin for permitted): none outside its bounds.
+            if inside is False and not is_near:
+                continue
             depth = fence.polygon.depth_m(points.lat_deg, points.lon_deg)
-            found = transitions(fence.kind, states.get(fence.id), depth, margin)
+            found = transitions(fence.kind, inside, depth, margin)
             if not found:
                 continue
             for change in found:
@@ -257,9 +272,4 @@ class AlertEngine:
             updates.append({"badge_id": badge.id, "geofence_id": fence.id, "inside": last.inside,
                             "since": to_datetime(float(points.time_s[last.index]))})
         if updates:
-            module = postgresql if connection.dialect.name == "postgresql" else sqlite
-            statement = module.insert(_STATE)
-            connection.execute(statement.on_conflict_do_update(
-                index_elements=["badge_id", "geofence_id"],
-                set_={"inside": statement.excluded.inside, "since": statement.excluded.since},
-            ), updates)
+            connection.execute(_UPSERT_STATE[connection.dialect.name], updates)

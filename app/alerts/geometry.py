@@ -50,6 +50,19 @@ class Polygon:
     def project(self, lat_deg: F64, lon_deg: F64) -> tuple[F64, F64]:
         return _project(lat_deg, lon_deg, self.lat0, self.lon0)
 
+    def geodetic_bounds(self) -> tuple[float, float, float, float]:
+        """(lat_min, lat_max, lon_min, lon_max) of every ring's vertices, padded by ~0.1 mm
+        against rounding. The local plane is a linear map of (lat, lon), so a point outside these
+        bounds is outside the polygon."""
+        x = np.concatenate((self.x0, self.x1))
+        y = np.concatenate((self.y0, self.y1))
+        east_per_deg, north_per_deg = _metres_per_degree(self.lat0)
+        pad_deg = 1e-9
+        return (self.lat0 + float(y.min()) / north_per_deg - pad_deg,
+                self.lat0 + float(y.max()) / north_per_deg + pad_deg,
+                self.lon0 + float(x.min()) / east_per_deg - pad_deg,
+                self.lon0 + float(x.max()) / east_per_deg + pad_deg)
+
     def depth_m(self, lat_deg: F64, lon_deg: F64) -> F64:
         """Signed distance of each point to the polygon's boundary: > 0 inside, < 0 outside."""
         px, py = self.project(np.asarray(lat_deg, dtype=np.float64), np.asarray(lon_deg, dtype=np.float64))
@@ -69,15 +82,22 @@ class Polygon:
         return np.where(inside, distance, -distance)
 
 
-def _project(lat_deg: F64, lon_deg: F64, lat0: float, lon0: float) -> tuple[F64, F64]:
-    """Metres east/north of (lat0, lon0) with the WGS84 radii of curvature at lat0 (a sphere
-    would be off by up to 0.7 %, i.e. 0.3 m at 50 m from the centre of the zone)."""
+def _metres_per_degree(lat0: float) -> tuple[float, float]:
+    """(east, north) metres per degree of longitude / latitude at lat0, from the WGS84 radii of
+    curvature there (a sphere would be off by up to 0.7 %, i.e. 0.3 m at 50 m from the centre
+    of the zone)."""
     sin2 = math.sin(math.radians(lat0)) ** 2
     w = math.sqrt(1.0 - WGS84_E2 * sin2)
     meridian_m = WGS84_A * (1.0 - WGS84_E2) / w**3
     normal_m = WGS84_A / w
     per_deg = math.radians(1.0)
-    return (lon_deg - lon0) * per_deg * normal_m * math.cos(math.radians(lat0)), (lat_deg - lat0) * per_deg * meridian_m
+    return per_deg * normal_m * math.cos(math.radians(lat0)), per_deg * meridian_m
+
+
+def _project(lat_deg: F64, lon_deg: F64, lat0: float, lon0: float) -> tuple[F64, F64]:
+    """Metres east/north of (lat0, lon0) on the local equirectangular plane."""
+    east_per_deg, north_per_deg = _metres_per_degree(lat0)
+    return (lon_deg - lon0) * east_per_deg, (lat_deg - lat0) * north_per_deg
 
 
 def _position(value: Any, ring: int, index: int) -> tuple[float, float]:

@@ -14,6 +14,7 @@ import pytest
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.alerts.fences import Fence, FenceSet
 from app.alerts.geometry import parse_polygon
 from app.alerts.offline import check_offline
 from app.db.models import Alert, Badge, BadgeGeofenceState, Facility, Geofence
@@ -68,6 +69,30 @@ def test_polygon_depth_matches_the_local_frame() -> None:
     lat, lon = FRAME.to_geodetic(np.array([90.0, 61.0, 59.0, 0.0]), np.array([0.0, 0.0, 0.0, 0.0]))
     depth = polygon.depth_m(lat, lon)
     np.testing.assert_allclose(depth, [30.0, 1.0, -1.0, -60.0], atol=0.05)
+
+
+def test_fence_bounds_prefilter_never_misses_a_point_inside() -> None:
+    """The engine skips depth_m for a zone none of whose bounds hold a point: every point with
+    depth > 0 (a tilted, concave zone with a hole) must be within the bounds, and a batch of
+    points all far away must not be."""
+    outer = [(0.0, 0.0), (80.0, 30.0), (40.0, 60.0), (100.0, 120.0), (-10.0, 90.0), (0.0, 0.0)]
+    hole = [(30.0, 50.0), (35.0, 70.0), (25.0, 70.0), (30.0, 50.0)]
+
+    def ring(points: list[tuple[float, float]]) -> list[list[float]]:
+        lat, lon = FRAME.to_geodetic(np.array([p[0] for p in points]), np.array([p[1] for p in points]))
+        return [[float(a), float(b)] for a, b in zip(lon, lat)]
+
+    polygon = parse_polygon({"type": "Polygon", "coordinates": [ring(outer), ring(hole)]})
+    fence_set = FenceSet.of((Fence(1, "tilted", "restricted", polygon),))
+    rng = np.random.default_rng(5)
+    north, east = rng.uniform(-30.0, 130.0, 20_000), rng.uniform(-30.0, 150.0, 20_000)
+    lat, lon = FRAME.to_geodetic(north, east)
+    inside = polygon.depth_m(lat, lon) > 0.0
+    assert 1_000 < inside.sum() < 19_000
+    for k in np.flatnonzero(inside)[:2_000]:
+        assert fence_set.any_in_bounds(lat[k:k + 1], lon[k:k + 1])[0]
+    far_lat, far_lon = FRAME.to_geodetic(north[:50] + 500.0, east[:50])
+    assert not fence_set.any_in_bounds(far_lat, far_lon)[0]
 
 
 def test_a_walk_through_a_restricted_zone_enters_once_and_exits_once(database_url: str) -> None:
