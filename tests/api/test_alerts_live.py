@@ -8,13 +8,10 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import json
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -29,44 +26,16 @@ from tests.alert_walks import box, straight_walk
 from tests.api.conftest import ORIGIN_A, make_settings
 from tests.api.test_live import TTN, LiveDeployment, Stream, _connect, _eui, _setup_facilities
 from tests.conftest import BACKENDS, backend_database
-from tests.live_server import free_port, live_server
+from tests.http_recorder import Recorder
+from tests.live_server import live_server
+from tests.mqtt.stand_in import tts_push_endpoint
 
 FRAME_A = LocalFrame(*ORIGIN_A)
 
 
-class PushReceiver:
-    """A loopback HTTP server recording what is POSTed to it (a TTS downlink queue stand-in)."""
-
-    def __init__(self) -> None:
-        self.requests: list[tuple[str, dict[str, str], Any]] = []
-        received = self.requests
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:  # noqa: N802 - http.server's name
-                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-                received.append((self.path, dict(self.headers), body))
-                self.send_response(200)
-                self.send_header("Content-Length", "2")
-                self.end_headers()
-                self.wfile.write(b"{}")
-
-            def log_message(self, *args: Any) -> None:
-                pass
-
-        self.port = free_port()
-        self.server = ThreadingHTTPServer(("127.0.0.1", self.port), Handler)
-        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
-
-    def push_url(self, dev: str) -> str:
-        return f"http://127.0.0.1:{self.port}/api/v3/as/applications/app-a/webhooks/bt/devices/{dev}/down/push"
-
-    def __enter__(self) -> PushReceiver:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.shutdown()
-        self.server.server_close()
+def push_url(receiver: Recorder, dev: str) -> str:
+    """The TTS push endpoint of ``dev``, at the loopback receiver standing in for TTS."""
+    return receiver.url(f"/api/v3/as/applications/app-a/webhooks/bt/devices/{dev}/down/push")
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
@@ -96,9 +65,9 @@ def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: 
     walk = straight_walk(FRAME_A, start=(0.0, 0.0), legs=[(200.0, 0.0)], seed=3, start_time_s=start_s,
                          duration_s=duration_s)
 
-    with PushReceiver() as receiver:
+    with tts_push_endpoint() as receiver:
         headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}",
-                   "X-Downlink-Push": receiver.push_url(dev), "X-Downlink-Apikey": "tts-key"}
+                   "X-Downlink-Push": push_url(receiver, dev), "X-Downlink-Apikey": "tts-key"}
         bodies = [ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(u), application_id="app-a",
                                   received_at=datetime.fromtimestamp(u.end_s + 1.5, UTC))
                   for i, u in enumerate(walk.uplinks)]
@@ -136,9 +105,9 @@ def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: 
             time.sleep(0.05)
         time.sleep(0.3)  # nothing else may follow (the all-clear exit sends no downlink)
         assert len(receiver.requests) == 1, receiver.requests
-        path, sent_headers, body = receiver.requests[0]
-        assert path.endswith(f"/devices/{dev}/down/push") and sent_headers["Authorization"] == "Bearer tts-key"
-        downlink = body["downlinks"][0]
+        pushed = receiver.requests[0]
+        assert pushed.path.endswith(f"/devices/{dev}/down/push") and pushed.headers["authorization"] == "Bearer tts-key"
+        downlink = pushed.json()["downlinks"][0]
         assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x01"
 
 

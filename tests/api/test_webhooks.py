@@ -12,12 +12,10 @@ import hashlib
 import hmac
 import json
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +29,7 @@ from app.webhooks.horizon import Horizon
 from app.webhooks.worker import WebhookWorker
 from tests.api.conftest import ADMIN_TOKEN, OPERATOR_TOKEN, create_key, make_settings, two_facilities
 from tests.conftest import BACKENDS, backend_database
+from tests.http_recorder import Recorder, recording_server
 from tests.live_server import live_server
 
 SUBS = "/api/v1/subscriptions"
@@ -40,67 +39,11 @@ WAIT_S = 15.0
 # ----------------------------------------------------------------------------- receiver
 
 
-@dataclass
-class Received:
-    path: str
-    headers: dict[str, str]
-    body: bytes
-
-    def json(self) -> Any:
-        return json.loads(self.body)
-
-
-@dataclass
-class Receiver:
-    """A tiny HTTP server on loopback: records every POST; ``statuses[path]`` is a list of codes
-    answered in turn (the last one repeats), default 200."""
-
-    port: int = 0
-    received: list[Received] = field(default_factory=list)
-    statuses: dict[str, list[int]] = field(default_factory=dict)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def url(self, path: str) -> str:
-        return f"http://127.0.0.1:{self.port}{path}"
-
-    def on(self, path: str) -> list[Received]:
-        with self.lock:
-            return [r for r in self.received if r.path == path]
-
-    def status_for(self, path: str) -> int:
-        with self.lock:
-            codes = self.statuses.get(path, [200])
-            return codes.pop(0) if len(codes) > 1 else codes[0]
-
-
 @pytest.fixture
-def receiver() -> Iterator[Receiver]:
-    state = Receiver()
-
-    class Handler(BaseHTTPRequestHandler):
-        def do_POST(self) -> None:  # noqa: N802 (http.server's name)
-            body = self.rfile.read(int(self.headers.get("Content-Length", "0")))
-            with state.lock:
-                state.received.append(Received(self.path, {k.lower(): v for k, v in self.headers.items()}, body))
-            code = state.status_for(self.path)
-            self.send_response(code)
-            payload = b"ok" if code < 300 else b"receiver says no"
-            self.send_header("Content-Length", str(len(payload)))
-            self.end_headers()
-            self.wfile.write(payload)
-
-        def log_message(self, format: str, *args: Any) -> None:
-            pass
-
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    state.port = server.server_address[1]
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield state
-    finally:
-        server.shutdown()
-        server.server_close()
+def receiver() -> Iterator[Recorder]:
+    """A webhook receiver on loopback (``statuses[path]``: the codes it answers in turn)."""
+    with recording_server(error_body=b"receiver says no") as recorder:
+        yield recorder
 
 
 def wait_for(predicate: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
@@ -289,7 +232,7 @@ def test_roles_and_facility_isolation(hooks: Hooks) -> None:
 # ----------------------------------------------------------------------------- delivery
 
 
-def test_deliveries_are_signed_filtered_ordered_and_only_new(hooks: Hooks, receiver: Receiver) -> None:
+def test_deliveries_are_signed_filtered_ordered_and_only_new(hooks: Hooks, receiver: Recorder) -> None:
     before = hooks.insert_alert("panic")  # exists before the subscription: never delivered
     with hooks.client("admin_a") as client:
         sub = create(client, receiver.url("/filtered"), types=["panic", "geofence_enter"])
@@ -328,7 +271,7 @@ def test_deliveries_are_signed_filtered_ordered_and_only_new(hooks: Hooks, recei
             assert client.delete(f"{SUBS}/{s['id']}").status_code == 204
 
 
-def test_retry_after_500_then_success_without_duplicates(hooks: Hooks, receiver: Receiver) -> None:
+def test_retry_after_500_then_success_without_duplicates(hooks: Hooks, receiver: Recorder) -> None:
     receiver.statuses["/flaky"] = [500, 503, 200]
     with hooks.client("admin_a") as client:
         sub = create(client, receiver.url("/flaky"), types=["panic"])
@@ -348,7 +291,7 @@ def test_retry_after_500_then_success_without_duplicates(hooks: Hooks, receiver:
         assert client.delete(f"{SUBS}/{sub['id']}").status_code == 204
 
 
-def test_a_failing_subscription_does_not_block_another(hooks: Hooks, receiver: Receiver) -> None:
+def test_a_failing_subscription_does_not_block_another(hooks: Hooks, receiver: Recorder) -> None:
     receiver.statuses["/down"] = [500]
     with hooks.client("admin_a") as client:
         down = create(client, receiver.url("/down"))
@@ -372,7 +315,7 @@ def test_a_failing_subscription_does_not_block_another(hooks: Hooks, receiver: R
             assert client.delete(f"{SUBS}/{s['id']}").status_code == 204
 
 
-def test_ssrf_private_urls_refused_without_allow_list(hooks: Hooks, receiver: Receiver) -> None:
+def test_ssrf_private_urls_refused_without_allow_list(hooks: Hooks, receiver: Recorder) -> None:
     strict = create_app(make_settings(hooks.database_url, BADGETRACK_WEBHOOK_POLL_INTERVAL_S=0))
     with live_server(strict) as base_url:
         with httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as client:
@@ -413,7 +356,7 @@ def test_ssrf_private_urls_refused_without_allow_list(hooks: Hooks, receiver: Re
         restarted.start()
 
 
-def test_two_workers_deliver_each_alert_once(hooks: Hooks, receiver: Receiver) -> None:
+def test_two_workers_deliver_each_alert_once(hooks: Hooks, receiver: Recorder) -> None:
     """Two serve processes on one database: leases keep a subscription with one worker at a time."""
     second = WebhookWorker(hooks.app.state.session_factory, hooks.app.state.settings, poll_interval_s=0.01)
     second.start()
@@ -481,7 +424,7 @@ def test_horizon_waits_for_a_gap_then_passes_it(hooks: Hooks) -> None:
 
 
 def test_a_panic_raised_by_the_ingest_reaches_the_webhook_as_get_alerts_lists_it(
-    hooks: Hooks, receiver: Receiver
+    hooks: Hooks, receiver: Recorder
 ) -> None:
     """The whole path: uplink with the panic flag -> pipeline -> alert engine (alerts row in the
     ingest transaction) -> worker -> receiver; the body equals the ``GET /alerts`` item."""
