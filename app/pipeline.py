@@ -130,6 +130,18 @@ class LockedBadge:
     low_battery_alerted: bool
     offline_timeout_s: int | None
     geofence_version: int | None
+    # The rest of the badge's stored newest point (with position_time: what the live stream last
+    # showed; a replay publishes its recomputed newest point only when it differs).
+    position_lat: float | None
+    position_lon: float | None
+    position_accuracy_m: float | None
+    position_heading_deg: float | None
+
+    @property
+    def stored_position(self) -> tuple[Any, ...]:
+        """The stored newest point, in ``_POSITION_COLUMNS`` order."""
+        return (self.position_time, self.position_lat, self.position_lon, self.position_accuracy_m,
+                self.position_heading_deg)
 
     @property
     def frame(self) -> LocalFrame | None:
@@ -145,7 +157,8 @@ _LOCK_BADGE = (
     select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
-           Facility.geofence_version)
+           Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
+           Badge.position_heading_deg)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -392,10 +405,9 @@ class Pipeline:
         steps.append((uplink_id, uplink))
         order = {item.id: item.key for item in [*following, archived]}
         steps.sort(key=lambda step: order[step[0]])
-        shown = _stored_position(session, badge.id)
         results = runner.run(state, steps)
         changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
-        newest = _changed_newest(shown, newest_point(results))
+        newest = _changed_newest(badge.stored_position, newest_point(results))
         own = next(result for result in results if result.uplink_id == uplink_id)
         log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
                                                 "newest_changed": newest is not None})
@@ -405,13 +417,6 @@ class Pipeline:
 
 _POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
                      Badge.position_heading_deg)
-
-
-def _stored_position(session: Session, badge_id: int) -> tuple[Any, ...]:
-    """The badge row's position columns before this uplink's update (what the live stream last
-    showed as the badge's newest point). Read only on the replay path, under the badge lock, so
-    the in-order hot path keeps its single lock query."""
-    return tuple(session.execute(select(*_POSITION_COLUMNS).where(Badge.id == badge_id)).one())
 
 
 def _changed_newest(before: tuple[Any, ...], newest: LivePoints | None) -> LivePoints | None:
