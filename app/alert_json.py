@@ -14,17 +14,13 @@ from sqlalchemy import Select, select
 
 from app.alerts.records import ALERT_TYPES, AlertOut
 from app.db.models import Alert, Badge
-from app.routes.timeutil import as_utc
 
 __all__ = ["ALERT_TYPES", "alert_json", "alerts_with_badge"]
 
 
 def alert_json(alert: Alert, dev_eui: str) -> dict[str, Any]:
     """The alert as its JSON object; ``dev_eui`` is its badge's (``alerts_with_badge`` joins it)."""
-    return AlertOut(
-        id=alert.id, type=alert.type, badge=dev_eui, facility_id=alert.facility_id, geofence=alert.geofence_id,
-        time=as_utc(alert.time), created_at=as_utc(alert.created_at), details=alert.details,
-    ).model_dump(mode="json")
+    return AlertOut.of_row(alert, dev_eui).model_dump(mode="json")
 
 
 def alerts_with_badge() -> Select[tuple[Alert, str]]:

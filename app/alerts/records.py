@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import Connection, Table, insert
 
 from app.db.models import Alert
+from app.routes.timeutil import as_utc
 
 GEOFENCE_ENTER = "geofence_enter"
 GEOFENCE_EXIT = "geofence_exit"
@@ -29,6 +30,7 @@ ALERT_TYPES = (GEOFENCE_ENTER, GEOFENCE_EXIT, PANIC, LOW_BATTERY, OFFLINE, BACK_
 # Protocol command 0x04 codes (shared/protocol/badge-uplink-v1.md).
 WEARER_ENTERED_RESTRICTED = 1
 WEARER_LEFT_PERMITTED = 2
+WEARER_PANIC_ACKNOWLEDGED = 4
 
 _ALERTS = cast(Table, Alert.__table__)
 
@@ -49,6 +51,17 @@ class AlertOut(BaseModel):
         description="per type: geofence name/kind, alarm flag and the crossing point; panic's latest position; "
                     "battery percentage; last uplink time",
     )
+    acknowledged_at: datetime | None = Field(
+        default=None, description="when someone took charge of it (POST /alerts/{id}/ack); null until then")
+    acknowledged_by: int | None = Field(default=None, description="the API key id that acknowledged it")
+
+    @classmethod
+    def of_row(cls, alert: Alert, dev_eui: str) -> AlertOut:
+        """From a stored row and its badge's DevEUI (the list, the acknowledgement, webhooks)."""
+        return cls(id=alert.id, type=alert.type, badge=dev_eui, facility_id=alert.facility_id,
+                   geofence=alert.geofence_id, time=as_utc(alert.time), created_at=as_utc(alert.created_at),
+                   details=alert.details, acknowledged_at=as_utc(alert.acknowledged_at),
+                   acknowledged_by=alert.acknowledged_key_id)
 
 
 @dataclass(frozen=True, slots=True)

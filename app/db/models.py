@@ -314,6 +314,9 @@ class Alert(Base):
     time: Mapped[datetime]
     created_at: Mapped[datetime]
     details: Mapped[dict[str, Any] | None]
+    # Who took charge of it (a person in the control room), and when; NULL while nobody has.
+    acknowledged_at: Mapped[datetime | None]
+    acknowledged_key_id: Mapped[int | None] = mapped_column(Integer)
 
 
 class Subscription(Base):

@@ -71,6 +71,8 @@ def upgrade() -> None:
         _ts("time", False),
         _ts("created_at", False),
         sa.Column("details", sa.JSON(), nullable=True),
+        _ts("acknowledged_at", True),
+        sa.Column("acknowledged_key_id", sa.Integer(), nullable=True),
         sa.ForeignKeyConstraint(["facility_id"], ["facilities.id"], ondelete="CASCADE"),
         sa.ForeignKeyConstraint(["badge_id"], ["badges.id"], ondelete="CASCADE"),
         sa.ForeignKeyConstraint(["geofence_id"], ["geofences.id"], ondelete="SET NULL"),

@@ -21,6 +21,7 @@ import pytest
 from app.demo import ttn_uplink_body
 from app.main import create_app
 from fusion.geodesy import LocalFrame
+from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
 from tests.api.conftest import ORIGIN_A, make_settings
@@ -149,3 +150,63 @@ def test_the_serve_offline_checker_raises_once_and_rearms(deployment: LiveDeploy
         assert len(back) == 1
         time.sleep(1.0)
         assert len(offline()) == 1
+
+
+def test_a_panic_acknowledged_tells_the_wearer_once(deployment: LiveDeployment) -> None:
+    """A panic raised by the real ingest is acknowledged by an admin: recorded once (a second
+    acknowledgement is 409, a manager's 403, another facility's 404), listed as acknowledged,
+    and the wearer's badge gets command 0x04 code 4 at its (stand-in) TTS push endpoint; a badge
+    without a downlink route is acknowledged too, with the reason the wearer was not told."""
+    dev, unreachable = _eui("c3"), _eui("c4")
+    t0 = int(time.time()) - 60
+    panic = encode_uplink(Uplink(t0=t0, segments=(Segment(0, 10.0, 0.0, 0.0),), panic=True))
+    tokens = deployment.tokens
+
+    def client(who: str, **headers: str) -> httpx.Client:
+        return httpx.Client(base_url=deployment.base_url, timeout=30,
+                            headers={"Authorization": f"Bearer {tokens[who]}", **headers})
+
+    def panic_alert(admin: httpx.Client, badge: str, **params: Any) -> list[dict[str, Any]]:
+        response = admin.get("/api/v1/alerts", params={"badge": badge, "type": "panic", **params})
+        assert response.status_code == 200, response.text
+        return list(response.json()["items"])
+
+    with tts_push_endpoint() as receiver:
+        with client("ingest_a", **{"X-Downlink-Push": push_url(receiver, dev), "X-Downlink-Apikey": "tts-key"}) as ingest:
+            body = ttn_uplink_body(dev_eui=dev, f_cnt=1, payload=panic, application_id="app-a",
+                                   received_at=datetime.fromtimestamp(t0 + 11, UTC))
+            assert ingest.post(TTN, json=body).status_code < 300
+        with client("ingest_a") as ingest:
+            body = ttn_uplink_body(dev_eui=unreachable, f_cnt=1, payload=panic, application_id="app-a",
+                                   received_at=datetime.fromtimestamp(t0 + 11, UTC))
+            assert ingest.post(TTN, json=body).status_code < 300
+        with client("admin_a") as admin, client("manager_a") as manager, client("manager_b") as other:
+            (alert,) = panic_alert(admin, dev, acknowledged="false")
+            assert alert["acknowledged_at"] is None and alert["acknowledged_by"] is None
+            ack = f"/api/v1/alerts/{alert['id']}/ack"
+            assert manager.post(ack).status_code == 403
+            assert other.post(ack).status_code in (403, 404)  # a manager of B: not even told it exists
+            first = admin.post(ack)
+            assert first.status_code == 200, first.text
+            taken = first.json()
+            assert taken["id"] == alert["id"] and taken["wearer_notified"] is True and taken["wearer_error"] is None
+            assert taken["acknowledged_at"] is not None and isinstance(taken["acknowledged_by"], int)
+            second = admin.post(ack)
+            assert second.status_code == 409 and "already acknowledged" in second.json()["detail"]
+            assert panic_alert(admin, dev, acknowledged="false") == []
+            (listed,) = panic_alert(admin, dev, acknowledged="true")
+            assert listed["acknowledged_at"] == taken["acknowledged_at"]
+
+            (lost,) = panic_alert(admin, unreachable)
+            silent = admin.post(f"/api/v1/alerts/{lost['id']}/ack").json()
+            assert silent["wearer_notified"] is False and silent["wearer_error"]
+            assert admin.post("/api/v1/alerts/999999999/ack").status_code == 404
+            assert admin.post("/api/v1/alerts/0/ack").status_code == 422
+
+        deadline = time.monotonic() + 10
+        while not receiver.requests and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)  # the second acknowledgement sent nothing
+        assert len(receiver.requests) == 1, receiver.requests
+        downlink = receiver.requests[0].json()["downlinks"][0]
+        assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x04"

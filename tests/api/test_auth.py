@@ -37,6 +37,7 @@ PINNED_POLICY: dict[tuple[str, str], set[str]] = {
     ("put", "/api/v1/geofences/{geofence_id}"): {"operator", "admin"},
     ("delete", "/api/v1/geofences/{geofence_id}"): {"operator", "admin"},
     ("get", "/api/v1/alerts"): {"operator", "admin", "manager"},
+    ("post", "/api/v1/alerts/{alert_id}/ack"): {"operator", "admin"},
     ("get", "/api/v1/subscriptions"): {"operator", "admin"},
     ("post", "/api/v1/subscriptions"): {"operator", "admin"},
     ("get", "/api/v1/subscriptions/{subscription_id}"): {"operator", "admin"},

@@ -42,8 +42,18 @@ def _subscription_of(api: Deployment, letter: str) -> int:
     return _SUBSCRIPTIONS[key]
 
 
+def _alert_of(api: Deployment, letter: str) -> int:
+    """An alert of facility ``letter`` (the seeded walks cross each facility's restricted zone)."""
+    facility = api.facility_a if letter == "a" else api.facility_b
+    with api.client("operator") as client:
+        items = client.get("/api/v1/alerts", params={"facility": facility, "limit": 1}).json()["items"]
+    assert items, f"facility {letter} has no alert"
+    return int(items[0]["id"])
+
+
 def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
     return {
+        "alert_id": str(_alert_of(api, letter)),
         "subscription_id": str(_subscription_of(api, letter)),
         "dev_eui": api.badges[letter][0].upper(),  # case-insensitive lookup must not bypass scoping
         "facility_id": str(api.facility_a if letter == "a" else api.facility_b),

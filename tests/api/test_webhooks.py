@@ -255,7 +255,9 @@ def test_deliveries_are_signed_filtered_ordered_and_only_new(hooks: Hooks, recei
         assert first.headers["x-badgetrack-subscription-id"] == str(sub["id"])
         assert abs(int(first.headers["x-badgetrack-timestamp"]) - time.time()) < 60
         body = first.json()
-        assert set(body) == {"id", "type", "badge", "facility_id", "geofence", "time", "created_at", "details"}
+        assert set(body) == {"id", "type", "badge", "facility_id", "geofence", "time", "created_at", "details",
+                             "acknowledged_at", "acknowledged_by"}
+        assert body["acknowledged_at"] is None and body["acknowledged_by"] is None  # delivered as raised
         assert (body["type"], body["badge"], body["geofence"], body["details"]) == (
             "panic", "a0000000000000f1", None, {"n": 0})
         assert body["facility_id"] == hooks.facility_a
