@@ -20,6 +20,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from sqlalchemy import Delete, Engine, and_, delete, select, tuple_, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -65,14 +66,17 @@ def _batched(
 def _purge_facility(
     session_factory: sessionmaker[Session], facility_id: int, cutoff: datetime, batch_rows: int, report: PurgeReport
 ) -> None:
-    def uplinks_batch(limit: int) -> Delete:
-        ids = (
-            select(Uplink.id)
-            .where(Uplink.facility_id == facility_id, Uplink.received_at < cutoff)
-            .limit(limit)
-            .scalar_subquery()
-        )
-        return delete(Uplink).where(Uplink.id.in_(ids)).execution_options(synchronize_session=False)
+    def by_id(model: Any, time_column: Any) -> Callable[[int], Delete]:
+        """Batches of a facility's rows of ``model`` (an ``id`` key) whose time is before the cutoff."""
+
+        def batch(limit: int) -> Delete:
+            ids = (
+                select(model.id).where(model.facility_id == facility_id, time_column < cutoff)
+                .limit(limit).scalar_subquery()
+            )
+            return delete(model).where(model.id.in_(ids)).execution_options(synchronize_session=False)
+
+        return batch
 
     badge_ids = select(Badge.id).where(Badge.facility_id == facility_id).scalar_subquery()
 
@@ -89,30 +93,12 @@ def _purge_facility(
             .execution_options(synchronize_session=False)
         )
 
-    def events_batch(limit: int) -> Delete:
-        ids = (
-            select(NetworkEventRecord.id)
-            .where(NetworkEventRecord.facility_id == facility_id, NetworkEventRecord.received_at < cutoff)
-            .limit(limit)
-            .scalar_subquery()
-        )
-        return delete(NetworkEventRecord).where(NetworkEventRecord.id.in_(ids)).execution_options(
-            synchronize_session=False
-        )
-
-    def alerts_batch(limit: int) -> Delete:
-        ids = (
-            select(Alert.id)
-            .where(Alert.facility_id == facility_id, Alert.created_at < cutoff)
-            .limit(limit)
-            .scalar_subquery()
-        )
-        return delete(Alert).where(Alert.id.in_(ids)).execution_options(synchronize_session=False)
-
-    report.alerts += _batched(session_factory, alerts_batch, batch_rows)
-    report.uplinks += _batched(session_factory, uplinks_batch, batch_rows)
+    report.alerts += _batched(session_factory, by_id(Alert, Alert.created_at), batch_rows)
+    report.uplinks += _batched(session_factory, by_id(Uplink, Uplink.received_at), batch_rows)
     report.track_chunks += _batched(session_factory, chunks_batch, batch_rows)
-    report.network_events += _batched(session_factory, events_batch, batch_rows)
+    report.network_events += _batched(
+        session_factory, by_id(NetworkEventRecord, NetworkEventRecord.received_at), batch_rows
+    )
     with session_factory() as session:
         result = session.execute(
             update(Badge)
