@@ -63,7 +63,7 @@ from app.alerts.records import (
     insert_alert,
 )
 from app.chunks import TrackArrays, to_datetime
-from app.db.models import Badge, BadgeGeofenceState
+from app.db.models import BadgeGeofenceState
 from app.settings import Settings
 from fusion.uplink import Uplink
 
@@ -98,6 +98,12 @@ class AlertBadge(Protocol):
     def last_uplink_at(self) -> datetime | None: ...
     @property
     def position_time(self) -> datetime | None: ...
+    @property
+    def position_lat(self) -> float | None: ...
+    @property
+    def position_lon(self) -> float | None: ...
+    @property
+    def position_accuracy_m(self) -> float | None: ...
     @property
     def offline_alerted(self) -> bool: ...
     @property
@@ -202,7 +208,7 @@ class AlertEngine:
             self._geofences(connection, badge, new, alert)
 
         if uplink.panic:
-            alert(PANIC, to_datetime(float(uplink.t0)), details=self._latest_position(connection, badge, new, changes))
+            alert(PANIC, to_datetime(float(uplink.t0)), details=_latest_position(badge, new, changes))
 
         status = uplink.status
         if in_order and status is not None and status.battery_pct is not None:
@@ -216,24 +222,6 @@ class AlertEngine:
                 changes["low_battery_alerted"] = False
         return raised
 
-    def _latest_position(self, connection: Connection, badge: AlertBadge, new: TrackArrays,
-                         changes: dict[str, Any]) -> dict[str, Any]:
-        """The badge's newest position after this uplink: its newest new point, else the row's."""
-        if len(new):
-            index = int(np.argmax(new.time_s))
-            return {"time": to_datetime(float(new.time_s[index])).isoformat(), **_point(new, index)}
-        if "position_time" in changes:
-            time, lat, lon, accuracy = (changes[name] for name in (
-                "position_time", "position_lat", "position_lon", "position_accuracy_m"))
-        else:
-            time, lat, lon, accuracy = connection.execute(
-                select(Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m)
-                .where(Badge.id == badge.id)
-            ).one()
-        if time is None:
-            return {"time": None, "lat": None, "lon": None, "accuracy_m": None}
-        return {"time": time.isoformat(), "lat": lat, "lon": lon,
-                "accuracy_m": round(accuracy, 2) if accuracy is not None else None}
 
     def _geofences(self, connection: Connection, badge: AlertBadge, points: TrackArrays, alert: Any) -> None:
         fence_set = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
@@ -273,3 +261,20 @@ class AlertEngine:
                             "since": to_datetime(float(points.time_s[last.index]))})
         if updates:
             connection.execute(_UPSERT_STATE[connection.dialect.name], updates)
+
+
+def _latest_position(badge: AlertBadge, new: TrackArrays, changes: dict[str, Any]) -> dict[str, Any]:
+    """The badge's newest position after this uplink: its newest new point, else the row's."""
+    if len(new):
+        index = int(np.argmax(new.time_s))
+        return {"time": to_datetime(float(new.time_s[index])).isoformat(), **_point(new, index)}
+    if "position_time" in changes:
+        time, lat, lon, accuracy = (changes[name] for name in (
+            "position_time", "position_lat", "position_lon", "position_accuracy_m"))
+    else:  # read with the badge lock
+        time, lat, lon, accuracy = (badge.position_time, badge.position_lat, badge.position_lon,
+                                    badge.position_accuracy_m)
+    if time is None:
+        return {"time": None, "lat": None, "lon": None, "accuracy_m": None}
+    return {"time": time.isoformat(), "lat": lat, "lon": lon,
+            "accuracy_m": round(accuracy, 2) if accuracy is not None else None}
