@@ -5,10 +5,12 @@ Runs in the pipeline's transaction, under the badge's row lock, after fusion: th
 with the uplink or not at all. A retried delivery is a duplicate (the pipeline stops before this
 engine), so nothing is raised twice; a rolled-back transaction raises nothing.
 
-**Geofences.** Only the badge's *new* points are evaluated: those later (badge time) than the
+**Geofences.** The badge's *new* points are evaluated: those later (badge time) than the
 badge's newest point before this uplink. An in-order uplink's points all are; a late uplink
-replayed into the past recomputes history but adds no newer point, so a replay never re-raises
-(or invents) past transitions. Per fence the badge is ``inside`` or not (``badge_geofence_state``,
+replayed into the past recomputes history but adds no newer point. The history it recomputes
+is checked for complete excursions nobody was told of (its uplinks were lost when the badge was
+in the zone): raised ``late`` (``AlertEngine._late_geofences``), never a crossing already
+alerted. Per fence the badge is ``inside`` or not (``badge_geofence_state``,
 unknown before its first evaluated point), and a transition is decided point by point with a
 safety-biased hysteresis on the point's signed depth ``d`` (metres, > 0 inside; see
 ``app.alerts.geometry``) and margin ``h`` = its 95 % accuracy radius clipped to
@@ -50,7 +52,7 @@ import numpy as np
 from sqlalchemy import Connection, Table, bindparam, select
 from sqlalchemy.dialects import postgresql, sqlite
 
-from app.alerts.fences import RESTRICTED, FenceCache
+from app.alerts.fences import RESTRICTED, Fence, FenceCache
 from app.alerts.records import (
     BACK_ONLINE,
     GEOFENCE_ENTER,
@@ -63,13 +65,15 @@ from app.alerts.records import (
     insert_alert,
 )
 from app.chunks import TrackArrays, to_datetime
-from app.db.models import BadgeGeofenceState
+from app.db.models import Alert, BadgeGeofenceState
+from app.routes.timeutil import as_utc
 from app.settings import Settings
 from fusion.uplink import Uplink
 
 log = logging.getLogger(__name__)
 
 _STATE = cast(Table, BadgeGeofenceState.__table__)
+_ALERTS = cast(Table, Alert.__table__)
 
 
 def _upsert_state(module: Any) -> Any:
@@ -81,7 +85,14 @@ def _upsert_state(module: Any) -> Any:
 
 
 # Built once (the ingest's hot path executes them with parameters, like app.pipeline's).
-_STATES_OF_BADGE = select(_STATE.c.geofence_id, _STATE.c.inside).where(_STATE.c.badge_id == bindparam("badge_id"))
+_STATES_OF_BADGE = select(_STATE.c.geofence_id, _STATE.c.inside, _STATE.c.since).where(
+    _STATE.c.badge_id == bindparam("badge_id"))
+# A late uplink's chain of geofence alerts from its t0 on (badge time order: late alerts are raised
+# out of id order). Late uplinks are rare; the badge's alerts are few (retention).
+_GEOFENCE_ALERTS_SINCE = select(_ALERTS.c.geofence_id, _ALERTS.c.type, _ALERTS.c.time).where(
+    _ALERTS.c.badge_id == bindparam("badge_id"), _ALERTS.c.type.in_((GEOFENCE_ENTER, GEOFENCE_EXIT)),
+    _ALERTS.c.geofence_id.is_not(None), _ALERTS.c.time >= bindparam("since"),
+).order_by(_ALERTS.c.time, _ALERTS.c.id)
 _UPSERT_STATE = {"postgresql": _upsert_state(postgresql), "sqlite": _upsert_state(sqlite)}
 
 
@@ -206,6 +217,9 @@ class AlertEngine:
         new = points if len(points) == 0 or points.time_s[0] > cut_s else points.take(points.time_s > cut_s)
         if len(new):
             self._geofences(connection, badge, new, alert)
+        if not in_order and len(points) and points.time_s[0] <= cut_s:  # a replay into the past
+            self._late_geofences(connection, badge, points.take(points.time_s >= float(uplink.t0)),
+                                 float(uplink.t0), alert)
 
         if uplink.panic:
             alert(PANIC, to_datetime(float(uplink.t0)), details=_latest_position(badge, new, changes))
@@ -227,10 +241,8 @@ class AlertEngine:
         fence_set = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
         if not fence_set.fences:
             return
-        states = dict(connection.execute(_STATES_OF_BADGE, {"badge_id": badge.id}).all())
-        accuracy = np.asarray(points.accuracy_m, dtype=np.float64)
-        low, high = self._settings.geofence_margin_min_m, self._settings.geofence_margin_max_m
-        margin = np.clip(np.where(np.isfinite(accuracy), accuracy, high), low, max(low, high))
+        states = {row.geofence_id: row.inside for row in connection.execute(_STATES_OF_BADGE, {"badge_id": badge.id})}
+        margin = self._margin_m(points)
         updates = []
         near = fence_set.any_in_bounds(points.lat_deg, points.lon_deg)
         for fence, is_near in zip(fence_set.fences, near.tolist()):
@@ -244,23 +256,77 @@ class AlertEngine:
             if not found:
                 continue
             for change in found:
-                alarm = is_alarm(fence.kind, change.inside)
-                if change.initial and not alarm:
+                if change.initial and not is_alarm(fence.kind, change.inside):
                     continue
-                code = None
-                if alarm:
-                    code = WEARER_ENTERED_RESTRICTED if fence.kind == RESTRICTED else WEARER_LEFT_PERMITTED
-                details = {"geofence_name": fence.name, "kind": fence.kind, "alarm": alarm,
-                           "initial": change.initial, "depth_m": round(float(depth[change.index]), 2),
-                           **_point(points, change.index)}
-                alert(GEOFENCE_ENTER if change.inside else GEOFENCE_EXIT,
-                      to_datetime(float(points.time_s[change.index])), geofence_id=fence.id,
-                      details=details, downlink_code=code)
+                _raise(alert, fence, change, depth, points, late=False)
             last = found[-1]
             updates.append({"badge_id": badge.id, "geofence_id": fence.id, "inside": last.inside,
                             "since": to_datetime(float(points.time_s[last.index]))})
         if updates:
             connection.execute(_UPSERT_STATE[connection.dialect.name], updates)
+
+    def _late_geofences(
+        self, connection: Connection, badge: AlertBadge, replayed: TrackArrays, t0_s: float, alert: Any
+    ) -> None:
+        """Excursions that only a late uplink reveals (its uplinks were lost, then delivered).
+
+        A replay recomputes the track from the late uplink's t0 (``replayed``: its points from
+        there). Per fence, the badge's state at t0 follows from the chain of its geofence alerts
+        (they alternate): the opposite of the first one after t0, else the stored state if it
+        was established before t0 (else unknown: skipped). From a non-alarming state, the
+        transitions along the recomputed points up to that next alert (or the newest point) are
+        ones nobody was told of, but only a *complete* excursion, back to the state at t0, is
+        new: an alarm still open there is that next alert's own crossing, re-timed by the replay,
+        or (no next alert) the badge's current state, which its next in-order uplink evaluates
+        from the stored state and raises in the usual way, telling the wearer. So a late
+        excursion is raised entry and exit, ``details.late``, with no downlink (it is over) and
+        the stored state unchanged.
+        """
+        fence_set = self.fences.fences(connection, badge.facility_id, badge.geofence_version or 0)
+        if not fence_set.fences:
+            return
+        states = {row.geofence_id: row for row in connection.execute(_STATES_OF_BADGE, {"badge_id": badge.id})}
+        next_alert: dict[int, tuple[bool, float]] = {}  # fence -> (it was an entry, its time)
+        chain = connection.execute(_GEOFENCE_ALERTS_SINCE, {"badge_id": badge.id, "since": to_datetime(t0_s)})
+        for fence_id, type_, time in chain:
+            next_alert.setdefault(fence_id, (type_ == GEOFENCE_ENTER, as_utc(time).timestamp()))
+        near = fence_set.any_in_bounds(replayed.lat_deg, replayed.lon_deg)
+        for fence, is_near in zip(fence_set.fences, near.tolist()):
+            if fence.id in next_alert:
+                entered, until_s = next_alert[fence.id]
+                inside, points = not entered, replayed.take(replayed.time_s < until_s)
+            elif (state := states.get(fence.id)) is not None and as_utc(state.since).timestamp() <= t0_s:
+                inside, points = state.inside, replayed
+            else:
+                continue
+            if is_alarm(fence.kind, inside) or len(points) == 0:
+                continue
+            if not is_near and fence.kind == RESTRICTED:  # no point of ``replayed`` can enter it
+                continue
+            depth = fence.polygon.depth_m(points.lat_deg, points.lon_deg)
+            found = transitions(fence.kind, inside, depth, self._margin_m(points))
+            if found and found[-1].inside == inside:
+                for change in found:
+                    _raise(alert, fence, change, depth, points, late=True)
+
+    def _margin_m(self, points: TrackArrays) -> np.ndarray:
+        """Each point's hysteresis margin: its 95 % radius clipped to the configured range."""
+        accuracy = np.asarray(points.accuracy_m, dtype=np.float64)
+        low, high = self._settings.geofence_margin_min_m, self._settings.geofence_margin_max_m
+        return np.clip(np.where(np.isfinite(accuracy), accuracy, high), low, max(low, high))
+
+
+def _raise(alert: Any, fence: Fence, change: Transition, depth: np.ndarray, points: TrackArrays, *,
+           late: bool) -> None:
+    """One transition's alert; an alarming one, unless late, also alerts the wearer (command 0x04)."""
+    alarm = is_alarm(fence.kind, change.inside)
+    code = None
+    if alarm and not late:
+        code = WEARER_ENTERED_RESTRICTED if fence.kind == RESTRICTED else WEARER_LEFT_PERMITTED
+    details = {"geofence_name": fence.name, "kind": fence.kind, "alarm": alarm, "initial": change.initial,
+               "late": late, "depth_m": round(float(depth[change.index]), 2), **_point(points, change.index)}
+    alert(GEOFENCE_ENTER if change.inside else GEOFENCE_EXIT, to_datetime(float(points.time_s[change.index])),
+          geofence_id=fence.id, details=details, downlink_code=code)
 
 
 def _latest_position(badge: AlertBadge, new: TrackArrays, changes: dict[str, Any]) -> dict[str, Any]:

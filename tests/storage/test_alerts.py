@@ -23,7 +23,7 @@ from app.tracks import read_track
 from fusion.uplink import Fix, Segment, Status, Uplink
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
-from tests.storage.helpers import FRAME, ORIGIN, START_S, messages, pipeline_for, uplink_message
+from tests.storage.helpers import FRAME, ORIGIN, START_S, later, messages, pipeline_for, uplink_message
 
 DEV = "00aa00aa00aa0001"
 
@@ -157,6 +157,76 @@ def test_duplicates_and_a_replayed_late_uplink_raise_nothing_more(database_url: 
             assert outcome.status == "duplicate" and outcome.alerts == ()
         assert [(a.id, a.type) for a in alerts(factory)] == before
         assert [t for _, t in before if t.startswith("geofence")] == ["geofence_enter", "geofence_exit"]
+
+
+def _held_over(items: list[Any], walk: Any, start_s: float, end_s: float) -> list[Any]:
+    """The messages whose uplinks overlap the badge-time interval [start_s, end_s]."""
+    return [m for m, u in zip(items, walk.uplinks) if u.t0 <= end_s and u.end_s >= start_s]
+
+
+def test_an_excursion_known_only_from_late_uplinks_is_reported_late(database_url: str) -> None:
+    """Every uplink of the wearer's time inside a restricted zone is lost, then delivered late (a
+    gateway's backhaul down): in order, the track jumps over the zone and nothing is raised; the
+    late uplinks reveal the excursion, which is reported once (entry and exit, ``details.late``,
+    badge times where the replayed track crossed; no downlink: it is over)."""
+    with pipeline_for(database_url) as (pipeline, factory, _):
+        first_uplink(pipeline)
+        fence = add_fence(factory, "restricted", box(FRAME, *RESTRICTED_BOX))
+        walk = crossing()
+        items = messages(walk, DEV)
+        enter_t = float(np.interp(60.0, walk.truth.north_m, walk.truth.time_s))
+        exit_t = float(np.interp(120.0, walk.truth.north_m, walk.truth.time_s))
+        held = _held_over(items, walk, enter_t - 5.0, exit_t + 5.0)
+        assert 2 <= len(held) < len(items) - 3
+        for message in items:
+            if message not in held:
+                assert pipeline.ingest(message).alerts == ()
+        assert alerts(factory, "geofence") == []  # the zone fell in the gap
+        raised = []
+        for message in held:
+            outcome = pipeline.ingest(later(message, 300.0))
+            assert outcome.status == "processed" and outcome.replayed
+            raised.extend(outcome.alerts)
+        stored = alerts(factory, "geofence")
+        assert [(a.type, a.geofence_id) for a in stored] == [("geofence_enter", fence), ("geofence_exit", fence)]
+        assert [r.alert.id for r in raised] == [a.id for a in stored]
+        assert all(r.downlink_code is None for r in raised)
+        enter, leave = stored
+        assert enter.details["late"] is True and leave.details["late"] is True
+        assert enter.details["alarm"] is True and leave.details["alarm"] is False
+        assert abs(enter.time.timestamp() - enter_t) < 15.0 and abs(leave.time.timestamp() - exit_t) < 25.0
+        with factory() as session:
+            state = session.get(BadgeGeofenceState, (raised[0].badge_id, fence))
+            assert state is not None and state.inside is False
+        for message in held:  # delivered once more: duplicates, nothing raised twice
+            assert pipeline.ingest(later(message, 400.0)).status == "duplicate"
+        assert len(alerts(factory, "geofence")) == 2
+
+
+@pytest.mark.parametrize("north_m", [60.0, 90.0], ids=["entry", "middle"])
+def test_a_late_uplink_of_an_excursion_already_reported_raises_nothing(database_url: str, north_m: float) -> None:
+    """One uplink of the excursion arrives late. Its entry (``north_m`` 60) was lost in order, so
+    the entry was raised at the first point after the gap; the replayed track now crosses earlier,
+    inside the late uplink: the same crossing, not a second one. Or it is the middle (90 m) of an
+    excursion raised in order."""
+    with pipeline_for(database_url) as (pipeline, factory, _):
+        first_uplink(pipeline)
+        add_fence(factory, "restricted", box(FRAME, *RESTRICTED_BOX))
+        walk = crossing()
+        items = messages(walk, DEV)
+        at_t = float(np.interp(north_m, walk.truth.north_m, walk.truth.time_s))
+        held = _held_over(items, walk, at_t, at_t)
+        assert len(held) == 1
+        for message in items:
+            if message not in held:
+                pipeline.ingest(message)
+        before = [(a.id, a.type, a.time) for a in alerts(factory, "geofence")]
+        assert [t for _, t, _ in before] == ["geofence_enter", "geofence_exit"]
+        if north_m == 60.0:  # raised after the gap, where the late uplink ends
+            assert before[0][2].timestamp() >= held[0].received_at.timestamp() - 3.5
+        late = pipeline.ingest(later(held[0], 300.0))
+        assert late.replayed and late.alerts == ()
+        assert [(a.id, a.type, a.time) for a in alerts(factory, "geofence")] == before
 
 
 def test_a_badge_first_seen_outside_the_permitted_area_is_reported(database_url: str) -> None:
