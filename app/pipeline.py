@@ -284,15 +284,22 @@ class Pipeline:
             facility_id = resolve_facility(session, message.application_id, self._settings,
                                            key_facility_id=key_facility_id).id
         self._check_key_scope(session, facility_id, key_facility_id)
+        raised: list[RaisedAlert] = []
         if badge is not None and message.battery_pct is not None:
             badge.battery_pct = message.battery_pct
+            changes: dict[str, Any] = {}
+            raised = self.alerts.on_battery(session.connection(), badge, message.battery_pct, message.received_at,
+                                            source="network", changes=changes)
+            for name, value in changes.items():
+                setattr(badge, name, value)
         record = NetworkEventRecord(
             network=message.network, event=message.event, dev_eui=message.dev_eui, facility_id=facility_id,
             received_at=message.received_at, raw=message.raw,
         )
         session.add(record)
         session.flush()
-        return IngestOutcome("event", None, message.dev_eui, facility_id, badge_id=badge.id if badge else None)
+        return IngestOutcome("event", None, message.dev_eui, facility_id, badge_id=badge.id if badge else None,
+                             alerts=tuple(raised))
 
     # ------------------------------------------------------------------ uplinks
 

@@ -96,8 +96,8 @@ _GEOFENCE_ALERTS_SINCE = select(_ALERTS.c.geofence_id, _ALERTS.c.type, _ALERTS.c
 _UPSERT_STATE = {"postgresql": _upsert_state(postgresql), "sqlite": _upsert_state(sqlite)}
 
 
-class AlertBadge(Protocol):
-    """What the engine reads of the locked badge row (``app.pipeline.LockedBadge``)."""
+class BatteryBadge(Protocol):
+    """What the low-battery rule reads of a badge (a locked row, or the ORM badge of an event)."""
 
     @property
     def id(self) -> int: ...
@@ -105,6 +105,13 @@ class AlertBadge(Protocol):
     def dev_eui(self) -> str: ...
     @property
     def facility_id(self) -> int: ...
+    @property
+    def low_battery_alerted(self) -> bool: ...
+
+
+class AlertBadge(BatteryBadge, Protocol):
+    """What the engine reads of the locked badge row (``app.pipeline.LockedBadge``)."""
+
     @property
     def last_uplink_at(self) -> datetime | None: ...
     @property
@@ -117,8 +124,6 @@ class AlertBadge(Protocol):
     def position_accuracy_m(self) -> float | None: ...
     @property
     def offline_alerted(self) -> bool: ...
-    @property
-    def low_battery_alerted(self) -> bool: ...
     @property
     def offline_timeout_s(self) -> int | None: ...
     @property
@@ -226,15 +231,27 @@ class AlertEngine:
 
         status = uplink.status
         if in_order and status is not None and status.battery_pct is not None:
-            battery = status.battery_pct
-            threshold = self._settings.low_battery_pct
-            if battery < threshold and not badge.low_battery_alerted:
-                changes["low_battery_alerted"] = True
-                alert(LOW_BATTERY, to_datetime(uplink.end_s), details={"battery_pct": battery,
-                                                                      "threshold_pct": threshold})
-            elif battery >= threshold + self._settings.low_battery_hysteresis_pct and badge.low_battery_alerted:
-                changes["low_battery_alerted"] = False
+            raised.extend(self.on_battery(connection, badge, status.battery_pct, to_datetime(uplink.end_s),
+                                          source="badge", changes=changes))
         return raised
+
+    def on_battery(
+        self, connection: Connection, badge: BatteryBadge, battery_pct: int, time: datetime, *, source: str,
+        changes: dict[str, Any],
+    ) -> list[RaisedAlert]:
+        """The low-battery rule for one battery report, whichever its source: the badge's own
+        status block (``"badge"``) or its network server's MAC-layer report (``"network"``,
+        ChirpStack's status event). One alert per discharge: raised below the threshold, re-armed
+        at threshold + hysteresis; the badge column goes into ``changes``."""
+        threshold = self._settings.low_battery_pct
+        if battery_pct < threshold and not badge.low_battery_alerted:
+            changes["low_battery_alerted"] = True
+            return [insert_alert(connection, facility_id=badge.facility_id, badge_id=badge.id, dev_eui=badge.dev_eui,
+                                 type_=LOW_BATTERY, time=time, created_at=datetime.now(UTC),
+                                 details={"battery_pct": battery_pct, "threshold_pct": threshold, "source": source})]
+        if battery_pct >= threshold + self._settings.low_battery_hysteresis_pct and badge.low_battery_alerted:
+            changes["low_battery_alerted"] = False
+        return []
 
 
     def _geofences(self, connection: Connection, badge: AlertBadge, points: TrackArrays, alert: Any) -> None:

@@ -210,3 +210,32 @@ def test_a_panic_acknowledged_tells_the_wearer_once(deployment: LiveDeployment) 
         assert len(receiver.requests) == 1, receiver.requests
         downlink = receiver.requests[0].json()["downlinks"][0]
         assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x04"
+
+
+def test_a_chirpstack_battery_report_raises_low_battery_on_the_socket(deployment: LiveDeployment) -> None:
+    """ChirpStack's ``status`` event (DevStatusAns) through the real HTTP integration route: the
+    badge's battery below the threshold reaches the facility's WebSocket client as an alert."""
+    dev = _eui("c4")
+    uplink = Uplink(t0=int(time.time() - 40), segments=(Segment(0, 30.0, 0.0, 0.0),))
+    headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}"}
+    body = ttn_uplink_body(dev_eui=dev, f_cnt=1, payload=encode_uplink(uplink), application_id="app-a",
+                           received_at=datetime.now(UTC))
+    status = {"time": datetime.now(UTC).isoformat().replace("+00:00", "Z"), "margin": 7,
+              "externalPowerSource": False, "batteryLevelUnavailable": False, "batteryLevel": 9.4,
+              "deviceInfo": {"devEui": dev, "applicationId": "app-a", "deviceName": "badge c4"}}
+
+    async def run() -> dict[str, Any]:
+        async with _connect(deployment.ws_url, deployment.tokens["manager_a"]) as own:
+            stream = Stream(own)
+            await stream.request({"subscribe": {"badges": [dev], "types": ["alert"]}}, "subscribed")
+            async with httpx.AsyncClient(base_url=deployment.base_url, headers=headers, timeout=30) as client:
+                assert (await client.post(TTN, json=body)).status_code == 200
+                response = await client.post("/api/v1/ingest/chirpstack", params={"event": "status"}, json=status)
+                assert response.status_code == 200 and response.json()["status"] == "event", response.text
+            return await stream.until(lambda m: m.get("alert_type") == "low_battery")
+
+    alert = asyncio.run(run())
+    assert alert["badge"] == dev and alert["details"] == {"battery_pct": 9, "threshold_pct": 20, "source": "network"}
+    with httpx.Client(base_url=deployment.base_url,
+                      headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
+        assert manager.get(f"/api/v1/badges/{dev}").json()["battery_pct"] == 9

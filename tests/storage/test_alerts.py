@@ -21,6 +21,7 @@ from app.db.models import Alert, Badge, BadgeGeofenceState, Facility, Geofence
 from app.retention import purge_expired
 from app.tracks import read_track
 from fusion.uplink import Fix, Segment, Status, Uplink
+from ingest.messages import NetworkEvent
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
 from tests.storage.helpers import FRAME, ORIGIN, START_S, later, messages, pipeline_for, uplink_message
@@ -286,6 +287,32 @@ def test_low_battery_alerts_once_and_rearms_above_the_hysteresis(database_url: s
         assert low[0].time == datetime.fromtimestamp(START_S + 30 + 30, UTC)  # end of that uplink
         with factory() as session:
             assert session.scalars(select(Badge.low_battery_alerted).where(Badge.dev_eui == DEV)).one() is True
+
+
+def test_a_network_servers_battery_report_raises_low_battery_like_the_badges_own(database_url: str) -> None:
+    """ChirpStack's ``status`` event (the MAC layer's DevStatusAns) reports the battery too: the
+    same rule, the same one alert per discharge, whichever source crosses first."""
+    def status(level: int, at_s: int) -> NetworkEvent:
+        return NetworkEvent(network="chirpstack", event="status", dev_eui=DEV, application_id="badges-app",
+                            received_at=datetime.fromtimestamp(at_s, UTC), raw={"batteryLevel": float(level)},
+                            battery_pct=level)
+
+    with pipeline_for(database_url) as (pipeline, factory, _):
+        _deliver(pipeline, [_uplink(START_S, battery=60)])
+        assert pipeline.ingest(status(40, START_S + 100)).alerts == ()
+        low = pipeline.ingest(status(15, START_S + 200))
+        assert [(r.alert.type, r.alert.details) for r in low.alerts] == [
+            ("low_battery", {"battery_pct": 15, "threshold_pct": 20, "source": "network"})]
+        assert low.alerts[0].alert.time == datetime.fromtimestamp(START_S + 200, UTC)
+        assert pipeline.ingest(status(14, START_S + 300)).alerts == ()
+        _deliver(pipeline, [_uplink(START_S + 400, battery=13)], first_f_cnt=1)  # already reported
+        assert len(alerts(factory, "low_battery")) == 1
+        assert pipeline.ingest(status(30, START_S + 500)).alerts == ()  # charged: re-armed
+        _deliver(pipeline, [_uplink(START_S + 600, battery=19)], first_f_cnt=2)
+        assert [a.details.get("source") for a in alerts(factory, "low_battery")] == ["network", "badge"]
+        unknown = NetworkEvent(network="chirpstack", event="status", dev_eui="ffffffffffffffff",
+                               application_id="badges-app", received_at=datetime.now(UTC), raw={}, battery_pct=0)
+        assert pipeline.ingest(unknown).alerts == ()  # no badge yet: recorded, nothing to alert
 
 
 def test_offline_is_raised_once_when_due_and_rearmed_by_the_next_uplink(database_url: str) -> None:
