@@ -227,6 +227,7 @@ def _banner(stream: TextIO, base_url: str, token: str, options: DemoOptions, ori
         "",
         f"badgetrack demo: {options.badges} simulated badges walking around "
         f"{origin[0]:.5f},{origin[1]:.5f} at {options.speed:g}x real time",
+        f"  Live map  {base_url}/dashboard/#token={token}   (open this)",
         f"  API       {api}",
         f"  API docs  {base_url}/docs",
         f"  token     {token}   (admin of the demo facility)",

@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.alerts.dispatch import AlertDispatcher
 from app.alerts.offline import OfflineChecker
+from app.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
 from app.facilities import ensure_default_facility
 from app.keys import ensure_bootstrap_key
@@ -227,4 +228,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)
+    mount_dashboard(app)
     return app

@@ -32,6 +32,10 @@ def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
         assert token_match, banner + run.stderr
         assert f"http://127.0.0.1:{port}/api/v1" in banner and f"http://127.0.0.1:{port}/docs" in banner
         assert "curl" in banner
+        live_map = re.search(r"Live map\s+(\S+)", banner)
+        assert live_map and live_map.group(1) == f"http://127.0.0.1:{port}/dashboard/#token={token_match.group(1)}"
+        page = httpx.get(live_map.group(1), timeout=10)  # the fragment stays in the browser
+        assert page.status_code == 200 and "dashboard.js" in page.text
         headers = {"Authorization": f"Bearer {token_match.group(1)}"}
         base = f"http://127.0.0.1:{port}/api/v1"
 

@@ -4,10 +4,8 @@ codec on random input, network-server conventions, and the generated codec YAML.
 from __future__ import annotations
 
 import json
-import os
 import random
 import re
-import shutil
 import struct
 import subprocess
 from pathlib import Path
@@ -26,6 +24,7 @@ from ingest.codec import (
     uplink_to_json,
 )
 from ingest.formatter import generate
+from tests.tools import require_tool
 
 from .vectors import vectors
 
@@ -34,12 +33,7 @@ RUNNER = Path(__file__).resolve().parent / "run_formatter.js"
 
 
 def _node() -> str:
-    node = shutil.which("node") or ("/usr/bin/node" if Path("/usr/bin/node").exists() else None)
-    if node is None:
-        if os.environ.get("CI"):
-            pytest.fail("node is required under CI to test the JavaScript payload formatter")
-        pytest.skip("node not installed: the JavaScript payload formatter cannot be run")
-    return node
+    return require_tool("node", "the JavaScript payload formatter")
 
 
 def run_js(requests: list[dict[str, Any]]) -> list[Any]:
