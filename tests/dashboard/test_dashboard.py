@@ -121,7 +121,7 @@ def _text(html: str) -> str:
 
 
 def test_the_page_shows_the_fleet_and_its_alerts_in_a_browser(served: Served) -> None:
-    html = _dump_dom(f"{served.base_url}/dashboard/#token={ADMIN_TOKEN}")
+    html = _dump_dom(f"{served.base_url}/dashboard/#token={ADMIN_TOKEN}&badge={DEV.upper()}")
     status = re.search(r'id="connection" class="([^"]+)"', html)
     assert status and status.group(1) == "status open", status  # the live stream is connected
     badges = re.search(r'<table id="badges">.*?</table>', html, re.DOTALL)
@@ -129,6 +129,7 @@ def test_the_page_shows_the_fleet_and_its_alerts_in_a_browser(served: Served) ->
     rows = re.findall(r"<tr[^>]*>.*?</tr>", badges.group(0).split("<tbody>")[1], re.DOTALL)
     # One badge: its display name (the TTS device id the demo body gives) and the DevEUI on hover.
     assert len(rows) == 1 and f"<td>badge-{DEV[-6:]}</td>" in rows[0] and f'title="{DEV}"' in rows[0], rows
+    assert 'class="selected' in rows[0], rows  # named in the link (#badge=, any case): selected
     assert re.search(r"\d+\.\d m", rows[0]), rows  # its 95 % radius
     alerts = _text(re.search(r'<ol id="alerts">(.*?)</ol>', html, re.DOTALL).group(1))  # type: ignore[union-attr]
     assert f"left {ZONE}" in alerts and f"entered {ZONE}" in alerts, alerts

@@ -2,7 +2,8 @@
 // a canvas draws it. The model and the geometry are in map.js.
 //
 // The API key comes from the URL fragment (`/dashboard/#token=...`, never sent to the server
-// nor logged) or a prompt, and is kept for the browser tab only (sessionStorage).
+// nor logged) or a prompt, and is kept for the browser tab only (sessionStorage). The fragment
+// may also name a badge to select: `#token=...&badge=<DevEUI>` or `#badge=<DevEUI>`.
 
 import { Fleet, age, fitView, polygonRings, project, scaleBar, toMetres, toPixel, zoomAt } from "./map.js";
 
@@ -24,9 +25,16 @@ function takeToken() {
   const fragment = new URLSearchParams(location.hash.slice(1));
   if (fragment.get("token")) {
     sessionStorage.setItem("badgetrack-token", fragment.get("token"));
-    history.replaceState(null, "", location.pathname + location.search);
+    fragment.delete("token");
+    const rest = fragment.toString();
+    history.replaceState(null, "", location.pathname + location.search + (rest ? `#${rest}` : ""));
   }
   return sessionStorage.getItem("badgetrack-token");
+}
+
+/** `#badge=<DevEUI>`: the badge to select once loaded (a link from an alert, say). */
+function linkedBadge() {
+  return new URLSearchParams(location.hash.slice(1)).get("badge");
 }
 
 class ApiError extends Error {
@@ -66,6 +74,8 @@ async function load() {
     fit();
     renderLists();
     connect();
+    const linked = linkedBadge();
+    if (linked) select(linked.toLowerCase());
   } catch (error) {
     if (error instanceof ApiError && (error.status === 401 || error.status === 403)) login(error.message);
     else throw error;
