@@ -198,13 +198,16 @@ _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
 _FLAG_HEADING_KNOWN = 2
 _FLAG_HAS_TIME = 4
+# Shared by every filter built without a config (frozen, so sharing is safe): building one
+# validates every field, a measurable share of an uplink's ingest when done per checkpoint.
+_DEFAULT_CONFIG = FilterConfig()
 
 
 class BadgeFilter:
     """One badge's EKF. Not thread-safe; one instance per badge, uplinks in badge-time order."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
-        self.config = config if config is not None else FilterConfig()
+        self.config = config if config is not None else _DEFAULT_CONFIG
         self._params = self.config.kernel_parameters()
         self._x = np.zeros((1, 5))
         self._p = np.zeros((1, 5, 5))
