@@ -330,10 +330,15 @@ async function select(devEui) {
   track = [];
   renderLists();
   scheduleDraw();
-  const start = new Date(Date.now() - TRACK_MINUTES * 60000).toISOString();
+  // The half hour up to the badge's newest position (not the wall clock: a badge silent for an
+  // hour still shows where it went last).
+  const badge = fleet.badges.get(devEui);
+  const endMs = badge && badge.position ? Date.parse(badge.position.time) + 1000 : Date.now();
+  const range = `start=${encodeURIComponent(new Date(endMs - TRACK_MINUTES * 60000).toISOString())}` +
+    `&end=${encodeURIComponent(new Date(endMs).toISOString())}`;
   const smooth = document.getElementById("smooth").checked;
   try {
-    const body = await api(`/badges/${devEui}/track?start=${encodeURIComponent(start)}&smooth=${smooth}`);
+    const body = await api(`/badges/${devEui}/track?${range}&smooth=${smooth}`);
     if (selected !== devEui) return;
     track = body.features.map((f) => project(ref, f.geometry.coordinates[1], f.geometry.coordinates[0]));
   } catch (error) {
