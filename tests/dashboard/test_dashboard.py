@@ -135,6 +135,15 @@ def test_the_page_shows_the_fleet_and_its_alerts_in_a_browser(served: Served) ->
     assert f"left {ZONE}" in alerts and f"entered {ZONE}" in alerts, alerts
     assert alerts.count("acknowledge") == 1, alerts  # the entry is the alarm; the exit is the all-clear
     assert "<dialog" in html and 'id="login" open' not in html
+    # The selected badge's track was read (the audit log records every track read): the half
+    # hour up to its newest position, smoothed (the checkbox's default).
+    with httpx.Client(base_url=served.base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
+        reads = [e for e in admin.get("/api/v1/audit", params={"limit": 100}).json()["items"]
+                 if e["action"] == "track" and e["badge"] == DEV]
+        newest = datetime.fromisoformat(admin.get(f"/api/v1/badges/{DEV}").json()["position"]["time"])
+    assert len(reads) == 1 and reads[0]["detail"]["smooth"] is True, reads
+    start, end = (datetime.fromisoformat(reads[0][k]) for k in ("range_start", "range_end"))
+    assert abs((end - newest).total_seconds()) <= 1.5 and abs((end - start).total_seconds() - 1800) <= 1
 
 
 def test_without_a_key_the_page_asks_for_one(served: Served) -> None:
