@@ -23,6 +23,6 @@ def alert_json(alert: Alert, dev_eui: str) -> dict[str, Any]:
     return AlertOut.of_row(alert, dev_eui).model_dump(mode="json")
 
 
-def alerts_with_badge() -> Select[tuple[Alert, str]]:
+def alerts_with_badge() -> Select[Alert, str]:
     """``SELECT alert, badge.dev_eui`` to filter and order further; rows feed :func:`alert_json`."""
     return select(Alert, Badge.dev_eui).join(Badge, Badge.id == Alert.badge_id)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -86,7 +86,7 @@ class TrackArrays:
 
 
 def to_datetime(time_s: float) -> datetime:
-    return datetime.fromtimestamp(time_s, tz=timezone.utc)
+    return datetime.fromtimestamp(time_s, tz=UTC)
 
 
 def chunk_rows(

@@ -103,8 +103,9 @@ def _geojson_features(chunk: TrackColumns) -> str:
     ):
         if not (math.isfinite(lat) and math.isfinite(lon)):
             continue
+        # %-format like _GEOJSON_FEATURE: the JSON braces would all need doubling in an f-string.
         parts.append(
-            '{"type":"Feature","geometry":{"type":"Point","coordinates":[%.7f,%.7f]},'
+            '{"type":"Feature","geometry":{"type":"Point","coordinates":[%.7f,%.7f]},'  # noqa: UP031
             '"properties":{"time":"%s","accuracy_m":%s,"heading_deg":%s}}'
             % (lon, lat, time, _json_number(accuracy, 2), _json_number(heading, 2))
         )

@@ -14,7 +14,7 @@ filter state, so it is only ever set while still NULL.
 from __future__ import annotations
 
 import logging
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from functools import lru_cache
 from typing import Any, cast
 
@@ -37,7 +37,7 @@ def _facility_defaults(name: str) -> dict[str, object]:
         "accuracy_target_m": 10.0,
         "offline_timeout_s": 900,
         "retention_days": 90,
-        "created_at": datetime.now(timezone.utc),
+        "created_at": datetime.now(UTC),
     }
 
 

@@ -189,9 +189,21 @@ def _install_openapi(app: FastAPI, routers: list[APIRouter]) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the application for ``settings`` (default: from the environment)."""
-    from app.routes import audit, badges, downlinks, facilities, ingest, keys, live, positions, tracks, uplinks
-    from app.routes import alerts, geofences
-    from app.routes import subscriptions
+    from app.routes import (
+        alerts,
+        audit,
+        badges,
+        downlinks,
+        facilities,
+        geofences,
+        ingest,
+        keys,
+        live,
+        positions,
+        subscriptions,
+        tracks,
+        uplinks,
+    )
 
     settings = settings or get_settings()
     engine = make_engine(settings.database_url)

@@ -394,7 +394,8 @@ class MqttIngestService:
                 self._count("processed", str(getattr(outcome, "status", "?")))
             log.debug(
                 "mqtt ingested",
-                extra={"topic": topic, "status": getattr(outcome, "status", None), "uplink_id": getattr(outcome, "uplink_id", None)},
+                extra={"topic": topic, "status": getattr(outcome, "status", None),
+                       "uplink_id": getattr(outcome, "uplink_id", None)},
             )
             if self._on_outcome is not None:
                 self._on_outcome(outcome)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
@@ -153,6 +153,9 @@ class LockedBadge:
 
 _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
+# SQLAlchemy types select() for up to 10 columns: the row of these 20 is typed with a
+# ``*tuple[Any, ...]`` tail, which mypy cannot match to LockedBadge's fields (hence the
+# ``type: ignore[call-arg]`` where a row becomes a LockedBadge).
 _LOCK_BADGE = (
     select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
@@ -238,11 +241,11 @@ class Pipeline:
             with self._session_factory(bind=self._write_engine) as session, session.begin():
                 yield session
 
-    def _retrying(self, work: Any) -> IngestOutcome:
+    def _retrying(self, work: Callable[[Session], IngestOutcome]) -> IngestOutcome:
         for attempt in range(1, MAX_ATTEMPTS + 1):
             try:
                 with self._transaction() as session:
-                    return work(session)  # type: ignore[no-any-return]
+                    return work(session)
             except DBAPIError as error:
                 sqlstate = getattr(error.orig, "sqlstate", None)
                 if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
@@ -316,7 +319,7 @@ class Pipeline:
         connection = session.connection()
         row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
         if row is not None:
-            badge = LockedBadge(*row)
+            badge = LockedBadge(*row)  # type: ignore[call-arg]  # see _LOCK_BADGE: 20 columns
             self._check_key_scope(session, badge.facility_id, key_facility_id)
             return badge
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
@@ -326,7 +329,8 @@ class Pipeline:
             "application_id": message.application_id, "display_name": message.device_name,
             "first_seen_at": message.received_at,
         }, ["dev_eui"]))
-        badge = LockedBadge(*connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one())
+        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one()
+        badge = LockedBadge(*row)  # type: ignore[call-arg]  # see _LOCK_BADGE: 20 columns
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
 

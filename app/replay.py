@@ -37,6 +37,10 @@ from ingest.codec import DecodeError, decode_uplink
 log = logging.getLogger(__name__)
 
 OrderKey = tuple[int, float, int]
+# A row of ``_ARCHIVE_COLUMNS`` as the queries below select it: ``t0`` and ``t_end`` are nullable
+# columns, but every query requires ``t0`` (processed, or ``t0 IS NOT NULL``) and the ingest stores
+# ``t_end`` together with ``t0`` (both from the decoded payload), so neither is NULL here.
+_ArchiveRow = tuple[int, date, int, float, bytes, str]
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +82,9 @@ _CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
 _ARCHIVE_COLUMNS = (UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
 
 
-def find_checkpoint(session: Session, badge_id: int, before: OrderKey | None) -> tuple[ArchivedUplink | None, bytes | None]:
+def find_checkpoint(
+    session: Session, badge_id: int, before: OrderKey | None
+) -> tuple[ArchivedUplink | None, bytes | None]:
     """The newest processed uplink ordered before ``before`` and the filter state stored after it.
 
     ``before=None`` means "from scratch" (no checkpoint). Returns (None, None) when there is none,
@@ -100,7 +106,7 @@ def find_checkpoint(session: Session, badge_id: int, before: OrderKey | None) ->
     ).one_or_none()
     if row is None:
         return None, None
-    checkpoint = ArchivedUplink(*row)
+    checkpoint = ArchivedUplink(*cast(_ArchiveRow, row))
     state = session.scalars(
         select(TrackChunk.state_after)
         .where(
@@ -131,9 +137,11 @@ def archived_after(
     if before_t0 is not None:
         query = query.where(UplinkRow.t0 < before_t0)
     if after is not None:
-        query = query.where(UplinkRow.t0 >= after[0], tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) > tuple_(*after))
+        query = query.where(
+            UplinkRow.t0 >= after[0], tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) > tuple_(*after)
+        )
     query = query.order_by(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id)
-    return [ArchivedUplink(*row) for row in session.execute(query)]
+    return [ArchivedUplink(*cast(_ArchiveRow, row)) for row in session.execute(query)]
 
 
 def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:

@@ -15,7 +15,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -71,7 +71,7 @@ def reprocess(
     report = ReprocessReport()
     if progress is not None:
         progress(0, len(targets))
-    since_s = None if since is None else (since if since.tzinfo else since.replace(tzinfo=timezone.utc)).timestamp()
+    since_s = None if since is None else (since if since.tzinfo else since.replace(tzinfo=UTC)).timestamp()
     for done, (badge_id, dev_eui) in enumerate(targets, start=1):
         with session_factory(bind=engine) as session, session.begin():
             _reprocess_badge(session, badge_id, since_s, config, report)

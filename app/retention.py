@@ -8,8 +8,9 @@ lock, on PostgreSQL a short set of row locks. On PostgreSQL, day partitions of `
 row by row (``app.db.partitions.drop_partitions_before``).
 
 What counts as "older": an uplink by its reception time (``received_at``), a track chunk by the
-badge time of its last point (``t_end``), a network event by ``received_at``, an alert by when it was raised (``created_at``: server time,
-like reception, so a badge's wrong clock cannot keep or drop it). A badge's latest
+badge time of its last point (``t_end``), a network event by ``received_at``, an alert by when it
+was raised (``created_at``: server time, like reception, so a badge's wrong clock cannot keep or
+drop it). A badge's latest
 position is cleared when it is older than the cutoff too (it is a track point like any other).
 The audit log is kept: it is the record of who accessed the data, not the data itself.
 """

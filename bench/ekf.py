@@ -141,9 +141,12 @@ def main() -> int:
     print("| run | steps | time | steps/s | vs FilterPy |")
     print("|---|---|---|---|---|")
     print(f"| FilterPy EKF, one badge | {n_steps} | {filterpy_s:.3f} s | {rate['filterpy']:,.0f} | 1.0x |")
-    print(f"| ours, one badge, real time (process per uplink, {realtime_s / len(one) * 1e6:.1f} us/uplink) | {n_steps} | {realtime_s:.4f} s | {rate['realtime']:,.0f} | {rate['realtime'] / rate['filterpy']:.1f}x |")
-    print(f"| ours, one badge, replay (process_many) | {n_steps} | {replay_s:.4f} s | {rate['replay']:,.0f} | {rate['replay'] / rate['filterpy']:.1f}x |")
-    print(f"| ours, batch of {args.badges} badges (process_batch) | {fleet_steps} | {batch_s:.3f} s | {rate['batch']:,.0f} | {rate['batch'] / rate['filterpy']:.1f}x |")
+    print(f"| ours, one badge, real time (process per uplink, {realtime_s / len(one) * 1e6:.1f} us/uplink) "
+          f"| {n_steps} | {realtime_s:.4f} s | {rate['realtime']:,.0f} | {rate['realtime'] / rate['filterpy']:.1f}x |")
+    print(f"| ours, one badge, replay (process_many) | {n_steps} | {replay_s:.4f} s | {rate['replay']:,.0f} "
+          f"| {rate['replay'] / rate['filterpy']:.1f}x |")
+    print(f"| ours, batch of {args.badges} badges (process_batch) | {fleet_steps} | {batch_s:.3f} s "
+          f"| {rate['batch']:,.0f} | {rate['batch'] / rate['filterpy']:.1f}x |")
     print()
     print(f"FilterPy vs ours on the benchmark walk: max |dx| {dx:.1e}, max |dP| {dp:.1e}")
     print(f"smoother: {args.smooth_hours:.0f} h track, {n_points} points: replay+RTS {smooth_s:.3f} s "
@@ -154,7 +157,8 @@ def main() -> int:
         ("per badge >= 20x FilterPy (real time, per uplink)", rate["realtime"] / rate["filterpy"] >= 20.0),
         ("batch >= 500,000 steps/s on one core", rate["batch"] >= 500_000.0),
         ("24 h smoothing in about a second (<= 1.5 s)", smooth_s <= 1.5),
-        ("FilterPy equivalence on this walk (1e-9)", dx < 1e-9 and dp < 1e-9 * max(1.0, float(np.max(np.abs(replayed.P))))),
+        ("FilterPy equivalence on this walk (1e-9)",
+         dx < 1e-9 and dp < 1e-9 * max(1.0, float(np.max(np.abs(replayed.P))))),
     ]
     for name, ok in goals:
         print(f"- {'PASS' if ok else 'FAIL'} {name}")

@@ -95,7 +95,8 @@ def _database(admin_url: str | None, tmp: Path, name: str, geofences: int) -> It
 
 
 def _settings(url: str, ingest_token: str) -> Settings:
-    return Settings(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=ingest_token, BADGETRACK_ORIGIN=f"{ORIGIN[0]},{ORIGIN[1]}")
+    return Settings(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=ingest_token,
+                    BADGETRACK_ORIGIN=f"{ORIGIN[0]},{ORIGIN[1]}")
 
 
 def _free_port() -> int:
@@ -231,15 +232,18 @@ def bench_webhook(url: str, fleet: list[tuple[str, list[bytes]]], clients: int) 
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
-        warm = ttn_uplink_body(dev_eui=secrets.token_hex(8), f_cnt=0, payload=fleet[0][1][0], received_at=datetime.now(UTC))
+        warm = ttn_uplink_body(dev_eui=secrets.token_hex(8), f_cnt=0, payload=fleet[0][1][0],
+                               received_at=datetime.now(UTC))
         while True:
             try:
                 httpx.post(f"{base}/api/v1/ingest/ttn", json=warm, headers={"Authorization": f"Bearer {token}"},
                            timeout=60).raise_for_status()
                 break
-            except httpx.TransportError:
+            except httpx.TransportError as error:
                 if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError("server did not start: " + (server.stderr.read() if server.stderr else ""))
+                    raise RuntimeError(
+                        "server did not start: " + (server.stderr.read() if server.stderr else "")
+                    ) from error
                 time.sleep(0.1)
         per_client: list[list[tuple[str, int, bytes]]] = [[] for _ in range(clients)]
         for index, (eui, uplinks) in enumerate(fleet):

@@ -65,8 +65,8 @@ def _walk(count: int) -> list[Uplink]:
         if index % 8 == 0:
             fix = Fix(offset_s=1.0, lat=round(ORIGIN[0] + index * 1e-5, 7), lon=ORIGIN[1], alt_m=5, hacc_m=3.0,
                       course_deg=0.0, cacc_deg=10)
-        uplinks.append(Uplink(t0=start_s + 30 * index, segments=(Segment(40, 25.0, 6.0, 1.0), Segment(0, 5.0, 0.0, 0.0)),
-                              fix=fix))
+        uplinks.append(Uplink(t0=start_s + 30 * index,
+                              segments=(Segment(40, 25.0, 6.0, 1.0), Segment(0, 5.0, 0.0, 0.0)), fix=fix))
     return uplinks
 
 
@@ -99,12 +99,16 @@ async def _publish_costs(clients: int, redis_ok: bool) -> dict[str, float]:
     costs["in-process, 0 subscribers"] = _per_call_us(lambda: hub.publish_outcome(outcome), 20_000)
     for _ in range(clients):
         hub.subscribe(LiveFilter(facility_id=1), max_queued=10)
-    costs[f"in-process, {clients} subscribers (publisher side)"] = _per_call_us(lambda: hub.publish_outcome(outcome), 20_000)
+    costs[f"in-process, {clients} subscribers (publisher side)"] = _per_call_us(
+        lambda: hub.publish_outcome(outcome), 20_000
+    )
     started = time.perf_counter()
     await asyncio.sleep(0)  # run the scheduled deliveries
     while hub.stats()["delivered"] < 20_000 * clients:
         await asyncio.sleep(0.001)
-    costs[f"in-process, {clients} subscribers (loop side, per message)"] = (time.perf_counter() - started) / 20_000 * 1e6
+    costs[f"in-process, {clients} subscribers (loop side, per message)"] = (
+        (time.perf_counter() - started) / 20_000 * 1e6
+    )
     hub.stop()
     if redis_ok:
         hub = LiveHub(REDIS_URL, channel=f"bench:{uuid.uuid4().hex}")

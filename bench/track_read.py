@@ -30,7 +30,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +88,7 @@ def database(kind: str, admin_url: str | None) -> Iterator[str]:
 def _message(dev_eui: str, index: int, uplink) -> NetworkUplink:  # type: ignore[no-untyped-def]
     return NetworkUplink(
         network="ttn", dev_eui=dev_eui, application_id="bench", f_cnt=index, f_port=1,
-        payload=encode_uplink(uplink), received_at=datetime.fromtimestamp(uplink.end_s + 2, tz=timezone.utc),
+        payload=encode_uplink(uplink), received_at=datetime.fromtimestamp(uplink.end_s + 2, tz=UTC),
         raw={"bench": index},
     )
 
@@ -141,10 +141,11 @@ def add_other_badges(engine: Engine, count: int) -> None:
     with factory() as session, session.begin():
         facility_id = session.scalars(select(Facility.id)).first()
         first = session.scalars(select(Badge.id).where(Badge.dev_eui == DEV_EUI)).one()
-        rows = [dict(row._mapping) for row in session.execute(select(TrackChunk.__table__).where(TrackChunk.badge_id == first))]
+        rows = [dict(row._mapping)
+                for row in session.execute(select(TrackChunk.__table__).where(TrackChunk.badge_id == first))]
         for n in range(count):
             badge = Badge(dev_eui=f"be1{n:013x}", facility_id=facility_id, active=True,
-                          first_seen_at=datetime.now(timezone.utc))
+                          first_seen_at=datetime.now(UTC))
             session.add(badge)
             session.flush()
             session.execute(insert(TrackChunk), [{**row, "badge_id": badge.id} for row in rows])
@@ -161,8 +162,8 @@ def build_baseline(engine: Engine, other_badges: int) -> None:
     factory = make_session_factory(engine)
     with factory() as session:
         first = session.scalars(select(Badge.id).where(Badge.dev_eui == DEV_EUI)).one()
-        track = read_track(session, first, datetime.fromtimestamp(START_S - 60, tz=timezone.utc),
-                           datetime.fromtimestamp(START_S + DAY_S + 3600, tz=timezone.utc))
+        track = read_track(session, first, datetime.fromtimestamp(START_S - 60, tz=UTC),
+                           datetime.fromtimestamp(START_S + DAY_S + 3600, tz=UTC))
         others = list(session.scalars(select(Badge.id).where(Badge.id != first)))[:other_badges]
     columns = list(zip(track.time_s.tolist(), track.lat_deg.tolist(), track.lon_deg.tolist(),
                        track.heading_deg.tolist(), track.accuracy_m.tolist()))
@@ -177,8 +178,8 @@ def build_baseline(engine: Engine, other_badges: int) -> None:
 
 def time_reads(engine: Engine, repeat: int) -> tuple[float, float, int, int]:
     factory = make_session_factory(engine)
-    start = datetime.fromtimestamp(START_S, tz=timezone.utc)
-    end = datetime.fromtimestamp(START_S + DAY_S, tz=timezone.utc)
+    start = datetime.fromtimestamp(START_S, tz=UTC)
+    end = datetime.fromtimestamp(START_S + DAY_S, tz=UTC)
     with factory() as session:
         badge_id = session.scalars(select(Badge.id).where(Badge.dev_eui == DEV_EUI)).one()
     ours: list[float] = []
@@ -267,7 +268,7 @@ def append_results(lines: list[str], args: argparse.Namespace) -> None:
         "",
         f"`{command}` (repeat {args.repeat}, {args.other_badges} other badges; "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC). Read = the whole 24 h of one badge into numpy "
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC). Read = the whole 24 h of one badge into numpy "
         "arrays (median); baseline = the same points from a one-row-per-point table (index on badge_id, "
         "time_s) in the same database; ingest = one uplink through the pipeline incl. commit (median), "
         "for a badge without history vs. the badge with 24 h of history, interleaved in the same run.",

@@ -75,7 +75,9 @@ def _fix_sigmas(fix: Fix, config: FilterConfig) -> tuple[float, float, float, fl
     return has_course, course, hacc * hacc, math.radians(cacc) ** 2
 
 
-def _segment_row(steps: int, duration_s: float, amplitude_ms2: float, dheading_deg: float) -> tuple[float, float, float, float]:
+def _segment_row(
+    steps: int, duration_s: float, amplitude_ms2: float, dheading_deg: float
+) -> tuple[float, float, float, float]:
     return (
         float(steps),
         duration_s,

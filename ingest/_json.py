@@ -11,7 +11,7 @@ import base64
 import binascii
 import math
 import re
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta, timezone
 from typing import Any, Final
 
 from ingest.messages import MessageError
@@ -23,8 +23,8 @@ _RFC3339: Final = re.compile(
 _DEV_EUI: Final = re.compile(r"[0-9a-fA-F]{16}")
 
 
-PLAUSIBLE_FROM = datetime(2000, 1, 1, tzinfo=timezone.utc)
-PLAUSIBLE_UNTIL = datetime(2200, 1, 1, tzinfo=timezone.utc)
+PLAUSIBLE_FROM = datetime(2000, 1, 1, tzinfo=UTC)
+PLAUSIBLE_UNTIL = datetime(2200, 1, 1, tzinfo=UTC)
 
 
 def parse_rfc3339(value: object, field: str) -> datetime:
@@ -50,7 +50,7 @@ def parse_rfc3339(value: object, field: str) -> datetime:
     except ValueError as error:
         raise MessageError(f"{field} is not a valid time: {value[:64]!r} ({error})") from None
     try:
-        parsed = base.replace(microsecond=int(fraction), tzinfo=timezone(offset)).astimezone(timezone.utc)
+        parsed = base.replace(microsecond=int(fraction), tzinfo=timezone(offset)).astimezone(UTC)
     except OverflowError:  # e.g. 0001-01-01T00:00:00+01:00 is before datetime.min in UTC
         raise MessageError(f"{field} is out of the representable range: {value[:64]!r}") from None
     if not PLAUSIBLE_FROM <= parsed < PLAUSIBLE_UNTIL:
@@ -148,4 +148,4 @@ def lora_data_rate(lora: object, spreading_factor_key: str) -> dict[str, Any]:
 
 def reception_time(now: datetime | None) -> datetime:
     """The fallback when a message carries no network time: the caller's reception time, in UTC."""
-    return now.astimezone(timezone.utc) if now is not None else datetime.now(timezone.utc)
+    return now.astimezone(UTC) if now is not None else datetime.now(UTC)

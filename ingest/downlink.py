@@ -15,6 +15,7 @@ import base64
 from typing import Any, Final, Literal
 
 from ingest.codec import DOWNLINK_F_PORT
+
 #: LoRaWAN application ports are 1..223 (0 is MAC-only, 224 the test port, 225..255 reserved).
 _MIN_F_PORT: Final = 1
 _MAX_F_PORT: Final = 223

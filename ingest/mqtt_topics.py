@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import re
 from datetime import datetime
-from typing import Final
+from typing import Any, Final
 
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
@@ -57,7 +57,7 @@ def _reject_constant(name: str) -> None:
     raise ValueError(f"{name} is not a JSON value")
 
 
-def _json_object(payload: bytes, topic: str) -> dict:
+def _json_object(payload: bytes, topic: str) -> dict[str, Any]:
     try:
         body = json.loads(payload, parse_constant=_reject_constant)
     except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as error:

@@ -48,7 +48,9 @@ class FenceSet:
         bounds = np.array([fence.polygon.geodetic_bounds() for fence in fences], dtype=np.float64)
         return cls(fences, bounds.reshape(len(fences), 4))
 
-    def any_in_bounds(self, lat_deg: npt.NDArray[np.float64], lon_deg: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+    def any_in_bounds(
+        self, lat_deg: npt.NDArray[np.float64], lon_deg: npt.NDArray[np.float64]
+    ) -> npt.NDArray[np.bool_]:
         """Per fence: does any point lie within its bounds? A point outside them is outside the
         fence, so for the others no point can be inside (one broadcast over points x fences,
         instead of points x edges per fence)."""

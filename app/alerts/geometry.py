@@ -2,8 +2,9 @@
 
 A facility is a few kilometres across at most, so each polygon is projected once onto a local
 equirectangular plane around its own bounding-box centre (x east, y north, metres, WGS84 radii
-of curvature there): within a few kilometres the distance error stays far below GNSS noise. Inside-ness is the even-odd rule over
-every ring (the shell and its holes), so a point in a hole is outside. ``depth_m`` is the signed
+of curvature there): within a few kilometres the distance error stays far below GNSS noise.
+Inside-ness is the even-odd rule over every ring (the shell and its holes), so a point in a hole
+is outside. ``depth_m`` is the signed
 distance to the nearest edge of any ring: positive inside, negative outside; the alert engine's
 hysteresis compares it with each point's accuracy radius (``app.alerts.engine``).
 
@@ -120,7 +121,9 @@ def _signed_area(x: F64, y: F64) -> float:
     return 0.5 * float(np.sum(x[:-1] * y[1:] - x[1:] * y[:-1]))
 
 
-def _segments_cross(ax0: F64, ay0: F64, ax1: F64, ay1: F64, bx0: F64, by0: F64, bx1: F64, by1: F64) -> npt.NDArray[np.bool_]:
+def _segments_cross(
+    ax0: F64, ay0: F64, ax1: F64, ay1: F64, bx0: F64, by0: F64, bx1: F64, by1: F64
+) -> npt.NDArray[np.bool_]:
     """Pairwise: does segment a_i properly intersect or touch segment b_j? (broadcast arrays)."""
 
     def orient(px: F64, py: F64, qx: F64, qy: F64, rx: F64, ry: F64) -> F64:

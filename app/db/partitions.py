@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import re
 import threading
-from datetime import date, datetime, timedelta, timezone
+from datetime import UTC, date, datetime, timedelta
 from weakref import WeakKeyDictionary
 
 from sqlalchemy import Connection, Engine, text
@@ -113,8 +113,8 @@ def _create(connection: Connection, table: str, day: date) -> None:
 
 def utc_day(moment: datetime | float) -> date:
     if isinstance(moment, datetime):
-        return moment.astimezone(timezone.utc).date()
-    return datetime.fromtimestamp(moment, tz=timezone.utc).date()
+        return moment.astimezone(UTC).date()
+    return datetime.fromtimestamp(moment, tz=UTC).date()
 
 
 def drop_partitions_before(engine: Engine, cutoff: date) -> list[str]:
@@ -142,6 +142,6 @@ def drop_partitions_before(engine: Engine, cutoff: date) -> list[str]:
 def iso(time_s: float) -> str:
     """RFC 3339 text of a Unix time (for messages), tolerant of absurd values."""
     try:
-        return datetime.fromtimestamp(time_s, tz=timezone.utc).isoformat().replace("+00:00", "Z")
+        return datetime.fromtimestamp(time_s, tz=UTC).isoformat().replace("+00:00", "Z")
     except (OverflowError, OSError, ValueError):
         return f"{time_s:.0f} (Unix seconds)"

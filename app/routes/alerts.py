@@ -18,12 +18,12 @@ from app.audit import record_access
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import Alert, Badge
 from app.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from app.routes.downlinks import downlink_sender
-from ingest.codec import command_from_json, encode_downlink
 from app.routes.badges import DEV_EUI_PATTERN
 from app.routes.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.routes.downlinks import downlink_sender
 from app.routes.paging import Cursor, PageLimit, newest_first
 from app.routes.timeutil import QueryTime, as_utc
+from ingest.codec import command_from_json, encode_downlink
 
 log = logging.getLogger(__name__)
 

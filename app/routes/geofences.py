@@ -33,7 +33,7 @@ WRITERS = ("admin",)
 GeofenceId = Annotated[int, Path(ge=1, le=MAX_ID, description="geofence id")]
 Kind = Literal["restricted", "permitted"]
 
-_EXAMPLE_GEOMETRY = {
+_EXAMPLE_GEOMETRY: dict[str, Any] = {
     "type": "Polygon",
     "coordinates": [[[-48.5190, -27.6010], [-48.5180, -27.6010], [-48.5180, -27.6000],
                      [-48.5190, -27.6000], [-48.5190, -27.6010]]],
@@ -169,7 +169,8 @@ def replace_geofence(
 ) -> GeofenceOut:
     fence = _visible(session, principal, geofence_id)
     if body.facility_id is not None and body.facility_id != fence.facility_id:
-        raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail="a geofence cannot move to another facility")
+        raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST,
+                            detail="a geofence cannot move to another facility")
     geometry = _geometry(body)
     if geometry != fence.geometry or body.kind != fence.kind:
         session.execute(delete(BadgeGeofenceState).where(BadgeGeofenceState.geofence_id == fence.id))

@@ -161,7 +161,8 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
     except DataError as exc:
         # A value the adapters let through but the schema cannot hold (an over-long id, say):
         # the message cannot be stored as it is, and a retry would not change that.
-        log.warning("ingest refused: value not storable", extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
+        log.warning("ingest refused: value not storable",
+                    extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
         raise HTTPException(422, "message not storable: a field is too long or out of range") from None
     # Position and alerts to the live stream, alert downlinks to a worker: non-blocking, never raises.
     request.app.state.alert_dispatcher.publish_outcome(outcome)

@@ -7,7 +7,7 @@ stable lists (facilities, badges) use limit/offset.
 
 from __future__ import annotations
 
-from typing import Annotated, TypeVarTuple, Unpack
+from typing import Annotated, TypeVarTuple
 
 from fastapi import Query
 from sqlalchemy import Row, Select
@@ -23,12 +23,12 @@ _Columns = TypeVarTuple("_Columns")
 
 def newest_first(
     session: Session,
-    query: Select[Unpack[_Columns]],
+    query: Select[*_Columns],
     id_column: InstrumentedAttribute[int],
     *,
     cursor: int | None,
     limit: int,
-) -> tuple[list[Row[Unpack[_Columns]]], bool]:
+) -> tuple[list[Row[*_Columns]], bool]:
     """At most ``limit`` rows of ``query`` with id below ``cursor``, highest id first, and whether
     more follow (one extra row is fetched to know, instead of a count)."""
     query = query.order_by(id_column.desc()).limit(limit + 1)

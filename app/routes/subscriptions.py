@@ -141,7 +141,7 @@ def create_subscription(
     if principal.is_operator:
         if body.facility_id is None:
             raise _invalid("facility_id", "operators must name the subscription's facility_id")
-        facility_id = body.facility_id
+        facility_id: int | None = body.facility_id
     else:
         facility_id = facility_scope(principal, body.facility_id)  # another facility -> 404
     assert facility_id is not None

@@ -120,7 +120,9 @@ class _GuardedBackend(httpcore.SyncBackend):
             infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
         except OSError as error:
             raise httpcore.ConnectError(f"cannot resolve {host}: {error}") from error
-        addresses = [ipaddress.ip_address(info[4][0].split("%")[0]) for info in infos]
+        # An AF_INET/AF_INET6 sockaddr's first item is the address string (typeshed's union also
+        # covers other families, whose first item may be an int).
+        addresses = [ipaddress.ip_address(typing.cast(str, info[4][0]).split("%")[0]) for info in infos]
         refused = [str(address) for address in addresses if not self._policy.address_allowed(address)]
         if refused or not addresses:
             raise RefusedAddress(

@@ -172,7 +172,8 @@ def test_a_panic_acknowledged_tells_the_wearer_once(deployment: LiveDeployment) 
         return list(response.json()["items"])
 
     with tts_push_endpoint() as receiver:
-        with client("ingest_a", **{"X-Downlink-Push": push_url(receiver, dev), "X-Downlink-Apikey": "tts-key"}) as ingest:
+        push_headers = {"X-Downlink-Push": push_url(receiver, dev), "X-Downlink-Apikey": "tts-key"}
+        with client("ingest_a", **push_headers) as ingest:
             body = ttn_uplink_body(dev_eui=dev, f_cnt=1, payload=panic, application_id="app-a",
                                    received_at=datetime.fromtimestamp(t0 + 11, UTC))
             assert ingest.post(TTN, json=body).status_code < 300

@@ -10,7 +10,6 @@ from __future__ import annotations
 import re
 from typing import Any
 
-
 from tests.api.conftest import Deployment
 
 # Valid bodies, so that the request reaches the handler (body validation precedes the lookup).
@@ -111,7 +110,8 @@ def test_lists_contain_only_the_own_facility(api: Deployment) -> None:
                 fences = client.get("/api/v1/geofences").json()
                 assert [f["id"] for f in fences] == [api.geofences[letter]]
                 listed = client.get("/api/v1/alerts", params={"limit": 1000}).json()["items"]
-                assert listed and {a["badge"] for a in listed} <= own and {a["facility_id"] for a in listed} == {facility}
+                assert listed and {a["badge"] for a in listed} <= own
+                assert {a["facility_id"] for a in listed} == {facility}
         with api.client(f"admin_{letter}") as client:
             uplinks = client.get("/api/v1/uplinks", params={"limit": 1000}).json()["items"]
             assert uplinks and {u["badge"] for u in uplinks} <= own

@@ -259,7 +259,8 @@ def test_opening_a_stream_is_audited(deployment: LiveDeployment) -> None:
 
     asyncio.run(run())
     with httpx.Client(base_url=deployment.base_url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}) as client:
-        items = client.get("/api/v1/audit", params={"facility": deployment.facility_b, "action": "live"}).json()["items"]
+        params = {"facility": deployment.facility_b, "action": "live"}
+        items = client.get("/api/v1/audit", params=params).json()["items"]
     assert items and all(entry["action"] == "live" for entry in items), items
     assert any(entry["facility_id"] == deployment.facility_b for entry in items), items
 
@@ -637,8 +638,9 @@ def test_positions_from_a_badgetrack_mqtt_process_reach_serve_through_redis(data
     ]
     env = {**os.environ, "DATABASE_URL": database_url, "BADGETRACK_ORIGIN": f"{ORIGIN_A[0]},{ORIGIN_A[1]}",
            "BADGETRACK_LOG_LEVEL": "WARNING", **overrides}
-    command = [str(Path(sys.executable).with_name("badgetrack")), "mqtt", "--url", f"mqtt://{options.host}:{options.port}",
-               "--client-id", options.client_id, "--workers", "1", "--topic", f"application/{application_id}/device/+/event/+"]
+    command = [str(Path(sys.executable).with_name("badgetrack")), "mqtt",
+               "--url", f"mqtt://{options.host}:{options.port}", "--client-id", options.client_id,
+               "--workers", "1", "--topic", f"application/{application_id}/device/+/event/+"]
     app = create_app(settings)
     with live_server(app) as base_url:
         assert app.state.live.wait_listening(10), "serve's Redis listener did not subscribe"

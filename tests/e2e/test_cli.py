@@ -61,7 +61,8 @@ def test_serve_migrates_then_serves_until_sigterm(tmp_path: Path) -> None:
         deadline = time.monotonic() + 30
         while True:
             try:
-                response = httpx.get(f"http://127.0.0.1:{port}/api/v1/badges", headers={"Authorization": f"Bearer {token}"})
+                response = httpx.get(f"http://127.0.0.1:{port}/api/v1/badges",
+                                     headers={"Authorization": f"Bearer {token}"})
                 break
             except httpx.TransportError:
                 assert run.process.poll() is None, run.stderr
@@ -81,7 +82,8 @@ def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> 
     with server.ingest() as client:
         for f_cnt in range(3):
             uplink = Uplink(t0=t0 + 10 * f_cnt, segments=(Segment(10, 10.0, 7.0, 2.0),))
-            body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=f_cnt, payload=encode_uplink(uplink), received_at=datetime.now(UTC))
+            body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=f_cnt, payload=encode_uplink(uplink),
+                                   received_at=datetime.now(UTC))
             assert client.post("/api/v1/ingest/ttn", json=body).json()["status"] == "processed"
     env = _env(DATABASE_URL=server.settings.database_url)
 
@@ -124,7 +126,8 @@ def test_operator_mistakes_are_one_line_errors_not_tracebacks(
     monkeypatch.chdir(tmp_path)  # no .env, and nothing created in the repository
     cases = [
         (["migrate"], {"BADGETRACK_ORIGIN": "north pole"}, 2, "BADGETRACK_ORIGIN"),
-        (["migrate"], {"DATABASE_URL": f"postgresql+psycopg://nobody@127.0.0.1:{free_port()}/x"}, 1, "cannot use the database"),
+        (["migrate"], {"DATABASE_URL": f"postgresql+psycopg://nobody@127.0.0.1:{free_port()}/x"}, 1,
+         "cannot use the database"),
         (["--log-level", "chatty", "migrate"], {}, 2, "unknown log level"),
         (["mqtt", "--url", "http://broker"], {}, 2, "mqtt://"),
         (["demo", "--speed", "0"], {}, 2, "positive"),

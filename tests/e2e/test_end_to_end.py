@@ -101,7 +101,9 @@ def _check_stored(server: Server, dev_eui: str, uplinks: list[Uplink]) -> None:
             assert badge is not None
             statuses = dict(
                 session.execute(
-                    select(UplinkRow.status, func.count()).where(UplinkRow.badge_id == badge.id).group_by(UplinkRow.status)
+                    select(UplinkRow.status, func.count())
+                    .where(UplinkRow.badge_id == badge.id)
+                    .group_by(UplinkRow.status)
                 ).all()
             )
             assert statuses == {"processed": len(uplinks), "decode_error": 1}
@@ -230,7 +232,8 @@ def test_mqtt_end_to_end(server: Server) -> None:
     try:
         with make_session_factory(check)() as session:
             invalid = session.scalars(
-                select(NetworkEventRecord).where(NetworkEventRecord.event == "invalid", NetworkEventRecord.dev_eui == dev_eui)
+                select(NetworkEventRecord)
+                .where(NetworkEventRecord.event == "invalid", NetworkEventRecord.dev_eui == dev_eui)
             ).all()
     finally:
         check.dispose()

@@ -68,8 +68,8 @@ def test_mutated_real_messages_never_get_a_server_error(server: Server) -> None:
     client = server.ingest()
     seen: dict[int, int] = {}
 
-    @settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ.get("BADGETRACK_FUZZ_RANDOM"), database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ.get("BADGETRACK_FUZZ_RANDOM"),
+              database=None, suppress_health_check=list(HealthCheck))
     @given(kind=st.sampled_from(["ttn", "chirpstack"]), data=st.data())
     def check(kind: str, data: st.DataObject) -> None:
         path = data.draw(st.sampled_from(paths[kind]))

@@ -72,7 +72,8 @@ def test_a_body_that_is_not_a_json_object_is_400_with_a_reason(server: Server) -
     with server.ingest() as client:
         for content, reason in BAD_BODIES:
             for path, params in ((TTN, {}), (CHIRPSTACK, {"event": "up"})):
-                response = client.post(path, params=params, content=content, headers={"Content-Type": "application/json"})
+                response = client.post(path, params=params, content=content,
+                                       headers={"Content-Type": "application/json"})
                 assert response.status_code == 400, (content[:20], response.text)
                 assert reason in response.json()["detail"], (content[:20], response.text)
 
@@ -102,9 +103,12 @@ def test_json_that_is_not_a_network_server_message_is_422_with_a_reason(server: 
 
 def test_values_the_schema_cannot_hold_are_4xx_never_5xx(server: Server) -> None:
     long_ids = [
-        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), application_id="a" * 5000)),
-        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_id="d" * 5000)),
-        (CHIRPSTACK, {"event": "up"}, chirpstack_up_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC), device_name="n" * 5000)),
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC),
+                                  application_id="a" * 5000)),
+        (TTN, {}, ttn_uplink_body(dev_eui=_eui(), f_cnt=1, payload=_payload(), received_at=datetime.now(UTC),
+                                  device_id="d" * 5000)),
+        (CHIRPSTACK, {"event": "up"}, chirpstack_up_body(dev_eui=_eui(), f_cnt=1, payload=_payload(),
+                                                         received_at=datetime.now(UTC), device_name="n" * 5000)),
     ]
     # A network server whose clock says the end of the calendar (or its beginning).
     broken_clocks = [datetime(9999, 12, 31, 23, 59, tzinfo=UTC), datetime(1, 1, 1, tzinfo=UTC)]
@@ -188,7 +192,9 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
                 json={"commands": [{"cmd": "fix_now"}, {"cmd": "alert", "code": 1}]},
             )
     assert response.status_code == 202, response.text
-    assert response.json() == {"status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"}
+    assert response.json() == {
+        "status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"
+    }
     (request,) = tts.requests
     assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
     with server.admin() as admin:
@@ -223,7 +229,8 @@ def test_downlink_bad_requests(server: Server) -> None:
     up = chirpstack_up_body(dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
     with server.ingest() as client:
         assert client.post(CHIRPSTACK, params={"event": "up"}, json=up).status_code == 200
-        assert client.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code == 403
+        fix_now = {"commands": [{"cmd": "fix_now"}]}
+        assert client.post(f"/api/v1/badges/{dev_eui}/downlink", json=fix_now).status_code == 403
     path = f"/api/v1/badges/{dev_eui}/downlink"
     with server.client(None) as anonymous:
         assert anonymous.post(path, json={"commands": [{"cmd": "fix_now"}]}).status_code == 401
@@ -237,8 +244,9 @@ def test_downlink_bad_requests(server: Server) -> None:
             {"commands": [{"cmd": "gnss_interval"}]},
         ):
             assert admin.post(path, json=bad).status_code == 422, bad
-        assert admin.post(f"/api/v1/badges/{_eui()}/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code == 404
-        assert admin.post("/api/v1/badges/nothex/downlink", json={"commands": [{"cmd": "fix_now"}]}).status_code in (404, 422)
+        fix_now = {"commands": [{"cmd": "fix_now"}]}
+        assert admin.post(f"/api/v1/badges/{_eui()}/downlink", json=fix_now).status_code == 404
+        assert admin.post("/api/v1/badges/nothex/downlink", json=fix_now).status_code in (404, 422)
         unreachable = admin.post(path, json={"commands": [{"cmd": "fix_now"}]})
         assert unreachable.status_code == 409 and "MQTT" in unreachable.json()["detail"]
 
@@ -262,11 +270,13 @@ def test_downlink_push_failure_is_502(server: Server) -> None:
 
 def test_a_facility_ingest_key_and_an_application_mapping_place_badges_in_their_facility(server: Server) -> None:
     with server.client(server.operator_token) as operator:
-        site_b = operator.post("/api/v1/facilities", json={"name": unique("site-b"), "origin": {"lat": -23.56, "lon": -46.65}})
+        site_b = operator.post("/api/v1/facilities",
+                               json={"name": unique("site-b"), "origin": {"lat": -23.56, "lon": -46.65}})
         assert site_b.status_code == 201, site_b.text
         site_c = operator.post("/api/v1/facilities", json={"name": unique("site-c"), "applications": ["app-of-c"]})
         assert site_c.status_code == 201, site_c.text
-        key_b = operator.post("/api/v1/keys", json={"name": "ns-b", "role": "ingest", "facility_id": site_b.json()["id"]})
+        key_b = operator.post("/api/v1/keys",
+                              json={"name": "ns-b", "role": "ingest", "facility_id": site_b.json()["id"]})
         assert key_b.status_code == 201, key_b.text
     by_key, by_application = _eui(), _eui()
     with server.client(key_b.json()["token"]) as ingest_b:

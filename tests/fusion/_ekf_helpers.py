@@ -382,7 +382,8 @@ class Oracle:
                     bound = c.max_walking_speed_m_s * dt
                     d = math.pi / 180
                     self.kf.P = self.kf.P + np.diag(
-                        [bound**2, bound**2, (self.q_psi_s + (c.gap_heading_sigma_deg_per_sqrt_s * d) ** 2) * dt, self.q_b * dt, 0.0])
+                        [bound**2, bound**2, (self.q_psi_s + (c.gap_heading_sigma_deg_per_sqrt_s * d) ** 2) * dt,
+                         self.q_b * dt, 0.0])
                     unknown = math.radians(c.unknown_heading_sigma_deg) ** 2
                     if self.heading_known and self.kf.P[2, 2] > 0.25 * unknown:
                         self.heading_known = False

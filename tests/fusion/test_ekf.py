@@ -167,7 +167,8 @@ def test_reinitialises_after_three_consecutive_outliers() -> None:
     # After re-initialisation the position covariance is the fix's, decoupled from the rest.
     assert f.P[0, 0] == pytest.approx(4.0 + FilterConfig().position_sigma_m_per_sqrt_s**2 * 5.0)
     # A following consistent fix is accepted again.
-    out = f.process(Uplink(t0=T0 + 31, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(201.0, 99.0, 1.0, None)), FRAME)
+    out = f.process(Uplink(t0=T0 + 31, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(201.0, 99.0, 1.0, None)),
+                    FRAME)
     assert out.fixes[0].accepted
 
 
@@ -340,7 +341,8 @@ def test_long_gap_loses_the_heading_until_a_course_comes() -> None:
     out = f.process(Uplink(t0=T0 + 1206, segments=(Segment(10, 5.0, 3.0, 0.0),)), FRAME)  # 20 min lost
     assert out.gaps and not f.heading_known
     assert np.all(out.points.east_m == out.points.east_m[0])  # no direction to move along
-    out = f.process(Uplink(t0=T0 + 1211, segments=(Segment(2, 1.0, 3.0, 0.0),), fix=_fix_at(0, 2400, 0.5, 180.0)), FRAME)
+    out = f.process(Uplink(t0=T0 + 1211, segments=(Segment(2, 1.0, 3.0, 0.0),), fix=_fix_at(0, 2400, 0.5, 180.0)),
+                    FRAME)
     assert f.heading_known and math.degrees(f.x[2]) == pytest.approx(180.0, abs=0.01)
 
 

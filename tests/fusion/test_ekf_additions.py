@@ -152,8 +152,8 @@ def test_simulated_stops_include_turns_in_place_seen_by_the_gyro() -> None:
         walk = simulate(base, seed, start_time_s=T0, frame=frame)
         a, b = walk.truth.walking_intervals_s[0][1], walk.truth.walking_intervals_s[1][0]
         true_turn = math.degrees(
-            (np.interp(b, walk.truth.time_s, np.unwrap(walk.truth.heading_rad))
-             - np.interp(a, walk.truth.time_s, np.unwrap(walk.truth.heading_rad)))
+            np.interp(b, walk.truth.time_s, np.unwrap(walk.truth.heading_rad))
+            - np.interp(a, walk.truth.time_s, np.unwrap(walk.truth.heading_rad))
         )
         raw, duration, t = 0.0, 0.0, 0.0
         for u in walk.uplinks:

@@ -10,8 +10,8 @@ import pytest
 
 from fusion import _kernel as K
 from fusion import smoother
-from fusion._pack import pack
 from fusion._kernel import radius95
+from fusion._pack import pack
 from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame

@@ -104,7 +104,7 @@ def test_chirpstack_mutated_example(event: str, path: tuple, replacement: Any) -
 @settings(max_examples=300, deadline=None)
 def test_mqtt_arbitrary_payloads(payload: bytes) -> None:
     for topic in ("application/a/device/0004a30b001c0530/event/up", "v3/app@ttn/devices/badge/up"):
-        _accepts_only_message_error(lambda: parse_mqtt(topic, payload))
+        _accepts_only_message_error(lambda topic=topic: parse_mqtt(topic, payload))
 
 
 @pytest.mark.parametrize("constant", [b"NaN", b"Infinity", b"-Infinity"])

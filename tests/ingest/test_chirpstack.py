@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 import copy
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import pytest
@@ -32,7 +32,7 @@ def test_shared_example() -> None:
     assert message.device_name == "badge 0530"
     assert message.f_cnt == 0 and message.f_port == 1
     assert message.payload == base64.b64decode(EXAMPLE["body"]["data"])
-    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 187521, tzinfo=timezone.utc)
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 187521, tzinfo=UTC)
     assert message.downlink is None and message.raw == EXAMPLE["body"]
     assert message.radio["rssi_dbm"] == -96 and message.radio["snr_db"] == 8.5
     assert message.radio["data_rate_index"] == 3 and message.radio["data_rate"] == "SF9BW125"
@@ -51,7 +51,7 @@ def test_omitted_fields() -> None:
     for key in ("data", "fCnt", "time", "rxInfo", "txInfo", "dr"):
         del body[key]
     del body["deviceInfo"]["applicationId"]
-    fallback = datetime(2030, 1, 1, tzinfo=timezone.utc)
+    fallback = datetime(2030, 1, 1, tzinfo=UTC)
     message = parse_chirpstack("up", body, now=fallback)
     assert isinstance(message, NetworkUplink)
     assert message.payload == b"" and message.f_cnt is None and message.application_id is None
@@ -90,7 +90,7 @@ def test_every_event_type(event: str, fields: dict[str, Any]) -> None:
     assert message.event == event and message.network == "chirpstack"
     assert message.dev_eui == "0004a30b001c0530"
     assert message.application_id == DEVICE_INFO["applicationId"]
-    assert message.received_at == datetime(2025, 12, 12, 12, 5, 0, 500000, tzinfo=timezone.utc)
+    assert message.received_at == datetime(2025, 12, 12, 12, 5, 0, 500000, tzinfo=UTC)
     assert message.battery_pct == (87 if event == "status" else None)
 
 

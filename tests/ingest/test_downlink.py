@@ -39,7 +39,8 @@ def test_chirpstack_command() -> None:
 
 @pytest.mark.parametrize(
     ("payload", "f_port", "reason"),
-    [(b"", 2, "must not be empty"), (b"\x02" * 243, 2, "exceeds 242"), (b"\x02", 0, "f_port 0"), (b"\x02", 224, "f_port 224")],
+    [(b"", 2, "must not be empty"), (b"\x02" * 243, 2, "exceeds 242"), (b"\x02", 0, "f_port 0"),
+     (b"\x02", 224, "f_port 224")],
 )
 def test_bad_downlinks(payload: bytes, f_port: int, reason: str) -> None:
     with pytest.raises(ValueError, match=reason):

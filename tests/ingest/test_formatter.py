@@ -265,7 +265,9 @@ def test_generator_check_detects_stale_file(tmp_path: Path) -> None:
 def test_codec_yaml_examples_hold_under_node() -> None:
     """What the device repository's validation does: run every example, compare outputs."""
     document = yaml.safe_load(generate.CODEC_PATH.read_text())
-    functions = {"uplinkDecoder": "decodeUplink", "downlinkEncoder": "encodeDownlink", "downlinkDecoder": "decodeDownlink"}
+    functions = {
+        "uplinkDecoder": "decodeUplink", "downlinkEncoder": "encodeDownlink", "downlinkDecoder": "decodeDownlink"
+    }
     requests, expected = [], []
     for section, function in functions.items():
         for example in document[section]["examples"]:

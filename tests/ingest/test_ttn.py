@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 import copy
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import pytest
@@ -31,7 +31,7 @@ def test_shared_example() -> None:
     assert message.device_name == "badge-1c0530"
     assert message.f_cnt == 42 and message.f_port == 1
     assert message.payload == base64.b64decode(EXAMPLE["body"]["uplink_message"]["frm_payload"])
-    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=UTC)
     assert message.raw == EXAMPLE["body"]
     assert message.downlink == DownlinkTarget(
         push_url=EXAMPLE["headers"]["X-Downlink-Push"], api_key=EXAMPLE["headers"]["X-Downlink-Apikey"]
@@ -64,9 +64,9 @@ def test_omitted_fields() -> None:
     assert message.f_cnt is None  # TTS omits f_cnt == 0
     assert message.payload == b""
     assert message.radio == {}
-    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)  # top-level
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=UTC)  # top-level
     del body["received_at"]
-    fallback = datetime(2030, 1, 1, tzinfo=timezone.utc)
+    fallback = datetime(2030, 1, 1, tzinfo=UTC)
     assert parse_ttn(body, {}, now=fallback).received_at == fallback
     del body["end_device_ids"]["application_ids"]
     assert parse_ttn(body, {}).application_id is None
@@ -104,9 +104,9 @@ def test_simulated_uplink_flagged() -> None:
 def test_nanosecond_and_offset_times() -> None:
     body = _body()
     body["uplink_message"]["received_at"] = "2025-12-12T13:00:11.123456789+01:00"
-    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, 123456, tzinfo=timezone.utc)
+    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, 123456, tzinfo=UTC)
     body["uplink_message"]["received_at"] = "2025-12-12T12:00:11Z"
-    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, tzinfo=timezone.utc)
+    assert parse_ttn(body, {}).received_at == datetime(2025, 12, 12, 12, 0, 11, tzinfo=UTC)
 
 
 @pytest.mark.parametrize(
@@ -132,7 +132,7 @@ def test_other_messages_are_events(field: str) -> None:
     assert isinstance(message, NetworkEvent)
     assert message.event == field and message.network == "ttn"
     assert message.dev_eui == "0004a30b001c0530" and message.application_id == "site-badges"
-    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=timezone.utc)
+    assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=UTC)
 
 
 def test_event_without_dev_eui() -> None:

@@ -63,7 +63,8 @@ def test_ttn_refusal_and_unreachable_server_are_delivery_errors() -> None:
         sender = DownlinkSender()
         try:
             with pytest.raises(DownlinkDeliveryError, match="HTTP 403"):
-                sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=f"{tts.base_url}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push", api_key="k"), PAYLOAD)
+                push_url = f"{tts.base_url}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push"
+                sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=push_url, api_key="k"), PAYLOAD)
             closed = f"http://127.0.0.1:{free_port()}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push"
             with pytest.raises(DownlinkDeliveryError, match="unreachable"):
                 sender.send(DownlinkRoute(DEV_EUI, "ttn", "a", push_url=closed, api_key="k"), PAYLOAD)

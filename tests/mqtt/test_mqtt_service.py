@@ -146,7 +146,8 @@ def test_a_message_that_hits_a_bug_is_kept_raw_and_does_not_stall_the_loop(datab
             raise RuntimeError("bug triggered by this message")
         return parse_mqtt(topic, payload)
 
-    with _service(database_url, options, [f"application/{app_id}/device/+/event/+"], parser=parser_with_a_bug) as service:
+    topics = [f"application/{app_id}/device/+/event/+"]
+    with _service(database_url, options, topics, parser=parser_with_a_bug) as service:
         assert service.wait_subscribed(10.0)
         publish(options, [(poison_topic, poison), _chirpstack(app_id, dev_eui, 1)])
         _wait(lambda: service.counters()["failed"] == 1 and service.counters()["processed"] == 1)

@@ -6,7 +6,7 @@ import dataclasses
 import random
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 from typing import TypeVar
 
 from sqlalchemy import Engine, select
@@ -55,7 +55,7 @@ def messages(
     """One TTN-like uplink message per simulated uplink, received ``delay_s`` after its end."""
     out = []
     for index, uplink in enumerate(sim.uplinks):
-        received = datetime.fromtimestamp(uplink.end_s + delay_s, tz=timezone.utc)
+        received = datetime.fromtimestamp(uplink.end_s + delay_s, tz=UTC)
         out.append(uplink_message(dev_eui, encode_uplink(uplink), f_cnt=first_f_cnt + index,
                                   received_at=received, application_id=application_id))
     return out
@@ -65,7 +65,7 @@ def uplink_message(
     dev_eui: str, payload: bytes, *, f_cnt: int | None = 1, f_port: int | None = 1,
     received_at: datetime | None = None, application_id: str | None = "badges-app",
 ) -> NetworkUplink:
-    received_at = received_at or datetime.fromtimestamp(START_S, tz=timezone.utc)
+    received_at = received_at or datetime.fromtimestamp(START_S, tz=UTC)
     return NetworkUplink(
         network="ttn", dev_eui=dev_eui, application_id=application_id, f_cnt=f_cnt, f_port=f_port,
         payload=payload, received_at=received_at,

@@ -21,8 +21,8 @@ from app.db.models import Alert, Badge, BadgeGeofenceState, Facility, Geofence
 from app.retention import purge_expired
 from app.tracks import read_track
 from fusion.uplink import Fix, Segment, Status, Uplink
-from ingest.messages import NetworkEvent
 from ingest.codec import encode_uplink
+from ingest.messages import NetworkEvent
 from tests.alert_walks import box, straight_walk
 from tests.storage.helpers import FRAME, ORIGIN, START_S, later, messages, pipeline_for, uplink_message
 
@@ -35,7 +35,8 @@ def add_fence(factory: sessionmaker[Session], kind: str, geometry: dict[str, Any
         facility = session.scalars(select(Facility).order_by(Facility.id)).first()
         assert facility is not None
         now = datetime.now(UTC)
-        fence = Geofence(facility_id=facility.id, name=name, kind=kind, geometry=geometry, created_at=now, updated_at=now)
+        fence = Geofence(facility_id=facility.id, name=name, kind=kind, geometry=geometry,
+                         created_at=now, updated_at=now)
         session.add(fence)
         session.execute(update(Facility).where(Facility.id == facility.id)
                         .values(geofence_version=Facility.geofence_version + 1))
@@ -239,7 +240,9 @@ def test_a_badge_first_seen_outside_the_permitted_area_is_reported(database_url:
         outcomes = [pipeline.ingest(message) for message in messages(walk, DEV)]
         kinds = [(a.type, a.details["alarm"], a.details["initial"]) for a in alerts(factory, "geofence")]
         # Outside at first (alarm, initial), walks in (all clear), walks out again (alarm).
-        assert kinds == [("geofence_exit", True, True), ("geofence_enter", False, False), ("geofence_exit", True, False)]
+        assert kinds == [
+            ("geofence_exit", True, True), ("geofence_enter", False, False), ("geofence_exit", True, False)
+        ]
         codes = [r.downlink_code for o in outcomes for r in o.alerts]
         assert codes == [2, None, 2]
         assert {a.geofence_id for a in alerts(factory, "geofence")} == {fence}

@@ -75,7 +75,8 @@ def test_two_badges_in_parallel_equal_sequential(database_url: str) -> None:
         statuses = _drain(pipeline, mixed, threads=4)
         assert set(statuses) == {"processed"}
         for index in range(2):
-            assert stored_chunks(factory, f"ff0000000000002{index}") == stored_chunks(factory, f"ff0000000000001{index}")
+            assert (stored_chunks(factory, f"ff0000000000002{index}")
+                    == stored_chunks(factory, f"ff0000000000001{index}"))
 
 
 def test_a_locked_badge_does_not_block_another_on_postgres(database_url: str) -> None:

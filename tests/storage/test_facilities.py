@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import pytest
 from sqlalchemy import select
@@ -29,9 +29,9 @@ def test_resolution_order(database_url: str) -> None:
     try:
         with factory() as session, session.begin():
             mapped = Facility(name="Mapped", origin_alt_m=0.0, timezone="UTC", accuracy_target_m=10.0,
-                              offline_timeout_s=900, retention_days=90, created_at=datetime.now(timezone.utc))
+                              offline_timeout_s=900, retention_days=90, created_at=datetime.now(UTC))
             keyed = Facility(name="Keyed", origin_alt_m=0.0, timezone="UTC", accuracy_target_m=10.0,
-                             offline_timeout_s=900, retention_days=90, created_at=datetime.now(timezone.utc))
+                             offline_timeout_s=900, retention_days=90, created_at=datetime.now(UTC))
             session.add_all([mapped, keyed])
             session.flush()
             # The table wins over the settings mapping for the same application id.

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import random
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta
 
 import pytest
 from sqlalchemy import func, select
@@ -64,7 +64,7 @@ def test_other_ports_and_empty_payloads_are_archived_and_ignored(database_url: s
 def test_t0_far_from_reception_is_a_decode_error_without_absurd_partitions(database_url: str) -> None:
     sim = walk(0, 120.0, start_s=0 + 86400 * 400)  # 1971: a badge whose clock was never set
     message = messages(sim, DEV)[0]
-    message = uplink_message(DEV, message.payload, received_at=datetime.fromtimestamp(START_S, tz=timezone.utc))
+    message = uplink_message(DEV, message.payload, received_at=datetime.fromtimestamp(START_S, tz=UTC))
     with pipeline_for(database_url) as (pipeline, factory, engine):
         outcome = pipeline.ingest(message)
         assert outcome.status == "decode_error"
@@ -94,7 +94,7 @@ def test_duplicates_are_processed_once(database_url: str) -> None:
 def test_missing_frame_counter_equals_zero(database_url: str) -> None:
     payload = encode_uplink(walk(2, 60.0).uplinks[0])
     with pipeline_for(database_url) as (pipeline, _factory, _engine):
-        received = datetime.fromtimestamp(START_S + 5, tz=timezone.utc)
+        received = datetime.fromtimestamp(START_S + 5, tz=UTC)
         first = pipeline.ingest(uplink_message(DEV, payload, f_cnt=None, received_at=received))
         second = pipeline.ingest(uplink_message(DEV, payload, f_cnt=0, received_at=received))
         assert (first.status, second.status) == ("processed", "duplicate")
@@ -163,12 +163,12 @@ def test_badge_row_follows_the_newest_uplink(database_url: str) -> None:
         outcomes = [pipeline.ingest(m) for m in items]
         badge = badge_row(factory, DEV)
         last_with_points = next(o for o in reversed(outcomes) if len(o.points))
-        assert badge.position_time == datetime.fromtimestamp(float(last_with_points.points.time_s[-1]), tz=timezone.utc)
+        assert badge.position_time == datetime.fromtimestamp(float(last_with_points.points.time_s[-1]), tz=UTC)
         assert badge.position_lat == pytest.approx(float(last_with_points.points.lat_deg[-1]))
         assert badge.filter_time_s == sim.uplinks[-1].end_s
         assert badge.last_uplink_at == items[-1].received_at
         fixes = [u.fix_time_s for u in sim.uplinks if u.fix is not None]
-        assert badge.last_fix_at == datetime.fromtimestamp(max(fixes), tz=timezone.utc)
+        assert badge.last_fix_at == datetime.fromtimestamp(max(fixes), tz=UTC)
         statuses = [u.status for u in sim.uplinks if u.status is not None]
         if statuses:
             assert badge.firmware == statuses[-1].firmware
@@ -182,12 +182,12 @@ def test_network_events_are_recorded_and_status_updates_battery(database_url: st
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         pipeline.ingest(messages(walk(8, 60.0), DEV)[0])
         event = NetworkEvent(network="chirpstack", event="status", dev_eui=DEV, application_id="badges-app",
-                             received_at=datetime.now(timezone.utc), raw={"batteryLevel": 55.0}, battery_pct=55)
+                             received_at=datetime.now(UTC), raw={"batteryLevel": 55.0}, battery_pct=55)
         outcome = pipeline.ingest(event)
         assert outcome.status == "event"
         assert badge_row(factory, DEV).battery_pct == 55
         unknown = NetworkEvent(network="ttn", event="join_accept", dev_eui="ffffffffffffffff", application_id=None,
-                               received_at=datetime.now(timezone.utc), raw={"join_accept": {}})
+                               received_at=datetime.now(UTC), raw={"join_accept": {}})
         assert pipeline.ingest(unknown).status == "event"
         with factory() as session:
             events = session.scalars(select(NetworkEventRecord).order_by(NetworkEventRecord.id)).all()
@@ -208,7 +208,7 @@ def test_long_uplinks_are_split_into_chunks_of_at_most_an_hour(database_url: str
                                        Segment(12, 7.0, 3.2, 1.0)))
     items = messages(sim, DEV)
     long_message = uplink_message(DEV, encode_uplink(standing), f_cnt=999,
-                                  received_at=datetime.fromtimestamp(standing.end_s + 2, tz=timezone.utc))
+                                  received_at=datetime.fromtimestamp(standing.end_s + 2, tz=UTC))
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         ingest_all(pipeline, items)
         outcome = pipeline.ingest(long_message)
@@ -226,7 +226,7 @@ def test_long_uplinks_are_split_into_chunks_of_at_most_an_hour(database_url: str
 def test_t0_a_day_ahead_of_reception_is_refused(database_url: str) -> None:
     payload = encode_uplink(walk(13, 60.0, start_s=START_S + 2 * 86400).uplinks[0])
     with pipeline_for(database_url) as (pipeline, _factory, _engine):
-        outcome = pipeline.ingest(uplink_message(DEV, payload, received_at=datetime.fromtimestamp(START_S, tz=timezone.utc)))
+        outcome = pipeline.ingest(uplink_message(DEV, payload, received_at=datetime.fromtimestamp(START_S, tz=UTC)))
         assert outcome.status == "decode_error" and "far from reception time" in (outcome.error or "")
 
 
@@ -279,7 +279,7 @@ def test_replay_before_the_first_fix_has_no_newest_point(database_url: str) -> N
     segments = (Segment(20, 15.0, 6.0, 0.5), Segment(0, 15.0, 0.0, 0.0))
     uplinks = [FusionUplink(t0=START_S + 30 * index, segments=segments) for index in range(3)]
     items = [uplink_message(DEV, encode_uplink(uplink), f_cnt=index,
-                            received_at=datetime.fromtimestamp(uplink.end_s + 3.0, tz=timezone.utc))
+                            received_at=datetime.fromtimestamp(uplink.end_s + 3.0, tz=UTC))
              for index, uplink in enumerate(uplinks)]
     with pipeline_for(database_url) as (pipeline, _factory, _engine):
         assert ingest_all(pipeline, [items[0], items[2]]) == ["processed", "processed"]

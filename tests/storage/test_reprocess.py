@@ -3,7 +3,7 @@ puts too-late uplinks in their place."""
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import pytest
 from sqlalchemy import select
@@ -34,7 +34,7 @@ def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> 
         # A tuning change, applied from a point in time on, for one badge only.
         since_s = sims[A].uplinks[100].end_s
         thesis = FilterConfig(apply_fix_at_own_time=False, step_position_sigma_m=0.08)
-        report = reprocess(factory, badge=A.upper(), since=datetime.fromtimestamp(since_s, tz=timezone.utc),
+        report = reprocess(factory, badge=A.upper(), since=datetime.fromtimestamp(since_s, tz=UTC),
                            config=thesis)
         assert report.badges == 1 and 0 < report.uplinks < len(sims[A].uplinks)
         changed = stored_chunks(factory, A)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
@@ -14,7 +14,7 @@ from tests.storage.helpers import START_S, ingest_all, messages, pipeline_for, w
 
 
 def _dt(time_s: float) -> datetime:
-    return datetime.fromtimestamp(time_s, tz=timezone.utc)
+    return datetime.fromtimestamp(time_s, tz=UTC)
 
 
 def test_read_track_returns_exactly_the_points_in_range(database_url: str) -> None:
