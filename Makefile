@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install demo test bench migrate clean
+.PHONY: install demo lint test bench migrate clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
@@ -19,7 +19,12 @@ demo: install
 migrate: install
 	$(VENV)/bin/badgetrack migrate
 
-test: install
+# Static checks (configured in pyproject.toml); `make test` runs them first, so CI fails on a finding.
+lint: install
+	$(VENV)/bin/ruff check app fusion ingest bench tests
+	$(VENV)/bin/mypy app fusion ingest
+
+test: install lint
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 bench: install
