@@ -45,6 +45,7 @@ from app.db.models import Badge, Facility, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.facilities import local_frame, resolve_facility
+from app.gnss_on_demand import FixOnDemand
 from app.replay import (
     ArchivedUplink,
     BadgeRunner,
@@ -91,6 +92,9 @@ class IngestOutcome:
     # Alerts this uplink raised, committed with it; published and sent after the commit
     # (app.alerts.dispatch).
     alerts: tuple[RaisedAlert, ...] = ()
+    # The badge was asked for a GNSS fix (app.gnss_on_demand), recorded with this uplink; the
+    # downlink goes out after the commit (app.alerts.dispatch).
+    fix_requested: bool = False
 
 
 class ForeignDeviceError(PermissionError):
@@ -136,6 +140,10 @@ class LockedBadge:
     position_lon: float | None
     position_accuracy_m: float | None
     position_heading_deg: float | None
+    # GNSS on demand (app.gnss_on_demand): is it worn, when was it last asked, the facility's target.
+    active: bool
+    fix_requested_at: datetime | None
+    accuracy_target_m: float
 
     @property
     def stored_position(self) -> tuple[Any, ...]:
@@ -161,7 +169,7 @@ _LOCK_BADGE = (
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
            Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
-           Badge.position_heading_deg)
+           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -217,6 +225,7 @@ class Pipeline:
         self._settings = settings
         self._config = config
         self.alerts = AlertEngine(settings)
+        self._fix_on_demand = FixOnDemand(settings)
         engine = session_factory.kw.get("bind")
         if not isinstance(engine, Engine):
             raise TypeError("Pipeline needs a sessionmaker bound to an Engine")
@@ -319,7 +328,7 @@ class Pipeline:
         connection = session.connection()
         row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
         if row is not None:
-            badge = LockedBadge(*row)  # type: ignore[call-arg]  # see _LOCK_BADGE: 20 columns
+            badge = LockedBadge(**row._mapping)
             self._check_key_scope(session, badge.facility_id, key_facility_id)
             return badge
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
@@ -330,7 +339,7 @@ class Pipeline:
             "first_seen_at": message.received_at,
         }, ["dev_eui"]))
         row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one()
-        badge = LockedBadge(*row)  # type: ignore[call-arg]  # see _LOCK_BADGE: 20 columns
+        badge = LockedBadge(**row._mapping)
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
 
@@ -398,7 +407,11 @@ class Pipeline:
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
             result = runner.step(badge.filter_state, uplink_id, uplink)
             changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
-            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True)
+            fix_requested = self._fix_on_demand.wants_fix(badge, result.arrays, message.received_at)
+            if fix_requested:
+                changes["fix_requested_at"] = message.received_at
+            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,
+                           fix_requested=fix_requested)
 
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:

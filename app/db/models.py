@@ -167,6 +167,9 @@ class Badge(Base):
     offline_due_at: Mapped[datetime | None]
     offline_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
     low_battery_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
+    # GNSS on demand (app/gnss_on_demand.py): reception time of the uplink after which the badge
+    # was last asked for a fix; requests are rate-limited from it.
+    fix_requested_at: Mapped[datetime | None]
 
 
 class Uplink(Base):

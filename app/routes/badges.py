@@ -85,6 +85,9 @@ class BadgeOut(BaseModel):
     first_seen_at: datetime
     last_uplink_at: datetime | None = Field(default=None, description="network-server reception time")
     last_fix_at: datetime | None = Field(default=None, description="badge time of the newest GNSS fix")
+    fix_requested_at: datetime | None = Field(
+        default=None, description="when the backend last asked the badge for a GNSS fix (reception time of the "
+                                  "uplink whose accuracy exceeded the facility's accuracy_target_m)")
     battery_pct: int | None = Field(default=None, examples=[81])
     firmware: int | None = Field(default=None, examples=[3])
     temperature_c: int | None = Field(default=None, examples=[24])
@@ -132,6 +135,7 @@ def badge_out(badge: Badge) -> BadgeOut:
         first_seen_at=as_utc(badge.first_seen_at),
         last_uplink_at=as_utc(badge.last_uplink_at),
         last_fix_at=as_utc(badge.last_fix_at),
+        fix_requested_at=as_utc(badge.fix_requested_at),
         battery_pct=badge.battery_pct,
         firmware=badge.firmware,
         temperature_c=badge.temperature_c,

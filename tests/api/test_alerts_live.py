@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import dataclasses
 import tempfile
 import time
 from collections.abc import Iterator
@@ -37,6 +38,19 @@ FRAME_A = LocalFrame(*ORIGIN_A)
 def push_url(receiver: Recorder, dev: str) -> str:
     """The TTS push endpoint of ``dev``, at the loopback receiver standing in for TTS."""
     return receiver.url(f"/api/v3/as/applications/app-a/webhooks/bt/devices/{dev}/down/push")
+
+
+def pushed_payloads(receiver: Recorder, command: int) -> list[bytes]:
+    """The fPort-2 payloads pushed so far that start with protocol ``command`` (0x04: alert the
+    wearer; 0x02: GNSS fix requests, which these walks may also trigger, app/gnss_on_demand.py)."""
+    payloads = []
+    for request in receiver.requests:
+        for downlink in request.json()["downlinks"]:
+            payload = base64.b64decode(downlink["frm_payload"])
+            assert downlink["f_port"] == 2 and request.headers["authorization"] == "Bearer tts-key"
+            if payload[:1] == bytes((command,)):
+                payloads.append(payload)
+    return payloads
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
@@ -102,14 +116,11 @@ def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: 
             {k: v for k, v in api_enter.items() if k != "type"}
 
         deadline = time.monotonic() + 10
-        while not receiver.requests and time.monotonic() < deadline:
+        while not pushed_payloads(receiver, 0x04) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)  # nothing else may follow (the all-clear exit sends no downlink)
-        assert len(receiver.requests) == 1, receiver.requests
-        pushed = receiver.requests[0]
-        assert pushed.path.endswith(f"/devices/{dev}/down/push") and pushed.headers["authorization"] == "Bearer tts-key"
-        downlink = pushed.json()["downlinks"][0]
-        assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x01"
+        assert pushed_payloads(receiver, 0x04) == [b"\x04\x01"], receiver.requests
+        assert all(r.path.endswith(f"/devices/{dev}/down/push") for r in receiver.requests)
 
 
 def test_the_serve_offline_checker_raises_once_and_rearms(deployment: LiveDeployment) -> None:
@@ -205,12 +216,10 @@ def test_a_panic_acknowledged_tells_the_wearer_once(deployment: LiveDeployment) 
             assert admin.post("/api/v1/alerts/0/ack").status_code == 422
 
         deadline = time.monotonic() + 10
-        while not receiver.requests and time.monotonic() < deadline:
+        while not pushed_payloads(receiver, 0x04) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)  # the second acknowledgement sent nothing
-        assert len(receiver.requests) == 1, receiver.requests
-        downlink = receiver.requests[0].json()["downlinks"][0]
-        assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == b"\x04\x04"
+        assert pushed_payloads(receiver, 0x04) == [b"\x04\x04"], receiver.requests
 
 
 def test_a_chirpstack_battery_report_raises_low_battery_on_the_socket(deployment: LiveDeployment) -> None:
@@ -240,3 +249,33 @@ def test_a_chirpstack_battery_report_raises_low_battery_on_the_socket(deployment
     with httpx.Client(base_url=deployment.base_url,
                       headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
         assert manager.get(f"/api/v1/badges/{dev}").json()["battery_pct"] == 9
+
+
+def test_a_badge_drifting_past_the_accuracy_target_is_asked_for_a_fix(deployment: LiveDeployment) -> None:
+    """GNSS on demand through the real server: a walk with GNSS only in its first minute, posted
+    as TTS webhooks; once its 95 % radius exceeds facility A's target (10 m, the default) the
+    badge's push endpoint receives command 0x02 (fix now), and the badge shows when it was asked."""
+    from tests.storage.test_fix_on_demand import dead_reckoning_walk
+
+    dev = _eui("c5")
+    walk = dead_reckoning_walk()
+    shift_s = int(time.time() - 700) - walk.uplinks[0].t0  # the same walk, ending about now
+    with tts_push_endpoint() as receiver:
+        headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}",
+                   "X-Downlink-Push": push_url(receiver, dev), "X-Downlink-Apikey": "tts-key"}
+        with httpx.Client(base_url=deployment.base_url, headers=headers, timeout=30) as ingest:
+            for i, uplink in enumerate(walk.uplinks):
+                moved = dataclasses.replace(uplink, t0=uplink.t0 + shift_s)
+                body = ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(moved), application_id="app-a",
+                                       received_at=datetime.fromtimestamp(moved.end_s + 1.5, UTC))
+                assert ingest.post(TTN, json=body).status_code == 200
+        deadline = time.monotonic() + 10
+        while not pushed_payloads(receiver, 0x02) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        requests = pushed_payloads(receiver, 0x02)
+        # One per BADGETRACK_FIX_REQUEST_INTERVAL_S (300 s) of the 10-minute walk at most.
+        assert requests and set(requests) == {b"\x02"} and len(requests) <= 3, receiver.requests
+    with httpx.Client(base_url=deployment.base_url,
+                      headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
+        badge = manager.get(f"/api/v1/badges/{dev}").json()
+    assert badge["fix_requested_at"] is not None and badge["position"]["accuracy_m"] > 10.0

@@ -1,0 +1,56 @@
+"""GNSS on demand: ask a badge for a fix once its dead reckoning has drifted too far.
+
+GNSS is the badge's largest energy cost, so it stays off most of the time and the filter dead-
+reckons; its 95 % radius says how far that may have drifted. When the radius of the badge's
+newest point (after an in-order uplink) exceeds its facility's ``accuracy_target_m``, the badge
+is sent protocol command 0x02, "take a GNSS fix now and send it with the next uplink": the
+filter gets its correction when the position has become too uncertain for the facility, not
+only on the badge's fixed GNSS schedule. A badge that has no position yet is asked too.
+
+A class A badge receives a downlink after its next uplink and answers with the one after, so a
+request takes about two uplink intervals; requests are at most one per
+``BADGETRACK_FIX_REQUEST_INTERVAL_S`` (300 s) per badge (``badges.fix_requested_at``, reception
+time), so a badge where GNSS cannot get a fix (indoors, under a crane) is not asked at every
+uplink. Never for an inactive badge (not worn), never on a late uplink (its replay says nothing
+about where the badge is now). The decision is taken in the uplink's transaction and recorded
+with it; the downlink is sent after the commit (``app.alerts.dispatch``), best effort.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Protocol
+
+from app.chunks import TrackArrays
+from app.settings import Settings
+
+
+class RequestingBadge(Protocol):
+    """What the rule reads of the locked badge row (``app.pipeline.LockedBadge``)."""
+
+    @property
+    def active(self) -> bool: ...
+    @property
+    def fix_requested_at(self) -> datetime | None: ...
+    @property
+    def accuracy_target_m(self) -> float: ...
+    @property
+    def position_accuracy_m(self) -> float | None: ...
+
+
+class FixOnDemand:
+    def __init__(self, settings: Settings) -> None:
+        self._enabled = settings.fix_on_demand
+        self._interval_s = settings.fix_request_interval_s
+
+    def wants_fix(self, badge: RequestingBadge, points: TrackArrays, received_at: datetime) -> bool:
+        """After an in-order uplink received at ``received_at`` that produced ``points``."""
+        if not self._enabled or not badge.active:
+            return False
+        if badge.fix_requested_at is not None and \
+                (received_at - badge.fix_requested_at).total_seconds() < self._interval_s:
+            return False
+        # The newest point's radius; without new points the stored one (None: no position yet).
+        accuracy_m = float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m
+        return accuracy_m is None or not math.isfinite(accuracy_m) or accuracy_m > badge.accuracy_target_m
