@@ -30,6 +30,7 @@ test: install lint
 bench: install
 	$(PY) bench/ekf.py
 	$(PY) bench/accuracy.py
+	$(PY) bench/gnss_on_demand.py
 	$(PY) bench/track_read.py
 	$(PY) bench/track_api.py
 

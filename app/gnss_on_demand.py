@@ -9,7 +9,7 @@ only on the badge's fixed GNSS schedule. A badge that has no position yet is ask
 
 A class A badge receives a downlink after its next uplink and answers with the one after, so a
 request takes about two uplink intervals; requests are at most one per
-``BADGETRACK_FIX_REQUEST_INTERVAL_S`` (300 s) per badge (``badges.fix_requested_at``, reception
+``BADGETRACK_FIX_REQUEST_INTERVAL_S`` (120 s) per badge (``badges.fix_requested_at``, reception
 time), so a badge where GNSS cannot get a fix (indoors, under a crane) is not asked at every
 uplink. Never for an inactive badge (not worn), never on a late uplink (its replay says nothing
 about where the badge is now). The decision is taken in the uplink's transaction and recorded
@@ -22,7 +22,6 @@ import math
 from datetime import datetime
 from typing import Protocol
 
-from app.chunks import TrackArrays
 from app.settings import Settings
 
 
@@ -35,8 +34,6 @@ class RequestingBadge(Protocol):
     def fix_requested_at(self) -> datetime | None: ...
     @property
     def accuracy_target_m(self) -> float: ...
-    @property
-    def position_accuracy_m(self) -> float | None: ...
 
 
 class FixOnDemand:
@@ -44,13 +41,13 @@ class FixOnDemand:
         self._enabled = settings.fix_on_demand
         self._interval_s = settings.fix_request_interval_s
 
-    def wants_fix(self, badge: RequestingBadge, points: TrackArrays, received_at: datetime) -> bool:
-        """After an in-order uplink received at ``received_at`` that produced ``points``."""
+    def wants_fix(self, badge: RequestingBadge, newest_accuracy_m: float | None, received_at: datetime) -> bool:
+        """After an in-order uplink received at ``received_at``; ``newest_accuracy_m``: the 95 %
+        radius of the badge's newest point after it (None: the badge has no position yet)."""
         if not self._enabled or not badge.active:
             return False
         if badge.fix_requested_at is not None and \
                 (received_at - badge.fix_requested_at).total_seconds() < self._interval_s:
             return False
-        # The newest point's radius; without new points the stored one (None: no position yet).
-        accuracy_m = float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m
-        return accuracy_m is None or not math.isfinite(accuracy_m) or accuracy_m > badge.accuracy_target_m
+        return newest_accuracy_m is None or not math.isfinite(newest_accuracy_m) or \
+            newest_accuracy_m > badge.accuracy_target_m

@@ -407,7 +407,10 @@ class Pipeline:
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
             result = runner.step(badge.filter_state, uplink_id, uplink)
             changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
-            fix_requested = self._fix_on_demand.wants_fix(badge, result.arrays, message.received_at)
+            # The newest point's radius; without new points the stored one (None: no position yet).
+            points = result.arrays
+            newest_accuracy_m = float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m
+            fix_requested = self._fix_on_demand.wants_fix(badge, newest_accuracy_m, message.received_at)
             if fix_requested:
                 changes["fix_requested_at"] = message.received_at
             return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,

@@ -43,7 +43,7 @@ class Settings(BaseSettings):
     # GNSS on demand (app/gnss_on_demand.py): a badge whose 95 % radius exceeds its facility's
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
-    fix_request_interval_s: float = Field(default=300.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
+    fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
     # Redis pub/sub fan-out of the live stream (app/live.py) between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that

@@ -272,9 +272,10 @@ def test_a_badge_drifting_past_the_accuracy_target_is_asked_for_a_fix(deployment
         deadline = time.monotonic() + 10
         while not pushed_payloads(receiver, 0x02) and time.monotonic() < deadline:
             time.sleep(0.05)
+        time.sleep(0.5)  # the others, sent by the dispatcher's workers
         requests = pushed_payloads(receiver, 0x02)
-        # One per BADGETRACK_FIX_REQUEST_INTERVAL_S (300 s) of the 10-minute walk at most.
-        assert requests and set(requests) == {b"\x02"} and len(requests) <= 3, receiver.requests
+        # One per BADGETRACK_FIX_REQUEST_INTERVAL_S (120 s) of the 10-minute walk at most.
+        assert requests and set(requests) == {b"\x02"} and len(requests) <= 6, receiver.requests
     with httpx.Client(base_url=deployment.base_url,
                       headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
         badge = manager.get(f"/api/v1/badges/{dev}").json()

@@ -1,0 +1,153 @@
+"""What GNSS on demand buys: accuracy and GNSS fixes used, against the issue's fixed schedule.
+
+The backend asks a badge for a fix (command 0x02) when its newest 95 % radius exceeds the
+facility's ``accuracy_target_m`` (``app/gnss_on_demand.py``, the same rule and rate limit run
+here). A class A badge receives the request after its next uplink and then takes the fix, so
+here a request after uplink ``k`` is answered by the first GNSS attempt after uplink ``k + 1``
+ends (the simulated badge sends each fix at once, in a short uplink of its own).
+
+Closed loop on simulated walks (``bench/accuracy.py``'s two scenarios, 20 seeds): each walk is
+simulated with a GNSS attempt in every uplink after the dense phase (the candidates, with the
+simulator's hacc noise, multipath and failures); the schedule keeps the candidates at the issue's
+fix times (every 240 s), and on demand adds those the requests reach. Both columns use the same
+truth and the same candidates, so they differ only in which fixes the filter gets. Printed per
+target: real-time p95 and max error, 95 %-circle coverage, and GNSS fixes used per hour after the
+dense phase (the badge's GNSS energy). Usage::
+
+    .venv/bin/python bench/gnss_on_demand.py [--seeds 20] [--targets 8,10,15,20] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import multiprocessing
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app.gnss_on_demand import FixOnDemand  # noqa: E402
+from app.settings import Settings  # noqa: E402
+from fusion.ekf import BadgeFilter  # noqa: E402
+from fusion.geodesy import LocalFrame  # noqa: E402
+from fusion.simulator import Phase, SimulatedWalk, shift_scenario, simulate, thesis_scenario  # noqa: E402
+from fusion.track import TrackPoints  # noqa: E402
+from fusion.uplink import Uplink  # noqa: E402
+
+FRAME = LocalFrame(-27.6, -48.52, 10.0)
+START_TIME_S = 1_765_540_800
+DENSE_PHASE_S = 120.0
+SCHEDULE_S = 240.0  # the issue's fix interval after the dense phase
+SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario}
+RECEPTION_DELAY_S = 2.0  # network server to backend, for the request rate limit
+
+
+@dataclasses.dataclass
+class _Badge:
+    """The columns ``FixOnDemand.wants_fix`` reads (``app.gnss_on_demand.RequestingBadge``)."""
+
+    active: bool = True
+    fix_requested_at: datetime | None = None
+    accuracy_target_m: float = math.inf
+
+
+def candidates(name: str, seed: int) -> SimulatedWalk:
+    """The scenario's walk with a GNSS attempt in every uplink after the dense phase."""
+    scenario = SCENARIOS[name]()
+    dense, _late = scenario.fix_schedule
+    uplink_interval_s = scenario.uplink_schedule[-1].interval_s
+    scenario = dataclasses.replace(scenario, fix_schedule=(dense, Phase(math.inf, uplink_interval_s)))
+    return simulate(scenario, seed, start_time_s=START_TIME_S, frame=FRAME)
+
+
+def _on_schedule(uplinks: list[Uplink], start_s: float) -> set[int]:
+    """Indices of the uplinks whose candidate is the first at or after each scheduled fix time."""
+    kept: set[int] = set()
+    due_s = start_s + DENSE_PHASE_S + SCHEDULE_S
+    for index, uplink in enumerate(uplinks):
+        fix_s = uplink.fix_time_s
+        if fix_s is not None and fix_s >= due_s:
+            kept.add(index)
+            while due_s <= fix_s:
+                due_s += SCHEDULE_S
+    return kept
+
+
+def run_closed_loop(walk: SimulatedWalk, target_m: float | None, interval_s: float) -> tuple[TrackPoints, int]:
+    """Real-time points and fixes used after the dense phase; ``target_m`` None: schedule only."""
+    start_s = walk.start_time_s
+    scheduled = _on_schedule(walk.uplinks, start_s)
+    rule = FixOnDemand(Settings(_env_file=None, BADGETRACK_FIX_REQUEST_INTERVAL_S=interval_s))  # type: ignore[call-arg]
+    badge = _Badge(accuracy_target_m=target_m if target_m is not None else math.inf)
+    badge_filter = BadgeFilter()
+    parts, used = [], 0
+    newest_accuracy_m: float | None = None
+    request_due_s = math.inf  # a requested fix is the first candidate taken after this time
+    for index, uplink in enumerate(walk.uplinks):
+        fix_s = uplink.fix_time_s
+        dense = fix_s is not None and fix_s < start_s + DENSE_PHASE_S
+        answered = fix_s is not None and fix_s >= request_due_s
+        if answered:
+            request_due_s = math.inf
+        if not (dense or answered or index in scheduled):
+            uplink = dataclasses.replace(uplink, fix=None)
+        elif not dense and uplink.fix is not None:
+            used += 1
+        points = badge_filter.process(uplink, FRAME).points
+        parts.append(points)
+        if target_m is None or uplink.end_s < start_s + DENSE_PHASE_S:
+            continue
+        received = datetime.fromtimestamp(uplink.end_s + RECEPTION_DELAY_S, UTC)
+        newest_accuracy_m = float(points.accuracy_m[-1]) if len(points) else newest_accuracy_m
+        if rule.wants_fix(badge, newest_accuracy_m, received) and index + 1 < len(walk.uplinks):
+            badge.fix_requested_at = received
+            # Class A: the badge gets the downlink after its next uplink, then takes the fix.
+            request_due_s = min(request_due_s, walk.uplinks[index + 1].end_s)
+    return TrackPoints.concat(parts), used
+
+
+def evaluate(args: tuple[str, int, tuple[float | None, ...], float]) -> dict[float | None, tuple]:
+    name, seed, targets, interval_s = args
+    walk = candidates(name, seed)
+    out = {}
+    hours = (walk.scenario.duration_s - DENSE_PHASE_S) / 3600.0
+    for target in targets:
+        points, used = run_closed_loop(walk, target, interval_s)
+        north, east = walk.truth.position_at(points.time_s)
+        error = np.hypot(points.north_m - north, points.east_m - east)
+        out[target] = (error, error <= points.accuracy_m, used / hours)
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--targets", default="8,10,15,20")
+    parser.add_argument("--interval", type=float, default=Settings.model_fields["fix_request_interval_s"].default)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    targets: tuple[float | None, ...] = (None, *(float(t) for t in args.targets.split(",")))
+    print(f"GNSS on demand vs the issue's schedule ({args.seeds} seeds, request interval {args.interval:g} s, "
+          f"a request answered by the first GNSS attempt after the badge's next uplink)")
+    for name in SCENARIOS:
+        with multiprocessing.Pool(args.workers) as pool:
+            results = pool.map(evaluate, [(name, seed, targets, args.interval) for seed in range(args.seeds)])
+        print(f"\n{name}: real-time error over all points of all seeds")
+        print(f"  {'fixes':<28} {'p95':>8} {'max':>8} {'coverage':>9} {'GNSS fixes/h':>13}")
+        for target in targets:
+            error = np.concatenate([r[target][0] for r in results])
+            covered = np.concatenate([r[target][1] for r in results])
+            per_hour = float(np.mean([r[target][2] for r in results]))
+            label = "schedule (every 240 s)" if target is None else f"schedule + on demand @ {target:g} m"
+            print(f"  {label:<28} {np.percentile(error, 95):>6.1f} m {error.max():>6.1f} m "
+                  f"{100 * covered.mean():>7.1f} % {per_hour:>13.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
