@@ -195,6 +195,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         audit,
         badges,
         downlinks,
+        evacuate,
         facilities,
         geofences,
         ingest,
@@ -235,8 +236,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(CatchAllMiddleware)
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
-    routers += [geofences.router, alerts.router]
-    routers.append(subscriptions.router)
+    routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)
