@@ -14,17 +14,18 @@ import logging
 from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Request
+from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.audit import record_access
-from app.auth import Principal, facility_scope, require_role
-from app.db.models import Badge, Facility
+from app.auth import Principal, require_role
+from app.db.models import Badge
 from app.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from app.routes.deps import AUTH_ERRORS, MAX_ID, error_responses, get_session
+from app.routes.deps import AUTH_ERRORS, error_responses, get_session
 from app.routes.downlinks import downlink_sender
+from app.routes.facilities import FacilityId, visible_facility
 from ingest.codec import command_from_json, encode_downlink
 
 log = logging.getLogger(__name__)
@@ -75,15 +76,13 @@ def _send(sender: DownlinkSender, route: DownlinkRoute, payload: bytes) -> str |
 )
 def evacuate(
     request: Request,
-    facility_id: Annotated[int, Path(ge=1, le=MAX_ID, description="facility id")],
+    facility_id: FacilityId,
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
     sender: Annotated[DownlinkSender, Depends(downlink_sender)],
     body: EvacuateRequest | None = None,
 ) -> EvacuateResult:
-    facility_scope(principal, facility_id)  # 404 for another facility's key
-    if session.get(Facility, facility_id) is None:
-        raise HTTPException(404, "facility not found")
+    visible_facility(session, principal, facility_id)  # 404: unknown, or another facility's key
     query = select(Badge).where(Badge.facility_id == facility_id)
     named = None if body is None or body.badges is None else {dev.lower() for dev in body.badges}
     query = query.where(Badge.active.is_(True)) if named is None else query.where(Badge.dev_eui.in_(named))

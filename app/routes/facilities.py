@@ -171,7 +171,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
     )
 
 
-def _get_visible(session: Session, principal: Principal, facility_id: int) -> Facility:
+def visible_facility(session: Session, principal: Principal, facility_id: int) -> Facility:
     facility_scope(principal, facility_id)  # 404 for another facility's key
     facility = session.get(Facility, facility_id)
     if facility is None:
@@ -253,7 +253,7 @@ def get_facility(
     principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
     session: Annotated[Session, Depends(get_session)],
 ) -> FacilityOut:
-    return facility_out(session, _get_visible(session, principal, facility_id))
+    return facility_out(session, visible_facility(session, principal, facility_id))
 
 
 @router.put(
@@ -268,7 +268,7 @@ def update_facility(
     principal: Annotated[Principal, Depends(require_role(operator=True))],
     session: Annotated[Session, Depends(get_session)],
 ) -> FacilityOut:
-    facility = _get_visible(session, principal, facility_id)
+    facility = visible_facility(session, principal, facility_id)
     changes = body.model_fields_set
     for field in _PLAIN_FIELDS:
         if field in changes and getattr(body, field) is None:
@@ -311,7 +311,7 @@ def delete_facility(
     principal: Annotated[Principal, Depends(require_role(operator=True))],
     session: Annotated[Session, Depends(get_session)],
 ) -> Response:
-    facility = _get_visible(session, principal, facility_id)
+    facility = visible_facility(session, principal, facility_id)
     if facility.id == getattr(request.app.state, "default_facility_id", None):
         raise _conflict("the default facility cannot be deleted")
     session.delete(facility)
