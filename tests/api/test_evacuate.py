@@ -110,5 +110,5 @@ def test_every_active_wearer_is_told_and_the_unreachable_are_named(deployment: L
             audit = admin.get("/api/v1/audit", params={"action": "downlink"}).json()["items"]
             evacuations = [entry for entry in audit if (entry["detail"] or {}).get("evacuate")]
             assert len(evacuations) == 2 and evacuations[-1]["facility_id"] == deployment.facility_a
-            first = evacuations[-1]["detail"]  # newest first: the facility-wide one
+            first = evacuations[-1]["detail"]  # listed newest first: the first call, facility-wide
             assert silent in first["unreached"] and first["payload_hex"] == "0403"
