@@ -161,9 +161,8 @@ class LockedBadge:
 
 _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
-# SQLAlchemy types select() for up to 10 columns: the row of these 20 is typed with a
-# ``*tuple[Any, ...]`` tail, which mypy cannot match to LockedBadge's fields (hence the
-# ``type: ignore[call-arg]`` where a row becomes a LockedBadge).
+# A row becomes a LockedBadge by column name (``row._mapping``): the fields need not follow the
+# column order, and mypy accepts it (SQLAlchemy types select() positionally for 10 columns only).
 _LOCK_BADGE = (
     select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
