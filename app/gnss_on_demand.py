@@ -37,6 +37,8 @@ class RequestingBadge(Protocol):
 
 
 class FixOnDemand:
+    """The rule with the deployment's settings: one per pipeline, called under the badge lock."""
+
     def __init__(self, settings: Settings) -> None:
         self._enabled = settings.fix_on_demand
         self._interval_s = settings.fix_request_interval_s
