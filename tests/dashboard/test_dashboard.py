@@ -1,6 +1,7 @@
 """The live map (app/static/dashboard, app/dashboard.py): its model under node, the files
 served without a key, every API call of the page present in the API, and the page itself in a
-real headless Chromium against a real server holding a walk through a restricted zone."""
+real headless Chromium against a real server holding a walk through a restricted zone (its DOM
+after load, and a user's clicks driven over the DevTools protocol)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from app.main import create_app
 from fusion.geodesy import LocalFrame
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
-from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, ORIGIN_A, make_settings
+from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, ORIGIN_A, create_key, make_settings
+from tests.dashboard.browser import chromium_page
 from tests.live_server import live_server
 from tests.tools import require_tool
 
@@ -106,7 +108,7 @@ def _dump_dom(url: str) -> str:
     """The page's DOM after its scripts ran (fetches, the WebSocket, rendering): headless Chromium,
     with virtual time so that it does not depend on the machine's speed."""
     chromium = require_tool("chromium", "the dashboard in a browser")
-    with tempfile.TemporaryDirectory(prefix="bt-chromium-") as profile:
+    with tempfile.TemporaryDirectory(prefix="bt-chromium-", ignore_cleanup_errors=True) as profile:
         completed = subprocess.run(
             [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
              "--window-size=1400,900", "--virtual-time-budget=10000", "--dump-dom", url],
@@ -150,3 +152,33 @@ def test_without_a_key_the_page_asks_for_one(served: Served) -> None:
     html = _dump_dom(f"{served.base_url}/dashboard/")
     assert re.search(r'<dialog id="login" open', html), html[:2000]
     assert "<tbody></tbody>" in html
+
+
+def test_an_alarm_is_acknowledged_from_the_page_and_a_manager_is_told_it_may_not(served: Served) -> None:
+    """Driven in Chromium over the DevTools protocol: a manager's click is refused with a
+    message and changes nothing; an admin's click acknowledges the alarm on the server, and the
+    page shows it taken (no button, the item marked). Runs last: it acknowledges."""
+    chromium = require_tool("chromium", "the dashboard in a browser")
+    with httpx.Client(base_url=served.base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
+        _, manager_token = create_key(admin, "manager", "dashboard-manager")
+        ready = ("document.querySelector('#connection').className === 'status open' && "
+                 "document.querySelectorAll('#alerts button').length === 1")
+        with chromium_page(chromium, f"{served.base_url}/dashboard/#token={manager_token}") as page:
+            page.wait_for(ready)
+            page.evaluate("document.querySelector('#alerts button').click()")
+            message = page.wait_for("!document.querySelector('#ack-error').hidden && "
+                                    "document.querySelector('#ack-error').textContent")
+            assert "may not acknowledge" in message
+            assert page.evaluate("document.querySelectorAll('#alerts button').length") == 1
+        alarm = next(a for a in admin.get("/api/v1/alerts", params={"badge": DEV}).json()["items"]
+                     if a["details"]["alarm"])
+        assert alarm["acknowledged_at"] is None
+
+        with chromium_page(chromium, f"{served.base_url}/dashboard/#token={ADMIN_TOKEN}") as page:
+            page.wait_for(ready)
+            page.evaluate("document.querySelector('#alerts button').click()")
+            page.wait_for("document.querySelectorAll('#alerts button').length === 0 && "
+                          "document.querySelectorAll('#alerts li.acked').length === 1")
+        taken = next(a for a in admin.get("/api/v1/alerts", params={"badge": DEV}).json()["items"]
+                     if a["id"] == alarm["id"])
+        assert taken["acknowledged_at"] is not None and taken["acknowledged_by"] is not None
