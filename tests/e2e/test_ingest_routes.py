@@ -191,17 +191,26 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
                 f"/api/v1/badges/{dev_eui.upper()}/downlink",
                 json={"commands": [{"cmd": "fix_now"}, {"cmd": "alert", "code": 1}]},
             )
+        # The admin's downlink, and the GNSS request the badge's first uplink triggered by itself
+        # (no position yet: app/gnss_on_demand.py; sent after that uplink's commit, not audited).
+        deadline = time.monotonic() + 10
+        while len(tts.requests) < 2 and time.monotonic() < deadline:  # the GNSS request is asynchronous
+            time.sleep(0.05)
     assert response.status_code == 202, response.text
     assert response.json() == {
         "status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"
     }
-    (request,) = tts.requests
-    assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
+    pushed = {}
+    for request in tts.requests:
+        assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
+        (downlink,) = request.json()["downlinks"]
+        assert downlink["f_port"] == 2
+        payload_hex = base64.b64decode(downlink["frm_payload"]).hex()
+        pushed[payload_hex] = pushed.get(payload_hex, 0) + 1
+    assert pushed == {"020401": 1, "02": 1}, pushed
     with server.admin() as admin:
         audit = admin.get("/api/v1/audit", params={"badge": dev_eui}).json()["items"]
     assert [(entry["action"], entry["detail"]["payload_hex"]) for entry in audit] == [("downlink", "020401")]
-    (downlink,) = request.json()["downlinks"]
-    assert downlink["f_port"] == 2 and base64.b64decode(downlink["frm_payload"]) == bytes.fromhex("020401")
 
 
 def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> None:
@@ -211,16 +220,17 @@ def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> N
     up = chirpstack_up_body(
         dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC), application_id=application_id
     )
-    with server.ingest() as client:
-        assert client.post(CHIRPSTACK, params={"event": "up"}, json=up).status_code == 200
     topic = f"application/{application_id}/device/{dev_eui}/command/down"
     with subscriber(options, topic) as received, server.admin() as admin:
+        with server.ingest() as client:
+            assert client.post(CHIRPSTACK, params={"event": "up"}, json=up).status_code == 200
         commands = [{"cmd": "uplink_interval", "seconds": 60}, {"cmd": "gnss_interval", "seconds": 900}]
         response = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json={"commands": commands})
         assert response.status_code == 202, response.text
-        message = received.get(timeout=10)
-    body = json.loads(message.payload)
-    assert body["devEui"] == dev_eui and base64.b64decode(body["data"]) == bytes.fromhex("03003c010384")
+        # The admin's, and (either side of it) the GNSS request of the badge's first uplink.
+        bodies = [json.loads(received.get(timeout=10).payload) for _ in range(2)]
+    assert all(body["devEui"] == dev_eui for body in bodies)
+    assert sorted(base64.b64decode(body["data"]).hex() for body in bodies) == ["02", "03003c010384"]
 
 
 def test_downlink_bad_requests(server: Server) -> None:
