@@ -140,7 +140,7 @@ class LockedBadge:
     position_lon: float | None
     position_accuracy_m: float | None
     position_heading_deg: float | None
-    # GNSS on demand (app.gnss_on_demand): is it worn, when was it last asked, the facility's target.
+    # GNSS on demand (app.gnss_on_demand): is it worn, when was it last asked, its facility's target.
     active: bool
     fix_requested_at: datetime | None
     accuracy_target_m: float
@@ -408,8 +408,13 @@ class Pipeline:
             changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
             # The newest point's radius; without new points the stored one (None: no position yet).
             points = result.arrays
-            newest_accuracy_m = float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m
-            fix_requested = self._fix_on_demand.wants_fix(badge, newest_accuracy_m, message.received_at)
+            fix_requested = self._fix_on_demand.wants_fix(
+                active=badge.active, target_m=badge.accuracy_target_m,
+                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+                walking=any(segment.steps for segment in uplink.segments),
+                last_request_at=badge.fix_requested_at, last_fix_at=changes.get("last_fix_at", badge.last_fix_at),
+                received_at=message.received_at,
+            )
             if fix_requested:
                 changes["fix_requested_at"] = message.received_at
             return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,

@@ -47,15 +47,6 @@ SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario}
 RECEPTION_DELAY_S = 2.0  # network server to backend, for the request rate limit
 
 
-@dataclasses.dataclass
-class _Badge:
-    """The columns ``FixOnDemand.wants_fix`` reads (``app.gnss_on_demand.RequestingBadge``)."""
-
-    active: bool = True
-    fix_requested_at: datetime | None = None
-    accuracy_target_m: float = math.inf
-
-
 def candidates(name: str, seed: int) -> SimulatedWalk:
     """The scenario's walk with a GNSS attempt in every uplink after the dense phase."""
     scenario = SCENARIOS[name]()
@@ -83,10 +74,11 @@ def run_closed_loop(walk: SimulatedWalk, target_m: float | None, interval_s: flo
     start_s = walk.start_time_s
     scheduled = _on_schedule(walk.uplinks, start_s)
     rule = FixOnDemand(Settings(_env_file=None, BADGETRACK_FIX_REQUEST_INTERVAL_S=interval_s))  # type: ignore[call-arg]
-    badge = _Badge(accuracy_target_m=target_m if target_m is not None else math.inf)
     badge_filter = BadgeFilter()
     parts, used = [], 0
     newest_accuracy_m: float | None = None
+    last_request_at: datetime | None = None
+    last_fix_at: datetime | None = None
     request_due_s = math.inf  # a requested fix is the first candidate taken after this time
     for index, uplink in enumerate(walk.uplinks):
         fix_s = uplink.fix_time_s
@@ -94,18 +86,26 @@ def run_closed_loop(walk: SimulatedWalk, target_m: float | None, interval_s: flo
         answered = fix_s is not None and fix_s >= request_due_s
         if answered:
             request_due_s = math.inf
-        if not (dense or answered or index in scheduled):
+        keep = dense or answered or index in scheduled
+        if not keep:
             uplink = dataclasses.replace(uplink, fix=None)
         elif not dense and uplink.fix is not None:
             used += 1
+        if keep and fix_s is not None:
+            last_fix_at = datetime.fromtimestamp(fix_s, UTC)
         points = badge_filter.process(uplink, FRAME).points
         parts.append(points)
         if target_m is None or uplink.end_s < start_s + DENSE_PHASE_S:
             continue
         received = datetime.fromtimestamp(uplink.end_s + RECEPTION_DELAY_S, UTC)
         newest_accuracy_m = float(points.accuracy_m[-1]) if len(points) else newest_accuracy_m
-        if rule.wants_fix(badge, newest_accuracy_m, received) and index + 1 < len(walk.uplinks):
-            badge.fix_requested_at = received
+        wanted = rule.wants_fix(
+            active=True, target_m=target_m, newest_accuracy_m=newest_accuracy_m,
+            walking=any(segment.steps for segment in uplink.segments), last_request_at=last_request_at,
+            last_fix_at=last_fix_at, received_at=received,
+        )
+        if wanted and index + 1 < len(walk.uplinks):
+            last_request_at = received
             # Class A: the badge gets the downlink after its next uplink, then takes the fix.
             request_due_s = min(request_due_s, walk.uplinks[index + 1].end_s)
     return TrackPoints.concat(parts), used

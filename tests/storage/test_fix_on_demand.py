@@ -6,7 +6,7 @@ or with the feature off; never on a late (replayed) uplink."""
 from __future__ import annotations
 
 import math
-from datetime import timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -15,7 +15,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.models import Badge, Facility
 from fusion.simulator import Phase, Scenario, Walk, simulate
-from tests.storage.helpers import FRAME, START_S, later, messages, pipeline_for
+from fusion.uplink import Fix, Segment, Uplink
+from ingest.codec import encode_uplink
+from tests.storage.helpers import FRAME, START_S, later, messages, pipeline_for, uplink_message
 
 DEV = "00aa00aa00aa0f1c"
 INTERVAL_S = 120.0
@@ -95,3 +97,29 @@ def test_a_late_uplink_asks_nothing(database_url: str) -> None:
         late = pipeline.ingest(later(held, 200.0))
         assert late.replayed and not late.fix_requested
         assert held.received_at + timedelta(seconds=200) > items[-1].received_at  # received last, too
+
+
+def test_a_still_wearer_is_asked_until_a_fix_comes_then_not_until_walking(database_url: str) -> None:
+    """Standing, one fix is all the position can get (a 4 m hacc alone is a ~10 m circle): after
+    the answer no more requests while still, however large the circle; walking resumes them."""
+    fix = Fix(offset_s=5.0, lat=-27.6008, lon=-48.5194, alt_m=10, hacc_m=4.0, course_deg=None, cacc_deg=None)
+    standing = Segment(0, 30.0, 0.0, 0.0)
+    walking = Segment(50, 30.0, 6.0, 0.5)
+
+    def uplink(k: int, segment: Segment, with_fix: bool = False) -> Uplink:
+        return Uplink(t0=START_S + 30 * k, segments=(segment,), fix=fix if with_fix else None)
+
+    uplinks = [uplink(0, standing, True), uplink(1, standing), uplink(2, standing, True)]
+    uplinks += [uplink(k, standing) for k in range(3, 8)] + [uplink(8, walking), uplink(9, walking)]
+    with pipeline_for(database_url, BADGETRACK_FIX_REQUEST_INTERVAL_S=0.0) as (pipeline, factory, _):
+        outcomes = []
+        for k, item in enumerate(uplinks):
+            message = uplink_message(DEV, encode_uplink(item), f_cnt=k,
+                                     received_at=datetime.fromtimestamp(item.end_s + 2, UTC))
+            outcomes.append(pipeline.ingest(message))
+            if k == 0:
+                set_target(factory, 1.0)  # every circle is larger
+        asked = [o.fix_requested for o in outcomes]
+        # 1: still, never asked: asked. 2 carries a fix taken after that request (the answer):
+        # from then on, still, not asked (interval 0 and a 1 m target notwithstanding); 8-9 walk.
+        assert asked[1:] == [True, False, False, False, False, False, False, True, True], asked
