@@ -13,7 +13,9 @@ end-to-end tests post.
 from __future__ import annotations
 
 import base64
+import contextlib
 import heapq
+import json
 import logging
 import secrets
 import signal
@@ -24,11 +26,14 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import httpx
 
 from app.settings import Settings
+
+if TYPE_CHECKING:
+    from fusion.simulator import GnssAttempts
 
 log = logging.getLogger(__name__)
 
@@ -157,32 +162,96 @@ class DemoOptions:
 class _Pending:
     due_s: float  # badge time at which the uplink is sent (end of its last segment)
     badge: int
-    f_cnt: int
-    payload: bytes
+    f_cnt: int  # also the uplink's index in its walk
 
 
-def _fleet_uplinks(options: DemoOptions, start_time_s: int, origin: tuple[float, float]) -> Iterator[_Pending]:
-    """Every uplink of the fleet, in sending order (merged over badges by badge time)."""
+def _fleet(options: DemoOptions, start_time_s: int, origin: tuple[float, float]) -> list[GnssAttempts]:
+    """Each badge's walk, with a GNSS attempt in every uplink (kept on the schedule or on request)."""
     from fusion.geodesy import LocalFrame
-    from fusion.simulator import fleet_scenario, simulate
-    from ingest.codec import encode_uplink
+    from fusion.simulator import fleet_scenario, simulate_gnss_attempts
 
     frame = LocalFrame(origin[0], origin[1])
-    per_badge: list[list[_Pending]] = []
-    for index in range(options.badges):
-        walk = simulate(
-            fleet_scenario(index, options.duration_s),
-            options.seed + index,
-            start_time_s=start_time_s,
-            frame=frame,
-        )
-        per_badge.append(
-            [
-                _Pending(uplink.end_s, index, f_cnt, encode_uplink(uplink))
-                for f_cnt, uplink in enumerate(walk.uplinks)
-            ]
-        )
-    return heapq.merge(*per_badge)
+    return [
+        simulate_gnss_attempts(fleet_scenario(index, options.duration_s), options.seed + index,
+                               start_time_s=start_time_s, frame=frame)
+        for index in range(options.badges)
+    ]
+
+
+def _sending_order(fleet: list[GnssAttempts]) -> Iterator[_Pending]:
+    """Every uplink of the fleet, in sending order (merged over badges by badge time)."""
+    return heapq.merge(*(
+        [_Pending(uplink.end_s, badge, f_cnt) for f_cnt, uplink in enumerate(attempts.walk.uplinks)]
+        for badge, attempts in enumerate(fleet)
+    ))
+
+
+class _DemoDownlinks:
+    """Stands in for The Things Stack's downlink queue of the demo badges, on loopback: the
+    uplinks carry its push URL (``X-Downlink-Push``), so the backend's downlinks (alerts to the
+    wearer, GNSS requests, anything sent with the API) reach it, and the simulated badges act on
+    them: a GNSS request delivered after a badge's uplink makes it keep its next GNSS attempt."""
+
+    def __init__(self) -> None:
+        from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+        self._lock = threading.Lock()
+        self._fix_requested: set[str] = set()
+        self.received = 0
+        outer = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 - http.server's name
+                status = outer._receive(self.path, self.rfile.read(int(self.headers.get("content-length") or 0)))
+                self.send_response(status)
+                self.send_header("content-type", "application/json")
+                self.end_headers()
+                self.wfile.write(b"{}")
+
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - quiet
+                return
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._thread = threading.Thread(target=self._server.serve_forever, name="demo-downlinks", daemon=True)
+        self._thread.start()
+
+    def push_url(self, dev_eui: str) -> str:
+        port = self._server.server_address[1]
+        return (f"http://127.0.0.1:{port}/api/v3/as/applications/{DEMO_APPLICATION_ID}/webhooks/demo"
+                f"/devices/{dev_eui}/down/push")
+
+    def _receive(self, path: str, body: bytes) -> int:
+        from ingest.codec import Alert, FixNow, decode_downlink
+
+        parts = path.split("/")
+        if len(parts) < 10 or parts[-1] not in ("push", "replace"):
+            return 404
+        dev_eui = parts[-3]
+        try:
+            downlinks = [base64.b64decode(item["frm_payload"]) for item in json.loads(body)["downlinks"]]
+        except (ValueError, KeyError, TypeError):
+            return 400
+        for payload in downlinks:
+            for command in decode_downlink(payload):
+                with self._lock:
+                    self.received += 1
+                    if isinstance(command, FixNow):
+                        self._fix_requested.add(dev_eui)
+                if isinstance(command, Alert):
+                    log.info("demo wearer alerted", extra={"dev_eui": dev_eui, "code": int(command.code)})
+        return 200
+
+    def take_fix_request(self, dev_eui: str) -> bool:
+        """Was a GNSS fix requested since the last call (the badge gets it after this uplink)?"""
+        with self._lock:
+            if dev_eui in self._fix_requested:
+                self._fix_requested.discard(dev_eui)
+                return True
+            return False
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
 
 
 # The demo facility's zones, in local metres around the origin (the fleet walks a 20 m aisle grid
@@ -323,14 +392,18 @@ def _walk_fleet(
     # Badge time runs ``speed`` times faster than the wall clock; start the walks early enough
     # that they end when the accelerated playback does, so badge time never runs ahead of the
     # wall clock (an API reader asking for "the last hour" sees the points).
+    from ingest.codec import encode_uplink
+
     start_time_s = int(time.time() + options.duration_s / options.speed - options.duration_s)
-    pending = _fleet_uplinks(options, start_time_s, origin)
+    fleet = _fleet(options, start_time_s, origin)
+    armed = [False] * len(fleet)  # a GNSS request reached the badge: it keeps its next attempt
+    downlinks = _DemoDownlinks()
     wall_start = time.monotonic()
-    posted = failed = 0
-    with httpx.Client(
+    posted = failed = answered = 0
+    with contextlib.closing(downlinks), httpx.Client(
         base_url=base_url, headers={"Authorization": f"Bearer {ingest_token}"}, timeout=30.0
     ) as client:
-        for item in pending:
+        for item in _sending_order(fleet):
             # Badge clock runs ``speed`` times faster than the wall clock from the walk's start.
             wait_s = (item.due_s - start_time_s) / options.speed - (time.monotonic() - wall_start)
             if wait_s > 0 and stop.wait(wait_s):
@@ -338,11 +411,20 @@ def _walk_fleet(
             if stop.is_set():
                 break
             dev_eui = demo_dev_eui(item.badge)
+            uplink = fleet[item.badge].kept(item.f_cnt, requested=armed[item.badge])
+            if armed[item.badge] and fleet[item.badge].walk.uplinks[item.f_cnt].fix is not None:
+                armed[item.badge] = False
+                if uplink.fix_time_s is not None and uplink.fix_time_s >= fleet[item.badge].dense_until_s:
+                    answered += 1
+                    log.info("demo badge took a GNSS fix on request", extra={"dev_eui": dev_eui})
+            delivered = downlinks.take_fix_request(dev_eui)  # in this uplink's receive window
             body = ttn_uplink_body(
-                dev_eui=dev_eui, f_cnt=item.f_cnt, payload=item.payload, received_at=datetime.now(UTC)
+                dev_eui=dev_eui, f_cnt=item.f_cnt, payload=encode_uplink(uplink), received_at=datetime.now(UTC)
             )
+            headers = {"X-Downlink-Push": downlinks.push_url(dev_eui), "X-Downlink-Apikey": "demo"}
+            armed[item.badge] = armed[item.badge] or delivered
             try:
-                response = client.post("/api/v1/ingest/ttn", json=body)
+                response = client.post("/api/v1/ingest/ttn", json=body, headers=headers)
             except httpx.HTTPError as exc:
                 failed += 1
                 log.warning("demo uplink not delivered", extra={"dev_eui": dev_eui, "error": str(exc)})
@@ -357,5 +439,7 @@ def _walk_fleet(
                     extra={"dev_eui": dev_eui, "status_code": response.status_code, "body": response.text[:200]},
                 )
             if (posted + failed) % 100 == 0:
-                log.info("demo fleet", extra={"posted": posted, "failed": failed})
-    log.info("demo fleet stopped" if stop.is_set() else "demo fleet done", extra={"posted": posted, "failed": failed})
+                log.info("demo fleet", extra={"posted": posted, "failed": failed, "fixes_on_request": answered,
+                                              "downlinks": downlinks.received})
+    log.info("demo fleet stopped" if stop.is_set() else "demo fleet done",
+             extra={"posted": posted, "failed": failed, "fixes_on_request": answered})

@@ -20,7 +20,6 @@ dense phase (the badge's GNSS energy). Usage::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import multiprocessing
 import sys
@@ -35,67 +34,42 @@ from app.gnss_on_demand import FixOnDemand  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from fusion.ekf import BadgeFilter  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
-from fusion.simulator import Phase, SimulatedWalk, shift_scenario, simulate, thesis_scenario  # noqa: E402
+from fusion.simulator import GnssAttempts, shift_scenario, simulate_gnss_attempts, thesis_scenario  # noqa: E402
 from fusion.track import TrackPoints  # noqa: E402
-from fusion.uplink import Uplink  # noqa: E402
 
 FRAME = LocalFrame(-27.6, -48.52, 10.0)
 START_TIME_S = 1_765_540_800
-DENSE_PHASE_S = 120.0
-SCHEDULE_S = 240.0  # the issue's fix interval after the dense phase
 SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario}
 RECEPTION_DELAY_S = 2.0  # network server to backend, for the request rate limit
 
 
-def candidates(name: str, seed: int) -> SimulatedWalk:
+def candidates(name: str, seed: int) -> GnssAttempts:
     """The scenario's walk with a GNSS attempt in every uplink after the dense phase."""
-    scenario = SCENARIOS[name]()
-    dense, _late = scenario.fix_schedule
-    uplink_interval_s = scenario.uplink_schedule[-1].interval_s
-    scenario = dataclasses.replace(scenario, fix_schedule=(dense, Phase(math.inf, uplink_interval_s)))
-    return simulate(scenario, seed, start_time_s=START_TIME_S, frame=FRAME)
+    return simulate_gnss_attempts(SCENARIOS[name](), seed, start_time_s=START_TIME_S, frame=FRAME)
 
 
-def _on_schedule(uplinks: list[Uplink], start_s: float) -> set[int]:
-    """Indices of the uplinks whose candidate is the first at or after each scheduled fix time."""
-    kept: set[int] = set()
-    due_s = start_s + DENSE_PHASE_S + SCHEDULE_S
-    for index, uplink in enumerate(uplinks):
-        fix_s = uplink.fix_time_s
-        if fix_s is not None and fix_s >= due_s:
-            kept.add(index)
-            while due_s <= fix_s:
-                due_s += SCHEDULE_S
-    return kept
-
-
-def run_closed_loop(walk: SimulatedWalk, target_m: float | None, interval_s: float) -> tuple[TrackPoints, int]:
+def run_closed_loop(attempts: GnssAttempts, target_m: float | None, interval_s: float) -> tuple[TrackPoints, int]:
     """Real-time points and fixes used after the dense phase; ``target_m`` None: schedule only."""
-    start_s = walk.start_time_s
-    scheduled = _on_schedule(walk.uplinks, start_s)
+    walk = attempts.walk
     rule = FixOnDemand(Settings(_env_file=None, BADGETRACK_FIX_REQUEST_INTERVAL_S=interval_s))  # type: ignore[call-arg]
     badge_filter = BadgeFilter()
     parts, used = [], 0
     newest_accuracy_m: float | None = None
     last_request_at: datetime | None = None
     last_fix_at: datetime | None = None
-    request_due_s = math.inf  # a requested fix is the first candidate taken after this time
-    for index, uplink in enumerate(walk.uplinks):
-        fix_s = uplink.fix_time_s
-        dense = fix_s is not None and fix_s < start_s + DENSE_PHASE_S
+    request_due_s = math.inf  # a requested fix is the first attempt after this time
+    for index, candidate in enumerate(walk.uplinks):
+        fix_s = candidate.fix_time_s
         answered = fix_s is not None and fix_s >= request_due_s
         if answered:
             request_due_s = math.inf
-        keep = dense or answered or index in scheduled
-        if not keep:
-            uplink = dataclasses.replace(uplink, fix=None)
-        elif not dense and uplink.fix is not None:
-            used += 1
-        if keep and fix_s is not None:
+        uplink = attempts.kept(index, requested=answered)
+        if uplink.fix is not None and fix_s is not None:
             last_fix_at = datetime.fromtimestamp(fix_s, UTC)
+            used += fix_s >= attempts.dense_until_s
         points = badge_filter.process(uplink, FRAME).points
         parts.append(points)
-        if target_m is None or uplink.end_s < start_s + DENSE_PHASE_S:
+        if target_m is None or uplink.end_s < attempts.dense_until_s:
             continue
         received = datetime.fromtimestamp(uplink.end_s + RECEPTION_DELAY_S, UTC)
         newest_accuracy_m = float(points.accuracy_m[-1]) if len(points) else newest_accuracy_m
@@ -113,11 +87,12 @@ def run_closed_loop(walk: SimulatedWalk, target_m: float | None, interval_s: flo
 
 def evaluate(args: tuple[str, int, tuple[float | None, ...], float]) -> dict[float | None, tuple]:
     name, seed, targets, interval_s = args
-    walk = candidates(name, seed)
+    attempts = candidates(name, seed)
+    walk = attempts.walk
     out = {}
-    hours = (walk.scenario.duration_s - DENSE_PHASE_S) / 3600.0
+    hours = (walk.start_time_s + walk.scenario.duration_s - attempts.dense_until_s) / 3600.0
     for target in targets:
-        points, used = run_closed_loop(walk, target, interval_s)
+        points, used = run_closed_loop(attempts, target, interval_s)
         north, east = walk.truth.position_at(points.time_s)
         error = np.hypot(points.north_m - north, points.east_m - east)
         out[target] = (error, error <= points.accuracy_m, used / hours)

@@ -65,4 +65,8 @@ def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
         run.process.wait(timeout=20)
     assert run.process.returncode == 0, run.stderr
     assert "Traceback" not in run.stderr
+    # The backend's downlinks reached the simulated badges through the demo's stand-in for the
+    # network server: the wearers were alerted (the zones above), GNSS fixes were requested.
+    assert 'msg="demo wearer alerted"' in run.stderr, run.stderr[-3000:]
+    assert re.search(r'msg="downlink sent".*why=gnss_on_demand', run.stderr), run.stderr[-3000:]
     assert (tmp_path / "demo.db").exists()

@@ -14,9 +14,10 @@ from bench.gnss_on_demand import candidates, run_closed_loop
 def test_asking_for_fixes_beyond_the_target_cuts_the_shift_p95() -> None:
     scheduled_errors, demand_errors, scheduled_fixes, demand_fixes = [], [], 0, 0
     for seed in range(3):
-        walk = candidates("shift", seed)
+        attempts = candidates("shift", seed)
+        walk = attempts.walk
         for target, errors in ((None, scheduled_errors), (10.0, demand_errors)):
-            points, used = run_closed_loop(walk, target, 120.0)
+            points, used = run_closed_loop(attempts, target, 120.0)
             north, east = walk.truth.position_at(points.time_s)
             errors.append(np.hypot(points.north_m - north, points.east_m - east))
             if target is None:

@@ -281,3 +281,30 @@ def test_invalid_scenarios_are_rejected() -> None:
         thesis_scenario("sprint")
     with pytest.raises(ValueError):
         fleet_scenario(0, -1.0)
+
+
+def test_gnss_attempts_keep_the_schedule_and_answer_requests() -> None:
+    """An attempt in every uplink after the dense phase; the schedule keeps one per 240 s (the
+    count a plain simulation of the scenario makes); ``kept`` strips the others unless requested."""
+    from fusion.simulator import simulate_gnss_attempts
+
+    scenario = shift_scenario()
+    attempts = simulate_gnss_attempts(scenario, 3, start_time_s=START, frame=FRAME)
+    uplinks = attempts.walk.uplinks
+    late = [i for i, u in enumerate(uplinks) if u.fix_time_s is not None and u.fix_time_s >= attempts.dense_until_s]
+    assert attempts.dense_until_s == START + 120.0
+    assert len(late) > 4 * len(attempts.scheduled)  # attempts every ~30 s, scheduled every 240 s
+    times = sorted(uplinks[i].fix_time_s for i in attempts.scheduled)  # type: ignore[type-var]
+    # The first attempt at or after each of the schedule's times 360, 600, 840, ... s.
+    for k, fix_s in enumerate(times):
+        assert 0.0 <= fix_s - (START + 360.0 + 240.0 * k) < 60.0, (k, fix_s - START)
+    plain = simulate(scenario, 3, start_time_s=START, frame=FRAME)
+    plain_late = sum(1 for u in plain.uplinks if u.fix is not None and u.fix_time_s >= START + 120.0)
+    assert abs(len(attempts.scheduled) - plain_late) <= 2, (len(attempts.scheduled), plain_late)
+    for i in late[:20]:
+        kept = attempts.kept(i, requested=False)
+        assert (kept.fix is not None) == (i in attempts.scheduled)
+        assert kept.segments == uplinks[i].segments and kept.t0 == uplinks[i].t0
+        assert attempts.kept(i, requested=True) == uplinks[i]
+    dense = next(i for i, u in enumerate(uplinks) if u.fix is not None)
+    assert attempts.kept(dense, requested=False).fix is not None
