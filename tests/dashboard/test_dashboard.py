@@ -154,6 +154,33 @@ def test_without_a_key_the_page_asks_for_one(served: Served) -> None:
     assert "<tbody></tbody>" in html
 
 
+def test_evacuating_from_the_page_names_the_wearers_it_could_not_tell(served: Served) -> None:
+    """The facility's Evacuate button (confirmed) calls POST /facilities/{id}/evacuate; the page
+    reports the count queued and names the badges without a downlink route (this one posted
+    without TTS's push headers); a manager is told the key may not."""
+    chromium = require_tool("chromium", "the dashboard in a browser")
+    with httpx.Client(base_url=served.base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
+        _, manager_token = create_key(admin, "manager", "dashboard-evacuate-manager")
+        report = ("!document.querySelector('#evacuation').hidden && "
+                  "!document.querySelector('#evacuation').textContent.startsWith('Sending') && "
+                  "document.querySelector('#evacuation').textContent")
+        with chromium_page(chromium, f"{served.base_url}/dashboard/#token={ADMIN_TOKEN}") as page:
+            page.wait_for("!document.querySelector('#evacuate').hidden")
+            page.evaluate("window.confirm = () => false; document.querySelector('#evacuate').click()")
+            time.sleep(0.5)
+            assert page.evaluate("document.querySelector('#evacuation').hidden") is True  # cancelled: nothing sent
+        for token, expected in ((manager_token, "may not evacuate"),
+                                (ADMIN_TOKEN, f"queued for 0 badge(s). 1 could not be told, find them another way: "
+                                              f"badge-{DEV[-6:]}.")):
+            with chromium_page(chromium, f"{served.base_url}/dashboard/#token={token}") as page:
+                page.wait_for("!document.querySelector('#evacuate').hidden")
+                page.evaluate("window.confirm = () => true; document.querySelector('#evacuate').click()")
+                assert expected in page.wait_for(report)
+        evacuations = [entry for entry in admin.get("/api/v1/audit", params={"action": "downlink"}).json()["items"]
+                       if (entry["detail"] or {}).get("evacuate")]
+    assert len(evacuations) == 1 and evacuations[0]["detail"]["unreached"] == [DEV]  # the manager's: refused
+
+
 def test_an_alarm_is_acknowledged_from_the_page_and_a_manager_is_told_it_may_not(served: Served) -> None:
     """Driven in Chromium over the DevTools protocol: a manager's click is refused with a
     message and changes nothing; an admin's click acknowledges the alarm on the server, and the

@@ -66,6 +66,9 @@ async function load() {
     ]);
     const facility = facilities.find((f) => f.origin) || facilities[0];
     if (facility) document.getElementById("facility").textContent = facility.name;
+    // One facility in view (admin and manager keys): its evacuation. An operator sees several,
+    // and the API names one explicitly; the page does not guess which.
+    if (facilities.length === 1) offerEvacuation(facilities[0]);
     if (facility && facility.origin) ref = { lat: facility.origin.lat, lon: facility.origin.lon };
     fleet.setGeofences(geofences);
     fleet.setBadges(badges);
@@ -345,6 +348,30 @@ async function select(devEui) {
     track = [];
   }
   scheduleDraw();
+}
+
+function offerEvacuation(facility) {
+  const button = document.getElementById("evacuate");
+  button.hidden = false;
+  button.onclick = async () => {
+    if (!confirm(`Alert EVERY wearer of ${facility.name} to evacuate?`)) return;
+    const report = document.getElementById("evacuation");
+    report.hidden = false;
+    report.className = "";
+    report.textContent = "Sending the evacuation alert…";
+    try {
+      const result = await api(`/facilities/${facility.id}/evacuate`, { method: "POST", body: "{}" });
+      const names = result.unreached.map((item) => (fleet.badges.get(item.badge) || { name: item.badge }).name);
+      report.textContent = `Evacuation alert queued for ${result.queued} badge(s).` + (names.length
+        ? ` ${names.length} could not be told, find them another way: ${names.join(", ")}.` : "");
+      report.className = names.length ? "error" : "";
+    } catch (error) {
+      report.className = "error";
+      report.textContent = error.status === 403
+        ? "This key may not evacuate (admin or operator only)."
+        : `Evacuation failed: ${error.message}`;
+    }
+  };
 }
 
 // --- interaction ----------------------------------------------------------------------------
