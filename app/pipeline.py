@@ -144,6 +144,10 @@ class LockedBadge:
     active: bool
     fix_requested_at: datetime | None
     accuracy_target_m: float
+    # No-motion alert (app.alerts.engine): the newest step, whether reported, the facility's limit.
+    last_step_at: datetime | None
+    no_motion_alerted: bool
+    no_motion_alert_s: int
 
     @property
     def stored_position(self) -> tuple[Any, ...]:
@@ -168,7 +172,8 @@ _LOCK_BADGE = (
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
            Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
-           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m)
+           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
+           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)

@@ -58,6 +58,7 @@ from app.alerts.records import (
     GEOFENCE_ENTER,
     GEOFENCE_EXIT,
     LOW_BATTERY,
+    NO_MOTION,
     PANIC,
     WEARER_ENTERED_RESTRICTED,
     WEARER_LEFT_PERMITTED,
@@ -128,6 +129,14 @@ class AlertBadge(BatteryBadge, Protocol):
     def offline_timeout_s(self) -> int | None: ...
     @property
     def geofence_version(self) -> int | None: ...
+    @property
+    def active(self) -> bool: ...
+    @property
+    def last_step_at(self) -> datetime | None: ...
+    @property
+    def no_motion_alerted(self) -> bool: ...
+    @property
+    def no_motion_alert_s(self) -> int: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +242,8 @@ class AlertEngine:
         if in_order and status is not None and status.battery_pct is not None:
             raised.extend(self.on_battery(connection, badge, status.battery_pct, to_datetime(uplink.end_s),
                                           source="badge", changes=changes))
+        if in_order:
+            _no_motion(badge, uplink, new, changes, alert)
         return raised
 
     def on_battery(
@@ -344,6 +355,39 @@ def _raise(alert: Any, fence: Fence, change: Transition, depth: np.ndarray, poin
                "late": late, "depth_m": round(float(depth[change.index]), 2), **_point(points, change.index)}
     alert(GEOFENCE_ENTER if change.inside else GEOFENCE_EXIT, to_datetime(float(points.time_s[change.index])),
           geofence_id=fence.id, details=details, downlink_code=code)
+
+
+def _last_step_s(uplink: Uplink) -> float | None:
+    """Badge time of the uplink's newest step (the end of its last segment with steps)."""
+    end_s, last_s = float(uplink.t0), None
+    for segment in uplink.segments:
+        end_s += segment.duration_s
+        if segment.steps:
+            last_s = end_s
+    return last_s
+
+
+def _no_motion(badge: AlertBadge, uplink: Uplink, new: TrackArrays, changes: dict[str, Any], alert: Any) -> None:
+    """``no_motion`` ("man down"): a wearer who has walked and then takes no step for the
+    facility's ``no_motion_alert_s`` (0 = off) is reported once, with the newest position, at
+    the badge time the limit was reached; the next step re-arms it. Only the newest (in-order)
+    uplink says whether the wearer moves now; an inactive badge (not worn) is never reported."""
+    last_step_s = _last_step_s(uplink)
+    if last_step_s is not None:
+        changes["last_step_at"] = to_datetime(last_step_s)
+        if badge.no_motion_alerted:
+            changes["no_motion_alerted"] = False
+        return
+    limit_s = badge.no_motion_alert_s
+    if not limit_s or not badge.active or badge.no_motion_alerted or badge.last_step_at is None:
+        return
+    since_s = as_utc(badge.last_step_at).timestamp()
+    still_s = uplink.end_s - since_s
+    if still_s >= limit_s:
+        changes["no_motion_alerted"] = True
+        alert(NO_MOTION, to_datetime(since_s + limit_s),
+              details={"still_s": round(still_s), "limit_s": limit_s,
+                       "last_step_at": to_datetime(since_s).isoformat(), **_latest_position(badge, new, changes)})
 
 
 def _latest_position(badge: AlertBadge, new: TrackArrays, changes: dict[str, Any]) -> dict[str, Any]:

@@ -96,6 +96,8 @@ class Facility(Base):
     timezone: Mapped[str] = mapped_column(String(64), default="UTC")
     accuracy_target_m: Mapped[float] = mapped_column(Float, default=10.0)
     offline_timeout_s: Mapped[int] = mapped_column(Integer, default=900)
+    # No-motion alert (app.alerts.engine): seconds without a step before it is raised; 0 = off.
+    no_motion_alert_s: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
     created_at: Mapped[datetime]
     # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
@@ -170,6 +172,10 @@ class Badge(Base):
     # GNSS on demand (app/gnss_on_demand.py): reception time of the uplink after which the badge
     # was last asked for a fix; requests are rate-limited from it.
     fix_requested_at: Mapped[datetime | None]
+    # No-motion alert state (app.alerts.engine): badge time of the newest step, and whether the
+    # stillness since was reported (re-armed by the next step).
+    last_step_at: Mapped[datetime | None]
+    no_motion_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
 
 
 class Uplink(Base):

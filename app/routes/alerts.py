@@ -31,7 +31,7 @@ router = APIRouter(tags=["alerts"], responses=AUTH_ERRORS)
 
 READERS = ("manager", "admin")
 ACKNOWLEDGERS = ("admin",)  # managers only read (CONTRACT); taking charge is an action
-AlertType = Literal["geofence_enter", "geofence_exit", "panic", "low_battery", "offline", "back_online"]
+AlertType = Literal["geofence_enter", "geofence_exit", "panic", "low_battery", "offline", "back_online", "no_motion"]
 assert get_args(AlertType) == ALERT_TYPES  # one list of types (app.alerts.records)
 
 

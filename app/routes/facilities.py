@@ -73,6 +73,8 @@ def _check_applications(value: list[str] | None) -> list[str] | None:
 Timezone = Annotated[str, Field(max_length=64)]
 AccuracyTargetM = Annotated[float, Field(gt=0.0, le=10_000.0)]
 OfflineTimeoutS = Annotated[int, Field(ge=1, le=30 * 86400)]
+NoMotionAlertS = Annotated[int, Field(ge=0, le=86400, description=(
+    "seconds a wearer who has walked may take no step before a no_motion alert is raised; 0 = off"))]
 RetentionDays = Annotated[int, Field(ge=1, le=36500)]
 ApplicationIds = Annotated[list[Annotated[Text, Field(min_length=1, max_length=200)]], Field(max_length=1000)]
 
@@ -98,6 +100,7 @@ class FacilityBase(_FacilityFields):
     timezone: Timezone = Field(default="UTC", examples=["America/Sao_Paulo"])
     accuracy_target_m: AccuracyTargetM = Field(default=10.0, examples=[10.0])
     offline_timeout_s: OfflineTimeoutS = Field(default=900, examples=[900])
+    no_motion_alert_s: NoMotionAlertS = Field(default=0, examples=[600])
     retention_days: RetentionDays = Field(default=90, description="raw uplinks and tracks kept this long")
     applications: ApplicationIds = Field(
         default_factory=list, description="network-server application ids mapped to this facility",
@@ -120,6 +123,7 @@ class FacilityUpdate(_FacilityFields):
     timezone: Timezone | None = None
     accuracy_target_m: AccuracyTargetM | None = None
     offline_timeout_s: OfflineTimeoutS | None = None
+    no_motion_alert_s: NoMotionAlertS | None = None
     retention_days: RetentionDays | None = None
     applications: ApplicationIds | None = None
 
@@ -127,7 +131,7 @@ class FacilityUpdate(_FacilityFields):
 class FacilityOut(FacilityBase):
     model_config = ConfigDict(extra="ignore", json_schema_extra={"examples": [{
         "id": 1, "name": "sao-paulo-dc", "origin": {"lat": -23.5614, "lon": -46.6559}, "timezone": "America/Sao_Paulo",
-        "accuracy_target_m": 10.0, "offline_timeout_s": 900, "retention_days": 90,
+        "accuracy_target_m": 10.0, "offline_timeout_s": 900, "no_motion_alert_s": 600, "retention_days": 90,
         "applications": ["warehouse-badges"], "created_at": "2026-12-01T08:00:00Z", "badges": 120,
     }]})
 
@@ -138,7 +142,7 @@ class FacilityOut(FacilityBase):
 
 
 # Columns copied as they are from an update; none of them may be set to null.
-_PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "retention_days")
+_PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "no_motion_alert_s", "retention_days")
 
 
 def _conflict(detail: str) -> HTTPException:
@@ -164,6 +168,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         timezone=facility.timezone,
         accuracy_target_m=facility.accuracy_target_m,
         offline_timeout_s=facility.offline_timeout_s,
+        no_motion_alert_s=facility.no_motion_alert_s,
         retention_days=facility.retention_days,
         applications=applications,
         created_at=as_utc(facility.created_at),
@@ -235,6 +240,7 @@ def create_facility(
         timezone=body.timezone,
         accuracy_target_m=body.accuracy_target_m,
         offline_timeout_s=body.offline_timeout_s,
+        no_motion_alert_s=body.no_motion_alert_s,
         retention_days=body.retention_days or request.app.state.settings.retention_days,
         created_at=datetime.now(UTC),
     )

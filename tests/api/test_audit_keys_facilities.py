@@ -182,11 +182,16 @@ def test_facility_crud(api: Deployment) -> None:
         facility = created.json()
         assert facility["origin"] == {"lat": 10.5, "lon": -20.25} and facility["applications"] == ["crud-app"]
         facility_id = facility["id"]
-        changes = {"name": "crud-renamed", "retention_days": 45, "applications": ["crud-2", "crud-3"]}
+        assert facility["no_motion_alert_s"] == 0  # off unless the facility asks for it
+        changes = {"name": "crud-renamed", "retention_days": 45, "applications": ["crud-2", "crud-3"],
+                   "no_motion_alert_s": 600}
         changed = operator.put(f"/api/v1/facilities/{facility_id}", json=changes)
         assert changed.status_code == 200
         got = operator.get(f"/api/v1/facilities/{facility_id}").json()
-        assert got["name"] == "crud-renamed" and got["retention_days"] == 45
+        assert got["name"] == "crud-renamed" and got["retention_days"] == 45 and got["no_motion_alert_s"] == 600
+        for bad in (-1, 86401, "ten"):
+            refused = operator.put(f"/api/v1/facilities/{facility_id}", json={"no_motion_alert_s": bad})
+            assert refused.status_code == 422, (bad, refused.text)
         assert got["applications"] == ["crud-2", "crud-3"] and got["timezone"] == "Europe/Lisbon"
         moved = operator.put(f"/api/v1/facilities/{facility_id}", json={"origin": {"lat": 1, "lon": 2}})
         assert moved.status_code == 200  # no badge has filter state here, so the origin may move

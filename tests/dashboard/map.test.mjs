@@ -109,12 +109,13 @@ test("alerts: newest first, deduplicated by id; open alarms are unacknowledged a
   fleet.apply(alert(4, "panic", "c3", null, { lat: 1, lon: 2 }));
   fleet.apply(alert(5, "low_battery", "d4", null, { battery_pct: 12 }));
   fleet.apply(alert(6, "geofence_exit", "e5", 8, { alarm: true, kind: "permitted" })); // left the permitted area
-  assert.deepEqual(fleet.alerts.map((a) => a.id), [6, 5, 4, 3, 2, 1]);
-  assert.equal(fleet.alerts[0].type, "geofence_exit");
-  assert.deepEqual([...fleet.openAlarmBadges()].sort(), ["a1", "c3", "e5"]);
+  fleet.apply(alert(7, "no_motion", "f6", null, { still_s: 600 })); // man down?
+  assert.deepEqual(fleet.alerts.map((a) => a.id), [7, 6, 5, 4, 3, 2, 1]);
+  assert.equal(fleet.alerts[1].type, "geofence_exit");
+  assert.deepEqual([...fleet.openAlarmBadges()].sort(), ["a1", "c3", "e5", "f6"]);
   fleet.setAlerts([{ ...fleet.alerts.find((a) => a.id === 4), acknowledged_at: "2026-12-12T08:01:00Z" }]);
-  assert.deepEqual([...fleet.openAlarmBadges()].sort(), ["a1", "e5"]);
-  assert.equal(fleet.alerts.length, 6);
+  assert.deepEqual([...fleet.openAlarmBadges()].sort(), ["a1", "e5", "f6"]);
+  assert.equal(fleet.alerts.length, 7);
 });
 
 test("nearest badge within a radius", () => {

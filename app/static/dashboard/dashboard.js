@@ -5,7 +5,7 @@
 // nor logged) or a prompt, and is kept for the browser tab only (sessionStorage). The fragment
 // may also name a badge to select: `#token=...&badge=<DevEUI>` or `#badge=<DevEUI>`.
 
-import { Fleet, age, fitView, polygonRings, project, scaleBar, toMetres, toPixel, zoomAt } from "./map.js";
+import { Fleet, age, fitView, isAlarm, polygonRings, project, scaleBar, toMetres, toPixel, zoomAt } from "./map.js";
 
 const API = "/api/v1";
 const TRACK_MINUTES = 30;
@@ -258,6 +258,7 @@ function describe(alert) {
     case "geofence_enter": return `entered ${d.geofence_name || "zone"}${d.late ? " (late)" : ""}`;
     case "geofence_exit": return `left ${d.geofence_name || "zone"}${d.late ? " (late)" : ""}`;
     case "low_battery": return `battery ${d.battery_pct} %`;
+    case "no_motion": return `no step for ${Math.round(d.still_s / 60)} min`;
     default: return alert.type.replace("_", " ");
   }
 }
@@ -268,7 +269,7 @@ function renderLists() {
   const list = document.getElementById("alerts");
   list.replaceChildren(...fleet.alerts.slice(0, 100).map((alert) => {
     const item = document.createElement("li");
-    const alarm = alert.type === "panic" || (alert.details && alert.details.alarm === true);
+    const alarm = isAlarm(alert);
     item.className = `${alarm ? "alarm" : ""} ${alert.acknowledged_at ? "acked" : ""}`;
     const badge = fleet.badges.get(alert.badge);
     item.append(

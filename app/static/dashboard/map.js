@@ -127,8 +127,8 @@ export class Fleet {
     return null;
   }
 
-  /** Badges with an alarm nobody has acknowledged yet (a panic, or a dangerous geofence
-   *  crossing not followed by the same zone's all-clear): what the map marks red. */
+  /** Badges with an alarm nobody has acknowledged yet (``isAlarm``; a dangerous geofence
+   *  crossing only until the same zone's all-clear): what the map marks red. */
   openAlarmBadges() {
     const open = new Set();
     const cleared = new Set(); // badge/zone pairs with a newer all-clear
@@ -136,7 +136,7 @@ export class Fleet {
       const zone = alert.geofence == null ? null : `${alert.badge}/${alert.geofence}`;
       const alarm = alert.details ? alert.details.alarm : undefined;
       if (zone && alarm === false) { cleared.add(zone); continue; }
-      if (!(alert.type === "panic" || alarm === true) || alert.acknowledged_at) continue;
+      if (!isAlarm(alert) || alert.acknowledged_at) continue;
       if (zone && cleared.has(zone)) continue;
       open.add(alert.badge);
     }
@@ -172,6 +172,11 @@ export class Fleet {
     badge.trail.push({ time: position.time, lat: position.lat, lon: position.lon });
     if (badge.trail.length > TRAIL_POINTS) badge.trail.splice(0, badge.trail.length - TRAIL_POINTS);
   }
+}
+
+/** Someone may be in danger: a panic, a wearer still too long, a dangerous zone crossing. */
+export function isAlarm(alert) {
+  return alert.type === "panic" || alert.type === "no_motion" || (alert.details != null && alert.details.alarm === true);
 }
 
 function isNewer(position, current) {
