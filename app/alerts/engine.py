@@ -37,7 +37,9 @@ re-armed at ``low_battery_pct + low_battery_hysteresis_pct``. **Offline**: each 
 the badge's due time (newest reception + the facility's ``offline_timeout_s``) and re-arms it;
 the checker (``app.alerts.offline``) raises; the first uplink after an ``offline`` alert raises
 ``back_online``, unless it was itself overdue on arrival (received longer than the timeout ago:
-a network server's backlog), which leaves the badge reported offline.
+a network server's backlog), which leaves the badge reported offline. **No motion**
+(``_no_motion``): a wearer still for the facility's ``no_motion_alert_s`` after walking, once
+per stillness.
 """
 
 from __future__ import annotations
