@@ -66,6 +66,7 @@ from app.alerts.records import (
     WEARER_LEFT_PERMITTED,
     RaisedAlert,
     insert_alert,
+    position_details,
 )
 from app.chunks import TrackArrays, to_datetime
 from app.db.models import Alert, BadgeGeofenceState
@@ -398,12 +399,7 @@ def _latest_position(badge: AlertBadge, new: TrackArrays, changes: dict[str, Any
         index = int(np.argmax(new.time_s))
         return {"time": to_datetime(float(new.time_s[index])).isoformat(), **_point(new, index)}
     if "position_time" in changes:
-        time, lat, lon, accuracy = (changes[name] for name in (
-            "position_time", "position_lat", "position_lon", "position_accuracy_m"))
-    else:  # read with the badge lock
-        time, lat, lon, accuracy = (badge.position_time, badge.position_lat, badge.position_lon,
-                                    badge.position_accuracy_m)
-    if time is None:
-        return {"time": None, "lat": None, "lon": None, "accuracy_m": None}
-    return {"time": time.isoformat(), "lat": lat, "lon": lon,
-            "accuracy_m": round(accuracy, 2) if accuracy is not None else None}
+        return position_details(*(changes[name] for name in (
+            "position_time", "position_lat", "position_lon", "position_accuracy_m")))
+    # read with the badge lock
+    return position_details(badge.position_time, badge.position_lat, badge.position_lon, badge.position_accuracy_m)

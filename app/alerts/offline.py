@@ -8,8 +8,9 @@ NOT offline_alerted AND offline_due_at <= now RETURNING ...``, and the alerts ar
 the same transaction. With several ``serve`` processes the UPDATE is the claim: on PostgreSQL a
 second checker waits for the first's row locks and then re-evaluates ``NOT offline_alerted``
 (false by then), on SQLite writers are serialised; either way each badge is reported once per
-silence. ``time`` of the alert is when it became due (last uplink + timeout). Inactive badges
-are not reported. A changed ``offline_timeout_s`` applies from each badge's next uplink.
+silence. ``time`` of the alert is when it became due (last uplink + timeout); ``details`` has
+the last reception and the badge's last position (where to look). Inactive badges are not
+reported. A changed ``offline_timeout_s`` applies from each badge's next uplink.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import cast
 from sqlalchemy import Engine, Table, bindparam, false, true, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.alerts.records import OFFLINE, RaisedAlert, insert_alert
+from app.alerts.records import OFFLINE, RaisedAlert, insert_alert, position_details
 from app.db.engine import writer_engine
 from app.db.models import Badge, UtcDateTime
 from app.periodic import PeriodicJob
@@ -36,7 +37,8 @@ _CLAIM = (
            _BADGES.c.active == true())
     .values(offline_alerted=True)
     .returning(_BADGES.c.id, _BADGES.c.facility_id, _BADGES.c.dev_eui, _BADGES.c.offline_due_at,
-               _BADGES.c.last_uplink_at)
+               _BADGES.c.last_uplink_at, _BADGES.c.position_time, _BADGES.c.position_lat, _BADGES.c.position_lon,
+               _BADGES.c.position_accuracy_m)
 )
 
 
@@ -48,11 +50,12 @@ def check_offline(session_factory: sessionmaker[Session], *, now: datetime | Non
     raised: list[RaisedAlert] = []
     with (session_factory(bind=bind) if bind is not None else session_factory()) as session, session.begin():
         connection = session.connection()
-        for badge_id, facility_id, dev_eui, due, last_uplink in connection.execute(_CLAIM, {"now": now}).all():
+        for badge_id, facility_id, dev_eui, due, last_uplink, *position in connection.execute(_CLAIM, {"now": now}):
             raised.append(insert_alert(
                 connection, facility_id=facility_id, badge_id=badge_id, dev_eui=dev_eui, type_=OFFLINE,
                 time=due, created_at=now,
-                details={"last_uplink_at": last_uplink.isoformat() if last_uplink is not None else None},
+                details={"last_uplink_at": last_uplink.isoformat() if last_uplink is not None else None,
+                         **position_details(*position)},  # where it was last seen
             ))
     if raised:
         log.info("badges offline", extra={"count": len(raised)})

@@ -90,6 +90,16 @@ def insert_alert(
     return RaisedAlert(out, badge_id, downlink_code)
 
 
+def position_details(time: datetime | None, lat: float | None, lon: float | None,
+                     accuracy_m: float | None) -> dict[str, Any]:
+    """A badge's stored newest position as alert ``details`` fields (all null without one): where
+    to look for the wearer of a panic, a stillness, a silence."""
+    if time is None:
+        return {"time": None, "lat": None, "lon": None, "accuracy_m": None}
+    return {"time": as_utc(time).isoformat(), "lat": lat, "lon": lon,
+            "accuracy_m": round(accuracy_m, 2) if accuracy_m is not None else None}
+
+
 def live_body(alert: AlertOut) -> dict[str, Any]:
     """The live stream's ``alert`` message fields: those of ``GET /alerts``, JSON-encoded the same
     way, except that the message's own ``type`` is ``"alert"`` (CONTRACT), so the alert's type

@@ -327,6 +327,14 @@ def test_offline_is_raised_once_when_due_and_rearmed_by_the_next_uplink(database
         assert check_offline(factory, now=due - timedelta(seconds=1)) == []
         raised = check_offline(factory, now=due + timedelta(seconds=5))
         assert [(r.alert.type, r.alert.badge, r.alert.time) for r in raised] == [("offline", DEV, due)]
+        # Where to look: the badge's last position, as GET /badges shows it.
+        with factory() as session:
+            badge = session.scalars(select(Badge).where(Badge.dev_eui == DEV)).one()
+        details = raised[0].alert.details or {}
+        assert details["last_uplink_at"] == received.isoformat() and badge.position_time is not None
+        assert (details["time"], details["lat"], details["lon"]) == \
+            (badge.position_time.isoformat(), badge.position_lat, badge.position_lon)
+        assert details["accuracy_m"] == round(badge.position_accuracy_m or 0.0, 2) > 0.0
         assert check_offline(factory, now=due + timedelta(hours=5)) == []  # once per silence
         # A backlog message, already overdue on arrival, does not end the silence ...
         stale = _deliver(pipeline, [_uplink(start_s + 60)], first_f_cnt=1)[0]
