@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -97,11 +98,33 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
     from app.db.migrate import upgrade
     from app.main import create_app
 
-    upgrade(settings.database_url)
+    if args.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    upgrade(settings.database_url)  # once, before any worker starts
+    if args.workers > 1:
+        if not settings.redis_url:
+            log.warning("several workers without BADGETRACK_REDIS_URL: each worker's live stream carries "
+                        "only the uplinks that worker ingested", extra={"workers": args.workers})
+        # Each worker process builds its own app from the environment (factory below); the log
+        # level chosen here reaches them through it.
+        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger().level)
+        uvicorn.run("app.cli:worker_app", factory=True, host=args.host, port=args.port, workers=args.workers,
+                    log_config=None, proxy_headers=True)
+        return 0
     app = create_app(settings)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
     GracefulServer(config).run()
     return 0
+
+
+def worker_app() -> Any:
+    """The app of one ``serve --workers N`` process (uvicorn imports this in each worker): the
+    settings from the environment, our logging, no migrations (the parent applied them)."""
+    from app.main import create_app
+
+    settings = get_settings()
+    configure_logging(settings.log_level)
+    return create_app(settings)
 
 
 class GracefulServer(uvicorn.Server):
@@ -248,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve = commands.add_parser("serve", help="apply pending migrations, then run the HTTP server")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=1,
+                       help="worker processes on the port (default 1; several need BADGETRACK_REDIS_URL for the "
+                            "live stream to carry every worker's uplinks)")
     serve.set_defaults(handler=_cmd_serve)
 
     migrate = commands.add_parser("migrate", help="create or upgrade the database schema")

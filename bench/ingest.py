@@ -225,10 +225,10 @@ def _stop(process: subprocess.Popen[str]) -> None:
         process.wait()
 
 
-def bench_webhook(url: str, fleet: list[tuple[str, list[bytes]]], clients: int) -> dict[str, float]:
+def bench_webhook(url: str, fleet: list[tuple[str, list[bytes]]], clients: int, workers: int = 1) -> dict[str, float]:
     token = secrets.token_urlsafe(16)
     port = _free_port()
-    server = _subprocess(["serve", "--port", str(port)], url, token)
+    server = _subprocess(["serve", "--port", str(port), "--workers", str(workers)], url, token)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
@@ -352,6 +352,8 @@ def main() -> None:
     parser.add_argument("--database-url", default=os.environ.get("BENCH_DATABASE_URL"))
     parser.add_argument("--broker", default=os.environ.get("TEST_MQTT_URL", "mqtt://127.0.0.1:1883"))
     parser.add_argument("--clients", type=int, default=8)
+    parser.add_argument("--serve-workers", default="1",
+                        help="comma-separated `serve --workers` counts for the webhook rows (e.g. 1,2)")
     parser.add_argument("--threads", default="1",
                         help="comma-separated worker-thread counts for the pipeline mode, e.g. 1,2,4")
     parser.add_argument("--modes", default="pipeline,webhook,mqtt", help="comma-separated subset to run")
@@ -379,8 +381,10 @@ def main() -> None:
                         label = f"pipeline (in-process, {threads} thread{'s' if threads > 1 else ''})"
                         results.append((label, bench_pipeline(url, fleet, threads)))
         if "webhook" in modes:
-            with _database(args.database_url, Path(tmp), "webhook", args.geofences) as url:
-                results.append((f"TTS webhook, {args.clients} clients", bench_webhook(url, fleet, args.clients)))
+            for workers in (int(n) for n in args.serve_workers.split(",")):
+                with _database(args.database_url, Path(tmp), f"webhook{workers}", args.geofences) as url:
+                    label = f"TTS webhook, {args.clients} clients" + (f", {workers} workers" if workers > 1 else "")
+                    results.append((label, bench_webhook(url, fleet, args.clients, workers)))
         if "mqtt" in modes:
             with _database(args.database_url, Path(tmp), "mqtt", args.geofences) as url:
                 results.append(("MQTT (4 workers)", bench_mqtt(url, fleet, args.broker)))

@@ -76,6 +76,44 @@ def test_serve_migrates_then_serves_until_sigterm(tmp_path: Path) -> None:
     assert "Traceback" not in run.stderr
 
 
+def test_serve_with_two_workers_ingests_through_both_and_stops_cleanly(tmp_path: Path) -> None:
+    """``serve --workers 2``: two worker processes on one port, each with our logging, every
+    webhook stored once whichever worker took it; a warning that the live stream needs Redis
+    across workers; SIGINT stops both."""
+    port = free_port()
+    admin, ingest = f"admin-{secrets.token_hex(8)}", f"ingest-{secrets.token_hex(8)}"
+    env = _env(DATABASE_URL=f"sqlite:///{tmp_path / 'workers.db'}", BADGETRACK_ADMIN_TOKEN=admin,
+               BADGETRACK_INGEST_TOKEN=ingest)
+    with badgetrack_cli(["serve", "--port", str(port), "--workers", "2"], cwd=REPO, env=env) as run:
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while len([line for line in run.stderr_lines if "Application startup complete" in line]) < 2:
+            assert run.process.poll() is None, run.stderr
+            assert time.monotonic() < deadline, run.stderr
+            time.sleep(0.1)
+        t0 = int(time.time()) - 900
+        with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {ingest}"}, timeout=30) as client:
+            for f_cnt in range(20):  # a new connection each: spread over the workers by the kernel
+                uplink = Uplink(t0=t0 + 30 * f_cnt, segments=(Segment(10, 30.0, 7.0, 2.0),))
+                body = ttn_uplink_body(dev_eui="70b3d57ed00011ff", f_cnt=f_cnt, payload=encode_uplink(uplink),
+                                       received_at=datetime.now(UTC))
+                response = httpx.post(f"{base}/api/v1/ingest/ttn", json=body,
+                                      headers={"Authorization": f"Bearer {ingest}"}, timeout=30)
+                assert response.status_code == 200 and response.json()["status"] == "processed", response.text
+            again = client.post("/api/v1/ingest/ttn", json=body)  # the last one again: a duplicate
+            assert again.json()["status"] == "duplicate"
+        uplinks = httpx.get(f"{base}/api/v1/uplinks", params={"badge": "70b3d57ed00011ff", "limit": 100},
+                            headers={"Authorization": f"Bearer {admin}"}, timeout=30).json()["items"]
+        assert len(uplinks) == 20
+        run.process.send_signal(signal.SIGINT)
+        run.process.wait(timeout=30)
+    assert run.process.returncode == 0, run.stderr
+    assert "Traceback" not in run.stderr
+    started = re.findall(r"Started server process \[(\d+)\]", run.stderr)
+    assert len(set(started)) == 2, run.stderr  # two workers, each logging through our formatter
+    assert "BADGETRACK_REDIS_URL" in run.stderr  # the warning: without Redis each streams its own
+
+
 def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> None:
     dev_eui = secrets.token_hex(8)
     t0 = int(time.time()) - 600
