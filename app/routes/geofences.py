@@ -22,6 +22,7 @@ from app.alerts.geometry import GeometryError, parse_polygon
 from app.auth import Principal, facility_scope, require_role
 from app.db.models import BadgeGeofenceState, Facility, Geofence
 from app.routes.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, Text, error_responses, get_session
+from app.routes.facilities import visible_facility
 from app.routes.paging import ListLimit, ListOffset
 from app.routes.timeutil import as_utc
 
@@ -138,8 +139,7 @@ def create_geofence(
         raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail="operators must give facility_id")
     facility_id = facility_scope(principal, body.facility_id) if body.facility_id is not None else principal.facility_id
     assert facility_id is not None
-    if session.get(Facility, facility_id) is None:
-        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="facility not found")
+    visible_facility(session, principal, facility_id)  # 404: unknown, or another facility's key
     now = datetime.now(UTC)
     fence = Geofence(facility_id=facility_id, name=body.name, kind=body.kind, geometry=_geometry(body),
                      created_at=now, updated_at=now)

@@ -21,8 +21,9 @@ from sqlalchemy.orm import Session
 
 from app.alert_json import ALERT_TYPES
 from app.auth import Principal, facility_scope, require_role
-from app.db.models import Facility, Subscription
+from app.db.models import Subscription
 from app.routes.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, Text, error_responses, get_session
+from app.routes.facilities import visible_facility
 from app.routes.timeutil import as_utc
 from app.webhooks.store import current_max_alert_id
 from app.webhooks.urlpolicy import MAX_URL_LENGTH, UrlPolicy, parse_networks
@@ -145,8 +146,7 @@ def create_subscription(
     else:
         facility_id = facility_scope(principal, body.facility_id)  # another facility -> 404
     assert facility_id is not None
-    if session.get(Facility, facility_id) is None:
-        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="facility not found")
+    visible_facility(session, principal, facility_id)  # 404: unknown, or another facility's key
     url = _checked_url(request, body.url)
     row = Subscription(
         facility_id=facility_id, url=url, secret=body.secret, types=_unique(body.types), active=body.active,

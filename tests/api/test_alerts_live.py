@@ -7,7 +7,6 @@ other facility's client receives nothing. The offline checker of ``serve`` raise
 from __future__ import annotations
 
 import asyncio
-import base64
 import dataclasses
 import tempfile
 import time
@@ -30,7 +29,7 @@ from tests.api.test_live import TTN, LiveDeployment, Stream, _connect, _eui, _se
 from tests.conftest import BACKENDS, backend_database
 from tests.http_recorder import Recorder
 from tests.live_server import live_server
-from tests.mqtt.stand_in import tts_push_endpoint
+from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
 
 FRAME_A = LocalFrame(*ORIGIN_A)
 
@@ -43,14 +42,9 @@ def push_url(receiver: Recorder, dev: str) -> str:
 def pushed_payloads(receiver: Recorder, command: int) -> list[bytes]:
     """The fPort-2 payloads pushed so far that start with protocol ``command`` (0x04: alert the
     wearer; 0x02: GNSS fix requests, which these walks may also trigger, app/gnss_on_demand.py)."""
-    payloads = []
-    for request in receiver.requests:
-        for downlink in request.json()["downlinks"]:
-            payload = base64.b64decode(downlink["frm_payload"])
-            assert downlink["f_port"] == 2 and request.headers["authorization"] == "Bearer tts-key"
-            if payload[:1] == bytes((command,)):
-                payloads.append(payload)
-    return payloads
+    downlinks = pushed_downlinks(receiver)
+    assert all(d.f_port == 2 and d.api_key == "tts-key" for d in downlinks), downlinks
+    return [d.payload for d in downlinks if d.payload[:1] == bytes((command,))]
 
 
 @pytest.fixture(scope="module", params=BACKENDS)

@@ -5,7 +5,6 @@ are enforced; one audit entry records it."""
 
 from __future__ import annotations
 
-import base64
 import tempfile
 import time
 from collections.abc import Iterator
@@ -24,7 +23,7 @@ from tests.api.test_live import TTN, LiveDeployment, _eui, _setup_facilities
 from tests.conftest import BACKENDS, backend_database
 from tests.http_recorder import Recorder
 from tests.live_server import live_server
-from tests.mqtt.stand_in import tts_push_endpoint
+from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
 
 EVACUATE = b"\x04\x03"
 
@@ -60,12 +59,9 @@ def _heard(deployment: LiveDeployment, dev: str, *, ingest: str, application: st
 
 def _pushed(receiver: Recorder) -> dict[str, bytes]:
     """DevEUI -> the fPort-2 payload pushed to it."""
-    out = {}
-    for request in receiver.requests:
-        (downlink,) = request.json()["downlinks"]
-        assert downlink["f_port"] == 2 and request.headers["authorization"] == "Bearer tts-key"
-        out[request.path.split("/devices/")[1].split("/")[0]] = base64.b64decode(downlink["frm_payload"])
-    return out
+    downlinks = pushed_downlinks(receiver)
+    assert all(d.batch == 1 and d.f_port == 2 and d.api_key == "tts-key" for d in downlinks), downlinks
+    return {d.device: d.payload for d in downlinks}
 
 
 def test_every_active_wearer_is_told_and_the_unreachable_are_named(deployment: LiveDeployment) -> None:

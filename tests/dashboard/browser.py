@@ -20,6 +20,12 @@ import httpx
 from websockets.sync.client import ClientConnection, connect
 
 
+def headless_command(chromium: str, profile: str, *args: str) -> list[str]:
+    """Chromium headless as root in a container (no sandbox, no GPU), in its own ``profile``."""
+    return [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
+            "--window-size=1400,900", *args]
+
+
 class Page:
     def __init__(self, socket: ClientConnection) -> None:
         self._socket = socket
@@ -66,8 +72,7 @@ def chromium_page(chromium: str, url: str) -> Iterator[Page]:
     # Chromium's helper processes may still be writing the profile as it is removed.
     with tempfile.TemporaryDirectory(prefix="bt-cdp-", ignore_cleanup_errors=True) as profile:
         process = subprocess.Popen(
-            [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
-             "--remote-debugging-port=0", "--window-size=1400,900", "about:blank"],
+            headless_command(chromium, profile, "--remote-debugging-port=0", "about:blank"),
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )
         try:

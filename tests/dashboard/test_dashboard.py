@@ -24,7 +24,7 @@ from fusion.geodesy import LocalFrame
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
 from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, ORIGIN_A, create_key, make_settings
-from tests.dashboard.browser import chromium_page
+from tests.dashboard.browser import chromium_page, headless_command
 from tests.live_server import live_server
 from tests.tools import require_tool
 
@@ -110,8 +110,7 @@ def _dump_dom(url: str) -> str:
     chromium = require_tool("chromium", "the dashboard in a browser")
     with tempfile.TemporaryDirectory(prefix="bt-chromium-", ignore_cleanup_errors=True) as profile:
         completed = subprocess.run(
-            [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={profile}",
-             "--window-size=1400,900", "--virtual-time-budget=10000", "--dump-dom", url],
+            headless_command(chromium, profile, "--virtual-time-budget=10000", "--dump-dom", url),
             capture_output=True, text=True, timeout=120,
         )
     assert completed.returncode == 0, completed.stderr[-3000:]

@@ -15,7 +15,7 @@ from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server
 from tests.mqtt.broker import broker_options, subscriber, unique
-from tests.mqtt.stand_in import tts_push_endpoint
+from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
 
 TTN = "/api/v1/ingest/ttn"
 CHIRPSTACK = "/api/v1/ingest/chirpstack"
@@ -200,14 +200,9 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
     assert response.json() == {
         "status": "queued", "dev_eui": dev_eui, "network": "ttn", "f_port": 2, "payload_hex": "020401"
     }
-    pushed = {}
-    for request in tts.requests:
-        assert request.headers["authorization"] == "Bearer NNSXS.E2EKEY"
-        (downlink,) = request.json()["downlinks"]
-        assert downlink["f_port"] == 2
-        payload_hex = base64.b64decode(downlink["frm_payload"]).hex()
-        pushed[payload_hex] = pushed.get(payload_hex, 0) + 1
-    assert pushed == {"020401": 1, "02": 1}, pushed
+    downlinks = pushed_downlinks(tts)
+    assert all(d.batch == 1 and d.f_port == 2 and d.api_key == "NNSXS.E2EKEY" for d in downlinks), downlinks
+    assert sorted(d.payload.hex() for d in downlinks) == ["02", "020401"], downlinks
     with server.admin() as admin:
         audit = admin.get("/api/v1/audit", params={"badge": dev_eui}).json()["items"]
     assert [(entry["action"], entry["detail"]["payload_hex"]) for entry in audit] == [("downlink", "020401")]

@@ -4,8 +4,10 @@ TTS's error body) and records every request it gets."""
 
 from __future__ import annotations
 
+import base64
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 from tests.http_recorder import Recorder, recording_server
 
@@ -14,3 +16,26 @@ from tests.http_recorder import Recorder, recording_server
 def tts_push_endpoint() -> Iterator[Recorder]:
     with recording_server(error_body=b'{"code": 7, "message": "no rights"}') as recorder:
         yield recorder
+
+
+@dataclass(frozen=True)
+class PushedDownlink:
+    """One downlink the endpoint received, as TTS would queue it."""
+
+    device: str  # the device segment of the push path (the badges here use their DevEUI)
+    f_port: int
+    payload: bytes
+    api_key: str  # the bearer token of the push (the webhook's X-Downlink-Apikey)
+    batch: int  # how many downlinks its request carried
+
+
+def pushed_downlinks(recorder: Recorder) -> list[PushedDownlink]:
+    """Every downlink received so far, in arrival order."""
+    out = []
+    for request in recorder.requests:
+        downlinks = request.json()["downlinks"]
+        device = request.path.split("/devices/")[1].split("/")[0]
+        api_key = request.headers["authorization"].removeprefix("Bearer ")
+        out.extend(PushedDownlink(device, item["f_port"], base64.b64decode(item["frm_payload"]), api_key,
+                                  len(downlinks)) for item in downlinks)
+    return out
