@@ -10,6 +10,8 @@ from fastapi import Query, Request
 from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy.orm import Session
 
+from app.db.engine import writer_engine
+
 
 class ErrorResponse(BaseModel):
     """Every 4xx answer: a human-readable reason (422 validation errors carry a list instead)."""
@@ -28,9 +30,20 @@ def _text(value: str) -> str:
 Text = Annotated[str, AfterValidator(_text)]
 
 
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
 def get_session(request: Request) -> Iterator[Session]:
-    """One session per request; routes commit what they change, the rest is rolled back."""
-    with request.app.state.session_factory() as session:
+    """One session per request; routes commit what they change, the rest is rolled back.
+
+    A write request's transaction takes SQLite's writer lock when it begins (``writer_engine``:
+    BEGIN IMMEDIATE, waiting up to the busy timeout): a deferred one that reads and then writes
+    fails at once when another writer (the ingest, the offline checker) committed in between.
+    Reads stay deferred; PostgreSQL is unaffected.
+    """
+    factory = request.app.state.session_factory
+    writing = request.method not in _SAFE_METHODS
+    with factory(bind=writer_engine(request.app.state.engine)) if writing else factory() as session:
         yield session
 
 
