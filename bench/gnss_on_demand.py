@@ -1,7 +1,7 @@
 """What GNSS on demand buys: accuracy and GNSS fixes used, against the issue's fixed schedule.
 
 The backend asks a badge for a fix (command 0x02) when its newest 95 % radius exceeds the
-facility's ``accuracy_target_m`` (``app/gnss_on_demand.py``, the same rule and rate limit run
+facility's ``accuracy_target_m`` (``app/pipeline/gnss_on_demand.py``, the same rule and rate limit run
 here). A class A badge receives the request after its next uplink and then takes the fix, so
 here a request after uplink ``k`` is answered by the first GNSS attempt after uplink ``k + 1``
 ends (the simulated badge sends each fix at once, in a short uplink of its own).
@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.gnss_on_demand import FixOnDemand  # noqa: E402
+from app.pipeline.gnss_on_demand import FixOnDemand  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from fusion.ekf import BadgeFilter  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402

@@ -49,9 +49,9 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from app.cli.demo import chirpstack_up_body, ttn_uplink_body  # noqa: E402
 from app.db.engine import make_engine, make_session_factory  # noqa: E402
 from app.db.migrate import upgrade  # noqa: E402
-from app.demo import chirpstack_up_body, ttn_uplink_body  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import fleet_scenario, simulate  # noqa: E402
@@ -128,7 +128,7 @@ def add_geofences(url: str, count: int) -> None:
         return
     from app.alerts.geometry import local_rectangle
     from app.db.models import Facility, Geofence
-    from app.facilities import ensure_default_facility
+    from app.pipeline.facilities import ensure_default_facility
     from fusion.geodesy import LocalFrame
 
     engine = make_engine(url)
@@ -154,7 +154,7 @@ def add_geofences(url: str, count: int) -> None:
 def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]], threads: int = 1) -> dict[str, float]:
     """``Pipeline.ingest`` in this process; ``threads`` workers share one Pipeline, each owning a
     fixed subset of the badges (badge k -> worker k mod threads), each badge's uplinks in order."""
-    from app.pipeline import Pipeline
+    from app.pipeline.ingest import Pipeline
     from ingest.ttn import parse_ttn
 
     engine = make_engine(url)
@@ -282,7 +282,7 @@ def bench_mqtt(url: str, fleet: list[tuple[str, list[bytes]]], broker: str) -> d
     import paho.mqtt.client as paho
     from paho.mqtt.enums import CallbackAPIVersion
 
-    from app.mqtt import MqttOptions
+    from app.receive.mqtt import MqttOptions
 
     options = MqttOptions.from_url(broker)
     app_id = f"bench-{uuid.uuid4().hex[:8]}"

@@ -35,12 +35,12 @@ import websockets
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.chunks import TrackArrays  # noqa: E402
+from app.api.app import create_app  # noqa: E402
+from app.cli.demo import ttn_uplink_body  # noqa: E402
 from app.db.migrate import upgrade  # noqa: E402
-from app.demo import ttn_uplink_body  # noqa: E402
-from app.live import LiveFilter, LiveHub  # noqa: E402
-from app.main import create_app  # noqa: E402
+from app.notify.live import LiveFilter, LiveHub  # noqa: E402
 from app.settings import Settings  # noqa: E402
+from app.tracks.chunks import TrackArrays  # noqa: E402
 from fusion.uplink import Fix, Segment, Uplink  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
 from tests.live_server import live_server  # noqa: E402
@@ -93,7 +93,7 @@ def _per_call_us(function: Any, calls: int) -> float:
 async def _publish_costs(clients: int, redis_ok: bool) -> dict[str, float]:
     outcome = _outcome()
     costs = {}
-    logging.getLogger("app.live").setLevel(logging.ERROR)  # the lagging-subscriber warnings are expected here
+    logging.getLogger("app.notify.live").setLevel(logging.ERROR)  # the lagging-subscriber warnings are expected here
     hub = LiveHub()
     hub.start(asyncio.get_running_loop())
     costs["in-process, 0 subscribers"] = _per_call_us(lambda: hub.publish_outcome(outcome), 20_000)
@@ -120,7 +120,7 @@ async def _publish_costs(clients: int, redis_ok: bool) -> dict[str, float]:
 
 def _pipeline_ingest_us(database_url: str, uplinks: int) -> float:
     from app.db.engine import make_engine, make_session_factory
-    from app.pipeline import Pipeline
+    from app.pipeline.ingest import Pipeline
     from ingest.messages import NetworkUplink
 
     engine = make_engine(database_url)
@@ -230,7 +230,7 @@ def main() -> None:
         print(f"    baseline Pipeline.ingest: {_pipeline_ingest_us(database_url, args.uplinks):.0f} us/uplink")
         for name, value in asyncio.run(_publish_costs(args.clients, redis_ok)).items():
             print(f"    {name}: {value:.2f} us")
-        logging.getLogger("app.live").setLevel(logging.WARNING)
+        logging.getLogger("app.notify.live").setLevel(logging.WARNING)
 
         print("\n2./3. webhook ingest with and without live clients")
         app = create_app(_settings(database_url))

@@ -1,10 +1,10 @@
 """Benchmark: a 24-hour track (~170,000 points) through GET /api/v1/badges/{dev_eui}/track.
 
 Seeds one badge with a simulated 24-hour walk through the real ingest path (simulator ->
-ingest.codec -> app.pipeline.Pipeline), starts the real server in its own process
+ingest.codec -> app.pipeline.ingest.Pipeline), starts the real server in its own process
 (``badgetrack serve`` on loopback, so client and server do not share a GIL), then times
 the track request in each format (time to first byte and to the last byte, median of N runs),
-against a baseline measured in the same run: read the same points with app.tracks.read_track
+against a baseline measured in the same run: read the same points with app.tracks.reads.read_track
 and build the answer the obvious way, one dict per feature and json.dumps of the whole
 FeatureCollection in memory (no HTTP at all, so the baseline is flattered).
 
@@ -33,14 +33,14 @@ from sqlalchemy import select
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.db.migrate import upgrade  # noqa: E402
-from app.db.models import Badge  # noqa: E402
-from app.main import (
+from app.api.app import (
     bootstrap,  # noqa: E402
     create_app,  # noqa: E402
 )
+from app.db.migrate import upgrade  # noqa: E402
+from app.db.models import Badge  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.tracks import read_track  # noqa: E402
+from app.tracks.reads import read_track  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import fleet_scenario, simulate  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402

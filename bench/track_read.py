@@ -3,14 +3,14 @@
 Builds, on each backend (SQLite in a temp file; PostgreSQL in a temporary database created from
 ``TEST_DATABASE_URL`` or ``--database-url``):
 - one badge's simulated 24 h walk (``fusion.simulator.fleet_scenario``), ingested uplink by uplink
-  through the real ``app.pipeline.Pipeline`` (timing every ingest);
+  through the real ``app.pipeline.ingest.Pipeline`` (timing every ingest);
 - ``--other-badges`` more badges' 24 h of chunks (copies of the first badge's rows under other
   badge ids), so the read is an index range scan in a table that also holds other data;
 - the baseline in the same run: the same points in a classic one-row-per-point table
   ``bench_points(badge_id, time_s, lat, lon, heading, accuracy)`` indexed on (badge_id, time_s),
   also holding the other badges' points, read with one ordered range query into numpy.
 
-Prints the median of ``--repeat`` reads of the whole 24 h for ``app.tracks.read_track`` and for the
+Prints the median of ``--repeat`` reads of the whole 24 h for ``app.tracks.reads.read_track`` and for the
 baseline, and the median ingest time per uplink at history 0 (the badge's first uplinks after the
 1 Hz start) and at the end of the day (history ~24 h), which must not grow. ``--append`` writes the
 figures to bench/RESULTS.md under "## bench/track_read.py".
@@ -42,9 +42,9 @@ sys.path.insert(0, str(ROOT))
 from app.db.engine import make_engine, make_session_factory  # noqa: E402
 from app.db.migrate import upgrade  # noqa: E402
 from app.db.models import Badge, Facility, TrackChunk  # noqa: E402
-from app.pipeline import Pipeline  # noqa: E402
+from app.pipeline.ingest import Pipeline  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.tracks import read_track  # noqa: E402
+from app.tracks.reads import read_track  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import SimulatedWalk, fleet_scenario, simulate  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402

@@ -47,7 +47,7 @@ def _modules(package: str) -> list[tuple[str, Path]]:
 
 def test_the_checker_sees_every_kind_of_import() -> None:
     source = (
-        "import app.main\n"
+        "import app.api.app\n"
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n    from ingest.messages import NetworkUplink\n"
         "def f():\n    from .. import app_helper\n"

@@ -68,10 +68,10 @@ from app.alerts.records import (
     insert_alert,
     position_details,
 )
-from app.chunks import TrackArrays, to_datetime
+from app.common.time import as_utc
 from app.db.models import Alert, BadgeGeofenceState
-from app.routes.timeutil import as_utc
 from app.settings import Settings
+from app.tracks.chunks import TrackArrays, to_datetime
 from fusion.uplink import Uplink
 
 log = logging.getLogger(__name__)
@@ -88,7 +88,7 @@ def _upsert_state(module: Any) -> Any:
     )
 
 
-# Built once (the ingest's hot path executes them with parameters, like app.pipeline's).
+# Built once (the ingest's hot path executes them with parameters, like app.pipeline.ingest's).
 _STATES_OF_BADGE = select(_STATE.c.geofence_id, _STATE.c.inside, _STATE.c.since).where(
     _STATE.c.badge_id == bindparam("badge_id"))
 # A late uplink's chain of geofence alerts from its t0 on (badge time order: late alerts are raised
@@ -114,7 +114,7 @@ class BatteryBadge(Protocol):
 
 
 class AlertBadge(BatteryBadge, Protocol):
-    """What the engine reads of the locked badge row (``app.pipeline.LockedBadge``)."""
+    """What the engine reads of the locked badge row (``app.pipeline.ingest.LockedBadge``)."""
 
     @property
     def last_uplink_at(self) -> datetime | None: ...

@@ -24,9 +24,9 @@ from sqlalchemy import Engine, Table, bindparam, false, true, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.records import OFFLINE, RaisedAlert, insert_alert, position_details
+from app.common.periodic import PeriodicJob
 from app.db.engine import writer_engine
 from app.db.models import Badge, UtcDateTime
-from app.periodic import PeriodicJob
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ their insertion.
 Every alert is inserted in the transaction that decided it (the ingest of an uplink, a tick of
 the offline checker), so it commits or rolls back with its cause: never lost, never doubled.
 What must happen after the commit (live stream, downlink to the wearer) travels with it as a
-:class:`RaisedAlert` (``app.alerts.dispatch``).
+:class:`RaisedAlert` (``app.notify.dispatch``).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from typing import Any, cast
 from pydantic import BaseModel, Field
 from sqlalchemy import Connection, Table, insert
 
+from app.common.time import as_utc
 from app.db.models import Alert
-from app.routes.timeutil import as_utc
 
 GEOFENCE_ENTER = "geofence_enter"
 GEOFENCE_EXIT = "geofence_exit"

@@ -169,7 +169,7 @@ class Badge(Base):
     offline_due_at: Mapped[datetime | None]
     offline_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
     low_battery_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
-    # GNSS on demand (app/gnss_on_demand.py): reception time of the uplink after which the badge
+    # GNSS on demand (app/pipeline/gnss_on_demand.py): reception time of the uplink after which the badge
     # was last asked for a fix; requests are rate-limited from it.
     fix_requested_at: Mapped[datetime | None]
     # No-motion alert state (app.alerts.engine): badge time of the newest step, and whether the

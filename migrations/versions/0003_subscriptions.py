@@ -1,6 +1,6 @@
 """Subscriptions: delivery lease and bookkeeping columns for the webhook worker.
 
-``leased_until`` is the claim of one worker process (app/webhooks/worker.py): a subscription is
+``leased_until`` is the claim of one worker process (app/notify/webhooks/worker.py): a subscription is
 delivered by one worker at a time without holding a database transaction open during the HTTP
 call. ``updated_at`` and ``last_success_at`` are shown by ``GET /subscriptions``.
 

@@ -1,7 +1,7 @@
 """Badges: when the backend last asked the badge for a GNSS fix (GNSS on demand).
 
 ``fix_requested_at`` (reception time of the uplink that triggered the request) rate-limits the
-requests per badge (``BADGETRACK_FIX_REQUEST_INTERVAL_S``; app/gnss_on_demand.py).
+requests per badge (``BADGETRACK_FIX_REQUEST_INTERVAL_S``; app/pipeline/gnss_on_demand.py).
 
 Revision ID: 0004
 Revises: 0003

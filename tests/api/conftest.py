@@ -125,8 +125,8 @@ def create_key(client: httpx.Client, role: str, name: str, facility_id: int | No
 
 @pytest.fixture(scope="session", params=BACKENDS)
 def api(request: pytest.FixtureRequest) -> Iterator[Deployment]:
+    from app.api.app import create_app
     from app.db.migrate import upgrade
-    from app.main import create_app
 
     with tempfile.TemporaryDirectory(prefix="bt-api-") as tmp:
         with backend_database(request.param, Path(tmp)) as database_url:

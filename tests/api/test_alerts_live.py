@@ -18,8 +18,8 @@ from typing import Any
 import httpx
 import pytest
 
-from app.demo import ttn_uplink_body
-from app.main import create_app
+from app.api.app import create_app
+from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
@@ -41,7 +41,7 @@ def push_url(receiver: Recorder, dev: str) -> str:
 
 def pushed_payloads(receiver: Recorder, command: int) -> list[bytes]:
     """The fPort-2 payloads pushed so far that start with protocol ``command`` (0x04: alert the
-    wearer; 0x02: GNSS fix requests, which these walks may also trigger, app/gnss_on_demand.py)."""
+    wearer; 0x02: GNSS fix requests, which these walks may also trigger, app/pipeline/gnss_on_demand.py)."""
     downlinks = pushed_downlinks(receiver)
     assert all(d.f_port == 2 and d.api_key == "tts-key" for d in downlinks), downlinks
     return [d.payload for d in downlinks if d.payload[:1] == bytes((command,))]

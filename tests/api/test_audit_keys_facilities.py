@@ -10,7 +10,7 @@ from pathlib import Path
 
 import httpx
 
-from app.main import create_app
+from app.api.app import create_app
 from tests.api.conftest import ADMIN_TOKEN, Deployment, make_settings
 from tests.live_server import live_server
 

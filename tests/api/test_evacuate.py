@@ -14,8 +14,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.demo import ttn_uplink_body
-from app.main import create_app
+from app.api.app import create_app
+from app.cli.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.api.conftest import make_settings

@@ -34,11 +34,11 @@ import pytest
 import websockets
 from sqlalchemy import select
 
+from app.api.app import create_app
+from app.cli.demo import ttn_uplink_body
 from app.db.models import Badge
-from app.demo import ttn_uplink_body
-from app.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
-from app.main import create_app
-from app.tracks import read_track
+from app.notify.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
+from app.tracks.reads import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.api.conftest import (
@@ -483,7 +483,7 @@ def test_own_facility_named_explicitly_is_accepted(deployment: LiveDeployment) -
 
 
 def test_revoking_a_key_closes_its_open_stream(deployment: LiveDeployment, monkeypatch: pytest.MonkeyPatch) -> None:
-    import app.routes.live as live_route
+    import app.api.routers.live as live_route
 
     monkeypatch.setattr(live_route, "KEY_RECHECK_S", 0.1)  # production: a minute
     with httpx.Client(base_url=deployment.base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
@@ -618,7 +618,7 @@ def test_replayed_position_crosses_app_instances_through_redis(database_url: str
 
 def test_positions_from_a_badgetrack_mqtt_process_reach_serve_through_redis(database_url: str, redis_url: str) -> None:
     """The production split: ``badgetrack mqtt`` (a real subprocess) ingests, serve streams."""
-    from app.demo import chirpstack_up_body
+    from app.cli.demo import chirpstack_up_body
     from tests.mqtt.broker import broker_options, forget_session, publish, unique
 
     options = broker_options(client_id=unique("bt-live-mqtt"))

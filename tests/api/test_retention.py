@@ -18,13 +18,13 @@ import pytest
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.api.app import create_app
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Facility, TrackChunk, Uplink
-from app.facilities import ensure_default_facility
-from app.main import create_app
-from app.pipeline import Pipeline
-from app.retention import RetentionJob, purge_expired
+from app.pipeline.facilities import ensure_default_facility
+from app.pipeline.ingest import Pipeline
 from app.settings import Settings
+from app.tracks.retention import RetentionJob, purge_expired
 from tests.api.conftest import OPERATOR_TOKEN, ORIGIN_A, make_settings, simulated_messages
 from tests.live_server import live_server
 

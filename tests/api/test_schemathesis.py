@@ -50,8 +50,8 @@ ON_SEEDED_BADGE = [("GET", "/api/v1/badges/{dev_eui}"), ("GET", "/api/v1/badges/
 
 @pytest.fixture(scope="module", params=BACKENDS)
 def fuzz_target(request: pytest.FixtureRequest) -> Iterator[str]:
+    from app.api.app import create_app
     from app.db.migrate import upgrade
-    from app.main import create_app
 
     with tempfile.TemporaryDirectory(prefix="bt-fuzz-") as tmp:
         with backend_database(request.param, Path(tmp)) as database_url:

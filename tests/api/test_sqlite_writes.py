@@ -2,7 +2,7 @@
 writes in a deferred transaction fails at once ("database is locked", no busy wait) when
 another writer commits in between (its snapshot is stale): the offline checker, the ingest, a
 key's last-use stamp. Every write request therefore takes the writer lock when its transaction
-begins and waits for it (app/routes/deps.py); this test makes the other writer hold the lock
+begins and waits for it (app/api/deps.py); this test makes the other writer hold the lock
 across the request's read, the interleaving that gave a 500 in CI."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 
-from app.main import create_app
+from app.api.app import create_app
 from tests.api.conftest import OPERATOR_TOKEN, make_settings
 from tests.live_server import live_server
 

@@ -1,6 +1,6 @@
 """Track exports over HTTP: GeoJSON shape, GPX 1.1 structure, CSV, and streaming of a long track.
 
-Each format is compared point by point with what ``app.tracks.read_track`` reads from the
+Each format is compared point by point with what ``app.tracks.reads.read_track`` reads from the
 database for the same badge and range, so the exports are checked against the stored track and
 not against themselves.
 """
@@ -24,8 +24,8 @@ import xmlschema
 from sqlalchemy import select
 
 from app.db.models import Badge
-from app.export import GPX_EXTENSION_NS
-from app.tracks import read_track
+from app.tracks.export import GPX_EXTENSION_NS
+from app.tracks.reads import read_track
 from tests.api.conftest import ORIGIN_A, Deployment, simulated_messages
 
 GPX_NS = "http://www.topografix.com/GPX/1/1"
@@ -187,8 +187,8 @@ def test_gpx_is_valid_against_the_gpx_1_1_xsd(api: Deployment) -> None:
 
 
 def test_gpx_segments_split_at_long_silences() -> None:
-    from app.chunks import TrackArrays
-    from app.export import GPX_SEGMENT_GAP_S, gpx_stream
+    from app.tracks.chunks import TrackArrays
+    from app.tracks.export import GPX_SEGMENT_GAP_S, gpx_stream
 
     time_s = np.array([0.0, 1.0, 2.0, 2.0 + GPX_SEGMENT_GAP_S + 1.0, 4.0 + GPX_SEGMENT_GAP_S])
     chunk = TrackArrays(time_s + 1.7e9, np.full(5, -23.5), np.full(5, -46.6), np.full(5, 10.0, np.float32),

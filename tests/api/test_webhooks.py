@@ -23,10 +23,10 @@ import httpx
 import pytest
 from sqlalchemy import select
 
+from app.api.app import create_app
 from app.db.models import Alert, Badge, Subscription
-from app.main import create_app
-from app.webhooks.horizon import Horizon
-from app.webhooks.worker import WebhookWorker
+from app.notify.webhooks.horizon import Horizon
+from app.notify.webhooks.worker import WebhookWorker
 from tests.api.conftest import ADMIN_TOKEN, OPERATOR_TOKEN, create_key, make_settings, two_facilities
 from tests.conftest import BACKENDS, backend_database
 from tests.http_recorder import Recorder, recording_server
@@ -329,7 +329,7 @@ def test_ssrf_private_urls_refused_without_allow_list(hooks: Hooks, receiver: Re
     # A hostname checked only at connection time (DNS may change after creation): a row whose URL
     # resolves to loopback, delivered by a worker without the allow-list, is refused, never sent.
     with hooks.app.state.session_factory() as session:
-        from app.webhooks.store import current_max_alert_id
+        from app.notify.webhooks.store import current_max_alert_id
 
         row = Subscription(facility_id=hooks.facility_a, url=f"http://localhost:{receiver.port}/ssrf",
                            secret=SECRET, types=None, active=True, cursor=current_max_alert_id(session),

@@ -11,8 +11,8 @@ import asyncio
 import websockets
 from fastapi import WebSocket
 
-from app.auth import authenticate_websocket
-from app.main import create_app
+from app.access.auth import authenticate_websocket
+from app.api.app import create_app
 from tests.api.conftest import INGEST_TOKEN, OPERATOR_TOKEN, make_settings
 from tests.live_server import live_server
 

@@ -1,11 +1,11 @@
-// node --test: the dashboard's model and geometry (app/static/dashboard/map.js), run by
+// node --test: the dashboard's model and geometry (app/api/static/dashboard/map.js), run by
 // tests/dashboard/test_dashboard.py. Expected figures come from independent formulas
 // (haversine for distances) or from the API's documented message shapes.
 import { test } from "node:test";
 import assert from "node:assert/strict";
 import {
   Fleet, TRAIL_POINTS, age, fitView, polygonRings, project, scaleBar, toMetres, toPixel, unproject, zoomAt,
-} from "../../app/static/dashboard/map.js";
+} from "../../app/api/static/dashboard/map.js";
 
 const REF = { lat: -27.6008, lon: -48.5194 };
 

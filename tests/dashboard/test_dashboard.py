@@ -1,4 +1,4 @@
-"""The live map (app/static/dashboard, app/dashboard.py): its model under node, the files
+"""The live map (app/api/static/dashboard, app/api/dashboard.py): its model under node, the files
 served without a key, every API call of the page present in the API, and the page itself in a
 real headless Chromium against a real server holding a walk through a restricted zone (its DOM
 after load, and a user's clicks driven over the DevTools protocol)."""
@@ -17,9 +17,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.dashboard import DASHBOARD_DIR
-from app.demo import ttn_uplink_body
-from app.main import create_app
+from app.api.app import create_app
+from app.api.dashboard import DASHBOARD_DIR
+from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk

@@ -89,7 +89,7 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
 
 @pytest.fixture
 def server(database_url: str) -> Iterator[Server]:
-    from app.main import create_app
+    from app.api.app import create_app
 
     settings = make_settings(database_url)
     app = create_app(settings)

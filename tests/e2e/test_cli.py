@@ -17,7 +17,7 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, inspect
 
-from app.demo import ttn_uplink_body
+from app.cli.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server, badgetrack_cli
@@ -139,7 +139,7 @@ def test_reprocess_shows_progress_and_refuses_unknown_badges(server: Server) -> 
 
 
 def _main(monkeypatch: pytest.MonkeyPatch, argv: list[str], **env: str) -> int:
-    from app.cli import main
+    from app.cli.main import main
     from app.settings import get_settings
 
     for name in list(os.environ):

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
+from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.demo import chirpstack_up_body, ttn_uplink_body
-from app.mqtt import MqttIngestService
-from app.pipeline import Pipeline
+from app.pipeline.ingest import Pipeline
+from app.receive.mqtt import MqttIngestService
 from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import fleet_scenario, simulate
@@ -92,7 +92,7 @@ def _expected_track(uplinks: list[Uplink]) -> dict[str, np.ndarray]:
 
 
 def _check_stored(server: Server, dev_eui: str, uplinks: list[Uplink]) -> None:
-    from app.tracks import read_track
+    from app.tracks.reads import read_track
 
     engine = make_engine(server.settings.database_url)
     try:

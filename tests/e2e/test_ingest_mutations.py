@@ -17,7 +17,7 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.demo import chirpstack_up_body, ttn_uplink_body
+from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server

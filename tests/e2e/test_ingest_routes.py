@@ -8,9 +8,9 @@ import secrets
 import time
 from datetime import UTC, datetime
 
-from app.demo import chirpstack_up_body, ttn_uplink_body
-from app.downlinks import DownlinkSender
-from app.routes.ingest import MAX_BODY_BYTES
+from app.cli.demo import chirpstack_up_body, ttn_uplink_body
+from app.notify.downlinks import DownlinkSender
+from app.receive.routes import MAX_BODY_BYTES
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server
@@ -192,7 +192,7 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
                 json={"commands": [{"cmd": "fix_now"}, {"cmd": "alert", "code": 1}]},
             )
         # The admin's downlink, and the GNSS request the badge's first uplink triggered by itself
-        # (no position yet: app/gnss_on_demand.py; sent after that uplink's commit, not audited).
+        # (no position yet: app/pipeline/gnss_on_demand.py; sent after that uplink's commit, not audited).
         deadline = time.monotonic() + 10
         while len(tts.requests) < 2 and time.monotonic() < deadline:  # the GNSS request is asynchronous
             time.sleep(0.05)

@@ -1,5 +1,5 @@
 """GNSS on demand closes the loop between the filter's 95 % radius and the badge's GNSS
-(bench/gnss_on_demand.py, the rule of app/gnss_on_demand.py): on the same simulated walks and
+(bench/gnss_on_demand.py, the rule of app/pipeline/gnss_on_demand.py): on the same simulated walks and
 GNSS attempts, asking for fixes beyond a 10 m target must cut the real-time p95 well below the
 fixed schedule's, and spend more fixes doing so. Loose bounds on a few seeds: a broken loop (no
 request answered, or requests that do not help) fails here."""

@@ -17,13 +17,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
+from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.demo import chirpstack_up_body, ttn_uplink_body
-from app.mqtt import MqttIngestService, MqttOptions, Parser
-from app.pipeline import Pipeline
+from app.pipeline.ingest import Pipeline
+from app.receive.mqtt import MqttIngestService, MqttOptions, Parser
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, TrackChunk
-from app.pipeline import Pipeline
+from app.pipeline.ingest import Pipeline
 from app.settings import Settings
 from fusion.geodesy import LocalFrame
 from fusion.simulator import SimulatedWalk, fleet_scenario, simulate

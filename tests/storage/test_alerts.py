@@ -18,8 +18,8 @@ from app.alerts.fences import Fence, FenceSet
 from app.alerts.geometry import parse_polygon
 from app.alerts.offline import check_offline
 from app.db.models import Alert, Badge, BadgeGeofenceState, Facility, Geofence
-from app.retention import purge_expired
-from app.tracks import read_track
+from app.tracks.reads import read_track
+from app.tracks.retention import purge_expired
 from fusion.uplink import Fix, Segment, Status, Uplink
 from ingest.codec import encode_uplink
 from ingest.messages import NetworkEvent

@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import select
 
 from app.db.models import Badge
-from app.pipeline import Pipeline
+from app.pipeline.ingest import Pipeline
 from ingest.messages import NetworkUplink
 from tests.storage.helpers import ingest_all, messages, pipeline_for, shuffle_locally, stored_chunks, walk
 

@@ -10,8 +10,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Facility, FacilityApplication
-from app.facilities import ensure_default_facility, facility_frame, resolve_facility
-from app.pipeline import ForeignDeviceError
+from app.pipeline.facilities import ensure_default_facility, facility_frame, resolve_facility
+from app.pipeline.ingest import ForeignDeviceError
 from tests.storage.helpers import ORIGIN, badge_row, ingest_all, make_settings, messages, pipeline_for, walk
 
 

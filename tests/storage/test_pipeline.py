@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import partitions
 from app.db.models import Badge, NetworkEventRecord, TrackChunk, Uplink
-from app.pipeline import dedup_key
+from app.pipeline.ingest import dedup_key
 from fusion.uplink import Segment
 from fusion.uplink import Uplink as FusionUplink
 from ingest.codec import encode_uplink
@@ -257,8 +257,8 @@ def test_replay_reports_the_badges_new_newest_point_for_the_live_stream(database
     """A replayed late uplink carries the badge's recomputed newest point (``newest``), equal in
     stored form to the badge row after the commit; compared with that row again it is 'unchanged'
     (the stored-form comparison is exact on both backends, so an unchanged replay stays silent)."""
-    from app.pipeline import _changed_newest
-    from app.replay import position_values
+    from app.pipeline.ingest import _changed_newest
+    from app.pipeline.replay import position_values
 
     sim = walk(15, 600.0)
     items = messages(sim, DEV)

@@ -9,7 +9,7 @@ import pytest
 from sqlalchemy import select
 
 from app.db.models import Uplink
-from app.reprocess import UnknownBadgeError, reprocess
+from app.pipeline.reprocess import UnknownBadgeError, reprocess
 from fusion.config import FilterConfig
 from tests.storage.helpers import badge_row, ingest_all, later, messages, pipeline_for, stored_chunks, walk
 

@@ -9,7 +9,7 @@ import pytest
 from sqlalchemy import select, update
 
 from app.db.models import Badge, Facility
-from app.tracks import iter_track, positions_at, read_track
+from app.tracks.reads import iter_track, positions_at, read_track
 from tests.storage.helpers import START_S, ingest_all, messages, pipeline_for, walk
 
 
@@ -98,7 +98,7 @@ def test_facility_scoping_of_positions(database_url: str) -> None:
 
 
 def test_smoothed_track_replays_the_archive_from_a_checkpoint(database_url: str) -> None:
-    from app.tracks import smoothed_track
+    from app.tracks.reads import smoothed_track
     from fusion.smoother import smooth
     from tests.storage.helpers import FRAME
 

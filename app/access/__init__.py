@@ -1,0 +1,1 @@
+"""Who may do what: API keys, the authentication of requests, and the audit log of location reads."""

@@ -1,0 +1,96 @@
+"""``/uplinks``: the raw uplink archive of a facility, to inspect payloads and decode errors."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.access.auth import Principal, facility_scope, require_role
+from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.routers.badges import DEV_EUI_PATTERN
+from app.common.time import QueryTime, as_utc
+from app.db.models import Badge, Uplink
+
+router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
+
+# The raw archive is operational data (payloads, network metadata): admins and operators.
+UPLINK_READERS = ("admin",)
+
+
+class UplinkOut(BaseModel):
+    id: int = Field(examples=[1234])
+    badge: str = Field(examples=["70b3d57ed0001a2b"])
+    facility_id: int = Field(examples=[1])
+    network: str = Field(examples=["ttn"])
+    received_at: datetime
+    f_cnt: int | None = Field(default=None, examples=[42])
+    f_port: int | None = Field(default=None, examples=[1])
+    payload_hex: str = Field(examples=["01a2b3c4"])
+    status: str = Field(description="processed | decode_error | ignored | late", examples=["decode_error"])
+    error: str | None = Field(default=None, examples=["segment count exceeds payload length"])
+    t0: datetime | None = Field(default=None, description="badge time of the first segment, when decoded")
+
+
+class UplinkPage(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "items": [{"id": 1234, "badge": "70b3d57ed0001a2b", "facility_id": 1, "network": "ttn",
+                   "received_at": "2026-12-12T05:06:30.120Z", "f_cnt": 42, "f_port": 1, "payload_hex": "ff00",
+                   "status": "decode_error", "error": "payload shorter than the 6-byte header (2 bytes)",
+                   "t0": None}],
+        "next_cursor": 1234,
+    }]})
+
+    items: list[UplinkOut]
+    next_cursor: int | None = Field(description="pass as `cursor` for the next (older) page; null at the end")
+
+
+@router.get(
+    "/uplinks",
+    response_model=UplinkPage,
+    responses=error_responses(404, 422),
+    summary="Raw uplinks and decode errors, newest first",
+)
+def list_uplinks(
+    principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
+    session: Annotated[Session, Depends(get_session)],
+    badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
+    status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
+    since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
+    facility: FacilityFilter = None,
+    cursor: Cursor = None,
+    limit: PageLimit = 100,
+) -> UplinkPage:
+    query = select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id)
+    scope = facility_scope(principal, facility)
+    if scope is not None:
+        query = query.where(Uplink.facility_id == scope)
+    if badge is not None:
+        query = query.where(Badge.dev_eui == badge.lower())
+    if status is not None:
+        query = query.where(Uplink.status == status)
+    if since is not None:
+        query = query.where(Uplink.received_at >= as_utc(since))
+    rows, more = newest_first(session, query, Uplink.id, cursor=cursor, limit=limit)
+    items = [
+        UplinkOut(
+            id=uplink.id,
+            badge=dev_eui,
+            facility_id=uplink.facility_id,
+            network=uplink.network,
+            received_at=as_utc(uplink.received_at),
+            f_cnt=uplink.f_cnt,
+            f_port=uplink.f_port,
+            payload_hex=bytes(uplink.payload).hex(),
+            status=uplink.status,
+            error=uplink.error,
+            t0=datetime.fromtimestamp(uplink.t0, UTC) if uplink.t0 is not None else None,
+        )
+        for uplink, dev_eui in rows
+    ]
+    return UplinkPage(items=items, next_cursor=items[-1].id if more else None)

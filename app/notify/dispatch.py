@@ -1,0 +1,91 @@
+"""What happens after an ingest's transaction committed: the live stream and the badge.
+
+All best effort, never failing, slowing down or undoing an ingest (the alert row is committed;
+the REST API and the webhook subscriptions read it from there):
+
+* every alert is published on the live hub as ``{"type": "alert", ...}`` (non-blocking);
+* an alarming geofence transition alerts the wearer with protocol command 0x04 (code 1: entered
+  a restricted zone, 2: left the permitted area) through the badge's downlink route;
+* a GNSS request of the ingest (``app.pipeline.gnss_on_demand``) is sent as command 0x02 the same way.
+
+Sending can wait on a network server for seconds, so it runs on a small worker pool, never on
+the webhook's request; a badge without a route, or a refused downlink, is logged.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.alerts.records import RaisedAlert, live_body
+from app.db.models import Badge
+from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
+from app.notify.live import LiveHub
+from ingest.codec import command_from_json, encode_downlink
+
+log = logging.getLogger(__name__)
+
+
+class AlertDispatcher:
+    """One per process; ``sender`` returns the process's DownlinkSender (created lazily)."""
+
+    def __init__(self, live: LiveHub, session_factory: sessionmaker[Session], sender: Callable[[], DownlinkSender],
+                 *, downlinks: bool = True, workers: int = 2) -> None:
+        self._live = live
+        self._session_factory = session_factory
+        self._sender = sender
+        self._downlinks = downlinks
+        self._executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="alert-downlink")
+        self.downlinks_sent = 0
+        self.downlinks_failed = 0
+
+    def publish_outcome(self, outcome: Any) -> None:
+        """An ingest outcome's position message, its alerts and its GNSS request
+        (``app.pipeline.ingest.IngestOutcome``)."""
+        self._live.publish_outcome(outcome)
+        self.dispatch(getattr(outcome, "alerts", ()))
+        if getattr(outcome, "fix_requested", False) and outcome.badge_id is not None:
+            self._submit(outcome.badge_id, {"cmd": "fix_now"}, {"dev_eui": outcome.dev_eui, "why": "gnss_on_demand"})
+
+    def dispatch(self, alerts: Iterable[RaisedAlert]) -> None:
+        for raised in alerts:
+            alert = raised.alert
+            self._live.publish_alert(alert.facility_id, alert.badge, live_body(alert))
+            if raised.downlink_code is not None and self._downlinks:
+                self._submit(raised.badge_id, {"cmd": "alert", "code": raised.downlink_code},
+                             {"dev_eui": alert.badge, "alert_id": alert.id})
+
+    def _submit(self, badge_id: int, command: dict[str, Any], context: dict[str, Any]) -> None:
+        try:
+            self._executor.submit(self._send, badge_id, command, context)
+        except RuntimeError:  # shutting down
+            log.warning("downlink not sent: shutting down", extra={**context, "command": command["cmd"]})
+
+    def _send(self, badge_id: int, command: dict[str, Any], context: dict[str, Any]) -> None:
+        extra = {**context, **command}
+        try:
+            with self._session_factory() as session:
+                badge = session.get(Badge, badge_id)
+                if badge is None:
+                    return
+                route = DownlinkRoute.from_badge(badge)
+            self._sender().send(route, encode_downlink([command_from_json(command)]))
+            self.downlinks_sent += 1
+            log.info("downlink sent", extra=extra)
+        except NoDownlinkRoute as exc:
+            self.downlinks_failed += 1
+            log.info("downlink not sent: no route", extra={**extra, "reason": str(exc)})
+        except DownlinkError as exc:
+            self.downlinks_failed += 1
+            log.warning("downlink failed", extra={**extra, "reason": str(exc)})
+        except Exception:  # noqa: BLE001 - a worker must not die silently
+            self.downlinks_failed += 1
+            log.exception("downlink failed unexpectedly", extra=extra)
+
+    def close(self) -> None:
+        """Wait for the downlinks in flight (each bounded by the sender's timeout)."""
+        self._executor.shutdown(wait=True, cancel_futures=True)

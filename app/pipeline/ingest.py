@@ -1,0 +1,469 @@
+"""The ingest pipeline: one network-server message in, stored and processed in ONE transaction.
+
+``Pipeline.ingest`` returns only after the commit, so an adapter that answers 2xx (or acks an
+MQTT message) afterwards never loses an uplink. Per uplink:
+
+1. Outside the transaction (no locks held): dedup key, payload decode, sanity check of t0, and
+   the PostgreSQL day partitions the rows will go to (``app.db.partitions``).
+2. In the transaction: the badge (get-or-create, then locked: ``SELECT ... FOR UPDATE`` on
+   PostgreSQL; SQLite's single writer lock, taken at ``BEGIN IMMEDIATE``, behind a process lock);
+   the raw row (``INSERT ... ON CONFLICT DO NOTHING`` on (dedup_key, day): a repeat is
+   'duplicate' and nothing else happens); then one of
+   - in order (ordering key past the badge's newest): filter restored from the badge row,
+     one step, one chunk, badge updated: cost independent of the history size;
+   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay
+     (``app.pipeline.replay``), so that the track equals in-order processing bit for bit; the outcome
+     carries the badge's recomputed newest point (``IngestOutcome.newest``) when that changed;
+   - late beyond the window: archived with status 'late', not in the track (``app.pipeline.reprocess``
+     can put it in later).
+
+The dedup key is sha256(dev_eui | f_cnt | payload): a retry (or a second integration) repeats
+all three; a re-joined badge restarts its frame counter but its payloads differ (t0 is in them).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from datetime import date, datetime, timedelta
+from typing import Any, Literal, cast
+
+from sqlalchemy import Engine, Table, bindparam, select, update
+from sqlalchemy.exc import DBAPIError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.alerts.engine import AlertEngine
+from app.alerts.records import RaisedAlert
+from app.db import partitions
+from app.db.engine import writer_engine
+from app.db.models import Badge, Facility, NetworkEventRecord
+from app.db.models import Uplink as UplinkRow
+from app.db.sql import insert_ignore, next_uplink_id
+from app.pipeline.facilities import local_frame, resolve_facility
+from app.pipeline.gnss_on_demand import FixOnDemand
+from app.pipeline.replay import (
+    ArchivedUplink,
+    BadgeRunner,
+    archived_after,
+    chain_end_values,
+    decode_archived,
+    delete_chunks,
+    find_checkpoint,
+    newest_point,
+    position_values,
+)
+from app.settings import Settings
+from app.tracks.chunks import TrackArrays
+from fusion.config import FilterConfig
+from fusion.geodesy import LocalFrame
+from fusion.uplink import Uplink
+from ingest.codec import UPLINK_F_PORT, DecodeError, decode_uplink
+from ingest.messages import NetworkEvent, NetworkUplink
+
+log = logging.getLogger(__name__)
+
+Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"]
+DAY_S = 86400.0
+MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
+
+# The track points an ingest produced, geodetic, for the WebSocket stream and alerting.
+LivePoints = TrackArrays
+
+
+@dataclass(frozen=True)
+class IngestOutcome:
+    status: Status
+    uplink_id: int | None
+    dev_eui: str | None
+    facility_id: int | None
+    decoded: Uplink | None = None
+    points: LivePoints = field(default_factory=TrackArrays.empty)
+    replayed: bool = False  # a late uplink was put in its place (points: its own, recomputed)
+    # Replays only: the badge's recomputed newest track point (one point) when the replay changed
+    # it, else None; the live stream publishes it (app.notify.live.position_message). Never older than
+    # the badge's newest point, because it IS the badge's newest point once this commits.
+    newest: LivePoints | None = None
+    error: str | None = None
+    badge_id: int | None = None
+    # Alerts this uplink raised, committed with it; published and sent after the commit
+    # (app.notify.dispatch).
+    alerts: tuple[RaisedAlert, ...] = ()
+    # The badge was asked for a GNSS fix (app.pipeline.gnss_on_demand), recorded with this uplink; the
+    # downlink goes out after the commit (app.notify.dispatch).
+    fix_requested: bool = False
+
+
+class ForeignDeviceError(PermissionError):
+    """An ingest key of one facility presented a device that belongs, or maps, to another.
+
+    Keys of the default facility (the bootstrap ``BADGETRACK_INGEST_TOKEN`` among them) stand for
+    the deployment's own network-server integration and route by application mapping; any other
+    facility's ingest key may only feed that facility, so one tenant cannot write another's tracks.
+    """
+
+
+def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
+    """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload."""
+    return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
+
+
+@dataclass(frozen=True, slots=True)
+class LockedBadge:
+    """The columns of a locked badge row the ingest needs, plus its facility's origin (Core row:
+    no ORM identity map or attribute instrumentation on the hot path)."""
+
+    id: int
+    dev_eui: str
+    facility_id: int
+    last_uplink_at: datetime | None
+    last_fix_at: datetime | None
+    filter_state: bytes | None
+    filter_t0: int | None
+    filter_time_s: float | None
+    origin_lat: float | None
+    origin_lon: float | None
+    origin_alt_m: float | None
+    # Alert state (app.alerts.engine): the badge's newest point time, its reported flags, and
+    # its facility's offline timeout and geofence version (read through the same join).
+    position_time: datetime | None
+    offline_alerted: bool
+    low_battery_alerted: bool
+    offline_timeout_s: int | None
+    geofence_version: int | None
+    # The rest of the badge's stored newest point (with position_time: what the live stream last
+    # showed; a replay publishes its recomputed newest point only when it differs).
+    position_lat: float | None
+    position_lon: float | None
+    position_accuracy_m: float | None
+    position_heading_deg: float | None
+    # GNSS on demand (app.pipeline.gnss_on_demand): is it worn, when was it last asked, its facility's target.
+    active: bool
+    fix_requested_at: datetime | None
+    accuracy_target_m: float
+    # No-motion alert (app.alerts.engine): the newest step, whether reported, the facility's limit.
+    last_step_at: datetime | None
+    no_motion_alerted: bool
+    no_motion_alert_s: int
+
+    @property
+    def stored_position(self) -> tuple[Any, ...]:
+        """The stored newest point, in ``_POSITION_COLUMNS`` order."""
+        return (self.position_time, self.position_lat, self.position_lon, self.position_accuracy_m,
+                self.position_heading_deg)
+
+    @property
+    def frame(self) -> LocalFrame | None:
+        """The facility's frame as of the lock (None while it has no origin)."""
+        if self.origin_lat is None or self.origin_lon is None:
+            return None
+        return local_frame(self.origin_lat, self.origin_lon, self.origin_alt_m or 0.0)
+
+
+_BADGES = cast(Table, Badge.__table__)
+_UPLINKS = cast(Table, UplinkRow.__table__)
+# A row becomes a LockedBadge by column name (``row._mapping``): the fields need not follow the
+# column order, and mypy accepts it (SQLAlchemy types select() positionally for 10 columns only).
+_LOCK_BADGE = (
+    select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
+           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
+           Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
+           Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
+           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
+           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s)
+    .join(Facility, Facility.id == Badge.facility_id)
+    .where(Badge.dev_eui == bindparam("lock_dev_eui"))
+    .with_for_update(of=Badge)
+)
+# Executed with the changed columns as parameters (the SET list follows the dictionary's keys).
+_UPDATE_BADGE = update(_BADGES).where(_BADGES.c.id == bindparam("update_badge_id"))
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """What can be decided about an uplink without the database."""
+
+    status: Status  # processed (= decoded; may still turn out late) | decode_error | ignored
+    decoded: Uplink | None
+    error: str | None
+    day: date
+    dedup_key: str
+    chunk_days: frozenset[date]
+
+
+def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
+    received_s = message.received_at.timestamp()
+    key = dedup_key(message.dev_eui, message.f_cnt, message.payload)
+    reception_day = partitions.utc_day(message.received_at)
+    if message.f_port != UPLINK_F_PORT or not message.payload:
+        return _Prepared("ignored", None, None, reception_day, key, frozenset())
+    try:
+        uplink = decode_uplink(message.payload)
+    except DecodeError as error:
+        return _Prepared("decode_error", None, str(error), reception_day, key, frozenset())
+    # A t0 far from the reception time is a broken badge clock (or a forged payload): storing it
+    # as a track would create absurd partitions (1970) and poison the badge's ordering key.
+    behind_limit_s = settings.replay_window_s + DAY_S
+    if uplink.t0 > received_s + DAY_S or uplink.t0 < received_s - behind_limit_s:
+        far = (
+            f"t0 {partitions.iso(uplink.t0)} is far from reception time {partitions.iso(received_s)}"
+            f" (allowed: 1 day ahead, {behind_limit_s / 3600:.0f} h behind)"
+        )
+        return _Prepared("decode_error", None, far, reception_day, key, frozenset())
+    first = partitions.utc_day(float(uplink.t0))
+    last = partitions.utc_day(max(uplink.end_s, uplink.fix_time_s or 0.0))
+    days = frozenset(first + timedelta(days=n) for n in range((last - first).days + 1))
+    return _Prepared("processed", uplink, None, first, key, days)
+
+
+class Pipeline:
+    """Stores and processes network-server messages; thread-safe, one instance per process."""
+
+    def __init__(
+        self, session_factory: sessionmaker[Session], settings: Settings, *, config: FilterConfig | None = None
+    ) -> None:
+        self._session_factory = session_factory
+        self._settings = settings
+        self._config = config
+        self.alerts = AlertEngine(settings)
+        self._fix_on_demand = FixOnDemand(settings)
+        engine = session_factory.kw.get("bind")
+        if not isinstance(engine, Engine):
+            raise TypeError("Pipeline needs a sessionmaker bound to an Engine")
+        self._engine = engine
+        self._write_engine = writer_engine(engine)
+        # SQLite has one writer at a time anyway; queueing on a Python lock instead of SQLite's
+        # busy handler (sleep-and-retry) keeps latency low. PostgreSQL locks per badge row.
+        self._sqlite_lock = threading.Lock() if engine.dialect.name == "sqlite" else None
+        # Built once: executed with a parameter dictionary per uplink (no per-call statement
+        # construction); the id comes from inside the INSERT (no separate nextval round trip).
+        self._insert_uplink = insert_ignore(
+            engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
+        ).returning(_UPLINKS.c.id)
+
+    @property
+    def settings(self) -> Settings:
+        return self._settings
+
+    @contextmanager
+    def _transaction(self) -> Iterator[Session]:
+        with self._sqlite_lock or nullcontext():
+            with self._session_factory(bind=self._write_engine) as session, session.begin():
+                yield session
+
+    def _retrying(self, work: Callable[[Session], IngestOutcome]) -> IngestOutcome:
+        for attempt in range(1, MAX_ATTEMPTS + 1):
+            try:
+                with self._transaction() as session:
+                    return work(session)
+            except DBAPIError as error:
+                sqlstate = getattr(error.orig, "sqlstate", None)
+                if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
+                    log.warning("ingest transaction retried", extra={"sqlstate": sqlstate, "attempt": attempt})
+                    continue
+                raise
+        raise AssertionError("unreachable")
+
+    # ------------------------------------------------------------------ entry point
+
+    def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
+        if isinstance(message, NetworkEvent):
+            return self._retrying(lambda session: self._event(session, message, key_facility_id))
+        prepared = _prepare(message, self._settings)
+        partitions.ensure_days(self._engine, {prepared.day} | set(prepared.chunk_days))
+        outcome = self._retrying(lambda session: self._uplink(session, message, prepared, key_facility_id))
+        log.debug("uplink ingested", extra={"dev_eui": message.dev_eui, "status": outcome.status,
+                                            "uplink_id": outcome.uplink_id, "replayed": outcome.replayed})
+        return outcome
+
+    # ------------------------------------------------------------------ events
+
+    def _check_key_scope(self, session: Session, facility_id: int, key_facility_id: int | None) -> None:
+        if key_facility_id is None or key_facility_id == facility_id:
+            return
+        default_id = session.scalar(select(Facility.id).where(Facility.name == self._settings.default_facility_name))
+        if key_facility_id != default_id:
+            raise ForeignDeviceError("this ingest key's facility does not own the device")
+
+    def _event(self, session: Session, message: NetworkEvent, key_facility_id: int | None) -> IngestOutcome:
+        badge = None
+        if message.dev_eui:
+            badge = session.scalars(
+                select(Badge).where(Badge.dev_eui == message.dev_eui.lower()).with_for_update()
+            ).one_or_none()
+        if badge is not None:
+            facility_id = badge.facility_id
+        else:
+            facility_id = resolve_facility(session, message.application_id, self._settings,
+                                           key_facility_id=key_facility_id).id
+        self._check_key_scope(session, facility_id, key_facility_id)
+        raised: list[RaisedAlert] = []
+        if badge is not None and message.battery_pct is not None:
+            badge.battery_pct = message.battery_pct
+            changes: dict[str, Any] = {}
+            raised = self.alerts.on_battery(session.connection(), badge, message.battery_pct, message.received_at,
+                                            source="network", changes=changes)
+            for name, value in changes.items():
+                setattr(badge, name, value)
+        record = NetworkEventRecord(
+            network=message.network, event=message.event, dev_eui=message.dev_eui, facility_id=facility_id,
+            received_at=message.received_at, raw=message.raw,
+        )
+        session.add(record)
+        session.flush()
+        return IngestOutcome("event", None, message.dev_eui, facility_id, badge_id=badge.id if badge else None,
+                             alerts=tuple(raised))
+
+    # ------------------------------------------------------------------ uplinks
+
+    def _lock_badge(self, session: Session, message: NetworkUplink, key_facility_id: int | None) -> LockedBadge:
+        """Get-or-create the badge and lock its row, with its facility's origin, in one query.
+
+        ``FOR UPDATE OF badges``: only the badge row is locked (the joined facility row is shared
+        by every badge of the facility and must not serialise them). Reading the origin here, in
+        the same round trip, keeps the frame exact without any cache to invalidate (the facilities
+        API may move an origin while no badge has filter state). A NULL origin is read again by
+        the caller (see ``_uplink``: the join is not re-read after a lock wait).
+        """
+        dev_eui = message.dev_eui.lower()
+        connection = session.connection()
+        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
+        if row is not None:
+            badge = LockedBadge(**row._mapping)
+            self._check_key_scope(session, badge.facility_id, key_facility_id)
+            return badge
+        facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
+        self._check_key_scope(session, facility.id, key_facility_id)
+        session.execute(insert_ignore(session, _BADGES, {
+            "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
+            "application_id": message.application_id, "display_name": message.device_name,
+            "first_seen_at": message.received_at,
+        }, ["dev_eui"]))
+        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one()
+        badge = LockedBadge(**row._mapping)
+        log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
+        return badge
+
+    def _uplink(
+        self, session: Session, message: NetworkUplink, prepared: _Prepared, key_facility_id: int | None
+    ) -> IngestOutcome:
+        badge = self._lock_badge(session, message, key_facility_id)
+        dev_eui = badge.dev_eui
+        connection = session.connection()
+        inserted = connection.execute(
+            self._insert_uplink, {
+                "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,
+                "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
+                "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
+                "radio": message.radio or None, "dedup_key": prepared.dedup_key, "status": prepared.status,
+                "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
+                "t_end": prepared.decoded.end_s if prepared.decoded else None,
+            }
+        ).scalar_one_or_none()
+        if inserted is None:
+            existing = connection.execute(
+                select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
+            ).scalar_one()
+            return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
+        uplink_id = int(inserted)
+
+        # Every column the badge row gets for this uplink, written by ONE UPDATE at the end.
+        changes: dict[str, Any] = {"network": message.network}
+        if badge.last_uplink_at is None or message.received_at > badge.last_uplink_at:
+            changes["last_uplink_at"] = message.received_at
+        if message.application_id:
+            changes["application_id"] = message.application_id
+        if message.downlink is not None:
+            changes["downlink_push_url"] = message.downlink.push_url
+            changes["downlink_api_key"] = message.downlink.api_key
+
+        def outcome(status: Status, *, alert_points: TrackArrays | None = None, in_order: bool = False,
+                    **extra: Any) -> IngestOutcome:
+            raised = self.alerts.on_uplink(
+                connection, badge, received_at=message.received_at, changes=changes,
+                uplink=prepared.decoded if status in ("processed", "late") else None,
+                points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
+            )
+            connection.execute(_UPDATE_BADGE, {**changes, "update_badge_id": badge.id})
+            return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
+                                 error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
+
+        uplink = prepared.decoded
+        if uplink is None:
+            if prepared.status == "decode_error":
+                log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
+            return outcome(prepared.status)
+
+        frame = badge.frame
+        facility = None
+        if frame is None:
+            # Read again, in a statement of its own: the lock query's snapshot predates its wait
+            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
+            # wait, not the joined facility. The transaction that held the lock may just have set
+            # the facility's first origin. Only while the facility has no origin (rare).
+            facility = session.get(Facility, badge.facility_id, populate_existing=True)
+        runner = BadgeRunner(session, badge, facility, self._config, frame=frame)
+        archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
+        if badge.filter_t0 is None or badge.filter_time_s is None or \
+                (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
+            result = runner.step(badge.filter_state, uplink_id, uplink)
+            changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
+            # The newest point's radius; without new points the stored one (None: no position yet).
+            points = result.arrays
+            fix_requested = self._fix_on_demand.wants_fix(
+                active=badge.active, target_m=badge.accuracy_target_m,
+                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+                walking=any(segment.steps for segment in uplink.segments),
+                last_request_at=badge.fix_requested_at, last_fix_at=changes.get("last_fix_at", badge.last_fix_at),
+                received_at=message.received_at,
+            )
+            if fix_requested:
+                changes["fix_requested_at"] = message.received_at
+            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,
+                           fix_requested=fix_requested)
+
+        behind_s = badge.filter_time_s - uplink.t0
+        if behind_s > self._settings.replay_window_s:
+            connection.execute(
+                update(_UPLINKS).where(_UPLINKS.c.id == uplink_id, _UPLINKS.c.day == prepared.day).values(status="late")
+            )
+            log.info("uplink too late to replay, archived", extra={"dev_eui": dev_eui, "behind_s": behind_s})
+            return outcome("late")
+
+        checkpoint, state = find_checkpoint(session, badge.id, archived.key)
+        following = [item for item in archived_after(session, badge.id, checkpoint.key if checkpoint else None)
+                     if item.id != uplink_id]
+        delete_chunks(session, badge.id, following)
+        steps, _failed = decode_archived(session, following)
+        steps.append((uplink_id, uplink))
+        order = {item.id: item.key for item in [*following, archived]}
+        steps.sort(key=lambda step: order[step[0]])
+        results = runner.run(state, steps)
+        changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
+        newest = _changed_newest(badge.stored_position, newest_point(results))
+        own = next(result for result in results if result.uplink_id == uplink_id)
+        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
+                                                "newest_changed": newest is not None})
+        return outcome("processed", points=own.arrays, replayed=True, newest=newest,
+                       alert_points=TrackArrays.concat([result.arrays for result in results]))
+
+
+_POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
+                     Badge.position_heading_deg)
+
+
+def _changed_newest(before: tuple[Any, ...], newest: LivePoints | None) -> LivePoints | None:
+    """``newest`` if it differs from the stored position ``before``, else None.
+
+    Compared in stored form (``position_values``) on every published field: a replay that leaves
+    the newest point exactly as it was (bit-exact replay of unchanged history) publishes nothing,
+    and one that moves it, re-times it or changes its accuracy or heading publishes it once.
+    """
+    if newest is None:
+        return None
+    values = position_values(newest)
+    after = tuple(values[column.key] for column in _POSITION_COLUMNS)
+    return None if after == before else newest

@@ -1,0 +1,2 @@
+"""Stored tracks: the chunk codec, reads of the archive (tracks, positions at an instant), exports and
+retention."""

@@ -1,8 +1,0 @@
-"""Outgoing alert webhooks: subscriptions deliver the alerts of their facility, signed, in id order.
-
-* :mod:`app.webhooks.urlpolicy`: which URLs the server may POST to (SSRF guard, checked at every
-  connection on the address actually connected to).
-* :mod:`app.webhooks.signing`: the ``X-Badgetrack-Signature`` HMAC and the delivery headers.
-* :mod:`app.webhooks.worker`: the background delivery loop (cursor per subscription, lease,
-  exponential backoff), started by ``badgetrack serve``.
-"""
