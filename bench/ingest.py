@@ -282,7 +282,7 @@ def bench_mqtt(url: str, fleet: list[tuple[str, list[bytes]]], broker: str) -> d
     import paho.mqtt.client as paho
     from paho.mqtt.enums import CallbackAPIVersion
 
-    from app.receive.mqtt import MqttOptions
+    from app.notify.mqtt import MqttOptions
 
     options = MqttOptions.from_url(broker)
     app_id = f"bench-{uuid.uuid4().hex[:8]}"

@@ -27,7 +27,9 @@ from app.alerts.offline import OfflineChecker
 from app.api.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
 from app.notify.dispatch import AlertDispatcher
+from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
+from app.notify.mqtt import MqttOptions
 from app.notify.webhooks.worker import WebhookWorker
 from app.pipeline.facilities import ensure_default_facility
 from app.pipeline.ingest import Pipeline
@@ -102,6 +104,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         checker.stop()
         app.state.live.stop()
         app.state.alert_dispatcher.close()
+        app.state.downlink_sender.close()
         app.state.webhook_worker.stop()  # the current one (tests may swap it)
         job.stop()
         app.state.engine.dispose()
@@ -230,8 +233,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.pipeline = Pipeline(session_factory, settings)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
     # After-commit side of alerts: live messages and wearer downlinks (app/notify/dispatch.py).
+    app.state.downlink_sender = DownlinkSender(mqtt=MqttOptions.from_settings(settings))
     app.state.alert_dispatcher = AlertDispatcher(
-        app.state.live, session_factory, lambda: downlinks.sender_of(app), downlinks=settings.alert_downlinks
+        app.state.live, session_factory, lambda: app.state.downlink_sender, downlinks=settings.alert_downlinks
     )
     app.add_middleware(CatchAllMiddleware)
 

@@ -1,4 +1,5 @@
-"""Dependencies shared by the routers: database sessions, common error responses, bounded types."""
+"""Dependencies shared by the routers: database sessions, the downlink sender, common error responses,
+bounded types."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pydantic import AfterValidator, BaseModel, Field
 from sqlalchemy.orm import Session
 
 from app.db.engine import writer_engine
+from app.notify.downlinks import DownlinkSender
 
 
 class ErrorResponse(BaseModel):
@@ -45,6 +47,12 @@ def get_session(request: Request) -> Iterator[Session]:
     writing = request.method not in _SAFE_METHODS
     with factory(bind=writer_engine(request.app.state.engine)) if writing else factory() as session:
         yield session
+
+
+def downlink_sender(request: Request) -> DownlinkSender:
+    """The process's downlink sender, created and closed by the application."""
+    sender: DownlinkSender = request.app.state.downlink_sender
+    return sender
 
 
 def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:

@@ -139,8 +139,9 @@ class GracefulServer(uvicorn.Server):
 
 
 def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
+    from app.cli.mqtt import run_mqtt_service
     from app.db.migrate import upgrade
-    from app.receive.mqtt import MqttOptions, run_mqtt_service
+    from app.notify.mqtt import MqttOptions
 
     try:
         options = MqttOptions.from_url(
@@ -311,12 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     reprocess.add_argument("--since", type=_parse_since, help="only uplinks from this time on (RFC 3339)")
     reprocess.set_defaults(handler=_cmd_reprocess)
 
-    try:
-        from app.cli import keys as keys_cli
-    except ImportError:
-        keys_cli = None  # type: ignore[assignment]
-    if keys_cli is not None and hasattr(keys_cli, "register"):
-        keys_cli.register(commands)
+    from app.cli import keys as keys_cli
+
+    keys_cli.register(commands)
     return parser
 
 

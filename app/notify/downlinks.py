@@ -23,7 +23,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 
-from app.receive.mqtt import MqttOptions, publish_once
+from app.notify.mqtt import MqttOptions, publish_once
 from ingest.codec import DOWNLINK_F_PORT
 from ingest.downlink import chirpstack_command_topic_and_body, ttn_push_body
 

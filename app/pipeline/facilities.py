@@ -8,7 +8,8 @@ Resolution order for a badge first seen (``resolve_facility``):
 
 All badges of a facility share its local NED frame. Its origin is configured, or else set once
 from the first GNSS fix any of its badges reports: changing it later would move every stored
-filter state, so it is only ever set while still NULL.
+filter state, so the ingest only ever sets it while still NULL, and an operator may move it only
+while no badge of the facility has filter state (``move_origin``).
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ from datetime import UTC, datetime
 from functools import lru_cache
 from typing import Any, cast
 
-from sqlalchemy import CursorResult, Table, select, update
+from sqlalchemy import CursorResult, Table, exists, select, update
 from sqlalchemy.orm import Session
 
-from app.db.models import Facility, FacilityApplication
+from app.db.models import Badge, Facility, FacilityApplication
 from app.db.sql import insert_ignore
 from app.settings import Settings
 from fusion.geodesy import LocalFrame
@@ -140,3 +141,24 @@ def set_origin(session: Session, facility: Facility, lat_deg: float, lon_deg: fl
     frame = facility_frame(facility)
     assert frame is not None
     return frame
+
+
+class OriginLocked(Exception):
+    """The facility's origin cannot move: badges of it have filter state in its local frame."""
+
+
+def move_origin(session: Session, facility: Facility, lat_deg: float | None, lon_deg: float | None) -> None:
+    """Set (or clear, with None) the facility's configured origin.
+
+    Filter states are kept in the facility's local frame: moving the origin under them would
+    shift every live track, so the move is refused (:class:`OriginLocked`) once a badge of the
+    facility has filter state; reprocessing is the way to re-frame stored tracks.
+    """
+    if (lat_deg, lon_deg) == (facility.origin_lat, facility.origin_lon):
+        return
+    has_state = session.scalar(
+        select(exists().where(Badge.facility_id == facility.id, Badge.filter_state.is_not(None)))
+    )
+    if has_state:
+        raise OriginLocked("the origin cannot change once badges have filter state (reprocess instead)")
+    facility.origin_lat, facility.origin_lon = lat_deg, lon_deg

@@ -46,17 +46,15 @@ from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_on_demand import FixOnDemand
 from app.pipeline.replay import (
-    ArchivedUplink,
     BadgeRunner,
-    archived_after,
     chain_end_values,
     decode_archived,
     delete_chunks,
-    find_checkpoint,
     newest_point,
     position_values,
 )
 from app.settings import Settings
+from app.tracks.archive import ArchivedUplink, archived_after, find_checkpoint
 from app.tracks.chunks import TrackArrays
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame

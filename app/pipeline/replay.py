@@ -18,15 +18,16 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from datetime import date, datetime
+from datetime import datetime
 from typing import Any, Protocol, cast
 
-from sqlalchemy import Table, delete, insert, select, tuple_, update
+from sqlalchemy import Table, delete, insert, update
 from sqlalchemy.orm import Session
 
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
 from app.pipeline.facilities import facility_frame, set_origin
+from app.tracks.archive import ArchivedUplink
 from app.tracks.chunks import TrackArrays, chunk_rows, events_json, to_datetime
 from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
@@ -35,29 +36,6 @@ from fusion.uplink import Uplink
 from ingest.codec import DecodeError, decode_uplink
 
 log = logging.getLogger(__name__)
-
-OrderKey = tuple[int, float, int]
-# A row of ``_ARCHIVE_COLUMNS`` as the queries below select it: ``t0`` and ``t_end`` are nullable
-# columns, but every query requires ``t0`` (processed, or ``t0 IS NOT NULL``) and the ingest stores
-# ``t_end`` together with ``t0`` (both from the decoded payload), so neither is NULL here.
-_ArchiveRow = tuple[int, date, int, float, bytes, str]
-
-
-@dataclass(frozen=True, slots=True)
-class ArchivedUplink:
-    """One stored raw uplink, as the replay needs it."""
-
-    id: int
-    day: date
-    t0: int
-    t_end: float
-    payload: bytes
-    status: str
-
-    @property
-    def key(self) -> OrderKey:
-        return (self.t0, self.t_end, self.id)
-
 
 @dataclass(frozen=True, slots=True)
 class StepResult:
@@ -79,71 +57,6 @@ class BadgeKey(Protocol):
 
 
 _CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
-_ARCHIVE_COLUMNS = (UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
-
-
-def find_checkpoint(
-    session: Session, badge_id: int, before: OrderKey | None
-) -> tuple[ArchivedUplink | None, bytes | None]:
-    """The newest processed uplink ordered before ``before`` and the filter state stored after it.
-
-    ``before=None`` means "from scratch" (no checkpoint). Returns (None, None) when there is none,
-    or when its chunk is gone (then the caller replays from a fresh filter, which is still exact
-    as long as the uplinks before it are gone too, as retention does).
-    """
-    if before is None:
-        return None, None
-    row = session.execute(
-        select(*_ARCHIVE_COLUMNS)
-        .where(
-            UplinkRow.badge_id == badge_id,
-            UplinkRow.status == "processed",
-            UplinkRow.t0 <= before[0],
-            tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) < tuple_(*before),
-        )
-        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
-        .limit(1)
-    ).one_or_none()
-    if row is None:
-        return None, None
-    checkpoint = ArchivedUplink(*cast(_ArchiveRow, row))
-    state = session.scalars(
-        select(TrackChunk.state_after)
-        .where(
-            TrackChunk.badge_id == badge_id,
-            TrackChunk.uplink_id == checkpoint.id,
-            TrackChunk.t_start >= to_datetime(checkpoint.t0),
-            TrackChunk.t_start <= to_datetime(checkpoint.t_end),
-        )
-        .order_by(TrackChunk.t_start.desc())
-        .limit(1)
-    ).one_or_none()
-    if not state:
-        log.warning("checkpoint chunk missing, replaying from a fresh filter",
-                    extra={"badge_id": badge_id, "uplink_id": checkpoint.id})
-        return None, None
-    return checkpoint, state
-
-
-def archived_after(
-    session: Session, badge_id: int, after: OrderKey | None, statuses: Sequence[str] = ("processed",),
-    *, before_t0: float | None = None,
-) -> list[ArchivedUplink]:
-    """Stored uplinks of the badge with the given statuses ordered after ``after`` (None: all),
-    in canonical order; ``before_t0``: only those with ``t0 < before_t0``."""
-    query = select(*_ARCHIVE_COLUMNS).where(
-        UplinkRow.badge_id == badge_id, UplinkRow.status.in_(list(statuses)), UplinkRow.t0.is_not(None)
-    )
-    if before_t0 is not None:
-        query = query.where(UplinkRow.t0 < before_t0)
-    if after is not None:
-        query = query.where(
-            UplinkRow.t0 >= after[0], tuple_(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id) > tuple_(*after)
-        )
-    query = query.order_by(UplinkRow.t0, UplinkRow.t_end, UplinkRow.id)
-    return [ArchivedUplink(*cast(_ArchiveRow, row)) for row in session.execute(query)]
-
-
 def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:
     """Delete the chunk rows of these uplinks (bounded by their t0 range for index/partition use)."""
     items = list(uplinks)

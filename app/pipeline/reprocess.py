@@ -26,11 +26,10 @@ from app.db.models import Uplink as UplinkRow
 from app.pipeline.replay import (
     BadgeRunner,
     apply_chain_end,
-    archived_after,
     decode_archived,
     delete_chunks,
 )
-from app.tracks.reads import checkpoint_ending_by
+from app.tracks.archive import archived_after, checkpoint_ending_by
 from fusion.config import FilterConfig
 
 log = logging.getLogger(__name__)

@@ -24,23 +24,18 @@ from __future__ import annotations
 import base64
 import logging
 import queue
-import signal
-import ssl
 import threading
 import time
-import uuid
 import zlib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
-from urllib.parse import unquote, urlsplit
 
 import paho.mqtt.client as paho
-from paho.mqtt.enums import CallbackAPIVersion
 from sqlalchemy.exc import DataError, OperationalError
 
-from app.settings import Settings
+from app.notify.mqtt import MqttOptions, make_client
 from ingest.messages import MessageError, Network, NetworkEvent, NetworkUplink
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
 
@@ -51,103 +46,8 @@ log = logging.getLogger(__name__)
 # parse_mqtt returns None for the topics that are not upstream events (e.g. down/push).
 DEFAULT_TOPICS: tuple[str, ...] = (CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION)
 
-_RECONNECT_MIN_DELAY_S = 1
-_RECONNECT_MAX_DELAY_S = 60
 _DB_RETRY_MAX_DELAY_S = 30.0
-_STATS_INTERVAL_S = 60.0
 _STOP = object()
-
-
-@dataclass(frozen=True, slots=True)
-class MqttOptions:
-    """Where the broker is and how to log in."""
-
-    host: str = "127.0.0.1"
-    port: int = 1883
-    tls: bool = False
-    username: str | None = None
-    password: str | None = None
-    client_id: str = "badgetrack-ingest"
-    workers: int = 4
-    keepalive_s: int = 30
-
-    @classmethod
-    def from_url(
-        cls,
-        url: str,
-        *,
-        username: str | None = None,
-        password: str | None = None,
-        tls: bool = False,
-        client_id: str = "badgetrack-ingest",
-        workers: int = 4,
-    ) -> MqttOptions:
-        """``mqtt://[user:pass@]host[:port]`` (1883) or ``mqtts://`` (TLS, 8883)."""
-        parts = urlsplit(url)
-        if parts.scheme not in ("mqtt", "mqtts", "tcp", "ssl"):
-            raise ValueError(f"MQTT URL must start with mqtt:// or mqtts://, got {url!r}")
-        use_tls = tls or parts.scheme in ("mqtts", "ssl")
-        if not parts.hostname:
-            raise ValueError(f"MQTT URL has no host: {url!r}")
-        if workers < 1:
-            raise ValueError("workers must be at least 1")
-        return cls(
-            host=parts.hostname,
-            port=parts.port or (8883 if use_tls else 1883),
-            tls=use_tls,
-            username=username or (unquote(parts.username) if parts.username else None),
-            password=password or (unquote(parts.password) if parts.password else None),
-            client_id=client_id,
-            workers=workers,
-        )
-
-    @classmethod
-    def from_settings(cls, settings: Settings) -> MqttOptions | None:
-        """The broker of BADGETRACK_MQTT_URL, or None when none is configured."""
-        if not settings.mqtt_url:
-            return None
-        return cls.from_url(settings.mqtt_url, username=settings.mqtt_username, password=settings.mqtt_password)
-
-
-def make_client(options: MqttOptions, *, client_id: str, clean_session: bool, manual_ack: bool) -> paho.Client:
-    client = paho.Client(
-        CallbackAPIVersion.VERSION2,
-        client_id=client_id,
-        clean_session=clean_session,
-        protocol=paho.MQTTv311,
-        manual_ack=manual_ack,
-    )
-    if options.username:
-        client.username_pw_set(options.username, options.password)
-    if options.tls:
-        client.tls_set_context(ssl.create_default_context())
-    client.reconnect_delay_set(min_delay=_RECONNECT_MIN_DELAY_S, max_delay=_RECONNECT_MAX_DELAY_S)
-    return client
-
-
-def publish_once(options: MqttOptions, topic: str, payload: bytes, *, qos: int = 1, timeout_s: float = 10.0) -> None:
-    """Connect, publish one message, wait for the broker's PUBACK, disconnect.
-
-    Downlinks are rare (a few per badge per day), so a short-lived connection is simpler and
-    more robust than sharing the ingest loop's client across processes. Raises ``ConnectionError``
-    when the broker cannot be reached or does not acknowledge in time.
-    """
-    client = make_client(
-        options, client_id=f"badgetrack-pub-{uuid.uuid4().hex[:12]}", clean_session=True, manual_ack=False
-    )
-    try:
-        client.connect(options.host, options.port, keepalive=options.keepalive_s)
-    except OSError as exc:
-        raise ConnectionError(f"MQTT broker {options.host}:{options.port} unreachable: {exc}") from exc
-    client.loop_start()
-    try:
-        info = client.publish(topic, payload, qos=qos)
-        info.wait_for_publish(timeout=timeout_s)
-        if not info.is_published():
-            raise ConnectionError(f"MQTT broker did not acknowledge the publish to {topic} in {timeout_s} s")
-    finally:
-        client.disconnect()
-        client.loop_stop()
 
 
 def _shard_key(topic: str) -> str:
@@ -400,47 +300,3 @@ class MqttIngestService:
             if self._on_outcome is not None:
                 self._on_outcome(outcome)
             return True
-
-
-def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[str] | None = None) -> int:
-    """``badgetrack mqtt``: run until SIGINT/SIGTERM, then stop gracefully; returns the exit code."""
-    from app.db.engine import make_engine, make_session_factory
-    from app.notify.live import LiveHub
-    from app.pipeline.ingest import Pipeline
-
-    engine = make_engine(settings.database_url)
-    pipeline = Pipeline(make_session_factory(engine), settings)
-    # Positions reach `badgetrack serve`'s /api/v1/live only through Redis (another process).
-    live = LiveHub.from_settings(settings)
-    if live.redis_url is None:
-        log.info("BADGETRACK_REDIS_URL not set: positions ingested over MQTT are not streamed on /api/v1/live")
-    live.start()
-    from app.notify.dispatch import AlertDispatcher
-    from app.notify.downlinks import DownlinkSender
-
-    sender = DownlinkSender(mqtt=options)
-    dispatcher = AlertDispatcher(live, make_session_factory(engine), lambda: sender,
-                                 downlinks=settings.alert_downlinks)
-    service = MqttIngestService(
-        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=dispatcher.publish_outcome
-    )
-    stop = threading.Event()
-
-    def _request_stop(signum: int, _frame: object) -> None:
-        log.info("mqtt stop requested", extra={"signal": signal.Signals(signum).name})
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        service.start()
-        while not stop.wait(_STATS_INTERVAL_S):
-            log.info("mqtt stats", extra=service.counters())
-    finally:
-        service.stop()
-        live.stop()
-        dispatcher.close()
-        sender.close()
-        engine.dispose()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0

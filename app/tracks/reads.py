@@ -9,7 +9,6 @@ day's track (~170,000 points) is never held as ORM objects.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -18,8 +17,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db.models import Badge, Facility, TrackChunk
-from app.db.models import Uplink as UplinkRow
-from app.pipeline.replay import ArchivedUplink, archived_after, find_checkpoint
+from app.tracks.archive import archived_after, checkpoint_ending_by
 from app.tracks.chunks import MAX_CHUNK_SPAN_S, TrackArrays, decode_chunk, to_datetime
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
@@ -93,24 +91,6 @@ def smoothed_track(
         return TrackArrays.empty()
     points = smooth(state, uplinks, frame, config)
     return TrackArrays.from_points(points.between(start_s, end_s), frame)
-
-
-def checkpoint_ending_by(session: Session, badge_id: int, time_s: float) -> tuple[ArchivedUplink | None, bytes | None]:
-    """The newest processed uplink that ended at or before ``time_s`` and the filter state stored
-    after it: where a replay from ``time_s`` on starts (smoothing a range, reprocessing since).
-    (None, None) when there is none or its chunk is gone: replay from a fresh filter."""
-    row = session.execute(
-        select(UplinkRow.id, UplinkRow.day, UplinkRow.t0, UplinkRow.t_end, UplinkRow.payload, UplinkRow.status)
-        .where(UplinkRow.badge_id == badge_id, UplinkRow.status == "processed",
-               UplinkRow.t0 <= math.floor(time_s), UplinkRow.t_end <= time_s)
-        .order_by(UplinkRow.t0.desc(), UplinkRow.t_end.desc(), UplinkRow.id.desc())
-        .limit(1)
-    ).one_or_none()
-    if row is None:
-        return None, None
-    found = ArchivedUplink(*row)  # type: ignore[arg-type]  # processed uplinks have t0 and t_end
-    # find_checkpoint(before = just after it) returns exactly it, with its stored state.
-    return find_checkpoint(session, badge_id, (found.t0, found.t_end, found.id + 1))
 
 
 @dataclass(frozen=True, slots=True)

@@ -19,7 +19,7 @@ import paho.mqtt.client as paho
 import pytest
 from paho.mqtt.enums import CallbackAPIVersion
 
-from app.receive.mqtt import MqttOptions
+from app.notify.mqtt import MqttOptions
 
 
 def broker_url() -> str:

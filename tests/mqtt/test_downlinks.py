@@ -8,7 +8,7 @@ import json
 import pytest
 
 from app.notify.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
-from app.receive.mqtt import MqttOptions
+from app.notify.mqtt import MqttOptions
 from ingest.codec import Alert, AlertCode, FixNow, decode_downlink, encode_downlink
 from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, subscriber, unique

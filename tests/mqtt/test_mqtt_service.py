@@ -22,8 +22,9 @@ from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
+from app.notify.mqtt import MqttOptions
 from app.pipeline.ingest import Pipeline
-from app.receive.mqtt import MqttIngestService, MqttOptions, Parser
+from app.receive.mqtt import MqttIngestService, Parser
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink

@@ -16,11 +16,11 @@ from sqlalchemy.orm import Session
 from app.access.audit import record_access
 from app.access.auth import Principal, facility_scope, require_role
 from app.alerts.records import ALERT_TYPES, PANIC, WEARER_PANIC_ACKNOWLEDGED, AlertOut
-from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.params import QueryTime
 from app.api.routers.badges import DEV_EUI_PATTERN
-from app.api.routers.downlinks import downlink_sender
-from app.common.time import QueryTime, as_utc
+from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
 from ingest.codec import command_from_json, encode_downlink

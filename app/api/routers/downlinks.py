@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import re
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request
 from pydantic import BaseModel, Field
@@ -19,10 +19,9 @@ from sqlalchemy.orm import Session
 
 from app.access.audit import record_access
 from app.access.auth import Principal, facility_scope, require_role
-from app.api.deps import AUTH_ERRORS, ErrorResponse, get_session
+from app.api.deps import AUTH_ERRORS, ErrorResponse, downlink_sender, get_session
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
-from app.receive.mqtt import MqttOptions
 from ingest.codec import EncodeError, command_from_json, encode_downlink
 
 log = logging.getLogger(__name__)
@@ -72,20 +71,6 @@ class DownlinkResponse(BaseModel):
     network: str
     f_port: int
     payload_hex: str = Field(examples=["020401"])
-
-
-def sender_of(app: Any) -> DownlinkSender:
-    """The app's sender, created on first use from BADGETRACK_MQTT_URL (tests may set their own);
-    shared by this route and the alert downlinks (app/notify/dispatch.py)."""
-    sender: DownlinkSender | None = getattr(app.state, "downlink_sender", None)
-    if sender is None:
-        sender = DownlinkSender(mqtt=MqttOptions.from_settings(app.state.settings))
-        app.state.downlink_sender = sender
-    return sender
-
-
-def downlink_sender(request: Request) -> DownlinkSender:
-    return sender_of(request.app)
 
 
 @router.post(

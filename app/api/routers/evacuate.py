@@ -21,8 +21,7 @@ from sqlalchemy.orm import Session
 
 from app.access.audit import record_access
 from app.access.auth import Principal, require_role
-from app.api.deps import AUTH_ERRORS, error_responses, get_session
-from app.api.routers.downlinks import downlink_sender
+from app.api.deps import AUTH_ERRORS, downlink_sender, error_responses, get_session
 from app.api.routers.facilities import FacilityId, visible_facility
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender

@@ -18,7 +18,7 @@ from fastapi import (
     status,
 )
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from sqlalchemy import delete, exists, func, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.access.auth import Principal, facility_scope, require_role
@@ -26,6 +26,7 @@ from app.api.deps import AUTH_ERRORS, MAX_ID, Text, error_responses, get_session
 from app.api.paging import ListLimit, ListOffset
 from app.common.time import as_utc
 from app.db.models import Badge, Facility, FacilityApplication
+from app.pipeline.facilities import OriginLocked, move_origin
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
 
@@ -285,16 +286,11 @@ def update_facility(
             raise _conflict(f"a facility named {name!r} exists")
         facility.name = name
     if "origin" in changes:
-        new = (body.origin.lat, body.origin.lon) if body.origin else (None, None)
-        if new != (facility.origin_lat, facility.origin_lon):
-            # Filter states are kept in the facility's local frame: moving the origin under them
-            # would shift every live track. Only a facility without filter state may move.
-            has_state = session.scalar(
-                select(exists().where(Badge.facility_id == facility.id, Badge.filter_state.is_not(None)))
-            )
-            if has_state:
-                raise _conflict("the origin cannot change once badges have filter state (reprocess instead)")
-            facility.origin_lat, facility.origin_lon = new
+        lat_deg, lon_deg = (body.origin.lat, body.origin.lon) if body.origin else (None, None)
+        try:
+            move_origin(session, facility, lat_deg, lon_deg)
+        except OriginLocked as exc:
+            raise _conflict(str(exc)) from None
     for field in _PLAIN_FIELDS:
         if field in changes:
             setattr(facility, field, getattr(body, field))

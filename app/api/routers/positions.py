@@ -12,8 +12,9 @@ from sqlalchemy.orm import Session
 from app.access.audit import record_access_per_facility
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
+from app.api.params import QueryTime, bad_request
 from app.api.routers.badges import READERS
-from app.common.time import QueryTime, as_utc, bad_request
+from app.common.time import as_utc
 from app.tracks.reads import positions_at
 
 router = APIRouter(tags=["positions"], responses=AUTH_ERRORS)

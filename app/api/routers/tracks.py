@@ -20,8 +20,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.access.audit import record_access
 from app.access.auth import Principal, require_role
 from app.api.deps import AUTH_ERRORS, error_responses, get_session
+from app.api.params import QueryTime, resolve_range
 from app.api.routers.badges import READERS, DevEuiPath, find_badge
-from app.common.time import QueryTime, resolve_range, rfc3339
+from app.common.time import rfc3339
 from app.db.models import Facility
 from app.pipeline.facilities import facility_frame
 from app.tracks.chunks import TrackArrays

@@ -1,0 +1,60 @@
+"""``badgetrack mqtt``: the MQTT ingest service as a process, with its pipeline, live hub, alert
+dispatcher and downlink sender, until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Iterable
+
+from app.db.engine import make_engine, make_session_factory
+from app.notify.dispatch import AlertDispatcher
+from app.notify.downlinks import DownlinkSender
+from app.notify.live import LiveHub
+from app.notify.mqtt import MqttOptions
+from app.pipeline.ingest import Pipeline
+from app.receive.mqtt import DEFAULT_TOPICS, MqttIngestService
+from app.settings import Settings
+
+log = logging.getLogger(__name__)
+
+_STATS_INTERVAL_S = 60.0
+
+
+def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[str] | None = None) -> int:
+    """``badgetrack mqtt``: run until SIGINT/SIGTERM, then stop gracefully; returns the exit code."""
+    engine = make_engine(settings.database_url)
+    pipeline = Pipeline(make_session_factory(engine), settings)
+    # Positions reach `badgetrack serve`'s /api/v1/live only through Redis (another process).
+    live = LiveHub.from_settings(settings)
+    if live.redis_url is None:
+        log.info("BADGETRACK_REDIS_URL not set: positions ingested over MQTT are not streamed on /api/v1/live")
+    live.start()
+
+    sender = DownlinkSender(mqtt=options)
+    dispatcher = AlertDispatcher(live, make_session_factory(engine), lambda: sender,
+                                 downlinks=settings.alert_downlinks)
+    service = MqttIngestService(
+        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=dispatcher.publish_outcome
+    )
+    stop = threading.Event()
+
+    def _request_stop(signum: int, _frame: object) -> None:
+        log.info("mqtt stop requested", extra={"signal": signal.Signals(signum).name})
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        service.start()
+        while not stop.wait(_STATS_INTERVAL_S):
+            log.info("mqtt stats", extra=service.counters())
+    finally:
+        service.stop()
+        live.stop()
+        dispatcher.close()
+        sender.close()
+        engine.dispose()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
