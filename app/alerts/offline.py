@@ -20,10 +20,11 @@ from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from typing import cast
 
-from sqlalchemy import Engine, Table, bindparam, false, true, update
+from sqlalchemy import Engine, Table, bindparam, false, func, select, true, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.records import OFFLINE, RaisedAlert, insert_alert, position_details
+from app.common import metrics
 from app.common.periodic import PeriodicJob
 from app.db.engine import writer_engine
 from app.db.models import Badge, UtcDateTime
@@ -62,6 +63,13 @@ def check_offline(session_factory: sessionmaker[Session], *, now: datetime | Non
     return raised
 
 
+def count_live(session: Session, *, now: datetime | None = None) -> int:
+    """Active badges heard within their facility's offline timeout (not yet due to be reported)."""
+    query = select(func.count()).select_from(_BADGES).where(
+        _BADGES.c.active == true(), _BADGES.c.offline_due_at > (now or datetime.now(UTC)))
+    return int(session.scalar(query) or 0)
+
+
 class OfflineChecker(PeriodicJob):
     """Runs :func:`check_offline` every ``interval_s`` and hands the alerts to ``on_alerts``."""
 
@@ -75,5 +83,7 @@ class OfflineChecker(PeriodicJob):
 
     def run_once(self) -> None:
         alerts = check_offline(self._session_factory)
+        with self._session_factory() as session:
+            metrics.LIVE_BADGES.set(count_live(session))
         if alerts:
             self._on_alerts(alerts)

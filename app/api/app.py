@@ -25,6 +25,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
 from app.api.dashboard import mount_dashboard
+from app.api.deadline import DeadlineMiddleware
+from app.api.readiness import Readiness
 from app.db.engine import make_engine, make_session_factory
 from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
@@ -98,9 +100,14 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
                              app.state.alert_dispatcher.dispatch)  # offline alerts (app/alerts/offline.py)
     app.state.offline_checker = checker
     checker.start()
+    app.state.readiness = Readiness(app.state.engine, {
+        "retention": job.alive, "offline-checker": checker.alive,
+        "webhooks": lambda: app.state.webhook_worker.alive(),  # the current one (tests may swap it)
+    })
     try:
         yield
     finally:
+        app.state.readiness.close()
         checker.stop()
         app.state.live.stop()
         app.state.alert_dispatcher.close()
@@ -201,6 +208,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         evacuate,
         facilities,
         geofences,
+        health,
         keys,
         live,
         positions,
@@ -237,6 +245,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.alert_dispatcher = AlertDispatcher(
         app.state.live, session_factory, lambda: app.state.downlink_sender, downlinks=settings.alert_downlinks
     )
+    app.add_middleware(DeadlineMiddleware, path_prefix=f"{API_PREFIX}/ingest/", deadline_s=settings.ingest_deadline_s,
+                       probe_s=settings.ingest_probe_s)
     app.add_middleware(CatchAllMiddleware)
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
@@ -244,5 +254,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)
+    app.include_router(health.router)  # /healthz, /readyz, /metrics: no token, not in the API document
     mount_dashboard(app)
     return app

@@ -96,6 +96,7 @@ def _cmd_migrate(args: argparse.Namespace, settings: Settings) -> int:
 
 def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
     from app.api.app import create_app
+    from app.cli.metrics import multiprocess_directory
     from app.db.migrate import upgrade
 
     if args.workers < 1:
@@ -108,8 +109,9 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
         # Each worker process builds its own app from the environment (factory below); the log
         # level chosen here reaches them through it.
         os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger().level)
-        uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port, workers=args.workers,
-                    log_config=None, proxy_headers=True)
+        with multiprocess_directory():  # /metrics of any worker reports all of them
+            uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port,
+                        workers=args.workers, log_config=None, proxy_headers=True)
         return 0
     app = create_app(settings)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
@@ -155,7 +157,8 @@ def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     upgrade(settings.database_url)
-    return run_mqtt_service(settings, options, topics=args.topic or None)
+    metrics_address = (args.metrics_host, args.metrics_port) if args.metrics_port is not None else None
+    return run_mqtt_service(settings, options, topics=args.topic or None, metrics_address=metrics_address)
 
 
 def _cmd_demo(args: argparse.Namespace, settings: Settings) -> int:
@@ -305,6 +308,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         help="subscription filter (repeatable); default: ChirpStack and The Things Stack events",
     )
+    mqtt.add_argument("--metrics-port", type=int, help="serve GET /metrics on this port (default: not served)")
+    mqtt.add_argument("--metrics-host", default="127.0.0.1", help="address of the metrics port (default 127.0.0.1)")
     mqtt.set_defaults(handler=_cmd_mqtt)
 
     reprocess = commands.add_parser("reprocess", help="recompute stored tracks from the raw archive")

@@ -7,7 +7,9 @@ import logging
 import signal
 import threading
 from collections.abc import Iterable
+from contextlib import ExitStack
 
+from app.cli.metrics import metrics_server
 from app.db.engine import make_engine, make_session_factory
 from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
@@ -22,8 +24,10 @@ log = logging.getLogger(__name__)
 _STATS_INTERVAL_S = 60.0
 
 
-def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[str] | None = None) -> int:
-    """``badgetrack mqtt``: run until SIGINT/SIGTERM, then stop gracefully; returns the exit code."""
+def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[str] | None = None,
+                     *, metrics_address: tuple[str, int] | None = None) -> int:
+    """``badgetrack mqtt``: run until SIGINT/SIGTERM, then stop gracefully; returns the exit code.
+    ``metrics_address``: where to serve ``GET /metrics`` (None: not served)."""
     engine = make_engine(settings.database_url)
     pipeline = Pipeline(make_session_factory(engine), settings)
     # Positions reach `badgetrack serve`'s /api/v1/live only through Redis (another process).
@@ -45,12 +49,16 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
         stop.set()
 
     previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    exporter = ExitStack()
     try:
+        if metrics_address is not None:
+            exporter.enter_context(metrics_server(*metrics_address, settings.metrics_token))
         service.start()
         while not stop.wait(_STATS_INTERVAL_S):
             log.info("mqtt stats", extra=service.counters())
     finally:
         service.stop()
+        exporter.close()
         live.stop()
         dispatcher.close()
         sender.close()

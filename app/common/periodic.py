@@ -36,6 +36,10 @@ class PeriodicJob:
         self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
         self._thread.start()
 
+    def alive(self) -> bool:
+        """Running, or disabled (``interval_s <= 0``): what readiness asks of a job."""
+        return self.interval_s <= 0 or (self._thread is not None and self._thread.is_alive())
+
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
         if self._thread is not None:

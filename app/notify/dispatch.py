@@ -22,6 +22,7 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.records import RaisedAlert, live_body
+from app.common import metrics
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
 from app.notify.live import LiveHub
@@ -54,6 +55,7 @@ class AlertDispatcher:
     def dispatch(self, alerts: Iterable[RaisedAlert]) -> None:
         for raised in alerts:
             alert = raised.alert
+            metrics.ALERTS.labels(alert.type).inc()
             self._live.publish_alert(alert.facility_id, alert.badge, live_body(alert))
             if raised.downlink_code is not None and self._downlinks:
                 self._submit(raised.badge_id, {"cmd": "alert", "code": raised.downlink_code},

@@ -23,6 +23,7 @@ from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 
+from app.common import metrics
 from app.notify.mqtt import MqttOptions, publish_once
 from ingest.codec import DOWNLINK_F_PORT
 from ingest.downlink import chirpstack_command_topic_and_body, ttn_push_body
@@ -113,12 +114,20 @@ class DownlinkSender:
     def send(self, route: DownlinkRoute, payload: bytes, *, f_port: int = DOWNLINK_F_PORT) -> DownlinkResult:
         if not payload:
             raise DownlinkError("empty downlink payload")
-        if route.network == "ttn":
-            result = self._send_ttn(route, payload, f_port)
-        elif route.network == "chirpstack":
-            result = self._send_chirpstack(route, payload, f_port)
-        else:
-            raise NoDownlinkRoute(f"badge {route.dev_eui} has not uplinked through a known network server yet")
+        try:
+            if route.network == "ttn":
+                result = self._send_ttn(route, payload, f_port)
+            elif route.network == "chirpstack":
+                result = self._send_chirpstack(route, payload, f_port)
+            else:
+                raise NoDownlinkRoute(f"badge {route.dev_eui} has not uplinked through a known network server yet")
+        except NoDownlinkRoute:
+            metrics.DOWNLINKS.labels(route.network or "unknown", "no_route").inc()
+            raise
+        except DownlinkDeliveryError:
+            metrics.DOWNLINKS.labels(route.network or "unknown", "failed").inc()
+            raise
+        metrics.DOWNLINKS.labels(result.network, "sent").inc()
         log.info(
             "downlink sent",
             extra={

@@ -46,6 +46,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from app.common import metrics
+
 log = logging.getLogger(__name__)
 
 POSITION = "position"
@@ -360,6 +362,7 @@ class LiveHub:
             subscription.close()  # the server is shutting down: the handler closes at once
         self._by_facility.setdefault(live_filter.facility_id, set()).add(subscription)
         self._subscriber_count += 1
+        metrics.WEBSOCKET_CLIENTS.inc()
         return subscription
 
     def unsubscribe(self, subscription: Subscription) -> None:
@@ -367,6 +370,7 @@ class LiveHub:
         if subscriptions is not None and subscription in subscriptions:
             subscriptions.discard(subscription)
             self._subscriber_count -= 1
+            metrics.WEBSOCKET_CLIENTS.dec()
         subscription.close()
 
     def resubscribe(self, subscription: Subscription, live_filter: LiveFilter) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.engine import AlertEngine
 from app.alerts.records import RaisedAlert
+from app.common import metrics
 from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, NetworkEventRecord
@@ -268,13 +270,16 @@ class Pipeline:
     # ------------------------------------------------------------------ entry point
 
     def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
+        started_s = time.perf_counter()
         if isinstance(message, NetworkEvent):
-            return self._retrying(lambda session: self._event(session, message, key_facility_id))
-        prepared = _prepare(message, self._settings)
-        partitions.ensure_days(self._engine, {prepared.day} | set(prepared.chunk_days))
-        outcome = self._retrying(lambda session: self._uplink(session, message, prepared, key_facility_id))
-        log.debug("uplink ingested", extra={"dev_eui": message.dev_eui, "status": outcome.status,
-                                            "uplink_id": outcome.uplink_id, "replayed": outcome.replayed})
+            outcome = self._retrying(lambda session: self._event(session, message, key_facility_id))
+        else:
+            prepared = _prepare(message, self._settings)
+            partitions.ensure_days(self._engine, {prepared.day} | set(prepared.chunk_days))
+            outcome = self._retrying(lambda session: self._uplink(session, message, prepared, key_facility_id))
+            log.debug("uplink ingested", extra={"dev_eui": message.dev_eui, "status": outcome.status,
+                                                "uplink_id": outcome.uplink_id, "replayed": outcome.replayed})
+        metrics.record_ingest(message.network, outcome.status, time.perf_counter() - started_s, len(outcome.points))
         return outcome
 
     # ------------------------------------------------------------------ events

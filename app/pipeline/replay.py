@@ -24,6 +24,7 @@ from typing import Any, Protocol, cast
 from sqlalchemy import Table, delete, insert, update
 from sqlalchemy.orm import Session
 
+from app.common import metrics
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
 from app.pipeline.facilities import facility_frame, set_origin
@@ -139,6 +140,11 @@ class BadgeRunner:
         filt = BadgeFilter.from_bytes(state, self._config) if state else BadgeFilter(self._config)
         frame = self._frame_for(uplink)
         output = filt.process(uplink, frame)
+        metrics.record_fixes(
+            used=sum(fix.accepted for fix in output.fixes),
+            rejected=sum(not fix.accepted and not fix.reinitialised for fix in output.fixes),
+            reinitialised=sum(fix.reinitialised for fix in output.fixes),
+        )
         state_after = filt.to_bytes()
         arrays = TrackArrays.from_points(output.points, frame)
         rows = chunk_rows(

@@ -164,5 +164,17 @@ def ids_after(session: Session, after: int, limit: int) -> list[tuple[int, datet
     return [(int(alert_id), created_at) for alert_id, created_at in session.execute(query)]
 
 
+def backlog(session: Session) -> int:
+    """Alerts after the cursor of every active subscription of their facility (type filters aside):
+    what the worker still has to deliver or skip."""
+    query = (
+        select(func.count())
+        .select_from(Subscription)
+        .join(Alert, and_(Alert.facility_id == Subscription.facility_id, Alert.id > Subscription.cursor))
+        .where(Subscription.active.is_(True))
+    )
+    return int(session.scalar(query) or 0)
+
+
 def lowest_active_cursor(session: Session) -> int | None:
     return session.scalar(select(func.min(Subscription.cursor)).where(Subscription.active.is_(True)))

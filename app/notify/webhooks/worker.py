@@ -32,6 +32,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.body import alert_json
+from app.common import metrics
 from app.notify.webhooks import store
 from app.notify.webhooks.horizon import Horizon
 from app.notify.webhooks.signing import delivery_headers
@@ -86,6 +87,10 @@ class WebhookWorker:
         """Look for new alerts now instead of at the next poll (callable from any thread)."""
         self._wake.set()
 
+    def alive(self) -> bool:
+        """Running, or disabled (``poll_interval_s <= 0``): what readiness asks of the worker."""
+        return self.poll_interval_s <= 0 or (self._thread is not None and self._thread.is_alive())
+
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
         self._wake.set()
@@ -120,6 +125,7 @@ class WebhookWorker:
             return
         with self._session_factory() as session:
             horizon = self.horizon.advance(session)
+            metrics.SUBSCRIPTION_BACKLOG.set(store.backlog(session))
         claimed = store.claim_due(
             self._session_factory, now=datetime.now(UTC), lease_s=self.lease_s, horizon=horizon, limit=free
         )
@@ -154,6 +160,7 @@ class WebhookWorker:
             body = json.dumps(payload, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
             headers = delivery_headers(subscription.secret, body, alert_id=alert_id, subscription_id=subscription.id)
             error = self._post(subscription.url, body, headers)
+            metrics.WEBHOOK_DELIVERIES.labels("delivered" if error is None else "failed").inc()
             if error is not None:
                 failures = subscription.failures + 1
                 store.record_failure(

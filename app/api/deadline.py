@@ -1,0 +1,71 @@
+"""A deadline on the ingest webhooks: 503 with ``Retry-After`` instead of a hang.
+
+A stalled database (SIGSTOP, a partition, a full disk) does not refuse connections, it stops
+answering: the request's thread waits inside the driver, and a network server would wait into its
+own timeout and count the webhook as failed without knowing whether we took it. A request still
+running after ``deadline_s`` makes this middleware ask the database (the readiness check,
+``app.api.readiness``, bounded by ``probe_s``): if it answers, the request is merely slow (a
+first filter step compiling its kernels, a busy machine) and is left to finish; if not, the
+middleware answers 503 itself while the request goes on in the background. Should it commit after
+all, the network server's retry is recognised as a duplicate, so "2xx means stored" still holds.
+(A thread blocked in the driver cannot be cancelled; the task is left to finish and its response
+dropped.)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+log = logging.getLogger(__name__)
+
+RETRY_AFTER_S = 5
+_BODY = b'{"detail":"database not answering, retry later"}'
+
+
+class DeadlineMiddleware:
+    def __init__(self, app: ASGIApp, *, path_prefix: str, deadline_s: float, probe_s: float) -> None:
+        self.app = app
+        self.path_prefix = path_prefix
+        self.deadline_s = deadline_s
+        self.probe_s = probe_s
+        self._abandoned: set[asyncio.Task[None]] = set()  # referenced until they finish
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope["path"].startswith(self.path_prefix):
+            await self.app(scope, receive, send)
+            return
+        started = False
+        late = False
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal started
+            if late:
+                return
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        task = asyncio.ensure_future(self.app(scope, receive, guarded_send))
+        done, _ = await asyncio.wait({task}, timeout=self.deadline_s)
+        problem = None if done or started else await scope["app"].state.readiness.database_problem(self.probe_s)
+        if problem is None or task.done() or started:
+            await task
+            return
+        late = True
+        self._abandoned.add(task)
+        task.add_done_callback(self._finished)
+        log.error("ingest past its deadline, database not usable: answered 503",
+                  extra={"path": scope["path"], "deadline_s": self.deadline_s, "problem": problem})
+        await send({"type": "http.response.start", "status": 503, "headers": [
+            (b"content-type", b"application/json"), (b"retry-after", str(RETRY_AFTER_S).encode()),
+            (b"content-length", str(len(_BODY)).encode()),
+        ]})
+        await send({"type": "http.response.body", "body": _BODY})
+
+    def _finished(self, task: asyncio.Task[None]) -> None:
+        self._abandoned.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.warning("ingest past its deadline failed afterwards", extra={"error": repr(task.exception())})
