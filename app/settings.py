@@ -73,7 +73,7 @@ class Settings(BaseSettings):
     # database (for at most the probe time) and answer 503 with Retry-After if it does not answer,
     # so that no network server waits into its own timeout (app/api/deadline.py).
     metrics_token: str | None = Field(default=None, alias="BADGETRACK_METRICS_TOKEN")
-    ingest_deadline_s: float = Field(default=0.5, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_DEADLINE_S")
+    ingest_deadline_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_DEADLINE_S")
     ingest_probe_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_PROBE_S")
 
     @field_validator("webhook_allow_networks", mode="before")

@@ -19,13 +19,14 @@ from fastapi.dependencies.models import Dependant
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
 from app.api.dashboard import mount_dashboard
-from app.api.deadline import DeadlineMiddleware
+from app.api.outage import DeadlineMiddleware, database_unavailable
 from app.api.readiness import Readiness
 from app.db.engine import make_engine, make_session_factory
 from app.notify.dispatch import AlertDispatcher
@@ -248,6 +249,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(DeadlineMiddleware, path_prefix=f"{API_PREFIX}/ingest/", deadline_s=settings.ingest_deadline_s,
                        probe_s=settings.ingest_probe_s)
     app.add_middleware(CatchAllMiddleware)
+    for outage in (OperationalError, PoolTimeoutError):
+        app.add_exception_handler(outage, database_unavailable)
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]

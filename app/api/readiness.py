@@ -23,7 +23,7 @@ Alive = Callable[[], bool]
 
 
 class Readiness:
-    def __init__(self, engine: Engine, jobs: Mapping[str, Alive], *, timeout_s: float = 1.0) -> None:
+    def __init__(self, engine: Engine, jobs: Mapping[str, Alive], *, timeout_s: float = 0.8) -> None:
         self._engine = engine
         self._jobs = dict(jobs)
         self.timeout_s = timeout_s

@@ -1,4 +1,5 @@
-"""A loopback TCP proxy in front of the broker, to cut and restore the connection at will."""
+"""A loopback TCP proxy in front of a server (the broker, PostgreSQL), to cut, stall and restore
+the connection at will without touching the server itself (other tests share it)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import threading
 
 
 class TcpProxy:
-    """Forwards 127.0.0.1:<port> to ``target``; ``start()``/``cut()`` open and sever the link.
+    """Forwards 127.0.0.1:<port> to ``target``; ``start()``/``cut()`` open and sever the link,
+    ``stall()``/``resume()`` stop and restart the flow of bytes on every connection, new ones
+    included (as a server stopped by SIGSTOP: connections are accepted, nothing is answered).
 
     The port is reserved up front so that a client can be pointed at it before it listens.
     """
@@ -21,6 +24,8 @@ class TcpProxy:
         self._listener: socket.socket | None = None
         self._sockets: list[socket.socket] = []
         self._lock = threading.Lock()
+        self._flowing = threading.Event()
+        self._flowing.set()
         self.connections = 0
 
     def start(self) -> None:
@@ -44,10 +49,16 @@ class TcpProxy:
             for source, sink in ((client, upstream), (upstream, client)):
                 threading.Thread(target=self._pump, args=(source, sink), daemon=True).start()
 
-    @staticmethod
-    def _pump(source: socket.socket, sink: socket.socket) -> None:
+    def stall(self) -> None:
+        self._flowing.clear()
+
+    def resume(self) -> None:
+        self._flowing.set()
+
+    def _pump(self, source: socket.socket, sink: socket.socket) -> None:
         try:
             while data := source.recv(65536):
+                self._flowing.wait()
                 sink.sendall(data)
         except OSError:
             pass
@@ -75,3 +86,4 @@ class TcpProxy:
             except OSError:
                 pass
             sock.close()
+        self._flowing.set()  # a stalled pump wakes up to find its sockets closed

@@ -1,4 +1,10 @@
-"""A deadline on the ingest webhooks: 503 with ``Retry-After`` instead of a hang.
+"""A database outage seen from HTTP: 503 with ``Retry-After``, never a 500 and never a hang.
+
+Any route whose database connection fails (refused, reset by a restart, a pool that cannot hand
+out a connection in time) answers 503 (:func:`database_unavailable`): an outage is the client's
+cue to retry, not a bug.
+
+The ingest webhooks get a deadline on top.
 
 A stalled database (SIGSTOP, a partition, a full disk) does not refuse connections, it stops
 answering: the request's thread waits inside the driver, and a network server would wait into its
@@ -17,12 +23,21 @@ from __future__ import annotations
 import asyncio
 import logging
 
+from fastapi import Request
+from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger(__name__)
 
 RETRY_AFTER_S = 5
 _BODY = b'{"detail":"database not answering, retry later"}'
+
+
+async def database_unavailable(request: Request, error: Exception) -> JSONResponse:
+    """The exception handler of ``OperationalError`` and the pool's ``TimeoutError``."""
+    log.error("database unavailable", extra={"path": request.url.path, "error": type(error).__name__})
+    return JSONResponse({"detail": "database unavailable, retry later"}, status_code=503,
+                        headers={"Retry-After": str(RETRY_AFTER_S)})
 
 
 class DeadlineMiddleware:

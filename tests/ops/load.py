@@ -1,0 +1,87 @@
+"""Webhook load for the operations tests: threads posting TTS uplinks of their own badge, one after
+the other, recording what each request got."""
+
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+
+import httpx
+
+from app.cli.demo import ttn_uplink_body
+from fusion.uplink import Segment, Uplink
+from ingest.codec import encode_uplink
+
+
+@dataclass(frozen=True)
+class Answer:
+    dev_eui: str
+    f_cnt: int
+    status: int | None  # None: no HTTP answer at all (see error)
+    elapsed_s: float
+    retry_after: str | None = None
+    error: str | None = None
+
+
+@dataclass
+class WebhookLoad:
+    """``threads`` badges posting to ``base_url`` until :meth:`stop`; ``fresh_connections``: a new
+    TCP connection per request (what a restart test needs to see refused vs reset)."""
+
+    base_url: str
+    token: str
+    threads: int = 4
+    fresh_connections: bool = False
+    answers: list[Answer] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _workers: list[threading.Thread] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def start(self) -> WebhookLoad:
+        for _ in range(self.threads):
+            worker = threading.Thread(target=self._post_loop, args=(secrets.token_hex(8),), daemon=True)
+            worker.start()
+            self._workers.append(worker)
+        return self
+
+    def stop(self) -> list[Answer]:
+        self._stop.set()
+        for worker in self._workers:
+            worker.join(timeout=30)
+        with self._lock:
+            return list(self.answers)
+
+    def count(self, status: int) -> int:
+        with self._lock:
+            return sum(answer.status == status for answer in self.answers)
+
+    def _post_loop(self, dev_eui: str) -> None:
+        t0 = int(time.time()) - 6 * 3600
+        headers = {"Authorization": f"Bearer {self.token}"}
+        client = httpx.Client(base_url=self.base_url, headers=headers, timeout=10.0)
+        f_cnt = 0
+        try:
+            while not self._stop.is_set():
+                f_cnt += 1
+                uplink = Uplink(t0=t0 + 30 * f_cnt, segments=(Segment(10, 30.0, 7.0, 2.0),))
+                body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=f_cnt, payload=encode_uplink(uplink),
+                                       received_at=datetime.now(UTC))
+                started = time.monotonic()
+                try:
+                    if self.fresh_connections:
+                        response = httpx.post(f"{self.base_url}/api/v1/ingest/ttn", json=body, headers=headers,
+                                              timeout=10.0)
+                    else:
+                        response = client.post("/api/v1/ingest/ttn", json=body)
+                    answer = Answer(dev_eui, f_cnt, response.status_code, time.monotonic() - started,
+                                    response.headers.get("retry-after"))
+                except httpx.HTTPError as error:
+                    answer = Answer(dev_eui, f_cnt, None, time.monotonic() - started, error=type(error).__name__)
+                    time.sleep(0.05)
+                with self._lock:
+                    self.answers.append(answer)
+        finally:
+            client.close()
