@@ -6,7 +6,10 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 1. ``pipeline``: ``Pipeline.ingest`` called in this process, one thread - the cost of storing
    and filtering, no transport (the baseline the transports are compared against); with
    ``--threads 1,2,4`` also with several worker threads sharing one Pipeline, each owning a
-   subset of the badges (different badges in parallel, every badge in order);
+   subset of the badges (different badges in parallel, every badge in order); with
+   ``--metrics off,on`` alternately without and with the Prometheus metrics of the pipeline
+   (``app.common.metrics``: the two recording calls replaced by no-ops for "off"), the cost of
+   instrumentation;
 2. ``webhook xN``: ``badgetrack serve`` in a subprocess, N client threads POSTing TTS webhook
    bodies (each badge's uplinks in order from one thread, badges spread over threads), with
    per-request latency;
@@ -16,7 +19,7 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 Each mode gets a fresh database. Usage::
 
     .venv/bin/python bench/ingest.py [--badges 24] [--database-url postgresql+psycopg://postgres@127.0.0.1/test]
-        [--modes pipeline,webhook,mqtt] [--threads 1,2,4] [--repeat 1]
+        [--modes pipeline,webhook,mqtt] [--threads 1,2,4] [--repeat 1] [--metrics on]
 
 ``--database-url`` names an admin URL on PostgreSQL (a database per mode is created and
 dropped) or is omitted for SQLite files in a temporary directory.
@@ -149,6 +152,22 @@ def add_geofences(url: str, count: int) -> None:
             {Facility.geofence_version: Facility.geofence_version + 1})
         session.commit()
     engine.dispose()
+
+
+@contextmanager
+def _metrics(enabled: bool) -> Iterator[None]:
+    """The pipeline's metrics as they are, or its two recording calls replaced by no-ops."""
+    from app.common import metrics
+
+    recorders = {"record_ingest": metrics.record_ingest, "record_fixes": metrics.record_fixes}
+    if not enabled:
+        for name in recorders:
+            setattr(metrics, name, lambda *args, **kwargs: None)
+    try:
+        yield
+    finally:
+        for name, recorder in recorders.items():
+            setattr(metrics, name, recorder)
 
 
 def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]], threads: int = 1) -> dict[str, float]:
@@ -358,6 +377,8 @@ def main() -> None:
                         help="comma-separated worker-thread counts for the pipeline mode, e.g. 1,2,4")
     parser.add_argument("--modes", default="pipeline,webhook,mqtt", help="comma-separated subset to run")
     parser.add_argument("--repeat", type=int, default=1, help="pipeline rows per thread count (run alternately)")
+    parser.add_argument("--metrics", default="on",
+                        help="comma-separated off,on: pipeline rows without/with the Prometheus metrics")
     parser.add_argument("--geofences", type=int, default=0,
                         help="restricted zones on a grid over the fleet's area (alert engine cost)")
     args = parser.parse_args()
@@ -377,9 +398,14 @@ def main() -> None:
         if "pipeline" in modes:
             for run in range(args.repeat):
                 for threads in thread_counts:
-                    with _database(args.database_url, Path(tmp), f"pipeline{threads}_{run}", args.geofences) as url:
-                        label = f"pipeline (in-process, {threads} thread{'s' if threads > 1 else ''})"
-                        results.append((label, bench_pipeline(url, fleet, threads)))
+                    for metrics in args.metrics.split(","):
+                        name = f"pipeline{threads}_{metrics}_{run}"
+                        with _database(args.database_url, Path(tmp), name, args.geofences) as url, \
+                                _metrics(metrics == "on"):
+                            label = f"pipeline (in-process, {threads} thread{'s' if threads > 1 else ''})"
+                            if args.metrics != "on":
+                                label += f", metrics {metrics}"
+                            results.append((label, bench_pipeline(url, fleet, threads)))
         if "webhook" in modes:
             for workers in (int(n) for n in args.serve_workers.split(",")):
                 with _database(args.database_url, Path(tmp), f"webhook{workers}", args.geofences) as url:

@@ -1,0 +1,44 @@
+"""``serve --workers 2``: whichever worker answers the scrape reports what both ingested."""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import time
+from pathlib import Path
+
+import httpx
+
+from tests.e2e.conftest import badgetrack_cli
+from tests.live_server import free_port
+from tests.ops.test_health import sample, uplink_body
+
+REPO = Path(__file__).resolve().parents[2]
+UPLINKS = 20
+
+
+def test_metrics_of_every_worker_in_one_scrape(tmp_path: Path) -> None:
+    port = free_port()
+    ingest = f"ingest-{secrets.token_hex(8)}"
+    env = {key: value for key, value in os.environ.items()
+           if not key.startswith(("BADGETRACK_", "PROMETHEUS_")) and key != "DATABASE_URL"}
+    env.update(DATABASE_URL=f"sqlite:///{tmp_path / 'workers.db'}", BADGETRACK_INGEST_TOKEN=ingest)
+    with badgetrack_cli(["serve", "--port", str(port), "--workers", "2"], cwd=REPO, env=env) as run:
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 60
+        while run.stderr.count("Application startup complete") < 2:
+            assert run.process.poll() is None and time.monotonic() < deadline, run.stderr
+            time.sleep(0.1)
+        t0 = int(time.time()) - 3600
+        for f_cnt in range(UPLINKS):  # a new connection each: the kernel spreads them over the workers
+            response = httpx.post(f"{base}/api/v1/ingest/ttn", json=uplink_body(f_cnt, t0 + 30 * f_cnt),
+                                  headers={"Authorization": f"Bearer {ingest}"}, timeout=30)
+            assert response.status_code == 200 and response.json()["status"] == "processed", response.text
+        scrapes = [httpx.get(f"{base}/metrics", timeout=30).text for _ in range(6)]
+        run.process.send_signal(signal.SIGTERM)
+        run.process.wait(timeout=30)
+    assert run.process.returncode == 0, run.stderr
+    counts = [sample(text, "badgetrack_uplinks_total", network="ttn", outcome="processed") for text in scrapes]
+    assert counts == [UPLINKS] * len(scrapes)
+    assert all(sample(text, "badgetrack_ingest_duration_seconds_count") == UPLINKS for text in scrapes)
