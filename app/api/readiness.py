@@ -14,7 +14,6 @@ import asyncio
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 
-from alembic.runtime.migration import MigrationContext
 from sqlalchemy import Engine, text
 
 from app.db.migrate import head_revision
@@ -30,13 +29,13 @@ class Readiness:
         self._head = head_revision()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="readiness")
         self._running: Future[str | None] | None = None
+        self.draining = False  # SIGTERM received: out of the load balancer before the listener closes
 
     def _database_problem(self) -> str | None:
         """None when the database answers with the head revision, else why not."""
         try:
-            with self._engine.connect() as connection:
-                connection.execute(text("SELECT 1"))
-                revision = MigrationContext.configure(connection).get_current_revision()
+            with self._engine.connect() as connection:  # Alembic's own reader logs at INFO per call
+                revision = connection.execute(text("SELECT version_num FROM alembic_version")).scalar()
         except Exception as error:  # noqa: BLE001 - any failure of the check is the reason to report
             return f"database unavailable: {type(error).__name__}"
         if revision != self._head:
@@ -56,7 +55,8 @@ class Readiness:
 
     async def problems(self) -> list[str]:
         """Every reason the process is not ready (empty: ready)."""
-        found = [f"background job {name} not running" for name, alive in self._jobs.items() if not alive()]
+        found = ["shutting down"] if self.draining else []
+        found += [f"background job {name} not running" for name, alive in self._jobs.items() if not alive()]
         problem = await self.database_problem()
         return found if problem is None else [*found, problem]
 

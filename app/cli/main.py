@@ -13,6 +13,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
@@ -24,6 +25,10 @@ import uvicorn
 from app.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
+
+# SIGTERM: the listener closes at once, requests in flight get this long to finish (each ingest is
+# committed or not; an ingest webhook answers within its deadline), then the background jobs stop.
+GRACEFUL_SHUTDOWN_S = 10
 
 # Attributes every LogRecord has; anything else on a record came in through ``extra=`` and is
 # printed as a key=value field of its own.
@@ -111,11 +116,13 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
         os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger().level)
         with multiprocess_directory():  # /metrics of any worker reports all of them
             uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port,
-                        workers=args.workers, log_config=None, proxy_headers=True)
+                        workers=args.workers, log_config=None, proxy_headers=True,
+                        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
         return 0
     app = create_app(settings)
-    config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True)
-    GracefulServer(config).run()
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True,
+                            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
+    DrainingServer(config, drain_s=settings.shutdown_drain_s, on_drain=lambda: draining(app)).run()
     return 0
 
 
@@ -129,6 +136,12 @@ def worker_app() -> Any:
     return create_app(settings)
 
 
+def draining(app: Any) -> None:
+    readiness = getattr(app.state, "readiness", None)
+    if readiness is not None:
+        readiness.draining = True
+
+
 class GracefulServer(uvicorn.Server):
     """uvicorn re-raises SIGINT/SIGTERM after its graceful shutdown, so the process dies by the
     signal; a requested stop that completed cleanly should exit with status 0 instead."""
@@ -138,6 +151,27 @@ class GracefulServer(uvicorn.Server):
             self.force_exit = True  # second Ctrl-C: do not wait for open connections
         else:
             self.should_exit = True
+
+
+class DrainingServer(GracefulServer):
+    """The first SIGTERM/SIGINT makes /readyz answer 503 (``on_drain``) and closes the listener
+    only ``drain_s`` later, so that the load balancer has taken the process out of rotation."""
+
+    def __init__(self, config: uvicorn.Config, *, drain_s: float, on_drain: Callable[[], None]) -> None:
+        super().__init__(config)
+        self.drain_s = drain_s
+        self.on_drain = on_drain
+        self._drain_timer: threading.Timer | None = None
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        if self.drain_s <= 0 or self._drain_timer is not None:
+            super().handle_exit(sig, frame)
+            return
+        log.info("draining before shutdown", extra={"drain_s": self.drain_s})
+        self.on_drain()
+        self._drain_timer = threading.Timer(self.drain_s, super().handle_exit, args=(sig, frame))
+        self._drain_timer.daemon = True
+        self._drain_timer.start()
 
 
 def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:
@@ -317,9 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     reprocess.add_argument("--since", type=_parse_since, help="only uplinks from this time on (RFC 3339)")
     reprocess.set_defaults(handler=_cmd_reprocess)
 
+    from app.cli import archive as archive_cli
     from app.cli import keys as keys_cli
 
     keys_cli.register(commands)
+    archive_cli.register(commands, ProgressBar, _parse_since)
     return parser
 
 

@@ -39,6 +39,7 @@ class WebhookLoad:
     _stop: threading.Event = field(default_factory=threading.Event)
     _workers: list[threading.Thread] = field(default_factory=list)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _routed_away: threading.Event = field(default_factory=threading.Event)
 
     def start(self) -> WebhookLoad:
         for _ in range(self.threads):
@@ -54,6 +55,10 @@ class WebhookLoad:
         with self._lock:
             return list(self.answers)
 
+    def route_away(self) -> None:
+        """Send nothing more (a load balancer that took the server out of rotation)."""
+        self._routed_away.set()
+
     def count(self, status: int) -> int:
         with self._lock:
             return sum(answer.status == status for answer in self.answers)
@@ -65,6 +70,9 @@ class WebhookLoad:
         f_cnt = 0
         try:
             while not self._stop.is_set():
+                if self._routed_away.is_set():
+                    self._stop.wait(0.05)
+                    continue
                 f_cnt += 1
                 uplink = Uplink(t0=t0 + 30 * f_cnt, segments=(Segment(10, 30.0, 7.0, 2.0),))
                 body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=f_cnt, payload=encode_uplink(uplink),

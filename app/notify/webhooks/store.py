@@ -109,6 +109,16 @@ def record_progress(
     return getattr(result, "rowcount", 0) == 1
 
 
+def release_leases(session_factory: sessionmaker[Session], subscription_ids: list[int]) -> None:
+    """Give claimed subscriptions back without delivering (a worker shutting down)."""
+    with session_factory() as session:
+        session.execute(
+            update(Subscription).where(Subscription.id.in_(subscription_ids)).values(leased_until=None)
+            .execution_options(synchronize_session=False)
+        )
+        session.commit()
+
+
 def record_success(
     session_factory: sessionmaker[Session], subscription_id: int, old_cursor: int, new_cursor: int
 ) -> bool:

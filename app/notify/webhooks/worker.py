@@ -92,6 +92,9 @@ class WebhookWorker:
         return self.poll_interval_s <= 0 or (self._thread is not None and self._thread.is_alive())
 
     def stop(self, timeout_s: float = 10.0) -> None:
+        """Bounded: a delivery in progress ends after its current POST (its cursor recorded, its
+        lease released), claimed subscriptions not started yet are released at once, so that
+        another process delivers them without waiting for the lease to expire."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
@@ -100,6 +103,10 @@ class WebhookWorker:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            unstarted = [sid for sid, future in self._in_flight.items() if future.cancelled()]
+            if unstarted:
+                store.release_leases(self._session_factory, unstarted)
+            self._in_flight = {}
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -154,6 +161,8 @@ class WebhookWorker:
         persisted = subscription.cursor  # the cursor value in the database
         cursor = subscription.cursor  # past everything delivered or skipped so far
         for alert_id, alert_type, payload in payloads:
+            if self._stop.is_set():
+                break  # shutting down: what is left goes to the next claim (lease released below)
             if subscription.types is not None and alert_type not in subscription.types:
                 cursor = alert_id
                 continue
