@@ -19,15 +19,30 @@ services:
   redis:
     image: redis:7
     command: ["redis-server", "--save", "", "--appendonly", "no"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      retries: 20
 
   mosquitto:
     image: eclipse-mosquitto:2
-    command: ["mosquitto", "-c", "/mosquitto-no-auth.conf"]
+    command: ["mosquitto", "-c", "/mosquitto/config/badgetrack.conf"]
     ports:
       - "1883:1883"
+    volumes:
+      - ./deploy/mosquitto.conf:/mosquitto/config/badgetrack.conf:ro
+      - mosquitto-data:/mosquitto/data  # persistent sessions and queued QoS-1 messages survive a restart
+    healthcheck:
+      test: ["CMD", "mosquitto_sub", "-t", "$$SYS/broker/uptime", "-C", "1", "-W", "3"]
+      interval: 5s
+      retries: 20
 
   api:
     build: .
+    # Two worker processes (multi-process metrics: every scrape of /metrics covers both); after
+    # SIGTERM /readyz answers 503 for the drain time while serving goes on, then the listener closes.
+    command: ["badgetrack", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "2"]
+    stop_grace_period: 30s
     environment: &badgetrack-env
       DATABASE_URL: postgresql+psycopg://badgetrack:${POSTGRES_PASSWORD}@postgres/badgetrack
       BADGETRACK_REDIS_URL: redis://redis:6379/0
@@ -36,23 +51,32 @@ services:
       BADGETRACK_ADMIN_TOKEN: ${BADGETRACK_ADMIN_TOKEN:-}
       BADGETRACK_OPERATOR_TOKEN: ${BADGETRACK_OPERATOR_TOKEN:-}
       BADGETRACK_ORIGIN: ${BADGETRACK_ORIGIN:-}
+      BADGETRACK_METRICS_TOKEN: ${BADGETRACK_METRICS_TOKEN:-}
     ports:
       - "8000:8000"
-    healthcheck:  # serve applies pending migrations before it answers
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json')"]
+    healthcheck:  # ready: database reachable at the head revision (serve migrates first), jobs alive
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
       interval: 5s
+      timeout: 5s
       retries: 30
     depends_on:
       postgres: {condition: service_healthy}
-      redis: {condition: service_started}
+      redis: {condition: service_healthy}
+      mosquitto: {condition: service_healthy}
 
   mqtt-ingest:
     build: .
-    command: ["badgetrack", "mqtt"]
+    command: ["badgetrack", "mqtt", "--metrics-port", "9102", "--metrics-host", "0.0.0.0"]
+    stop_grace_period: 30s
     environment: *badgetrack-env
+    healthcheck:  # the metrics port answers once the ingester runs
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9102/metrics', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 10
     depends_on:  # after api: one process applies the migrations, not two at once
       api: {condition: service_healthy}
-      mosquitto: {condition: service_started}
-
+      mosquitto: {condition: service_healthy}
 volumes:
   pgdata:
+  mosquitto-data:
