@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from datetime import UTC, datetime
@@ -111,3 +112,16 @@ def test_metrics_need_the_token_when_one_is_configured(tmp_path: Path) -> None:
         assert right.status_code == 200 and "badgetrack_uplinks_total" in right.text
         assert httpx.get(f"{base_url}/healthz", timeout=10).status_code == 200  # health stays open
     app.state.engine.dispose()
+
+
+def test_the_sample_dashboard_queries_only_metrics_the_server_exposes(server: Server) -> None:
+    dashboard = json.loads((Path(__file__).resolve().parents[2] / "docs" / "grafana-dashboard.json").read_text())
+    queried = {name for panel in dashboard["panels"] for target in panel["targets"]
+               for name in re.findall(r"badgetrack_\w+", target["expr"])}
+    exposed = httpx.get(f"{server.base_url}/metrics", timeout=10).text
+
+    def family(name: str) -> str:
+        return re.sub(r"_(bucket|count|sum|total)$", "", name)
+
+    families = {family(name) for name in re.findall(r"^# TYPE (\w+) ", exposed, flags=re.MULTILINE)}
+    assert queried and {family(name) for name in queried} <= families
