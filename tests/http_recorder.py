@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ class Recorder:
     error_body: bytes  # answered with every status >= 300 (2xx answer "{}")
     requests: list[RecordedRequest] = field(default_factory=list)
     answer_status: int = 200
+    delay_s: float = 0.0  # before answering (a slow receiver)
     statuses: dict[str, list[int]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -70,6 +72,7 @@ def recording_server(error_body: bytes = b'{"code": 7, "message": "no rights"}')
                 RecordedRequest("POST", self.path, {k.lower(): v for k, v in self.headers.items()}, body)
             )
             answer = b"{}" if status < 300 else recorder.error_body
+            time.sleep(recorder.delay_s)
             self.send_response(status)
             self.send_header("Content-Type", "application/json")
             self.send_header("Content-Length", str(len(answer)))
