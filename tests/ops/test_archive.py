@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -20,16 +19,15 @@ from app.pipeline.ingest import Pipeline
 from tests.api.conftest import simulated_messages
 from tests.conftest import backend_database
 from tests.e2e.conftest import make_settings
+from tests.ops.cli import REPO, cli_env
 
-REPO = Path(__file__).resolve().parents[2]
 ORIGIN = (-27.6008, -48.5187)  # tests.e2e.conftest.ORIGIN, the facility's BADGETRACK_ORIGIN
 BADGES = ("70b3d57ed000a001", "70b3d57ed000a002")
 
 
 def _badgetrack(database_url: str, *args: str) -> subprocess.CompletedProcess[str]:
-    env = {key: value for key, value in os.environ.items() if not key.startswith("BADGETRACK_")}
-    env["DATABASE_URL"] = database_url
-    result = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=REPO, env=env, capture_output=True,
+    result = subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=REPO, env=cli_env(DATABASE_URL=database_url),
+                            capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     return result

@@ -3,24 +3,18 @@ needs no Docker daemon): valid, and the deployment the documentation describes."
 
 from __future__ import annotations
 
-import os
 import subprocess
-from pathlib import Path
 from typing import Any
 
 import yaml
 
+from tests.ops.cli import REPO, cli_env
 from tests.tools import require_tool
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _compose(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
     program = require_tool("docker-compose", "docker-compose.yml")
-    environment = {key: value for key, value in os.environ.items()
-                   if not key.startswith(("BADGETRACK_", "POSTGRES_"))}
-    environment.update(env)
-    return subprocess.run([program, "-f", str(REPO / "docker-compose.yml"), *args], cwd=REPO, env=environment,
+    return subprocess.run([program, "-f", str(REPO / "docker-compose.yml"), *args], cwd=REPO, env=cli_env(**env),
                           capture_output=True, text=True, timeout=120)
 
 

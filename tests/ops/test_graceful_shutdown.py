@@ -5,29 +5,26 @@ no request gets a reset."""
 
 from __future__ import annotations
 
-import os
 import secrets
 import signal
 import time
-from pathlib import Path
 
 import httpx
 
 from app.cli.main import GRACEFUL_SHUTDOWN_S
 from tests.e2e.conftest import badgetrack_cli
 from tests.live_server import free_port
+from tests.ops.cli import REPO, cli_env
 from tests.ops.load import WebhookLoad
 from tests.ops.outage import stored_frames
 
-REPO = Path(__file__).resolve().parents[2]
 DRAIN_S = 2.0
 
 
 def test_sigterm_under_load_loses_no_acknowledged_uplink(database_url: str) -> None:
     port = free_port()
     ingest = f"ingest-{secrets.token_hex(8)}"
-    env = {key: value for key, value in os.environ.items() if not key.startswith("BADGETRACK_")}
-    env.update(DATABASE_URL=database_url, BADGETRACK_INGEST_TOKEN=ingest, BADGETRACK_SHUTDOWN_DRAIN_S=str(DRAIN_S))
+    env = cli_env(DATABASE_URL=database_url, BADGETRACK_INGEST_TOKEN=ingest, BADGETRACK_SHUTDOWN_DRAIN_S=str(DRAIN_S))
     with badgetrack_cli(["serve", "--port", str(port)], cwd=REPO, env=env) as run:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import secrets
 import signal
 import time
@@ -12,18 +11,16 @@ import httpx
 
 from tests.e2e.conftest import badgetrack_cli
 from tests.live_server import free_port
+from tests.ops.cli import REPO, cli_env
 from tests.ops.test_health import sample, uplink_body
 
-REPO = Path(__file__).resolve().parents[2]
 UPLINKS = 20
 
 
 def test_metrics_of_every_worker_in_one_scrape(tmp_path: Path) -> None:
     port = free_port()
     ingest = f"ingest-{secrets.token_hex(8)}"
-    env = {key: value for key, value in os.environ.items()
-           if not key.startswith(("BADGETRACK_", "PROMETHEUS_")) and key != "DATABASE_URL"}
-    env.update(DATABASE_URL=f"sqlite:///{tmp_path / 'workers.db'}", BADGETRACK_INGEST_TOKEN=ingest)
+    env = cli_env(DATABASE_URL=f"sqlite:///{tmp_path / 'workers.db'}", BADGETRACK_INGEST_TOKEN=ingest)
     with badgetrack_cli(["serve", "--port", str(port), "--workers", "2"], cwd=REPO, env=env) as run:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60

@@ -5,13 +5,11 @@ the real broker (persistent session, QoS 1, acknowledgement after the commit).""
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import signal
 import time
 from collections.abc import Callable
 from datetime import UTC, datetime
-from pathlib import Path
 
 import httpx
 
@@ -21,10 +19,10 @@ from ingest.codec import encode_uplink
 from tests.e2e.conftest import CliRun, badgetrack_cli
 from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
+from tests.ops.cli import REPO, cli_env
 from tests.ops.outage import proxied_postgres, stored_frames
 from tests.ops.test_health import sample
 
-REPO = Path(__file__).resolve().parents[2]
 BADGES = 10
 PER_PHASE = 500
 
@@ -68,8 +66,7 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
     badges = [secrets.token_hex(8) for _ in range(BADGES)]
     metrics_port = free_port()
     with proxied_postgres() as database:
-        env = {key: value for key, value in os.environ.items() if not key.startswith("BADGETRACK_")}
-        env.update(DATABASE_URL=database.proxied_url, BADGETRACK_LOG_LEVEL="INFO")
+        env = cli_env(DATABASE_URL=database.proxied_url, BADGETRACK_LOG_LEVEL="INFO")
         command = ["mqtt", "--url", f"mqtt://{options.host}:{options.port}", "--client-id", options.client_id,
                    "--topic", f"application/{application_id}/device/+/event/+",
                    "--metrics-port", str(metrics_port)]
