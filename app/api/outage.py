@@ -65,7 +65,8 @@ class DeadlineMiddleware:
 
         task = asyncio.ensure_future(self.app(scope, receive, guarded_send))
         done, _ = await asyncio.wait({task}, timeout=self.deadline_s)
-        problem = None if done or started else await scope["app"].state.readiness.database_problem(self.probe_s)
+        readiness = getattr(scope["app"].state, "readiness", None)  # None: lifespan not run (nothing to ask)
+        problem = None if done or started or readiness is None else await readiness.database_problem(self.probe_s)
         if problem is None or task.done() or started:
             await task
             return

@@ -5,7 +5,7 @@ The database check runs on a thread of its own and is awaited for at most ``time
 PostgreSQL (SIGSTOP, a full disk, a network partition) makes a query hang rather than fail, and a
 load balancer's probe must get its 503 in time. One check at a time: callers that come while one
 is running wait for that one (with their own timeout), so that a hung check does not pile up
-threads. The ingest deadline (``app.api.deadline``) asks the same question.
+threads. The ingest deadline (``app.api.outage``) asks the same question.
 """
 
 from __future__ import annotations
