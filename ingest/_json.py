@@ -14,13 +14,12 @@ import re
 from datetime import UTC, datetime, timedelta, timezone
 from typing import Any, Final
 
-from ingest.messages import MessageError
+from ingest.messages import MessageError, is_dev_eui
 
 _RFC3339: Final = re.compile(
     r"(?P<date>\d{4}-\d{2}-\d{2})[Tt ](?P<time>\d{2}:\d{2}:\d{2})(?:\.(?P<fraction>\d{1,12}))?"
     r"(?P<zone>[Zz]|[+-]\d{2}:\d{2})"
 )
-_DEV_EUI: Final = re.compile(r"[0-9a-fA-F]{16}")
 
 
 PLAUSIBLE_FROM = datetime(2000, 1, 1, tzinfo=UTC)
@@ -74,7 +73,7 @@ def normalise_dev_eui(value: object, field: str) -> str:
     """DevEUIs are case-insensitive hex; the project stores 16 lower-case digits."""
     if not isinstance(value, str):
         raise MessageError(f"{field} must be a string of 16 hex digits, not {type(value).__name__}")
-    if _DEV_EUI.fullmatch(value) is None:
+    if not is_dev_eui(value):
         raise MessageError(f"{field} must be 16 hex digits, got {value[:32]!r}")
     return value.lower()
 

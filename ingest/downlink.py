@@ -15,6 +15,7 @@ import base64
 from typing import Any, Final, Literal
 
 from ingest.codec import DOWNLINK_F_PORT
+from ingest.messages import is_dev_eui
 
 #: LoRaWAN application ports are 1..223 (0 is MAC-only, 224 the test port, 225..255 reserved).
 _MIN_F_PORT: Final = 1
@@ -72,7 +73,7 @@ def chirpstack_command_topic_and_body(
     (``devEui``, ``confirmed``, ``fPort``, base64 ``data``) for ChirpStack v4's MQTT integration."""
     if not application_id or any(c in application_id for c in "/+#"):
         raise ValueError(f"application_id {application_id!r} cannot be part of an MQTT topic")
-    if len(dev_eui) != 16 or any(c not in "0123456789abcdefABCDEF" for c in dev_eui):
+    if not is_dev_eui(dev_eui):
         raise ValueError(f"dev_eui must be 16 hex digits, got {dev_eui!r}")
     dev_eui = dev_eui.lower()
     body = {"devEui": dev_eui, "confirmed": False, "fPort": f_port, "data": _check(payload, f_port)}

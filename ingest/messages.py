@@ -6,11 +6,21 @@ the pipeline in ``app`` stores them raw and feeds the decoded payload to the fil
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 Network = Literal["ttn", "chirpstack"]
+
+# A DevEUI as the network servers and the API give it: 16 hex digits, either case (stored lower-case).
+DEV_EUI_PATTERN: Final = r"^[0-9A-Fa-f]{16}$"
+_DEV_EUI: Final = re.compile(DEV_EUI_PATTERN)
+
+
+def is_dev_eui(value: object) -> bool:
+    """Whether ``value`` is a DevEUI: a string of 16 hex digits, either case."""
+    return isinstance(value, str) and _DEV_EUI.fullmatch(value) is not None
 
 
 class MessageError(ValueError):

@@ -36,7 +36,7 @@ import paho.mqtt.client as paho
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.notify.mqtt import MqttOptions, make_client
-from ingest.messages import MessageError, Network, NetworkEvent, NetworkUplink
+from ingest.messages import MessageError, Network, NetworkEvent, NetworkUplink, is_dev_eui
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
 
 log = logging.getLogger(__name__)
@@ -65,9 +65,8 @@ def _invalid_event(topic: str, payload: bytes, error: str) -> NetworkEvent:
     levels = topic.split("/")
     dev_eui: str | None = None
     if _network_of(topic) == "chirpstack" and len(levels) > 3:
-        candidate = levels[3].lower()
-        if len(candidate) == 16 and all(ch in "0123456789abcdef" for ch in candidate):
-            dev_eui = candidate
+        if is_dev_eui(levels[3]):
+            dev_eui = levels[3].lower()
     raw: dict[str, Any] = {"topic": topic, "error": error}
     try:
         text = payload.decode("utf-8")

@@ -19,11 +19,11 @@ from app.alerts.records import ALERT_TYPES, PANIC, WEARER_PANIC_ACKNOWLEDGED, Al
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
-from app.api.routers.badges import DEV_EUI_PATTERN
 from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
 from ingest.codec import command_from_json, encode_downlink
+from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
 

@@ -22,10 +22,10 @@ from app.api.deps import (
 from app.api.paging import ListLimit, ListOffset
 from app.common.time import as_utc
 from app.db.models import Badge
+from ingest.messages import DEV_EUI_PATTERN
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)
 
-DEV_EUI_PATTERN = r"^[0-9A-Fa-f]{16}$"
 DevEuiPath = Annotated[
     str, Path(pattern=DEV_EUI_PATTERN, description="16 hex digits, case-insensitive", examples=["70b3d57ed0001a2b"])
 ]

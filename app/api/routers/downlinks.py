@@ -9,7 +9,6 @@ downlink into its queue; the badge receives it after its next uplink (class A).
 from __future__ import annotations
 
 import logging
-import re
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Request
@@ -23,13 +22,11 @@ from app.api.deps import AUTH_ERRORS, ErrorResponse, downlink_sender, get_sessio
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
 from ingest.codec import EncodeError, command_from_json, encode_downlink
+from ingest.messages import is_dev_eui
 
 log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["badges"])
-
-_DEV_EUI_RE = re.compile(r"^[0-9A-Fa-f]{16}$")
-
 
 class GnssIntervalCommand(BaseModel):
     cmd: Literal["gnss_interval"]
@@ -94,7 +91,7 @@ def send_downlink(
     sender: Annotated[DownlinkSender, Depends(downlink_sender)],
     dev_eui: Annotated[str, Path(description="16 hex digits, case-insensitive")],
 ) -> DownlinkResponse:
-    if not _DEV_EUI_RE.match(dev_eui):
+    if not is_dev_eui(dev_eui):
         raise HTTPException(404, "badge not found")
     badge = session.scalar(select(Badge).where(Badge.dev_eui == dev_eui.lower()))
     scope = facility_scope(principal)

@@ -26,6 +26,7 @@ from app.api.routers.facilities import FacilityId, visible_facility
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
 from ingest.codec import command_from_json, encode_downlink
+from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,7 @@ PARALLEL_SENDS = 16
 
 
 class EvacuateRequest(BaseModel):
-    badges: list[Annotated[str, Field(pattern=r"^[0-9A-Fa-f]{16}$")]] | None = Field(
+    badges: list[Annotated[str, Field(pattern=DEV_EUI_PATTERN)]] | None = Field(
         default=None, max_length=10_000,
         description="DevEUIs of the facility's badges to alert; null or absent: every active badge")
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import re
 from contextlib import suppress
 from dataclasses import dataclass
 from typing import Any
@@ -36,6 +35,7 @@ from app.access.audit import record_access
 from app.access.auth import Principal, authenticate_websocket, facility_scope
 from app.db.models import ApiKey
 from app.notify.live import MESSAGE_TYPES, LiveFilter, LiveHub, Subscription
+from ingest.messages import is_dev_eui
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,6 @@ router = APIRouter()
 
 MAX_CLIENT_MESSAGE_CHARS = 64 * 1024
 MAX_SUBSCRIBED_BADGES = 10_000
-_DEV_EUI_RE = re.compile(r"^[0-9a-fA-F]{16}$")
 _SUBSCRIBE_KEYS = frozenset({"badges", "types"})
 # Sent when the server shuts down or the hub closes a subscription (RFC 6455 7.4.1).
 _GOING_AWAY = status.WS_1001_GOING_AWAY
@@ -92,7 +91,7 @@ def _badges(value: object) -> frozenset[str] | None:
         raise ValueError('"badges" must be a list of DevEUIs or null')
     if len(value) > MAX_SUBSCRIBED_BADGES:
         raise ValueError(f'"badges" lists more than {MAX_SUBSCRIBED_BADGES} badges')
-    bad = [item for item in value if not isinstance(item, str) or not _DEV_EUI_RE.match(item)]
+    bad = [item for item in value if not is_dev_eui(item)]
     if bad:
         raise ValueError(f'"badges" must be DevEUIs (16 hex digits), got {json.dumps(bad[0])}')
     return frozenset(item.lower() for item in value)

@@ -14,9 +14,9 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
-from app.api.routers.badges import DEV_EUI_PATTERN
 from app.common.time import as_utc
 from app.db.models import Badge, Uplink
+from ingest.messages import DEV_EUI_PATTERN
 
 router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
 
