@@ -62,8 +62,6 @@ from app.alerts.records import (
     LOW_BATTERY,
     NO_MOTION,
     PANIC,
-    WEARER_ENTERED_RESTRICTED,
-    WEARER_LEFT_PERMITTED,
     RaisedAlert,
     insert_alert,
     position_details,
@@ -73,6 +71,7 @@ from app.db.models import Alert, BadgeGeofenceState
 from app.settings import Settings
 from app.tracks.chunks import TrackArrays, to_datetime
 from fusion.uplink import Uplink
+from ingest.codec import AlertCode
 
 log = logging.getLogger(__name__)
 
@@ -353,7 +352,7 @@ def _raise(alert: Any, fence: Fence, change: Transition, depth: np.ndarray, poin
     alarm = is_alarm(fence.kind, change.inside)
     code = None
     if alarm and not late:
-        code = WEARER_ENTERED_RESTRICTED if fence.kind == RESTRICTED else WEARER_LEFT_PERMITTED
+        code = AlertCode.RESTRICTED_ZONE if fence.kind == RESTRICTED else AlertCode.LEFT_PERMITTED_AREA
     details = {"geofence_name": fence.name, "kind": fence.kind, "alarm": alarm, "initial": change.initial,
                "late": late, "depth_m": round(float(depth[change.index]), 2), **_point(points, change.index)}
     alert(GEOFENCE_ENTER if change.inside else GEOFENCE_EXIT, to_datetime(float(points.time_s[change.index])),

@@ -18,6 +18,7 @@ from sqlalchemy import Connection, Table, insert
 
 from app.common.time import as_utc
 from app.db.models import Alert
+from ingest.codec import AlertCode
 
 GEOFENCE_ENTER = "geofence_enter"
 GEOFENCE_EXIT = "geofence_exit"
@@ -27,11 +28,6 @@ OFFLINE = "offline"
 BACK_ONLINE = "back_online"
 NO_MOTION = "no_motion"
 ALERT_TYPES = (GEOFENCE_ENTER, GEOFENCE_EXIT, PANIC, LOW_BATTERY, OFFLINE, BACK_ONLINE, NO_MOTION)
-
-# Protocol command 0x04 codes (shared/protocol/badge-uplink-v1.md).
-WEARER_ENTERED_RESTRICTED = 1
-WEARER_LEFT_PERMITTED = 2
-WEARER_PANIC_ACKNOWLEDGED = 4
 
 _ALERTS = cast(Table, Alert.__table__)
 
@@ -71,13 +67,13 @@ class RaisedAlert:
 
     alert: AlertOut
     badge_id: int
-    downlink_code: int | None = None  # command 0x04 code to send to the wearer, if any
+    downlink_code: AlertCode | None = None  # command 0x04 code to send to the wearer, if any
 
 
 def insert_alert(
     connection: Connection, *, facility_id: int, badge_id: int, dev_eui: str, type_: str, time: datetime,
     created_at: datetime, geofence_id: int | None = None, details: dict[str, Any] | None = None,
-    downlink_code: int | None = None,
+    downlink_code: AlertCode | None = None,
 ) -> RaisedAlert:
     """Insert one alert row (in the caller's transaction) and return it as raised."""
     alert_id = connection.execute(

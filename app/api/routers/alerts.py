@@ -15,14 +15,14 @@ from sqlalchemy.orm import Session
 
 from app.access.audit import record_access
 from app.access.auth import Principal, facility_scope, require_role
-from app.alerts.records import ALERT_TYPES, PANIC, WEARER_PANIC_ACKNOWLEDGED, AlertOut
+from app.alerts.records import ALERT_TYPES, PANIC, AlertOut
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
 from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from ingest.codec import command_from_json, encode_downlink
+from ingest.codec import AlertCode, command_from_json, encode_downlink
 from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ def acknowledge_alert(
     session.close()  # do not hold a pooled connection while waiting on the network server
     if route is None:
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=None)
-    command = {"cmd": "alert", "code": WEARER_PANIC_ACKNOWLEDGED}
+    command = {"cmd": "alert", "code": AlertCode.PANIC_ACKNOWLEDGED}
     try:
         result = sender.send(route, encode_downlink([command_from_json(command)]))
     except DownlinkError as exc:

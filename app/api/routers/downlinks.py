@@ -21,7 +21,7 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, ErrorResponse, downlink_sender, get_session
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
-from ingest.codec import EncodeError, command_from_json, encode_downlink
+from ingest.codec import AlertCode, EncodeError, command_from_json, encode_downlink
 from ingest.messages import is_dev_eui
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,8 @@ class UplinkIntervalCommand(BaseModel):
 class AlertCommand(BaseModel):
     cmd: Literal["alert"]
     code: int = Field(
-        ge=1, le=4, description="1 restricted zone, 2 left permitted area, 3 evacuate, 4 panic acknowledged"
+        ge=int(min(AlertCode)), le=int(max(AlertCode)),
+        description=", ".join(f"{code.value} {code.name.lower().replace('_', ' ')}" for code in AlertCode),
     )
 
 

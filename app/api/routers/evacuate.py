@@ -25,14 +25,13 @@ from app.api.deps import AUTH_ERRORS, downlink_sender, error_responses, get_sess
 from app.api.routers.facilities import FacilityId, visible_facility
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from ingest.codec import command_from_json, encode_downlink
+from ingest.codec import AlertCode, command_from_json, encode_downlink
 from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
 
-EVACUATE_CODE = 3  # protocol command 0x04 code 3
 # Downlinks in flight at once: network servers answer a push in milliseconds to seconds, and a
 # facility has up to 10,000 badges.
 PARALLEL_SENDS = 16
@@ -90,7 +89,7 @@ def evacuate(
     session.close()  # do not hold a pooled connection while the network servers answer
     unknown = sorted(named - {route.dev_eui for route in routes}) if named is not None else []
 
-    payload = encode_downlink([command_from_json({"cmd": "alert", "code": EVACUATE_CODE})])
+    payload = encode_downlink([command_from_json({"cmd": "alert", "code": AlertCode.EVACUATE})])
     with ThreadPoolExecutor(max_workers=PARALLEL_SENDS, thread_name_prefix="evacuate") as pool:
         reasons = list(pool.map(lambda route: _send(sender, route, payload), routes))
     unreached = [Unreached(badge=route.dev_eui, reason=reason)
