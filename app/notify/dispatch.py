@@ -25,7 +25,7 @@ from app.alerts.records import RaisedAlert, live_body
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
 from app.notify.live import LiveHub
-from ingest.codec import command_from_json, encode_downlink
+from ingest.codec import Alert, Command, FixNow, command_to_json, encode_downlink
 
 log = logging.getLogger(__name__)
 
@@ -49,33 +49,32 @@ class AlertDispatcher:
         self._live.publish_outcome(outcome)
         self.dispatch(getattr(outcome, "alerts", ()))
         if getattr(outcome, "fix_requested", False) and outcome.badge_id is not None:
-            self._submit(outcome.badge_id, {"cmd": "fix_now"}, {"dev_eui": outcome.dev_eui, "why": "gnss_on_demand"})
+            self._submit(outcome.badge_id, FixNow(), {"dev_eui": outcome.dev_eui, "why": "gnss_on_demand"})
 
     def dispatch(self, alerts: Iterable[RaisedAlert]) -> None:
         for raised in alerts:
             alert = raised.alert
             self._live.publish_alert(alert.facility_id, alert.badge, live_body(alert))
             if raised.downlink_code is not None and self._downlinks:
-                self._submit(raised.badge_id, {"cmd": "alert", "code": raised.downlink_code},
+                self._submit(raised.badge_id, Alert(raised.downlink_code),
                              {"dev_eui": alert.badge, "alert_id": alert.id})
 
-    def _submit(self, badge_id: int, command: dict[str, Any], context: dict[str, Any]) -> None:
+    def _submit(self, badge_id: int, command: Command, context: dict[str, Any]) -> None:
         try:
             self._executor.submit(self._send, badge_id, command, context)
         except RuntimeError:  # shutting down
-            log.warning("downlink not sent: shutting down", extra={**context, "command": command["cmd"]})
+            log.warning("downlink not sent: shutting down", extra={**context, **command_to_json(command)})
 
-    def _send(self, badge_id: int, command: dict[str, Any], context: dict[str, Any]) -> None:
-        extra = {**context, **command}
+    def _send(self, badge_id: int, command: Command, context: dict[str, Any]) -> None:
+        extra = {**context, **command_to_json(command)}
         try:
             with self._session_factory() as session:
                 badge = session.get(Badge, badge_id)
                 if badge is None:
                     return
                 route = DownlinkRoute.from_badge(badge)
-            self._sender().send(route, encode_downlink([command_from_json(command)]))
+            self._sender().send(route, encode_downlink([command]), context=extra)
             self.downlinks_sent += 1
-            log.info("downlink sent", extra=extra)
         except NoDownlinkRoute as exc:
             self.downlinks_failed += 1
             log.info("downlink not sent: no route", extra={**extra, "reason": str(exc)})

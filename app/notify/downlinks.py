@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -110,7 +110,12 @@ class DownlinkSender:
         if self._owns_http:
             self._http.close()
 
-    def send(self, route: DownlinkRoute, payload: bytes, *, f_port: int = DOWNLINK_F_PORT) -> DownlinkResult:
+    def send(
+        self, route: DownlinkRoute, payload: bytes, *, f_port: int = DOWNLINK_F_PORT,
+        context: Mapping[str, Any] | None = None,
+    ) -> DownlinkResult:
+        """Queue ``payload`` on the badge's network server; logged once, with ``context`` (why it
+        was sent) among the fields."""
         if not payload:
             raise DownlinkError("empty downlink payload")
         if route.network == "ttn":
@@ -122,6 +127,7 @@ class DownlinkSender:
         log.info(
             "downlink sent",
             extra={
+                **(context or {}),
                 "dev_eui": route.dev_eui,
                 "network": result.network,
                 "f_port": f_port,

@@ -22,7 +22,8 @@ from app.api.params import QueryTime
 from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from ingest.codec import AlertCode, command_from_json, encode_downlink
+from ingest.codec import Alert as AlertCommand
+from ingest.codec import AlertCode, command_to_json, encode_downlink
 from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
@@ -119,14 +120,14 @@ def acknowledge_alert(
     session.close()  # do not hold a pooled connection while waiting on the network server
     if route is None:
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=None)
-    command = {"cmd": "alert", "code": AlertCode.PANIC_ACKNOWLEDGED}
+    command = AlertCommand(AlertCode.PANIC_ACKNOWLEDGED)
     try:
-        result = sender.send(route, encode_downlink([command_from_json(command)]))
+        result = sender.send(route, encode_downlink([command]))
     except DownlinkError as exc:
         log.warning("panic acknowledged, wearer not told", extra={"alert_id": alert_id, "reason": str(exc)})
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=False, wearer_error=str(exc))
     # Audited like every downlink (app.api.routers.downlinks): what reached whose badge, by which key.
     record_access(request.app.state.session_factory, principal, action="downlink", facility_id=out.facility_id,
                   badge=result.dev_eui, detail={"network": result.network, "payload_hex": result.payload_hex,
-                                                "commands": [command], "alert_id": alert_id})
+                                                "commands": [command_to_json(command)], "alert_id": alert_id})
     return AcknowledgedAlert(**out.model_dump(), wearer_notified=True)

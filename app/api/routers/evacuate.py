@@ -25,7 +25,7 @@ from app.api.deps import AUTH_ERRORS, downlink_sender, error_responses, get_sess
 from app.api.routers.facilities import FacilityId, visible_facility
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from ingest.codec import AlertCode, command_from_json, encode_downlink
+from ingest.codec import Alert, AlertCode, encode_downlink
 from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,7 @@ def evacuate(
     session.close()  # do not hold a pooled connection while the network servers answer
     unknown = sorted(named - {route.dev_eui for route in routes}) if named is not None else []
 
-    payload = encode_downlink([command_from_json({"cmd": "alert", "code": AlertCode.EVACUATE})])
+    payload = encode_downlink([Alert(AlertCode.EVACUATE)])
     with ThreadPoolExecutor(max_workers=PARALLEL_SENDS, thread_name_prefix="evacuate") as pool:
         reasons = list(pool.map(lambda route: _send(sender, route, payload), routes))
     unreached = [Unreached(badge=route.dev_eui, reason=reason)
