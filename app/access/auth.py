@@ -80,8 +80,6 @@ def authenticate(session_factory: sessionmaker[Session], token: str | None) -> P
         last_used = key.last_used_at
         session.rollback()  # end the read transaction before writing (SQLite WAL snapshot rules)
         now = datetime.now(UTC)
-        if last_used is not None and last_used.tzinfo is None:  # SQLite may return naive datetimes
-            last_used = last_used.replace(tzinfo=UTC)
         if last_used is None or now - last_used > _LAST_USED_RESOLUTION:
             try:
                 session.execute(update(ApiKey).where(ApiKey.id == key.id).values(last_used_at=now))

@@ -66,7 +66,6 @@ from app.alerts.records import (
     insert_alert,
     position_details,
 )
-from app.common.time import as_utc
 from app.db.models import Alert, BadgeGeofenceState
 from app.settings import Settings
 from app.tracks.chunks import TrackArrays, to_datetime
@@ -319,13 +318,13 @@ class AlertEngine:
         next_alert: dict[int, tuple[bool, float]] = {}  # fence -> (it was an entry, its time)
         chain = connection.execute(_GEOFENCE_ALERTS_SINCE, {"badge_id": badge.id, "since": to_datetime(t0_s)})
         for fence_id, type_, time in chain:
-            next_alert.setdefault(fence_id, (type_ == GEOFENCE_ENTER, as_utc(time).timestamp()))
+            next_alert.setdefault(fence_id, (type_ == GEOFENCE_ENTER, time.timestamp()))
         near = fence_set.any_in_bounds(replayed.lat_deg, replayed.lon_deg)
         for fence, is_near in zip(fence_set.fences, near.tolist()):
             if fence.id in next_alert:
                 entered, until_s = next_alert[fence.id]
                 inside, points = not entered, replayed.take(replayed.time_s < until_s)
-            elif (state := states.get(fence.id)) is not None and as_utc(state.since).timestamp() <= t0_s:
+            elif (state := states.get(fence.id)) is not None and state.since.timestamp() <= t0_s:
                 inside, points = state.inside, replayed
             else:
                 continue
@@ -383,7 +382,7 @@ def _no_motion(badge: AlertBadge, uplink: Uplink, new: TrackArrays, changes: dic
     limit_s = badge.no_motion_alert_s
     if not limit_s or not badge.active or badge.no_motion_alerted or badge.last_step_at is None:
         return
-    since_s = as_utc(badge.last_step_at).timestamp()
+    since_s = badge.last_step_at.timestamp()
     still_s = uplink.end_s - since_s
     if still_s >= limit_s:
         changes["no_motion_alerted"] = True

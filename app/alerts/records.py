@@ -56,8 +56,8 @@ class AlertOut(BaseModel):
     def of_row(cls, alert: Alert, dev_eui: str) -> AlertOut:
         """From a stored row and its badge's DevEUI (the list, the acknowledgement, webhooks)."""
         return cls(id=alert.id, type=alert.type, badge=dev_eui, facility_id=alert.facility_id,
-                   geofence=alert.geofence_id, time=as_utc(alert.time), created_at=as_utc(alert.created_at),
-                   details=alert.details, acknowledged_at=as_utc(alert.acknowledged_at),
+                   geofence=alert.geofence_id, time=alert.time, created_at=alert.created_at,
+                   details=alert.details, acknowledged_at=alert.acknowledged_at,
                    acknowledged_by=alert.acknowledged_key_id)
 
 

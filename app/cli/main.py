@@ -21,6 +21,7 @@ from typing import Any, TextIO
 
 import uvicorn
 
+from app.common.time import as_utc
 from app.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -218,7 +219,7 @@ def _parse_since(text: str) -> datetime:
         value = datetime.fromisoformat(text.replace("Z", "+00:00"))
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"not an RFC 3339 time: {text!r}") from exc
-    return value if value.tzinfo else value.replace(tzinfo=UTC)
+    return as_utc(value)
 
 
 def _cmd_reprocess(args: argparse.Namespace, settings: Settings) -> int:

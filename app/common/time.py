@@ -5,6 +5,9 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import overload
 
+import numpy as np
+import numpy.typing as npt
+
 
 @overload
 def as_utc(value: datetime) -> datetime: ...
@@ -26,3 +29,14 @@ def as_utc(value: datetime | None) -> datetime | None:
 def rfc3339(value: datetime | None) -> str | None:
     value = as_utc(value)
     return None if value is None else value.isoformat().replace("+00:00", "Z")
+
+
+def rfc3339_ms_each(time_s: npt.NDArray[np.float64]) -> list[str]:
+    """Unix seconds -> ``YYYY-MM-DDTHH:MM:SS.sssZ`` strings (to the nearest millisecond), vectorised."""
+    millis = np.rint(np.asarray(time_s, dtype=np.float64) * 1000.0).astype("int64").astype("datetime64[ms]")
+    return np.datetime_as_string(millis, unit="ms", timezone="UTC").tolist()
+
+
+def rfc3339_ms(time_s: float) -> str:
+    """Unix seconds -> ``2026-12-12T14:04:58.500Z``: the REST API's and the live stream's time of a point."""
+    return rfc3339_ms_each(np.array([time_s], dtype=np.float64))[0]

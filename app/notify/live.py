@@ -41,10 +41,11 @@ import time
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, replace
-from datetime import UTC, datetime
 from typing import Any, Protocol
 
 import numpy as np
+
+from app.common.time import rfc3339_ms
 
 log = logging.getLogger(__name__)
 
@@ -64,11 +65,6 @@ _REDIS_TIMEOUT_S = 1.0
 _BACKOFF_MIN_S = 0.5
 _BACKOFF_MAX_S = 30.0
 _POLL_S = 0.25
-
-
-def rfc3339_ms(time_s: float) -> str:
-    """Unix seconds -> ``2026-12-12T14:04:58.500Z`` (the REST API's time format)."""
-    return datetime.fromtimestamp(time_s, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
 def _finite(value: float, digits: int) -> float | None:

@@ -15,11 +15,12 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime
 
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.common.time import as_utc
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
@@ -70,7 +71,7 @@ def reprocess(
     report = ReprocessReport()
     if progress is not None:
         progress(0, len(targets))
-    since_s = None if since is None else (since if since.tzinfo else since.replace(tzinfo=UTC)).timestamp()
+    since_s = None if since is None else as_utc(since).timestamp()
     for done, (badge_id, dev_eui) in enumerate(targets, start=1):
         with session_factory(bind=engine) as session, session.begin():
             _reprocess_badge(session, badge_id, since_s, config, report)

@@ -25,6 +25,8 @@ from xml.sax.saxutils import escape
 import numpy as np
 import numpy.typing as npt
 
+from app.common.time import rfc3339_ms_each
+
 # Output is gathered into pieces of about this size before being handed to the server: large
 # enough that per-write overhead vanishes, small enough to stream.
 FLUSH_BYTES = 256 * 1024
@@ -54,12 +56,6 @@ class TrackColumns(Protocol):
     def accuracy_m(self) -> npt.NDArray[Any]: ...
 
 
-def rfc3339_ms(time_s: npt.NDArray[np.float64]) -> list[str]:
-    """Unix seconds -> ``YYYY-MM-DDTHH:MM:SS.sssZ`` strings, vectorised."""
-    millis = np.rint(np.asarray(time_s, dtype=np.float64) * 1000.0).astype("int64").astype("datetime64[ms]")
-    return np.datetime_as_string(millis, unit="ms", timezone="UTC").tolist()
-
-
 def headings_deg(heading_deg: npt.NDArray[np.floating]) -> list[float]:
     """Headings rounded to the wire's 0.01 degree and kept in [0, 360): 359.996 becomes 0.00,
     not "360.00"."""
@@ -86,7 +82,7 @@ def _geojson_features(chunk: TrackColumns) -> str:
     n = len(chunk.time_s)
     if n == 0:
         return ""
-    times = rfc3339_ms(chunk.time_s)
+    times = rfc3339_ms_each(chunk.time_s)
     if _all_finite(chunk.lat_deg, chunk.lon_deg, chunk.accuracy_m, chunk.heading_deg):
         rows: npt.NDArray[np.object_] = np.empty((n, 5), dtype=object)
         rows[:, 0] = chunk.lon_deg.tolist()
@@ -162,7 +158,7 @@ def csv_stream(chunks: Iterable[TrackColumns]) -> Iterator[bytes]:
         n = len(chunk.time_s)
         if n == 0:
             continue
-        times = rfc3339_ms(chunk.time_s)
+        times = rfc3339_ms_each(chunk.time_s)
         if _all_finite(chunk.lat_deg, chunk.lon_deg, chunk.accuracy_m, chunk.heading_deg):
             rows: npt.NDArray[np.object_] = np.empty((n, 5), dtype=object)
             rows[:, 0] = times
@@ -233,7 +229,7 @@ def gpx_stream(chunks: Iterable[TrackColumns], *, name: str, description: str, c
         if n == 0:
             continue
         time_s = np.asarray(chunk.time_s, dtype=np.float64)
-        times = rfc3339_ms(time_s)
+        times = rfc3339_ms_each(time_s)
         # gap[i]: point i starts a new <trkseg> (first point ever, or a long silence before it).
         gap = np.empty(n, dtype=bool)
         gap[0] = not open_segment or (last_time_s is not None and time_s[0] - last_time_s > GPX_SEGMENT_GAP_S)

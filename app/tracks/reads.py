@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.common.time import as_utc
 from app.db.models import Badge, Facility, TrackChunk
 from app.tracks.archive import archived_after, checkpoint_ending_by
 from app.tracks.chunks import MAX_CHUNK_SPAN_S, TrackArrays, decode_chunk, to_datetime
@@ -32,13 +33,9 @@ _SPAN = timedelta(seconds=MAX_CHUNK_SPAN_S)
 BBox = tuple[float, float, float, float]  # min_lon, min_lat, max_lon, max_lat
 
 
-def _utc(moment: datetime) -> datetime:
-    return moment.replace(tzinfo=UTC) if moment.tzinfo is None else moment.astimezone(UTC)
-
-
 def iter_track(session: Session, badge_id: int, start: datetime, end: datetime) -> Iterator[TrackArrays]:
     """The badge's real-time track points with ``start <= time < end``, chunk by chunk, in time order."""
-    start, end = _utc(start), _utc(end)
+    start, end = as_utc(start), as_utc(end)
     if end <= start:
         return
     start_s, end_s = start.timestamp(), end.timestamp()
@@ -80,7 +77,7 @@ def smoothed_track(
     """
     from fusion.smoother import smooth  # heavy (numba) and only needed here
 
-    start, end = _utc(start), _utc(end)
+    start, end = as_utc(start), as_utc(end)
     if end <= start:
         return TrackArrays.empty()
     start_s, end_s = start.timestamp(), end.timestamp()
@@ -135,7 +132,7 @@ def positions_at(
             for dev_eui, badge_id, fac_id, time, lat, lon, accuracy, heading in rows
             if time is not None and lat is not None and lon is not None and _inside(bbox, lat, lon)
         ]
-    at = _utc(at)
+    at = as_utc(at)
     at_s = at.timestamp()
     facility_rows = session.execute(
         select(Facility.id, Facility.offline_timeout_s).where(

@@ -36,8 +36,9 @@ from sqlalchemy import select
 
 from app.api.app import create_app
 from app.cli.demo import ttn_uplink_body
+from app.common.time import rfc3339_ms
 from app.db.models import Badge
-from app.notify.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
+from app.notify.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage
 from app.tracks.reads import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink

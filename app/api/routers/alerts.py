@@ -19,7 +19,6 @@ from app.alerts.records import ALERT_TYPES, PANIC, AlertOut
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
-from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
 from ingest.codec import Alert as AlertCommand
@@ -63,7 +62,7 @@ def list_alerts(
     if type is not None:
         query = query.where(Alert.type == type)
     if since is not None:
-        query = query.where(Alert.time >= as_utc(since))
+        query = query.where(Alert.time >= since)
     if acknowledged is not None:
         query = query.where(Alert.acknowledged_at.is_not(None) if acknowledged else Alert.acknowledged_at.is_(None))
     rows, more = newest_first(session, query, Alert.id, cursor=cursor, limit=limit)
@@ -111,7 +110,7 @@ def acknowledge_alert(
         if current is None or current.acknowledged_at is None:  # deleted (retention) meanwhile
             raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="alert not found")
         raise HTTPException(status_code=status.HTTP_409_CONFLICT,
-                            detail=f"alert already acknowledged at {as_utc(current.acknowledged_at).isoformat()} "
+                            detail=f"alert already acknowledged at {current.acknowledged_at.isoformat()} "
                                    f"by key {current.acknowledged_key_id}")
     session.refresh(alert)
     out = AlertOut.of_row(alert, badge.dev_eui)

@@ -16,7 +16,6 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
-from app.common.time import as_utc
 from app.db.models import AuditEntry
 from ingest.messages import DEV_EUI_PATTERN
 
@@ -70,13 +69,13 @@ def list_audit(
     if key is not None:
         query = query.where(AuditEntry.key_id == key)
     if since is not None:
-        query = query.where(AuditEntry.at >= as_utc(since))
+        query = query.where(AuditEntry.at >= since)
     rows, more = newest_first(session, query, AuditEntry.id, cursor=cursor, limit=limit)
     items = [
         AuditOut(
-            id=entry.id, at=as_utc(entry.at), key_id=entry.key_id, facility_id=entry.facility_id,
-            action=cast(AuditAction, entry.action), badge=entry.badge, range_start=as_utc(entry.range_start),
-            range_end=as_utc(entry.range_end), detail=entry.detail,
+            id=entry.id, at=entry.at, key_id=entry.key_id, facility_id=entry.facility_id,
+            action=cast(AuditAction, entry.action), badge=entry.badge, range_start=entry.range_start,
+            range_end=entry.range_end, detail=entry.detail,
         )
         for (entry,) in rows
     ]

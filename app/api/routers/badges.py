@@ -20,7 +20,6 @@ from app.api.deps import (
     get_session,
 )
 from app.api.paging import ListLimit, ListOffset
-from app.common.time import as_utc
 from app.db.models import Badge
 from ingest.messages import DEV_EUI_PATTERN
 
@@ -114,7 +113,7 @@ def badge_out(badge: Badge) -> BadgeOut:
     position = None
     if badge.position_time is not None and badge.position_lat is not None and badge.position_lon is not None:
         position = Position(
-            time=as_utc(badge.position_time),
+            time=badge.position_time,
             lat=badge.position_lat,
             lon=badge.position_lon,
             accuracy_m=badge.position_accuracy_m,
@@ -132,10 +131,10 @@ def badge_out(badge: Badge) -> BadgeOut:
         active=bool(badge.active),
         network=badge.network,
         application_id=badge.application_id,
-        first_seen_at=as_utc(badge.first_seen_at),
-        last_uplink_at=as_utc(badge.last_uplink_at),
-        last_fix_at=as_utc(badge.last_fix_at),
-        fix_requested_at=as_utc(badge.fix_requested_at),
+        first_seen_at=badge.first_seen_at,
+        last_uplink_at=badge.last_uplink_at,
+        last_fix_at=badge.last_fix_at,
+        fix_requested_at=badge.fix_requested_at,
         battery_pct=badge.battery_pct,
         firmware=badge.firmware,
         temperature_c=badge.temperature_c,

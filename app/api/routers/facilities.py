@@ -24,7 +24,6 @@ from sqlalchemy.orm import Session
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, MAX_ID, Text, error_responses, get_session
 from app.api.paging import ListLimit, ListOffset
-from app.common.time import as_utc
 from app.db.models import Badge, Facility, FacilityApplication
 from app.pipeline.facilities import OriginLocked, move_origin
 
@@ -172,7 +171,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         no_motion_alert_s=facility.no_motion_alert_s,
         retention_days=facility.retention_days,
         applications=applications,
-        created_at=as_utc(facility.created_at),
+        created_at=facility.created_at,
         badges=badge_count,
     )
 

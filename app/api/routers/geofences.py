@@ -23,7 +23,6 @@ from app.alerts.geometry import GeometryError, parse_polygon
 from app.api.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, Text, error_responses, get_session
 from app.api.paging import ListLimit, ListOffset
 from app.api.routers.facilities import visible_facility
-from app.common.time import as_utc
 from app.db.models import BadgeGeofenceState, Facility, Geofence
 
 router = APIRouter(tags=["geofences"], responses=AUTH_ERRORS)
@@ -85,8 +84,8 @@ class GeofenceOut(BaseModel):
 
 def geofence_out(fence: Geofence) -> GeofenceOut:
     return GeofenceOut(id=fence.id, facility_id=fence.facility_id, name=fence.name, kind=fence.kind,  # type: ignore[arg-type]
-                       geometry=fence.geometry, created_at=as_utc(fence.created_at),
-                       updated_at=as_utc(fence.updated_at))
+                       geometry=fence.geometry, created_at=fence.created_at,
+                       updated_at=fence.updated_at)
 
 
 def _visible(session: Session, principal: Principal, geofence_id: int) -> Geofence:

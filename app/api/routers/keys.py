@@ -20,7 +20,6 @@ from app.api.deps import (
     error_responses,
     get_session,
 )
-from app.common.time import as_utc
 from app.db.models import ApiKey, Facility
 
 router = APIRouter(tags=["keys"], responses=AUTH_ERRORS)
@@ -69,8 +68,8 @@ class KeyCreate(BaseModel):
 def key_out(key: ApiKey) -> KeyOut:
     return KeyOut(
         id=key.id, name=key.name, role=key.role, facility_id=key.facility_id, prefix=key.prefix,
-        created_at=as_utc(key.created_at),
-        last_used_at=as_utc(key.last_used_at), revoked_at=as_utc(key.revoked_at),
+        created_at=key.created_at,
+        last_used_at=key.last_used_at, revoked_at=key.revoked_at,
     )
 
 

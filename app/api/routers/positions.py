@@ -14,7 +14,6 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.api.params import QueryTime, bad_request
 from app.api.routers.badges import READERS
-from app.common.time import as_utc
 from app.tracks.reads import positions_at
 
 router = APIRouter(tags=["positions"], responses=AUTH_ERRORS)
@@ -78,19 +77,18 @@ def get_positions(
     facility: FacilityFilter = None,
 ) -> PositionsOut:
     box = parse_bbox(bbox)
-    at_utc = as_utc(at)
     scope = facility_scope(principal, facility)
     positions = [
         BadgePositionOut(
-            badge=item.dev_eui, facility_id=item.facility_id, time=as_utc(item.time),
+            badge=item.dev_eui, facility_id=item.facility_id, time=item.time,
             lat=item.lat, lon=item.lon, accuracy_m=item.accuracy_m, heading_deg=item.heading_deg,
         )
-        for item in positions_at(session, scope, at_utc, box)
+        for item in positions_at(session, scope, at, box)
     ]
     session.close()
     record_access_per_facility(
         request.app.state.session_factory, principal, action="positions",
         facility_ids=(position.facility_id for position in positions), scope=scope,
-        range_start=at_utc, range_end=at_utc, detail={"bbox": list(box) if box else None, "latest": at_utc is None},
+        range_start=at, range_end=at, detail={"bbox": list(box) if box else None, "latest": at is None},
     )
-    return PositionsOut(at=at_utc, bbox=list(box) if box else None, positions=positions)
+    return PositionsOut(at=at, bbox=list(box) if box else None, positions=positions)

@@ -23,7 +23,6 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.alerts.body import ALERT_TYPES
 from app.api.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, Text, error_responses, get_session
 from app.api.routers.facilities import visible_facility
-from app.common.time import as_utc
 from app.db.models import Subscription
 from app.notify.webhooks.store import current_max_alert_id
 from app.notify.webhooks.urlpolicy import MAX_URL_LENGTH, UrlPolicy, parse_networks
@@ -90,9 +89,9 @@ class SubscriptionOut(BaseModel):
 def subscription_out(row: Subscription) -> SubscriptionOut:
     return SubscriptionOut(
         id=row.id, facility_id=row.facility_id, url=row.url, types=row.types, active=row.active,
-        created_at=as_utc(row.created_at), updated_at=as_utc(row.updated_at), cursor=row.cursor,
-        failures=row.failures, next_attempt_at=as_utc(row.next_attempt_at), last_error=row.last_error,
-        last_success_at=as_utc(row.last_success_at),
+        created_at=row.created_at, updated_at=row.updated_at, cursor=row.cursor,
+        failures=row.failures, next_attempt_at=row.next_attempt_at, last_error=row.last_error,
+        last_success_at=row.last_success_at,
     )
 
 

@@ -14,7 +14,6 @@ from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
 from app.api.params import QueryTime
-from app.common.time import as_utc
 from app.db.models import Badge, Uplink
 from ingest.messages import DEV_EUI_PATTERN
 
@@ -76,7 +75,7 @@ def list_uplinks(
     if status is not None:
         query = query.where(Uplink.status == status)
     if since is not None:
-        query = query.where(Uplink.received_at >= as_utc(since))
+        query = query.where(Uplink.received_at >= since)
     rows, more = newest_first(session, query, Uplink.id, cursor=cursor, limit=limit)
     items = [
         UplinkOut(
@@ -84,7 +83,7 @@ def list_uplinks(
             badge=dev_eui,
             facility_id=uplink.facility_id,
             network=uplink.network,
-            received_at=as_utc(uplink.received_at),
+            received_at=uplink.received_at,
             f_cnt=uplink.f_cnt,
             f_port=uplink.f_port,
             payload_hex=bytes(uplink.payload).hex(),

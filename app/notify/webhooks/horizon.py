@@ -47,7 +47,7 @@ class Horizon:
         for alert_id, created_at in store.ids_after(session, horizon, SCAN_LIMIT):
             if alert_id != horizon + 1:
                 first_seen = self._gap_seen_at.setdefault(alert_id, now)
-                old = created_at is not None and _aware(created_at) < wall - timedelta(seconds=self.grace_s + _OLD_S)
+                old = created_at is not None and created_at < wall - timedelta(seconds=self.grace_s + _OLD_S)
                 if not old and now - first_seen < self.grace_s:
                     break
                 self._gap_seen_at.pop(alert_id, None)
@@ -56,7 +56,3 @@ class Horizon:
         for gap_id in [gap_id for gap_id in self._gap_seen_at if gap_id <= horizon]:
             del self._gap_seen_at[gap_id]
         return horizon
-
-
-def _aware(value: datetime) -> datetime:
-    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
