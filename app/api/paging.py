@@ -7,7 +7,9 @@ stable lists (facilities, badges) use limit/offset.
 
 from __future__ import annotations
 
-from typing import Annotated, TypeVarTuple
+from collections.abc import Sequence
+from datetime import datetime
+from typing import Annotated, Any, TypeVarTuple
 
 from fastapi import Query
 from sqlalchemy import Row, Select
@@ -36,3 +38,28 @@ def newest_first(
         query = query.where(id_column < cursor)
     rows = list(session.execute(query).all())
     return rows[:limit], len(rows) > limit
+
+
+def filtered_newest_first(
+    session: Session,
+    query: Select[*_Columns],
+    id_column: InstrumentedAttribute[int],
+    *,
+    facility: tuple[InstrumentedAttribute[int] | InstrumentedAttribute[int | None], int | None],
+    equal: Sequence[tuple[InstrumentedAttribute[Any], object]] = (),
+    since: tuple[InstrumentedAttribute[datetime], datetime | None] | None = None,
+    cursor: int | None,
+    limit: int,
+) -> tuple[list[Row[*_Columns]], bool]:
+    """:func:`newest_first` of an archive list route: rows of the facility scope (column, id;
+    None: every facility), of each ``(column, value)`` in ``equal`` and from ``since`` = (column,
+    time) on; a filter whose value is None is not applied."""
+    facility_column, facility_id = facility
+    if facility_id is not None:
+        query = query.where(facility_column == facility_id)
+    for column, value in equal:
+        if value is not None:
+            query = query.where(column == value)
+    if since is not None and since[1] is not None:
+        query = query.where(since[0] >= since[1])
+    return newest_first(session, query, id_column, cursor=cursor, limit=limit)

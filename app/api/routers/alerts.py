@@ -17,7 +17,7 @@ from app.access.audit import record_access
 from app.access.auth import Principal, facility_scope, require_role
 from app.alerts.records import ALERT_TYPES, PANIC, AlertOut
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
-from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.paging import Cursor, PageLimit, filtered_newest_first
 from app.api.params import QueryTime
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
@@ -54,18 +54,13 @@ def list_alerts(
     limit: PageLimit = 100,
 ) -> AlertPage:
     query = select(Alert, Badge.dev_eui).join(Badge, Badge.id == Alert.badge_id)
-    scope = facility_scope(principal, facility)
-    if scope is not None:
-        query = query.where(Alert.facility_id == scope)
-    if badge is not None:
-        query = query.where(Badge.dev_eui == badge.lower())
-    if type is not None:
-        query = query.where(Alert.type == type)
-    if since is not None:
-        query = query.where(Alert.time >= since)
     if acknowledged is not None:
         query = query.where(Alert.acknowledged_at.is_not(None) if acknowledged else Alert.acknowledged_at.is_(None))
-    rows, more = newest_first(session, query, Alert.id, cursor=cursor, limit=limit)
+    rows, more = filtered_newest_first(
+        session, query, Alert.id, facility=(Alert.facility_id, facility_scope(principal, facility)),
+        equal=[(Badge.dev_eui, badge and badge.lower()), (Alert.type, type)], since=(Alert.time, since),
+        cursor=cursor, limit=limit,
+    )
     items = [AlertOut.of_row(alert, dev_eui) for alert, dev_eui in rows]
     return AlertPage(items=items, next_cursor=items[-1].id if more else None)
 

@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 from app.access.audit import AuditAction
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, MAX_ID, FacilityFilter, error_responses, get_session
-from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.paging import Cursor, PageLimit, filtered_newest_first
 from app.api.params import QueryTime
 from app.db.models import AuditEntry
 from ingest.messages import DEV_EUI_PATTERN
@@ -58,19 +58,12 @@ def list_audit(
     cursor: Cursor = None,
     limit: PageLimit = 100,
 ) -> AuditPage:
-    query = select(AuditEntry)
-    scope = facility_scope(principal, facility)
-    if scope is not None:
-        query = query.where(AuditEntry.facility_id == scope)
-    if badge is not None:
-        query = query.where(AuditEntry.badge == badge.lower())
-    if action is not None:
-        query = query.where(AuditEntry.action == action)
-    if key is not None:
-        query = query.where(AuditEntry.key_id == key)
-    if since is not None:
-        query = query.where(AuditEntry.at >= since)
-    rows, more = newest_first(session, query, AuditEntry.id, cursor=cursor, limit=limit)
+    rows, more = filtered_newest_first(
+        session, select(AuditEntry), AuditEntry.id,
+        facility=(AuditEntry.facility_id, facility_scope(principal, facility)),
+        equal=[(AuditEntry.badge, badge and badge.lower()), (AuditEntry.action, action), (AuditEntry.key_id, key)],
+        since=(AuditEntry.at, since), cursor=cursor, limit=limit,
+    )
     items = [
         AuditOut(
             id=entry.id, at=entry.at, key_id=entry.key_id, facility_id=entry.facility_id,

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
-from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.paging import Cursor, PageLimit, filtered_newest_first
 from app.api.params import QueryTime
 from app.db.models import Badge, Uplink
 from ingest.messages import DEV_EUI_PATTERN
@@ -66,17 +66,12 @@ def list_uplinks(
     cursor: Cursor = None,
     limit: PageLimit = 100,
 ) -> UplinkPage:
-    query = select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id)
-    scope = facility_scope(principal, facility)
-    if scope is not None:
-        query = query.where(Uplink.facility_id == scope)
-    if badge is not None:
-        query = query.where(Badge.dev_eui == badge.lower())
-    if status is not None:
-        query = query.where(Uplink.status == status)
-    if since is not None:
-        query = query.where(Uplink.received_at >= since)
-    rows, more = newest_first(session, query, Uplink.id, cursor=cursor, limit=limit)
+    rows, more = filtered_newest_first(
+        session, select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id), Uplink.id,
+        facility=(Uplink.facility_id, facility_scope(principal, facility)),
+        equal=[(Badge.dev_eui, badge and badge.lower()), (Uplink.status, status)], since=(Uplink.received_at, since),
+        cursor=cursor, limit=limit,
+    )
     items = [
         UplinkOut(
             id=uplink.id,
