@@ -49,13 +49,14 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body  # noqa: E402
 from app.db.engine import make_engine, make_session_factory  # noqa: E402
 from app.db.migrate import upgrade  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import fleet_scenario, simulate  # noqa: E402
+from ingest.chirpstack import chirpstack_up_body  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
+from ingest.ttn import ttn_uplink_body  # noqa: E402
 from tests.databases import fresh_postgres_database  # noqa: E402
 
 ORIGIN = (-27.6008, -48.5187)

@@ -36,13 +36,13 @@ import websockets
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.api.app import create_app  # noqa: E402
-from app.cli.demo import ttn_uplink_body  # noqa: E402
 from app.db.migrate import upgrade  # noqa: E402
 from app.notify.live import LiveFilter, LiveHub  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.tracks.chunks import TrackArrays  # noqa: E402
 from fusion.uplink import Fix, Segment, Uplink  # noqa: E402
 from ingest.codec import encode_uplink  # noqa: E402
+from ingest.ttn import ttn_uplink_body  # noqa: E402
 from tests.live_server import live_server  # noqa: E402
 
 ORIGIN = (-23.5614, -46.6559)

@@ -15,9 +15,11 @@ when it is absent (e.g. no gateway time and an older ChirpStack), the caller's r
 
 from __future__ import annotations
 
+import base64
 import logging
 import math
-from datetime import datetime
+import secrets
+from datetime import UTC, datetime
 from typing import Any, Final
 
 from ingest._json import (
@@ -141,3 +143,47 @@ def parse_chirpstack(
         device_name=device_name,
         radio=_radio(body),
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Building messages: the inverse of parse_chirpstack, for the tests and the benchmarks
+# --------------------------------------------------------------------------------------------
+
+
+def chirpstack_up_body(
+    *,
+    dev_eui: str,
+    f_cnt: int,
+    payload: bytes,
+    received_at: datetime,
+    application_id: str = "17c82e96-be03-4f38-aef3-f83d48582d97",
+    device_name: str | None = None,
+    f_port: int = 1,
+) -> dict[str, Any]:
+    """A ChirpStack v4 ``up`` event, JSON encoding (``fCnt: 0`` explicit, zero values omitted)."""
+    return {
+        "deduplicationId": f"{secrets.token_hex(4)}-4401-4b8d-9386-{secrets.token_hex(6)}",
+        "time": received_at.astimezone(UTC).isoformat(timespec="microseconds"),
+        "deviceInfo": {
+            "tenantId": "52f14cd4-c6f1-4fbd-8f87-4025e1d49242",
+            "tenantName": "Demo",
+            "applicationId": application_id,
+            "applicationName": "badges",
+            "deviceProfileName": "smart-badge",
+            "deviceName": device_name or f"badge {dev_eui[-4:]}",
+            "devEui": dev_eui.lower(),
+            "tags": {},
+        },
+        "devAddr": "00189440",
+        "adr": True,
+        "dr": 3,
+        "fCnt": f_cnt,
+        "fPort": f_port,
+        "confirmed": False,
+        "data": base64.b64encode(payload).decode("ascii"),
+        "rxInfo": [{"gatewayId": "0016c001f153a14c", "rssi": -96, "snr": 8.5, "context": "E3OWOQ=="}],
+        "txInfo": {
+            "frequency": 916800000,
+            "modulation": {"lora": {"bandwidth": 125000, "spreadingFactor": 9, "codeRate": "CR_4_5"}},
+        },
+    }

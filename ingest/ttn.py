@@ -15,9 +15,11 @@ uplink.
 
 from __future__ import annotations
 
+import base64
 import logging
+import secrets
 from collections.abc import Mapping
-from datetime import datetime
+from datetime import UTC, datetime
 from typing import Any, Final
 
 from ingest._json import (
@@ -203,3 +205,62 @@ def parse_ttn(
         downlink=downlink_target(headers),
         radio=radio,
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Building messages: the inverse of parse_ttn, for the demo fleet, the tests and the benchmarks
+# --------------------------------------------------------------------------------------------
+
+EXAMPLE_APPLICATION_ID: Final = "demo-badges"
+
+
+def _rfc3339(moment: datetime) -> str:
+    return moment.astimezone(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def ttn_uplink_body(
+    *,
+    dev_eui: str,
+    f_cnt: int,
+    payload: bytes,
+    received_at: datetime,
+    application_id: str = EXAMPLE_APPLICATION_ID,
+    device_id: str | None = None,
+    f_port: int = 1,
+) -> dict[str, Any]:
+    """A The Things Stack v3 webhook uplink message as TTS sends it (``f_cnt`` omitted when 0)."""
+    stamp = _rfc3339(received_at)
+    uplink: dict[str, Any] = {
+        "f_port": f_port,
+        "frm_payload": base64.b64encode(payload).decode("ascii"),
+        "rx_metadata": [
+            {
+                "gateway_ids": {"gateway_id": "demo-gw-1", "eui": "9C5C8E00001A05C4"},
+                "time": stamp,
+                "rssi": -92,
+                "channel_rssi": -92,
+                "snr": 7.5,
+                "channel_index": 2,
+            }
+        ],
+        "settings": {
+            "data_rate": {"lora": {"bandwidth": 125000, "spreading_factor": 9}},
+            "coding_rate": "4/5",
+            "frequency": "916800000",
+        },
+        "received_at": stamp,
+        "consumed_airtime": "0.185344s",
+    }
+    if f_cnt:
+        uplink["f_cnt"] = f_cnt
+    return {
+        "end_device_ids": {
+            "device_id": device_id or f"badge-{dev_eui[-6:]}",
+            "application_ids": {"application_id": application_id},
+            "dev_eui": dev_eui.upper(),
+            "join_eui": "70B3D57ED0000000",
+        },
+        "correlation_ids": [f"as:up:{secrets.token_hex(13).upper()}"],
+        "received_at": stamp,
+        "uplink_message": uplink,
+    }

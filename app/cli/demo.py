@@ -5,9 +5,6 @@ The Things Stack v3 webhook bodies and POSTed over loopback HTTP with the ingest
 as a network server would; the fleet is paced by badge time (an uplink is posted once the wall
 clock, scaled by ``--speed``, has passed the end of its last segment). What the demo shows is
 therefore what a deployment does.
-
-The message builders (:func:`ttn_uplink_body`, :func:`chirpstack_up_body`) are also what the
-end-to-end tests post.
 """
 
 from __future__ import annotations
@@ -45,97 +42,6 @@ _DEMO_DEV_EUI_PREFIX = "70b3d5499a00"
 
 def demo_dev_eui(index: int) -> str:
     return f"{_DEMO_DEV_EUI_PREFIX}{index:04x}"
-
-
-def _rfc3339(moment: datetime) -> str:
-    return moment.astimezone(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
-
-
-def ttn_uplink_body(
-    *,
-    dev_eui: str,
-    f_cnt: int,
-    payload: bytes,
-    received_at: datetime,
-    application_id: str = DEMO_APPLICATION_ID,
-    device_id: str | None = None,
-    f_port: int = 1,
-) -> dict[str, Any]:
-    """A The Things Stack v3 webhook uplink message as TTS sends it (``f_cnt`` omitted when 0)."""
-    stamp = _rfc3339(received_at)
-    uplink: dict[str, Any] = {
-        "f_port": f_port,
-        "frm_payload": base64.b64encode(payload).decode("ascii"),
-        "rx_metadata": [
-            {
-                "gateway_ids": {"gateway_id": "demo-gw-1", "eui": "9C5C8E00001A05C4"},
-                "time": stamp,
-                "rssi": -92,
-                "channel_rssi": -92,
-                "snr": 7.5,
-                "channel_index": 2,
-            }
-        ],
-        "settings": {
-            "data_rate": {"lora": {"bandwidth": 125000, "spreading_factor": 9}},
-            "coding_rate": "4/5",
-            "frequency": "916800000",
-        },
-        "received_at": stamp,
-        "consumed_airtime": "0.185344s",
-    }
-    if f_cnt:
-        uplink["f_cnt"] = f_cnt
-    return {
-        "end_device_ids": {
-            "device_id": device_id or f"badge-{dev_eui[-6:]}",
-            "application_ids": {"application_id": application_id},
-            "dev_eui": dev_eui.upper(),
-            "join_eui": "70B3D57ED0000000",
-        },
-        "correlation_ids": [f"as:up:{secrets.token_hex(13).upper()}"],
-        "received_at": stamp,
-        "uplink_message": uplink,
-    }
-
-
-def chirpstack_up_body(
-    *,
-    dev_eui: str,
-    f_cnt: int,
-    payload: bytes,
-    received_at: datetime,
-    application_id: str = "17c82e96-be03-4f38-aef3-f83d48582d97",
-    device_name: str | None = None,
-    f_port: int = 1,
-) -> dict[str, Any]:
-    """A ChirpStack v4 ``up`` event, JSON encoding (``fCnt: 0`` explicit, zero values omitted)."""
-    return {
-        "deduplicationId": f"{secrets.token_hex(4)}-4401-4b8d-9386-{secrets.token_hex(6)}",
-        "time": received_at.astimezone(UTC).isoformat(timespec="microseconds"),
-        "deviceInfo": {
-            "tenantId": "52f14cd4-c6f1-4fbd-8f87-4025e1d49242",
-            "tenantName": "Demo",
-            "applicationId": application_id,
-            "applicationName": "badges",
-            "deviceProfileName": "smart-badge",
-            "deviceName": device_name or f"badge {dev_eui[-4:]}",
-            "devEui": dev_eui.lower(),
-            "tags": {},
-        },
-        "devAddr": "00189440",
-        "adr": True,
-        "dr": 3,
-        "fCnt": f_cnt,
-        "fPort": f_port,
-        "confirmed": False,
-        "data": base64.b64encode(payload).decode("ascii"),
-        "rxInfo": [{"gatewayId": "0016c001f153a14c", "rssi": -96, "snr": 8.5, "context": "E3OWOQ=="}],
-        "txInfo": {
-            "frequency": 916800000,
-            "modulation": {"lora": {"bandwidth": 125000, "spreadingFactor": 9, "codeRate": "CR_4_5"}},
-        },
-    }
 
 
 @dataclass(frozen=True, slots=True)
@@ -393,6 +299,7 @@ def _walk_fleet(
     # that they end when the accelerated playback does, so badge time never runs ahead of the
     # wall clock (an API reader asking for "the last hour" sees the points).
     from ingest.codec import encode_uplink
+    from ingest.ttn import ttn_uplink_body
 
     start_time_s = int(time.time() + options.duration_s / options.speed - options.duration_s)
     fleet = _fleet(options, start_time_s, origin)
@@ -419,7 +326,8 @@ def _walk_fleet(
                     log.info("demo badge took a GNSS fix on request", extra={"dev_eui": dev_eui})
             delivered = downlinks.take_fix_request(dev_eui)  # in this uplink's receive window
             body = ttn_uplink_body(
-                dev_eui=dev_eui, f_cnt=item.f_cnt, payload=encode_uplink(uplink), received_at=datetime.now(UTC)
+                dev_eui=dev_eui, f_cnt=item.f_cnt, payload=encode_uplink(uplink), received_at=datetime.now(UTC),
+                application_id=DEMO_APPLICATION_ID,
             )
             headers = {"X-Downlink-Push": downlinks.push_url(dev_eui), "X-Downlink-Apikey": "demo"}
             armed[item.badge] = armed[item.badge] or delivered

@@ -19,10 +19,10 @@ import httpx
 import pytest
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.alert_walks import box, straight_walk
 from tests.api.conftest import ORIGIN_A, make_settings
 from tests.api.test_live import TTN, LiveDeployment, Stream, _connect, _eui, _setup_facilities

@@ -15,9 +15,9 @@ import httpx
 import pytest
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.api.conftest import make_settings
 from tests.api.test_live import TTN, LiveDeployment, _eui, _setup_facilities
 from tests.conftest import BACKENDS, backend_database

@@ -35,13 +35,13 @@ import websockets
 from sqlalchemy import select
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from app.common.time import rfc3339_ms
 from app.db.models import Badge
 from app.notify.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage
 from app.tracks.reads import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.api.conftest import (
     ADMIN_TOKEN,
     INGEST_TOKEN,
@@ -619,7 +619,7 @@ def test_replayed_position_crosses_app_instances_through_redis(database_url: str
 
 def test_positions_from_a_badgetrack_mqtt_process_reach_serve_through_redis(database_url: str, redis_url: str) -> None:
     """The production split: ``badgetrack mqtt`` (a real subprocess) ingests, serve streams."""
-    from app.cli.demo import chirpstack_up_body
+    from ingest.chirpstack import chirpstack_up_body
     from tests.mqtt.broker import broker_options, forget_session, publish, unique
 
     options = broker_options(client_id=unique("bt-live-mqtt"))

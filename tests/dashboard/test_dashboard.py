@@ -19,9 +19,9 @@ import pytest
 
 from app.api.app import create_app
 from app.api.dashboard import DASHBOARD_DIR
-from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.alert_walks import box, straight_walk
 from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, ORIGIN_A, create_key, make_settings
 from tests.dashboard.browser import chromium_page, headless_command

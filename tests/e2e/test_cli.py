@@ -17,9 +17,9 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, inspect
 
-from app.cli.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import Server, badgetrack_cli
 from tests.live_server import free_port
 

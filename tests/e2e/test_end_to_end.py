@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
@@ -28,7 +27,9 @@ from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import fleet_scenario, simulate
 from fusion.uplink import Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import decode_uplink, encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import ORIGIN, Server
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
 

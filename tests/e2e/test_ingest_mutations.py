@@ -17,9 +17,10 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from fusion.uplink import Segment, Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import Server
 
 EXAMPLES = int(os.environ.get("BADGETRACK_FUZZ_EXAMPLES", "60"))

@@ -8,11 +8,12 @@ import secrets
 import time
 from datetime import UTC, datetime
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.notify.downlinks import DownlinkSender
 from app.receive.routes import MAX_BODY_BYTES
 from fusion.uplink import Segment, Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import Server
 from tests.mqtt.broker import broker_options, subscriber, unique
 from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint

@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.db.models import Badge, NetworkEventRecord
@@ -27,8 +26,10 @@ from app.pipeline.ingest import Pipeline
 from app.receive.mqtt import MqttIngestService, Parser
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
 from ingest.mqtt_topics import parse_mqtt
+from ingest.ttn import ttn_uplink_body
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
 from tests.mqtt.proxy import TcpProxy
 
