@@ -86,28 +86,24 @@ def _bootstrap_once(app: FastAPI) -> None:
 
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """Start the process resources ``create_app`` made, and stop and close each of them at shutdown
+    (the alert dispatcher before the downlink sender it sends through)."""
+    state = app.state
     bootstrap(app)
-    job = RetentionJob(app.state.session_factory, app.state.settings)
-    app.state.retention_job = job
-    job.start()
-    webhooks = WebhookWorker(app.state.session_factory, app.state.settings)  # outgoing alert webhooks
-    app.state.webhook_worker = webhooks
-    webhooks.start()
-    app.state.live.start(asyncio.get_running_loop())
-    checker = OfflineChecker(app.state.session_factory, app.state.settings.offline_check_interval_s,
-                             app.state.alert_dispatcher.dispatch)  # offline alerts (app/alerts/offline.py)
-    app.state.offline_checker = checker
-    checker.start()
+    state.retention_job.start()
+    state.webhook_worker.start()
+    state.live.start(asyncio.get_running_loop())
+    state.offline_checker.start()
     try:
         yield
     finally:
-        checker.stop()
-        app.state.live.stop()
-        app.state.alert_dispatcher.close()
-        app.state.downlink_sender.close()
-        app.state.webhook_worker.stop()  # the current one (tests may swap it)
-        job.stop()
-        app.state.engine.dispose()
+        state.offline_checker.stop()
+        state.live.stop()
+        state.alert_dispatcher.close()
+        state.downlink_sender.close()
+        state.webhook_worker.stop()
+        state.retention_job.stop()
+        state.engine.dispose()
 
 
 class CatchAllMiddleware:
@@ -232,10 +228,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.session_factory = session_factory
     app.state.pipeline = Pipeline(session_factory, settings)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
-    # After-commit side of alerts: live messages and wearer downlinks (app/notify/dispatch.py).
     app.state.downlink_sender = DownlinkSender(mqtt=MqttOptions.from_settings(settings))
     app.state.alert_dispatcher = AlertDispatcher(
-        app.state.live, session_factory, lambda: app.state.downlink_sender, downlinks=settings.alert_downlinks
+        app.state.live, session_factory, app.state.downlink_sender, downlinks=settings.alert_downlinks
+    )
+    app.state.retention_job = RetentionJob(session_factory, settings)
+    app.state.webhook_worker = WebhookWorker(session_factory, settings)
+    app.state.offline_checker = OfflineChecker(
+        session_factory, settings.offline_check_interval_s, app.state.alert_dispatcher.dispatch
     )
     app.add_middleware(CatchAllMiddleware)
 

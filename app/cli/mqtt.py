@@ -33,7 +33,7 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     live.start()
 
     sender = DownlinkSender(mqtt=options)
-    dispatcher = AlertDispatcher(live, make_session_factory(engine), lambda: sender,
+    dispatcher = AlertDispatcher(live, make_session_factory(engine), sender,
                                  downlinks=settings.alert_downlinks)
     service = MqttIngestService(
         pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=dispatcher.publish_outcome

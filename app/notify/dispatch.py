@@ -15,7 +15,7 @@ the webhook's request; a badge without a route, or a refused downlink, is logged
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -31,9 +31,9 @@ log = logging.getLogger(__name__)
 
 
 class AlertDispatcher:
-    """One per process; ``sender`` returns the process's DownlinkSender (created lazily)."""
+    """One per process, sending through the process's DownlinkSender."""
 
-    def __init__(self, live: LiveHub, session_factory: sessionmaker[Session], sender: Callable[[], DownlinkSender],
+    def __init__(self, live: LiveHub, session_factory: sessionmaker[Session], sender: DownlinkSender,
                  *, downlinks: bool = True, workers: int = 2) -> None:
         self._live = live
         self._session_factory = session_factory
@@ -73,7 +73,7 @@ class AlertDispatcher:
                 if badge is None:
                     return
                 route = DownlinkRoute.from_badge(badge)
-            self._sender().send(route, encode_downlink([command]), context=extra)
+            self._sender.send(route, encode_downlink([command]), context=extra)
             self.downlinks_sent += 1
         except NoDownlinkRoute as exc:
             self.downlinks_failed += 1

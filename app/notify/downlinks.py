@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
@@ -86,29 +86,22 @@ class DownlinkSender:
     """Sends downlinks; one instance per process (it keeps an HTTP connection pool).
 
     ``mqtt`` is the broker ChirpStack listens on (None: ChirpStack badges cannot be reached).
-    ``mqtt_publish(topic, payload)`` replaces the one-shot publisher, e.g. by the ingest loop's
-    own connection inside ``badgetrack mqtt``.
     """
 
     def __init__(
         self,
         *,
         mqtt: MqttOptions | None = None,
-        mqtt_publish: Callable[[str, bytes], None] | None = None,
-        http_client: httpx.Client | None = None,
         timeout_s: float = 10.0,
     ) -> None:
         self._mqtt = mqtt
-        self._mqtt_publish = mqtt_publish
         self._timeout_s = timeout_s
-        self._http = http_client or httpx.Client(
+        self._http = httpx.Client(
             timeout=timeout_s, headers={"User-Agent": "badgetrack-downlink/1"}, follow_redirects=False
         )
-        self._owns_http = http_client is None
 
     def close(self) -> None:
-        if self._owns_http:
-            self._http.close()
+        self._http.close()
 
     def send(
         self, route: DownlinkRoute, payload: bytes, *, f_port: int = DOWNLINK_F_PORT,
@@ -168,16 +161,12 @@ class DownlinkSender:
     def _send_chirpstack(self, route: DownlinkRoute, payload: bytes, f_port: int) -> DownlinkResult:
         if not route.application_id:
             raise NoDownlinkRoute(f"badge {route.dev_eui}: ChirpStack application id unknown")
-        if self._mqtt_publish is None and self._mqtt is None:
+        if self._mqtt is None:
             raise NoDownlinkRoute("no MQTT broker configured for ChirpStack downlinks (BADGETRACK_MQTT_URL)")
         topic, body = chirpstack_command_topic_and_body(route.application_id, route.dev_eui, payload, f_port=f_port)
         data = json.dumps(body).encode()
         try:
-            if self._mqtt_publish is not None:
-                self._mqtt_publish(topic, data)
-            else:
-                assert self._mqtt is not None
-                publish_once(self._mqtt, topic, data, timeout_s=self._timeout_s)
+            publish_once(self._mqtt, topic, data, timeout_s=self._timeout_s)
         except (ConnectionError, OSError) as exc:
             raise DownlinkDeliveryError(f"ChirpStack downlink not published: {exc}") from exc
         return DownlinkResult(route.dev_eui, "chirpstack", f_port, payload.hex(), topic)

@@ -175,13 +175,6 @@ class MqttIngestService:
                 "failed": self.stats.failed,
             }
 
-    def publish(self, topic: str, payload: bytes, *, qos: int = 1, timeout_s: float = 10.0) -> None:
-        """Publish on the service's own connection (downlinks from within the MQTT process)."""
-        info = self._client.publish(topic, payload, qos=qos)
-        info.wait_for_publish(timeout=timeout_s)
-        if not info.is_published():
-            raise ConnectionError(f"MQTT broker did not acknowledge the publish to {topic}")
-
     # ------------------------------------------------------------------ paho callbacks (network thread)
 
     def _on_connect(self, client: paho.Client, userdata: Any, flags: Any, reason_code: Any, properties: Any) -> None:

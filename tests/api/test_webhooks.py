@@ -353,9 +353,7 @@ def test_ssrf_private_urls_refused_without_allow_list(hooks: Hooks, receiver: Re
         with hooks.app.state.session_factory() as session:
             session.delete(session.get(Subscription, sid))
             session.commit()
-        restarted = WebhookWorker(hooks.app.state.session_factory, hooks.app.state.settings)
-        hooks.app.state.webhook_worker = restarted
-        restarted.start()
+        main_worker.start()
 
 
 def test_two_workers_deliver_each_alert_once(hooks: Hooks, receiver: Recorder) -> None:

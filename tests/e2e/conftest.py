@@ -82,17 +82,25 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
         "BADGETRACK_ADMIN_TOKEN": f"admin-{secrets.token_urlsafe(12)}",
         "BADGETRACK_OPERATOR_TOKEN": f"operator-{secrets.token_urlsafe(12)}",
         "BADGETRACK_ORIGIN": f"{ORIGIN[0]},{ORIGIN[1]}",
+        "BADGETRACK_MQTT_URL": None,  # no broker: ChirpStack badges cannot be reached
     }
     values.update(overrides)
     return Settings(**values)
 
 
-@pytest.fixture
-def server(database_url: str) -> Iterator[Server]:
+@contextmanager
+def serve(database_url: str, **overrides: Any) -> Iterator[Server]:
+    """The app of ``make_settings(database_url, **overrides)`` on a loopback port."""
     from app.api.app import create_app
 
-    settings = make_settings(database_url)
+    settings = make_settings(database_url, **overrides)
     app = create_app(settings)
     with live_server(app) as base_url:
         assert settings.ingest_token and settings.admin_token and settings.operator_token
         yield Server(base_url, app, settings, settings.ingest_token, settings.admin_token, settings.operator_token)
+
+
+@pytest.fixture
+def server(database_url: str) -> Iterator[Server]:
+    with serve(database_url) as running:
+        yield running

@@ -8,14 +8,14 @@ import secrets
 import time
 from datetime import UTC, datetime
 
-from app.notify.downlinks import DownlinkSender
+from app.notify.mqtt import MqttOptions
 from app.receive.routes import MAX_BODY_BYTES
 from fusion.uplink import Segment, Uplink
 from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
 from ingest.ttn import ttn_uplink_body
-from tests.e2e.conftest import Server
-from tests.mqtt.broker import broker_options, subscriber, unique
+from tests.e2e.conftest import Server, serve
+from tests.mqtt.broker import broker_options, broker_url, subscriber, unique
 from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
 
 TTN = "/api/v1/ingest/ttn"
@@ -209,9 +209,13 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
     assert [(entry["action"], entry["detail"]["payload_hex"]) for entry in audit] == [("downlink", "020401")]
 
 
-def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> None:
+def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(database_url: str) -> None:
     options = broker_options()
-    server.app.state.downlink_sender = DownlinkSender(mqtt=options)
+    with serve(database_url, BADGETRACK_MQTT_URL=broker_url()) as server:
+        _downlink_to_a_chirpstack_badge(server, options)
+
+
+def _downlink_to_a_chirpstack_badge(server: Server, options: MqttOptions) -> None:
     dev_eui, application_id = _eui(), unique("app")
     up = chirpstack_up_body(
         dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC), application_id=application_id
@@ -230,7 +234,6 @@ def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> N
 
 
 def test_downlink_bad_requests(server: Server) -> None:
-    server.app.state.downlink_sender = DownlinkSender()  # no broker configured
     dev_eui = _eui()
     up = chirpstack_up_body(dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC))
     with server.ingest() as client:

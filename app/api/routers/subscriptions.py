@@ -123,9 +123,7 @@ def _visible(session: Session, principal: Principal, subscription_id: int) -> Su
 
 
 def _wake(request: Request) -> None:
-    worker = getattr(request.app.state, "webhook_worker", None)
-    if worker is not None:
-        worker.wake()
+    request.app.state.webhook_worker.wake()
 
 
 @router.post(

@@ -77,6 +77,7 @@ class WebhookWorker:
     def start(self) -> None:
         if self.poll_interval_s <= 0 or self._thread is not None:
             return
+        self._stop.clear()
         self._client = guarded_client(self.policy, self.timeout_s)
         self._pool = ThreadPoolExecutor(max_workers=DELIVERY_THREADS, thread_name_prefix="webhook")
         self._thread = threading.Thread(target=self._run, name="webhooks", daemon=True)
