@@ -11,9 +11,9 @@ from datetime import UTC, datetime
 
 import httpx
 
-from app.cli.demo import ttn_uplink_body
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,10 @@ import pytest
 from sqlalchemy import text
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from app.db.migrate import upgrade
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.conftest import backend_database
 from tests.e2e.conftest import ORIGIN, Server, make_settings
 from tests.live_server import live_server

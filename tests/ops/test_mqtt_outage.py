@@ -13,8 +13,8 @@ from datetime import UTC, datetime
 
 import httpx
 
-from app.cli.demo import chirpstack_up_body
 from fusion.uplink import Segment, Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import CliRun, badgetrack_cli
 from tests.live_server import free_port

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import time
 
-from app.notify.webhooks.worker import WebhookWorker
 from tests.api.test_webhooks import Hooks, create, hooks, receiver, wait_for
 from tests.http_recorder import Recorder
 
@@ -31,9 +30,7 @@ def test_stop_ends_a_delivery_after_its_current_post_and_releases_the_lease(hook
     assert row.cursor == delivered[-1] and len(delivered) < ALERTS
     assert stop_s < 2 * DELAY_S + 0.5  # the POST in flight, not the whole batch
     receiver.delay_s = 0.0
-    restarted = WebhookWorker(hooks.app.state.session_factory, hooks.app.state.settings)
-    hooks.app.state.webhook_worker = restarted
-    restarted.start()
+    hooks.app.state.webhook_worker.start()  # as the next process would
     wait_for(lambda: len(receiver.on("/slow")) == ALERTS)
     time.sleep(0.3)
     assert [request.json()["id"] for request in receiver.on("/slow")] == ids  # each once, in order
