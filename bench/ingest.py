@@ -171,6 +171,29 @@ def _metrics(enabled: bool) -> Iterator[None]:
             setattr(metrics, name, recorder)
 
 
+_RECORDING_COST = """
+import timeit
+from app.common import metrics
+calls = 20000
+def one_uplink():
+    metrics.record_ingest("ttn", "processed", 0.002, 7)
+    metrics.record_fixes(used=1, rejected=0, reinitialised=0)
+print(timeit.timeit(one_uplink, number=calls) / calls * 1e6)
+"""
+
+
+def recording_cost_us(multiprocess: bool) -> float:
+    """Microseconds the metrics of one uplink cost, in a fresh interpreter (the multi-process
+    mode is chosen at import, from PROMETHEUS_MULTIPROC_DIR)."""
+    env = {key: value for key, value in os.environ.items() if key != "PROMETHEUS_MULTIPROC_DIR"}
+    with tempfile.TemporaryDirectory(prefix="bt-bench-metrics-") as directory:
+        if multiprocess:
+            env["PROMETHEUS_MULTIPROC_DIR"] = directory
+        result = subprocess.run([sys.executable, "-c", _RECORDING_COST], cwd=REPO, env=env, capture_output=True,
+                                text=True, check=True)
+    return float(result.stdout.strip())
+
+
 def bench_pipeline(url: str, fleet: list[tuple[str, list[bytes]]], threads: int = 1) -> dict[str, float]:
     """``Pipeline.ingest`` in this process; ``threads`` workers share one Pipeline, each owning a
     fixed subset of the badges (badge k -> worker k mod threads), each badge's uplinks in order."""
@@ -420,6 +443,9 @@ def main() -> None:
         print(f"| {name} | {figures['uplinks']:.0f} | {figures['seconds']:.2f} | {figures['rate']:.0f} | "
               f"{figures['rate'] / base_rate:.2f}x | {figures['p50_ms']:.1f} | {figures['p99_ms']:.1f} |")
     print()
+    if "off" in args.metrics.split(","):
+        print(f"- metrics recording per uplink: {recording_cost_us(False):.1f} us in one process, "
+              f"{recording_cost_us(True):.1f} us in multi-process mode (serve --workers N)")
     for name, figures in results:
         verdict = "PASS" if figures["rate"] >= TARGET_UPLINKS_S else "FAIL"
         print(f"- {verdict} {name}: {figures['rate']:.0f} uplinks/s vs {TARGET_UPLINKS_S:.0f} needed")
