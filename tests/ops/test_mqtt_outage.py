@@ -1,6 +1,7 @@
-"""The MQTT path loses nothing: 500 uplinks published while ``badgetrack mqtt`` is stopped and 500
-while PostgreSQL is unreachable are all stored, each exactly once, by the real command against
-the real broker (persistent session, QoS 1, acknowledgement after the commit)."""
+"""The MQTT path loses nothing: 500 uplinks published while ``badgetrack mqtt`` is stopped (and
+stopped again by SIGTERM while it works through them) and 500 while PostgreSQL is unreachable are
+all stored, each exactly once, by the real command against the real broker (persistent session,
+QoS 1, acknowledgement after the commit)."""
 
 from __future__ import annotations
 
@@ -76,9 +77,16 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
                 _stop(run)
             publish(options, _messages(application_id, badges, first_f_cnt=1))  # queued by the broker
 
+            with badgetrack_cli(command, cwd=REPO, env=env) as run:  # SIGTERM while it works through them
+                _until(lambda: len(stored_frames(database.url)) >= PER_PHASE // 10 or run.process.poll() is not None,
+                       120, "the uplinks queued while stopped did not arrive")
+                _stop(run)
+            stored_before_restart = len(stored_frames(database.url))
+
             with badgetrack_cli(command, cwd=REPO, env=env) as run:
                 _until(lambda: len(stored_frames(database.url)) == PER_PHASE or run.process.poll() is not None,
                        120, "the uplinks queued while stopped did not all arrive")
+                _wait_subscribed(run)  # running (the previous one may have stored them all): now the outage
                 database.proxy.cut()
                 publish(options, _messages(application_id, badges, first_f_cnt=1001))
                 time.sleep(3.0)  # retried with backoff, unacknowledged
@@ -95,5 +103,8 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
     assert len(stored) == 2 * PER_PHASE
     assert set(stored.values()) == {1}  # each once (a redelivery is recognised as a duplicate)
     assert {dev_eui for dev_eui, _ in stored} == set(badges)
-    assert sample(scraped, "badgetrack_uplinks_total", network="chirpstack", outcome="processed") == 2 * PER_PHASE
+    # The last process stored everything the one stopped by SIGTERM had not committed; what that one
+    # committed without acknowledging came back as a duplicate, not a second copy.
+    processed = sample(scraped, "badgetrack_uplinks_total", network="chirpstack", outcome="processed")
+    assert processed == 2 * PER_PHASE - stored_before_restart
     assert "database unavailable, retrying" in run.stderr
