@@ -67,6 +67,23 @@ class Settings(BaseSettings):
     webhook_allow_networks: Annotated[tuple[str, ...], NoDecode] = Field(
         default=(), alias="BADGETRACK_WEBHOOK_ALLOW_NETWORKS"
     )
+    # Downlinks to The Things Stack (app/notify/push_policy.py): the host names of the clusters whose
+    # X-Downlink-Push URLs are followed (comma-separated, e.g. eu1.cloud.thethings.network); empty =
+    # any host that passes the webhook address rules above. Those rules apply in both cases.
+    tts_hosts: Annotated[tuple[str, ...], NoDecode] = Field(default=(), alias="BADGETRACK_TTS_HOSTS")
+
+    @field_validator("tts_hosts", mode="before")
+    @classmethod
+    def _parse_hosts(cls, value: object) -> object:
+        if isinstance(value, str):
+            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        if isinstance(value, (list, tuple)):
+            hosts = tuple(str(item).strip().lower().rstrip(".") for item in value)
+            for host in hosts:
+                if not host or any(char in host for char in "/:@ ?#"):
+                    raise ValueError(f"BADGETRACK_TTS_HOSTS: {host!r} is not a host name (no scheme, port or path)")
+            return hosts
+        return value
 
     @field_validator("webhook_allow_networks", mode="before")
     @classmethod

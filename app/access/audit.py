@@ -1,6 +1,11 @@
 """The access audit log: who (API key) read whose location (badge, range), and when; also the
 live streams opened and the downlinks sent to badges.
 
+A location is returned by more than tracks and positions: badges carry their newest position,
+alerts carry the position they were raised at (``details``), raw uplinks carry payloads that
+hold GNSS fixes. Every answer that returns one is audited, writes that answer the object
+included (``PUT /badges``, ``POST /alerts/{id}/ack``).
+
 Worker locations are personal data (LGPD, GDPR); every read of a track or of positions, and
 every live stream, is recorded *before* the data is sent, in its own committed transaction, so
 that a read whose response is interrupted is still on record. A downlink is recorded once the
@@ -23,8 +28,9 @@ from app.db.models import AuditEntry
 log = logging.getLogger(__name__)
 
 #: What is audited: reads of tracks, of positions, of badges (which carry their latest
-#: position), opened live streams, downlinks sent.
-AuditAction = Literal["track", "positions", "badges", "live", "downlink"]
+#: position), of alerts (their position at raising), of raw uplinks (payloads with fixes), opened
+#: live streams, downlinks sent.
+AuditAction = Literal["track", "positions", "badges", "alerts", "uplinks", "live", "downlink"]
 
 
 def record_access(
@@ -71,13 +77,14 @@ def record_access_per_facility(
     detail: dict[str, Any] | None = None,
     range_start: datetime | None = None,
     range_end: datetime | None = None,
+    counted: str = "badges",
 ) -> None:
-    """One entry per facility whose badges a read returned (``detail.badges``: how many), so that
-    each facility's admins see the reads of their workers; a read that found nothing is one entry
-    for the ``scope`` it asked about."""
+    """One entry per facility whose objects a read returned (``detail[counted]``: how many
+    badges, alerts, uplinks), so that each facility's admins see the reads of their workers; a
+    read that found nothing is one entry for the ``scope`` it asked about."""
     counts = Counter(facility_ids) or Counter({scope: 0})
     for facility_id, count in counts.items():
         record_access(
             session_factory, principal, action=action, facility_id=facility_id,
-            range_start=range_start, range_end=range_end, detail={**(detail or {}), "badges": count},
+            range_start=range_start, range_end=range_end, detail={**(detail or {}), counted: count},
         )

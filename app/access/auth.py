@@ -44,7 +44,8 @@ bearer_scheme = HTTPBearer(
 
 @dataclass(frozen=True, slots=True)
 class Principal:
-    """Who is calling: the key, its role, and its facility (None for operators)."""
+    """Who is calling: the key, its role, and its facility (None for operators and deployment
+    ingest keys)."""
 
     key_id: int
     role: str
@@ -148,6 +149,8 @@ def facility_scope(principal: Principal, requested_facility_id: int | None = Non
     """
     if principal.is_operator:
         return requested_facility_id
+    if principal.facility_id is None:  # a deployment ingest key: it reads nothing
+        raise HTTPException(status_code=status.HTTP_403_FORBIDDEN, detail="this key reads no facility")
     if requested_facility_id is not None and requested_facility_id != principal.facility_id:
         raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="facility not found")
     return principal.facility_id

@@ -9,7 +9,13 @@ and computed hashes are compared with :func:`hmac.compare_digest`.
 
 Bootstrap tokens (``BADGETRACK_OPERATOR_TOKEN`` etc.) are arbitrary strings chosen by the
 operator; they are stored the same way, under a reserved name per role (``bootstrap:<role>``),
-so that changing the environment variable revokes the previous bootstrap key of that role.
+so that changing the environment variable revokes the previous bootstrap key of that role. Their
+``prefix`` is empty: a chosen secret has no public part (a short one would be shown whole).
+
+Facilities: operator keys have none; so has a *deployment* ingest key (the bootstrap
+``BADGETRACK_INGEST_TOKEN``, or one an operator makes without a facility), which is the
+deployment's network-server integration and delivers to any facility by the application
+mapping. Every other key, an ingest key made by a facility's admin included, has one facility.
 """
 
 from __future__ import annotations
@@ -44,11 +50,16 @@ def hash_token(token: str) -> str:
 
 
 def display_prefix(token: str) -> str:
-    """The part of a token that may be shown: ``bt_<prefix>`` or the first 6 characters."""
-    if token.startswith("bt_"):
-        prefix = token[3 : 3 + _PREFIX_HEX_DIGITS]
-        return f"bt_{prefix}"
-    return token[:6]
+    """The part of a generated token that may be shown: ``bt_<prefix>``."""
+    return token[: 3 + _PREFIX_HEX_DIGITS]
+
+
+def shown_prefix(key: ApiKey) -> str | None:
+    """What listings show of a key's secret: the prefix of a generated key, nothing of a bootstrap
+    secret (rows stored before bootstrap prefixes were emptied still hold its first characters)."""
+    if key.name.startswith(BOOTSTRAP_NAME_PREFIX) or not key.prefix.startswith("bt_"):
+        return None
+    return key.prefix
 
 
 def generate_token() -> str:
@@ -82,14 +93,15 @@ def find_active_key(session: Session, token: str) -> ApiKey | None:
 
 
 def create_key(session: Session, *, role: str, facility_id: int | None, name: str) -> CreatedKey:
-    """Create a key (not committed). Operators have no facility; every other role has one."""
+    """Create a key (not committed). Operators have no facility; an ingest key without one is a
+    deployment ingest key (only operators may make it: the callers check); other roles have one."""
     if role not in ROLES:
         raise InvalidKeyRequest(f"unknown role {role!r}; one of {', '.join(ROLES)}")
     if role == "operator" and facility_id is not None:
         raise InvalidKeyRequest("operator keys belong to no facility")
-    if role != "operator":
-        if facility_id is None:
-            raise InvalidKeyRequest(f"a {role} key needs a facility")
+    if facility_id is None and role not in ("operator", "ingest"):
+        raise InvalidKeyRequest(f"a {role} key needs a facility")
+    if facility_id is not None:
         if session.get(Facility, facility_id) is None:
             raise InvalidKeyRequest(f"facility {facility_id} does not exist")
     if name.startswith(BOOTSTRAP_NAME_PREFIX):
@@ -141,7 +153,7 @@ def ensure_bootstrap_key(session: Session, *, role: str, token: str, facility_id
             facility_id=facility_id,
             role=role,
             name=name,
-            prefix=display_prefix(token),
+            prefix="",
             secret_hash=digest,
             created_at=_now(),
         )
@@ -152,6 +164,7 @@ def ensure_bootstrap_key(session: Session, *, role: str, token: str, facility_id
         key.role = role
         key.facility_id = facility_id
         key.name = name
+        key.prefix = ""
         key.revoked_at = None
     session.flush()
     stale = session.scalars(

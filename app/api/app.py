@@ -30,6 +30,7 @@ from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
 from app.notify.mqtt import MqttOptions
+from app.notify.push_policy import PushPolicy
 from app.notify.webhooks.worker import WebhookWorker
 from app.pipeline.facilities import ensure_default_facility
 from app.pipeline.ingest import Pipeline
@@ -75,7 +76,7 @@ def _bootstrap_once(app: FastAPI) -> None:
         wanted = [
             ("operator", settings.operator_token, None),
             ("admin", settings.admin_token, facility.id),
-            ("ingest", settings.ingest_token, facility.id),
+            ("ingest", settings.ingest_token, None),  # the deployment's integration: every facility
         ]
         for role, token, facility_id in wanted:
             if token:
@@ -233,7 +234,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.pipeline = Pipeline(session_factory, settings)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
     # After-commit side of alerts: live messages and wearer downlinks (app/notify/dispatch.py).
-    app.state.downlink_sender = DownlinkSender(mqtt=MqttOptions.from_settings(settings))
+    # The push URLs of TTS webhooks are checked when stored (app/receive/routes.py) and when followed.
+    app.state.push_policy = PushPolicy.from_settings(settings)
+    app.state.downlink_sender = DownlinkSender(mqtt=MqttOptions.from_settings(settings),
+                                               push_policy=app.state.push_policy)
     app.state.alert_dispatcher = AlertDispatcher(
         app.state.live, session_factory, lambda: app.state.downlink_sender, downlinks=settings.alert_downlinks
     )

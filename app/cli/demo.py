@@ -186,6 +186,19 @@ def _sending_order(fleet: list[GnssAttempts]) -> Iterator[_Pending]:
     ))
 
 
+# Where _DemoDownlinks listens: the push policy (app/notify/push_policy.py) follows loopback push
+# URLs only where they are allowed, so the demo allows exactly this address.
+_DEMO_PUSH_HOST = "127.0.0.1"
+
+
+def _demo_push_allowed(settings: Settings) -> dict[str, tuple[str, ...]]:
+    """The settings that let the server follow the demo's own push URL (and nothing else new)."""
+    update = {"webhook_allow_networks": (*settings.webhook_allow_networks, f"{_DEMO_PUSH_HOST}/32")}
+    if settings.tts_hosts:
+        update["tts_hosts"] = (*settings.tts_hosts, _DEMO_PUSH_HOST)
+    return update
+
+
 class _DemoDownlinks:
     """Stands in for The Things Stack's downlink queue of the demo badges, on loopback: the
     uplinks carry its push URL (``X-Downlink-Push``), so the backend's downlinks (alerts to the
@@ -211,13 +224,13 @@ class _DemoDownlinks:
             def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - quiet
                 return
 
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._server = ThreadingHTTPServer((_DEMO_PUSH_HOST, 0), Handler)
         self._thread = threading.Thread(target=self._server.serve_forever, name="demo-downlinks", daemon=True)
         self._thread.start()
 
     def push_url(self, dev_eui: str) -> str:
         port = self._server.server_address[1]
-        return (f"http://127.0.0.1:{port}/api/v3/as/applications/{DEMO_APPLICATION_ID}/webhooks/demo"
+        return (f"http://{_DEMO_PUSH_HOST}:{port}/api/v3/as/applications/{DEMO_APPLICATION_ID}/webhooks/demo"
                 f"/devices/{dev_eui}/down/push")
 
     def _receive(self, path: str, body: bytes) -> int:
@@ -334,9 +347,9 @@ def run_demo(settings: Settings, options: DemoOptions, *, stdout: TextIO | None 
         origin = settings.origin or DEMO_ORIGIN
         admin_token = settings.admin_token or f"demo-admin-{secrets.token_urlsafe(18)}"
         ingest_token = settings.ingest_token or f"demo-ingest-{secrets.token_urlsafe(18)}"
-        settings = settings.model_copy(
-            update={"origin": origin, "admin_token": admin_token, "ingest_token": ingest_token}
-        )
+        settings = settings.model_copy(update={
+            "origin": origin, "admin_token": admin_token, "ingest_token": ingest_token, **_demo_push_allowed(settings),
+        })
         upgrade(settings.database_url)
         try:
             sock = _bind(options.host, options.port)

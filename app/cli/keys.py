@@ -14,7 +14,7 @@ from typing import Any, TextIO
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.access.keys import ROLES, InvalidKeyRequest, create_key, list_keys, revoke_key
+from app.access.keys import ROLES, InvalidKeyRequest, create_key, list_keys, revoke_key, shown_prefix
 from app.db.models import ApiKey, Facility
 from app.settings import Settings
 
@@ -29,13 +29,18 @@ def register(subparsers: Any) -> None:
     create.add_argument(
         "--facility", metavar="NAME", help="facility name (default: the default facility; not for operator)"
     )
+    create.add_argument(
+        "--all-facilities", action="store_true",
+        help="ingest only: a deployment key, delivering to every facility by application mapping",
+    )
     create.add_argument("--name", required=True, help="what the key is for, e.g. 'dashboard'")
     create.add_argument("--quiet", action="store_true", help="print only the secret")
     create.set_defaults(handler=_cmd_create)
 
     listing = commands.add_parser("list", help="list keys (never their secrets)")
     listing.add_argument("--facility", metavar="NAME", help="only this facility's keys")
-    listing.add_argument("--operators", action="store_true", help="only operator keys")
+    listing.add_argument("--operators", action="store_true",
+                         help="only keys of no facility (operator keys, deployment ingest keys)")
     listing.set_defaults(handler=_cmd_list)
 
     revoke = commands.add_parser("revoke", help="revoke a key by id")
@@ -69,10 +74,12 @@ def _cmd_create(
 ) -> int:
     with _session(settings) as session:
         facility_id: int | None = None
+        if args.all_facilities and (args.role != "ingest" or args.facility is not None):
+            return _fail("--all-facilities is for ingest keys, without --facility", err)
         if args.role == "operator":
             if args.facility is not None:
                 return _fail("operator keys belong to no facility (drop --facility)", err)
-        else:
+        elif not args.all_facilities:
             facility = _facility(session, args.facility, settings)
             if facility is None:
                 return _fail(f"no facility named {args.facility!r}", err)
@@ -112,7 +119,7 @@ def _cmd_list(
             state = "revoked" if key.revoked_at is not None else "active"
             last_used = key.last_used_at.strftime("%Y-%m-%dT%H:%M:%SZ") if key.last_used_at else "never"
             out.write(
-                f"{key.id:>5}  {key.role:<8}  {facility_name:<20}  {key.prefix:<12}  {state:<8}  "
+                f"{key.id:>5}  {key.role:<8}  {facility_name:<20}  {shown_prefix(key) or '-':<12}  {state:<8}  "
                 f"{last_used:<20}  {key.name}\n"
             )
     return 0

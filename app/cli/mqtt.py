@@ -13,6 +13,7 @@ from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
 from app.notify.mqtt import MqttOptions
+from app.notify.push_policy import PushPolicy
 from app.pipeline.ingest import Pipeline
 from app.receive.mqtt import DEFAULT_TOPICS, MqttIngestService
 from app.settings import Settings
@@ -32,7 +33,7 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
         log.info("BADGETRACK_REDIS_URL not set: positions ingested over MQTT are not streamed on /api/v1/live")
     live.start()
 
-    sender = DownlinkSender(mqtt=options)
+    sender = DownlinkSender(mqtt=options, push_policy=PushPolicy.from_settings(settings))
     dispatcher = AlertDispatcher(live, make_session_factory(engine), lambda: sender,
                                  downlinks=settings.alert_downlinks)
     service = MqttIngestService(

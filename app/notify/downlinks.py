@@ -2,7 +2,10 @@
 
 * The Things Stack: each webhook delivery carries ``X-Downlink-Push`` (a per-device URL of the
   webhook's downlink queue) and ``X-Downlink-Apikey``; the pipeline keeps both on the badge row.
-  We POST ``{"downlinks": [{"f_port", "frm_payload", "priority"}]}`` there with the key as bearer.
+  We POST ``{"downlinks": [{"f_port", "frm_payload", "priority"}]}`` there with the key as bearer,
+  only to a URL the push policy follows (:mod:`app.notify.push_policy`), through the guarded
+  transport of the webhooks (addresses checked at connection time, no redirects, no proxies).
+  A refusal is reported by its status code only: the body of a foreign server is never echoed.
 * ChirpStack v4: the MQTT integration takes commands on
   ``application/{applicationId}/device/{devEui}/command/down``; we publish the JSON there (QoS 1,
   waiting for the broker's acknowledgement).
@@ -15,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -24,6 +26,8 @@ from urllib.parse import urlsplit, urlunsplit
 import httpx
 
 from app.notify.mqtt import MqttOptions, publish_once
+from app.notify.push_policy import PushPolicy, RefusedPushUrl
+from app.notify.webhooks.urlpolicy import RefusedAddress, guarded_client
 from ingest.codec import DOWNLINK_F_PORT
 from ingest.downlink import chirpstack_command_topic_and_body, ttn_push_body
 
@@ -73,10 +77,6 @@ class DownlinkResult:
     destination: str  # push URL without query string, or the MQTT topic
 
 
-# The Things Stack's webhook downlink queue: /api/v3/as/applications/{app}/webhooks/{id}/devices/{dev}/down/push
-_TTS_PUSH_PATH = re.compile(r"/api/v3/as/applications/[^/]+/webhooks/[^/]+/devices/[^/]+/down/(push|replace)")
-
-
 def _redacted(url: str) -> str:
     parts = urlsplit(url)
     return urlunsplit((parts.scheme, parts.hostname or "", parts.path, "", ""))
@@ -87,7 +87,8 @@ class DownlinkSender:
 
     ``mqtt`` is the broker ChirpStack listens on (None: ChirpStack badges cannot be reached).
     ``mqtt_publish(topic, payload)`` replaces the one-shot publisher, e.g. by the ingest loop's
-    own connection inside ``badgetrack mqtt``.
+    own connection inside ``badgetrack mqtt``. ``push_policy`` says which TTS push URLs are
+    followed (the default: public addresses only, any host).
     """
 
     def __init__(
@@ -95,20 +96,18 @@ class DownlinkSender:
         *,
         mqtt: MqttOptions | None = None,
         mqtt_publish: Callable[[str, bytes], None] | None = None,
-        http_client: httpx.Client | None = None,
+        push_policy: PushPolicy | None = None,
         timeout_s: float = 10.0,
     ) -> None:
         self._mqtt = mqtt
         self._mqtt_publish = mqtt_publish
         self._timeout_s = timeout_s
-        self._http = http_client or httpx.Client(
-            timeout=timeout_s, headers={"User-Agent": "badgetrack-downlink/1"}, follow_redirects=False
-        )
-        self._owns_http = http_client is None
+        self._push_policy = push_policy or PushPolicy()
+        self._http = guarded_client(self._push_policy.addresses, timeout_s)
+        self._http.headers["User-Agent"] = "badgetrack-downlink/1"
 
     def close(self) -> None:
-        if self._owns_http:
-            self._http.close()
+        self._http.close()
 
     def send(self, route: DownlinkRoute, payload: bytes, *, f_port: int = DOWNLINK_F_PORT) -> DownlinkResult:
         if not payload:
@@ -137,13 +136,11 @@ class DownlinkSender:
                 f"badge {route.dev_eui}: no X-Downlink-Push URL received yet "
                 "(enable downlinks on the The Things Stack webhook)"
             )
-        parts = urlsplit(route.push_url)
-        if parts.scheme not in ("http", "https"):
-            raise NoDownlinkRoute(f"badge {route.dev_eui}: stored push URL is not http(s)")
-        if not _TTS_PUSH_PATH.fullmatch(parts.path):
-            # The URL comes from a webhook header: only ever POST to a TTS push endpoint, so an
-            # ingest key cannot turn the server into a client of arbitrary internal URLs.
-            raise NoDownlinkRoute(f"badge {route.dev_eui}: stored push URL is not a The Things Stack push endpoint")
+        try:
+            # Stored under an earlier policy, perhaps: checked again (addresses: at connection time).
+            self._push_policy.check_shape(route.push_url)
+        except RefusedPushUrl as exc:
+            raise NoDownlinkRoute(f"badge {route.dev_eui}: stored {exc}") from None
         headers = {"Content-Type": "application/json"}
         if route.api_key:
             headers["Authorization"] = f"Bearer {route.api_key}"
@@ -151,12 +148,13 @@ class DownlinkSender:
         destination = _redacted(route.push_url)
         try:
             response = self._http.post(route.push_url, content=json.dumps(body), headers=headers)
+        except RefusedAddress as exc:
+            raise NoDownlinkRoute(f"badge {route.dev_eui}: stored push URL refused: {exc}") from None
         except httpx.HTTPError as exc:
-            raise DownlinkDeliveryError(f"The Things Stack unreachable at {destination}: {exc}") from exc
+            raise DownlinkDeliveryError(f"The Things Stack unreachable at {destination}: {type(exc).__name__}") from exc
         if not response.is_success:
-            raise DownlinkDeliveryError(
-                f"The Things Stack refused the downlink: HTTP {response.status_code} {response.text[:200]}"
-            )
+            # Only the status: the body is another server's, and not ours to relay.
+            raise DownlinkDeliveryError(f"The Things Stack refused the downlink: HTTP {response.status_code}")
         return DownlinkResult(route.dev_eui, "ttn", f_port, payload.hex(), destination)
 
     def _send_chirpstack(self, route: DownlinkRoute, payload: bytes, f_port: int) -> DownlinkResult:

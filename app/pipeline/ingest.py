@@ -98,9 +98,10 @@ class IngestOutcome:
 class ForeignDeviceError(PermissionError):
     """An ingest key of one facility presented a device that belongs, or maps, to another.
 
-    Keys of the default facility (the bootstrap ``BADGETRACK_INGEST_TOKEN`` among them) stand for
-    the deployment's own network-server integration and route by application mapping; any other
-    facility's ingest key may only feed that facility, so one tenant cannot write another's tracks.
+    Deployment ingest keys (no facility: the bootstrap ``BADGETRACK_INGEST_TOKEN``, or one an
+    operator made) are the deployment's own network-server integration and route by application
+    mapping; an ingest key of a facility (the default one included) feeds that facility only, so
+    one tenant cannot write another's tracks.
     """
 
 
@@ -279,11 +280,9 @@ class Pipeline:
 
     # ------------------------------------------------------------------ events
 
-    def _check_key_scope(self, session: Session, facility_id: int, key_facility_id: int | None) -> None:
-        if key_facility_id is None or key_facility_id == facility_id:
-            return
-        default_id = session.scalar(select(Facility.id).where(Facility.name == self._settings.default_facility_name))
-        if key_facility_id != default_id:
+    @staticmethod
+    def _check_key_scope(facility_id: int, key_facility_id: int | None) -> None:
+        if key_facility_id is not None and key_facility_id != facility_id:
             raise ForeignDeviceError("this ingest key's facility does not own the device")
 
     def _event(self, session: Session, message: NetworkEvent, key_facility_id: int | None) -> IngestOutcome:
@@ -297,7 +296,7 @@ class Pipeline:
         else:
             facility_id = resolve_facility(session, message.application_id, self._settings,
                                            key_facility_id=key_facility_id).id
-        self._check_key_scope(session, facility_id, key_facility_id)
+        self._check_key_scope(facility_id, key_facility_id)
         raised: list[RaisedAlert] = []
         if badge is not None and message.battery_pct is not None:
             badge.battery_pct = message.battery_pct
@@ -331,10 +330,10 @@ class Pipeline:
         row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
         if row is not None:
             badge = LockedBadge(**row._mapping)
-            self._check_key_scope(session, badge.facility_id, key_facility_id)
+            self._check_key_scope(badge.facility_id, key_facility_id)
             return badge
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
-        self._check_key_scope(session, facility.id, key_facility_id)
+        self._check_key_scope(facility.id, key_facility_id)
         session.execute(insert_ignore(session, _BADGES, {
             "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
             "application_id": message.application_id, "display_name": message.device_name,

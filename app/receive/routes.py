@@ -12,6 +12,7 @@ the body and parses JSON.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import re
@@ -23,6 +24,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.access.auth import Principal, require_role
+from app.notify.push_policy import PushPolicy, RefusedPushUrl
 from app.pipeline.ingest import ForeignDeviceError, IngestOutcome
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
@@ -202,7 +204,20 @@ async def ingest_ttn(request: Request, principal: IngestPrincipal) -> IngestResu
     except MessageError as exc:
         log.warning("rejected TTS webhook", extra={"reason": str(exc)})
         raise HTTPException(422, f"not a The Things Stack message: {exc}") from None
-    return await _ingest(request, principal, message)
+    return await _ingest(request, principal, _followable_push(request.app.state.push_policy, message))
+
+
+def _followable_push(policy: PushPolicy, message: NetworkUplink | NetworkEvent) -> NetworkUplink | NetworkEvent:
+    """``message`` without its downlink push target when the push policy would not follow it:
+    the uplink is stored and processed all the same, and the badge keeps its previous route."""
+    if not isinstance(message, NetworkUplink) or message.downlink is None:
+        return message
+    try:
+        policy.check(message.downlink.push_url)
+    except RefusedPushUrl as exc:
+        log.warning("downlink push URL refused, not stored", extra={"dev_eui": message.dev_eui, "reason": str(exc)})
+        return dataclasses.replace(message, downlink=None)
+    return message
 
 
 @router.post(

@@ -29,7 +29,7 @@ from tests.api.test_live import TTN, LiveDeployment, Stream, _connect, _eui, _se
 from tests.conftest import BACKENDS, backend_database
 from tests.http_recorder import Recorder
 from tests.live_server import live_server
-from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
+from tests.mqtt.stand_in import LOOPBACK_PUSH, pushed_downlinks, tts_push_endpoint
 
 FRAME_A = LocalFrame(*ORIGIN_A)
 
@@ -54,7 +54,7 @@ def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
     with tempfile.TemporaryDirectory(prefix="bt-alerts-") as tmp:
         with backend_database(request.param, Path(tmp)) as database_url:
             upgrade(database_url)
-            settings = make_settings(database_url, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0.2)
+            settings = make_settings(database_url, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0.2, **LOOPBACK_PUSH)
             app = create_app(settings)
             with live_server(app) as base_url:
                 facility_a, facility_b, tokens = _setup_facilities(base_url, app)

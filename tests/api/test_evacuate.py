@@ -23,7 +23,7 @@ from tests.api.test_live import TTN, LiveDeployment, _eui, _setup_facilities
 from tests.conftest import BACKENDS, backend_database
 from tests.http_recorder import Recorder
 from tests.live_server import live_server
-from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
+from tests.mqtt.stand_in import LOOPBACK_PUSH, pushed_downlinks, tts_push_endpoint
 
 EVACUATE = b"\x04\x03"
 
@@ -35,7 +35,8 @@ def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
     with tempfile.TemporaryDirectory(prefix="bt-evacuate-") as tmp:
         with backend_database(request.param, Path(tmp)) as database_url:
             upgrade(database_url)
-            settings = make_settings(database_url, BADGETRACK_FIX_ON_DEMAND=False)  # only evacuations pushed
+            # Only evacuations pushed, to the TTS stand-in on loopback.
+            settings = make_settings(database_url, BADGETRACK_FIX_ON_DEMAND=False, **LOOPBACK_PUSH)
             app = create_app(settings)
             with live_server(app) as base_url:
                 facility_a, facility_b, tokens = _setup_facilities(base_url, app)

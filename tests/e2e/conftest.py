@@ -17,6 +17,7 @@ import pytest
 
 from app.settings import Settings
 from tests.live_server import live_server
+from tests.mqtt.stand_in import LOOPBACK_PUSH
 
 # Facility origin of the tests: fixed, so the local frame does not depend on delivery order
 # (without BADGETRACK_ORIGIN it would be the first fix seen, which a shuffle changes).
@@ -91,7 +92,7 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
 def server(database_url: str) -> Iterator[Server]:
     from app.api.app import create_app
 
-    settings = make_settings(database_url)
+    settings = make_settings(database_url, **LOOPBACK_PUSH)  # the TTS stand-in is on loopback
     app = create_app(settings)
     with live_server(app) as base_url:
         assert settings.ingest_token and settings.admin_token and settings.operator_token

@@ -15,7 +15,7 @@ from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server
 from tests.mqtt.broker import broker_options, subscriber, unique
-from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
+from tests.mqtt.stand_in import LOOPBACK_PUSH_POLICY, pushed_downlinks, tts_push_endpoint
 
 TTN = "/api/v1/ingest/ttn"
 CHIRPSTACK = "/api/v1/ingest/chirpstack"
@@ -210,7 +210,7 @@ def test_downlink_to_a_ttn_badge_uses_the_push_url_of_its_webhook(server: Server
 
 def test_downlink_to_a_chirpstack_badge_lands_on_the_broker(server: Server) -> None:
     options = broker_options()
-    server.app.state.downlink_sender = DownlinkSender(mqtt=options)
+    server.app.state.downlink_sender = DownlinkSender(mqtt=options, push_policy=LOOPBACK_PUSH_POLICY)
     dev_eui, application_id = _eui(), unique("app")
     up = chirpstack_up_body(
         dev_eui=dev_eui, f_cnt=0, payload=_payload(), received_at=datetime.now(UTC), application_id=application_id

@@ -1,6 +1,8 @@
 """A stand-in for The Things Stack's downlink push endpoint (``tests.http_recorder``): it
 answers like TTS does (200 with an empty JSON object, or the status it is told to answer, with
-TTS's error body) and records every request it gets."""
+TTS's error body) and records every request it gets. It listens on loopback, which the downlink
+push policy follows only where allowed: :data:`LOOPBACK_PUSH` (settings) or
+:data:`LOOPBACK_PUSH_POLICY` (a sender's policy)."""
 
 from __future__ import annotations
 
@@ -9,7 +11,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+from app.notify.push_policy import PushPolicy
+from app.notify.webhooks.urlpolicy import UrlPolicy, parse_networks
 from tests.http_recorder import Recorder, recording_server
+
+LOOPBACK_PUSH = {"BADGETRACK_WEBHOOK_ALLOW_NETWORKS": "127.0.0.0/8"}
+LOOPBACK_PUSH_POLICY = PushPolicy(addresses=UrlPolicy(parse_networks(["127.0.0.0/8"])))
 
 
 @contextmanager

@@ -12,14 +12,14 @@ from app.notify.mqtt import MqttOptions
 from ingest.codec import Alert, AlertCode, FixNow, decode_downlink, encode_downlink
 from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, subscriber, unique
-from tests.mqtt.stand_in import tts_push_endpoint
+from tests.mqtt.stand_in import LOOPBACK_PUSH_POLICY, tts_push_endpoint
 
 DEV_EUI = "0004a30b001c0530"
 PAYLOAD = encode_downlink([FixNow(), Alert(AlertCode.RESTRICTED_ZONE)])  # 020401 in vectors.json
 
 
 def test_bad_routes_are_refused_before_anything_is_sent() -> None:
-    sender = DownlinkSender()
+    sender = DownlinkSender(push_policy=LOOPBACK_PUSH_POLICY)
     try:
         with pytest.raises(NoDownlinkRoute, match="not uplinked"):
             sender.send(DownlinkRoute(DEV_EUI, None, None), PAYLOAD)
@@ -41,7 +41,7 @@ def test_ttn_downlink_reaches_the_push_url_with_the_api_key() -> None:
     with tts_push_endpoint() as tts:
         push_url = f"{tts.base_url}/api/v3/as/applications/site-badges/webhooks/bt/devices/badge-1/down/push"
         route = DownlinkRoute(DEV_EUI, "ttn", "site-badges", push_url=push_url, api_key="NNSXS.TESTKEY")
-        sender = DownlinkSender()
+        sender = DownlinkSender(push_policy=LOOPBACK_PUSH_POLICY)
         try:
             result = sender.send(route, PAYLOAD)
         finally:
@@ -60,7 +60,7 @@ def test_ttn_downlink_reaches_the_push_url_with_the_api_key() -> None:
 def test_ttn_refusal_and_unreachable_server_are_delivery_errors() -> None:
     with tts_push_endpoint() as tts:
         tts.answer_status = 403
-        sender = DownlinkSender()
+        sender = DownlinkSender(push_policy=LOOPBACK_PUSH_POLICY)
         try:
             with pytest.raises(DownlinkDeliveryError, match="HTTP 403"):
                 push_url = f"{tts.base_url}/api/v3/as/applications/a/webhooks/bt/devices/d/down/push"

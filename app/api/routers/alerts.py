@@ -13,7 +13,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from app.access.audit import record_access
+from app.access.audit import record_access, record_access_per_facility
 from app.access.auth import Principal, facility_scope, require_role
 from app.alerts.records import ALERT_TYPES, PANIC, WEARER_PANIC_ACKNOWLEDGED, AlertOut
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
@@ -43,6 +43,7 @@ class AlertPage(BaseModel):
 @router.get("/alerts", response_model=AlertPage, responses=error_responses(404, 422),
             summary="Alerts, newest first")
 def list_alerts(
+    request: Request,
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
@@ -67,6 +68,9 @@ def list_alerts(
         query = query.where(Alert.acknowledged_at.is_not(None) if acknowledged else Alert.acknowledged_at.is_(None))
     rows, more = newest_first(session, query, Alert.id, cursor=cursor, limit=limit)
     items = [AlertOut.of_row(alert, dev_eui) for alert, dev_eui in rows]
+    # Alerts carry the wearer's position when they were raised (details): a location read.
+    record_access_per_facility(request.app.state.session_factory, principal, action="alerts",
+                               facility_ids=(item.facility_id for item in items), scope=scope, counted="alerts")
     return AlertPage(items=items, next_cursor=items[-1].id if more else None)
 
 
@@ -117,6 +121,9 @@ def acknowledge_alert(
     route = DownlinkRoute.from_badge(badge) if alert.type == PANIC else None
     session.commit()
     session.close()  # do not hold a pooled connection while waiting on the network server
+    # The answer is the alert, its position included.
+    record_access(request.app.state.session_factory, principal, action="alerts", facility_id=out.facility_id,
+                  badge=out.badge, detail={"alert_id": alert_id})
     if route is None:
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=None)
     command = {"cmd": "alert", "code": WEARER_PANIC_ACKNOWLEDGED}

@@ -209,6 +209,7 @@ def get_badge(
     summary="Set a badge's display name, wearer label, active flag",
 )
 def update_badge(
+    request: Request,
     dev_eui: DevEuiPath,
     body: BadgeUpdate,
     principal: Annotated[Principal, Depends(require_role(*WRITERS))],
@@ -221,4 +222,7 @@ def update_badge(
     for name, value in changes.items():
         setattr(badge, name, value)
     session.commit()
+    # The answer carries the badge's latest position, like a read.
+    record_access(request.app.state.session_factory, principal, action="badges", facility_id=badge.facility_id,
+                  badge=badge.dev_eui)
     return badge_out(badge)

@@ -1,5 +1,8 @@
-"""``/keys``: API keys. Admins manage the admin/manager/ingest keys of their facility; operators
-manage every key, operator keys included. The secret is shown once, in the creation answer."""
+"""``/keys``: API keys. Admins manage the admin/manager/ingest keys of their facility (an ingest
+key an admin makes delivers to that facility only); operators manage every key, operator keys and
+deployment ingest keys (no facility: they deliver to any facility by the application mapping)
+included. The secret is shown once, in the creation answer; listings show the ``bt_<prefix>`` of
+generated keys and nothing of bootstrap secrets."""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
 from app.access.auth import Principal, facility_scope, require_role
-from app.access.keys import InvalidKeyRequest, create_key, list_keys, revoke_key
+from app.access.keys import InvalidKeyRequest, create_key, list_keys, revoke_key, shown_prefix
 from app.api.deps import (
     AUTH_ERRORS,
     MAX_ID,
@@ -37,8 +40,12 @@ class KeyOut(BaseModel):
     id: int = Field(examples=[7])
     name: str = Field(examples=["dashboard"])
     role: str = Field(examples=["manager"])
-    facility_id: int | None = Field(description="null for operator keys", examples=[1])
-    prefix: str = Field(description="first characters of the secret, to tell keys apart", examples=["bt_3f9a0c1d"])
+    facility_id: int | None = Field(
+        description="null for operator keys and deployment ingest keys (every facility, by application mapping)",
+        examples=[1])
+    prefix: str | None = Field(description="`bt_<prefix>` of a generated key, to tell keys apart; null for "
+                                           "bootstrap keys (their secret has no public part)",
+                               examples=["bt_3f9a0c1d"])
     created_at: datetime
     last_used_at: datetime | None = None
     revoked_at: datetime | None = None
@@ -62,13 +69,14 @@ class KeyCreate(BaseModel):
     role: Literal["operator", "admin", "manager", "ingest"] = Field(examples=["manager"])
     facility_id: int | None = Field(
         default=None, ge=1, le=MAX_ID,
-        description="operators: the key's facility (admins: their own, may be omitted)",
+        description="operators: the key's facility; absent for an operator key or a deployment ingest key "
+                    "(admins: their own, may be omitted)",
     )
 
 
 def key_out(key: ApiKey) -> KeyOut:
     return KeyOut(
-        id=key.id, name=key.name, role=key.role, facility_id=key.facility_id, prefix=key.prefix,
+        id=key.id, name=key.name, role=key.role, facility_id=key.facility_id, prefix=shown_prefix(key),
         created_at=as_utc(key.created_at),
         last_used_at=as_utc(key.last_used_at), revoked_at=as_utc(key.revoked_at),
     )
@@ -106,7 +114,7 @@ def post_key(
 ) -> KeyCreated:
     if principal.is_operator:
         facility_id = None if body.role == "operator" else body.facility_id
-        if body.role != "operator" and facility_id is None:
+        if body.role not in ("operator", "ingest") and facility_id is None:
             raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail=f"a {body.role} key needs facility_id")
         if body.role == "operator" and body.facility_id is not None:
             raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST, detail="operator keys belong to no facility")

@@ -5,11 +5,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.access.audit import record_access_per_facility
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, newest_first
@@ -58,6 +59,7 @@ class UplinkPage(BaseModel):
     summary="Raw uplinks and decode errors, newest first",
 )
 def list_uplinks(
+    request: Request,
     principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
@@ -94,4 +96,7 @@ def list_uplinks(
         )
         for uplink, dev_eui in rows
     ]
+    # Payloads hold the badges' GNSS fixes: a location read.
+    record_access_per_facility(request.app.state.session_factory, principal, action="uplinks",
+                               facility_ids=(item.facility_id for item in items), scope=scope, counted="uplinks")
     return UplinkPage(items=items, next_cursor=items[-1].id if more else None)
