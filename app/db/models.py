@@ -200,7 +200,10 @@ class Uplink(Base):
     # no autoincrement for composite keys, hence autoincrement=False here: create_all works on both).
     id: Mapped[int] = mapped_column(BigInteger, primary_key=True, autoincrement=False, default=_next_uplink_id)
     day: Mapped[date] = mapped_column(Date, primary_key=True)
-    badge_id: Mapped[int] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"))
+    # NULL for a conflict (migration 0006): the DevEUI is a badge of another facility, named by
+    # ``dev_eui`` (NULL on every other row, whose badge names it).
+    badge_id: Mapped[int | None] = mapped_column(ForeignKey("badges.id", ondelete="CASCADE"))
+    dev_eui: Mapped[str | None] = mapped_column(String(16))
     facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
     network: Mapped[str] = mapped_column(String(16))
     received_at: Mapped[datetime]
@@ -210,7 +213,8 @@ class Uplink(Base):
     raw: Mapped[dict[str, Any]]
     radio: Mapped[dict[str, Any] | None]
     dedup_key: Mapped[str] = mapped_column(String(64))
-    # processed | decode_error | ignored (not fPort 1) | late (outside the replay window)
+    # processed | decode_error | ignored (not fPort 1) | late (outside the replay window) | conflict
+    # (the DevEUI is a badge of another facility: processed into nothing, for an operator to resolve)
     status: Mapped[str] = mapped_column(String(16))
     error: Mapped[str | None] = mapped_column(Text)
     t0: Mapped[int | None] = mapped_column(BigInteger)  # badge time, from the payload

@@ -17,6 +17,10 @@ MQTT message) afterwards never loses an uplink. Per uplink:
    - late beyond the window: archived with status 'late', not in the track (``app.pipeline.reprocess``
      can put it in later).
 
+A message whose DevEUI is a badge of another facility than the one it claims the device for
+(``app.pipeline.ownership``) locks nothing and changes no badge: it is archived as ``conflict`` in
+the claiming facility, and the webhook answers 409.
+
 The dedup key is sha256(dev_eui | f_cnt | payload): a retry (or a second integration) repeats
 all three; a re-joined badge restarts its frame counter but its payloads differ (t0 is in them).
 """
@@ -32,7 +36,7 @@ from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
 from typing import Any, Literal, cast
 
-from sqlalchemy import Engine, Table, bindparam, select, update
+from sqlalchemy import Connection, Engine, Table, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -40,11 +44,12 @@ from app.alerts.engine import AlertEngine
 from app.alerts.records import RaisedAlert
 from app.db import partitions
 from app.db.engine import writer_engine
-from app.db.models import Badge, Facility, NetworkEventRecord
+from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_on_demand import FixOnDemand
+from app.pipeline.ownership import DeviceConflict, StoredDevice, claimed_facility_id
 from app.pipeline.replay import (
     BadgeRunner,
     chain_end_values,
@@ -64,7 +69,7 @@ from ingest.messages import NetworkEvent, NetworkUplink
 
 log = logging.getLogger(__name__)
 
-Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"]
+Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event", "conflict"]
 DAY_S = 86400.0
 MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
 
@@ -118,6 +123,11 @@ class LockedBadge:
     id: int
     dev_eui: str
     facility_id: int
+    # Ownership (app.pipeline.ownership): the badge's facility name and application, and the
+    # facility the message's application is mapped to (None: not in facility_applications).
+    facility_name: str
+    application_id: str | None
+    mapped_facility_id: int | None
     last_uplink_at: datetime | None
     last_fix_at: datetime | None
     filter_state: bytes | None
@@ -155,6 +165,10 @@ class LockedBadge:
                 self.position_heading_deg)
 
     @property
+    def device(self) -> StoredDevice:
+        return StoredDevice(self.facility_id, self.facility_name, self.application_id)
+
+    @property
     def frame(self) -> LocalFrame | None:
         """The facility's frame as of the lock (None while it has no origin)."""
         if self.origin_lat is None or self.origin_lon is None:
@@ -166,8 +180,15 @@ _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
 # A row becomes a LockedBadge by column name (``row._mapping``): the fields need not follow the
 # column order, and mypy accepts it (SQLAlchemy types select() positionally for 10 columns only).
+_MAPPED_FACILITY = (
+    select(FacilityApplication.facility_id)
+    .where(FacilityApplication.application_id == bindparam("lock_application_id"))
+    .scalar_subquery()
+    .label("mapped_facility_id")
+)
 _LOCK_BADGE = (
-    select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
+    select(Badge.id, Badge.dev_eui, Badge.facility_id, Facility.name.label("facility_name"), Badge.application_id,
+           _MAPPED_FACILITY, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
            Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
            Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
@@ -291,8 +312,17 @@ class Pipeline:
             badge = session.scalars(
                 select(Badge).where(Badge.dev_eui == message.dev_eui.lower()).with_for_update()
             ).one_or_none()
+        conflict: DeviceConflict | None = None
         if badge is not None:
-            facility_id = badge.facility_id
+            facility_name = session.scalar(select(Facility.name).where(Facility.id == badge.facility_id))
+            mapped = session.scalar(select(FacilityApplication.facility_id).where(
+                FacilityApplication.application_id == message.application_id)) if message.application_id else None
+            facility_id = claimed_facility_id(
+                session, self._settings, StoredDevice(badge.facility_id, facility_name or "", badge.application_id),
+                application_id=message.application_id, mapped_facility_id=mapped, key_facility_id=key_facility_id)
+            if facility_id != badge.facility_id:
+                conflict = DeviceConflict(badge.dev_eui, message.application_id, facility_id)
+                badge = None  # kept as the claiming facility's event, applied to no badge
         else:
             facility_id = resolve_facility(session, message.application_id, self._settings,
                                            key_facility_id=key_facility_id).id
@@ -311,13 +341,20 @@ class Pipeline:
         )
         session.add(record)
         session.flush()
+        if conflict is not None:
+            log.warning("network event of a badge of another facility, kept apart",
+                        extra={"dev_eui": conflict.dev_eui, "claimed_facility_id": facility_id})
+            return IngestOutcome("conflict", None, message.dev_eui, facility_id, error=conflict.reason)
         return IngestOutcome("event", None, message.dev_eui, facility_id, badge_id=badge.id if badge else None,
                              alerts=tuple(raised))
 
     # ------------------------------------------------------------------ uplinks
 
-    def _lock_badge(self, session: Session, message: NetworkUplink, key_facility_id: int | None) -> LockedBadge:
-        """Get-or-create the badge and lock its row, with its facility's origin, in one query.
+    def _lock_badge(
+        self, session: Session, message: NetworkUplink, key_facility_id: int | None
+    ) -> LockedBadge | DeviceConflict:
+        """Get-or-create the badge and lock its row, with its facility's origin, in one query; or
+        the conflict when the DevEUI is a badge of another facility than the message claims.
 
         ``FOR UPDATE OF badges``: only the badge row is locked (the joined facility row is shared
         by every badge of the facility and must not serialise them). Reading the origin here, in
@@ -327,11 +364,15 @@ class Pipeline:
         """
         dev_eui = message.dev_eui.lower()
         connection = session.connection()
-        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
+        lock = {"lock_dev_eui": dev_eui, "lock_application_id": message.application_id}
+        row = connection.execute(_LOCK_BADGE, lock).one_or_none()
         if row is not None:
             badge = LockedBadge(**row._mapping)
-            self._check_key_scope(badge.facility_id, key_facility_id)
-            return badge
+            claimed = claimed_facility_id(
+                session, self._settings, badge.device, application_id=message.application_id,
+                mapped_facility_id=badge.mapped_facility_id, key_facility_id=key_facility_id)
+            self._check_key_scope(claimed, key_facility_id)
+            return badge if claimed == badge.facility_id else DeviceConflict(dev_eui, message.application_id, claimed)
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
         self._check_key_scope(facility.id, key_facility_id)
         session.execute(insert_ignore(session, _BADGES, {
@@ -339,17 +380,48 @@ class Pipeline:
             "application_id": message.application_id, "display_name": message.device_name,
             "first_seen_at": message.received_at,
         }, ["dev_eui"]))
-        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one()
+        row = connection.execute(_LOCK_BADGE, lock).one()
         badge = LockedBadge(**row._mapping)
+        if badge.facility_id != facility.id:  # another facility's message created it first, concurrently
+            return DeviceConflict(dev_eui, message.application_id, facility.id)
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
+
+    def _archive_conflict(
+        self, connection: Connection, message: NetworkUplink, prepared: _Prepared, conflict: DeviceConflict
+    ) -> IngestOutcome:
+        """Archive the raw uplink in the claiming facility, with no badge (a repeat: 'conflict' again)."""
+        facility_id = conflict.claimed_facility_id
+        # Apart from the other facility's rows of the same uplink: both are kept.
+        key = hashlib.sha256(f"conflict|{facility_id}|{prepared.dedup_key}".encode()).hexdigest()
+        inserted = connection.execute(self._insert_uplink, {
+            "day": prepared.day, "badge_id": None, "dev_eui": conflict.dev_eui, "facility_id": facility_id,
+            "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
+            "f_port": message.f_port, "payload": message.payload, "raw": message.raw, "radio": message.radio or None,
+            "dedup_key": key, "status": "conflict", "error": conflict.reason,
+            "t0": prepared.decoded.t0 if prepared.decoded else None,
+            "t_end": prepared.decoded.end_s if prepared.decoded else None,
+        }).scalar_one_or_none()
+        if inserted is None:
+            uplink_id = connection.execute(
+                select(UplinkRow.id).where(UplinkRow.dedup_key == key, UplinkRow.day == prepared.day)
+            ).scalar_one()
+        else:
+            uplink_id = int(inserted)
+            log.warning("uplink of a badge of another facility, archived as a conflict",
+                        extra={"dev_eui": conflict.dev_eui, "application_id": conflict.application_id,
+                               "claimed_facility_id": facility_id, "uplink_id": uplink_id})
+        return IngestOutcome("conflict", uplink_id, conflict.dev_eui, facility_id, error=conflict.reason)
 
     def _uplink(
         self, session: Session, message: NetworkUplink, prepared: _Prepared, key_facility_id: int | None
     ) -> IngestOutcome:
-        badge = self._lock_badge(session, message, key_facility_id)
-        dev_eui = badge.dev_eui
+        locked = self._lock_badge(session, message, key_facility_id)
         connection = session.connection()
+        if isinstance(locked, DeviceConflict):
+            return self._archive_conflict(connection, message, prepared, locked)
+        badge = locked
+        dev_eui = badge.dev_eui
         inserted = connection.execute(
             self._insert_uplink, {
                 "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,

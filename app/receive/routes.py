@@ -4,7 +4,9 @@ The contract with a network server is "2xx means we have it": a 2xx is answered 
 pipeline committed the raw message (and its processing result) in one transaction. What the
 server can fix by retrying gets a 5xx (database unavailable); what no retry can fix gets a 2xx
 (a payload that does not decode is stored as ``decode_error``, or the server would resend it
-forever) or a 4xx with a reason (a body that is not a message of that server at all).
+forever) or a 4xx with a reason (a body that is not a message of that server at all). A device
+conflict (the DevEUI is a badge of another facility, ``app.pipeline.ownership``) is a 409 answered
+after the raw message was committed as ``conflict``: nothing is lost, nothing is merged.
 
 The pipeline is synchronous and DB-bound, so it runs in the threadpool; the event loop only reads
 the body and parses JSON.
@@ -50,7 +52,8 @@ class IngestResult(BaseModel):
     """What the network server gets back; it only looks at the status code."""
 
     status: str = Field(
-        description="processed | duplicate | decode_error | ignored | late | event", examples=["processed"]
+        description="processed | duplicate | decode_error | ignored | late | event (409 answers: conflict)",
+        examples=["processed"]
     )
     uplink_id: int | None = Field(default=None, description="id of the stored raw uplink")
     dev_eui: str | None = Field(default=None, description="16 lower-case hex digits")
@@ -65,6 +68,8 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: {"model": IngestError, "description": "Body is not a JSON object, or a bad query"},
     401: {"description": "Missing or wrong bearer token"},
     403: {"description": "The token's role may not ingest, or its facility does not own the device"},
+    409: {"model": IngestError, "description": "The DevEUI is a badge of another facility: the raw message is "
+                                               "archived as a conflict (GET /uplinks?status=conflict)"},
     413: {"model": IngestError, "description": "Body larger than 256 KiB"},
     422: {"model": IngestError, "description": "JSON, but not a (storable) message of this network server"},
     503: {"model": IngestError, "description": "Database unavailable; the network server retries"},
@@ -166,6 +171,9 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
         log.warning("ingest refused: value not storable",
                     extra={"dev_eui": message.dev_eui, "error": str(exc.orig or exc)})
         raise HTTPException(422, "message not storable: a field is too long or out of range") from None
+    if outcome.status == "conflict":
+        archived = f" (archived as uplink {outcome.uplink_id})" if outcome.uplink_id is not None else ""
+        raise HTTPException(409, f"{outcome.error}{archived}")
     # Position and alerts to the live stream, alert downlinks to a worker: non-blocking, never raises.
     request.app.state.alert_dispatcher.publish_outcome(outcome)
     result = IngestResult(

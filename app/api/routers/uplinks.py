@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import select
+from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session
 
 from app.access.audit import record_access_per_facility
@@ -34,7 +34,9 @@ class UplinkOut(BaseModel):
     f_cnt: int | None = Field(default=None, examples=[42])
     f_port: int | None = Field(default=None, examples=[1])
     payload_hex: str = Field(examples=["01a2b3c4"])
-    status: str = Field(description="processed | decode_error | ignored | late", examples=["decode_error"])
+    status: str = Field(description="processed | decode_error | ignored | late | conflict (the DevEUI is a badge of "
+                                    "another facility: archived here, processed into nothing)",
+                        examples=["decode_error"])
     error: str | None = Field(default=None, examples=["segment count exceeds payload length"])
     t0: datetime | None = Field(default=None, description="badge time of the first segment, when decoded")
 
@@ -63,18 +65,19 @@ def list_uplinks(
     principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
-    status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
+    status: Annotated[Literal["processed", "decode_error", "ignored", "late", "conflict"] | None, Query()] = None,
     since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
     facility: FacilityFilter = None,
     cursor: Cursor = None,
     limit: PageLimit = 100,
 ) -> UplinkPage:
-    query = select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id)
+    # A conflict has no badge (of this facility): its row names the DevEUI.
+    query = select(Uplink, func.coalesce(Badge.dev_eui, Uplink.dev_eui)).outerjoin(Badge, Badge.id == Uplink.badge_id)
     scope = facility_scope(principal, facility)
     if scope is not None:
         query = query.where(Uplink.facility_id == scope)
     if badge is not None:
-        query = query.where(Badge.dev_eui == badge.lower())
+        query = query.where(or_(Badge.dev_eui == badge.lower(), Uplink.dev_eui == badge.lower()))
     if status is not None:
         query = query.where(Uplink.status == status)
     if since is not None:
