@@ -87,7 +87,8 @@ def test_origin_comes_from_the_first_fix_when_not_configured(database_url: str) 
 
 
 def test_an_ingest_key_of_one_facility_cannot_write_another_facilitys_badges(database_url: str) -> None:
-    """Tenant isolation on the write side: only the default facility's keys route by mapping."""
+    """Tenant isolation on the write side: only the deployment (no key facility) routes by mapping;
+    a facility's key, the default facility's included, feeds that facility only."""
     with pipeline_for(database_url, BADGETRACK_APPLICATIONS="north-app=North,south-app=South") as (
         pipeline, factory, _engine
     ):
@@ -106,8 +107,10 @@ def test_an_ingest_key_of_one_facility_cannot_write_another_facilitys_badges(dat
         with factory() as session:
             assert session.scalars(select(Badge).where(Badge.dev_eui == "ee00000000000012")).one_or_none() is None
             assert badge_row(factory, "ee00000000000011").last_uplink_at == north_first[0].received_at
-        # The default facility's key routes by mapping; South's key feeds its own badges.
-        assert pipeline.ingest(stranger, key_facility_id=default_id).status == "processed"
+        with pytest.raises(ForeignDeviceError):
+            pipeline.ingest(stranger, key_facility_id=default_id)
+        # The deployment routes by mapping; South's key feeds its own badges.
+        assert pipeline.ingest(stranger).status == "processed"
         assert _badge_facility(factory, "ee00000000000012") == "North"
         own = messages(walk(46, 60.0), "ee00000000000013", application_id="south-app")[0]
         assert pipeline.ingest(own, key_facility_id=south_id).status == "processed"
