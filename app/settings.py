@@ -12,6 +12,13 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
+def _comma_separated(value: object) -> object:
+    """A variable's ``a, b,c`` as a tuple of its non-empty items; other values as they are."""
+    if isinstance(value, str):
+        return tuple(part.strip() for part in value.split(",") if part.strip())
+    return value
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_file=".env", env_file_encoding="utf-8", extra="ignore")
 
@@ -75,8 +82,7 @@ class Settings(BaseSettings):
     @field_validator("tts_hosts", mode="before")
     @classmethod
     def _parse_hosts(cls, value: object) -> object:
-        if isinstance(value, str):
-            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        value = _comma_separated(value)
         if isinstance(value, (list, tuple)):
             hosts = tuple(str(item).strip().lower().rstrip(".") for item in value)
             for host in hosts:
@@ -90,8 +96,7 @@ class Settings(BaseSettings):
     def _parse_networks(cls, value: object) -> object:
         import ipaddress
 
-        if isinstance(value, str):
-            value = tuple(part.strip() for part in value.split(",") if part.strip())
+        value = _comma_separated(value)
         if isinstance(value, (list, tuple)):
             for item in value:
                 try:

@@ -16,11 +16,15 @@ from contextlib import contextmanager
 from datetime import UTC, datetime
 from typing import Any
 
+import httpx
+import pytest
+from pydantic import ValidationError
 from sqlalchemy import update
 
 from app.api.app import create_app
 from app.cli.demo import ttn_uplink_body
 from app.db.models import Badge
+from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server, make_settings
@@ -61,6 +65,16 @@ def _stored_push_url(server: Server, dev_eui: str) -> str | None:
         return badge.downlink_push_url
 
 
+def _downlink_via_stored(server: Server, dev_eui: str, url: str) -> httpx.Response:
+    """An admin downlink after ``url`` was written to the badge row directly, as a URL stored
+    before the policy (or under another one) would be: the policy is applied again on sending."""
+    with server.app.state.session_factory() as session:
+        session.execute(update(Badge).where(Badge.dev_eui == dev_eui).values(downlink_push_url=url))
+        session.commit()
+    with server.admin() as admin:
+        return admin.post(f"/api/v1/badges/{dev_eui}/downlink", json=FIX_NOW)
+
+
 def test_an_internal_push_url_is_never_followed(database_url: str) -> None:
     dev_eui = secrets.token_hex(8)
     with recording_server(INTERNAL_BODY) as internal, _server(database_url) as server:
@@ -82,30 +96,21 @@ def test_a_host_outside_the_configured_clusters_is_refused(database_url: str) ->
     ) as server:
         _uplink(server, dev_eui, internal.url(_push_path(dev_eui)))
         assert _stored_push_url(server, dev_eui) is None
-        # A URL stored before the policy (or under another one) is checked again before sending.
-        with server.app.state.session_factory() as session:
-            session.execute(update(Badge).where(Badge.dev_eui == dev_eui)
-                            .values(downlink_push_url=internal.url(_push_path(dev_eui)), downlink_api_key="k"))
-            session.commit()
-        with server.admin() as admin:
-            refused = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json=FIX_NOW)
+        refused = _downlink_via_stored(server, dev_eui, internal.url(_push_path(dev_eui)))
         assert refused.status_code == 409 and "BADGETRACK_TTS_HOSTS" in refused.json()["detail"], refused.text
         assert internal.requests == []
 
 
 def test_addresses_are_checked_again_at_connection_time(database_url: str) -> None:
-    """A listed host name that resolves to loopback: stored (a name is not judged without DNS),
-    then refused when the connection is opened, never reached."""
+    """A listed host name that resolves to loopback: ``localhost`` is a known loopback name, refused
+    when stored; stored anyway (an earlier policy), it is refused when the connection is opened,
+    where the server resolves every host itself, and never reached."""
     dev_eui = secrets.token_hex(8)
     with recording_server(INTERNAL_BODY) as internal, _server(database_url, BADGETRACK_TTS_HOSTS="localhost") as s:
         url = f"http://localhost:{internal.port}{_push_path(dev_eui)}"
         _uplink(s, dev_eui, url)  # localhost itself is refused when stored: nothing kept
         assert _stored_push_url(s, dev_eui) is None
-        with s.app.state.session_factory() as session:
-            session.execute(update(Badge).where(Badge.dev_eui == dev_eui).values(downlink_push_url=url))
-            session.commit()
-        with s.admin() as admin:
-            refused = admin.post(f"/api/v1/badges/{dev_eui}/downlink", json=FIX_NOW)
+        refused = _downlink_via_stored(s, dev_eui, url)
         assert refused.status_code == 409 and "non-public address" in refused.json()["detail"], refused.text
         assert internal.requests == []
 
@@ -124,3 +129,12 @@ def test_an_allowed_on_premises_stack_is_reached_and_its_refusal_is_not_echoed(d
     assert refused.status_code == 502 and "HTTP 403" in refused.json()["detail"], refused.text
     assert "hunter2" not in refused.text and "internal" not in refused.text
     assert len(tts.on(_push_path(dev_eui))) == 2
+
+
+@pytest.mark.parametrize("hosts", ["https://eu1.cloud.thethings.network", "eu1.cloud.thethings.network:443",
+                                   "eu1.cloud.thethings.network/api", "user@tts.example.com"])
+def test_the_cluster_list_takes_host_names_only(hosts: str) -> None:
+    with pytest.raises(ValidationError, match="BADGETRACK_TTS_HOSTS"):
+        Settings(BADGETRACK_TTS_HOSTS=hosts)  # type: ignore[call-arg]
+    listed = Settings(BADGETRACK_TTS_HOSTS=" EU1.cloud.thethings.network. ,nam1.cloud.thethings.network")  # type: ignore[call-arg]
+    assert listed.tts_hosts == ("eu1.cloud.thethings.network", "nam1.cloud.thethings.network")
