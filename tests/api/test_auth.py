@@ -19,6 +19,7 @@ PINNED_POLICY: dict[tuple[str, str], set[str]] = {
     ("get", "/api/v1/badges"): {"operator", "admin", "manager"},
     ("get", "/api/v1/badges/{dev_eui}"): {"operator", "admin", "manager"},
     ("put", "/api/v1/badges/{dev_eui}"): {"operator", "admin"},
+    ("delete", "/api/v1/badges/{dev_eui}"): {"operator"},
     ("get", "/api/v1/badges/{dev_eui}/track"): {"operator", "admin", "manager"},
     ("get", "/api/v1/positions"): {"operator", "admin", "manager"},
     ("get", "/api/v1/uplinks"): {"operator", "admin"},

@@ -38,7 +38,8 @@ MAX_EXAMPLES = int(os.environ.get("BADGETRACK_FUZZ_EXAMPLES", "15"))
 EXCLUDED_CHECKS = [positive_data_acceptance]
 # Fixed path parameters where a generated value could delete what the run itself needs.
 FIXED = {("DELETE", "/api/v1/keys/{key_id}"): {"key_id": 999999},
-         ("DELETE", "/api/v1/facilities/{facility_id}"): {"facility_id": 999999}}
+         ("DELETE", "/api/v1/facilities/{facility_id}"): {"facility_id": 999999},
+         ("DELETE", "/api/v1/badges/{dev_eui}"): {"dev_eui": "ffffffffffffff01"}}
 
 
 # Operations run a second time on the seeded badge, so that responses with real data (not only

@@ -116,6 +116,21 @@ def test_the_mapped_owner_of_a_squatted_devui_is_a_conflict_never_a_merge(server
         with server.client(server.operator_token) as operator:  # the operator sees both sides
             statuses = sorted(item["status"] for item in _uplinks(operator, dev_eui))
             assert statuses == ["conflict", "processed"]
+        # Resolved: an operator (only) deletes the squatter's badge; the owner's next uplink creates
+        # it in the owner's facility, and the archived conflict stays.
+        with server.client(tenants.squatter_admin) as squatter_admin:
+            assert squatter_admin.delete(f"/api/v1/badges/{dev_eui}").status_code == 403
+        with server.client(server.operator_token) as operator:
+            assert operator.delete(f"/api/v1/badges/{dev_eui}").status_code == 204
+            assert operator.delete(f"/api/v1/badges/{dev_eui}").status_code == 404
+        with server.ingest() as deployment:
+            owned = deployment.post(path, params=params, json=body(dev_eui, tenants.owner_app, 3, _payload()))
+            assert owned.status_code == 200 and owned.json()["status"] == "processed", owned.text
+        with server.client(tenants.owner_admin) as owner_admin:
+            assert owner_admin.get(f"/api/v1/badges/{dev_eui}").json()["facility_id"] == tenants.owner_id
+            assert sorted(item["status"] for item in _uplinks(owner_admin, dev_eui)) == ["conflict", "processed"]
+        with server.client(tenants.squatter_admin) as squatter_admin:
+            assert _uplinks(squatter_admin, dev_eui) == []
 
 
 def test_a_facility_key_presenting_another_facilitys_badge_is_a_conflict_on_its_side(server: Server) -> None:

@@ -1,4 +1,5 @@
-"""``/badges``: the fleet of a facility with latest fused position, battery and filter health."""
+"""``/badges``: the fleet of a facility with latest fused position, battery and filter health; an
+operator deletes a badge to resolve a device conflict (docs/operations.md "Facilities and devices")."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
 from app.access.audit import record_access, record_access_per_facility
@@ -226,3 +227,23 @@ def update_badge(
     record_access(request.app.state.session_factory, principal, action="badges", facility_id=badge.facility_id,
                   badge=badge.dev_eui)
     return badge_out(badge)
+
+
+@router.delete(
+    "/badges/{dev_eui}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=error_responses(404, 422),
+    summary="Delete a badge with its track, raw uplinks and alerts (operators: resolves a device conflict)",
+)
+def delete_badge(
+    dev_eui: DevEuiPath,
+    principal: Annotated[Principal, Depends(require_role())],
+    session: Annotated[Session, Depends(get_session)],
+) -> None:
+    """The badge held under a DevEUI by the wrong facility (a squatter's, or one left behind when a
+    device moved to another application) goes, with everything stored of it (database cascade);
+    the owner's next uplink creates the badge in the facility of its application. Operators only:
+    it reaches across facilities by nature."""
+    badge = find_badge(session, principal, dev_eui)
+    session.execute(delete(Badge).where(Badge.id == badge.id))
+    session.commit()
