@@ -46,7 +46,8 @@ class PushPolicy:
         return cls(frozenset(settings.tts_hosts), UrlPolicy(parse_networks(settings.webhook_allow_networks)))
 
     def check_shape(self, url: str) -> str:
-        """``url`` if its scheme, path and host name may be followed, else :class:`RefusedPushUrl`.
+        """``url`` if its scheme, credentials, path and host name may be followed, else
+        :class:`RefusedPushUrl`.
 
         What needs no address: before every send (addresses are then judged at connection time)."""
         try:
@@ -56,6 +57,8 @@ class PushPolicy:
             raise RefusedPushUrl("push URL is not a valid URL") from None
         if parts.scheme not in ("http", "https"):
             raise RefusedPushUrl("push URL is not http(s)")
+        if parts.username is not None or parts.password is not None:
+            raise RefusedPushUrl("push URL carries credentials (the API key is the bearer token)")
         if not TTS_PUSH_PATH.fullmatch(parts.path):
             raise RefusedPushUrl("push URL is not a The Things Stack push endpoint")
         host = (parts.hostname or "").rstrip(".")
