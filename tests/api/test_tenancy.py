@@ -13,11 +13,11 @@ import httpx
 from sqlalchemy import select, update
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from app.db.models import ApiKey, Badge, Uplink
 from fusion.uplink import Segment
 from fusion.uplink import Uplink as BadgeUplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, OPERATOR_TOKEN, Deployment, create_key, make_settings
 from tests.live_server import live_server
 

@@ -19,7 +19,6 @@ from typing import Any
 import httpx
 from sqlalchemy import select
 
-from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Alert, Badge, Facility
 from app.db.models import Uplink as UplinkRow
@@ -28,8 +27,10 @@ from app.pipeline.ingest import Pipeline
 from app.receive.mqtt import MqttIngestService
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
+from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
 from ingest.messages import NetworkUplink
+from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import Server
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
 

@@ -11,38 +11,24 @@ from __future__ import annotations
 
 import secrets
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from datetime import UTC, datetime
-from typing import Any
 
 import httpx
 import pytest
 from pydantic import ValidationError
 from sqlalchemy import update
 
-from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from app.db.models import Badge
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
-from tests.e2e.conftest import Server, make_settings
+from ingest.ttn import ttn_uplink_body
+from tests.e2e.conftest import Server, serve
 from tests.http_recorder import recording_server
-from tests.live_server import live_server
 
 TTN = "/api/v1/ingest/ttn"
 FIX_NOW = {"commands": [{"cmd": "fix_now"}]}
 INTERNAL_BODY = b'{"internal": "db-password=hunter2"}'
-
-
-@contextmanager
-def _server(database_url: str, **overrides: Any) -> Iterator[Server]:
-    settings = make_settings(database_url, **overrides)
-    app = create_app(settings)
-    with live_server(app) as base_url:
-        assert settings.ingest_token and settings.admin_token and settings.operator_token
-        yield Server(base_url, app, settings, settings.ingest_token, settings.admin_token, settings.operator_token)
 
 
 def _push_path(dev_eui: str) -> str:
@@ -77,7 +63,7 @@ def _downlink_via_stored(server: Server, dev_eui: str, url: str) -> httpx.Respon
 
 def test_an_internal_push_url_is_never_followed(database_url: str) -> None:
     dev_eui = secrets.token_hex(8)
-    with recording_server(INTERNAL_BODY) as internal, _server(database_url) as server:
+    with recording_server(INTERNAL_BODY) as internal, serve(database_url) as server:
         _uplink(server, dev_eui, internal.url(_push_path(dev_eui)))
         time.sleep(1.5)  # GNSS on demand would have POSTed within this second
         assert internal.requests == []
@@ -90,7 +76,7 @@ def test_an_internal_push_url_is_never_followed(database_url: str) -> None:
 
 def test_a_host_outside_the_configured_clusters_is_refused(database_url: str) -> None:
     dev_eui = secrets.token_hex(8)
-    with recording_server(INTERNAL_BODY) as internal, _server(
+    with recording_server(INTERNAL_BODY) as internal, serve(
         database_url, BADGETRACK_TTS_HOSTS="eu1.cloud.thethings.network,nam1.cloud.thethings.network",
         BADGETRACK_WEBHOOK_ALLOW_NETWORKS="127.0.0.0/8",
     ) as server:
@@ -106,7 +92,7 @@ def test_addresses_are_checked_again_at_connection_time(database_url: str) -> No
     when stored; stored anyway (an earlier policy), it is refused when the connection is opened,
     where the server resolves every host itself, and never reached."""
     dev_eui = secrets.token_hex(8)
-    with recording_server(INTERNAL_BODY) as internal, _server(database_url, BADGETRACK_TTS_HOSTS="localhost") as s:
+    with recording_server(INTERNAL_BODY) as internal, serve(database_url, BADGETRACK_TTS_HOSTS="localhost") as s:
         url = f"http://localhost:{internal.port}{_push_path(dev_eui)}"
         _uplink(s, dev_eui, url)  # localhost itself is refused when stored: nothing kept
         assert _stored_push_url(s, dev_eui) is None
@@ -117,7 +103,7 @@ def test_addresses_are_checked_again_at_connection_time(database_url: str) -> No
 
 def test_an_allowed_on_premises_stack_is_reached_and_its_refusal_is_not_echoed(database_url: str) -> None:
     dev_eui = secrets.token_hex(8)
-    with recording_server(INTERNAL_BODY) as tts, _server(
+    with recording_server(INTERNAL_BODY) as tts, serve(
         database_url, BADGETRACK_WEBHOOK_ALLOW_NETWORKS="127.0.0.1/32", BADGETRACK_FIX_ON_DEMAND="false",
     ) as server:
         _uplink(server, dev_eui, tts.url(_push_path(dev_eui)))

@@ -13,11 +13,10 @@ from sqlalchemy.orm import Session
 from app.access.audit import record_access_per_facility
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
-from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.paging import Cursor, PageLimit, filtered_newest_first
 from app.api.params import QueryTime
-from app.api.routers.badges import DEV_EUI_PATTERN
-from app.common.time import as_utc
 from app.db.models import Badge, Uplink
+from ingest.messages import DEV_EUI_PATTERN
 
 router = APIRouter(tags=["uplinks"], responses=AUTH_ERRORS)
 
@@ -73,23 +72,20 @@ def list_uplinks(
 ) -> UplinkPage:
     # A conflict has no badge (of this facility): its row names the DevEUI.
     query = select(Uplink, func.coalesce(Badge.dev_eui, Uplink.dev_eui)).outerjoin(Badge, Badge.id == Uplink.badge_id)
-    scope = facility_scope(principal, facility)
-    if scope is not None:
-        query = query.where(Uplink.facility_id == scope)
     if badge is not None:
         query = query.where(or_(Badge.dev_eui == badge.lower(), Uplink.dev_eui == badge.lower()))
-    if status is not None:
-        query = query.where(Uplink.status == status)
-    if since is not None:
-        query = query.where(Uplink.received_at >= as_utc(since))
-    rows, more = newest_first(session, query, Uplink.id, cursor=cursor, limit=limit)
+    scope = facility_scope(principal, facility)
+    rows, more = filtered_newest_first(
+        session, query, Uplink.id, facility=(Uplink.facility_id, scope), equal=[(Uplink.status, status)],
+        since=(Uplink.received_at, since), cursor=cursor, limit=limit,
+    )
     items = [
         UplinkOut(
             id=uplink.id,
             badge=dev_eui,
             facility_id=uplink.facility_id,
             network=uplink.network,
-            received_at=as_utc(uplink.received_at),
+            received_at=uplink.received_at,
             f_cnt=uplink.f_cnt,
             f_port=uplink.f_port,
             payload_hex=bytes(uplink.payload).hex(),
