@@ -9,6 +9,28 @@ bytes and decodes back to an equal record.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Final
+
+# Protocol v1's sizes and field ranges, declared once: ``ingest.codec`` packs the bytes, the
+# simulator packs a slot's segments into payloads that fit (badge-uplink-v1.md).
+MAX_PAYLOAD_BYTES: Final = 51  # EU868 DR0-DR2
+HEADER_SIZE: Final = 6
+SEGMENT_SIZE: Final = 7
+FIX_SIZE: Final = 17
+STATUS_SIZE: Final = 3
+DURATION_TICKS_PER_S: Final = 10  # segment duration and fix offset resolution 0.1 s
+SEGMENT_MAX_STEPS: Final = 255  # u8
+SEGMENT_MAX_TICKS: Final = 65535  # u16
+
+
+def payload_size(n_segments: int, has_fix: bool, has_status: bool) -> int:
+    """Bytes of an uplink payload: 6 + 7n + 17G + 3S."""
+    return (
+        HEADER_SIZE
+        + SEGMENT_SIZE * n_segments
+        + (FIX_SIZE if has_fix else 0)
+        + (STATUS_SIZE if has_status else 0)
+    )
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,18 +26,23 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Final, TypeAlias
 
-from fusion.uplink import Fix, Segment, Status, Uplink
+from fusion.uplink import (
+    FIX_SIZE,
+    HEADER_SIZE,
+    SEGMENT_SIZE,
+    STATUS_SIZE,
+    Fix,
+    Segment,
+    Status,
+    Uplink,
+    payload_size,
+)
 
 logger = logging.getLogger(__name__)
 
 PROTOCOL_VERSION: Final = 1
 UPLINK_F_PORT: Final = 1
 DOWNLINK_F_PORT: Final = 2
-
-HEADER_SIZE: Final = 6
-SEGMENT_SIZE: Final = 7
-FIX_SIZE: Final = 17
-STATUS_SIZE: Final = 3
 
 FLAG_GNSS: Final = 0x01  # G: GNSS fix block present
 FLAG_PANIC: Final = 0x02  # A: panic button pressed since the last uplink
@@ -79,12 +84,7 @@ class EncodeError(ValueError):
 
 def expected_uplink_length(header: int, n_seg: int) -> int:
     """Payload length implied by the header flags and the segment count: 6 + 7n + 17G + 3S."""
-    return (
-        HEADER_SIZE
-        + SEGMENT_SIZE * n_seg
-        + (FIX_SIZE if header & FLAG_GNSS else 0)
-        + (STATUS_SIZE if header & FLAG_STATUS else 0)
-    )
+    return payload_size(n_seg, bool(header & FLAG_GNSS), bool(header & FLAG_STATUS))
 
 
 def decode_uplink(payload: bytes | bytearray | memoryview) -> Uplink:
