@@ -27,7 +27,10 @@ from fusion import config as C
 FS_TIME = 0  # badge time of the state (end of the last processed uplink), s
 FS_GAP_SECONDS = 1  # total duration of detected gaps, s
 FS_AMP_REF = 2  # reference A^(1/4) of the recent walking (step-style change), 0 = none yet
-N_FS = 3
+# Noise learnt per badge (see ``learn_hacc_scale``); 0 = nothing learnt yet (the prior).
+FS_R_ALPHA = 3  # inverse-gamma shape of the R scale, in fixes (x 1/2 per axis)
+FS_R_BETA = 4  # its scale parameter: R scale = beta / alpha
+N_FS = 5
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -508,6 +511,8 @@ UR_NPTS = 0  # up_res columns
 UR_GAP = 1
 FR_STATUS = 0  # fix_res columns
 FR_NIS = 1
+FR_RPOS = 2  # the position variance the fix was applied with (its hacc^2 times the R scale)
+N_FR = 3
 HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
 N_HX = 11
 # hp columns: upper triangles (row-major, i <= j) of P_pred and P_post, then the 7 entries of the
@@ -519,6 +524,42 @@ HP_POST = 15
 HP_F = 30
 N_HP = 37
 F_ENTRIES = ((0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3))
+
+
+@njit(cache=True)
+def r_scale_of(fs, prm):
+    """The badge's learnt R scale (true fix error variance / hacc^2), bounded; the prior
+    hacc_scale^2 before any fix taught anything, and always when adaptation is off."""
+    if prm[C.P_ADAPT] == 0.0 or fs[FS_R_ALPHA] <= 0.0:
+        return prm[C.P_R_SCALE0]
+    return min(max(fs[FS_R_BETA] / fs[FS_R_ALPHA], prm[C.P_R_SCALE_MIN]), prm[C.P_R_SCALE_MAX])
+
+
+@njit(cache=True)
+def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e):
+    """Learn the R scale s (true fix error variance / hacc^2) from one applied fix (its hacc^2
+    ``r_hacc_m2``; x, P after it).
+
+    s ~ inverse-gamma IG(alpha, beta), the variational-Bayes adaptive Kalman filter of Sarkka &
+    Nummenmaa (IEEE TAC 54(3), 2009) for R = s * diag(hacc^2, hacc^2), one fixed-point iteration
+    per fix (the fix was applied with the s learnt before it), their forgetting
+    alpha, beta <- rho alpha, rho beta: alpha += 1 (two axes, 1/2 each),
+    beta += ((z - H x+)^T (z - H x+) + tr(H P+ H^T)) / (2 hacc^2), s = beta / alpha. A fix far
+    below the prior's uncertainty (a sparse fix after dead reckoning) lands x+ on itself and
+    P+ on s R: it adds about s to beta and 1 to alpha and leaves s where it is, so only the fixes
+    the prediction can check teach s. It starts from the prior (``noise_prior_fixes`` fixes at
+    ``hacc_scale``), learns only from fixes the gate accepted, and is bounded when used
+    (``r_scale_of``), so an outlier burst cannot drive it to absurd values; without fixes it
+    does not move.
+    """
+    rho = prm[C.P_FORGET]
+    if fs[FS_R_ALPHA] <= 0.0:
+        fs[FS_R_ALPHA] = prm[C.P_PRIOR_N]
+        fs[FS_R_BETA] = prm[C.P_PRIOR_N] * prm[C.P_R_SCALE0]
+    e_n = z_n - x[0]
+    e_e = z_e - x[1]
+    fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + 1.0
+    fs[FS_R_BETA] = rho * fs[FS_R_BETA] + 0.5 * (e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2
 
 
 @njit(cache=True)
@@ -551,7 +592,7 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, brk):
 
 
 @njit(cache=True)
-def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s, duration_s, fraction):
+def _fix(fi, x, P, state, fs, prm, fix, fix_res, omega_rad_s, duration_s, fraction):
     """Apply fix fi, which falls at ``fraction`` (0..1) of a segment of ``duration_s`` with raw
     gyro rate ``omega_rad_s``. Returns (emit_point, chain_break).
 
@@ -565,9 +606,11 @@ def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s, duration_s, fraction):
     """
     state[IS_FIXES_SEEN] += 1
     has_course = fix[fi, FIX_COURSE] != 0.0
+    r_pos = fix[fi, FIX_RPOS] * r_scale_of(fs, prm)
+    fix_res[fi, FR_RPOS] = r_pos
     if state[IS_INITIALISED] == 0:
         initialise(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI], has_course,
-                   fix[fi, FIX_RPOS], fix[fi, FIX_RPSI], prm)
+                   r_pos, fix[fi, FIX_RPSI], prm)
         fix_res[fi, FR_STATUS] = FIX_INITIALISED
         fix_res[fi, FR_NIS] = 0.0
         return True, True
@@ -576,10 +619,11 @@ def _fix(fi, x, P, state, prm, fix, fix_res, omega_rad_s, duration_s, fraction):
     turn = rate * duration_s
     spread = prm[C.P_TURN_COURSE_SCALE] * turn * turn * fraction * (1.0 - fraction)
     status, nis, brk = update_fix(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI],
-                                  has_course, fix[fi, FIX_RPOS],
-                                  fix[fi, FIX_RPSI] + lag * lag + spread, prm)
+                                  has_course, r_pos, fix[fi, FIX_RPSI] + lag * lag + spread, prm)
     fix_res[fi, FR_STATUS] = status
     fix_res[fi, FR_NIS] = nis
+    if prm[C.P_ADAPT] != 0.0 and (status == FIX_ACCEPTED or status == FIX_COURSE_REJECTED):
+        learn_hacc_scale(fs, prm, fix[fi, FIX_RPOS], x, P, fix[fi, FIX_N], fix[fi, FIX_E])
     return status != FIX_REJECTED, brk
 
 
@@ -665,7 +709,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             predict_time(x, P, part, omega, prm, record, Facc)
                         rest = dur - part
                         _snapshot(x, P, xpred, ppred)
-                        emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega, dur,
+                        emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, omega, dur,
                                          part / dur if dur > 0.0 else 0.0)
                         fix_pending = False
                         if emit:
@@ -706,7 +750,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 predict_time(x, P, part, omega, prm, record, Facc)
                             step_dt = dt_step - part
                             _snapshot(x, P, xpred, ppred)
-                            emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, omega, dur,
+                            emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, omega, dur,
                                              (m * dt_step + part) / dur)
                             fix_pending = False
                             if emit:
@@ -730,7 +774,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
             if fix_pending:
                 # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
                 _snapshot(x, P, xpred, ppred)
-                emit, brk = _fix(fi, x, P, state, prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
+                emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
                 if emit:
                     t_last = max(end, t_last)
                     _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, brk or cut)
@@ -768,7 +812,7 @@ def run_one(X, PP, FS, IS, prm, flat, out, res):
     seg = np.ascontiguousarray(flat[FLAT_SEG:FLAT_SEG + 4 * n_seg]).reshape((n_seg, 4))
     fix = np.ascontiguousarray(flat[FLAT_FIX:FLAT_FIX + N_FIX_COLS]).reshape((1, N_FIX_COLS))
     up_res = np.empty((1, 2))
-    fix_res = np.zeros((1, 2))
+    fix_res = np.zeros((1, N_FR))
     # (Local, writable arrays: the same argument types as the Python-level calls of run, so the
     # one compiled specialisation serves both.)
     badge_up = np.empty(2, dtype=np.int64)

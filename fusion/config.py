@@ -130,6 +130,17 @@ class FilterConfig:
     # Turn-induced position noise (see the module docstring); 0 disables it.
     turn_position_noise_scale: float = 0.5
 
+    # Noise learnt per badge (docs/fusion.md, "Noise learnt per badge"): the ratio of a fix's
+    # true error to its reported hacc, by the variational-Bayes update of Sarkka & Nummenmaa
+    # 2009 with exponential forgetting per fix, bounded. ``hacc_scale`` is the prior ratio (and
+    # the fixed one when ``adapt_noise`` is False).
+    adapt_noise: bool = True
+    hacc_scale: float = 1.0
+    noise_forgetting: float = 0.99  # per fix: a memory of about 100 fixes
+    noise_prior_fixes: float = 3.0  # weight of the prior, in fixes
+    hacc_scale_min: float = 0.4
+    hacc_scale_max: float = 3.0
+
     # Timing (protocol v1: t0 is whole seconds, so up to 1 s of mismatch is continuity).
     apply_fix_at_own_time: bool = True  # False = the thesis configuration
     continuity_tolerance_s: float = 1.0
@@ -152,6 +163,10 @@ class FilterConfig:
             raise ValueError("zaru_gate_probability must be in (0, 1)")
         if self.zaru_rotation_sigma_deg <= 0.0:
             raise ValueError("zaru_rotation_sigma_deg must be positive")
+        if not 0.0 < self.noise_forgetting <= 1.0 or self.noise_prior_fixes <= 0.0:
+            raise ValueError("noise_forgetting must be in (0, 1], noise_prior_fixes positive")
+        if not 0.0 < self.hacc_scale_min <= self.hacc_scale <= self.hacc_scale_max:
+            raise ValueError("hacc_scale bounds must be positive and hold the prior")
         if self.style_change_min_steps < 1 or self.style_reference_steps <= 0.0:
             raise ValueError("style_change_min_steps and style_reference_steps must be positive")
 
@@ -211,6 +226,12 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
         chi2_quantile(config.course_drop_position_gate_probability, 2)
         if config.course_drop_position_gate_probability > 0.0 else -1.0
     )
+    params[P_ADAPT] = 1.0 if config.adapt_noise else 0.0
+    params[P_R_SCALE0] = config.hacc_scale**2
+    params[P_FORGET] = config.noise_forgetting
+    params[P_PRIOR_N] = config.noise_prior_fixes
+    params[P_R_SCALE_MIN] = config.hacc_scale_min**2
+    params[P_R_SCALE_MAX] = config.hacc_scale_max**2
     return params
 
 
@@ -245,4 +266,10 @@ P_GATE_COURSE_DROP = 26  # < 0: never drop a course, reject the whole fix
 P_COURSE_LAG_S = 27
 P_TURN_COURSE_SCALE = 28
 P_STYLE_MAX_SIGMA = 29
-N_PARAMS = 30
+P_ADAPT = 30
+P_R_SCALE0 = 31
+P_FORGET = 32
+P_PRIOR_N = 33
+P_R_SCALE_MIN = 34
+P_R_SCALE_MAX = 35
+N_PARAMS = 36

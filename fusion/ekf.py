@@ -98,7 +98,7 @@ class _RunResult:
     packed: Packed
     out: npt.NDArray[np.float64]  # (5, rows): t, N, E, psi, 95 % radius; rows reserved per uplink
     up_res: npt.NDArray[np.float64]  # (uplinks, 2): points written, gap s
-    fix_res: npt.NDArray[np.float64]  # (fixes, 2): status, NIS
+    fix_res: npt.NDArray[np.float64]  # (fixes, 3): status, NIS, applied R_pos
     hx: npt.NDArray[np.float64] | None
     hp: npt.NDArray[np.float64] | None
 
@@ -167,7 +167,7 @@ def _run(
     n_out = packed.n_out
     out = np.empty((5, n_out))
     up_res = np.empty((packed.n_uplinks, 2))
-    fix_res = np.empty((packed.fix.shape[0], 2))  # the kernel processes (and sets) every fix
+    fix_res = np.empty((packed.fix.shape[0], K.N_FR))  # the kernel processes (and sets) every fix
     if record:
         hx = np.empty((n_out, K.N_HX))
         hp = np.empty((n_out, K.N_HP))
@@ -188,12 +188,17 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters; version
 # 2 appends the reference A^(1/4) of the step-style detector, the ZARU / style / dropped-course
 # counters and the consecutive dropped-course count.
-# Version 1 checkpoints (written before those existed) still load: no reference amplitude yet
-# (the next walking segment sets it) and zero counters.
-_CHECKPOINT_VERSION = 2
+# Version 3 appends the noise learnt per badge (alpha and beta of the R scale, see
+# ``fusion._kernel.learn_hacc_scale``). Older checkpoints still load: version 1 (written before the
+# model additions) without a reference amplitude (the next walking segment sets it) and with zero
+# counters; versions 1 and 2 with nothing learnt yet (the prior).
+_CHECKPOINT_VERSION = 3
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
+_CHECKPOINT_V3_TAIL = struct.Struct("<dd")
+_CHECKPOINT_V2 = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
+_NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
 _FLAG_HEADING_KNOWN = 2
@@ -289,7 +294,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (236 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (252 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
@@ -317,24 +322,29 @@ class BadgeFilter:
             int(state[K.IS_STYLE_CHANGES]),
             int(state[K.IS_COURSES_REJECTED]),
             min(int(state[K.IS_COURSE_CONSECUTIVE]), 255),
+            *(float(self._fs[0, i]) for i in _NOISE_FS),
         )
 
     @classmethod
     def from_bytes(cls, data: bytes, config: FilterConfig | None = None) -> BadgeFilter:
-        """Restore a checkpoint of ``to_bytes`` (this version or version 1); ValueError if it is
-        not one."""
+        """Restore a checkpoint of ``to_bytes`` (this version or an older one); ValueError if it
+        is not one."""
         if not data:
             raise ValueError("empty filter checkpoint")
         version = data[0]
-        expected = {1: _CHECKPOINT_V1.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+        expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size,
+                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         if len(data) != expected:
             raise ValueError(
                 f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
             )
+        nothing_learnt = (0.0, 0.0)
         if version == 1:
-            fields_ = _CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0)
+            fields_ = _CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
+        elif version == 2:
+            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt
         else:
             fields_ = _CHECKPOINT.unpack(data)
         flags = fields_[1]
@@ -369,6 +379,8 @@ class BadgeFilter:
             state[K.IS_COURSES_REJECTED],
             state[K.IS_COURSE_CONSECUTIVE],
         ) = fields_[33:38]
+        for i, value in zip(_NOISE_FS, fields_[38:40], strict=True):
+            self._fs[0, i] = value
         return self
 
     def copy(self) -> BadgeFilter:
@@ -405,6 +417,8 @@ class BadgeFilter:
             "zero_rate_rejected": int(state[K.IS_ZARU_REJECTED]),
             "step_style_changes": int(state[K.IS_STYLE_CHANGES]),
             "courses_rejected": int(state[K.IS_COURSES_REJECTED]),
+            # Noise learnt for this badge: a fix's true error / its reported hacc.
+            "hacc_scale": math.sqrt(K.r_scale_of(self._fs[0], self._params)),
         }
 
 

@@ -279,6 +279,7 @@ class _Replay:
     ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE) per point, m^2
     status: npt.NDArray[np.float64]  # per fix: kernel FIX_* code, or _DROPPED
     nis: npt.NDArray[np.float64]
+    r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -315,9 +316,13 @@ def _replay(
     xs, accuracy, ps_pos = _rts(history.hx, history.hp)
     status = run.fix_res[:, K.FR_STATUS].copy()
     nis = run.fix_res[:, K.FR_NIS].copy()
+    # R of the hindsight test: the variance each fix was applied with, its hacc^2 times the R
+    # scale the badge had learnt by then (C = R - H P^s H^T needs the R the replay used).
+    r_m2 = run.fix_res[:, K.FR_RPOS].copy()
     status[list(dropped)] = _DROPPED  # never processed: fix_res holds garbage there
     nis[list(dropped)] = math.nan
-    return _Replay(time_s, xs, accuracy, ps_pos, status, nis)
+    r_m2[list(dropped)] = fixes.r_m2[list(dropped)] * flt.config.hacc_scale**2
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2)
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -360,7 +365,7 @@ def _hindsight_statistics(
     e_n = fixes.ne_m[:, 0] - replay.xs[k, 0]
     e_e = fixes.ne_m[:, 1] - replay.xs[k, 1]
     sign = np.where(applied, -1.0, 1.0)
-    r = fixes.r_m2
+    r = replay.r_m2
     c_nn = r + sign * replay.ps_pos[k, 0]
     c_ne = sign * replay.ps_pos[k, 1]
     c_ee = r + sign * replay.ps_pos[k, 2]

@@ -68,13 +68,14 @@ def gnss_fix(
     s: SensorModel,
     rng: Generator,
 ) -> tuple[Fix | None, FixTruth]:
-    """One GNSS attempt: the true position plus an error whose sigma is the reported hacc."""
+    """One GNSS attempt: the true position plus an error of sigma ``gnss_sigma_scale`` x the
+    reported hacc."""
     t = attempt.tick / TICKS_PER_S
     rel_time, north, east = track  # truth samples, time relative to the walk start
     true_n = float(np.interp(t, rel_time, north))
     true_e = float(np.interp(t, rel_time, east))
     hacc = quantise(float(rng.uniform(s.hacc_min_m, s.hacc_max_m)), 100)
-    err_n, err_e = hacc * rng.standard_normal(2)
+    err_n, err_e = hacc * s.gnss_sigma_scale * rng.standard_normal(2)
     if attempt.outlier:
         magnitude = rng.uniform(s.outlier_min_m, s.outlier_max_m)
         bearing = rng.uniform(0.0, 2.0 * math.pi)

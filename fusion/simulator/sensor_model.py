@@ -24,8 +24,11 @@ class SensorModel:
     extra_step_rate: float = 0.01
     wearer_k_min: float = 0.44
     wearer_k_max: float = 0.58
-    hacc_min_m: float = 2.0  # reported hacc, uniform; also the true per-axis error sigma
+    hacc_min_m: float = 2.0  # reported hacc, uniform
     hacc_max_m: float = 5.0
+    # True per-axis error sigma of a fix = this times its reported hacc: a receiver's hacc is its
+    # own estimate, right in relative terms (a worse fix reports a larger hacc) but not in scale.
+    gnss_sigma_scale: float = 1.0
     course_sigma_deg: float = 4.0
     course_min_speed_m_s: float = 0.3  # slower than this over the last second: no course
     outlier_rate: float = 0.02

@@ -192,6 +192,26 @@ class Oracle:
         self.q_psi_s = (c.heading_sigma_deg_per_sqrt_s * d) ** 2
         self.q_b = (c.gyro_bias_sigma_deg_s_per_sqrt_s * d) ** 2
         self.q_dk = c.step_constant_sigma_per_step**2
+        # Noise learnt per badge (docs/fusion.md): the R scale ~ IG(alpha, beta).
+        self.alpha = self.beta = 0.0
+
+    def r_scale(self) -> float:
+        """R scale in use: the prior until a fix taught something, bounded."""
+        c = self.c
+        if not c.adapt_noise or self.alpha <= 0.0:
+            return c.hacc_scale**2
+        return min(max(self.beta / self.alpha, c.hacc_scale_min**2), c.hacc_scale_max**2)
+
+    def learn(self, r_hacc: float, z: np.ndarray) -> None:
+        """Variational-Bayes R scale (Sarkka & Nummenmaa 2009) from one applied fix, one
+        iteration, with forgetting, as docs/fusion.md writes it."""
+        c = self.c
+        if self.alpha <= 0.0:
+            self.alpha = c.noise_prior_fixes
+            self.beta = c.noise_prior_fixes * c.hacc_scale**2
+        e = z - self.kf.x[:2, 0]
+        self.alpha = c.noise_forgetting * self.alpha + 1.0
+        self.beta = c.noise_forgetting * self.beta + 0.5 * (e @ e + self.kf.P[0, 0] + self.kf.P[1, 1]) / r_hacc
 
     # propagation -------------------------------------------------------------------------
     def _predict(self, x_next: np.ndarray, F: np.ndarray, q: list[float]) -> None:
@@ -279,7 +299,8 @@ class Oracle:
     def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None,
             omega: float | None = None, duration: float = 0.0, fraction: float = 0.0) -> bool:
         c = self.c
-        r_pos = max(hacc, c.min_position_sigma_m) ** 2
+        r_hacc = max(hacc, c.min_position_sigma_m) ** 2
+        r_pos = r_hacc * self.r_scale()
         has_course = course_deg is not None
         psi_z = math.radians(course_deg) if has_course else 0.0
         sig_c = c.course_sigma_when_unknown_deg if cacc is None else float(cacc)
@@ -364,6 +385,8 @@ class Oracle:
         self.counts["fixes_used"] += 1
         self.kf.update(z, lambda x: H, lambda x: H @ x, R=R, residual=residual)
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
+        if c.adapt_noise:
+            self.learn(r_hacc, np.array([zn, ze]))
         return True
 
     def _emit(self, t: float) -> None:

@@ -11,7 +11,7 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import _CHECKPOINT_V1, BadgeFilter
+from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
@@ -125,7 +125,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) == 236 and data[0] == 2
+    assert len(data) == 252 and data[0] == 3
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -133,11 +133,29 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 2
+    assert old.to_bytes()[0] == 3
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
         BadgeFilter.from_bytes(b"")
+
+
+def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
+    walk = make_walk(4, n_uplinks=30)
+    f = BadgeFilter()
+    for u in walk.uplinks[:15]:
+        f.process(u, FRAME)
+    data = f.to_bytes()
+    assert f._fs[0, K.FS_R_ALPHA] > 0.0  # the fixes so far taught the R scale
+    v2 = bytes([2]) + data[1:_CHECKPOINT_V2.size]  # what version 2 wrote: the same prefix
+    old = BadgeFilter.from_bytes(v2)
+    assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
+    assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
+    for u in walk.uplinks[15:]:
+        old.process(u, FRAME)
+    assert old.to_bytes()[0] == 3 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
+        BadgeFilter.from_bytes(v2[:-1])
 
 
 def test_simulated_stops_include_turns_in_place_seen_by_the_gyro() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -308,3 +309,37 @@ def test_gnss_attempts_keep_the_schedule_and_answer_requests() -> None:
         assert attempts.kept(i, requested=True) == uplinks[i]
     dense = next(i for i, u in enumerate(uplinks) if u.fix is not None)
     assert attempts.kept(dense, requested=False).fix is not None
+
+
+def test_sensor_profiles_change_the_true_error_but_not_the_reported_hacc() -> None:
+    from fusion.simulator import SensorModel
+    from fusion.simulator.profiles import HIGH, LOW, PROFILE_NAMES, sensor_profile
+
+    assert sensor_profile("nominal", 5) == SensorModel()  # the profile the filter is tuned on
+    assert sensor_profile("mixed", 5) == sensor_profile("mixed", 5)
+    assert sensor_profile("mixed", 5) != sensor_profile("mixed", 6)
+    with pytest.raises(ValueError):
+        sensor_profile("extreme", 0)
+    reported: dict[str, float] = {}
+    for profile in PROFILE_NAMES:
+        hacc, ratio, truth = [], [], []
+        for seed in range(6):
+            sensors = sensor_profile(profile, seed)
+            walk = _walk(dataclasses.replace(thesis_scenario(), sensors=sensors), seed)
+            good = [f for f in walk.fixes if not f.failed and not f.outlier]
+            hacc += [f.hacc_m for f in good]
+            ratio += [f.error_north_m / f.hacc_m for f in good]
+            truth += [sensors.gnss_sigma_scale] * len(good)
+        reported[profile] = float(np.mean(hacc))
+        assert 2.0 <= min(hacc) and max(hacc) <= 5.0
+        # The true error / hacc follows the profile's scale (per axis, an RMS over ~700 fixes).
+        assert float(np.std(ratio)) == pytest.approx(float(np.sqrt(np.mean(np.square(truth)))),
+                                                     rel=0.1)
+    # ... while the hacc the badge reports is the same whatever the receiver really does.
+    assert max(reported.values()) - min(reported.values()) < 0.15
+    assert sensor_profile("low", 3) == LOW
+    for seed in range(10):
+        mixed = sensor_profile("mixed", seed)
+        assert LOW.step_length_sigma <= mixed.step_length_sigma <= HIGH.step_length_sigma
+        assert LOW.gnss_sigma_scale <= mixed.gnss_sigma_scale <= HIGH.gnss_sigma_scale
+        assert 1.0 <= sensor_profile("high", seed).gnss_sigma_scale <= 2.0

@@ -253,13 +253,16 @@ def test_clean_walk_drops_nothing_and_equals_the_plain_rts_exactly() -> None:
 def test_natural_multipath_pair_of_the_shift_benchmark_is_dropped() -> None:
     # bench/accuracy.py, shift scenario, seed 3: the simulator's own multipath at ~2043 s (24 m)
     # and ~2284 s (46 m) both pass the real-time gate; the good fix at ~2522 s is rejected.
+    # With the hacc's scale fixed at its true value (1): with the scale learnt from this walk's
+    # 24 dense fixes (0.90) a good fix at 362 s is dropped too (docs/fusion.md, "Known limits").
     walk = simulate(shift_scenario(), 3, start_time_s=SIM_START_S, frame=SIM_FRAME)
-    robust = smooth_outliers(None, walk.uplinks, SIM_FRAME)
+    fixed = FilterConfig(adapt_noise=False)
+    robust = smooth_outliers(None, walk.uplinks, SIM_FRAME, fixed)
     truth = {round(f.time_s): f.outlier for f in walk.fixes if not f.failed}
     dropped_times = sorted(round(walk.uplinks[i].fix_time_s - SIM_START_S) for i in robust.dropped)
     assert dropped_times == [2043, 2284]
     assert all(truth[round(walk.uplinks[i].fix_time_s)] for i in robust.dropped)
-    plain = smooth(None, walk.uplinks, SIM_FRAME, max_outlier_iterations=0)
+    plain = smooth(None, walk.uplinks, SIM_FRAME, fixed, max_outlier_iterations=0)
     assert np.percentile(_sim_errors(plain, walk), 95) > 30.0
     assert np.percentile(_sim_errors(robust.points, walk), 95) < 10.0
 
@@ -282,16 +285,18 @@ def test_hindsight_statistic_is_the_deletion_residual_statistic() -> None:
     # statistic of that fix against the smoothing of all the other data, d^T (R + H P^s_(-k)
     # H^T)^-1 d (the replay without it). Exact in a linear model; the EKF relinearises around a
     # slightly different track without the fix: in the 5 s phase (heading still being learnt
-    # right after initialisation) within 10 %, over 240 s of dead reckoning a few tenths.
+    # right after initialisation) within 10 %, over 240 s of dead reckoning a few tenths. With
+    # the hacc's scale fixed: a learnt one is another decision that a deletion changes.
     walk = _clean_shift(2)
-    packed = pack([walk.uplinks], [SIM_FRAME], FilterConfig())
+    fixed = FilterConfig(adapt_noise=False)
+    packed = pack([walk.uplinks], [SIM_FRAME], fixed)
     fixes = smoother._packed_fixes(packed)
-    replay = smoother._replay(None, None, packed, fixes, [])
+    replay = smoother._replay(None, fixed, packed, fixes, [])
     closed, closed_m = smoother._hindsight_statistics(replay, fixes)
     applied = smoother._applied(replay.status)
     compared = 0
     for i in np.flatnonzero(applied & ~np.isnan(closed)).tolist():
-        without = smoother._replay(None, None, packed, fixes, [i])
+        without = smoother._replay(None, fixed, packed, fixes, [i])
         if not np.array_equal(np.delete(without.status, i), np.delete(replay.status, i)):
             continue  # another gate decision changed (or the next fix initialises): another model
         deleted, deleted_m = smoother._hindsight_statistics(without, fixes)
