@@ -60,6 +60,9 @@ class FilterHealth(BaseModel):
     gap_seconds: float | None = Field(default=None, examples=[60.0])
     steps: int | None = Field(default=None, examples=[5321])
     fixes_used: int | None = Field(default=None, examples=[37])
+    hacc_scale: float | None = Field(
+        default=None, description="learnt ratio of a fix's true error to the hAcc it reports", examples=[1.2]
+    )
 
 
 class BadgeOut(BaseModel):
@@ -72,7 +75,7 @@ class BadgeOut(BaseModel):
                      "heading_deg": 87.5},
         "filter": {"gyro_bias_deg_s": 0.42, "step_constant_k": 0.51, "sigma_position_m": 2.1,
                    "outliers_rejected": 1, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
-                   "steps": 5321, "fixes_used": 37},
+                   "steps": 5321, "fixes_used": 37, "hacc_scale": 1.2},
     }]})
 
     dev_eui: str = Field(examples=["70b3d57ed0001a2b"])
