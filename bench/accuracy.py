@@ -36,6 +36,7 @@ import numpy.typing as npt
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fusion.baselines import (  # noqa: E402
+    FilterRun,
     filter_walked_distance_m,
     last_fix_held,
     run_filter,
@@ -139,7 +140,9 @@ def _style_intervals(walk: SimulatedWalk) -> dict[str, list[tuple[float, float]]
     return intervals
 
 
-def _distances(walk: SimulatedWalk, estimate: object) -> dict[str, tuple[float, float]]:
+def _distances(
+    walk: SimulatedWalk, estimate: TrackPoints | FloatArray
+) -> dict[str, tuple[float, float]]:
     """Per style (estimated, true) walked distance; ``estimate`` is the filter's step constant
     per uplink (real-time K) or a smoothed track (its polyline length)."""
     out: dict[str, tuple[float, float]] = {}
@@ -148,8 +151,7 @@ def _distances(walk: SimulatedWalk, estimate: object) -> dict[str, tuple[float, 
             estimated = sum(track_length_m(estimate, a, b) for a, b in intervals)
         else:
             estimated = sum(
-                filter_walked_distance_m(walk.uplinks, estimate, a, b)  # type: ignore[arg-type]
-                for a, b in intervals
+                filter_walked_distance_m(walk.uplinks, estimate, a, b) for a, b in intervals
             )
         true = sum(walk.truth.walked_distance_m(a, b) for a, b in intervals)
         out[style] = (estimated, true)
@@ -185,7 +187,9 @@ def oracle_config(base: FilterConfig, sensors: SensorModel) -> FilterConfig:
     )
 
 
-def _run_both(walk: SimulatedWalk, config: FilterConfig) -> tuple[TrackPoints, TrackPoints, object]:
+def _run_both(
+    walk: SimulatedWalk, config: FilterConfig
+) -> tuple[TrackPoints, TrackPoints, FilterRun]:
     run = run_filter(walk.uplinks, FRAME, config)
     return run.points, smooth(None, walk.uplinks, FRAME, config), run
 
@@ -204,10 +208,9 @@ def evaluate(args: tuple[str, str, int, dict[str, float]]) -> dict[str, object]:
         rt, sm, run = _run_both(walk, cfg)
         result[method] = (_errors(walk, rt), _errors(walk, sm))
         if method == "ours":
-            result["distance"] = (_distances(walk, run.step_constant_before),  # type: ignore[attr-defined]
+            result["distance"] = (_distances(walk, run.step_constant_before),
                                   _distances(walk, sm))
-            summary = run.summary  # type: ignore[attr-defined]
-            result["learnt"] = (sensors.gnss_sigma_scale, summary["hacc_scale"])
+            result["learnt"] = (sensors.gnss_sigma_scale, run.summary["hacc_scale"])
             result["last_fix"] = (_errors(walk, last_fix_held(walk.uplinks, FRAME, rt.time_s)),
                                   None)
     result["oracle_known"] = _oracle_known(scenario, seed, oracle, walk)
