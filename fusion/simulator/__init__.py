@@ -6,6 +6,7 @@ the sensor errors from ``numpy.random.Generator(PCG64(seed))`` and returns the u
 would send (``fusion.uplink`` records) together with the ground truth. One module per concept:
 
 - ``scenario``: the description (legs, schedules, step styles); ``sensor_model``: error magnitudes;
+  ``profiles``: the sensor sweep (low, nominal, high, mixed);
 - ``truth``: the wearer and the true steps; ``sensing``: the badge's clock, steps, gyro, segments
   and payload packing; ``gnss``: the receiver's attempts and fixes;
 - ``simulation``: one walk put together; ``scenarios``: the canned walks; ``on_request``: fixes on
