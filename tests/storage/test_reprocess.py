@@ -43,9 +43,13 @@ def test_reprocess_reproduces_and_applies_a_config_change(database_url: str) -> 
         assert changed[:len(before)] == before  # the past is untouched
         assert changed[len(before):] != stored[A][len(before):]
         assert stored_chunks(factory, B) == stored[B]
-        # Going back to the defaults from scratch restores the original track exactly.
+        assert badge_row(factory, A).filter_state != state[A]
+        # Going back to the defaults from scratch restores the original track exactly, and the
+        # filter state with the noise learnt for the badge (docs/fusion.md): learnt again, from
+        # the prior.
         reprocess(factory, badge=A)
         assert stored_chunks(factory, A) == stored[A]
+        assert badge_row(factory, A).filter_state == state[A]
         with pytest.raises(UnknownBadgeError):
             reprocess(factory, badge="ffffffffffffffff")
 
