@@ -15,15 +15,15 @@ from sqlalchemy.orm import Session
 
 from app.access.audit import record_access
 from app.access.auth import Principal, facility_scope, require_role
-from app.alerts.records import ALERT_TYPES, PANIC, WEARER_PANIC_ACKNOWLEDGED, AlertOut
+from app.alerts.records import ALERT_TYPES, PANIC, AlertOut
 from app.api.deps import AUTH_ERRORS, FacilityFilter, downlink_sender, error_responses, get_session
-from app.api.paging import Cursor, PageLimit, newest_first
+from app.api.paging import Cursor, PageLimit, filtered_newest_first
 from app.api.params import QueryTime
-from app.api.routers.badges import DEV_EUI_PATTERN
-from app.common.time import as_utc
 from app.db.models import Alert, Badge
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
-from ingest.codec import command_from_json, encode_downlink
+from ingest.codec import Alert as AlertCommand
+from ingest.codec import AlertCode, command_to_json, encode_downlink
+from ingest.messages import DEV_EUI_PATTERN
 
 log = logging.getLogger(__name__)
 
@@ -54,18 +54,13 @@ def list_alerts(
     limit: PageLimit = 100,
 ) -> AlertPage:
     query = select(Alert, Badge.dev_eui).join(Badge, Badge.id == Alert.badge_id)
-    scope = facility_scope(principal, facility)
-    if scope is not None:
-        query = query.where(Alert.facility_id == scope)
-    if badge is not None:
-        query = query.where(Badge.dev_eui == badge.lower())
-    if type is not None:
-        query = query.where(Alert.type == type)
-    if since is not None:
-        query = query.where(Alert.time >= as_utc(since))
     if acknowledged is not None:
         query = query.where(Alert.acknowledged_at.is_not(None) if acknowledged else Alert.acknowledged_at.is_(None))
-    rows, more = newest_first(session, query, Alert.id, cursor=cursor, limit=limit)
+    rows, more = filtered_newest_first(
+        session, query, Alert.id, facility=(Alert.facility_id, facility_scope(principal, facility)),
+        equal=[(Badge.dev_eui, badge and badge.lower()), (Alert.type, type)], since=(Alert.time, since),
+        cursor=cursor, limit=limit,
+    )
     items = [AlertOut.of_row(alert, dev_eui) for alert, dev_eui in rows]
     return AlertPage(items=items, next_cursor=items[-1].id if more else None)
 
@@ -110,7 +105,7 @@ def acknowledge_alert(
         if current is None or current.acknowledged_at is None:  # deleted (retention) meanwhile
             raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="alert not found")
         raise HTTPException(status_code=status.HTTP_409_CONFLICT,
-                            detail=f"alert already acknowledged at {as_utc(current.acknowledged_at).isoformat()} "
+                            detail=f"alert already acknowledged at {current.acknowledged_at.isoformat()} "
                                    f"by key {current.acknowledged_key_id}")
     session.refresh(alert)
     out = AlertOut.of_row(alert, badge.dev_eui)
@@ -119,14 +114,14 @@ def acknowledge_alert(
     session.close()  # do not hold a pooled connection while waiting on the network server
     if route is None:
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=None)
-    command = {"cmd": "alert", "code": WEARER_PANIC_ACKNOWLEDGED}
+    command = AlertCommand(AlertCode.PANIC_ACKNOWLEDGED)
     try:
-        result = sender.send(route, encode_downlink([command_from_json(command)]))
+        result = sender.send(route, encode_downlink([command]))
     except DownlinkError as exc:
         log.warning("panic acknowledged, wearer not told", extra={"alert_id": alert_id, "reason": str(exc)})
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=False, wearer_error=str(exc))
     # Audited like every downlink (app.api.routers.downlinks): what reached whose badge, by which key.
     record_access(request.app.state.session_factory, principal, action="downlink", facility_id=out.facility_id,
                   badge=result.dev_eui, detail={"network": result.network, "payload_hex": result.payload_hex,
-                                                "commands": [command], "alert_id": alert_id})
+                                                "commands": [command_to_json(command)], "alert_id": alert_id})
     return AcknowledgedAlert(**out.model_dump(), wearer_notified=True)
