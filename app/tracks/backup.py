@@ -7,8 +7,9 @@ backup: SQLite to PostgreSQL and back. One JSON object per line, in this order:
 
 - ``{"kind": "facility", "name": ..., "origin_lat": ..., ...}``: the facilities of the badges;
 - ``{"kind": "badge", "dev_eui": ..., "facility": <name>, ...}``;
-- ``{"kind": "uplink", "dev_eui": ..., "received_at": ..., "payload": <base64>, "raw": {...}, ...}``
-  in reception order (the order the pipeline saw them).
+- ``{"kind": "uplink", "dev_eui": ..., "facility": <name>, "in_badge": true, "received_at": ...,
+  "payload": <base64>, "raw": {...}, ...}`` in reception order (the order the pipeline saw them);
+  ``in_badge`` false for a device conflict, archived outside any badge.
 
 Export streams (server-side cursor, ``yield_per``); import commits in batches, inserting uplinks
 with ``ON CONFLICT DO NOTHING`` on their dedup key, so an import repeated or resumed after an
@@ -98,7 +99,9 @@ def export_archive(engine: Engine, out: TextIO, selection: ArchiveRange = Archiv
         done = 0
         for row in rows:
             out.write(_line({
-                "kind": "uplink", "dev_eui": dev_euis[row.badge_id], "received_at": row.received_at.isoformat(),
+                "kind": "uplink", "dev_eui": row.dev_eui if row.badge_id is None else dev_euis[row.badge_id],
+                "facility": names[row.facility_id], "in_badge": row.badge_id is not None,
+                "received_at": row.received_at.isoformat(),
                 "day": row.day.isoformat(), "payload": base64.b64encode(row.payload).decode("ascii"),
                 **{name: getattr(row, name) for name in _UPLINK_FIELDS},
             }))
@@ -162,9 +165,14 @@ class _Importer:
         partitions.ensure_days(self._engine, {date.fromisoformat(record["day"]) for record in records})
         connection = session.connection()
         for record in records:
-            badge_id, facility_id = self.badges[record["dev_eui"]]
+            # A conflict (the device is another facility's badge) is archived in the claiming
+            # facility under its DevEUI, outside any badge, as the pipeline stores it.
+            in_badge = record.get("in_badge", True)
+            badge_id = self.badges[record["dev_eui"]][0] if in_badge else None
+            facility_id = self.facility_ids[record["facility"]]
             stored = connection.execute(self._insert, {
                 "day": date.fromisoformat(record["day"]), "badge_id": badge_id, "facility_id": facility_id,
+                "dev_eui": None if in_badge else record["dev_eui"],
                 "received_at": datetime.fromisoformat(record["received_at"]),
                 "payload": base64.b64decode(record["payload"]),
                 **{name: record.get(name) for name in _UPLINK_FIELDS},
