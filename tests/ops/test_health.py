@@ -13,7 +13,7 @@ import pytest
 from sqlalchemy import text
 
 from app.api.app import create_app
-from app.db.migrate import upgrade
+from app.db.migrate import head_revision, upgrade
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
 from ingest.ttn import ttn_uplink_body
@@ -68,7 +68,8 @@ def test_readyz_refuses_a_schema_behind_the_head_revision(backend: str, tmp_path
                 connection.execute(text("UPDATE alembic_version SET version_num = '0004'"))
             ready = httpx.get(f"{base_url}/readyz", timeout=10)
             assert ready.status_code == 503
-            assert ready.json()["problems"] == ["schema at revision 0004, expected 0005 (run badgetrack migrate)"]
+            assert ready.json()["problems"] == [f"schema at revision 0004, expected {head_revision()} "
+                                                "(run badgetrack migrate)"]
             assert httpx.get(f"{base_url}/healthz", timeout=10).status_code == 200
         app.state.engine.dispose()
 
