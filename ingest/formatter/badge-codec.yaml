@@ -110,13 +110,6 @@ uplinkDecoder:
             battery_pct: null
             firmware: 255
             temperature_c: -40
-    - description: "invalid: empty"
-      input:
-        fPort: 1
-        bytes: []
-      output:
-        errors:
-          - "payload shorter than the 6-byte header (0 bytes)"
     - description: "invalid: wrong version"
       input:
         fPort: 1

@@ -9,6 +9,11 @@ the full error text of the decoder, downlinks both ways. The expected outputs ar
 ``badge.js`` returns (``{data}``, ``{errors}``, ``{bytes, fPort}``), so the device repository's
 example validation and our own test (``tests/ingest/test_formatter.py``) can compare them as is.
 
+The device repository's schema (``endDevicePayloadCodec`` in its ``schema.json``) requires an
+example's input to carry 1 to 256 bytes: a vector whose payload is empty (or longer) cannot be an
+example there, and the generator leaves it out (:func:`example_payload`); it stays a protocol
+vector, which ``tests/ingest/test_formatter.py`` still runs through ``badge.js``.
+
 The YAML is written by a small emitter (block style, flow-style byte lists, JSON-quoted
 strings) rather than a YAML library: the output must be byte-stable for the staleness check and
 the project has no runtime YAML dependency.
@@ -22,7 +27,7 @@ import logging
 import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from ingest.codec import DecodeError, decode_uplink, uplink_to_json
 
@@ -41,6 +46,19 @@ _HEADER = """\
 """
 
 
+#: FRMPayload sizes an example input may have (``frmPayload`` in the device repository's schema)
+EXAMPLE_PAYLOAD_BYTES: Final = range(1, 257)
+
+
+def example_payload(vector: dict[str, Any]) -> bytes | None:
+    """The vector's payload, or ``None`` when the device repository's schema cannot hold it."""
+    payload = bytes.fromhex(vector["hex"])
+    if len(payload) not in EXAMPLE_PAYLOAD_BYTES:
+        logger.info("vector %r left out of the codec file: %d-byte payload", vector["name"], len(payload))
+        return None
+    return payload
+
+
 def _error_text(payload: bytes) -> str:
     try:
         decode_uplink(payload)
@@ -53,7 +71,9 @@ def codec_document(vectors: dict[str, Any]) -> dict[str, Any]:
     """The codec file's content as plain data (what a YAML reader makes of the generated text)."""
     uplink_examples: list[dict[str, Any]] = []
     for vector in vectors["uplinks"]:
-        payload = bytes.fromhex(vector["hex"])
+        payload = example_payload(vector)
+        if payload is None:
+            continue
         decoded = uplink_to_json(decode_uplink(payload))
         if decoded != vector["decoded"]:
             raise ValueError(f"vector {vector['name']!r}: the Python decoder disagrees with it")
@@ -65,7 +85,9 @@ def codec_document(vectors: dict[str, Any]) -> dict[str, Any]:
             }
         )
     for vector in vectors["invalid_uplinks"]:
-        payload = bytes.fromhex(vector["hex"])
+        payload = example_payload(vector)
+        if payload is None:
+            continue
         message = _error_text(payload)
         if vector["error"] not in message:
             raise ValueError(f"vector {vector['name']!r}: decoder says {message!r}")
@@ -76,22 +98,27 @@ def codec_document(vectors: dict[str, Any]) -> dict[str, Any]:
                 "output": {"errors": [message]},
             }
         )
-    encoder_examples = [
-        {
-            "description": vector["name"],
-            "input": {"data": {"commands": vector["commands"]}},
-            "output": {"bytes": list(bytes.fromhex(vector["hex"])), "fPort": vector["fPort"]},
-        }
-        for vector in vectors["downlinks"]
-    ]
-    decoder_examples = [
-        {
-            "description": vector["name"],
-            "input": {"fPort": vector["fPort"], "bytes": list(bytes.fromhex(vector["hex"]))},
-            "output": {"data": {"commands": vector["commands"]}},
-        }
-        for vector in vectors["downlinks"]
-    ]
+    encoder_examples: list[dict[str, Any]] = []
+    decoder_examples: list[dict[str, Any]] = []
+    for vector in vectors["downlinks"]:
+        payload = example_payload(vector)
+        if payload is None:
+            continue
+        commands = {"commands": vector["commands"]}
+        encoder_examples.append(
+            {
+                "description": vector["name"],
+                "input": {"data": commands},
+                "output": {"bytes": list(payload), "fPort": vector["fPort"]},
+            }
+        )
+        decoder_examples.append(
+            {
+                "description": vector["name"],
+                "input": {"fPort": vector["fPort"], "bytes": list(payload)},
+                "output": {"data": commands},
+            }
+        )
     return {
         "uplinkDecoder": {"fileName": JS_FILE_NAME, "examples": uplink_examples},
         "downlinkEncoder": {"fileName": JS_FILE_NAME, "examples": encoder_examples},

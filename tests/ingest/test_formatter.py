@@ -11,6 +11,8 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import jsonschema
+import pytest
 import yaml
 
 from fusion.uplink import Fix, Segment, Status, Uplink
@@ -25,6 +27,7 @@ from ingest.codec import (
 from ingest.formatter import generate
 from tests.tools import require_tool
 
+from .codec_file_schema import CODEC_FILE_SCHEMA
 from .vectors import vectors
 
 BADGE_JS = Path(generate.__file__).resolve().parent / "badge.js"
@@ -244,7 +247,6 @@ def test_codec_yaml_is_generated_from_vectors() -> None:
     document = yaml.safe_load(committed)
     assert document == generate.codec_document(vectors())
     assert {section["fileName"] for section in document.values()} == {"badge.js"}
-    assert len(document["uplinkDecoder"]["examples"]) == len(vectors()["uplinks"]) + len(vectors()["invalid_uplinks"])
 
 
 def test_generator_check_detects_stale_file(tmp_path: Path) -> None:
@@ -255,8 +257,57 @@ def test_generator_check_detects_stale_file(tmp_path: Path) -> None:
     assert generate.main(["--check", "--output", str(stale)]) == 0
 
 
+def _codec_file_errors(document: Any) -> list[str]:
+    validator = jsonschema.Draft7Validator(CODEC_FILE_SCHEMA)
+    return [f"{'/'.join(map(str, error.absolute_path))}: {error.message}" for error in validator.iter_errors(document)]
+
+
+def test_codec_yaml_meets_device_repository_schema() -> None:
+    """The device repository's validator rejects the whole codec when one example breaks its schema."""
+    jsonschema.Draft7Validator.check_schema(CODEC_FILE_SCHEMA)
+    assert _codec_file_errors(yaml.safe_load(generate.CODEC_PATH.read_text())) == []
+
+
+@pytest.mark.parametrize(
+    ("section", "field", "value"),
+    [
+        ("uplinkDecoder", "bytes", []),  # the FRMPayload of an example has at least one byte
+        ("uplinkDecoder", "bytes", [0] * 257),
+        ("uplinkDecoder", "bytes", [256]),
+        ("uplinkDecoder", "fPort", 0),
+        ("downlinkDecoder", "bytes", []),
+    ],
+)
+def test_codec_file_schema_rejects_bad_inputs(section: str, field: str, value: Any) -> None:
+    document = yaml.safe_load(generate.CODEC_PATH.read_text())
+    document[section]["examples"][0]["input"][field] = value
+    assert _codec_file_errors(document) != []
+
+
+def test_codec_file_schema_rejects_bad_outputs() -> None:
+    document = yaml.safe_load(generate.CODEC_PATH.read_text())
+    document["downlinkEncoder"]["examples"][0]["output"] = {"fPort": 2}  # no bytes and no errors
+    document["uplinkDecoder"]["examples"][0]["output"] = {"errors": []}  # no data and no error
+    document["uplinkDecoder"]["fileName"] = "Badge.js"
+    document["extra"] = {}
+    assert len(_codec_file_errors(document)) == 4
+
+
+def test_generator_leaves_out_vectors_the_schema_cannot_hold(tmp_path: Path) -> None:
+    data = vectors()
+    document = generate.codec_document(data)
+    described = {example["description"] for example in document["uplinkDecoder"]["examples"]}
+    for vector in data["uplinks"] + data["invalid_uplinks"]:
+        payload_bytes = len(bytes.fromhex(vector["hex"]))
+        name = vector["name"] if vector in data["uplinks"] else f"invalid: {vector['name']}"
+        assert (name in described) == (1 <= payload_bytes <= 256), name
+    assert any(not vector["hex"] for vector in data["invalid_uplinks"])  # the case this rule is for
+
+
 def test_codec_yaml_examples_hold_under_node() -> None:
-    """What the device repository's validation does: run every example, compare outputs."""
+    """What the device repository's validation does: run every example through the codec and
+    compare the result with the example's output by deep equality (lodash ``isEqual``; JSON has
+    one number type, so 30 equals 30.0 there as it does in Python)."""
     document = yaml.safe_load(generate.CODEC_PATH.read_text())
     functions = {
         "uplinkDecoder": "decodeUplink", "downlinkEncoder": "encodeDownlink", "downlinkDecoder": "decodeDownlink"
@@ -266,6 +317,5 @@ def test_codec_yaml_examples_hold_under_node() -> None:
         for example in document[section]["examples"]:
             requests.append({"fn": function, "input": example["input"]})
             expected.append(example["output"])
-    for result, output in zip(run_js(requests), expected):
-        _assert_close(result, output)
-        assert set(result) == set(output)
+    for request, result, output in zip(requests, run_js(requests), expected):
+        assert result == output, request
