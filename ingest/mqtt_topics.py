@@ -3,9 +3,10 @@
 - ChirpStack v4: ``application/{applicationId}/device/{devEui}/event/{event}``, the same JSON
   bodies as its HTTP integration (:func:`ingest.chirpstack.parse_chirpstack`).
 - The Things Stack v3: ``v3/{application-id}[@{tenant-id}]/devices/{device-id}/{message}`` with
-  ``{message}`` one of ``up``, ``join``, ``down/queued|sent|ack|nack|failed``, ``service/data``,
-  ``location/solved``..., the same ``ApplicationUp`` JSON as its webhooks
-  (:func:`ingest.ttn.parse_ttn`).
+  ``{message}`` one of the upstream topics of its MQTT server's topic layout (``up``,
+  ``up/normalized``, ``join``, ``down/ack|nack|sent|failed|queued``, ``down/invalidated`` for
+  ``downlink_queue_invalidated``, ``location/solved``, ``service/data``), the same
+  ``ApplicationUp`` JSON as its webhooks (:func:`ingest.ttn.parse_ttn`).
 
 Anything else (including the ``command/down`` and ``down/push`` topics the backend itself
 publishes to) is not ours and yields ``None``; a bad payload on one of our topics is a
@@ -30,7 +31,8 @@ TTS_TOPIC: Final = re.compile(
     r"v3/(?P<application_id>[^/@]+)(?:@(?P<tenant_id>[^/]+))?/devices/(?P<device_id>[^/]+)/"
     r"(?P<message>.+)"
 )
-#: TTS MQTT message suffixes the backend subscribes to (all upstream ``ApplicationUp`` kinds).
+#: TTS MQTT message suffixes the backend reads: every upstream topic of The Things Stack's MQTT
+#: server (``pkg/applicationserver/io/mqtt/topics`` of lorawan-stack).
 TTS_UPSTREAM: Final = frozenset(
     {
         "up",
@@ -41,7 +43,7 @@ TTS_UPSTREAM: Final = frozenset(
         "down/ack",
         "down/nack",
         "down/failed",
-        "down/queue/invalidated",
+        "down/invalidated",
         "service/data",
         "location/solved",
     }

@@ -43,9 +43,34 @@ def test_tts_topics(owner: str, suffix: str) -> None:
         assert message.f_cnt == 42 and message.downlink is None
 
 
+#: Every upstream topic of The Things Stack's MQTT server (its topic layout,
+#: pkg/applicationserver/io/mqtt/topics) and the ApplicationUp field published on it.
+TTS_UPSTREAM_FIELDS = {
+    "up/normalized": "uplink_normalized",
+    "join": "join_accept",
+    "down/ack": "downlink_ack",
+    "down/nack": "downlink_nack",
+    "down/sent": "downlink_sent",
+    "down/failed": "downlink_failed",
+    "down/queued": "downlink_queued",
+    "down/invalidated": "downlink_queue_invalidated",
+    "location/solved": "location_solved",
+    "service/data": "service_data",
+}
+
+
+@pytest.mark.parametrize(("suffix", "field"), sorted(TTS_UPSTREAM_FIELDS.items()))
+def test_every_tts_upstream_topic(suffix: str, field: str) -> None:
+    body = {k: v for k, v in TTS.items() if k != "uplink_message"}
+    body[field] = {"f_port": 2}
+    message = parse_mqtt(f"v3/site-badges@ttn/devices/badge-1c0530/{suffix}", json.dumps(body).encode())
+    assert isinstance(message, NetworkEvent) and message.event == field
+
+
 @pytest.mark.parametrize(
     "topic",
     [
+        "v3/site-badges@ttn/devices/badge-1c0530/down/queue/invalidated",  # not a TTS topic
         f"application/{APP}/device/0004a30b001c0530/command/down",
         "v3/site-badges@ttn/devices/badge-1c0530/down/push",
         "v3/site-badges@ttn/devices/badge-1c0530/down/replace",
