@@ -78,16 +78,25 @@ def _radio(body: dict[str, Any]) -> dict[str, Any]:
 
 
 def _battery_pct(body: dict[str, Any]) -> int | None:
-    """``status`` event battery: ``batteryLevel`` 0..100 (float), unless external power or
-    ``batteryLevelUnavailable``; omitted zero values mean an empty battery (0 %)."""
+    """``status`` event battery: ``round(batteryLevel)`` %, or ``None`` when the event has none.
+
+    ChirpStack v4 fills its ``StatusEvent`` from the device's DevStatusAns battery byte:
+    0 sets ``externalPowerSource``, 255 sets ``batteryLevelUnavailable``, and 1..254 give
+    ``batteryLevel`` = byte / 254 * 100, i.e. 0.39..100 (``chirpstack/src/maccommand/dev_status.rs``).
+    ``batteryLevel`` stays 0.0 in the first two cases, and protobuf JSON omits zero values and
+    false flags. A level that is absent or 0 is therefore never a reading, with or without the
+    flags: it means unknown, never an empty battery (which would raise a low-battery alert).
+    """
     if body.get("externalPowerSource") is True or body.get("batteryLevelUnavailable") is True:
         return None
-    level = body.get("batteryLevel", 0)
+    level = body.get("batteryLevel")
+    if level is None:
+        return None
     if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level):
         raise MessageError(f"batteryLevel must be a number, not {type(level).__name__}")
     if not 0 <= level <= 100:
         raise MessageError(f"batteryLevel {level} out of range (0..100)")
-    return round(level)
+    return None if level == 0 else round(level)
 
 
 def parse_chirpstack(

@@ -98,15 +98,25 @@ def test_every_event_type(event: str, fields: dict[str, Any]) -> None:
     ("fields", "battery_pct"),
     [
         ({"batteryLevel": 100.0}, 100),
-        ({"batteryLevel": 0.4}, 0),
-        ({}, 0),  # protobuf JSON omits batteryLevel == 0
+        ({"batteryLevel": 0.39370078}, 0),  # DevStatusAns battery 1 of 254: a real, empty battery
+        ({"margin": 5}, None),  # batteryLevel omitted: ChirpStack had no level to report
+        ({"batteryLevel": 0}, None),  # the protobuf default, written out by an encoder that emits defaults
         ({"batteryLevelUnavailable": True}, None),
         ({"externalPowerSource": True, "batteryLevel": 0}, None),
+        ({"externalPowerSource": True}, None),
     ],
 )
 def test_status_battery(fields: dict[str, Any], battery_pct: int | None) -> None:
-    message = parse_chirpstack("status", _event_body(margin=5, **fields))
+    message = parse_chirpstack("status", _event_body(**fields))
     assert isinstance(message, NetworkEvent) and message.battery_pct == battery_pct
+
+
+def test_status_with_every_zero_value_omitted_is_unknown_battery() -> None:
+    """ChirpStack v4 writes protobuf JSON without zero values: a status event of a device that
+    answered DevStatusAns with margin 0 and no battery level carries no status field at all."""
+    message = parse_chirpstack("status", _event_body())
+    assert isinstance(message, NetworkEvent) and message.event == "status"
+    assert message.battery_pct is None
 
 
 def test_unknown_event_without_device_info_is_recorded() -> None:
