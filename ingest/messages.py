@@ -27,6 +27,12 @@ class DownlinkTarget:
 
 @dataclass(frozen=True, slots=True)
 class NetworkUplink:
+    """One uplink. ``dev_eui`` is the key the backend knows the device by: its DevEUI, or for a
+    device the network server sent without one (a TTS ABP device), the EUI derived from its
+    application and device id (:func:`ingest.device_identity.derived_dev_eui`,
+    ``dev_eui_derived``). ``simulated``: the network server says no radio carried it (TTS's
+    console *Simulate uplink*), so it must not be taken for the wearer's state."""
+
     network: Network
     dev_eui: str  # 16 lower-case hex digits
     application_id: str | None
@@ -38,6 +44,8 @@ class NetworkUplink:
     device_name: str | None = None
     downlink: DownlinkTarget | None = None
     radio: dict[str, Any] = field(default_factory=dict)  # best rssi/snr, data rate, gateway count
+    dev_eui_derived: bool = False  # True: no DevEUI from the network server, dev_eui is derived
+    simulated: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,3 +59,5 @@ class NetworkEvent:
     received_at: datetime
     raw: dict[str, Any]
     battery_pct: int | None = None  # ChirpStack status events
+    dev_eui_derived: bool = False  # as for NetworkUplink
+    simulated: bool = False

@@ -5,8 +5,14 @@ The Things Stack sends one ``ApplicationUp`` per request: an envelope (``end_dev
 ``join_accept``, ``downlink_ack``...). Its JSON omits empty fields: ``f_cnt`` is absent when 0,
 ``f_port`` when 0 (MAC-only frames), ``frm_payload`` on an empty application payload, and a
 webhook field mask can drop more. The adapter therefore requires only what identifies an uplink
-(the device's DevEUI) and accepts absence of everything else; a field that is present with the
-wrong type is an error, because that body did not come from The Things Stack.
+and accepts absence of everything else; a field that is present with the wrong type is an error,
+because that body did not come from The Things Stack.
+
+A device is identified by its DevEUI (``end_device_ids.dev_eui``). An ABP device may be
+registered without one; its messages are identified by application id and device id, which
+TTS keeps unique together, through the EUI derived from them
+(:func:`ingest.device_identity.derived_dev_eui`, flagged ``dev_eui_derived``). The envelope's
+``simulated: true`` (the console's *Simulate uplink*) is carried as the record's ``simulated``.
 
 Radio metadata (``rx_metadata``, ``settings``) are summarised leniently into
 :attr:`NetworkUplink.radio`: they are informative, and an odd value there must not lose an
@@ -31,6 +37,7 @@ from ingest._json import (
     parse_rfc3339,
     reception_time,
 )
+from ingest.device_identity import derived_dev_eui
 from ingest.messages import DownlinkTarget, MessageError, NetworkEvent, NetworkUplink
 
 logger = logging.getLogger(__name__)
@@ -146,6 +153,31 @@ def _message_field(body: dict[str, Any]) -> str:
     )
 
 
+def _device_key(
+    ids: dict[str, Any], application_id: str | None, device_id: str | None, *, required: bool
+) -> tuple[str | None, bool]:
+    """The device's DevEUI, else the EUI derived from its application and device id, and whether
+    it is derived; ``(None, False)`` for an event with neither (``required`` False)."""
+    if ids.get("dev_eui") is not None:
+        return normalise_dev_eui(ids["dev_eui"], "end_device_ids.dev_eui"), False
+    if device_id is not None and application_id is not None:
+        return derived_dev_eui("ttn", application_id, device_id), True
+    if not required:
+        return None, False
+    needed = "end_device_ids.device_id" if device_id is None else "end_device_ids.application_ids.application_id"
+    raise MessageError(
+        f"end_device_ids.dev_eui missing: an uplink without it needs {needed} "
+        "(a device without DevEUI is identified by application and device id)"
+    )
+
+
+def _simulated(body: dict[str, Any]) -> bool:
+    value = body.get("simulated", False)
+    if not isinstance(value, bool):
+        raise MessageError(f"simulated must be a boolean, not {type(value).__name__}")
+    return value
+
+
 def parse_ttn(
     body: object, headers: Mapping[str, str], *, now: datetime | None = None
 ) -> NetworkUplink | NetworkEvent:
@@ -170,24 +202,23 @@ def parse_ttn(
     field = _message_field(body)
     message = get_object(body, field, field, required=True)
     assert message is not None
+    simulated = _simulated(body)
 
     if field != UPLINK_EVENT:
-        raw_eui = ids.get("dev_eui")
+        event_eui, event_eui_derived = _device_key(ids, application_id, device_id, required=False)
         return NetworkEvent(
             network="ttn",
             event=field,
-            dev_eui=None if raw_eui is None else normalise_dev_eui(raw_eui, "end_device_ids.dev_eui"),
+            dev_eui=event_eui,
             application_id=application_id,
             received_at=_received_at(body, None, now),
             raw=body,
+            dev_eui_derived=event_eui_derived,
+            simulated=simulated,
         )
 
-    if ids.get("dev_eui") is None:
-        raise MessageError("end_device_ids.dev_eui missing: uplinks are identified by DevEUI")
-    dev_eui = normalise_dev_eui(ids["dev_eui"], "end_device_ids.dev_eui")
-    radio = _radio(message)
-    if body.get("simulated") is True:  # sent from the console's "Simulate uplink", not a badge
-        radio["simulated"] = True
+    dev_eui, dev_eui_derived = _device_key(ids, application_id, device_id, required=True)
+    assert dev_eui is not None
     frm_payload = message.get("frm_payload")
     payload = b"" if frm_payload is None else decode_base64(frm_payload, "uplink_message.frm_payload")
     return NetworkUplink(
@@ -201,5 +232,7 @@ def parse_ttn(
         raw=body,
         device_name=device_id,
         downlink=downlink_target(headers),
-        radio=radio,
+        radio=_radio(message),
+        dev_eui_derived=dev_eui_derived,
+        simulated=simulated,
     )

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import base64
 import copy
+import re
 from datetime import UTC, datetime
 from typing import Any
 
 import pytest
 
 from ingest.codec import decode_uplink
+from ingest.device_identity import derived_dev_eui
 from ingest.messages import DownlinkTarget, MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
 
@@ -96,9 +98,68 @@ def test_extra_fields_ignored_and_best_radio() -> None:
 
 def test_simulated_uplink_flagged() -> None:
     body = _body()
-    assert "simulated" not in parse_ttn(body, {}).radio
+    assert parse_ttn(body, {}).simulated is False
+    body["simulated"] = True  # the console's "Simulate uplink": no radio carried it
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkUplink) and message.simulated is True
+    assert message.payload == base64.b64decode(EXAMPLE["body"]["uplink_message"]["frm_payload"])
+    assert message.raw["simulated"] is True
+    body["simulated"] = False
+    assert parse_ttn(body, {}).simulated is False
+
+
+def test_simulated_event_flagged() -> None:
+    body = _body()
+    del body["uplink_message"]
+    body["downlink_queued"] = {"f_port": 2, "frm_payload": "AQDw"}
     body["simulated"] = True
-    assert parse_ttn(body, {}).radio["simulated"] is True
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkEvent) and message.simulated is True
+
+
+def _abp_body(application_id: str = "site-badges", device_id: str = "badge-abp-7") -> dict[str, Any]:
+    """An uplink of an ABP device registered without a DevEUI: TTS sends no end_device_ids.dev_eui."""
+    body = _body()
+    del body["end_device_ids"]["dev_eui"], body["end_device_ids"]["join_eui"]
+    body["end_device_ids"]["device_id"] = device_id
+    body["end_device_ids"]["application_ids"]["application_id"] = application_id
+    return body
+
+
+def test_abp_uplink_without_dev_eui_is_keyed_by_application_and_device_id() -> None:
+    message = parse_ttn(_abp_body(), {})
+    assert isinstance(message, NetworkUplink)
+    assert message.dev_eui_derived is True
+    assert message.dev_eui == derived_dev_eui("ttn", "site-badges", "badge-abp-7")
+    assert re.fullmatch(r"[0-9a-f]{16}", message.dev_eui)
+    first_octet = int(message.dev_eui[:2], 16)
+    assert first_octet & 0x02 and not first_octet & 0x01  # locally administered, unicast
+    assert message.application_id == "site-badges" and message.device_name == "badge-abp-7"
+    assert message.payload == base64.b64decode(EXAMPLE["body"]["uplink_message"]["frm_payload"])
+    assert message.raw == _abp_body()
+    assert parse_ttn(_body(), {}).dev_eui_derived is False
+
+
+def test_derived_dev_eui_is_stable_and_distinct() -> None:
+    key = parse_ttn(_abp_body(), {}).dev_eui
+    assert parse_ttn(_abp_body(), {}).dev_eui == key  # the same device, message after message
+    others = {
+        parse_ttn(_abp_body(device_id="badge-abp-8"), {}).dev_eui,
+        parse_ttn(_abp_body(application_id="other-site"), {}).dev_eui,
+        parse_ttn(_abp_body(application_id="site-badges-badge", device_id="abp-7"), {}).dev_eui,
+    }
+    assert key not in others and len(others) == 3
+    # a derived key is never the (globally administered) DevEUI of a real device
+    assert key != EXAMPLE["body"]["end_device_ids"]["dev_eui"].lower()
+
+
+def test_abp_event_without_dev_eui_gets_the_same_key() -> None:
+    body = _abp_body()
+    del body["uplink_message"]
+    body["downlink_failed"] = {"error": {"name": "no_device_session"}}
+    message = parse_ttn(body, {})
+    assert isinstance(message, NetworkEvent) and message.dev_eui_derived is True
+    assert message.dev_eui == parse_ttn(_abp_body(), {}).dev_eui
 
 
 def test_nanosecond_and_offset_times() -> None:
@@ -135,12 +196,12 @@ def test_other_messages_are_events(field: str) -> None:
     assert message.received_at == datetime(2025, 12, 12, 12, 0, 11, 200000, tzinfo=UTC)
 
 
-def test_event_without_dev_eui() -> None:
+def test_event_without_any_device_identity() -> None:
     body = _body()
-    del body["uplink_message"], body["end_device_ids"]["dev_eui"]
+    del body["uplink_message"], body["end_device_ids"]["dev_eui"], body["end_device_ids"]["device_id"]
     body["downlink_queued"] = {"f_port": 2, "frm_payload": "AQDw"}
     message = parse_ttn(body, {})
-    assert isinstance(message, NetworkEvent) and message.dev_eui is None
+    assert isinstance(message, NetworkEvent) and message.dev_eui is None and not message.dev_eui_derived
 
 
 def _mutated(change: Any) -> object:
@@ -157,7 +218,15 @@ def _mutated(change: Any) -> object:
         (lambda b: 42, "body must be a JSON object, not int"),
         (lambda b: b.pop("end_device_ids") and b, "end_device_ids missing"),
         (lambda b: b.update(end_device_ids="x"), "end_device_ids must be an object"),
-        (lambda b: b["end_device_ids"].pop("dev_eui") and b, "end_device_ids.dev_eui missing"),
+        (
+            lambda b: b["end_device_ids"].pop("dev_eui") and b["end_device_ids"].pop("device_id") and b,
+            "end_device_ids.dev_eui missing: an uplink without it needs end_device_ids.device_id",
+        ),
+        (
+            lambda b: b["end_device_ids"].pop("dev_eui") and b["end_device_ids"].pop("application_ids") and b,
+            "needs end_device_ids.application_ids.application_id",
+        ),
+        (lambda b: b.update(simulated="yes"), "simulated must be a boolean"),
         (lambda b: b["end_device_ids"].update(dev_eui="0004A30B001C05"), "16 hex digits"),
         (lambda b: b["end_device_ids"].update(dev_eui="0004A30B001C05ZZ"), "16 hex digits"),
         (lambda b: b["end_device_ids"].update(dev_eui=1234), "must be a string"),
