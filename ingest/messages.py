@@ -46,6 +46,7 @@ class NetworkUplink:
     radio: dict[str, Any] = field(default_factory=dict)  # best rssi/snr, data rate, gateway count
     dev_eui_derived: bool = False  # True: no DevEUI from the network server, dev_eui is derived
     simulated: bool = False
+    mqtt_push_topic: str | None = None  # TTS over MQTT: the topic that queues this device's downlinks
 
 
 @dataclass(frozen=True, slots=True)

@@ -6,7 +6,9 @@
   ``{message}`` one of the upstream topics of its MQTT server's topic layout (``up``,
   ``up/normalized``, ``join``, ``down/ack|nack|sent|failed|queued``, ``down/invalidated`` for
   ``downlink_queue_invalidated``, ``location/solved``, ``service/data``), the same
-  ``ApplicationUp`` JSON as its webhooks (:func:`ingest.ttn.parse_ttn`).
+  ``ApplicationUp`` JSON as its webhooks (:func:`ingest.ttn.parse_ttn`). There is no
+  ``X-Downlink-Push`` over MQTT: an uplink's ``mqtt_push_topic`` is the device's
+  ``v3/{application-id}[@{tenant-id}]/devices/{device-id}/down/push``, owner as in its topic.
 
 Anything else (including the ``command/down`` and ``down/push`` topics the backend itself
 publishes to) is not ours and yields ``None``; a bad payload on one of our topics is a
@@ -17,10 +19,12 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 from datetime import datetime
 from typing import Any, Final
 
 from ingest.chirpstack import parse_chirpstack
+from ingest.downlink import ttn_mqtt_push_topic
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
 
@@ -92,5 +96,11 @@ def parse_mqtt(
                 f"end_device_ids.device_id {ids['device_id']!r} does not match the topic's "
                 f"{match['device_id']!r}"
             )
+        if isinstance(message, NetworkUplink):
+            try:
+                push_topic = ttn_mqtt_push_topic(match["application_id"], match["tenant_id"], match["device_id"])
+            except ValueError as error:  # a wildcard character: no broker delivers such a topic
+                raise MessageError(f"topic {topic!r}: {error}") from None
+            return replace(message, mqtt_push_topic=push_topic)
         return message
     return None

@@ -8,6 +8,7 @@ import pytest
 
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.mqtt_topics import CHIRPSTACK_SUBSCRIPTION, TTS_SUBSCRIPTION, parse_mqtt
+from ingest.ttn import parse_ttn
 
 from .vectors import example
 
@@ -41,6 +42,22 @@ def test_tts_topics(owner: str, suffix: str) -> None:
     assert isinstance(message, NetworkUplink) == (suffix == "up")
     if isinstance(message, NetworkUplink):
         assert message.f_cnt == 42 and message.downlink is None
+
+
+@pytest.mark.parametrize("owner", ["site-badges@ttn", "site-badges"])
+def test_tts_uplink_carries_its_mqtt_push_topic(owner: str) -> None:
+    """Over MQTT there is no X-Downlink-Push: the device's downlink queue is the push topic of
+    the same application (and tenant) and device."""
+    message = parse_mqtt(f"v3/{owner}/devices/badge-1c0530/up", json.dumps(TTS).encode())
+    assert isinstance(message, NetworkUplink)
+    assert message.mqtt_push_topic == f"v3/{owner}/devices/badge-1c0530/down/push"
+    assert parse_mqtt(f"v3/{owner}/devices/badge-1c0530/down/push", b"{}") is None  # not read back as ours
+
+
+def test_push_topic_only_for_tts_over_mqtt() -> None:
+    assert parse_ttn(TTS, {}).mqtt_push_topic is None  # a webhook: X-Downlink-Push is the route
+    message = parse_mqtt(f"application/{APP}/device/0004a30b001c0530/event/up", json.dumps(CS).encode())
+    assert isinstance(message, NetworkUplink) and message.mqtt_push_topic is None
 
 
 #: Every upstream topic of The Things Stack's MQTT server (its topic layout,
@@ -93,6 +110,7 @@ def test_foreign_topics_ignored(topic: str) -> None:
         (f"application/{APP}/device/00000000000000ff/event/up", json.dumps(CS).encode(), "does not match the topic"),
         ("v3/site-badges@ttn/devices/badge-1c0530/up", b'"up"', "must be a JSON object"),
         ("v3/site-badges@ttn/devices/other-badge/up", json.dumps(TTS).encode(), "does not match the topic"),
+        ("v3/site+badges@ttn/devices/badge-1c0530/up", json.dumps(TTS).encode(), "cannot be part of an MQTT topic"),
     ],
 )
 def test_bad_payloads_on_our_topics(topic: str, payload: bytes, reason: str) -> None:
