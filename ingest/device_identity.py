@@ -30,4 +30,3 @@ def derived_dev_eui(network: Network, application_id: str, device_id: str) -> st
     digest = bytearray(hashlib.sha256(f"{network}\0{application_id}\0{device_id}".encode()).digest()[:8])
     digest[0] = (digest[0] | _LOCALLY_ADMINISTERED) & ~_GROUP
     return digest.hex()
-
