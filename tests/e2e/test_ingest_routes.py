@@ -13,6 +13,7 @@ from app.notify.downlinks import DownlinkSender
 from app.receive.routes import MAX_BODY_BYTES
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.device_identity import derived_dev_eui
 from tests.e2e.conftest import Server
 from tests.mqtt.broker import broker_options, subscriber, unique
 from tests.mqtt.stand_in import pushed_downlinks, tts_push_endpoint
@@ -174,6 +175,31 @@ def test_uplinks_events_duplicates_and_decode_errors_are_2xx(server: Server) -> 
         assert item["payload_hex"] == "2065ad7a0000" and "version" in item["error"]
         badge = admin.get(f"/api/v1/badges/{cs_eui}")
         assert badge.status_code == 200 and badge.json()["battery_pct"] == 55
+
+
+def test_uplinks_of_a_device_without_dev_eui_are_stored_and_processed(server: Server) -> None:
+    """A TTS ABP device registered without DevEUI: identified by application and device id,
+    under the EUI derived from them (ingest/device_identity.py), uplink after uplink."""
+    application_id, device_id = unique("abp-app"), unique("abp-badge")
+    key = derived_dev_eui("ttn", application_id, device_id)
+    t0 = int(time.time()) - 120
+    with server.ingest() as client:
+        for f_cnt, start in ((1, t0), (2, t0 + 30)):
+            body = ttn_uplink_body(dev_eui=_eui(), f_cnt=f_cnt, received_at=datetime.now(UTC),
+                                   payload=encode_uplink(Uplink(t0=start, segments=(Segment(12, 6.3, 7.25, 3.5),))),
+                                   application_id=application_id, device_id=device_id)
+            del body["end_device_ids"]["dev_eui"], body["end_device_ids"]["join_eui"]
+            response = client.post(TTN, json=body)
+            assert response.status_code == 200, response.text
+            assert response.json()["status"] == "processed" and response.json()["dev_eui"] == key
+    with server.admin() as admin:
+        badge = admin.get(f"/api/v1/badges/{key}")
+        assert badge.status_code == 200, badge.text
+        assert badge.json()["application_id"] == application_id and badge.json()["display_name"] == device_id
+        assert badge.json()["last_uplink_at"] is not None
+        archived = admin.get("/api/v1/uplinks", params={"badge": key}).json()["items"]
+        assert sorted(item["f_cnt"] for item in archived) == [1, 2]
+        assert {item["status"] for item in archived} == {"processed"}
 
 
 # ----------------------------------------------------------------------------- downlinks
