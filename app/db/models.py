@@ -99,6 +99,9 @@ class Facility(Base):
     # No-motion alert (app.alerts.engine): seconds without a step before it is raised; 0 = off.
     no_motion_alert_s: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
+    # Simulated uplinks (TTS console "Simulate uplink"): archived apart (status 'simulated') unless
+    # the facility opts in to processing them like real ones (app.pipeline.ingest).
+    process_simulated_uplinks: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
     created_at: Mapped[datetime]
     # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
     # the badge lock and reloads its cached fences only when it changed (app.alerts.fences).
@@ -163,6 +166,8 @@ class Badge(Base):
     filter_summary: Mapped[dict[str, Any] | None]
     downlink_push_url: Mapped[str | None] = mapped_column(Text)
     downlink_api_key: Mapped[str | None] = mapped_column(Text)
+    # The Things Stack over MQTT: the device's down/push topic (no X-Downlink-Push there).
+    downlink_mqtt_topic: Mapped[str | None] = mapped_column(Text)
     # Alert state (app.alerts): when the badge is due to be reported offline (newest uplink +
     # its facility's offline_timeout_s, set by each uplink), whether that was reported, and
     # whether low battery was reported (re-armed above threshold + hysteresis).
@@ -211,6 +216,7 @@ class Uplink(Base):
     radio: Mapped[dict[str, Any] | None]
     dedup_key: Mapped[str] = mapped_column(String(64))
     # processed | decode_error | ignored (not fPort 1) | late (outside the replay window)
+    # | simulated (the network server's simulated uplink, archived apart: app.pipeline.ingest)
     status: Mapped[str] = mapped_column(String(16))
     error: Mapped[str | None] = mapped_column(Text)
     t0: Mapped[int | None] = mapped_column(BigInteger)  # badge time, from the payload

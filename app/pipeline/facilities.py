@@ -38,6 +38,7 @@ def _facility_defaults(name: str) -> dict[str, object]:
         "accuracy_target_m": 10.0,
         "offline_timeout_s": 900,
         "no_motion_alert_s": 0,
+        "process_simulated_uplinks": False,
         "retention_days": 90,
         "created_at": datetime.now(UTC),
     }

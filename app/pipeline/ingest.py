@@ -19,6 +19,13 @@ MQTT message) afterwards never loses an uplink. Per uplink:
 
 The dedup key is sha256(dev_eui | f_cnt | payload): a retry (or a second integration) repeats
 all three; a re-joined badge restarts its frame counter but its payloads differ (t0 is in them).
+
+A simulated uplink (``NetworkUplink.simulated``: The Things Stack's console *Simulate uplink*)
+is archived with status 'simulated' and nothing else: not the badge row (battery, last uplink,
+downlink route), not the track, not an alert, not the live stream; replays and reprocessing read
+only 'processed' and 'late' rows. A facility with ``process_simulated_uplinks`` processes them
+like real ones (their raw body keeps ``simulated: true``). Either way their dedup key has its own
+suffix, so a simulated copy of a payload never makes the real uplink a duplicate.
 """
 
 from __future__ import annotations
@@ -64,7 +71,7 @@ from ingest.messages import NetworkEvent, NetworkUplink
 
 log = logging.getLogger(__name__)
 
-Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "event"]
+Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "simulated", "event"]
 DAY_S = 86400.0
 MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
 
@@ -104,9 +111,11 @@ class ForeignDeviceError(PermissionError):
     """
 
 
-def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
-    """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload."""
-    return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
+def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes, *, simulated: bool = False) -> str:
+    """sha256 hex of device | frame counter (None -> 0: TTS omits a zero counter) | payload, with
+    ``|simulated`` appended for a simulated uplink."""
+    suffix = "|simulated" if simulated else ""
+    return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}{suffix}".encode()).hexdigest()
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,6 +155,8 @@ class LockedBadge:
     last_step_at: datetime | None
     no_motion_alerted: bool
     no_motion_alert_s: int
+    # Simulated uplinks (NetworkUplink.simulated): processed like real ones, or archived apart.
+    process_simulated_uplinks: bool
 
     @property
     def stored_position(self) -> tuple[Any, ...]:
@@ -171,7 +182,8 @@ _LOCK_BADGE = (
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
            Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
            Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
-           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s)
+           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s,
+           Facility.process_simulated_uplinks)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -194,7 +206,7 @@ class _Prepared:
 
 def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
     received_s = message.received_at.timestamp()
-    key = dedup_key(message.dev_eui, message.f_cnt, message.payload)
+    key = dedup_key(message.dev_eui, message.f_cnt, message.payload, simulated=message.simulated)
     reception_day = partitions.utc_day(message.received_at)
     if message.f_port != UPLINK_F_PORT or not message.payload:
         return _Prepared("ignored", None, None, reception_day, key, frozenset())
@@ -351,12 +363,14 @@ class Pipeline:
         badge = self._lock_badge(session, message, key_facility_id)
         dev_eui = badge.dev_eui
         connection = session.connection()
+        apart = message.simulated and not badge.process_simulated_uplinks
         inserted = connection.execute(
             self._insert_uplink, {
                 "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,
                 "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
                 "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
-                "radio": message.radio or None, "dedup_key": prepared.dedup_key, "status": prepared.status,
+                "radio": message.radio or None, "dedup_key": prepared.dedup_key,
+                "status": "simulated" if apart else prepared.status,
                 "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
                 "t_end": prepared.decoded.end_s if prepared.decoded else None,
             }
@@ -367,6 +381,10 @@ class Pipeline:
             ).scalar_one()
             return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
         uplink_id = int(inserted)
+        if apart:
+            log.info("simulated uplink archived apart", extra={"dev_eui": dev_eui, "uplink_id": uplink_id})
+            return IngestOutcome("simulated", uplink_id, dev_eui, badge.facility_id, error=prepared.error,
+                                 badge_id=badge.id)
 
         # Every column the badge row gets for this uplink, written by ONE UPDATE at the end.
         changes: dict[str, Any] = {"network": message.network}
@@ -377,6 +395,8 @@ class Pipeline:
         if message.downlink is not None:
             changes["downlink_push_url"] = message.downlink.push_url
             changes["downlink_api_key"] = message.downlink.api_key
+        if message.mqtt_push_topic is not None:
+            changes["downlink_mqtt_topic"] = message.mqtt_push_topic
 
         def outcome(status: Status, *, alert_points: TrackArrays | None = None, in_order: bool = False,
                     **extra: Any) -> IngestOutcome:

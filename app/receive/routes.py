@@ -48,7 +48,7 @@ class IngestResult(BaseModel):
     """What the network server gets back; it only looks at the status code."""
 
     status: str = Field(
-        description="processed | duplicate | decode_error | ignored | late | event", examples=["processed"]
+        description="processed | duplicate | decode_error | ignored | late | simulated | event", examples=["processed"]
     )
     uplink_id: int | None = Field(default=None, description="id of the stored raw uplink")
     dev_eui: str | None = Field(default=None, description="16 lower-case hex digits")

@@ -11,7 +11,7 @@ from datetime import UTC, datetime
 from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.notify.downlinks import DownlinkSender
 from app.receive.routes import MAX_BODY_BYTES
-from fusion.uplink import Segment, Uplink
+from fusion.uplink import Segment, Status, Uplink
 from ingest.codec import encode_uplink
 from ingest.device_identity import derived_dev_eui
 from tests.e2e.conftest import Server
@@ -200,6 +200,55 @@ def test_uplinks_of_a_device_without_dev_eui_are_stored_and_processed(server: Se
         archived = admin.get("/api/v1/uplinks", params={"badge": key}).json()["items"]
         assert sorted(item["f_cnt"] for item in archived) == [1, 2]
         assert {item["status"] for item in archived} == {"processed"}
+
+
+def _status_uplink(t0: int, battery_pct: int, *, panic: bool = False) -> bytes:
+    return encode_uplink(Uplink(t0=t0, segments=(Segment(12, 6.3, 7.25, 3.5),),
+                                status=Status(battery_pct, 3, 24), panic=panic))
+
+
+def test_simulated_uplinks_are_archived_apart_and_never_move_the_live_state(server: Server) -> None:
+    """The console's "Simulate uplink" on a real wearer's device: a flat battery and a panic that
+    never happened must not reach the badge, its track or its alerts."""
+    dev_eui, t0 = _eui(), int(time.time()) - 300
+    real = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(t0, 80), received_at=datetime.now(UTC))
+    simulated = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(t0 + 60, 5, panic=True),
+                                received_at=datetime.now(UTC))
+    simulated["simulated"] = True
+    with server.ingest() as client:
+        assert client.post(TTN, json=real).json()["status"] == "processed"
+        with server.admin() as admin:
+            before = admin.get(f"/api/v1/badges/{dev_eui}").json()
+        response = client.post(TTN, json=simulated)
+        assert response.status_code == 200, response.text
+        assert response.json()["status"] == "simulated" and isinstance(response.json()["uplink_id"], int)
+        assert client.post(TTN, json=simulated).json()["status"] == "duplicate"  # a retry stays one row
+    with server.admin() as admin:
+        after = admin.get(f"/api/v1/badges/{dev_eui}").json()
+        assert after == before
+        assert admin.get("/api/v1/alerts", params={"badge": dev_eui}).json()["items"] == []
+        (archived,) = admin.get("/api/v1/uplinks", params={"badge": dev_eui, "status": "simulated"}).json()["items"]
+        assert archived["id"] == response.json()["uplink_id"] and archived["simulated"] is True
+        (live,) = admin.get("/api/v1/uplinks", params={"badge": dev_eui, "status": "processed"}).json()["items"]
+        assert live["simulated"] is False
+
+
+def test_a_facility_can_opt_in_to_processing_simulated_uplinks(server: Server) -> None:
+    application_id, dev_eui = unique("sim-app"), _eui()
+    with server.client(server.operator_token) as operator:
+        site = operator.post("/api/v1/facilities", json={"name": unique("sim-site"), "applications": [application_id]})
+        assert site.status_code == 201 and site.json()["process_simulated_uplinks"] is False, site.text
+        changed = operator.put(f"/api/v1/facilities/{site.json()['id']}", json={"process_simulated_uplinks": True})
+        assert changed.status_code == 200 and changed.json()["process_simulated_uplinks"] is True, changed.text
+    body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(int(time.time()) - 60, 55),
+                           received_at=datetime.now(UTC), application_id=application_id)
+    body["simulated"] = True
+    with server.ingest() as client:
+        assert client.post(TTN, json=body).json()["status"] == "processed"
+    with server.client(server.operator_token) as operator:
+        assert operator.get(f"/api/v1/badges/{dev_eui}").json()["battery_pct"] == 55
+        (item,) = operator.get("/api/v1/uplinks", params={"badge": dev_eui}).json()["items"]
+        assert item["status"] == "processed" and item["simulated"] is True
 
 
 # ----------------------------------------------------------------------------- downlinks

@@ -17,7 +17,7 @@ from fastapi import (
     Response,
     status,
 )
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
@@ -102,6 +102,10 @@ class FacilityBase(_FacilityFields):
     accuracy_target_m: AccuracyTargetM = Field(default=10.0, examples=[10.0])
     offline_timeout_s: OfflineTimeoutS = Field(default=900, examples=[900])
     no_motion_alert_s: NoMotionAlertS = Field(default=0, examples=[600])
+    process_simulated_uplinks: StrictBool = Field(
+        default=False, description="process uplinks the network server marks as simulated (The Things Stack's "
+        "'Simulate uplink') into the live state; false: archive them apart (status 'simulated')",
+    )
     retention_days: RetentionDays = Field(default=90, description="raw uplinks and tracks kept this long")
     applications: ApplicationIds = Field(
         default_factory=list, description="network-server application ids mapped to this facility",
@@ -125,6 +129,7 @@ class FacilityUpdate(_FacilityFields):
     accuracy_target_m: AccuracyTargetM | None = None
     offline_timeout_s: OfflineTimeoutS | None = None
     no_motion_alert_s: NoMotionAlertS | None = None
+    process_simulated_uplinks: StrictBool | None = None
     retention_days: RetentionDays | None = None
     applications: ApplicationIds | None = None
 
@@ -132,8 +137,9 @@ class FacilityUpdate(_FacilityFields):
 class FacilityOut(FacilityBase):
     model_config = ConfigDict(extra="ignore", json_schema_extra={"examples": [{
         "id": 1, "name": "sao-paulo-dc", "origin": {"lat": -23.5614, "lon": -46.6559}, "timezone": "America/Sao_Paulo",
-        "accuracy_target_m": 10.0, "offline_timeout_s": 900, "no_motion_alert_s": 600, "retention_days": 90,
-        "applications": ["warehouse-badges"], "created_at": "2026-12-01T08:00:00Z", "badges": 120,
+        "accuracy_target_m": 10.0, "offline_timeout_s": 900, "no_motion_alert_s": 600,
+        "process_simulated_uplinks": False, "retention_days": 90, "applications": ["warehouse-badges"],
+        "created_at": "2026-12-01T08:00:00Z", "badges": 120,
     }]})
 
     id: int = Field(examples=[1])
@@ -143,7 +149,8 @@ class FacilityOut(FacilityBase):
 
 
 # Columns copied as they are from an update; none of them may be set to null.
-_PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "no_motion_alert_s", "retention_days")
+_PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "no_motion_alert_s",
+                 "process_simulated_uplinks", "retention_days")
 
 
 def _conflict(detail: str) -> HTTPException:
@@ -170,6 +177,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         accuracy_target_m=facility.accuracy_target_m,
         offline_timeout_s=facility.offline_timeout_s,
         no_motion_alert_s=facility.no_motion_alert_s,
+        process_simulated_uplinks=facility.process_simulated_uplinks,
         retention_days=facility.retention_days,
         applications=applications,
         created_at=as_utc(facility.created_at),
@@ -242,6 +250,7 @@ def create_facility(
         accuracy_target_m=body.accuracy_target_m,
         offline_timeout_s=body.offline_timeout_s,
         no_motion_alert_s=body.no_motion_alert_s,
+        process_simulated_uplinks=body.process_simulated_uplinks,
         retention_days=body.retention_days or request.app.state.settings.retention_days,
         created_at=datetime.now(UTC),
     )

@@ -33,7 +33,8 @@ class UplinkOut(BaseModel):
     f_cnt: int | None = Field(default=None, examples=[42])
     f_port: int | None = Field(default=None, examples=[1])
     payload_hex: str = Field(examples=["01a2b3c4"])
-    status: str = Field(description="processed | decode_error | ignored | late", examples=["decode_error"])
+    status: str = Field(description="processed | decode_error | ignored | late | simulated", examples=["decode_error"])
+    simulated: bool = Field(default=False, description="the network server marked it simulated (not a radio uplink)")
     error: str | None = Field(default=None, examples=["segment count exceeds payload length"])
     t0: datetime | None = Field(default=None, description="badge time of the first segment, when decoded")
 
@@ -61,7 +62,7 @@ def list_uplinks(
     principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
-    status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
+    status: Annotated[Literal["processed", "decode_error", "ignored", "late", "simulated"] | None, Query()] = None,
     since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
     facility: FacilityFilter = None,
     cursor: Cursor = None,
@@ -89,6 +90,7 @@ def list_uplinks(
             f_port=uplink.f_port,
             payload_hex=bytes(uplink.payload).hex(),
             status=uplink.status,
+            simulated=uplink.raw.get("simulated") is True,
             error=uplink.error,
             t0=datetime.fromtimestamp(uplink.t0, UTC) if uplink.t0 is not None else None,
         )
