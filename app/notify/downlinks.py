@@ -3,6 +3,9 @@
 * The Things Stack: each webhook delivery carries ``X-Downlink-Push`` (a per-device URL of the
   webhook's downlink queue) and ``X-Downlink-Apikey``; the pipeline keeps both on the badge row.
   We POST ``{"downlinks": [{"f_port", "frm_payload", "priority"}]}`` there with the key as bearer.
+  A badge heard only through The Things Stack's MQTT server has no push URL; its uplinks' topic
+  names its queue instead (``v3/{app}[@{tenant}]/devices/{dev}/down/push``, kept on the badge
+  row), and the same body is published there on the broker of ``BADGETRACK_MQTT_URL``.
 * ChirpStack v4: the MQTT integration takes commands on
   ``application/{applicationId}/device/{devEui}/command/down``; we publish the JSON there (QoS 1,
   waiting for the broker's acknowledgement).
@@ -51,6 +54,7 @@ class DownlinkRoute:
     application_id: str | None
     push_url: str | None = None  # The Things Stack X-Downlink-Push
     api_key: str | None = None  # The Things Stack X-Downlink-Apikey
+    mqtt_topic: str | None = None  # The Things Stack over MQTT: the device's down/push topic
 
     @classmethod
     def from_badge(cls, badge: Any) -> DownlinkRoute:
@@ -61,6 +65,7 @@ class DownlinkRoute:
             application_id=badge.application_id,
             push_url=badge.downlink_push_url,
             api_key=badge.downlink_api_key,
+            mqtt_topic=badge.downlink_mqtt_topic,
         )
 
 
@@ -132,10 +137,14 @@ class DownlinkSender:
         return result
 
     def _send_ttn(self, route: DownlinkRoute, payload: bytes, f_port: int) -> DownlinkResult:
+        if not route.push_url and route.mqtt_topic:
+            self._publish(route.mqtt_topic, json.dumps(ttn_push_body(payload, f_port=f_port)).encode(),
+                          "The Things Stack")
+            return DownlinkResult(route.dev_eui, "ttn", f_port, payload.hex(), route.mqtt_topic)
         if not route.push_url:
             raise NoDownlinkRoute(
-                f"badge {route.dev_eui}: no X-Downlink-Push URL received yet "
-                "(enable downlinks on the The Things Stack webhook)"
+                f"badge {route.dev_eui}: no X-Downlink-Push URL or MQTT push topic received yet "
+                "(enable downlinks on the The Things Stack webhook, or ingest its MQTT server)"
             )
         parts = urlsplit(route.push_url)
         if parts.scheme not in ("http", "https"):
@@ -162,10 +171,15 @@ class DownlinkSender:
     def _send_chirpstack(self, route: DownlinkRoute, payload: bytes, f_port: int) -> DownlinkResult:
         if not route.application_id:
             raise NoDownlinkRoute(f"badge {route.dev_eui}: ChirpStack application id unknown")
-        if self._mqtt_publish is None and self._mqtt is None:
-            raise NoDownlinkRoute("no MQTT broker configured for ChirpStack downlinks (BADGETRACK_MQTT_URL)")
         topic, body = chirpstack_command_topic_and_body(route.application_id, route.dev_eui, payload, f_port=f_port)
-        data = json.dumps(body).encode()
+        self._publish(topic, json.dumps(body).encode(), "ChirpStack")
+        return DownlinkResult(route.dev_eui, "chirpstack", f_port, payload.hex(), topic)
+
+    def _publish(self, topic: str, data: bytes, network_name: str) -> None:
+        """Publish on the broker (QoS 1, acknowledged) through the injected publisher or a
+        one-shot connection to ``mqtt``."""
+        if self._mqtt_publish is None and self._mqtt is None:
+            raise NoDownlinkRoute(f"no MQTT broker configured for {network_name} downlinks (BADGETRACK_MQTT_URL)")
         try:
             if self._mqtt_publish is not None:
                 self._mqtt_publish(topic, data)
@@ -173,5 +187,4 @@ class DownlinkSender:
                 assert self._mqtt is not None
                 publish_once(self._mqtt, topic, data, timeout_s=self._timeout_s)
         except (ConnectionError, OSError) as exc:
-            raise DownlinkDeliveryError(f"ChirpStack downlink not published: {exc}") from exc
-        return DownlinkResult(route.dev_eui, "chirpstack", f_port, payload.hex(), topic)
+            raise DownlinkDeliveryError(f"{network_name} downlink not published: {exc}") from exc
