@@ -176,6 +176,17 @@ def test_uplinks_events_duplicates_and_decode_errors_are_2xx(server: Server) -> 
         badge = admin.get(f"/api/v1/badges/{cs_eui}")
         assert badge.status_code == 200 and badge.json()["battery_pct"] == 55
 
+    # ChirpStack's protobuf JSON omits zero values: a status event with no battery level is an
+    # unknown level, not an empty battery (no low_battery alert, the known level stays).
+    unknown_level = {"deduplicationId": "y", "time": datetime.now(UTC).isoformat(), "deviceInfo": up["deviceInfo"]}
+    with server.ingest() as client:
+        response = client.post(CHIRPSTACK, params={"event": "status"}, json=unknown_level)
+        assert response.status_code == 200 and response.json()["status"] == "event", response.text
+    with server.admin() as admin:
+        assert admin.get(f"/api/v1/badges/{cs_eui}").json()["battery_pct"] == 55
+        alerts = admin.get("/api/v1/alerts", params={"badge": cs_eui, "type": "low_battery"}).json()["items"]
+        assert alerts == []
+
 
 def test_uplinks_of_a_device_without_dev_eui_are_stored_and_processed(server: Server) -> None:
     """A TTS ABP device registered without DevEUI: identified by application and device id,
