@@ -10,7 +10,6 @@ from datetime import UTC, datetime
 import pytest
 from sqlalchemy import select
 
-from app.cli.demo import ttn_uplink_body
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge
 from app.notify.downlinks import DownlinkDeliveryError, DownlinkRoute, DownlinkSender, NoDownlinkRoute
@@ -20,6 +19,7 @@ from app.receive.mqtt import MqttIngestService
 from app.settings import Settings
 from fusion.uplink import Segment, Uplink
 from ingest.codec import Alert, AlertCode, FixNow, decode_downlink, encode_downlink, encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, forget_session, publish, subscriber, unique
 from tests.mqtt.stand_in import tts_push_endpoint
