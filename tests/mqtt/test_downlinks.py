@@ -126,9 +126,11 @@ def test_ttn_badge_seen_only_over_mqtt_gets_its_downlink_on_the_push_topic(datab
                 badge = session.scalars(select(Badge).where(Badge.dev_eui == DEV_EUI)).one_or_none()
         route = DownlinkRoute.from_badge(badge)
         assert route.push_url is None and route.mqtt_topic == push_topic
+        sender = DownlinkSender(mqtt=options)
         with subscriber(options, push_topic) as received:
-            result = DownlinkSender(mqtt=options).send(route, PAYLOAD)
+            result = sender.send(route, PAYLOAD)
             message = received.get(timeout=10)
+        sender.close()
     finally:
         service.stop()
         engine.dispose()
