@@ -17,6 +17,7 @@ import pytest
 
 from app.settings import Settings
 from tests.live_server import live_server
+from tests.mqtt.stand_in import LOOPBACK_PUSH
 
 # Facility origin of the tests: fixed, so the local frame does not depend on delivery order
 # (without BADGETRACK_ORIGIN it would be the first fix seen, which a shuffle changes).
@@ -102,5 +103,5 @@ def serve(database_url: str, **overrides: Any) -> Iterator[Server]:
 
 @pytest.fixture
 def server(database_url: str) -> Iterator[Server]:
-    with serve(database_url) as running:
+    with serve(database_url, **LOOPBACK_PUSH) as running:  # the TTS stand-in is on loopback
         yield running

@@ -6,8 +6,8 @@ state; otherwise they are archived apart with status ``simulated``. ``badges.dow
 the device's ``v3/{app}[@{tenant}]/devices/{dev}/down/push`` topic, learnt from its uplinks over
 The Things Stack's MQTT server, where there is no ``X-Downlink-Push`` URL.
 
-Revision ID: 0006
-Revises: 0005
+Revision ID: 0007
+Revises: 0006
 Create Date: 2026-12-18 01:20:00
 """
 
@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0006"
-down_revision: str | None = "0005"
+revision: str = "0007"
+down_revision: str | None = "0006"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
