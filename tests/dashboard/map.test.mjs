@@ -1,76 +1,12 @@
-// node --test: the dashboard's model and geometry (app/static/dashboard/map.js), run by
-// tests/dashboard/test_dashboard.py. Expected figures come from independent formulas
-// (haversine for distances) or from the API's documented message shapes.
+// node --test: the dashboard's model (app/static/dashboard/map.js), run by
+// tests/dashboard/test_dashboard.py. Expected figures come from independent formulas or from
+// the API's documented message shapes.
 import { test } from "node:test";
 import assert from "node:assert/strict";
 import {
-  Fleet, TRAIL_POINTS, age, fitView, polygonRings, project, scaleBar, toMetres, toPixel, unproject, zoomAt,
+  Fleet, MUSTER_STATUSES, TRAIL_POINTS, ZONE_KINDS, age, describeRefusal, elapsed, musterOrder, polygonFromRings,
+  positionAt, trackPoints, zoneStyle,
 } from "../../app/static/dashboard/map.js";
-
-const REF = { lat: -27.6008, lon: -48.5194 };
-
-function haversineM(a, b) {
-  const r = 6371008.8, d = Math.PI / 180;
-  const h = Math.sin(((b.lat - a.lat) * d) / 2) ** 2
-    + Math.cos(a.lat * d) * Math.cos(b.lat * d) * Math.sin(((b.lon - a.lon) * d) / 2) ** 2;
-  return 2 * r * Math.asin(Math.sqrt(h));
-}
-
-test("projection distances agree with haversine across a facility (< 10 cm per km: far below a pixel)", () => {
-  for (const [dlat, dlon] of [[0.009, 0], [0, 0.01], [-0.006, 0.007], [0.0004, -0.0003]]) {
-    const p = { lat: REF.lat + dlat, lon: REF.lon + dlon };
-    const m = project(REF, p.lat, p.lon);
-    const truth = haversineM(REF, p);
-    assert.ok(Math.abs(Math.hypot(m.x, m.y) - truth) < 1e-4 * truth + 1e-6, `${truth}: ${Math.hypot(m.x, m.y)}`);
-    const back = unproject(REF, m.x, m.y);
-    assert.ok(Math.abs(back.lat - p.lat) < 1e-12 && Math.abs(back.lon - p.lon) < 1e-12);
-  }
-  const east = project(REF, REF.lat, REF.lon + 0.001);
-  const north = project(REF, REF.lat + 0.001, REF.lon);
-  assert.ok(east.x > 0 && Math.abs(east.y) < 1e-9 && north.y > 0 && Math.abs(north.x) < 1e-9);
-});
-
-test("fitView holds every point inside the padded canvas, and pixels round-trip", () => {
-  const points = [{ x: -300, y: 20 }, { x: 500, y: -80 }, { x: 10, y: 260 }];
-  const view = fitView(points, 800, 600, 40);
-  for (const p of points) {
-    const { px, py } = toPixel(view, 800, 600, p.x, p.y);
-    assert.ok(px >= 40 - 1e-9 && px <= 760 + 1e-9 && py >= 40 - 1e-9 && py <= 560 + 1e-9, `${px},${py}`);
-    const m = toMetres(view, 800, 600, px, py);
-    assert.ok(Math.abs(m.x - p.x) < 1e-9 && Math.abs(m.y - p.y) < 1e-9);
-  }
-  const north = toPixel(view, 800, 600, 0, 100), south = toPixel(view, 800, 600, 0, -100);
-  assert.ok(north.py < south.py, "north is up");
-  assert.equal(fitView([], 800, 600).cx, 0);
-});
-
-test("zoomAt keeps the metre under the cursor in place", () => {
-  const view = { cx: 10, cy: -5, pxPerM: 2 };
-  const before = toMetres(view, 800, 600, 123, 456);
-  const zoomed = zoomAt(view, 800, 600, 123, 456, 3);
-  const after = toMetres(zoomed, 800, 600, 123, 456);
-  assert.equal(zoomed.pxPerM, 6);
-  assert.ok(Math.abs(before.x - after.x) < 1e-9 && Math.abs(before.y - after.y) < 1e-9);
-});
-
-test("scale bar is a round length near the target", () => {
-  for (const pxPerM of [0.01, 0.37, 1, 2.5, 40]) {
-    const bar = scaleBar(pxPerM, 120);
-    const mantissa = bar.metres / 10 ** Math.floor(Math.log10(bar.metres));
-    assert.ok([1, 2, 5].includes(Math.round(mantissa)), `${bar.metres}`);
-    assert.ok(bar.px <= 120 + 1e-9 && bar.px > 120 / 2.5 - 1e-9, `${pxPerM}: ${bar.px}`);
-  }
-  assert.equal(scaleBar(0.01, 120).label, "10 km");
-});
-
-test("polygon rings: GeoJSON [lon, lat] order, holes kept, other geometries ignored", () => {
-  const lonlat = (x, y) => { const g = unproject(REF, x, y); return [g.lon, g.lat]; };
-  const square = (s) => [lonlat(-s, -s), lonlat(s, -s), lonlat(s, s), lonlat(-s, s), lonlat(-s, -s)];
-  const rings = polygonRings(REF, { type: "Polygon", coordinates: [square(50), square(10)] });
-  assert.equal(rings.length, 2);
-  assert.ok(Math.abs(rings[0][2].x - 50) < 1e-6 && Math.abs(rings[0][2].y - 50) < 1e-6);
-  assert.deepEqual(polygonRings(REF, { type: "Point", coordinates: [0, 0] }), []);
-});
 
 function position(badge, time, lat, lon) {
   return { type: "position", badge, time, lat, lon, accuracy_m: 4.2, heading_deg: 90, facility_id: 1 };
@@ -118,20 +54,72 @@ test("alerts: newest first, deduplicated by id; open alarms are unacknowledged a
   assert.equal(fleet.alerts.length, 7);
 });
 
-test("nearest badge within a radius", () => {
-  const fleet = new Fleet();
-  const a = unproject(REF, 100, 0), b = unproject(REF, 130, 0);
-  fleet.apply(position("a1", "2026-12-12T08:00:00Z", a.lat, a.lon));
-  fleet.apply(position("b2", "2026-12-12T08:00:00Z", b.lat, b.lon));
-  assert.equal(fleet.nearest(REF, 104, 3, 10).dev_eui, "a1");
-  assert.equal(fleet.nearest(REF, 127, 0, 10).dev_eui, "b2");
-  assert.equal(fleet.nearest(REF, 115, 30, 10), null);
-});
-
 test("age", () => {
   const now = Date.parse("2026-12-12T08:00:00Z");
   assert.equal(age("2026-12-12T07:59:48Z", now), "12 s");
   assert.equal(age("2026-12-12T07:56:00Z", now), "4 min");
   assert.equal(age("2026-12-12T05:00:00Z", now), "3 h");
   assert.equal(age(null, now), "never");
+});
+
+test("polygonFromRings: Leaflet's open rings become closed GeoJSON rings in [lon, lat] order", () => {
+  const outline = [{ lat: 1, lng: 10 }, { lat: 1, lng: 11 }, { lat: 2, lng: 11 }];
+  const hole = [{ lat: 1.2, lng: 10.5 }, { lat: 1.2, lng: 10.6 }, { lat: 1.3, lng: 10.6 }, { lat: 1.2, lng: 10.5 }];
+  const polygon = polygonFromRings([outline, hole]);
+  assert.equal(polygon.type, "Polygon");
+  assert.deepEqual(polygon.coordinates[0], [[10, 1], [11, 1], [11, 2], [10, 1]]);
+  assert.equal(polygon.coordinates[1].length, 4); // already closed: not closed twice
+});
+
+test("zone styles: each kind its colour and a word for it; an unknown kind drawn as restricted", () => {
+  assert.deepEqual(Object.keys(ZONE_KINDS).sort(), ["muster", "permitted", "restricted"]);
+  assert.notEqual(zoneStyle("muster").color, zoneStyle("restricted").color);
+  assert.equal(zoneStyle("permitted").fillOpacity, 0);
+  assert.deepEqual(zoneStyle("no-such-kind"), zoneStyle("restricted"));
+  for (const kind of Object.values(ZONE_KINDS)) assert.ok(kind.label.length > 0);
+});
+
+test("describeRefusal: FastAPI's 422 list as one line, a plain detail as is", () => {
+  assert.equal(describeRefusal([{ loc: ["body", "geometry"], msg: "ring 0 intersects itself" }, { loc: ["body"], msg: "x" }]),
+    "geometry: ring 0 intersects itself; x");
+  assert.equal(describeRefusal("geofence not found"), "geofence not found");
+});
+
+test("muster order: in danger, then unknown, then safe; the oldest news first within a status", () => {
+  const board = musterOrder([
+    { badge: "s1", status: "safe", age_s: 5 },
+    { badge: "u1", status: "unknown", age_s: null },
+    { badge: "d1", status: "in_danger", age_s: 10 },
+    { badge: "d2", status: "in_danger", age_s: 300 },
+    { badge: "u2", status: "unknown", age_s: 900 },
+  ]);
+  assert.deepEqual(board.map((b) => b.badge), ["d2", "d1", "u1", "u2", "s1"]);
+  for (const status of Object.values(MUSTER_STATUSES)) assert.ok(status.icon && status.label); // never colour only
+});
+
+test("elapsed", () => {
+  assert.equal(elapsed(65.9), "1 min 05 s");
+  assert.equal(elapsed(3 * 3600 + 7 * 60), "3 h 07 min");
+  assert.equal(elapsed(-3), "0 min 00 s");
+});
+
+test("replay: linear between the two points about an instant, held at the ends", () => {
+  const points = trackPoints({ features: [
+    { geometry: { coordinates: [10, 1] }, properties: { time: "2026-12-12T08:00:10Z" } },
+    { geometry: { coordinates: [12, 3] }, properties: { time: "2026-12-12T08:00:20Z" } },
+    { geometry: { coordinates: [0, 0] }, properties: { time: "2026-12-12T08:00:00Z" } }, // out of order
+  ] });
+  assert.deepEqual(points.map((p) => p.lon), [0, 10, 12]);
+  const t0 = Date.parse("2026-12-12T08:00:00Z");
+  assert.deepEqual(positionAt(points, t0 - 5000), { lat: 0, lon: 0, index: 0 });
+  assert.deepEqual(positionAt(points, t0 + 15000), { lat: 2, lon: 11, index: 1 });
+  assert.deepEqual(positionAt(points, t0 + 60000), { lat: 3, lon: 12, index: 2 });
+  assert.equal(positionAt([], t0), null);
+});
+
+test("muster messages: the newest board wins", () => {
+  const fleet = new Fleet();
+  assert.equal(fleet.apply({ type: "muster", id: 3, updated_at: "2026-12-12T08:00:05Z", counts: { safe: 1 } }), "muster");
+  assert.equal(fleet.apply({ type: "muster", id: 3, updated_at: "2026-12-12T08:00:01Z", counts: { safe: 0 } }), null);
+  assert.equal(fleet.muster.counts.safe, 1);
 });

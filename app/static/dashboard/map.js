@@ -1,78 +1,5 @@
-// The dashboard's model and geometry, free of the DOM so that node can test it
-// (tests/dashboard/map.test.mjs). dashboard.js draws it and wires it to the API.
-//
-// Positions are projected onto a local tangent plane about a reference point (equirectangular:
-// metres east x, north y). Across a facility (a few km) the error against pymap3d's ENU is
-// far below a pixel, and it needs no map tiles or network: the dashboard works offline.
-
-const EARTH_RADIUS_M = 6371008.8; // mean Earth radius (IUGG)
-const DEG = Math.PI / 180;
-
-/** Metres east/north of `ref` for a WGS84 `lat`/`lon` (degrees). */
-export function project(ref, lat, lon) {
-  return {
-    x: (lon - ref.lon) * DEG * EARTH_RADIUS_M * Math.cos(ref.lat * DEG),
-    y: (lat - ref.lat) * DEG * EARTH_RADIUS_M,
-  };
-}
-
-/** The inverse of `project`. */
-export function unproject(ref, x, y) {
-  return {
-    lat: ref.lat + y / (EARTH_RADIUS_M * DEG),
-    lon: ref.lon + x / (EARTH_RADIUS_M * DEG * Math.cos(ref.lat * DEG)),
-  };
-}
-
-/** A view: the metres at the canvas centre and the scale (pixels per metre). */
-export function fitView(points, widthPx, heightPx, paddingPx = 40, minSpanM = 100) {
-  if (points.length === 0) return { cx: 0, cy: 0, pxPerM: Math.min(widthPx, heightPx) / (2 * minSpanM) };
-  let minX = Infinity, maxX = -Infinity, minY = Infinity, maxY = -Infinity;
-  for (const p of points) {
-    minX = Math.min(minX, p.x); maxX = Math.max(maxX, p.x);
-    minY = Math.min(minY, p.y); maxY = Math.max(maxY, p.y);
-  }
-  const spanX = Math.max(maxX - minX, minSpanM);
-  const spanY = Math.max(maxY - minY, minSpanM);
-  const usableW = Math.max(widthPx - 2 * paddingPx, 1);
-  const usableH = Math.max(heightPx - 2 * paddingPx, 1);
-  return { cx: (minX + maxX) / 2, cy: (minY + maxY) / 2, pxPerM: Math.min(usableW / spanX, usableH / spanY) };
-}
-
-/** Canvas pixel of local metres (y grows downwards on the canvas, northwards in metres). */
-export function toPixel(view, widthPx, heightPx, x, y) {
-  return { px: widthPx / 2 + (x - view.cx) * view.pxPerM, py: heightPx / 2 - (y - view.cy) * view.pxPerM };
-}
-
-/** Local metres of a canvas pixel. */
-export function toMetres(view, widthPx, heightPx, px, py) {
-  return { x: view.cx + (px - widthPx / 2) / view.pxPerM, y: view.cy - (py - heightPx / 2) / view.pxPerM };
-}
-
-/** Zoom by `factor` keeping the metre under pixel (px, py) in place. */
-export function zoomAt(view, widthPx, heightPx, px, py, factor) {
-  const anchor = toMetres(view, widthPx, heightPx, px, py);
-  const pxPerM = Math.min(Math.max(view.pxPerM * factor, 1e-3), 200);
-  return {
-    cx: anchor.x - (px - widthPx / 2) / pxPerM,
-    cy: anchor.y + (py - heightPx / 2) / pxPerM,
-    pxPerM,
-  };
-}
-
-/** A scale bar about a quarter of `targetPx` long, in a round number of metres (1, 2 or 5 x 10^n). */
-export function scaleBar(pxPerM, targetPx = 120) {
-  const raw = targetPx / pxPerM;
-  const power = 10 ** Math.floor(Math.log10(raw));
-  const metres = [5, 2, 1].map((m) => m * power).find((m) => m <= raw) ?? power;
-  return { metres, px: metres * pxPerM, label: metres >= 1000 ? `${metres / 1000} km` : `${metres} m` };
-}
-
-/** The outline and holes of a GeoJSON Polygon as rings of local metres. */
-export function polygonRings(ref, geometry) {
-  if (!geometry || geometry.type !== "Polygon") return [];
-  return geometry.coordinates.map((ring) => ring.map(([lon, lat]) => project(ref, lat, lon)));
-}
+// The dashboard's model, free of the DOM and of Leaflet so that node can test it
+// (tests/dashboard/map.test.mjs). dashboard.js draws it on a Leaflet map and wires it to the API.
 
 /** How many trail points the map keeps per badge (the positions the live stream brought). */
 export const TRAIL_POINTS = 120;
@@ -86,6 +13,7 @@ export class Fleet {
     this.badges = new Map(); // dev_eui -> {dev_eui, name, position, trail: [{lat, lon, time}], battery_pct, last_uplink_at}
     this.geofences = [];
     this.alerts = []; // newest first (by id)
+    this.muster = null; // the evacuation on the board (`GET /evacuations/{id}` or a muster message)
   }
 
   /** From `GET /api/v1/badges` items. */
@@ -110,7 +38,7 @@ export class Fleet {
   }
 
   /** One live message, received at `receivedAt` (ISO time: a position shows the badge was just
-   *  heard); returns what changed: "position", "alert" or null. */
+   *  heard); returns what changed: "position", "alert", "muster" or null. */
   apply(message, receivedAt = null) {
     if (message.type === "position") {
       const badge = this._badge(message.badge);
@@ -123,6 +51,11 @@ export class Fleet {
       const { alert_type: alertType, ...rest } = message;
       this.setAlerts([{ ...rest, type: alertType }]);
       return "alert";
+    }
+    if (message.type === "muster") {
+      if (this.muster && this.muster.id === message.id && this.muster.updated_at > message.updated_at) return null;
+      this.muster = message;
+      return "muster";
     }
     return null;
   }
@@ -141,18 +74,6 @@ export class Fleet {
       open.add(alert.badge);
     }
     return open;
-  }
-
-  /** The badge nearest to local metres (x, y) within `radiusM`, or null. */
-  nearest(ref, x, y, radiusM) {
-    let best = null, bestD = radiusM;
-    for (const badge of this.badges.values()) {
-      if (!badge.position) continue;
-      const p = project(ref, badge.position.lat, badge.position.lon);
-      const d = Math.hypot(p.x - x, p.y - y);
-      if (d <= bestD) { best = badge; bestD = d; }
-    }
-    return best;
   }
 
   _badge(devEui) {
@@ -191,3 +112,90 @@ export function age(isoTime, nowMs) {
   if (s < 5400) return `${Math.round(s / 60)} min`;
   return `${Math.round(s / 3600)} h`;
 }
+
+/** How each zone kind is drawn, and the word beside its colour (colour is never the only
+ *  signal: the legend and each zone's label name the kind). */
+export const ZONE_KINDS = {
+  restricted: { label: "restricted", color: "#d62828", fillOpacity: 0.15, dashArray: null },
+  permitted: { label: "permitted", color: "#2a9d58", fillOpacity: 0.0, dashArray: "8 5" },
+  muster: { label: "muster point", color: "#0f766e", fillOpacity: 0.22, dashArray: "2 6" },
+};
+
+/** Leaflet path options of a zone. */
+export function zoneStyle(kind) {
+  const style = ZONE_KINDS[kind] || ZONE_KINDS.restricted;
+  return { color: style.color, weight: 2, fillColor: style.color, fillOpacity: style.fillOpacity, dashArray: style.dashArray };
+}
+
+/** Leaflet rings (`[[{lat, lng}, ...], ...]`, outline then holes, open) to a GeoJSON Polygon with
+ *  closed rings in `[lon, lat]` order, as the geofence API takes it. */
+export function polygonFromRings(rings) {
+  return {
+    type: "Polygon",
+    coordinates: rings.map((ring) => {
+      const positions = ring.map((p) => [p.lng, p.lat]);
+      const [first, last] = [positions[0], positions[positions.length - 1]];
+      if (first[0] !== last[0] || first[1] !== last[1]) positions.push([...first]);
+      return positions;
+    }),
+  };
+}
+
+/** The server's refusal as one line: FastAPI's 422 list (`[{loc, msg}]`) or a plain detail. */
+export function describeRefusal(detail) {
+  if (Array.isArray(detail)) {
+    return detail.map((item) => {
+      const where = (item.loc || []).filter((part) => part !== "body").join(".");
+      return where ? `${where}: ${item.msg}` : item.msg;
+    }).join("; ");
+  }
+  return String(detail);
+}
+
+/** The muster board's order: who may be in danger first (in danger, then unknown), the safe
+ *  last; within a status the oldest news first, then by name. */
+export const MUSTER_STATUSES = {
+  in_danger: { rank: 0, icon: "⚠", label: "in danger" },
+  unknown: { rank: 1, icon: "?", label: "unknown" },
+  safe: { rank: 2, icon: "✔", label: "safe" },
+};
+
+export function musterOrder(badges) {
+  const rank = (b) => (MUSTER_STATUSES[b.status] || MUSTER_STATUSES.unknown).rank;
+  const age = (b) => (b.age_s == null ? Infinity : b.age_s);
+  return [...badges].sort((a, b) => rank(a) - rank(b) || age(b) - age(a) || String(a.name || a.badge).localeCompare(String(b.name || b.badge)));
+}
+
+/** "4 min 05 s" since the start of an evacuation. */
+export function elapsed(seconds) {
+  const s = Math.max(0, Math.floor(seconds));
+  const h = Math.floor(s / 3600), m = Math.floor((s % 3600) / 60), rest = s % 60;
+  const pad = (n) => String(n).padStart(2, "0");
+  return h ? `${h} h ${pad(m)} min` : `${m} min ${pad(rest)} s`;
+}
+
+/** The position along a track (`[{t_ms, lat, lon}]`, time order) at `tMs`: linear between the
+ *  two points about it, held at the ends. The replay moves the badge with it. */
+export function positionAt(points, tMs) {
+  if (points.length === 0) return null;
+  if (tMs <= points[0].t_ms) return { lat: points[0].lat, lon: points[0].lon, index: 0 };
+  const last = points.length - 1;
+  if (tMs >= points[last].t_ms) return { lat: points[last].lat, lon: points[last].lon, index: last };
+  let lo = 0, hi = last; // points[lo].t_ms <= tMs < points[hi].t_ms
+  while (hi - lo > 1) {
+    const mid = (lo + hi) >> 1;
+    if (points[mid].t_ms <= tMs) lo = mid; else hi = mid;
+  }
+  const a = points[lo], b = points[hi];
+  const f = (tMs - a.t_ms) / (b.t_ms - a.t_ms);
+  return { lat: a.lat + f * (b.lat - a.lat), lon: a.lon + f * (b.lon - a.lon), index: lo };
+}
+
+/** A GeoJSON track (`GET /badges/{dev_eui}/track`) as replay points. */
+export function trackPoints(featureCollection) {
+  return featureCollection.features
+    .map((f) => ({ t_ms: Date.parse(f.properties.time), lon: f.geometry.coordinates[0], lat: f.geometry.coordinates[1] }))
+    .filter((p) => Number.isFinite(p.t_ms))
+    .sort((a, b) => a.t_ms - b.t_ms);
+}
+
