@@ -1,4 +1,4 @@
-// node --test: the dashboard's model (app/static/dashboard/map.js), run by
+// node --test: the dashboard's model (app/api/static/dashboard/map.js), run by
 // tests/dashboard/test_dashboard.py. Expected figures come from independent formulas or from
 // the API's documented message shapes.
 import { test } from "node:test";
@@ -6,7 +6,7 @@ import assert from "node:assert/strict";
 import {
   Fleet, MUSTER_STATUSES, TRAIL_POINTS, ZONE_KINDS, age, describeRefusal, elapsed, musterOrder, polygonFromRings,
   positionAt, trackPoints, zoneStyle,
-} from "../../app/static/dashboard/map.js";
+} from "../../app/api/static/dashboard/map.js";
 
 function position(badge, time, lat, lon) {
   return { type: "position", badge, time, lat, lon, accuracy_m: 4.2, heading_deg: 90, facility_id: 1 };

@@ -1,4 +1,4 @@
-"""The control room (app/static/dashboard, app/dashboard.py): its model under node, the files
+"""The control room (app/api/static/dashboard, app/api/dashboard.py): its model under node, the files
 served without a key, every API call of the page present in the API, and the page itself in
 Debian's Chromium driven by Playwright with real clicks against a real server holding a walk
 through a restricted zone. Every page must log no console error (tests/dashboard/browser.py)."""
@@ -18,9 +18,9 @@ import httpx
 import pytest
 from playwright.sync_api import Browser, Page, expect
 
-from app.dashboard import DASHBOARD_DIR
-from app.demo import ttn_uplink_body
-from app.main import create_app
+from app.api.app import create_app
+from app.api.dashboard import DASHBOARD_DIR
+from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from ingest.codec import encode_uplink
 from tests.alert_walks import box, straight_walk
