@@ -37,6 +37,8 @@ class Settings(BaseSettings):
     low_battery_pct: int = Field(default=20, ge=0, le=100, alias="BADGETRACK_LOW_BATTERY_PCT")
     low_battery_hysteresis_pct: int = Field(default=5, ge=0, le=100, alias="BADGETRACK_LOW_BATTERY_HYSTERESIS_PCT")
     offline_check_interval_s: float = Field(default=30.0, ge=0, alias="BADGETRACK_OFFLINE_CHECK_INTERVAL_S")
+    # How often a running evacuation's board is recomputed, recorded and streamed (app/evacuations/watch.py).
+    muster_interval_s: float = Field(default=2.0, ge=0, alias="BADGETRACK_MUSTER_INTERVAL_S")
     geofence_margin_min_m: float = Field(default=2.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MIN_M")
     geofence_margin_max_m: float = Field(default=25.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MAX_M")
     alert_downlinks: bool = Field(default=True, alias="BADGETRACK_ALERT_DOWNLINKS")

@@ -23,8 +23,8 @@ from app.db.models import AuditEntry
 log = logging.getLogger(__name__)
 
 #: What is audited: reads of tracks, of positions, of badges (which carry their latest
-#: position), opened live streams, downlinks sent.
-AuditAction = Literal["track", "positions", "badges", "live", "downlink"]
+#: position), opened live streams, downlinks sent, evacuation boards and records read or ended.
+AuditAction = Literal["track", "positions", "badges", "live", "downlink", "evacuation"]
 
 
 def record_access(

@@ -81,7 +81,8 @@ class FenceCache:
             return cached[1]
         rows = connection.execute(
             select(Geofence.id, Geofence.name, Geofence.kind, Geofence.geometry)
-            .where(Geofence.facility_id == facility_id).order_by(Geofence.id)
+            # Muster zones raise no alert: they are read by the evacuation board (app/evacuations).
+            .where(Geofence.facility_id == facility_id, Geofence.kind.in_(KINDS)).order_by(Geofence.id)
         ).all()
         fences = []
         for fence_id, name, kind, geometry in rows:

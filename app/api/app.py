@@ -26,6 +26,7 @@ from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
 from app.api.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
+from app.evacuations.watch import MusterWatch
 from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
@@ -49,7 +50,8 @@ OPENAPI_TAGS = [
     {"name": "keys", "description": "API keys of a facility (admin) or of the deployment (operator)."},
     {"name": "audit", "description": "Who read whose location, and when."},
     {"name": "ingest", "description": "Network-server webhooks."},
-    {"name": "geofences", "description": "Restricted and permitted zones of a facility."},
+    {"name": "geofences", "description": "Restricted, permitted and muster zones of a facility."},
+    {"name": "evacuations", "description": "Muster boards of evacuations: who is safe, in danger, unknown."},
     {"name": "alerts", "description": "Geofence, panic, battery and offline alerts, newest first."},
     {"name": "subscriptions", "description": "Outgoing alert webhooks of a facility, signed (admin)."},
 ]
@@ -98,9 +100,13 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
                              app.state.alert_dispatcher.dispatch)  # offline alerts (app/alerts/offline.py)
     app.state.offline_checker = checker
     checker.start()
+    muster = MusterWatch(app.state.session_factory, app.state.live, app.state.settings.muster_interval_s)
+    app.state.muster_watch = muster  # running evacuations' boards: recorded and streamed
+    muster.start()
     try:
         yield
     finally:
+        muster.stop()
         checker.stop()
         app.state.live.stop()
         app.state.alert_dispatcher.close()
@@ -197,12 +203,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         alerts,
         audit,
         badges,
+        basemap,
         downlinks,
         evacuate,
+        evacuations,
         facilities,
         geofences,
         keys,
         live,
+        me,
         positions,
         subscriptions,
         tracks,
@@ -241,6 +250,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]
+    routers += [evacuations.router, basemap.router, me.router]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)

@@ -63,6 +63,8 @@ def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         403: "The key's role may not do this",
         404: "Not found (or belongs to another facility)",
         409: "Conflicts with an existing object",
+        413: "The request body is too large",
+        415: "The request body is not of a type the route takes",
         422: "Invalid parameters or body",
     }
     return {code: {"model": ErrorResponse, "description": descriptions[code]} for code in codes}

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import heapq
 import json
 import logging
 import secrets
@@ -23,16 +22,17 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, TextIO
 
 import httpx
 
+from app.cli.site_plan import MUSTER_M, PERIMETER_M, TANK_FARM_M
 from app.settings import Settings
 
 if TYPE_CHECKING:
+    from fusion.geodesy import LocalFrame
     from fusion.simulator import GnssAttempts
 
 log = logging.getLogger(__name__)
@@ -158,13 +158,6 @@ class DemoOptions:
             raise ValueError("--duration x (1 - 1/--speed) must stay under a day of badge time")
 
 
-@dataclass(order=True)
-class _Pending:
-    due_s: float  # badge time at which the uplink is sent (end of its last segment)
-    badge: int
-    f_cnt: int  # also the uplink's index in its walk
-
-
 def _fleet(options: DemoOptions, start_time_s: int, origin: tuple[float, float]) -> list[GnssAttempts]:
     """Each badge's walk, with a GNSS attempt in every uplink (kept on the schedule or on request)."""
     from fusion.geodesy import LocalFrame
@@ -178,25 +171,19 @@ def _fleet(options: DemoOptions, start_time_s: int, origin: tuple[float, float])
     ]
 
 
-def _sending_order(fleet: list[GnssAttempts]) -> Iterator[_Pending]:
-    """Every uplink of the fleet, in sending order (merged over badges by badge time)."""
-    return heapq.merge(*(
-        [_Pending(uplink.end_s, badge, f_cnt) for f_cnt, uplink in enumerate(attempts.walk.uplinks)]
-        for badge, attempts in enumerate(fleet)
-    ))
-
-
 class _DemoDownlinks:
     """Stands in for The Things Stack's downlink queue of the demo badges, on loopback: the
     uplinks carry its push URL (``X-Downlink-Push``), so the backend's downlinks (alerts to the
     wearer, GNSS requests, anything sent with the API) reach it, and the simulated badges act on
-    them: a GNSS request delivered after a badge's uplink makes it keep its next GNSS attempt."""
+    them: a GNSS request delivered after a badge's uplink makes it keep its next GNSS attempt, an
+    evacuate alert sends its wearer to the muster point (app/cli/demo_evacuation.py)."""
 
     def __init__(self) -> None:
         from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
         self._lock = threading.Lock()
         self._fix_requested: set[str] = set()
+        self._evacuating: set[str] = set()
         self.received = 0
         outer = self
 
@@ -239,6 +226,9 @@ class _DemoDownlinks:
                         self._fix_requested.add(dev_eui)
                 if isinstance(command, Alert):
                     log.info("demo wearer alerted", extra={"dev_eui": dev_eui, "code": int(command.code)})
+                    if int(command.code) == EVACUATE_ALERT_CODE:
+                        with self._lock:
+                            self._evacuating.add(dev_eui)
         return 200
 
     def take_fix_request(self, dev_eui: str) -> bool:
@@ -249,6 +239,14 @@ class _DemoDownlinks:
                 return True
             return False
 
+    def take_evacuation(self, dev_eui: str) -> bool:
+        """Was the wearer told to evacuate since the last call?"""
+        with self._lock:
+            if dev_eui in self._evacuating:
+                self._evacuating.discard(dev_eui)
+                return True
+            return False
+
     def close(self) -> None:
         self._server.shutdown()
         self._server.server_close()
@@ -256,11 +254,14 @@ class _DemoDownlinks:
 
 # The demo facility's zones, in local metres around the origin (the fleet walks a 20 m aisle grid
 # within +-150 m, fusion.simulator.fleet_scenario): a restricted tank farm inside, and a
-# permitted area that the outermost aisles (+-150 m) leave, so the fleet raises alerts of both.
+# permitted area that the outermost aisles (+-150 m) leave, so the fleet raises alerts of both;
+# and the muster point the wearers walk to when evacuated (the site plan draws all three).
 DEMO_GEOFENCES: tuple[tuple[str, str, tuple[float, float], tuple[float, float]], ...] = (
-    ("tank farm (restricted)", "restricted", (30.0, 90.0), (30.0, 90.0)),
-    ("site perimeter (permitted)", "permitted", (-135.0, 135.0), (-135.0, 135.0)),
+    ("tank farm (restricted)", "restricted", TANK_FARM_M[0], TANK_FARM_M[1]),
+    ("site perimeter (permitted)", "permitted", (-PERIMETER_M, PERIMETER_M), (-PERIMETER_M, PERIMETER_M)),
+    ("assembly point A (muster)", "muster", MUSTER_M[0], MUSTER_M[1]),
 )
+EVACUATE_ALERT_CODE = 3  # protocol command 0x04 code 3
 
 
 def _ensure_demo_geofences(base_url: str, admin_token: str, origin: tuple[float, float]) -> None:
@@ -280,6 +281,21 @@ def _ensure_demo_geofences(base_url: str, admin_token: str, origin: tuple[float,
             if response.status_code != 201:
                 log.warning("demo geofence not created", extra={"name": name, "status_code": response.status_code,
                                                                 "body": response.text[:200]})
+        _ensure_site_plan(client, frame)
+
+
+def _ensure_site_plan(client: httpx.Client, frame: LocalFrame) -> None:
+    """Upload the demo's site plan (drawn by app/cli/site_plan.py) unless the facility has one."""
+    from app.cli.site_plan import corners, site_plan_png
+
+    facility = client.get("/api/v1/facilities").json()[0]["id"]
+    if client.get(f"/api/v1/facilities/{facility}/basemap").json()["site_plan"] is not None:
+        return
+    response = client.put(f"/api/v1/facilities/{facility}/site-plan", params=corners(frame), content=site_plan_png(),
+                          headers={"Content-Type": "image/png"})
+    if response.status_code != 200:
+        log.warning("demo site plan not uploaded",
+                    extra={"status_code": response.status_code, "body": response.text[:200]})
 
 
 def _bind(host: str, port: int) -> socket.socket:
@@ -296,7 +312,7 @@ def _banner(stream: TextIO, base_url: str, token: str, options: DemoOptions, ori
         "",
         f"badgetrack demo: {options.badges} simulated badges walking around "
         f"{origin[0]:.5f},{origin[1]:.5f} at {options.speed:g}x real time",
-        f"  Live map  {base_url}/dashboard/#token={token}   (open this)",
+        f"  Live map  {base_url}/dashboard/#token={token}   (open this; Evacuate… sends the fleet to the muster point)",
         f"  API       {api}",
         f"  API docs  {base_url}/docs",
         f"  token     {token}   (admin of the demo facility)",
@@ -392,10 +408,12 @@ def _walk_fleet(
     # Badge time runs ``speed`` times faster than the wall clock; start the walks early enough
     # that they end when the accelerated playback does, so badge time never runs ahead of the
     # wall clock (an API reader asking for "the last hour" sees the points).
+    from app.cli.demo_evacuation import SendingSchedule, evacuation_walk
     from ingest.codec import encode_uplink
 
     start_time_s = int(time.time() + options.duration_s / options.speed - options.duration_s)
-    fleet = _fleet(options, start_time_s, origin)
+    schedule = SendingSchedule(_fleet(options, start_time_s, origin))
+    fleet = schedule.fleet  # replaced walk by walk as wearers evacuate
     armed = [False] * len(fleet)  # a GNSS request reached the badge: it keeps its next attempt
     downlinks = _DemoDownlinks()
     wall_start = time.monotonic()
@@ -403,7 +421,7 @@ def _walk_fleet(
     with contextlib.closing(downlinks), httpx.Client(
         base_url=base_url, headers={"Authorization": f"Bearer {ingest_token}"}, timeout=30.0
     ) as client:
-        for item in _sending_order(fleet):
+        while (item := schedule.next()) is not None:
             # Badge clock runs ``speed`` times faster than the wall clock from the walk's start.
             wait_s = (item.due_s - start_time_s) / options.speed - (time.monotonic() - wall_start)
             if wait_s > 0 and stop.wait(wait_s):
@@ -411,8 +429,14 @@ def _walk_fleet(
             if stop.is_set():
                 break
             dev_eui = demo_dev_eui(item.badge)
-            uplink = fleet[item.badge].kept(item.f_cnt, requested=armed[item.badge])
-            if armed[item.badge] and fleet[item.badge].walk.uplinks[item.f_cnt].fix is not None:
+            if downlinks.take_evacuation(dev_eui):  # told before this uplink: off to the muster point
+                walk_start_s = fleet[item.badge].walk.uplinks[item.index].t0
+                to_muster = evacuation_walk(fleet[item.badge], walk_start_s, options.seed + item.badge)
+                schedule.replace(item.badge, to_muster, first_f_cnt=item.f_cnt)
+                log.info("demo wearer evacuating", extra={"dev_eui": dev_eui})
+                continue
+            uplink = fleet[item.badge].kept(item.index, requested=armed[item.badge])
+            if armed[item.badge] and fleet[item.badge].walk.uplinks[item.index].fix is not None:
                 armed[item.badge] = False
                 if uplink.fix_time_s is not None and uplink.fix_time_s >= fleet[item.badge].dense_until_s:
                     answered += 1

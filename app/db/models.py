@@ -278,15 +278,16 @@ class AuditEntry(Base):
 
 
 class Geofence(Base):
-    """A zone of a facility: ``restricted`` (entering it raises an alert) or ``permitted`` (leaving
-    it does). ``geometry`` is the GeoJSON Polygon as given (WGS84 [lon, lat] rings)."""
+    """A zone of a facility: ``restricted`` (entering it raises an alert), ``permitted`` (leaving
+    it does) or ``muster`` (an assembly point: app/evacuations). ``geometry`` is the GeoJSON
+    Polygon as given (WGS84 [lon, lat] rings)."""
 
     __tablename__ = "geofences"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"), index=True)
     name: Mapped[str] = mapped_column(String(200))
-    kind: Mapped[str] = mapped_column(String(16))  # restricted | permitted
+    kind: Mapped[str] = mapped_column(String(16))  # restricted | permitted | muster
     geometry: Mapped[dict[str, Any]]
     created_at: Mapped[datetime]
     updated_at: Mapped[datetime]
@@ -350,3 +351,57 @@ class Subscription(Base):
     leased_until: Mapped[datetime | None]
     last_success_at: Mapped[datetime | None]
     updated_at: Mapped[datetime | None]
+
+
+class Evacuation(Base):
+    """One evacuation of a facility (``POST /facilities/{id}/evacuate``) until it is ended; kept
+    afterwards as the record, with its board's changes (``EvacuationEvent``)."""
+
+    __tablename__ = "evacuations"
+    __table_args__ = (Index("ix_evacuations_facility_id", "facility_id", "id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"))
+    started_at: Mapped[datetime]
+    started_key_id: Mapped[int | None] = mapped_column(Integer)
+    ended_at: Mapped[datetime | None]
+    ended_key_id: Mapped[int | None] = mapped_column(Integer)
+    queued: Mapped[int] = mapped_column(Integer, default=0)  # badges whose network server took the alert
+    unreached: Mapped[list[str] | None] = mapped_column(JSON)  # DevEUIs that could not be told
+
+
+class EvacuationEvent(Base):
+    """A badge's muster status as it changed during an evacuation (the first row per badge: its
+    status at the start), with the position that decided it."""
+
+    __tablename__ = "evacuation_events"
+    __table_args__ = (Index("ix_evacuation_events_evacuation_id", "evacuation_id", "id"),)
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    evacuation_id: Mapped[int] = mapped_column(ForeignKey("evacuations.id", ondelete="CASCADE"))
+    dev_eui: Mapped[str] = mapped_column(String(16))
+    time: Mapped[datetime]  # when the change was seen
+    status: Mapped[str] = mapped_column(String(16))  # safe | in_danger | unknown
+    position_time: Mapped[datetime | None]
+    lat: Mapped[float | None] = mapped_column(Float)
+    lon: Mapped[float | None] = mapped_column(Float)
+    accuracy_m: Mapped[float | None] = mapped_column(Float)
+
+
+class FacilityBasemap(Base):
+    """What the control room draws under a facility's badges: a tile server and/or a site plan
+    (a PNG or JPEG, georeferenced by its south-west and north-east corners). No row: a plain
+    background."""
+
+    __tablename__ = "facility_basemaps"
+
+    facility_id: Mapped[int] = mapped_column(ForeignKey("facilities.id", ondelete="CASCADE"), primary_key=True)
+    tile_url: Mapped[str | None] = mapped_column(Text)  # XYZ template: https://tiles.example/{z}/{x}/{y}.png
+    tile_attribution: Mapped[str | None] = mapped_column(Text)
+    plan_image: Mapped[bytes | None] = mapped_column(LargeBinary)
+    plan_content_type: Mapped[str | None] = mapped_column(String(32))
+    plan_south: Mapped[float | None] = mapped_column(Float)
+    plan_west: Mapped[float | None] = mapped_column(Float)
+    plan_north: Mapped[float | None] = mapped_column(Float)
+    plan_east: Mapped[float | None] = mapped_column(Float)
+    updated_at: Mapped[datetime]

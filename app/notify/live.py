@@ -50,7 +50,8 @@ log = logging.getLogger(__name__)
 
 POSITION = "position"
 ALERT = "alert"
-MESSAGE_TYPES: frozenset[str] = frozenset({POSITION, ALERT})
+MUSTER = "muster"  # an evacuation's board (app/evacuations/watch.py)
+MESSAGE_TYPES: frozenset[str] = frozenset({POSITION, ALERT, MUSTER})
 
 DEFAULT_CHANNEL = "badgetrack:live"
 # Per subscriber: at one message per badge per ~30 s uplink, 256 queued messages are a fleet of

@@ -52,7 +52,8 @@ def chromium() -> Iterator[Browser]:
 
 @contextmanager
 def open_page(browser: Browser, url: str, *, viewport: dict[str, int] | None = None,
-              expected_statuses: set[int] | frozenset[int] = frozenset(), accept_dialogs: bool = True) -> Iterator[Page]:
+              expected_statuses: frozenset[int] | set[int] = frozenset(),
+              accept_dialogs: bool = True) -> Iterator[Page]:
     """``url`` in a fresh context (its own sessionStorage); confirm() answered ``accept_dialogs``.
     On leaving, the page must have logged no error other than the expected refusals."""
     context = browser.new_context(viewport=viewport or DESKTOP, accept_downloads=True)  # type: ignore[arg-type]

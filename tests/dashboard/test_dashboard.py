@@ -240,7 +240,8 @@ def _draw_polygon(page: Page, corners: list[tuple[float, float]]) -> None:
 def test_an_admin_draws_a_muster_zone_and_the_server_refusal_is_shown_in_place(
         served: Served, browser: Browser) -> None:
     frame = LocalFrame(*ORIGIN_A)
-    corners: list[tuple[float, float]] = [frame.to_geodetic(n, e) for n, e in ((130.0, 40.0), (130.0, 80.0), (170.0, 80.0), (170.0, 40.0))]
+    local_corners = ((130.0, 40.0), (130.0, 80.0), (170.0, 80.0), (170.0, 40.0))
+    corners: list[tuple[float, float]] = [frame.to_geodetic(n, e) for n, e in local_corners]
     with open_page(browser, served.page_url(), expected_statuses={422}) as page:
         _ready(page)
         # A bow tie (two crossing edges, lobes of opposite sign): the geofence API refuses it with its reason.
@@ -322,7 +323,7 @@ def test_time_travel_shows_every_badge_at_the_instant_and_replays_a_track(served
         assert moved_lat > shown_lat  # 90 s of walking north at 60x
         page.locator("#time-mode").click()  # back to live
         expect(page.locator("#time-controls")).to_be_hidden()
-        page.wait_for_function(f"document.querySelector('.badge-icon[data-badge=\"{DEV}\"]').dataset.lat == {live_lat!r}")
+        expect(marker).to_have_attribute("data-lat", str(live_lat))
 
 
 def test_the_page_fits_a_phone(served: Served, browser: Browser) -> None:
@@ -331,7 +332,8 @@ def test_the_page_fits_a_phone(served: Served, browser: Browser) -> None:
         _ready(page)
         map_box = page.locator("#map").bounding_box()
         list_box = page.locator("#badges").bounding_box()
-        assert map_box and list_box and map_box["width"] <= PHONE["width"] and list_box["y"] >= map_box["y"] + map_box["height"]
+        assert map_box and list_box and map_box["width"] <= PHONE["width"]
+        assert list_box["y"] >= map_box["y"] + map_box["height"]  # the lists below the map
         assert page.evaluate("document.documentElement.scrollWidth") <= PHONE["width"]
         expect(page.locator("#evacuate")).to_be_in_viewport()
 

@@ -5,13 +5,16 @@ downlink per request: this sends protocol command 0x04 code 3 ("evacuate") to ea
 of the facility (or to the badges named), in parallel through each badge's downlink route, and
 answers once every network server has taken or refused its downlink, so the person who pressed
 the button learns at once which wearers could not be reached (no downlink route yet, a refused
-push) and must be found another way. One audit entry records who evacuated whom.
+push) and must be found another way. One audit entry records who evacuated whom. A call for
+the whole facility also starts its evacuation (or joins the one running): the muster board of
+app/api/routers/evacuations.py.
 """
 
 from __future__ import annotations
 
 import logging
 from concurrent.futures import ThreadPoolExecutor
+from datetime import UTC, datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
@@ -24,6 +27,7 @@ from app.access.auth import Principal, require_role
 from app.api.deps import AUTH_ERRORS, downlink_sender, error_responses, get_session
 from app.api.routers.facilities import FacilityId, visible_facility
 from app.db.models import Badge
+from app.evacuations import store as evacuations
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
 from ingest.codec import command_from_json, encode_downlink
 
@@ -53,6 +57,9 @@ class EvacuateResult(BaseModel):
     queued: int = Field(description="badges whose network server took the evacuate downlink into its queue")
     unreached: list[Unreached] = Field(description="badges that could not be told: find these wearers another way")
     unknown: list[str] = Field(default=[], description="requested DevEUIs that are not badges of this facility")
+    evacuation_id: int | None = Field(default=None, description=(
+        "the facility's evacuation (GET /evacuations/{id}: its muster board), started by this call or already "
+        "running; null when only named badges were alerted"))
 
 
 def _send(sender: DownlinkSender, route: DownlinkRoute, payload: bytes) -> str | None:
@@ -82,6 +89,7 @@ def evacuate(
     body: EvacuateRequest | None = None,
 ) -> EvacuateResult:
     visible_facility(session, principal, facility_id)  # 404: unknown, or another facility's key
+    pressed_at = datetime.now(UTC)  # the evacuation starts when it is asked for, not once every wearer is told
     query = select(Badge).where(Badge.facility_id == facility_id)
     named = None if body is None or body.badges is None else {dev.lower() for dev in body.badges}
     query = query.where(Badge.active.is_(True)) if named is None else query.where(Badge.dev_eui.in_(named))
@@ -100,4 +108,11 @@ def evacuate(
     record_access(request.app.state.session_factory, principal, action="downlink", facility_id=facility_id,
                   detail={"evacuate": True, "payload_hex": payload.hex(), "queued": queued,
                           "unreached": [item.badge for item in unreached], "unknown": unknown})
-    return EvacuateResult(facility_id=facility_id, queued=queued, unreached=unreached, unknown=unknown)
+    evacuation_id = None
+    if named is None:  # the whole facility: its muster board
+        with request.app.state.session_factory() as tx:
+            evacuation_id = evacuations.begin(tx, facility_id, key_id=principal.key_id, queued=queued,
+                                              unreached=[item.badge for item in unreached], now=pressed_at).id
+            tx.commit()
+    return EvacuateResult(facility_id=facility_id, queued=queued, unreached=unreached, unknown=unknown,
+                          evacuation_id=evacuation_id)

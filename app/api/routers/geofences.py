@@ -1,4 +1,4 @@
-"""``/geofences``: restricted and permitted zones of a facility (admins write, managers read).
+"""``/geofences``: restricted, permitted and muster zones of a facility (admins write, managers read).
 
 The geometry is a GeoJSON Polygon (``[lon, lat]`` rings, holes allowed), validated strictly by
 ``app.alerts.geometry.parse_polygon``: a polygon that breaks a rule is a 422 naming the rule.
@@ -32,7 +32,7 @@ READERS = ("manager", "admin")
 WRITERS = ("admin",)
 
 GeofenceId = Annotated[int, Path(ge=1, le=MAX_ID, description="geofence id")]
-Kind = Literal["restricted", "permitted"]
+Kind = Literal["restricted", "permitted", "muster"]
 
 _EXAMPLE_GEOMETRY: dict[str, Any] = {
     "type": "Polygon",
@@ -42,7 +42,8 @@ _EXAMPLE_GEOMETRY: dict[str, Any] = {
 
 
 class GeofenceIn(BaseModel):
-    """A zone: ``restricted`` (entering it alerts) or ``permitted`` (leaving it alerts)."""
+    """A zone: ``restricted`` (entering it alerts), ``permitted`` (leaving it alerts) or ``muster``
+    (an assembly point: no alert, a badge inside it is safe during an evacuation)."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"name": "crane 4 swing area", "kind": "restricted", "geometry": _EXAMPLE_GEOMETRY}]})

@@ -81,13 +81,6 @@ async function allBadges() {
   }
 }
 
-/** Admins and operators may list keys, managers may not: the one read that tells them apart. */
-async function mayEdit() {
-  try { await api("/keys?limit=1"); return true; } catch (error) {
-    if (error instanceof ApiError && error.status === 403) return false;
-    throw error;
-  }
-}
 
 async function load() {
   try {
@@ -102,12 +95,13 @@ async function load() {
     fleet.setGeofences(geofences);
     fleet.setBadges(badges);
     fleet.setAlerts(alerts.items);
-    if (shown) await showBasemap(shown);
     if (facility) {
-      canEdit = await mayEdit();
+      const me = await api("/me");
+      canEdit = me.role === "admin" || me.role === "operator";
+      await showBasemap(facility);
       offerEvacuation(facility);
       if (canEdit) enableZoneEditor();
-      await resumeEvacuation(facility).catch(() => {}); // TEMP until the server side
+      await resumeEvacuation(facility);
     }
     drawZones();
     drawBadges();
@@ -168,7 +162,7 @@ function connect(delayMs = 500) {
 /** The facility's basemap: its tile server and/or its site plan (georeferenced by its corners);
  *  with neither, the plain background (works offline). */
 async function showBasemap(shownFacility) {
-  const basemap = shownFacility.basemap || {};
+  const basemap = await api(`/facilities/${shownFacility.id}/basemap`);
   if (basemap.tile_url) {
     L.tileLayer(basemap.tile_url, { attribution: basemap.tile_attribution || "", maxZoom: 22, maxNativeZoom: 19 }).addTo(map);
   }
