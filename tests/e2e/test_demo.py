@@ -49,10 +49,14 @@ def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path)
         assert len(badges) == 3 and all(badge["position"] for badge in badges), badges
         track = httpx.get(f"{base}/badges/{badges[0]['dev_eui']}/track", headers=headers, timeout=10)
         assert track.status_code == 200 and len(track.json()["features"]) > 10
-        # The demo facility's two zones exist, and the walking fleet crosses them (badges 0-2 leave
-        # the permitted perimeter and enter the restricted tank farm within the 15 minutes).
+        # The demo facility's zones exist (and its site plan), and the walking fleet crosses them
+        # (badges 0-2 leave the permitted perimeter and enter the restricted tank farm within the
+        # 15 minutes).
         fences = httpx.get(f"{base}/geofences", headers=headers, timeout=10).json()
-        assert sorted(fence["kind"] for fence in fences) == ["permitted", "restricted"]
+        assert sorted(fence["kind"] for fence in fences) == ["muster", "permitted", "restricted"]
+        facility = httpx.get(f"{base}/facilities", headers=headers, timeout=10).json()[0]["id"]
+        plan = httpx.get(f"{base}/facilities/{facility}/site-plan", headers=headers, timeout=10)
+        assert plan.status_code == 200 and plan.content.startswith(b"\x89PNG")
         kinds: set[str] = set()
         while time.monotonic() < deadline + 30.0 and not {"restricted", "permitted"} <= kinds:
             items = httpx.get(f"{base}/alerts", params={"limit": 1000}, headers=headers, timeout=10).json()["items"]
