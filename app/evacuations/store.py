@@ -140,14 +140,19 @@ def _last_events(session: Session, evacuation_id: int) -> list[EvacuationEvent]:
                                 .order_by(EvacuationEvent.dev_eui)))
 
 
-def record_changes(session: Session, current: Board) -> int:
-    """Add an event for every badge whose status differs from its last recorded one; how many."""
+def _unrecorded(session: Session, current: Board) -> list[EvacuationEvent]:
+    """The events ``current`` adds to the record: every badge whose status differs from its last one."""
     last = {event.dev_eui: event.status for event in _last_events(session, current.evacuation.id)}
-    changed = [entry for entry in current.entries if last.get(entry.badge) != entry.status]
-    for entry in changed:
-        session.add(EvacuationEvent(evacuation_id=current.evacuation.id, dev_eui=entry.badge, time=current.at,
-                                    status=entry.status, position_time=entry.time, lat=entry.lat, lon=entry.lon,
-                                    accuracy_m=entry.accuracy_m))
+    return [EvacuationEvent(evacuation_id=current.evacuation.id, dev_eui=entry.badge, time=current.at,
+                            status=entry.status, position_time=entry.time, lat=entry.lat, lon=entry.lon,
+                            accuracy_m=entry.accuracy_m)
+            for entry in current.entries if last.get(entry.badge) != entry.status]
+
+
+def record_changes(session: Session, current: Board) -> int:
+    """Add the changes of ``current`` to the record; how many."""
+    changed = _unrecorded(session, current)
+    session.add_all(changed)
     return len(changed)
 
 
@@ -163,14 +168,18 @@ def end(session: Session, evacuation: Evacuation, *, key_id: int | None, now: da
 CSV_COLUMNS = ("evacuation", "time", "badge", "name", "status", "position_time", "lat", "lon", "accuracy_m")
 
 
-def record_csv(session: Session, evacuation: Evacuation) -> str:
-    """The whole record: every status change of every badge, in the order seen."""
+def record_csv(session: Session, evacuation: Evacuation, now: datetime) -> str:
+    """The whole record: every status change of every badge, in the order seen; for a running
+    evacuation up to ``now`` (the changes the watch has not stored yet included, not stored)."""
     names = _names(session, evacuation.facility_id)
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
-    for event in session.scalars(select(EvacuationEvent).where(EvacuationEvent.evacuation_id == evacuation.id)
-                                 .order_by(EvacuationEvent.id)):
+    events = list(session.scalars(select(EvacuationEvent).where(EvacuationEvent.evacuation_id == evacuation.id)
+                                  .order_by(EvacuationEvent.id)))
+    if evacuation.ended_at is None:
+        events += _unrecorded(session, live_board(session, evacuation, now))
+    for event in events:
         writer.writerow([evacuation.id, _iso(event.time), event.dev_eui, names.get(event.dev_eui, event.dev_eui),
                          event.status, _iso(event.position_time) or "", _blank(event.lat), _blank(event.lon),
                          _blank(event.accuracy_m)])

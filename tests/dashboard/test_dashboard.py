@@ -189,6 +189,9 @@ def test_a_badge_is_reached_with_the_keyboard(served: Served, browser: Browser) 
             pytest.fail("the badge's button is not reachable with Tab")
         page.keyboard.press("Enter")
         expect(page.locator("#badges tbody tr")).to_have_class(re.compile("selected"))
+        page.evaluate("window.controlRoom.map.setView([0, 0], 3)")  # elsewhere: an alert's badge brings it back
+        page.locator("#alerts button.type").first.click()
+        page.wait_for_function("() => window.controlRoom.map.getCenter().lat < -20")
         marker = page.locator(f'.badge-icon[data-badge="{DEV}"]')
         expect(marker).to_have_class(re.compile("selected"))
         expect(marker).to_have_attribute("tabindex", "0")
@@ -250,8 +253,13 @@ def test_an_admin_draws_a_muster_zone_and_the_server_refusal_is_shown_in_place(
         page.locator("#zone-save").click()
         expect(page.locator("#zone-error")).to_contain_text(re.compile("Refused: geometry: .*invalid polygon"))
         expect(page.locator("#zone-form")).to_be_visible()  # kept, to cancel or redraw
-        page.locator("#zone-cancel").click()
+        page.keyboard.press("Escape")  # from the form: cancelled
+        expect(page.locator("#zone-form")).to_be_hidden()
         expect(page.locator("#zone-error")).to_be_hidden()
+        _draw_rectangle(page, corners[0], corners[2])  # drawn, then thought better of
+        expect(page.locator("#zone-name")).to_be_focused()
+        page.locator("#zone-cancel").click()
+        expect(page.locator("#zone-form")).to_be_hidden()
 
         _draw_polygon(page, corners)
         page.locator("#zone-name").fill("gate muster")
@@ -279,6 +287,82 @@ def test_an_admin_draws_a_muster_zone_and_the_server_refusal_is_shown_in_place(
         assert "gate muster" not in {f["name"] for f in admin.get("/api/v1/geofences").json()}
 
 
+def _draw_rectangle(page: Page, corner: tuple[float, float], opposite: tuple[float, float]) -> None:
+    """Geoman's rectangle tool: a click on one corner, one on the opposite."""
+    page.locator(".leaflet-pm-icon-rectangle").click()
+    page.mouse.click(*_map_point(page, *corner))
+    page.mouse.click(*_map_point(page, *opposite))
+
+
+def _drag(page: Page, start: tuple[float, float], end: tuple[float, float]) -> None:
+    page.mouse.move(*_map_point(page, *start))
+    page.mouse.down()
+    x, y = _map_point(page, *end)
+    page.mouse.move(x, y, steps=8)
+    page.mouse.up()
+
+
+def test_an_admin_reshapes_a_zone_and_a_refused_shape_is_put_back(served: Served, browser: Browser) -> None:
+    """Geoman's edit mode: a corner of the restricted zone dragged across the opposite edge is
+    refused by the server (shown in place, the stored shape drawn again); dragged outwards, the
+    zone grows on the server."""
+    frame = LocalFrame(*ORIGIN_A)
+    north_east = frame.to_geodetic(120.0, 30.0)
+    with served.admin() as admin:
+        fence = next(f for f in admin.get("/api/v1/geofences").json() if f["name"] == ZONE)
+    with open_page(browser, served.page_url(), expected_statuses={422}) as page:
+        _ready(page)
+        page.locator(".leaflet-pm-icon-edit").click()
+        _drag(page, north_east, frame.to_geodetic(90.0, -60.0))
+        expect(page.locator("#zone-error")).to_contain_text("Refused: geometry")
+        with served.admin() as admin:
+            assert admin.get(f"/api/v1/geofences/{fence['id']}").json()["geometry"] == fence["geometry"]
+        _drag(page, north_east, frame.to_geodetic(140.0, 50.0))  # the stored corner is back where it was
+        expect(page.locator("#zone-error")).to_be_hidden()
+    with served.admin() as admin:
+        reshaped = admin.get(f"/api/v1/geofences/{fence['id']}").json()
+    corners = [frame.ned_of_fix(lat, lon) for lon, lat in reshaped["geometry"]["coordinates"][0]]
+    assert any(abs(n - 140.0) < 1.0 and abs(e - 50.0) < 1.0 for n, e in corners), corners
+    assert reshaped["kind"] == "restricted" and reshaped["name"] == ZONE
+
+
+def test_fit_and_the_smoothed_track_checkbox(served: Served, browser: Browser) -> None:
+    with open_page(browser, served.page_url(fragment=f"&badge={DEV}")) as page:
+        _ready(page)
+        page.evaluate("window.controlRoom.map.setView([0, 0], 3)")  # far away
+        page.locator("#fit").click()
+        inside = ("([lat, lon]) => window.controlRoom.map.getBounds().contains([lat, lon])")
+        badge = page.locator(f'.badge-icon[data-badge="{DEV}"]')
+        position = [float(badge.get_attribute("data-lat") or "nan"), float(badge.get_attribute("data-lon") or "nan")]
+        page.wait_for_function(inside, arg=position)
+        page.locator("#smooth").uncheck()  # the selected badge's track read again, as filtered in real time
+        with served.admin() as admin:
+            def latest_read() -> dict[str, object]:
+                items = admin.get("/api/v1/audit", params={"action": "track", "limit": 1}).json()["items"]
+                return dict(items[0]["detail"])
+            deadline = time.monotonic() + 10
+            while latest_read()["smooth"] is not False and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert latest_read()["smooth"] is False
+
+
+def test_a_tile_server_is_drawn_with_its_attribution(served: Served, browser: Browser) -> None:
+    """The facility's tile URL template (here a PNG of the server itself, for every tile) is
+    drawn under the zones with its attribution."""
+    with served.admin() as admin:
+        facility = admin.get("/api/v1/facilities").json()[0]["id"]
+        png = f"{served.base_url}/dashboard/vendor/leaflet-1.9.4/images/layers.png"
+        tiles = {"tile_url": png + "?z={z}&x={x}&y={y}", "tile_attribution": "site survey tiles"}
+        assert admin.put(f"/api/v1/facilities/{facility}/basemap", json=tiles).status_code == 200
+        try:
+            with open_page(browser, served.page_url()) as page:
+                _ready(page)
+                expect(page.locator("img.leaflet-tile-loaded").first).to_be_visible()
+                expect(page.locator(".leaflet-control-attribution")).to_contain_text("site survey tiles")
+        finally:
+            admin.put(f"/api/v1/facilities/{facility}/basemap", json={"tile_url": None})
+
+
 def test_a_manager_sees_the_zones_read_only(served: Served, browser: Browser) -> None:
     with open_page(browser, served.page_url(served.manager_token)) as page:
         _ready(page)
@@ -295,9 +379,11 @@ def test_time_travel_shows_every_badge_at_the_instant_and_replays_a_track(served
         page.locator("#time-mode").click()
         slider = page.locator("#time-slider")
         slider.focus()
-        minutes_back = 5  # into the walk (started 7 minutes ago, 5 long)
+        # A minute into the walk (200 m north in ~2.5 min, then standing): well south of its end.
+        minutes_back = round((datetime.now(UTC) - served.walk_start).total_seconds() / 60 - 1)
         for _ in range(minutes_back):
             page.keyboard.press("ArrowRight")
+        expect(page.locator("#time-label")).to_have_attribute("data-minutes-back", str(minutes_back))
         expect(page.locator("#time-label")).to_contain_text("1 badge(s)")
         marker = page.locator(f'.badge-icon[data-badge="{DEV}"]')
         shown_time = marker.get_attribute("data-time")

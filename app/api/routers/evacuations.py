@@ -145,7 +145,7 @@ def evacuation_csv(
     session: Annotated[Session, Depends(get_session)],
 ) -> Response:
     evacuation = _visible(session, principal, evacuation_id)
-    text = store.record_csv(session, evacuation)
+    text = store.record_csv(session, evacuation, datetime.now(UTC))
     session.close()
     _audit(request, principal, evacuation, "csv")
     return Response(text, media_type="text/csv", headers={

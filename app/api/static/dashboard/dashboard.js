@@ -192,7 +192,7 @@ function drawZones() {
     layer.bindTooltip(`${fence.name} · ${(ZONE_KINDS[fence.kind] || { label: fence.kind }).label}`, {
       permanent: true, direction: "center", className: "zone-label",
     });
-    if (canEdit) layer.on("pm:update", () => saveZoneShape(layer));
+    if (canEdit) layer.on("pm:edit", () => saveZoneShape(layer)); // each vertex moved, added or removed
     zoneLayer.addLayer(layer);
   }
 }
@@ -361,15 +361,19 @@ function scheduleInstant() {
 }
 
 /** Every badge of the facility at the slider's instant (`/positions?at=`, audited). */
+let instantReads = 0;
 async function readInstant() {
   stopReplay();
   const at = sliderInstant();
+  const read = ++instantReads;
   document.getElementById("time-label").textContent = at.toLocaleString();
   const body = await api(`/positions?at=${encodeURIComponent(at.toISOString())}`);
-  if (!timeTravel.on) return;
+  if (!timeTravel.on || read !== instantReads) return; // switched off, or the slider moved on
   timeTravel.at = at;
   timeTravel.positions = new Map(body.positions.map((p) => [p.badge, p]));
-  document.getElementById("time-label").textContent = `${at.toLocaleString()} · ${body.positions.length} badge(s)`;
+  const label = document.getElementById("time-label");
+  label.textContent = `${at.toLocaleString()} · ${body.positions.length} badge(s)`;
+  label.dataset.minutesBack = document.getElementById("time-slider").value; // the instant shown
   drawBadges();
 }
 
