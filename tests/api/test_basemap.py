@@ -4,19 +4,14 @@ uploaded; bad input is a clear 4xx; managers read, admins write, another facilit
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import pytest
 
-from app.api.app import create_app
 from app.cli.site_plan import SIZE_PX, site_plan_png
-from tests.api.conftest import make_settings
-from tests.api.test_live import LiveDeployment, _setup_facilities
-from tests.conftest import BACKENDS, backend_database
-from tests.live_server import live_server
+from tests.api.test_live import LiveDeployment, two_facility_deployment
+from tests.conftest import BACKENDS
 
 CORNERS = {"south": -23.5630, "west": -46.6575, "north": -23.5598, "east": -46.6543}
 JPEG = b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + bytes(64)
@@ -24,15 +19,8 @@ JPEG = b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + bytes(64)
 
 @pytest.fixture(scope="module", params=BACKENDS)
 def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
-    from app.db.migrate import upgrade
-
-    with tempfile.TemporaryDirectory(prefix="bt-basemap-") as tmp:
-        with backend_database(request.param, Path(tmp)) as database_url:
-            upgrade(database_url)
-            app = create_app(make_settings(database_url))
-            with live_server(app) as base_url:
-                facility_a, facility_b, tokens = _setup_facilities(base_url, app)
-                yield LiveDeployment(base_url, app, None, database_url, facility_a, facility_b, tokens)
+    with two_facility_deployment(request.param, "bt-basemap-") as deployment:
+        yield deployment
 
 
 def _client(deployment: LiveDeployment, token: str) -> httpx.Client:

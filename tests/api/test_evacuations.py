@@ -11,26 +11,22 @@ from __future__ import annotations
 import csv
 import io
 import json
-import tempfile
 import time
 from collections.abc import Iterator
 from datetime import UTC, datetime
-from pathlib import Path
 
 import httpx
 import pytest
 from websockets.sync.client import connect
 
 from app.alerts.geometry import local_rectangle
-from app.api.app import create_app
 from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
-from tests.api.conftest import ORIGIN_A, make_settings
-from tests.api.test_live import TTN, LiveDeployment, _eui, _setup_facilities
-from tests.conftest import BACKENDS, backend_database
-from tests.live_server import live_server
+from tests.api.conftest import ORIGIN_A
+from tests.api.test_live import TTN, LiveDeployment, _eui, two_facility_deployment
+from tests.conftest import BACKENDS
 
 MUSTER_NORTH_M = (200.0, 260.0)
 MUSTER_EAST_M = (-30.0, 30.0)
@@ -39,16 +35,9 @@ FRAME = LocalFrame(*ORIGIN_A)
 
 @pytest.fixture(scope="module", params=BACKENDS)
 def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
-    from app.db.migrate import upgrade
-
-    with tempfile.TemporaryDirectory(prefix="bt-evacuations-") as tmp:
-        with backend_database(request.param, Path(tmp)) as database_url:
-            upgrade(database_url)
-            settings = make_settings(database_url, BADGETRACK_FIX_ON_DEMAND=False, BADGETRACK_MUSTER_INTERVAL_S=0.2)
-            app = create_app(settings)
-            with live_server(app) as base_url:
-                facility_a, facility_b, tokens = _setup_facilities(base_url, app)
-                yield LiveDeployment(base_url, app, settings, database_url, facility_a, facility_b, tokens)
+    with two_facility_deployment(request.param, "bt-evacuations-", BADGETRACK_FIX_ON_DEMAND=False,
+                                 BADGETRACK_MUSTER_INTERVAL_S=0.2) as deployment:
+        yield deployment
 
 
 def _client(deployment: LiveDeployment, token: str) -> httpx.Client:

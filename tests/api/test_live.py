@@ -23,6 +23,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -37,7 +38,7 @@ from sqlalchemy import select
 from app.api.app import create_app
 from app.cli.demo import ttn_uplink_body
 from app.db.models import Badge
-from app.notify.live import ALERT, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
+from app.notify.live import ALERT, MUSTER, POSITION, LiveFilter, LiveHub, LiveMessage, rfc3339_ms
 from app.tracks.reads import read_track
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
@@ -97,18 +98,26 @@ def _setup_facilities(base_url: str, app: Any) -> tuple[int, int, dict[str, str]
     return facility_a, facility_b, tokens
 
 
-@pytest.fixture(scope="module", params=BACKENDS)
-def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
+@contextmanager
+def two_facility_deployment(backend: str, prefix: str, **overrides: Any) -> Iterator[LiveDeployment]:
+    """A migrated database of ``backend``, a live server on it (settings ``overrides``) and the
+    two facilities with their keys of ``_setup_facilities``."""
     from app.db.migrate import upgrade
 
-    with tempfile.TemporaryDirectory(prefix="bt-live-") as tmp:
-        with backend_database(request.param, Path(tmp)) as database_url:
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        with backend_database(backend, Path(tmp)) as database_url:
             upgrade(database_url)
-            settings = make_settings(database_url)
+            settings = make_settings(database_url, **overrides)
             app = create_app(settings)
             with live_server(app) as base_url:
                 facility_a, facility_b, tokens = _setup_facilities(base_url, app)
                 yield LiveDeployment(base_url, app, settings, database_url, facility_a, facility_b, tokens)
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
+    with two_facility_deployment(request.param, "bt-live-") as deployment:
+        yield deployment
 
 
 # ----------------------------------------------------------------------------- walks and clients
@@ -296,7 +305,7 @@ def test_subscribe_narrows_by_badge_case_insensitively(deployment: LiveDeploymen
 
     narrowed, alerts_only, ack, extra = asyncio.run(run())
     assert ack == {"type": "subscribed", "facility_id": deployment.facility_a, "badges": [wanted],
-                   "types": [ALERT, POSITION]}
+                   "types": [ALERT, MUSTER, POSITION]}
     assert [(m["badge"], m["time"]) for m in narrowed.positions()] == (
         [(wanted, rfc3339_ms(u.end_s)) for u in wanted_walk] + [(other, rfc3339_ms(extra[0].end_s))]
     )

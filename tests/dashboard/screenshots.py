@@ -18,7 +18,7 @@ from pathlib import Path
 from playwright.sync_api import Page, expect
 
 from tests.dashboard.browser import DESKTOP, PHONE, chromium, open_page
-from tests.dashboard.demo_run import running_demo
+from tests.e2e.demo_run import running_demo
 
 IMAGES = Path(__file__).resolve().parents[2] / "docs" / "img"
 

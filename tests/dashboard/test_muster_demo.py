@@ -17,7 +17,7 @@ import pytest
 from playwright.sync_api import Browser, expect
 
 from tests.dashboard.browser import chromium, open_page
-from tests.dashboard.demo_run import DemoRun, running_demo
+from tests.e2e.demo_run import DemoRun, running_demo
 
 BADGES = 4
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import signal
 import time
@@ -10,24 +9,15 @@ from pathlib import Path
 
 import httpx
 
-from tests.e2e.conftest import badgetrack_cli
-from tests.live_server import free_port
+from tests.e2e.demo_run import running_demo
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_demo_serves_a_walking_fleet_and_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_") and k != "DATABASE_URL"}
-    env["DATABASE_URL"] = f"sqlite:///{tmp_path / 'demo.db'}"  # a fresh file: the demo migrates it
-    args = ["demo", "--port", str(port), "--badges", "3", "--speed", "120", "--duration", "900"]
-    with badgetrack_cli(args, cwd=tmp_path, env=env) as run:
-        assert run.process.stdout is not None
-        banner = ""
-        for line in run.process.stdout:
-            banner += line
-            if "Ctrl-C" in line:
-                break
+    # A fresh SQLite file (the demo migrates it), no BADGETRACK_ variable of this environment.
+    with running_demo(tmp_path, badges=3, speed=120.0, duration_s=900.0) as demo:
+        run, banner, port = demo.run, demo.banner, int(demo.base_url.rsplit(":", 1)[1])
         token_match = re.search(r"token\s+(\S+)", banner)
         assert token_match, banner + run.stderr
         assert f"http://127.0.0.1:{port}/api/v1" in banner and f"http://127.0.0.1:{port}/docs" in banner

@@ -114,6 +114,15 @@ def put_basemap(
     return _basemap_out(row)
 
 
+def _with_plan(session: Session, principal: Principal, facility_id: int) -> FacilityBasemap:
+    """The facility's basemap row, 404 unless it has a site plan."""
+    visible_facility(session, principal, facility_id)
+    row = session.get(FacilityBasemap, facility_id)
+    if row is None or row.plan_image is None or row.plan_content_type is None:
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="no site plan")
+    return row
+
+
 def _check_corners(south: float, west: float, north: float, east: float) -> None:
     if not (south < north and west < east):
         raise HTTPException(status_code=status.HTTP_400_BAD_REQUEST,
@@ -169,10 +178,8 @@ def get_site_plan(
     principal: Annotated[Principal, Depends(require_role(*READERS))],
     session: Annotated[Session, Depends(get_session)],
 ) -> Response:
-    visible_facility(session, principal, facility_id)
-    row = session.get(FacilityBasemap, facility_id)
-    if row is None or row.plan_image is None or row.plan_content_type is None:
-        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="no site plan")
+    row = _with_plan(session, principal, facility_id)
+    assert row.plan_image is not None and row.plan_content_type is not None
     return Response(row.plan_image, media_type=row.plan_content_type, headers={"Cache-Control": "private, max-age=60"})
 
 
@@ -183,10 +190,7 @@ def delete_site_plan(
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
 ) -> Response:
-    visible_facility(session, principal, facility_id)
-    row = session.get(FacilityBasemap, facility_id)
-    if row is None or row.plan_image is None:
-        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND, detail="no site plan")
+    row = _with_plan(session, principal, facility_id)
     row.plan_image = row.plan_content_type = None
     row.plan_south = row.plan_west = row.plan_north = row.plan_east = None
     row.updated_at = datetime.now(UTC)

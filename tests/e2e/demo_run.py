@@ -1,5 +1,5 @@
-"""``badgetrack demo`` in a subprocess, as a user starts it, for the browser tests and the README
-screenshots: its own SQLite file, its banner read for the page's URL and the admin token."""
+"""``badgetrack demo`` in a subprocess, as a user starts it, for the end-to-end and browser tests
+and the README screenshots: its own SQLite file, its banner read for the admin token."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ class DemoRun:
     run: CliRun
     base_url: str
     token: str
+    banner: str  # what it printed up to "Ctrl-C stops the demo."
 
     @property
     def page_url(self) -> str:
@@ -40,4 +41,4 @@ def running_demo(directory: Path, *, badges: int, speed: float, duration_s: floa
                 break
         token = re.search(r"token\s+(\S+)", banner)
         assert token, banner + run.stderr
-        yield DemoRun(run, f"http://127.0.0.1:{port}", token.group(1))
+        yield DemoRun(run, f"http://127.0.0.1:{port}", token.group(1), banner)
