@@ -100,7 +100,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
                              app.state.alert_dispatcher.dispatch)  # offline alerts (app/alerts/offline.py)
     app.state.offline_checker = checker
     checker.start()
-    muster = MusterWatch(app.state.session_factory, app.state.live, app.state.settings.muster_interval_s)
+    muster = MusterWatch(app.state.engine, app.state.live, app.state.settings.muster_interval_s)
     app.state.muster_watch = muster  # running evacuations' boards: recorded and streamed
     muster.start()
     try:

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 import httpx
 
-from app.cli.site_plan import MUSTER_M, PERIMETER_M, TANK_FARM_M
+from app.cli.site_plan import MUSTER_M, PERIMETER_M, TANK_FARM_M, corners, site_plan_png
 from app.settings import Settings
 
 if TYPE_CHECKING:
@@ -286,8 +286,6 @@ def _ensure_demo_geofences(base_url: str, admin_token: str, origin: tuple[float,
 
 def _ensure_site_plan(client: httpx.Client, frame: LocalFrame) -> None:
     """Upload the demo's site plan (drawn by app/cli/site_plan.py) unless the facility has one."""
-    from app.cli.site_plan import corners, site_plan_png
-
     facility = client.get("/api/v1/facilities").json()[0]["id"]
     if client.get(f"/api/v1/facilities/{facility}/basemap").json()["site_plan"] is not None:
         return

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy import Engine
 
 from app.common.periodic import PeriodicJob
+from app.db.engine import make_session_factory, writer_engine
 from app.evacuations import store
 from app.notify.live import MUSTER, LiveHub, LiveMessage
 
@@ -22,15 +23,20 @@ from app.notify.live import MUSTER, LiveHub, LiveMessage
 class MusterWatch(PeriodicJob):
     name = "muster-watch"
 
-    def __init__(self, session_factory: sessionmaker[Session], live: LiveHub, interval_s: float) -> None:
+    def __init__(self, engine: Engine, live: LiveHub, interval_s: float) -> None:
         super().__init__(interval_s, first_delay_s=min(1.0, interval_s))
-        self._session_factory = session_factory
+        self._readers = make_session_factory(engine)
+        # Read the boards, then record: SQLite's writer lock taken at BEGIN (app.db.engine).
+        self._writers = make_session_factory(writer_engine(engine))
         self._live = live
         self._published: dict[int, tuple[tuple[str, str, str | None], ...]] = {}  # evacuation -> board key
 
     def run_once(self) -> None:
+        with self._readers() as session:
+            if not store.active(session, None) and not self._published:
+                return  # the usual case: no evacuation, no writer lock taken
         now = datetime.now(UTC)
-        with self._session_factory() as session:
+        with self._writers() as session:
             boards = [store.live_board(session, evacuation, now) for evacuation in store.active(session, None)]
             for board in boards:
                 store.record_changes(session, board)

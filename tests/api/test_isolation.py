@@ -21,6 +21,11 @@ BODIES: dict[tuple[str, str], Any] = {
     ("put", "/api/v1/geofences/{geofence_id}"): {
         "name": "should never be written", "kind": "permitted",
         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [0.001, 0], [0.001, 0.001], [0, 0]]]}},
+    ("put", "/api/v1/facilities/{facility_id}/basemap"): {"tile_url": None},
+}
+# Valid query parameters, for the same reason.
+PARAMS: dict[tuple[str, str], dict[str, float]] = {
+    ("put", "/api/v1/facilities/{facility_id}/site-plan"): {"south": 0.0, "west": 0.0, "north": 0.001, "east": 0.001},
 }
 
 FACILITY_KEYS = {"a": ["admin_a", "manager_a"], "b": ["admin_b", "manager_b"]}
@@ -50,8 +55,25 @@ def _alert_of(api: Deployment, letter: str) -> int:
     return int(items[0]["id"])
 
 
+_EVACUATIONS: dict[tuple[str, str], int] = {}  # (base_url, letter) -> an evacuation of that facility
+
+
+def _evacuation_of(api: Deployment, letter: str) -> int:
+    """An evacuation of facility ``letter`` (started once per deployment; the seeded badges have no
+    downlink route, so nobody is actually told)."""
+    key = (api.base_url, letter)
+    if key not in _EVACUATIONS:
+        facility = api.facility_a if letter == "a" else api.facility_b
+        with api.client("operator") as client:
+            response = client.post(f"/api/v1/facilities/{facility}/evacuate")
+            assert response.status_code == 200, response.text
+            _EVACUATIONS[key] = response.json()["evacuation_id"]
+    return _EVACUATIONS[key]
+
+
 def _objects_of(api: Deployment, letter: str) -> dict[str, str]:
     return {
+        "evacuation_id": str(_evacuation_of(api, letter)),
         "alert_id": str(_alert_of(api, letter)),
         "subscription_id": str(_subscription_of(api, letter)),
         "dev_eui": api.badges[letter][0].upper(),  # case-insensitive lookup must not bypass scoping
@@ -78,7 +100,8 @@ def test_objects_of_the_other_facility_are_404_on_every_operation(api: Deploymen
                 if role not in operation["x-roles"]:
                     continue  # 403 for every object alike: leaks nothing (test_auth covers it)
                 with api.client(who) as client:
-                    response = client.request(method.upper(), url, json=BODIES.get((method, path)))
+                    response = client.request(method.upper(), url, json=BODIES.get((method, path)),
+                                              params=PARAMS.get((method, path)))
                 checked += 1
                 if response.status_code != 404:
                     failures.append((method, url, who, response.status_code, response.text[:120]))

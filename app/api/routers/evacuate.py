@@ -26,6 +26,7 @@ from app.access.audit import record_access
 from app.access.auth import Principal, require_role
 from app.api.deps import AUTH_ERRORS, downlink_sender, error_responses, get_session
 from app.api.routers.facilities import FacilityId, visible_facility
+from app.db.engine import writer_engine
 from app.db.models import Badge
 from app.evacuations import store as evacuations
 from app.notify.downlinks import DownlinkError, DownlinkRoute, DownlinkSender
@@ -110,7 +111,7 @@ def evacuate(
                           "unreached": [item.badge for item in unreached], "unknown": unknown})
     evacuation_id = None
     if named is None:  # the whole facility: its muster board
-        with request.app.state.session_factory() as tx:
+        with request.app.state.session_factory(bind=writer_engine(request.app.state.engine)) as tx:
             evacuation_id = evacuations.begin(tx, facility_id, key_id=principal.key_id, queued=queued,
                                               unreached=[item.badge for item in unreached], now=pressed_at).id
             tx.commit()
