@@ -388,7 +388,7 @@ def test_time_travel_shows_every_badge_at_the_instant_and_replays_a_track(served
         marker = page.locator(f'.badge-icon[data-badge="{DEV}"]')
         shown_time = marker.get_attribute("data-time")
         shown_lat = float(marker.get_attribute("data-lat") or "nan")
-        assert shown_lat < live_lat  # further south: earlier on the walk north
+        assert shown_lat < live_lat, (shown_lat, live_lat, minutes_back, served.walk_start)  # earlier on the walk north
         with served.admin() as admin:
             audit = [e for e in admin.get("/api/v1/audit", params={"action": "positions", "limit": 5}).json()["items"]]
             instant = datetime.fromisoformat(audit[0]["range_start"])

@@ -364,16 +364,19 @@ function scheduleInstant() {
 let instantReads = 0;
 async function readInstant() {
   stopReplay();
+  const slider = document.getElementById("time-slider");
+  const minutesBack = slider.value;
   const at = sliderInstant();
   const read = ++instantReads;
   document.getElementById("time-label").textContent = at.toLocaleString();
   const body = await api(`/positions?at=${encodeURIComponent(at.toISOString())}`);
-  if (!timeTravel.on || read !== instantReads) return; // switched off, or the slider moved on
+  // Switched off, or the slider moved on (its own read is coming): not this instant.
+  if (!timeTravel.on || read !== instantReads || slider.value !== minutesBack) return;
   timeTravel.at = at;
   timeTravel.positions = new Map(body.positions.map((p) => [p.badge, p]));
   const label = document.getElementById("time-label");
   label.textContent = `${at.toLocaleString()} · ${body.positions.length} badge(s)`;
-  label.dataset.minutesBack = document.getElementById("time-slider").value; // the instant shown
+  label.dataset.minutesBack = minutesBack; // the instant shown
   drawBadges();
 }
 
