@@ -4,7 +4,7 @@
 
 The demo runs in a subprocess (its own SQLite file in a temporary folder, the fleet at 30x),
 the page in Debian's Chromium through Playwright: the map over the demo's site plan with its
-zones and walking badges, then Evacuate clicked and the muster board followed until the first
+zones and walking badges, then Evacuate clicked and the muster board followed until half the
 wearers reach the muster point, on a desktop and on a phone. Writes docs/img/*.png.
 """
 
@@ -41,10 +41,15 @@ def main() -> None:
             time.sleep(8)  # trails grow
             page.locator("#badges tbody button").first.click()
             time.sleep(2)
+            page.locator("#fit").click()  # selecting centred the badge: the whole site again
+            time.sleep(1)
             page.screenshot(path=str(args.out / "live-map.png"))
             page.locator("#evacuate").click()
             expect(page.locator("#muster")).to_be_visible()
-            expect(page.locator("#muster-board li.safe").first).to_be_visible(timeout=90_000)
+            # Half the wearers in: the board mid-evacuation.
+            page.wait_for_function(f"document.querySelectorAll('#muster-board li.safe').length >= {args.badges // 2}",
+                                   timeout=120_000)
+            page.locator("#fit").click()
             time.sleep(1)
             page.screenshot(path=str(args.out / "muster-board.png"))
         with open_page(browser, demo.page_url, viewport=PHONE) as page:
