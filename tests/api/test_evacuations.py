@@ -20,10 +20,10 @@ import pytest
 from websockets.sync.client import connect
 
 from app.alerts.geometry import local_rectangle
-from app.cli.demo import ttn_uplink_body
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Fix, Segment, Uplink
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.api.conftest import ORIGIN_A
 from tests.api.test_live import TTN, LiveDeployment, _eui, two_facility_deployment
 from tests.conftest import BACKENDS
