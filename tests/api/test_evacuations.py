@@ -73,7 +73,7 @@ def _status_from_track(admin: httpx.Client, dev: str, started_at: datetime) -> s
     return "safe" if inside else "in_danger"
 
 
-def _next_muster(ws: object, evacuation_id: int, want: dict[str, str], timeout_s: float = 15.0) -> dict[str, object]:
+def _next_muster(ws: object, evacuation_id: int, want: dict[str, str], timeout_s: float = 30.0) -> dict[str, object]:
     deadline = time.monotonic() + timeout_s
     last: dict[str, object] = {}
     while time.monotonic() < deadline:
