@@ -1,10 +1,12 @@
-"""The live map (``/dashboard/``): static files that talk to the public API like any client.
+"""The control room (``/dashboard/``): static files that talk to the public API like any client.
 
-A facility manager opening the demo's URL sees the fleet move: zones, badges with their 95 %
-circles, the alerts with an acknowledge button, a badge's last half hour on click. The page is
-plain HTML, CSS and ES modules with no build step and no third-party code (no map tiles
-either: it draws in the facility's local metres, so it works on a site network without
-internet). It holds no secret: the API key is the user's, given in the URL fragment or a prompt.
+A safety officer opening the demo's URL sees the fleet move over the site plan: zones, badges
+with their 95 % circles, the alerts with an acknowledge button, the zone editor, the time slider
+and the muster board of an evacuation. The page is plain HTML, CSS and ES modules with no build
+step; its only third-party code is Leaflet and Leaflet-Geoman, their release files vendored in
+``static/dashboard/vendor/`` with their licences, so it needs no network: tiles are drawn only
+where a facility names its tile server, and without a basemap the map is a plain background.
+It holds no secret: the API key is the user's, given in the URL fragment or a prompt.
 """
 
 from __future__ import annotations

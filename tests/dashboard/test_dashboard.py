@@ -16,7 +16,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from playwright.sync_api import Browser, Page, expect
+from playwright.sync_api import Browser, Locator, Page, expect
 
 from app.api.app import create_app
 from app.api.dashboard import DASHBOARD_DIR
@@ -32,6 +32,7 @@ from tests.tools import require_tool
 MODEL_TESTS = Path(__file__).with_name("map.test.mjs")
 DEV = "70b3d57ed000da5b"
 ZONE = "crane swing"
+ZONE_NORTH_M, ZONE_EAST_M = (60.0, 120.0), (-30.0, 30.0)  # the restricted zone, local metres
 WALK_START_AGO_S = 420
 
 
@@ -64,7 +65,7 @@ def served() -> Iterator[Served]:
             admin = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
             ingest = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {INGEST_TOKEN}"})
             with admin, ingest:
-                zone = {"name": ZONE, "kind": "restricted", "geometry": box(frame, (60.0, 120.0), (-30.0, 30.0))}
+                zone = {"name": ZONE, "kind": "restricted", "geometry": box(frame, ZONE_NORTH_M, ZONE_EAST_M)}
                 assert admin.post("/api/v1/geofences", json=zone).status_code == 201
                 start_s = int(time.time() - WALK_START_AGO_S)
                 walk = straight_walk(frame, start=(0.0, 0.0), legs=[(200.0, 0.0)], seed=3,
@@ -189,10 +190,11 @@ def test_a_badge_is_reached_with_the_keyboard(served: Served, browser: Browser) 
             pytest.fail("the badge's button is not reachable with Tab")
         page.keyboard.press("Enter")
         expect(page.locator("#badges tbody tr")).to_have_class(re.compile("selected"))
-        page.evaluate("window.controlRoom.map.setView([0, 0], 3)")  # elsewhere: an alert's badge brings it back
-        page.locator("#alerts button.type").first.click()
-        page.wait_for_function("() => window.controlRoom.map.getCenter().lat < -20")
         marker = page.locator(f'.badge-icon[data-badge="{DEV}"]')
+        _drag_map_away(page)  # the badge out of sight: an alert's badge brings it back
+        assert not _on_the_map(page, marker)
+        page.locator("#alerts button.type").first.click()
+        _wait_on_the_map(page, marker)
         expect(marker).to_have_class(re.compile("selected"))
         expect(marker).to_have_attribute("tabindex", "0")
 
@@ -225,12 +227,41 @@ def test_evacuating_from_the_page_names_the_wearers_it_could_not_tell(served: Se
 
 
 def _map_point(page: Page, lat: float, lon: float) -> tuple[float, float]:
-    """The page coordinates of a WGS84 point on the map (Leaflet's own projection)."""
+    """The page coordinates of a WGS84 point on the map, from where the page drew the restricted
+    zone (its SVG outline, whose corners are known): Web Mercator is linear to far below a pixel
+    over a few hundred metres."""
+    zone = page.locator('path[stroke="#d62828"]').first.bounding_box()
+    assert zone is not None
+    frame = LocalFrame(*ORIGIN_A)
+    south, west = frame.to_geodetic(ZONE_NORTH_M[0], ZONE_EAST_M[0])
+    north, east = frame.to_geodetic(ZONE_NORTH_M[1], ZONE_EAST_M[1])
+    return (zone["x"] + (lon - west) / (east - west) * zone["width"],
+            zone["y"] + (north - lat) / (north - south) * zone["height"])
+
+
+def _drag_map_away(page: Page) -> None:
     box_ = page.locator("#map").bounding_box()
     assert box_ is not None
-    x, y = page.evaluate("([lat, lon]) => { const p = window.controlRoom.map.latLngToContainerPoint([lat, lon]);"
-                         " return [p.x, p.y]; }", [lat, lon])
-    return box_["x"] + x, box_["y"] + y
+    for _ in range(3):
+        page.mouse.move(box_["x"] + box_["width"] * 0.8, box_["y"] + box_["height"] * 0.5)
+        page.mouse.down()
+        page.mouse.move(box_["x"] + box_["width"] * 0.1, box_["y"] + box_["height"] * 0.5, steps=5)
+        page.mouse.up()
+
+
+def _wait_on_the_map(page: Page, element: Locator, timeout_s: float = 10.0) -> None:
+    """Until ``element`` is inside the map (the map's moves are animated)."""
+    deadline = time.monotonic() + timeout_s
+    while not _on_the_map(page, element):
+        assert time.monotonic() < deadline, "not brought onto the map"
+        time.sleep(0.1)
+
+
+def _on_the_map(page: Page, element: Locator) -> bool:
+    box_, map_box = element.bounding_box(), page.locator("#map").bounding_box()
+    assert box_ is not None and map_box is not None
+    return (map_box["x"] <= box_["x"] <= map_box["x"] + map_box["width"]
+            and map_box["y"] <= box_["y"] <= map_box["y"] + map_box["height"])
 
 
 def _draw_polygon(page: Page, corners: list[tuple[float, float]]) -> None:
@@ -329,12 +360,12 @@ def test_an_admin_reshapes_a_zone_and_a_refused_shape_is_put_back(served: Served
 def test_fit_and_the_smoothed_track_checkbox(served: Served, browser: Browser) -> None:
     with open_page(browser, served.page_url(fragment=f"&badge={DEV}")) as page:
         _ready(page)
-        page.evaluate("window.controlRoom.map.setView([0, 0], 3)")  # far away
-        page.locator("#fit").click()
-        inside = ("([lat, lon]) => window.controlRoom.map.getBounds().contains([lat, lon])")
         badge = page.locator(f'.badge-icon[data-badge="{DEV}"]')
-        position = [float(badge.get_attribute("data-lat") or "nan"), float(badge.get_attribute("data-lon") or "nan")]
-        page.wait_for_function(inside, arg=position)
+        _drag_map_away(page)
+        assert not _on_the_map(page, badge)
+        page.locator("#fit").click()
+        _wait_on_the_map(page, badge)
+        _wait_on_the_map(page, page.locator(".zone-label", has_text=ZONE))
         page.locator("#smooth").uncheck()  # the selected badge's track read again, as filtered in real time
         with served.admin() as admin:
             def latest_read() -> dict[str, object]:

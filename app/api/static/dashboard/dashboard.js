@@ -28,7 +28,6 @@ const trailLayer = L.layerGroup().addTo(map);
 const trackLayer = L.layerGroup().addTo(map);
 const badgeLayer = L.layerGroup().addTo(map);
 const badgeViews = new Map(); // dev_eui -> {marker, circle, trail}
-window.controlRoom = { map }; // for the browser tests and the screenshot script: pixels of a place
 
 // --- API ------------------------------------------------------------------------------------
 
