@@ -4,18 +4,18 @@
 MQTT message) afterwards never loses an uplink. Per uplink:
 
 1. Outside the transaction (no locks held): dedup key, payload decode, sanity check of t0, and
-   the PostgreSQL day partitions the rows will go to (``app.db.partitions``).
+   the PostgreSQL day partitions the rows will go to.
 2. In the transaction: the badge (get-or-create, then locked: ``SELECT ... FOR UPDATE`` on
    PostgreSQL; SQLite's single writer lock, taken at ``BEGIN IMMEDIATE``, behind a process lock);
    the raw row (``INSERT ... ON CONFLICT DO NOTHING`` on (dedup_key, day): a repeat is
    'duplicate' and nothing else happens); then one of
    - in order (ordering key past the badge's newest): filter restored from the badge row,
      one step, one chunk, badge updated: cost independent of the history size;
-   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay
-     (``app.pipeline.replay``), so that the track equals in-order processing bit for bit; the outcome
-     carries the badge's recomputed newest point (``IngestOutcome.newest``) when that changed;
-   - late beyond the window: archived with status 'late', not in the track (``app.pipeline.reprocess``
-     can put it in later).
+   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay,
+     so that the track equals in-order processing bit for bit; the outcome carries the badge's
+     recomputed newest point (``IngestOutcome.newest``) when that changed;
+   - late beyond the window: archived with status 'late', not in the track (``badgetrack reprocess``
+     puts it in).
 
 The dedup key is sha256(dev_eui | f_cnt | payload): a retry (or a second integration) repeats
 all three; a re-joined badge restarts its frame counter but its payloads differ (t0 is in them).
@@ -82,16 +82,15 @@ class IngestOutcome:
     points: LivePoints = field(default_factory=TrackArrays.empty)
     replayed: bool = False  # a late uplink was put in its place (points: its own, recomputed)
     # Replays only: the badge's recomputed newest track point (one point) when the replay changed
-    # it, else None; the live stream publishes it (app.notify.live.position_message). Never older than
+    # it, else None; the live stream publishes it. Never older than
     # the badge's newest point, because it IS the badge's newest point once this commits.
     newest: LivePoints | None = None
     error: str | None = None
     badge_id: int | None = None
-    # Alerts this uplink raised, committed with it; published and sent after the commit
-    # (app.notify.dispatch).
+    # Alerts this uplink raised, committed with it; published and sent after the commit.
     alerts: tuple[RaisedAlert, ...] = ()
-    # The badge was asked for a GNSS fix (app.pipeline.gnss_on_demand), recorded with this uplink; the
-    # downlink goes out after the commit (app.notify.dispatch).
+    # The badge was asked for a GNSS fix, recorded with this uplink; the
+    # downlink goes out after the commit.
     fix_requested: bool = False
 
 
@@ -125,7 +124,7 @@ class LockedBadge:
     origin_lat: float | None
     origin_lon: float | None
     origin_alt_m: float | None
-    # Alert state (app.alerts.engine): the badge's newest point time, its reported flags, and
+    # Alert state: the badge's newest point time, its reported flags, and
     # its facility's offline timeout and geofence version (read through the same join).
     position_time: datetime | None
     offline_alerted: bool
@@ -138,11 +137,11 @@ class LockedBadge:
     position_lon: float | None
     position_accuracy_m: float | None
     position_heading_deg: float | None
-    # GNSS on demand (app.pipeline.gnss_on_demand): is it worn, when was it last asked, its facility's target.
+    # GNSS on demand: is it worn, when was it last asked, its facility's target.
     active: bool
     fix_requested_at: datetime | None
     accuracy_target_m: float
-    # No-motion alert (app.alerts.engine): the newest step, whether reported, the facility's limit.
+    # No-motion alert: the newest step, whether reported, the facility's limit.
     last_step_at: datetime | None
     no_motion_alerted: bool
     no_motion_alert_s: int
@@ -348,8 +347,8 @@ class Pipeline:
     def _uplink(
         self, session: Session, message: NetworkUplink, prepared: _Prepared, key_facility_id: int | None
     ) -> IngestOutcome:
+        """Archive the raw uplink, then take the one path its place in the badge's order asks for."""
         badge = self._lock_badge(session, message, key_facility_id)
-        dev_eui = badge.dev_eui
         connection = session.connection()
         inserted = connection.execute(
             self._insert_uplink, {
@@ -365,72 +364,57 @@ class Pipeline:
             existing = connection.execute(
                 select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
             ).scalar_one()
-            return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
-        uplink_id = int(inserted)
-
-        # Every column the badge row gets for this uplink, written by ONE UPDATE at the end.
-        changes: dict[str, Any] = {"network": message.network}
-        if badge.last_uplink_at is None or message.received_at > badge.last_uplink_at:
-            changes["last_uplink_at"] = message.received_at
-        if message.application_id:
-            changes["application_id"] = message.application_id
-        if message.downlink is not None:
-            changes["downlink_push_url"] = message.downlink.push_url
-            changes["downlink_api_key"] = message.downlink.api_key
-
-        def outcome(status: Status, *, alert_points: TrackArrays | None = None, in_order: bool = False,
-                    **extra: Any) -> IngestOutcome:
-            raised = self.alerts.on_uplink(
-                connection, badge, received_at=message.received_at, changes=changes,
-                uplink=prepared.decoded if status in ("processed", "late") else None,
-                points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
-            )
-            connection.execute(_UPDATE_BADGE, {**changes, "update_badge_id": badge.id})
-            return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
-                                 error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
-
+            return IngestOutcome("duplicate", existing, badge.dev_eui, badge.facility_id, prepared.decoded,
+                                 badge_id=badge.id)
+        current = _Ingesting(session, badge, message, prepared, int(inserted))
         uplink = prepared.decoded
         if uplink is None:
             if prepared.status == "decode_error":
-                log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
-            return outcome(prepared.status)
-
-        frame = badge.frame
-        facility = None
-        if frame is None:
-            # Read again, in a statement of its own: the lock query's snapshot predates its wait
-            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
-            # wait, not the joined facility. The transaction that held the lock may just have set
-            # the facility's first origin. Only while the facility has no origin (rare).
-            facility = session.get(Facility, badge.facility_id, populate_existing=True)
-        runner = BadgeRunner(session, badge, facility, self._config, frame=frame)
-        archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
+                log.info("uplink payload did not decode", extra={"dev_eui": badge.dev_eui, "error": prepared.error})
+            return self._finish(current, prepared.status)
         if badge.filter_t0 is None or badge.filter_time_s is None or \
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
-            result = runner.step(badge.filter_state, uplink_id, uplink)
-            changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
-            # The newest point's radius; without new points the stored one (None: no position yet).
-            points = result.arrays
-            fix_requested = self._fix_on_demand.wants_fix(
-                active=badge.active, target_m=badge.accuracy_target_m,
-                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
-                walking=any(segment.steps for segment in uplink.segments),
-                last_request_at=badge.fix_requested_at, last_fix_at=changes.get("last_fix_at", badge.last_fix_at),
-                received_at=message.received_at,
-            )
-            if fix_requested:
-                changes["fix_requested_at"] = message.received_at
-            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,
-                           fix_requested=fix_requested)
-
+            return self._in_order(current, uplink)
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:
-            connection.execute(
-                update(_UPLINKS).where(_UPLINKS.c.id == uplink_id, _UPLINKS.c.day == prepared.day).values(status="late")
-            )
-            log.info("uplink too late to replay, archived", extra={"dev_eui": dev_eui, "behind_s": behind_s})
-            return outcome("late")
+            return self._archived_as_late(current, behind_s)
+        return self._replayed(current, uplink, behind_s)
 
+    def _in_order(self, current: _Ingesting, uplink: Uplink) -> IngestOutcome:
+        """One filter step from the badge's stored state; the GNSS-on-demand decision on its result."""
+        badge = current.badge
+        result = self._runner(current).step(badge.filter_state, current.uplink_id, uplink)
+        current.changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
+        # The newest point's radius; without new points the stored one (None: no position yet).
+        points = result.arrays
+        fix_requested = self._fix_on_demand.wants_fix(
+            active=badge.active, target_m=badge.accuracy_target_m,
+            newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+            walking=any(segment.steps for segment in uplink.segments),
+            last_request_at=badge.fix_requested_at,
+            last_fix_at=current.changes.get("last_fix_at", badge.last_fix_at),
+            received_at=current.message.received_at,
+        )
+        if fix_requested:
+            current.changes["fix_requested_at"] = current.message.received_at
+        return self._finish(current, "processed", points=points, alert_points=points, in_order=True,
+                            fix_requested=fix_requested)
+
+    def _archived_as_late(self, current: _Ingesting, behind_s: float) -> IngestOutcome:
+        """Too far behind the badge's newest to replay: kept in the archive as 'late', out of the track."""
+        current.session.connection().execute(
+            update(_UPLINKS)
+            .where(_UPLINKS.c.id == current.uplink_id, _UPLINKS.c.day == current.prepared.day)
+            .values(status="late")
+        )
+        log.info("uplink too late to replay, archived", extra={"dev_eui": current.badge.dev_eui, "behind_s": behind_s})
+        return self._finish(current, "late")
+
+    def _replayed(self, current: _Ingesting, uplink: Uplink, behind_s: float) -> IngestOutcome:
+        """Rewind to the checkpoint before the uplink and replay every stored uplink after it with it."""
+        session, badge, uplink_id = current.session, current.badge, current.uplink_id
+        archived = ArchivedUplink(uplink_id, current.prepared.day, uplink.t0, uplink.end_s,
+                                  current.message.payload, "processed")
         checkpoint, state = find_checkpoint(session, badge.id, archived.key)
         following = [item for item in archived_after(session, badge.id, checkpoint.key if checkpoint else None)
                      if item.id != uplink_id]
@@ -439,14 +423,62 @@ class Pipeline:
         steps.append((uplink_id, uplink))
         order = {item.id: item.key for item in [*following, archived]}
         steps.sort(key=lambda step: order[step[0]])
-        results = runner.run(state, steps)
-        changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
+        results = self._runner(current).run(state, steps)
+        current.changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
         newest = _changed_newest(badge.stored_position, newest_point(results))
         own = next(result for result in results if result.uplink_id == uplink_id)
-        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
-                                                "newest_changed": newest is not None})
-        return outcome("processed", points=own.arrays, replayed=True, newest=newest,
-                       alert_points=TrackArrays.concat([result.arrays for result in results]))
+        log.info("late uplink replayed", extra={"dev_eui": badge.dev_eui, "behind_s": behind_s,
+                                                "replayed": len(results), "newest_changed": newest is not None})
+        return self._finish(current, "processed", points=own.arrays, replayed=True, newest=newest,
+                            alert_points=TrackArrays.concat([result.arrays for result in results]))
+
+    def _runner(self, current: _Ingesting) -> BadgeRunner:
+        facility = None
+        if current.badge.frame is None:
+            # Read again, in a statement of its own: the lock query's snapshot predates its wait
+            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
+            # wait, not the joined facility. The transaction that held the lock may just have set
+            # the facility's first origin. Only while the facility has no origin (rare).
+            facility = current.session.get(Facility, current.badge.facility_id, populate_existing=True)
+        return BadgeRunner(current.session, current.badge, facility, self._config, frame=current.badge.frame)
+
+    def _finish(self, current: _Ingesting, status: Status, *, alert_points: TrackArrays | None = None,
+                in_order: bool = False, **extra: Any) -> IngestOutcome:
+        """Every path's end: the alert rules on what it produced, then ONE update of the badge row."""
+        badge, message, prepared = current.badge, current.message, current.prepared
+        connection = current.session.connection()
+        raised = self.alerts.on_uplink(
+            connection, badge, received_at=message.received_at, changes=current.changes,
+            uplink=prepared.decoded if status in ("processed", "late") else None,
+            points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
+        )
+        connection.execute(_UPDATE_BADGE, {**current.changes, "update_badge_id": badge.id})
+        return IngestOutcome(status, current.uplink_id, badge.dev_eui, badge.facility_id, prepared.decoded,
+                             error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
+
+
+@dataclass
+class _Ingesting:
+    """One uplink on its way through ``Pipeline._uplink``: its locked badge, its archived row, and
+    every column the badge row gets for it (``changes``, written by ONE UPDATE at the end)."""
+
+    session: Session
+    badge: LockedBadge
+    message: NetworkUplink
+    prepared: _Prepared
+    uplink_id: int
+    changes: dict[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        message = self.message
+        self.changes = {"network": message.network}
+        if self.badge.last_uplink_at is None or message.received_at > self.badge.last_uplink_at:
+            self.changes["last_uplink_at"] = message.received_at
+        if message.application_id:
+            self.changes["application_id"] = message.application_id
+        if message.downlink is not None:
+            self.changes["downlink_push_url"] = message.downlink.push_url
+            self.changes["downlink_api_key"] = message.downlink.api_key
 
 
 _POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
