@@ -28,9 +28,9 @@ class Settings(BaseSettings):
     # replayed into the track.
     replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
-    # How often the retention job (app/tracks/retention.py) purges expired data; 0 disables it.
+    # How often the retention job purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
-    # Alerts (app/alerts): low battery below this percentage, re-armed once back at or above
+    # Alerts: low battery below this percentage, re-armed once back at or above
     # threshold + hysteresis; the offline checker runs every interval (0 disables it); the
     # geofence hysteresis margin is each point's 95 % radius clipped to [min, max] metres; alert
     # downlinks (protocol command 0x04) go to wearers when enabled.
@@ -40,12 +40,12 @@ class Settings(BaseSettings):
     geofence_margin_min_m: float = Field(default=2.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MIN_M")
     geofence_margin_max_m: float = Field(default=25.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MAX_M")
     alert_downlinks: bool = Field(default=True, alias="BADGETRACK_ALERT_DOWNLINKS")
-    # GNSS on demand (app/pipeline/gnss_on_demand.py): a badge whose 95 % radius exceeds its facility's
+    # GNSS on demand: a badge whose 95 % radius exceeds its facility's
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
-    # Redis pub/sub fan-out of the live stream (app/notify/live.py) between processes (`badgetrack mqtt`
+    # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.
     redis_url: str | None = Field(default=None, alias="BADGETRACK_REDIS_URL")
@@ -55,11 +55,11 @@ class Settings(BaseSettings):
     mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
     mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
 
-    # Outgoing alert webhooks (app/notify/webhooks/): how often the delivery worker looks for new alerts
+    # Outgoing alert webhooks: how often the delivery worker looks for new alerts
     # (0 disables the worker in this process), the per-request timeout, the backoff cap after
     # failures, how long a gap in alert ids (a transaction still open, or rolled back) holds
     # delivery back, and the non-public networks webhook URLs may reach (comma-separated CIDRs;
-    # empty = public addresses only, the SSRF guard of app/notify/webhooks/urlpolicy.py).
+    # empty = public addresses only, the webhooks' SSRF guard).
     webhook_poll_interval_s: float = Field(default=1.0, ge=0.0, alias="BADGETRACK_WEBHOOK_POLL_INTERVAL_S")
     webhook_timeout_s: float = Field(default=10.0, gt=0.0, le=120.0, alias="BADGETRACK_WEBHOOK_TIMEOUT_S")
     webhook_max_backoff_s: float = Field(default=3600.0, gt=0.0, alias="BADGETRACK_WEBHOOK_MAX_BACKOFF_S")

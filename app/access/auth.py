@@ -110,7 +110,7 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
         return principal
 
     dependency.__name__ = f"require_role_{'_'.join(sorted(allowed))}"
-    # Read by app.api.app to publish each operation's roles in the OpenAPI document (x-roles).
+    # Read when the OpenAPI document is built, to publish each operation's roles (x-roles).
     dependency.allowed_roles = tuple(sorted(allowed))  # type: ignore[attr-defined]
     return dependency
 

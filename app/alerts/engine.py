@@ -12,9 +12,8 @@ is checked for complete excursions nobody was told of (its uplinks were lost whe
 in the zone): raised ``late`` (``AlertEngine._late_geofences``), never a crossing already
 alerted. Per fence the badge is ``inside`` or not (``badge_geofence_state``,
 unknown before its first evaluated point), and a transition is decided point by point with a
-safety-biased hysteresis on the point's signed depth ``d`` (metres, > 0 inside; see
-``app.alerts.geometry``) and margin ``h`` = its 95 % accuracy radius clipped to
-[``geofence_margin_min_m``, ``geofence_margin_max_m``]:
+safety-biased hysteresis on the point's signed depth ``d`` (metres, > 0 inside) and margin
+``h`` = its 95 % accuracy radius clipped to [``geofence_margin_min_m``, ``geofence_margin_max_m``]:
 
 * restricted: enters as soon as ``d > 0`` (no missed entry), leaves only once ``d < -h`` (the
   whole accuracy circle is outside);
@@ -35,7 +34,7 @@ position in ``details``. Late uplinks too (a panic is never dropped); duplicates
 uplinks. **Low battery**: the in-order uplink's status below ``low_battery_pct`` raises once,
 re-armed at ``low_battery_pct + low_battery_hysteresis_pct``. **Offline**: each uplink sets
 the badge's due time (newest reception + the facility's ``offline_timeout_s``) and re-arms it;
-the checker (``app.alerts.offline``) raises; the first uplink after an ``offline`` alert raises
+the checker raises; the first uplink after an ``offline`` alert raises
 ``back_online``, unless it was itself overdue on arrival (received longer than the timeout ago:
 a network server's backlog), which leaves the badge reported offline. **No motion**
 (``_no_motion``): a wearer still for the facility's ``no_motion_alert_s`` after walking, once
@@ -86,7 +85,7 @@ def _upsert_state(module: Any) -> Any:
     )
 
 
-# Built once (the ingest's hot path executes them with parameters, like app.pipeline.ingest's).
+# Built once: the ingest's hot path executes them with parameters.
 _STATES_OF_BADGE = select(_STATE.c.geofence_id, _STATE.c.inside, _STATE.c.since).where(
     _STATE.c.badge_id == bindparam("badge_id"))
 # A late uplink's chain of geofence alerts from its t0 on (badge time order: late alerts are raised
@@ -112,7 +111,7 @@ class BatteryBadge(Protocol):
 
 
 class AlertBadge(BatteryBadge, Protocol):
-    """What the engine reads of the locked badge row (``app.pipeline.ingest.LockedBadge``)."""
+    """What the engine reads of the locked badge row."""
 
     @property
     def last_uplink_at(self) -> datetime | None: ...

@@ -6,7 +6,7 @@ of curvature there): within a few kilometres the distance error stays far below 
 Inside-ness is the even-odd rule over every ring (the shell and its holes), so a point in a hole
 is outside. ``depth_m`` is the signed
 distance to the nearest edge of any ring: positive inside, negative outside; the alert engine's
-hysteresis compares it with each point's accuracy radius (``app.alerts.engine``).
+hysteresis compares it with each point's accuracy radius.
 
 Cost: points x edges, both as numpy arrays (an uplink's ~30-300 points against at most
 ``MAX_VERTICES`` edges); nothing here grows with a badge's history.

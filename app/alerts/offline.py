@@ -2,7 +2,7 @@
 ``offline_timeout_s`` raise one ``offline`` alert each.
 
 Each uplink sets ``badges.offline_due_at`` (newest reception + the facility's timeout) and clears
-``offline_alerted`` (``app.alerts.engine``), so a tick is ONE statement on the
+``offline_alerted``, so a tick is ONE statement on the
 ``(offline_alerted, offline_due_at)`` index: ``UPDATE badges SET offline_alerted = true WHERE
 NOT offline_alerted AND offline_due_at <= now RETURNING ...``, and the alerts are inserted in
 the same transaction. With several ``serve`` processes the UPDATE is the claim: on PostgreSQL a

@@ -4,7 +4,7 @@ their insertion.
 Every alert is inserted in the transaction that decided it (the ingest of an uplink, a tick of
 the offline checker), so it commits or rolls back with its cause: never lost, never doubled.
 What must happen after the commit (live stream, downlink to the wearer) travels with it as a
-:class:`RaisedAlert` (``app.notify.dispatch``).
+:class:`RaisedAlert`.
 """
 
 from __future__ import annotations

@@ -69,8 +69,8 @@ def _next_uplink_id(context: DefaultExecutionContext) -> int:
 
     The PK is (id, day) because PostgreSQL requires the partition key in it; a composite key has no
     implicit autoincrement on SQLite, so there the id is max + 1, which is race-free because every
-    writing transaction on SQLite holds the database's single writer lock (BEGIN IMMEDIATE, see
-    ``app.db.engine``). On PostgreSQL it comes from the BIGSERIAL sequence.
+    writing transaction on SQLite holds the database's single writer lock (BEGIN IMMEDIATE). On
+    PostgreSQL it comes from the BIGSERIAL sequence.
     """
     if context.dialect.name == "postgresql":
         return int(context.connection.execute(sql_text("SELECT nextval('uplinks_id_seq')")).scalar_one())
@@ -92,12 +92,12 @@ class Facility(Base):
     timezone: Mapped[str] = mapped_column(String(64), default="UTC")
     accuracy_target_m: Mapped[float] = mapped_column(Float, default=10.0)
     offline_timeout_s: Mapped[int] = mapped_column(Integer, default=900)
-    # No-motion alert (app.alerts.engine): seconds without a step before it is raised; 0 = off.
+    # No-motion alert: seconds without a step before it is raised; 0 = off.
     no_motion_alert_s: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
     created_at: Mapped[datetime]
     # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
-    # the badge lock and reloads its cached fences only when it changed (app.alerts.fences).
+    # the badge lock and reloads its cached fences only when it changed.
     geofence_version: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
 
 
@@ -159,16 +159,16 @@ class Badge(Base):
     filter_summary: Mapped[dict[str, Any] | None]
     downlink_push_url: Mapped[str | None] = mapped_column(Text)
     downlink_api_key: Mapped[str | None] = mapped_column(Text)
-    # Alert state (app.alerts): when the badge is due to be reported offline (newest uplink +
+    # Alert state: when the badge is due to be reported offline (newest uplink +
     # its facility's offline_timeout_s, set by each uplink), whether that was reported, and
     # whether low battery was reported (re-armed above threshold + hysteresis).
     offline_due_at: Mapped[datetime | None]
     offline_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
     low_battery_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
-    # GNSS on demand (app/pipeline/gnss_on_demand.py): reception time of the uplink after which the badge
+    # GNSS on demand: reception time of the uplink after which the badge
     # was last asked for a fix; requests are rate-limited from it.
     fix_requested_at: Mapped[datetime | None]
-    # No-motion alert state (app.alerts.engine): badge time of the newest step, and whether the
+    # No-motion alert state: badge time of the newest step, and whether the
     # stillness since was reported (re-armed by the next step).
     last_step_at: Mapped[datetime | None]
     no_motion_alerted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sql_text("false"))
@@ -187,7 +187,7 @@ class Uplink(Base):
         UniqueConstraint("dedup_key", "day", name="uq_uplinks_dedup_day"),
         Index("ix_uplinks_badge_t0", "badge_id", "t0"),
         Index("ix_uplinks_facility_status_received", "facility_id", "status", "received_at"),
-        # PostgreSQL: one partition per day, created on demand (app.db.partitions); retention drops
+        # PostgreSQL: one partition per day, created on demand; retention drops
         # whole partitions. Ignored by SQLite.
         {"postgresql_partition_by": "RANGE (day)"},
     )

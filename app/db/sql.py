@@ -35,7 +35,7 @@ def insert_ignore(
 def next_uplink_id(dialect: Dialect) -> ColumnElement[int]:
     """SQL expression for a new ``uplinks.id``, evaluated inside the INSERT itself.
 
-    The model's Python-side default (``app.db.models._next_uplink_id``) costs a round trip of its
+    The model's Python-side default costs a round trip of its
     own on PostgreSQL (``SELECT nextval`` before the INSERT); inlined, the INSERT ... RETURNING id
     is the only statement. Same values: the BIGSERIAL sequence on PostgreSQL; on SQLite max + 1,
     race-free under the writer lock every ingest transaction holds (BEGIN IMMEDIATE).

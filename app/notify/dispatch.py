@@ -6,7 +6,7 @@ the REST API and the webhook subscriptions read it from there):
 * every alert is published on the live hub as ``{"type": "alert", ...}`` (non-blocking);
 * an alarming geofence transition alerts the wearer with protocol command 0x04 (code 1: entered
   a restricted zone, 2: left the permitted area) through the badge's downlink route;
-* a GNSS request of the ingest (``app.pipeline.gnss_on_demand``) is sent as command 0x02 the same way.
+* a GNSS request of the ingest is sent as command 0x02 the same way.
 
 Sending can wait on a network server for seconds, so it runs on a small worker pool, never on
 the webhook's request; a badge without a route, or a refused downlink, is logged.
@@ -44,8 +44,7 @@ class AlertDispatcher:
         self.downlinks_failed = 0
 
     def publish_outcome(self, outcome: Any) -> None:
-        """An ingest outcome's position message, its alerts and its GNSS request
-        (``app.pipeline.ingest.IngestOutcome``)."""
+        """An ingest outcome's position message, its alerts and its GNSS request."""
         self._live.publish_outcome(outcome)
         self.dispatch(getattr(outcome, "alerts", ()))
         if getattr(outcome, "fix_requested", False) and outcome.badge_id is not None:

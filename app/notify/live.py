@@ -119,8 +119,8 @@ class _Outcome(Protocol):
     dev_eui: str | None
     facility_id: int | None
     replayed: bool
-    points: Any  # app.tracks.chunks.TrackArrays
-    newest: Any  # app.tracks.chunks.TrackArrays | None: a replay's recomputed newest point, if it changed
+    points: Any  # TrackArrays
+    newest: Any  # TrackArrays | None: a replay's recomputed newest point, if it changed
 
 
 def position_message(outcome: _Outcome) -> LiveMessage | None:

@@ -14,8 +14,7 @@ time), so a badge where GNSS cannot get a fix (indoors, under a crane) is not as
 uplink; a badge standing still is asked until a fix comes, then not again until it walks (one
 fix is all a still wearer's position can get). Never for an inactive badge (not worn), never on a
 late uplink (its replay says nothing about where the badge is now). The decision is taken in the
-uplink's transaction and recorded with it; the downlink is sent after the commit
-(``app.notify.dispatch``), best effort.
+uplink's transaction and recorded with it; the downlink is sent after the commit, best effort.
 """
 
 from __future__ import annotations

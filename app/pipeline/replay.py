@@ -1,5 +1,5 @@
-"""Running one badge's filter over uplinks and storing what it produced: shared by the in-order
-path and the late-uplink replay of ``app.pipeline.ingest`` and by ``app.pipeline.reprocess``.
+"""Running one badge's filter over uplinks and storing what it produced: shared by the ingest's
+in-order path and late-uplink replay and by reprocessing.
 
 The stored track of a badge is, by construction, the result of processing its ``processed``
 uplinks one after another in the canonical order ``(t0, t_end, id)`` from a fresh filter:
@@ -225,6 +225,6 @@ def chain_end_values(
 
 
 def apply_chain_end(badge: Badge, results: Sequence[StepResult], *, newest_status: bool) -> None:
-    """``chain_end_values`` applied to an ORM ``Badge`` (``app.pipeline.reprocess``)."""
+    """``chain_end_values`` applied to an ORM ``Badge``."""
     for name, value in chain_end_values(badge.last_fix_at, results, newest_status=newest_status).items():
         setattr(badge, name, value)

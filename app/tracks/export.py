@@ -1,7 +1,7 @@
 """Streaming track exports: GeoJSON, GPX 1.1 and CSV, written chunk by chunk.
 
 Input is an iterator of track arrays (``time_s``, ``lat_deg``, ``lon_deg``, ``heading_deg``,
-``accuracy_m``: equal-length numpy arrays, as ``app.tracks.reads.iter_track`` yields them, one stored
+``accuracy_m``: equal-length numpy arrays, as ``iter_track`` yields them, one stored
 chunk at a time). Output is an iterator of ``bytes`` for a ``StreamingResponse``: memory stays
 bounded by one output buffer whatever the range, and the first bytes leave before the last chunk
 is read.

@@ -5,7 +5,7 @@ Deletion is batched (``batch_rows`` rows per transaction, one DELETE statement e
 ingest writer never waits behind one long transaction; on SQLite each batch is a short write
 lock, on PostgreSQL a short set of row locks. On PostgreSQL, day partitions of ``uplinks`` and
 ``track_chunks`` that lie wholly before every facility's cutoff are dropped instead of deleted
-row by row (``app.db.partitions.drop_partitions_before``).
+row by row.
 
 What counts as "older": an uplink by its reception time (``received_at``), a track chunk by the
 badge time of its last point (``t_end``), a network event by ``received_at``, an alert by when it
@@ -115,7 +115,7 @@ def _purge_facility(
 def _drop_partitions(session_factory: sessionmaker[Session], before: datetime, report: PurgeReport) -> None:
     """Drop PostgreSQL day partitions wholly before ``before`` (the oldest cutoff of all facilities).
 
-    A no-op on SQLite (``app.db.partitions`` checks the dialect).
+    A no-op on SQLite.
     """
     from app.db.partitions import drop_partitions_before
 

@@ -32,7 +32,7 @@ router = APIRouter(tags=["alerts"], responses=AUTH_ERRORS)
 READERS = ("manager", "admin")
 ACKNOWLEDGERS = ("admin",)  # managers only read (CONTRACT); taking charge is an action
 AlertType = Literal["geofence_enter", "geofence_exit", "panic", "low_battery", "offline", "back_online", "no_motion"]
-assert get_args(AlertType) == ALERT_TYPES  # one list of types (app.alerts.records)
+assert get_args(AlertType) == ALERT_TYPES  # one list of types
 
 
 class AlertPage(BaseModel):
@@ -120,7 +120,7 @@ def acknowledge_alert(
     except DownlinkError as exc:
         log.warning("panic acknowledged, wearer not told", extra={"alert_id": alert_id, "reason": str(exc)})
         return AcknowledgedAlert(**out.model_dump(), wearer_notified=False, wearer_error=str(exc))
-    # Audited like every downlink (app.api.routers.downlinks): what reached whose badge, by which key.
+    # Audited like every downlink: what reached whose badge, by which key.
     record_access(request.app.state.session_factory, principal, action="downlink", facility_id=out.facility_id,
                   badge=result.dev_eui, detail={"network": result.network, "payload_hex": result.payload_hex,
                                                 "commands": [command_to_json(command)], "alert_id": alert_id})

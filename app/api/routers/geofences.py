@@ -1,9 +1,9 @@
 """``/geofences``: restricted and permitted zones of a facility (admins write, managers read).
 
 The geometry is a GeoJSON Polygon (``[lon, lat]`` rings, holes allowed), validated strictly by
-``app.alerts.geometry.parse_polygon``: a polygon that breaks a rule is a 422 naming the rule.
+``parse_polygon``: a polygon that breaks a rule is a 422 naming the rule.
 Every write bumps the facility's ``geofence_version`` in the same transaction, which is how the
-ingest's fence cache learns of it (``app.alerts.fences``); a change of geometry or kind forgets
+ingest's fence cache learns of it; a change of geometry or kind forgets
 the badges' inside/outside state for that fence, so the next point of each badge establishes it
 afresh against the new zone (raising an alert if the badge is then in the alarming state).
 """

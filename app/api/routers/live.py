@@ -1,4 +1,4 @@
-"""``GET /api/v1/live``: the WebSocket stream of positions (and, later, alerts) of a facility.
+"""``GET /api/v1/live``: the WebSocket stream of positions and alerts of a facility.
 
 Protocol (docs/api.md "Live stream"):
 

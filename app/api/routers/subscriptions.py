@@ -2,7 +2,7 @@
 
 The secret is write-only: it is never returned, not even in the creation answer (the admin chose
 it and has it). Validation answers 422 with reasons: ``url`` http(s), at most 2048 characters,
-not a non-public address (the SSRF guard, ``app.notify.webhooks.urlpolicy``); ``secret`` 16-256
+not a non-public address (the SSRF guard); ``secret`` 16-256
 characters; ``types`` a non-empty list of known alert types, or null/omitted for every type
 (future types included). Unknown types are refused rather than stored: a misspelt type would
 silently never match, and for safety alerts that is worse than a 422. A new subscription starts
@@ -30,7 +30,7 @@ from app.notify.webhooks.urlpolicy import MAX_URL_LENGTH, UrlPolicy, parse_netwo
 router = APIRouter(tags=["subscriptions"], responses=AUTH_ERRORS)
 
 SubscriptionId = Annotated[int, Path(ge=1, le=MAX_ID, description="subscription id")]
-# The engine's list (app/alerts/records.py): a type it learns to raise is accepted here at once.
+# The engine's list: a type it learns to raise is accepted here at once.
 AlertType = Literal[ALERT_TYPES]  # type: ignore[valid-type]
 
 Url = Annotated[Text, Field(min_length=1, max_length=MAX_URL_LENGTH, examples=["https://hooks.example.com/badgetrack"])]

@@ -1,7 +1,7 @@
 """``/badges/{dev_eui}/track``: a badge's fused track as GeoJSON, GPX 1.1 or CSV, streamed.
 
 The badge is looked up (404, facility scoping) and the read audited before the first byte is
-sent; the points are then read chunk by chunk by ``app.tracks.reads.iter_track`` inside the response's
+sent; the points are then read chunk by chunk (``iter_track``) inside the response's
 own session, so that a 7-day range never sits in memory whole.
 """
 

@@ -3,7 +3,7 @@
 Each cycle (every ``BADGETRACK_WEBHOOK_POLL_INTERVAL_S``, or at once after :meth:`wake`):
 
 1. move the :class:`~app.notify.webhooks.horizon.Horizon` (alert ids below it are final);
-2. claim due subscriptions with pending alerts (a lease, ``app.notify.webhooks.store.claim_due``), as
+2. claim due subscriptions with pending alerts (a lease, ``store.claim_due``), as
    many as there are free delivery threads, and hand each to a thread of its own: a slow or
    failing endpoint occupies one thread and never holds back the other subscriptions;
 3. a delivery thread walks the facility's alerts after the cursor in id order: alerts whose type
