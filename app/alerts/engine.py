@@ -65,7 +65,7 @@ from app.alerts.records import (
     insert_alert,
     position_details,
 )
-from app.db.models import Alert, BadgeGeofenceState
+from app.db.models import Alert, Badge, BadgeGeofenceState, Facility
 from app.settings import Settings
 from app.tracks.chunks import TrackArrays, to_datetime
 from fusion.uplink import Uplink
@@ -137,6 +137,16 @@ class AlertBadge(BatteryBadge, Protocol):
     def no_motion_alerted(self) -> bool: ...
     @property
     def no_motion_alert_s(self) -> int: ...
+
+
+# The columns of the locked badge row (and its facility) behind AlertBadge, read by the ingest's
+# lock query: a rule that needs more badge state adds it here and to the protocol.
+ALERT_BADGE_COLUMNS = (
+    Badge.id, Badge.dev_eui, Badge.facility_id, Badge.low_battery_alerted, Badge.last_uplink_at,
+    Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m, Badge.offline_alerted,
+    Facility.offline_timeout_s, Facility.geofence_version, Badge.active, Badge.last_step_at, Badge.no_motion_alerted,
+    Facility.no_motion_alert_s,
+)
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,8 +21,26 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
+from typing import Protocol
 
+from app.db.models import Badge, Facility
 from app.settings import Settings
+
+
+class FixBadge(Protocol):
+    """What the rule reads of the locked badge row: is it worn, when was it last asked, its
+    facility's accuracy target."""
+
+    @property
+    def active(self) -> bool: ...
+    @property
+    def fix_requested_at(self) -> datetime | None: ...
+    @property
+    def accuracy_target_m(self) -> float: ...
+
+
+# The columns behind FixBadge, read by the ingest's lock query.
+FIX_BADGE_COLUMNS = (Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m)
 
 
 class FixOnDemand:

@@ -30,13 +30,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
-from typing import Any, Literal, cast
+from typing import Any, Literal, Protocol, cast
 
 from sqlalchemy import Engine, Table, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.alerts.engine import AlertEngine
+from app.alerts.engine import ALERT_BADGE_COLUMNS, AlertBadge, AlertEngine
 from app.alerts.records import RaisedAlert
 from app.db import partitions
 from app.db.engine import writer_engine
@@ -44,7 +44,7 @@ from app.db.models import Badge, Facility, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
-from app.pipeline.gnss_on_demand import FixOnDemand
+from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
 from app.pipeline.replay import (
     BadgeRunner,
     chain_end_values,
@@ -108,69 +108,56 @@ def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes) -> str:
     return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}".encode()).hexdigest()
 
 
-@dataclass(frozen=True, slots=True)
-class LockedBadge:
-    """The columns of a locked badge row the ingest needs, plus its facility's origin (Core row:
-    no ORM identity map or attribute instrumentation on the hot path)."""
-
-    id: int
-    dev_eui: str
-    facility_id: int
-    last_uplink_at: datetime | None
-    last_fix_at: datetime | None
-    filter_state: bytes | None
-    filter_t0: int | None
-    filter_time_s: float | None
-    origin_lat: float | None
-    origin_lon: float | None
-    origin_alt_m: float | None
-    # Alert state: the badge's newest point time, its reported flags, and
-    # its facility's offline timeout and geofence version (read through the same join).
-    position_time: datetime | None
-    offline_alerted: bool
-    low_battery_alerted: bool
-    offline_timeout_s: int | None
-    geofence_version: int | None
-    # The rest of the badge's stored newest point (with position_time: what the live stream last
-    # showed; a replay publishes its recomputed newest point only when it differs).
-    position_lat: float | None
-    position_lon: float | None
-    position_accuracy_m: float | None
-    position_heading_deg: float | None
-    # GNSS on demand: is it worn, when was it last asked, its facility's target.
-    active: bool
-    fix_requested_at: datetime | None
-    accuracy_target_m: float
-    # No-motion alert: the newest step, whether reported, the facility's limit.
-    last_step_at: datetime | None
-    no_motion_alerted: bool
-    no_motion_alert_s: int
+class LockedBadge(AlertBadge, FixBadge, Protocol):
+    """The locked badge row as the ingest reads it: what the pipeline itself needs (filter state,
+    ordering key, newest fix, its facility's origin, the stored newest point), plus the state of
+    each feature, declared by the feature (``AlertBadge``, ``FixBadge``). A Core row: no ORM
+    identity map or attribute instrumentation on the hot path."""
 
     @property
-    def stored_position(self) -> tuple[Any, ...]:
-        """The stored newest point, in ``_POSITION_COLUMNS`` order."""
-        return (self.position_time, self.position_lat, self.position_lon, self.position_accuracy_m,
-                self.position_heading_deg)
-
+    def last_fix_at(self) -> datetime | None: ...
     @property
-    def frame(self) -> LocalFrame | None:
-        """The facility's frame as of the lock (None while it has no origin)."""
-        if self.origin_lat is None or self.origin_lon is None:
-            return None
-        return local_frame(self.origin_lat, self.origin_lon, self.origin_alt_m or 0.0)
+    def filter_state(self) -> bytes | None: ...
+    @property
+    def filter_t0(self) -> int | None: ...
+    @property
+    def filter_time_s(self) -> float | None: ...
+    @property
+    def origin_lat(self) -> float | None: ...
+    @property
+    def origin_lon(self) -> float | None: ...
+    @property
+    def origin_alt_m(self) -> float | None: ...
+    @property
+    def position_heading_deg(self) -> float | None: ...
+
+
+_PIPELINE_COLUMNS = (
+    Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
+    Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
+    Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m, Badge.position_heading_deg,
+)
+
+
+def _stored_position(badge: LockedBadge) -> tuple[Any, ...]:
+    """The stored newest point, in ``_POSITION_COLUMNS`` order (what the live stream last showed;
+    a replay publishes its recomputed newest point only when it differs)."""
+    return (badge.position_time, badge.position_lat, badge.position_lon, badge.position_accuracy_m,
+            badge.position_heading_deg)
+
+
+def _frame(badge: LockedBadge) -> LocalFrame | None:
+    """The facility's frame as of the lock (None while it has no origin)."""
+    if badge.origin_lat is None or badge.origin_lon is None:
+        return None
+    return local_frame(badge.origin_lat, badge.origin_lon, badge.origin_alt_m or 0.0)
 
 
 _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
-# A row becomes a LockedBadge by column name (``row._mapping``): the fields need not follow the
-# column order, and mypy accepts it (SQLAlchemy types select() positionally for 10 columns only).
+# One column per name: the features' columns overlap the pipeline's.
 _LOCK_BADGE = (
-    select(Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
-           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
-           Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
-           Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
-           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
-           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s)
+    select(*{column.key: column for column in (*_PIPELINE_COLUMNS, *ALERT_BADGE_COLUMNS, *FIX_BADGE_COLUMNS)}.values())
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -329,7 +316,7 @@ class Pipeline:
         connection = session.connection()
         row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one_or_none()
         if row is not None:
-            badge = LockedBadge(**row._mapping)
+            badge = cast(LockedBadge, row)  # the row has every column the protocol names
             self._check_key_scope(session, badge.facility_id, key_facility_id)
             return badge
         facility = resolve_facility(session, message.application_id, self._settings, key_facility_id=key_facility_id)
@@ -339,8 +326,7 @@ class Pipeline:
             "application_id": message.application_id, "display_name": message.device_name,
             "first_seen_at": message.received_at,
         }, ["dev_eui"]))
-        row = connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one()
-        badge = LockedBadge(**row._mapping)
+        badge = cast(LockedBadge, connection.execute(_LOCK_BADGE, {"lock_dev_eui": dev_eui}).one())
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
 
@@ -425,7 +411,7 @@ class Pipeline:
         steps.sort(key=lambda step: order[step[0]])
         results = self._runner(current).run(state, steps)
         current.changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
-        newest = _changed_newest(badge.stored_position, newest_point(results))
+        newest = _changed_newest(_stored_position(badge), newest_point(results))
         own = next(result for result in results if result.uplink_id == uplink_id)
         log.info("late uplink replayed", extra={"dev_eui": badge.dev_eui, "behind_s": behind_s,
                                                 "replayed": len(results), "newest_changed": newest is not None})
@@ -434,13 +420,14 @@ class Pipeline:
 
     def _runner(self, current: _Ingesting) -> BadgeRunner:
         facility = None
-        if current.badge.frame is None:
+        frame = _frame(current.badge)
+        if frame is None:
             # Read again, in a statement of its own: the lock query's snapshot predates its wait
             # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
             # wait, not the joined facility. The transaction that held the lock may just have set
             # the facility's first origin. Only while the facility has no origin (rare).
             facility = current.session.get(Facility, current.badge.facility_id, populate_existing=True)
-        return BadgeRunner(current.session, current.badge, facility, self._config, frame=current.badge.frame)
+        return BadgeRunner(current.session, current.badge, facility, self._config, frame=frame)
 
     def _finish(self, current: _Ingesting, status: Status, *, alert_points: TrackArrays | None = None,
                 in_order: bool = False, **extra: Any) -> IngestOutcome:
