@@ -47,7 +47,7 @@ TTS_UPSTREAM: Final = frozenset(
     }
 )
 
-#: Subscription filters for the MQTT loop (``app.mqtt``).
+#: Subscription filters for the MQTT ingest service.
 CHIRPSTACK_SUBSCRIPTION: Final = "application/+/device/+/event/+"
 TTS_SUBSCRIPTION: Final = "v3/+/devices/+/#"
 
