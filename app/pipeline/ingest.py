@@ -431,7 +431,8 @@ class Pipeline:
                 "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
                 "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
                 "radio": message.radio or None, "dedup_key": prepared.dedup_key,
-                "status": "simulated" if apart else prepared.status, "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
+                "status": "simulated" if apart else prepared.status, "error": prepared.error,
+                "t0": prepared.decoded.t0 if prepared.decoded else None,
                 "t_end": prepared.decoded.end_s if prepared.decoded else None,
             }
         ).scalar_one_or_none()
