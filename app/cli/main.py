@@ -59,15 +59,30 @@ class KeyValueFormatter(logging.Formatter):
         return " ".join(f"{key}={_format_value(value)}" for key, value in fields)
 
 
+# The packages whose loggers follow BADGETRACK_LOG_LEVEL; every other library stays at WARNING
+# (numba alone writes megabytes at DEBUG while compiling), the server's own lines at INFO or above.
+OUR_LOGGERS = ("app", "ingest", "fusion", "bench")
+SERVER_LOGGERS = ("uvicorn", "alembic")
+
+
 def configure_logging(level: str, stream: TextIO | None = None) -> None:
-    """Route every logger (ours, uvicorn's, alembic's) through one key=value handler on stderr."""
+    """Route every logger (ours, uvicorn's, alembic's) through one key=value handler on stderr,
+    tokens redacted (app/common/redact.py)."""
+    from app.common.redact import RedactingFilter
+
     handler = logging.StreamHandler(stream or sys.stderr)
     handler.setFormatter(KeyValueFormatter())
+    handler.addFilter(RedactingFilter())
     root = logging.getLogger()
     for existing in list(root.handlers):
         root.removeHandler(existing)
     root.addHandler(handler)
-    root.setLevel(level.upper())
+    chosen = logging.getLevelName(level.upper())
+    root.setLevel(max(chosen, logging.WARNING))
+    for name in OUR_LOGGERS:
+        logging.getLogger(name).setLevel(chosen)
+    for name in SERVER_LOGGERS:
+        logging.getLogger(name).setLevel(max(chosen, logging.INFO))
     # uvicorn and alembic install handlers of their own when asked to; we pass log_config=None to
     # uvicorn and make sure theirs propagate to ours instead of printing twice.
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "alembic"):
@@ -107,7 +122,7 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
                         "only the uplinks that worker ingested", extra={"workers": args.workers})
         # Each worker process builds its own app from the environment (factory below); the log
         # level chosen here reaches them through it.
-        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger().level)
+        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger("app").level)
         uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port, workers=args.workers,
                     log_config=None, proxy_headers=True)
         return 0
