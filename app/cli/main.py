@@ -134,9 +134,12 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
 
 def worker_app() -> Any:
     """The app of one ``serve --workers N`` process (uvicorn imports this in each worker): the
-    settings from the environment, our logging, no migrations (the parent applied them)."""
+    settings from the environment, our logging, no migrations (the parent applied them); it exits
+    when the parent dies (app/cli/parent_watch.py)."""
     from app.api.app import create_app
+    from app.cli.parent_watch import exit_with_parent
 
+    exit_with_parent()
     settings = get_settings()
     configure_logging(settings.log_level)
     return create_app(settings)
