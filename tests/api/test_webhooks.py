@@ -145,6 +145,15 @@ BAD_BODIES: list[tuple[str, dict[str, Any], str]] = [
     ("private ip", {"url": "http://10.1.2.3/hook"}, "public"),
     ("metadata ip", {"url": "http://169.254.169.254/latest"}, "public"),
     ("mapped v6", {"url": "http://[::ffff:192.168.1.1]/"}, "public"),
+    ("octal ipv4", {"url": "http://0177.0.0.1/"}, "dotted-decimal"),
+    ("short ipv4", {"url": "http://127.1:8080/"}, "dotted-decimal"),
+    ("integer ipv4", {"url": "http://2130706433/"}, "dotted-decimal"),
+    ("hex ipv4", {"url": "http://0x7f.0.0.1/"}, "dotted-decimal"),
+    ("arabic-indic digits", {"url": "http://\u0661\u0662\u0667.\u0660.\u0660.\u0661/"}, "host"),
+    ("fullwidth digits", {"url": "http://\uff11\uff12\uff17.\uff10.\uff10.\uff11/"}, "host"),
+    ("nat64 of private", {"url": "http://[64:ff9b::a00:1]/"}, "public"),
+    ("6to4 of private", {"url": "http://[2002:c0a8:101::1]/"}, "public"),
+    ("ipv4-compatible v6", {"url": "http://[::a00:1]/"}, "public"),
     ("empty types", {"types": []}, "at least 1"),
     ("unknown type", {"types": ["panic", "fire"]}, "panic"),
     ("short secret", {"secret": "short"}, "16"),
@@ -453,3 +462,44 @@ def test_a_panic_raised_by_the_ingest_reaches_the_webhook_as_get_alerts_lists_it
         assert [delivered] == listed
         assert delivered["type"] == "panic" and delivered["badge"] == "a0000000000000e9"
         assert client.delete(f"{SUBS}/{sub['id']}").status_code == 204
+
+
+def test_embedded_ipv4_is_judged_as_the_ipv4_it_embeds() -> None:
+    """NAT64 (64:ff9b::/96, RFC 6052) and 6to4 (2002::/16, RFC 3056) addresses reach the IPv4
+    address inside them: private inside is refused, public inside allowed, unless allow-listed."""
+    import ipaddress
+
+    from app.notify.webhooks.urlpolicy import UrlPolicy, parse_networks
+
+    strict = UrlPolicy()
+    for refused in ("64:ff9b::a00:1", "64:ff9b::7f00:1", "64:ff9b::a9fe:a9fe", "64:ff9b:1::c0a8:101",
+                    "2002:a00:1::1", "2002:7f00:1::", "2002:c0a8:101:1::5", "::ffff:10.0.0.1", "::7f00:1"):
+        assert not strict.address_allowed(ipaddress.ip_address(refused)), refused
+    for allowed in ("64:ff9b::808:808", "2002:808:808::1", "2606:4700::1111", "8.8.8.8"):
+        assert strict.address_allowed(ipaddress.ip_address(allowed)), allowed
+    on_premises = UrlPolicy(parse_networks(["10.0.0.0/8"]))
+    assert on_premises.address_allowed(ipaddress.ip_address("64:ff9b::a00:1"))
+    assert on_premises.address_allowed(ipaddress.ip_address("2002:a00:1::1"))
+    assert not on_premises.address_allowed(ipaddress.ip_address("64:ff9b::7f00:1"))
+
+
+def test_a_stored_url_the_client_cannot_parse_fails_its_delivery_without_crashing(hooks: Hooks) -> None:
+    """A row written before creation refused such URLs (or by hand): each attempt is a recorded
+    failure with the reason, the subscription backs off like any other failure."""
+    with hooks.app.state.session_factory() as session:
+        from app.notify.webhooks.store import current_max_alert_id
+
+        row = Subscription(facility_id=hooks.facility_a, url="http://0177.0.0.1:9/octal", secret=SECRET,
+                           types=None, active=True, cursor=current_max_alert_id(session), failures=0,
+                           created_at=datetime.now(UTC))
+        session.add(row)
+        session.commit()
+        sid = row.id
+    try:
+        hooks.insert_alert("panic")
+        wait_for(lambda: hooks.subscription_row(sid).failures >= 1)
+        assert "0177.0.0.1" in (hooks.subscription_row(sid).last_error or "")
+    finally:
+        with hooks.app.state.session_factory() as session:
+            session.delete(session.get(Subscription, sid))
+            session.commit()

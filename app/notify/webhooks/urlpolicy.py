@@ -6,10 +6,13 @@ service (169.254.169.254), to the database host, or to anything on the private n
 
 * the URL must be ``http``/``https`` with a host, no credentials, bounded length (checked at
   creation: 422);
-* an IP-literal host, or ``localhost``, outside the allow-list is refused at creation (422);
+* an IP-literal host, or ``localhost``, outside the allow-list is refused at creation (422), and
+  so is a host the HTTP client cannot encode (non-ASCII digits, invalid IDNA) or an IPv4 address
+  in a legacy notation the resolver would accept (octal ``0177.0.0.1``, ``127.1``, an integer);
 * every connection the delivery client opens resolves the host itself and refuses when ANY
   address it resolves to is not globally routable (loopback, private, link-local, CGNAT,
-  multicast, reserved, unspecified; IPv4-mapped IPv6 is judged as the IPv4 address), unless the
+  multicast, reserved, unspecified; an IPv6 address that reaches an IPv4 one, IPv4-mapped,
+  6to4 (2002::/16) or NAT64 (64:ff9b::/96, 64:ff9b:1::/48), is judged as that IPv4 address), unless the
   address lies in ``BADGETRACK_WEBHOOK_ALLOW_NETWORKS``. It then connects to exactly the address
   it checked, so a DNS answer that changes between check and connect (rebinding) cannot slip
   through. Redirects are never followed, and proxies from the environment are ignored.
@@ -45,10 +48,45 @@ def parse_networks(values: Iterable[str]) -> tuple[IpNetwork, ...]:
     return tuple(ipaddress.ip_network(value.strip(), strict=False) for value in values if value.strip())
 
 
+# IPv6 prefixes whose last 32 bits are an IPv4 address the packet is translated to: NAT64's
+# well-known prefix (RFC 6052) and its local-use prefix (RFC 8215).
+_NAT64_PREFIXES = (ipaddress.IPv6Network("64:ff9b::/96"), ipaddress.IPv6Network("64:ff9b:1::/48"))
+
+
 def _normalised(address: IpAddress) -> IpAddress:
-    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+    """The IPv4 address an IPv6 address reaches (mapped, 6to4, NAT64), else the address itself."""
+    if not isinstance(address, ipaddress.IPv6Address):
+        return address
+    if address.ipv4_mapped is not None:
         return address.ipv4_mapped
+    if address.sixtofour is not None:  # 2002:AABB:CCDD::/48 routes to AA.BB.CC.DD (RFC 3056)
+        return address.sixtofour
+    if any(address in prefix for prefix in _NAT64_PREFIXES):
+        return ipaddress.IPv4Address(int(address) & 0xFFFF_FFFF)
     return address
+
+
+def _legacy_ipv4(host: str) -> bool:
+    """A host the C resolver reads as IPv4 although it is not dotted-decimal: octal (0177.0.0.1),
+    hexadecimal (0x7f.1), shortened (127.1) or a bare integer (2130706433), inet_aton(3)."""
+    try:
+        ipaddress.IPv4Address(host)
+        return False
+    except ValueError:
+        pass
+    try:
+        socket.inet_aton(host)
+    except OSError:
+        return False
+    return True
+
+
+def _client_host(url: str) -> str:
+    """The host the delivery client (httpx) will connect to, ASCII (IDNA-encoded), or ValueError."""
+    try:
+        return httpx.URL(url).raw_host.decode("ascii")
+    except (httpx.InvalidURL, UnicodeError) as error:
+        raise ValueError(f"url host is not valid: {error}") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,10 +96,11 @@ class UrlPolicy:
     allow: tuple[IpNetwork, ...] = ()
 
     def address_allowed(self, address: IpAddress) -> bool:
-        address = _normalised(address)
-        if any(address in network for network in self.allow):
+        reached = _normalised(address)
+        if any(candidate in network for network in self.allow for candidate in (address, reached)):
             return True
-        return address.is_global and not address.is_multicast
+        address = reached
+        return address.is_global and not address.is_multicast and not address.is_reserved
 
     def check_url(self, url: str) -> str:
         """The URL, normalised (surrounding blanks removed), or ValueError with the reason.
@@ -87,6 +126,9 @@ class UrlPolicy:
             raise ValueError("url must not carry credentials (the signature authenticates deliveries)")
         if port == 0:
             raise ValueError("url port must be 1-65535")
+        if _legacy_ipv4(host):
+            raise ValueError(f"url host {host} is an IPv4 address not written in dotted-decimal; write it as a.b.c.d")
+        host = _client_host(url).strip("[]")
         try:
             literal: IpAddress | None = ipaddress.ip_address(host)
         except ValueError:

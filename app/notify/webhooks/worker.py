@@ -190,5 +190,5 @@ class WebhookWorker:
                         break
                 text = snippet[:_ERROR_BODY_BYTES].decode("utf-8", "replace").strip()
                 return f"HTTP {response.status_code}" + (f": {text}" if text else "")
-        except httpx.HTTPError as error:
+        except (httpx.HTTPError, httpx.InvalidURL) as error:  # InvalidURL: a row older than the URL checks
             return f"{type(error).__name__}: {error}"
