@@ -27,6 +27,10 @@ class Settings(BaseSettings):
     # Late uplinks older than this (badge time, behind the newest processed) are archived but not
     # replayed into the track.
     replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
+    # An uplink whose last badge time (segments, fix) lies more than this after its reception is
+    # archived as a decode error (a wrong badge clock or a forged payload), never processed.
+    uplink_future_tolerance_s: float = Field(default=300.0, ge=0.0, le=86400.0,
+                                             alias="BADGETRACK_UPLINK_FUTURE_TOLERANCE_S")
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
     # How often the retention job (app/tracks/retention.py) purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")

@@ -202,17 +202,23 @@ def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
         uplink = decode_uplink(message.payload)
     except DecodeError as error:
         return _Prepared("decode_error", None, str(error), reception_day, key, frozenset())
-    # A t0 far from the reception time is a broken badge clock (or a forged payload): storing it
-    # as a track would create absurd partitions (1970) and poison the badge's ordering key.
+    # An uplink outside [reception - behind limit, reception + tolerance] is a broken badge clock
+    # (or a forged payload): storing it as a track would create absurd partitions (1970), and one
+    # that ends in the future (255 segments of 6553.5 s) would move the badge's ordering key and
+    # filter days ahead, so that every genuine uplink after it looked late. Its last badge time
+    # (segments and fix) is what must not lie ahead; t0 is what must not lie too far behind.
     behind_limit_s = settings.replay_window_s + DAY_S
-    if uplink.t0 > received_s + DAY_S or uplink.t0 < received_s - behind_limit_s:
+    ahead_limit_s = settings.uplink_future_tolerance_s
+    end_s = max(uplink.end_s, uplink.fix_time_s or 0.0)
+    if end_s > received_s + ahead_limit_s or uplink.t0 < received_s - behind_limit_s:
+        what, when = ("end time", end_s) if end_s > received_s + ahead_limit_s else ("t0", float(uplink.t0))
         far = (
-            f"t0 {partitions.iso(uplink.t0)} is far from reception time {partitions.iso(received_s)}"
-            f" (allowed: 1 day ahead, {behind_limit_s / 3600:.0f} h behind)"
+            f"{what} {partitions.iso(when)} is far from reception time {partitions.iso(received_s)}"
+            f" (allowed: {ahead_limit_s:g} s ahead, {behind_limit_s / 3600:.0f} h behind)"
         )
         return _Prepared("decode_error", None, far, reception_day, key, frozenset())
     first = partitions.utc_day(float(uplink.t0))
-    last = partitions.utc_day(max(uplink.end_s, uplink.fix_time_s or 0.0))
+    last = partitions.utc_day(end_s)
     days = frozenset(first + timedelta(days=n) for n in range((last - first).days + 1))
     return _Prepared("processed", uplink, None, first, key, days)
 

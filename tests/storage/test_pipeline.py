@@ -285,3 +285,37 @@ def test_replay_before_the_first_fix_has_no_newest_point(database_url: str) -> N
         assert ingest_all(pipeline, [items[0], items[2]]) == ["processed", "processed"]
         outcome = pipeline.ingest(items[1])
         assert outcome.status == "processed" and outcome.replayed and outcome.newest is None
+
+
+def test_an_uplink_ending_in_the_future_is_a_decode_error_and_does_not_move_the_badge(database_url: str) -> None:
+    """255 segments of 6553.5 s (19 days) from a plausible t0, and a fix 6553.5 s after it, are
+    protocol-valid; both end far after their reception. Archived raw as decode errors, the badge
+    stays where it was, and the genuine uplinks that follow are processed as usual."""
+    from fusion.uplink import Fix
+
+    sim = walk(14, 900.0)
+    items = messages(sim, DEV)
+    half = len(items) // 2
+    resume_s = int(sim.uplinks[half - 1].end_s)
+    reception = datetime.fromtimestamp(resume_s + 20, tz=UTC)
+    nineteen_days = FusionUplink(t0=resume_s, segments=(Segment(0, 6553.5, 0.0, 0.0),) * 255)
+    late_fix = FusionUplink(t0=resume_s, segments=(Segment(2, 1.0, 3.0, 0.0),),
+                            fix=Fix(offset_s=6553.5, lat=-27.6, lon=-48.5, alt_m=5, hacc_m=3.0, course_deg=None,
+                                    cacc_deg=None))
+    forged = [uplink_message(DEV, encode_uplink(uplink), f_cnt=9000 + index, received_at=reception)
+              for index, uplink in enumerate((nineteen_days, late_fix))]
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        assert set(ingest_all(pipeline, items[:half])) == {"processed"}
+        before = badge_row(factory, DEV)
+        for message in forged:
+            outcome = pipeline.ingest(message)
+            assert outcome.status == "decode_error", outcome
+            assert "far from reception time" in (outcome.error or "") and "ahead" in (outcome.error or "")
+        after = badge_row(factory, DEV)
+        assert (after.filter_time_s, after.position_time) == (before.filter_time_s, before.position_time)
+        assert set(ingest_all(pipeline, items[half:])) == {"processed"}
+        badge = badge_row(factory, DEV)
+        assert badge.filter_time_s == sim.uplinks[-1].end_s
+        rows = _uplink_rows(factory, DEV)
+        assert [row.status for row in rows if row.f_cnt is not None and row.f_cnt >= 9000] == ["decode_error"] * 2
+        assert {bytes(row.payload) for row in rows} >= {message.payload for message in forged}  # raw kept
