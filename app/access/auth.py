@@ -117,17 +117,25 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     return dependency
 
 
-def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = True) -> Principal:
-    """The Principal of a WebSocket handshake (``Authorization: Bearer`` or ``?token=``).
-
-    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
-    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
-    violation) before the handshake is accepted, which clients see as a rejected upgrade.
-    """
+def websocket_token(websocket: WebSocket) -> str:
+    """The token of a WebSocket handshake: ``Authorization: Bearer``, else ``?token=``; "" if none."""
     header = websocket.headers.get("authorization", "")
     scheme, _, credentials = header.partition(" ")
     token = credentials.strip() if scheme.lower() == "bearer" else ""
-    token = token or websocket.query_params.get("token", "")
+    return token or websocket.query_params.get("token", "")
+
+
+def authenticate_websocket(
+    websocket: WebSocket, *roles: str, operator: bool = True, token: str | None = None
+) -> Principal:
+    """The Principal of a WebSocket (``token``, else the handshake's: :func:`websocket_token`).
+
+    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
+    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
+    violation): before the handshake is accepted, clients see a rejected upgrade; after it (a
+    token sent in a first message), a close frame.
+    """
+    token = websocket_token(websocket) if token is None else token
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
     try:
         principal = authenticate(websocket.app.state.session_factory, token or None)

@@ -317,6 +317,12 @@ BAD_CLIENT_MESSAGES: list[tuple[str | bytes, str]] = [
     ('{"subscribe": {"types": "position"}}', "must be a list"),
     (b'{"ping": 1}', "not binary"),
     ("x" * 70_000, "longer than"),
+    ("[" * 10_000 + "]" * 10_000, "nested too deeply"),
+    ('{"ping": ' + "{\"a\": " * 5_000 + "1" + "}" * 5_001, "nested too deeply"),
+    ('{"ping": NaN}', "not JSON"),
+    ('{"ping": -Infinity}', "not JSON"),
+    ('{"auth": "anything"}', "already authenticated"),
+    ('{"auth": 7}', "must be the API key"),
 ]
 
 
@@ -455,7 +461,6 @@ async def _rejection(url: str, token: str | None, *, query: str = "", header: bo
 def test_handshake_rejections(deployment: LiveDeployment) -> None:
     url, tokens = deployment.ws_url, deployment.tokens
     cases = {
-        "no token": (None, ""),
         "wrong token": ("bt_00000000_" + "0" * 43, ""),
         "revoked key": (tokens["revoked"], ""),
         "ingest key": (tokens["ingest_a"], ""),
@@ -470,6 +475,61 @@ def test_handshake_rejections(deployment: LiveDeployment) -> None:
 
     results = asyncio.run(run())
     assert all(isinstance(code, int) and 400 <= code < 500 for code in results.values()), results
+
+
+def test_a_token_in_the_first_message_opens_the_stream(deployment: LiveDeployment) -> None:
+    """No token in the handshake: the stream is accepted, ``{"auth": token}`` first authenticates
+    it (``authenticated``), and it then streams like any other."""
+    badge = _eui("a7")
+    walk = _walk(ORIGIN_A, 2)
+
+    async def run() -> tuple[dict, dict, Stream]:
+        async with _connect(deployment.ws_url) as connection:
+            stream = Stream(connection)
+            authenticated = await stream.request({"auth": deployment.tokens["manager_a"]}, "authenticated")
+            subscribed = await stream.request({"subscribe": {"badges": [badge]}}, "subscribed")
+            await _post(deployment.base_url, INGEST_TOKEN, _ttn_bodies(badge, "app-a", walk))
+            await stream.until(_position_of(badge, walk[-1]))
+            return authenticated, subscribed, stream
+
+    authenticated, subscribed, stream = asyncio.run(run())
+    assert authenticated == {"type": "authenticated", "facility_id": deployment.facility_a}
+    assert subscribed["facility_id"] == deployment.facility_a
+    assert [m["badge"] for m in stream.positions()] == [badge] * len(walk)
+
+
+async def _first_message_close(url: str, first: str | None, *, query: str = "") -> tuple[int | None, str]:
+    async with _connect(url, query=query) as connection:
+        if first is not None:
+            await connection.send(first)
+        try:
+            message = await asyncio.wait_for(connection.recv(), RECV_TIMEOUT_S)
+        except websockets.ConnectionClosed as closed:
+            return (closed.rcvd.code if closed.rcvd else None), (closed.rcvd.reason if closed.rcvd else "")
+        return None, f"received {message!r}"
+
+
+def test_a_bad_first_message_closes_the_stream(deployment: LiveDeployment, monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.api.routers import live
+
+    monkeypatch.setattr(live, "AUTH_TIMEOUT_S", 0.5)  # the server runs in this process
+    url, tokens = deployment.ws_url, deployment.tokens
+    cases = {
+        "silence": (None, ""),
+        "a ping first": ('{"ping": 1}', ""),
+        "not JSON": ("hello", ""),
+        "wrong token": (json.dumps({"auth": "bt_00000000_" + "0" * 43}), ""),
+        "revoked key": (json.dumps({"auth": tokens["revoked"]}), ""),
+        "ingest key": (json.dumps({"auth": tokens["ingest_a"]}), ""),
+        "manager of B asking for A": (json.dumps({"auth": tokens["manager_b"]}), f"facility={deployment.facility_a}"),
+    }
+
+    async def run() -> dict[str, tuple[int | None, str]]:
+        return {name: await _first_message_close(url, first, query=query) for name, (first, query) in cases.items()}
+
+    results = asyncio.run(run())
+    assert all(code == 1008 for code, _reason in results.values()), results
+    assert '{"auth": "<token>"}' in results["silence"][1] and '{"auth": "<token>"}' in results["a ping first"][1]
 
 
 def test_own_facility_named_explicitly_is_accepted(deployment: LiveDeployment) -> None:

@@ -4,6 +4,9 @@ Protocol (docs/api.md "Live stream"):
 
 * Auth as every route (``Authorization: Bearer`` or ``?token=``, since browsers cannot set
   headers on a WebSocket); roles operator, admin, manager; a rejected handshake never upgrades.
+  A handshake without a token is accepted and its first message must be ``{"auth": "<token>"}``
+  within :data:`AUTH_TIMEOUT_S` (answered ``authenticated``; else closed with 1008), so a
+  browser need not put the token in a URL that proxies and access logs record.
 * The stream is scoped to the key's facility; operators get every facility, or one with
   ``?facility=<id>``. A facility key naming another facility is rejected like an unknown one.
 * Server -> client: ``{"type": "position", ...}``, ``{"type": "alert", ...}``, and replies to
@@ -24,7 +27,7 @@ import json
 import logging
 import re
 from contextlib import suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, WebSocketException, status
@@ -33,7 +36,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.access.audit import record_access
-from app.access.auth import Principal, authenticate_websocket, facility_scope
+from app.access.auth import Principal, authenticate_websocket, facility_scope, websocket_token
 from app.db.models import ApiKey
 from app.notify.live import MESSAGE_TYPES, LiveFilter, LiveHub, Subscription
 
@@ -49,6 +52,8 @@ _SUBSCRIBE_KEYS = frozenset({"badges", "types"})
 _GOING_AWAY = status.WS_1001_GOING_AWAY
 # How often an open stream checks that its key is still active (one primary-key read).
 KEY_RECHECK_S = 60.0
+# How long a stream opened without a token waits for its {"auth": "<token>"} message.
+AUTH_TIMEOUT_S = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,18 +67,33 @@ class Ping:
     payload: Any
 
 
-def parse_client_message(text: str) -> Subscribe | Ping:
+@dataclass(frozen=True, slots=True)
+class Auth:
+    token: str = field(repr=False)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")  # Python's json reads NaN/Infinity; JSON (RFC 8259) has neither
+
+
+def parse_client_message(text: str) -> Subscribe | Ping | Auth:
     """A client message, or ValueError saying what is wrong with it (sent back as ``error``)."""
     if len(text) > MAX_CLIENT_MESSAGE_CHARS:
         raise ValueError(f"message longer than {MAX_CLIENT_MESSAGE_CHARS} characters")
     try:
-        body = json.loads(text)
+        body = json.loads(text, parse_constant=_reject_constant)
+    except RecursionError:  # a RuntimeError: must not pass for a closed socket in _Connection.run
+        raise ValueError("message is not JSON: nested too deeply") from None
     except ValueError as exc:
         raise ValueError(f"message is not JSON: {exc}") from None
     if not isinstance(body, dict) or len(body) != 1:
         raise ValueError('expected an object with one key: {"subscribe": {...}} or {"ping": ...}')
     if "ping" in body:
         return Ping(body["ping"])
+    if "auth" in body:
+        if not isinstance(body["auth"], str) or not body["auth"]:
+            raise ValueError('"auth" must be the API key as a string')
+        return Auth(body["auth"])
     if "subscribe" not in body:
         raise ValueError(f"unknown message {next(iter(body))!r}: expected 'subscribe' or 'ping'")
     spec = body["subscribe"]
@@ -176,6 +196,9 @@ class _Connection:
             if isinstance(request, Ping):
                 await self.reply({"type": "pong", "ping": request.payload})
                 continue
+            if isinstance(request, Auth):
+                await self.reply({"type": "error", "detail": "already authenticated"})
+                continue
             new_filter = self.subscription.filter.narrowed(request.badges, request.types)
             self.hub.resubscribe(self.subscription, new_filter)
             await self.reply({
@@ -221,21 +244,54 @@ class _Connection:
         return None
 
 
+_AUTH_FIRST = 'send {"auth": "<token>"} as the first message (or the token in the handshake)'
+
+
+async def _first_message_token(websocket: WebSocket) -> str | None:
+    """The token of the ``{"auth": "<token>"}`` first message of an accepted stream; 1008 for any
+    other first message or none within :data:`AUTH_TIMEOUT_S`; None if the client left."""
+    try:
+        text = await asyncio.wait_for(websocket.receive_text(), AUTH_TIMEOUT_S)
+        request = parse_client_message(text)
+    except WebSocketDisconnect:
+        return None
+    except TimeoutError:
+        raise WebSocketException(status.WS_1008_POLICY_VIOLATION, f"no token: {_AUTH_FIRST}") from None
+    except (ValueError, KeyError):  # KeyError: a binary frame has no "text"
+        request = None
+    if not isinstance(request, Auth):
+        raise WebSocketException(status.WS_1008_POLICY_VIOLATION, _AUTH_FIRST)
+    return request.token
+
+
 @router.websocket("/live")
 async def live_stream(websocket: WebSocket) -> None:
     """Stream positions (and alerts) of the key's facility; see the module docstring."""
     app = websocket.app
-    principal = await run_in_threadpool(authenticate_websocket, websocket, "manager", "admin")
-    facility_id = _scope(principal, _requested_facility(websocket))
+    requested = _requested_facility(websocket)
+    by_message = not websocket_token(websocket)
+    if by_message:
+        await websocket.accept()
+        token = await _first_message_token(websocket)
+        if token is None:
+            return
+        principal = await run_in_threadpool(authenticate_websocket, websocket, "manager", "admin", token=token)
+    else:
+        principal = await run_in_threadpool(authenticate_websocket, websocket, "manager", "admin")
+    facility_id = _scope(principal, requested)
     await run_in_threadpool(
         record_access, app.state.session_factory, principal, action="live", facility_id=facility_id,
         detail={"stream": "live", "all_facilities": facility_id is None},
     )
     hub: LiveHub = app.state.live
-    # Subscribed before the handshake completes: a client that is connected misses nothing.
+    # Subscribed before the handshake completes (or before ``authenticated``): a client that is
+    # connected misses nothing.
     subscription = hub.subscribe(LiveFilter(facility_id=facility_id))
     try:
-        await websocket.accept()
+        if by_message:
+            await websocket.send_text(json.dumps({"type": "authenticated", "facility_id": facility_id}))
+        else:
+            await websocket.accept()
         log.info("live stream opened", extra={"key_id": principal.key_id, "facility_id": facility_id})
         close = await _Connection(websocket, hub, subscription, principal).run()
         if close is not None:
