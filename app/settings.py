@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
+    # Request bodies (app/api/body_guard.py): larger ones get 413, declared or streamed. A geofence
+    # of 2000 positions is ~80 KiB; a TTS uplink with a dozen gateways ~10 KiB.
+    max_body_bytes: int = Field(default=1024 * 1024, ge=1024, alias="BADGETRACK_MAX_BODY_BYTES")
+    max_ingest_body_bytes: int = Field(default=256 * 1024, ge=1024, alias="BADGETRACK_MAX_INGEST_BODY_BYTES")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
     # Redis pub/sub fan-out of the live stream (app/notify/live.py) between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that

@@ -18,7 +18,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -92,6 +92,20 @@ def authenticate(session_factory: sessionmaker[Session], token: str | None) -> P
     return principal
 
 
+_EARLY_PRINCIPAL = "early_principal"
+
+
+def remember_principal(state: dict[str, Any], token: str | None, principal: Principal) -> None:
+    """Keep a request's principal, authenticated before its body was read (app/api/body_guard.py),
+    in the request state for :func:`require_role`, so that the key is looked up once."""
+    state[_EARLY_PRINCIPAL] = (token, principal)
+
+
+def _remembered(request: Request, token: str | None) -> Principal | None:
+    early = getattr(request.state, _EARLY_PRINCIPAL, None)
+    return early[1] if early is not None and early[0] == token else None
+
+
 def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]:
     """A dependency admitting keys whose role is in ``roles`` (plus operators unless ``operator=False``)."""
     unknown = set(roles) - set(ROLES)
@@ -102,7 +116,8 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     def dependency(
         request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
     ) -> Principal:
-        principal = authenticate(request.app.state.session_factory, token_from_request(credentials))
+        token = token_from_request(credentials)
+        principal = _remembered(request, token) or authenticate(request.app.state.session_factory, token)
         if principal.role not in allowed:
             raise HTTPException(
                 status_code=status.HTTP_403_FORBIDDEN,

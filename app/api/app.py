@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
+from app.api.body_guard import BodyGuardMiddleware
 from app.api.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
 from app.notify.dispatch import AlertDispatcher
@@ -238,6 +239,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.live, session_factory, lambda: app.state.downlink_sender, downlinks=settings.alert_downlinks
     )
     app.add_middleware(CatchAllMiddleware)
+    # Outermost: authenticates and bounds request bodies before anything reads them.
+    app.add_middleware(BodyGuardMiddleware, api_prefix=API_PREFIX, ingest_prefix=f"{API_PREFIX}/ingest/")
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]

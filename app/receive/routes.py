@@ -12,7 +12,6 @@ the body and parses JSON.
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 from typing import Annotated, Any
@@ -23,6 +22,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError, OperationalError
 
 from app.access.auth import Principal, require_role
+from app.common.strict_json import JsonRefused, loads_strict
 from app.pipeline.ingest import ForeignDeviceError, IngestOutcome
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
@@ -31,10 +31,6 @@ from ingest.ttn import parse_ttn
 log = logging.getLogger(__name__)
 
 router = APIRouter(tags=["ingest"])
-
-# A TTS uplink with a dozen gateways in rx_metadata is ~10 KiB; ChirpStack's is smaller. 256 KiB
-# leaves room for anything legitimate and bounds what an ingest-key holder can make us buffer.
-MAX_BODY_BYTES = 256 * 1024
 
 # ChirpStack's event names are short lower-case words (up, join, status, ack, txack, log,
 # location, integration); the stored event column is 32 characters.
@@ -63,7 +59,7 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     400: {"model": IngestError, "description": "Body is not a JSON object, or a bad query"},
     401: {"description": "Missing or wrong bearer token"},
     403: {"description": "The token's role may not ingest, or its facility does not own the device"},
-    413: {"model": IngestError, "description": "Body larger than 256 KiB"},
+    413: {"model": IngestError, "description": "Body larger than BADGETRACK_MAX_INGEST_BODY_BYTES (256 KiB)"},
     422: {"model": IngestError, "description": "JSON, but not a (storable) message of this network server"},
     503: {"model": IngestError, "description": "Database unavailable; the network server retries"},
 }
@@ -109,37 +105,17 @@ def _json_body_doc(example: dict[str, Any], description: str) -> dict[str, Any]:
     }
 
 
-def _reject_constant(name: str) -> Any:
-    # Python's json accepts NaN/Infinity; JSON (RFC 8259) and PostgreSQL do not.
-    raise ValueError(f"{name} is not valid JSON")
-
-
 async def _read_json_object(request: Request) -> dict[str, Any]:
-    """The body as a JSON object, or the 4xx that says why not (size checked while streaming)."""
-    declared = request.headers.get("content-length")
-    if declared is not None:
-        try:
-            declared_bytes = int(declared)
-        except ValueError:
-            raise HTTPException(400, "invalid Content-Length header") from None
-        if declared_bytes > MAX_BODY_BYTES:
-            raise HTTPException(413, f"body larger than {MAX_BODY_BYTES} bytes")
-    data = bytearray()
-    async for chunk in request.stream():
-        data += chunk
-        if len(data) > MAX_BODY_BYTES:
-            raise HTTPException(413, f"body larger than {MAX_BODY_BYTES} bytes")
+    """The body as a JSON object, or the 400 that says why not (its size is capped by
+    app/api/body_guard.py, BADGETRACK_MAX_INGEST_BODY_BYTES)."""
+    data = await request.body()
     if not data:
         raise HTTPException(400, "empty body: expected a JSON object")
-    if b"\\u0000" in data:
-        # A NUL cannot be stored in PostgreSQL text/jsonb and never occurs in a real message.
-        raise HTTPException(400, "body contains a NUL character")
     try:
-        body = json.loads(bytes(data), parse_constant=_reject_constant)
-    except RecursionError:
-        raise HTTPException(400, "body is not JSON: nested too deeply") from None
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise HTTPException(400, f"body is not JSON: {exc}") from None
+        body = loads_strict(data)
+    except JsonRefused as exc:
+        where = "".join(f"[{part!r}]" for part in exc.path)
+        raise HTTPException(400, f"body {exc.reason}" + (f" (at {where})" if where else "")) from None
     if not isinstance(body, dict):
         raise HTTPException(400, f"body must be a JSON object, not {type(body).__name__}")
     return body

@@ -10,7 +10,6 @@ from datetime import UTC, datetime
 
 from app.cli.demo import chirpstack_up_body, ttn_uplink_body
 from app.notify.downlinks import DownlinkSender
-from app.receive.routes import MAX_BODY_BYTES
 from fusion.uplink import Segment, Uplink
 from ingest.codec import encode_uplink
 from tests.e2e.conftest import Server
@@ -64,6 +63,8 @@ BAD_BODIES = [
     (b'"uplink"', "JSON object"),
     (b'{"end_device_ids": {"dev_eui": NaN}}', "not JSON"),
     (b'{"a": "\\u0000"}', "NUL"),
+    (b'{"a": {"b": ["\\ud800"]}}', "unpaired surrogate"),
+    (b'{"\\udfff": 1}', "unpaired surrogate"),
     (b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
 ]
 
@@ -79,7 +80,7 @@ def test_a_body_that_is_not_a_json_object_is_400_with_a_reason(server: Server) -
 
 
 def test_a_too_large_body_is_413_declared_or_streamed(server: Server) -> None:
-    big = json.dumps({"pad": "x" * (MAX_BODY_BYTES + 10)}).encode()
+    big = json.dumps({"pad": "x" * (server.settings.max_ingest_body_bytes + 10)}).encode()
     with server.ingest() as client:
         assert client.post(TTN, content=big).status_code == 413
 
