@@ -37,6 +37,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.access.audit import record_access
 from app.access.auth import Principal, authenticate_websocket, facility_scope, websocket_token
+from app.common.strict_json import JsonRefused, loads_strict
 from app.db.models import ApiKey
 from app.notify.live import MESSAGE_TYPES, LiveFilter, LiveHub, Subscription
 
@@ -72,20 +73,16 @@ class Auth:
     token: str = field(repr=False)
 
 
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not JSON")  # Python's json reads NaN/Infinity; JSON (RFC 8259) has neither
-
-
 def parse_client_message(text: str) -> Subscribe | Ping | Auth:
     """A client message, or ValueError saying what is wrong with it (sent back as ``error``)."""
     if len(text) > MAX_CLIENT_MESSAGE_CHARS:
         raise ValueError(f"message longer than {MAX_CLIENT_MESSAGE_CHARS} characters")
     try:
-        body = json.loads(text, parse_constant=_reject_constant)
-    except RecursionError:  # a RuntimeError: must not pass for a closed socket in _Connection.run
-        raise ValueError("message is not JSON: nested too deeply") from None
-    except ValueError as exc:
-        raise ValueError(f"message is not JSON: {exc}") from None
+        # Strict (no NaN, no lone surrogates), and a RecursionError (a RuntimeError, which
+        # _Connection.run takes for a closed socket) becomes a reason.
+        body = loads_strict(text)
+    except JsonRefused as exc:
+        raise ValueError(f"message {exc.reason}") from None
     if not isinstance(body, dict) or len(body) != 1:
         raise ValueError('expected an object with one key: {"subscribe": {...}} or {"ping": ...}')
     if "ping" in body:
