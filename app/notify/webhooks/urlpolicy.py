@@ -99,8 +99,7 @@ class UrlPolicy:
         reached = _normalised(address)
         if any(candidate in network for network in self.allow for candidate in (address, reached)):
             return True
-        address = reached
-        return address.is_global and not address.is_multicast and not address.is_reserved
+        return reached.is_global and not reached.is_multicast and not reached.is_reserved
 
     def check_url(self, url: str) -> str:
         """The URL, normalised (surrounding blanks removed), or ValueError with the reason.
