@@ -25,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
-import re
 from contextlib import suppress
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,6 +39,7 @@ from app.access.auth import Principal, authenticate_websocket, facility_scope, w
 from app.common.strict_json import JsonRefused, loads_strict
 from app.db.models import ApiKey
 from app.notify.live import MESSAGE_TYPES, LiveFilter, LiveHub, Subscription
+from ingest.messages import is_dev_eui
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,6 @@ router = APIRouter()
 
 MAX_CLIENT_MESSAGE_CHARS = 64 * 1024
 MAX_SUBSCRIBED_BADGES = 10_000
-_DEV_EUI_RE = re.compile(r"^[0-9a-fA-F]{16}$")
 _SUBSCRIBE_KEYS = frozenset({"badges", "types"})
 # Sent when the server shuts down or the hub closes a subscription (RFC 6455 7.4.1).
 _GOING_AWAY = status.WS_1001_GOING_AWAY
@@ -109,7 +108,7 @@ def _badges(value: object) -> frozenset[str] | None:
         raise ValueError('"badges" must be a list of DevEUIs or null')
     if len(value) > MAX_SUBSCRIBED_BADGES:
         raise ValueError(f'"badges" lists more than {MAX_SUBSCRIBED_BADGES} badges')
-    bad = [item for item in value if not isinstance(item, str) or not _DEV_EUI_RE.match(item)]
+    bad = [item for item in value if not is_dev_eui(item)]
     if bad:
         raise ValueError(f'"badges" must be DevEUIs (16 hex digits), got {json.dumps(bad[0])}')
     return frozenset(item.lower() for item in value)
