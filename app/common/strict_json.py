@@ -33,7 +33,7 @@ def _unstorable(text: str) -> str | None:
     for char in text:
         code = ord(char)
         if code == 0:
-            return "a NUL character"
+            return "a NUL control character"
         if 0xD800 <= code <= 0xDFFF:
             return "an unpaired surrogate"
     return None

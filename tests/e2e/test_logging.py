@@ -50,7 +50,7 @@ def test_debug_reaches_our_loggers_only(restored_logging: None) -> None:
     assert double(2.0) == 4.0
     logging.getLogger("app.pipeline.ingest").debug("ours at debug")
     logging.getLogger("fusion.ekf").debug("fusion at debug")
-    logging.getLogger("uvicorn.error").info("server at info")
+    logging.getLogger("uvicorn").info("server at info")  # uvicorn.error: levelled by other tests
     logging.getLogger("numba.core.byteflow").warning("a library's warning")
     lines = stream.getvalue().splitlines()
     assert any("ours at debug" in line for line in lines)
