@@ -5,11 +5,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import select
+from sqlalchemy import func, or_, select
 from sqlalchemy.orm import Session
 
+from app.access.audit import record_access_per_facility
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, FacilityFilter, error_responses, get_session
 from app.api.paging import Cursor, PageLimit, filtered_newest_first
@@ -32,7 +33,9 @@ class UplinkOut(BaseModel):
     f_cnt: int | None = Field(default=None, examples=[42])
     f_port: int | None = Field(default=None, examples=[1])
     payload_hex: str = Field(examples=["01a2b3c4"])
-    status: str = Field(description="processed | decode_error | ignored | late", examples=["decode_error"])
+    status: str = Field(description="processed | decode_error | ignored | late | conflict (the DevEUI is a badge of "
+                                    "another facility: archived here, processed into nothing)",
+                        examples=["decode_error"])
     error: str | None = Field(default=None, examples=["segment count exceeds payload length"])
     t0: datetime | None = Field(default=None, description="badge time of the first segment, when decoded")
 
@@ -57,20 +60,24 @@ class UplinkPage(BaseModel):
     summary="Raw uplinks and decode errors, newest first",
 )
 def list_uplinks(
+    request: Request,
     principal: Annotated[Principal, Depends(require_role(*UPLINK_READERS))],
     session: Annotated[Session, Depends(get_session)],
     badge: Annotated[str | None, Query(pattern=DEV_EUI_PATTERN, description="DevEUI")] = None,
-    status: Annotated[Literal["processed", "decode_error", "ignored", "late"] | None, Query()] = None,
+    status: Annotated[Literal["processed", "decode_error", "ignored", "late", "conflict"] | None, Query()] = None,
     since: Annotated[QueryTime | None, Query(description="received at or after (RFC 3339)")] = None,
     facility: FacilityFilter = None,
     cursor: Cursor = None,
     limit: PageLimit = 100,
 ) -> UplinkPage:
+    # A conflict has no badge (of this facility): its row names the DevEUI.
+    query = select(Uplink, func.coalesce(Badge.dev_eui, Uplink.dev_eui)).outerjoin(Badge, Badge.id == Uplink.badge_id)
+    if badge is not None:
+        query = query.where(or_(Badge.dev_eui == badge.lower(), Uplink.dev_eui == badge.lower()))
+    scope = facility_scope(principal, facility)
     rows, more = filtered_newest_first(
-        session, select(Uplink, Badge.dev_eui).join(Badge, Badge.id == Uplink.badge_id), Uplink.id,
-        facility=(Uplink.facility_id, facility_scope(principal, facility)),
-        equal=[(Badge.dev_eui, badge and badge.lower()), (Uplink.status, status)], since=(Uplink.received_at, since),
-        cursor=cursor, limit=limit,
+        session, query, Uplink.id, facility=(Uplink.facility_id, scope), equal=[(Uplink.status, status)],
+        since=(Uplink.received_at, since), cursor=cursor, limit=limit,
     )
     items = [
         UplinkOut(
@@ -88,4 +95,7 @@ def list_uplinks(
         )
         for uplink, dev_eui in rows
     ]
+    # Payloads hold the badges' GNSS fixes: a location read.
+    record_access_per_facility(request.app.state.session_factory, principal, action="uplinks",
+                               facility_ids=(item.facility_id for item in items), scope=scope, counted="uplinks")
     return UplinkPage(items=items, next_cursor=items[-1].id if more else None)
