@@ -27,6 +27,7 @@ from app.alerts.offline import OfflineChecker
 from app.api.body_guard import BodyGuardMiddleware
 from app.api.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
+from app.evacuations.watch import MusterWatch
 from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
@@ -51,7 +52,8 @@ OPENAPI_TAGS = [
     {"name": "keys", "description": "API keys of a facility (admin) or of the deployment (operator)."},
     {"name": "audit", "description": "Who read whose location, and when."},
     {"name": "ingest", "description": "Network-server webhooks."},
-    {"name": "geofences", "description": "Restricted and permitted zones of a facility."},
+    {"name": "geofences", "description": "Restricted, permitted and muster zones of a facility."},
+    {"name": "evacuations", "description": "Muster boards of evacuations: who is safe, in danger, unknown."},
     {"name": "alerts", "description": "Geofence, panic, battery and offline alerts, newest first."},
     {"name": "subscriptions", "description": "Outgoing alert webhooks of a facility, signed (admin)."},
 ]
@@ -96,9 +98,11 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     state.webhook_worker.start()
     state.live.start(asyncio.get_running_loop())
     state.offline_checker.start()
+    state.muster_watch.start()
     try:
         yield
     finally:
+        state.muster_watch.stop()
         state.offline_checker.stop()
         state.live.stop()
         state.alert_dispatcher.close()
@@ -195,12 +199,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         alerts,
         audit,
         badges,
+        basemap,
         downlinks,
         evacuate,
+        evacuations,
         facilities,
         geofences,
         keys,
         live,
+        me,
         positions,
         subscriptions,
         tracks,
@@ -242,12 +249,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.offline_checker = OfflineChecker(
         session_factory, settings.offline_check_interval_s, app.state.alert_dispatcher.dispatch
     )
+    # Running evacuations' boards, recorded and streamed (app/evacuations/watch.py).
+    app.state.muster_watch = MusterWatch(engine, app.state.live, settings.muster_interval_s)
     app.add_middleware(CatchAllMiddleware)
     # Outermost: authenticates and bounds request bodies before anything reads them.
     app.add_middleware(BodyGuardMiddleware, api_prefix=API_PREFIX, ingest_prefix=f"{API_PREFIX}/ingest/")
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]
+    routers += [evacuations.router, basemap.router, me.router]
     for router in routers:
         app.include_router(router, prefix=API_PREFIX)
     _install_openapi(app, routers)
