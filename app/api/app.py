@@ -253,7 +253,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.muster_watch = MusterWatch(engine, app.state.live, settings.muster_interval_s)
     app.add_middleware(CatchAllMiddleware)
     # Outermost: authenticates and bounds request bodies before anything reads them.
-    app.add_middleware(BodyGuardMiddleware, api_prefix=API_PREFIX, ingest_prefix=f"{API_PREFIX}/ingest/")
+    app.add_middleware(BodyGuardMiddleware, api_prefix=API_PREFIX, ingest_prefix=f"{API_PREFIX}/ingest/",
+                       route_limits={"/site-plan": basemap.MAX_PLAN_BYTES})
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]

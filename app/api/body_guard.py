@@ -8,8 +8,9 @@ key. This ASGI middleware runs first:
    authenticated from its ``Authorization`` header before a byte of the body is read: 401 as
    every route answers it. The principal is left in the request state, so the route's own
    ``require_role`` does not look the key up again (app/access/auth.py).
-2. Bodies are capped: ``BADGETRACK_MAX_INGEST_BODY_BYTES`` on the ingest webhooks,
-   ``BADGETRACK_MAX_BODY_BYTES`` everywhere else. A larger ``Content-Length`` is 413 at once; a
+2. Bodies are capped: ``BADGETRACK_MAX_INGEST_BODY_BYTES`` on the ingest webhooks, a route's
+   own cap where the application names one (``route_limits``: path suffix -> bytes, the site
+   plan upload), ``BADGETRACK_MAX_BODY_BYTES`` everywhere else. A larger ``Content-Length`` is 413 at once; a
    chunked body is counted as it arrives and 413 once it passes the cap.
 3. A JSON body of an API route (not the ingest webhooks, which answer 400 in their own terms) is
    read here, up to the cap, and refused with 422 when it is not strict JSON
@@ -61,10 +62,19 @@ def _is_json(content_type: str | None) -> bool:
 class BodyGuardMiddleware:
     """See the module docstring; ``api_prefix`` is where authentication and strict JSON apply."""
 
-    def __init__(self, app: ASGIApp, *, api_prefix: str, ingest_prefix: str) -> None:
+    def __init__(
+        self, app: ASGIApp, *, api_prefix: str, ingest_prefix: str, route_limits: dict[str, int] | None = None
+    ) -> None:
         self.app = app
         self.api_prefix = api_prefix
         self.ingest_prefix = ingest_prefix
+        self.route_limits = route_limits or {}
+
+    def _limit(self, path: str, settings: Settings) -> int:
+        if path.startswith(self.ingest_prefix):
+            return settings.max_ingest_body_bytes
+        own = [limit for suffix, limit in self.route_limits.items() if path.endswith(suffix)]
+        return own[0] if own else settings.max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -78,7 +88,7 @@ class BodyGuardMiddleware:
         path: str = scope.get("path", "")
         settings: Settings = scope["app"].state.settings
         ingest = path.startswith(self.ingest_prefix)
-        limit = settings.max_ingest_body_bytes if ingest else settings.max_body_bytes
+        limit = self._limit(path, settings)
         if path.startswith(self.api_prefix):
             token = _bearer_token(scope)
             try:

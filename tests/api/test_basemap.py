@@ -65,6 +65,11 @@ def test_a_site_plan_is_stored_as_uploaded_and_read_back_with_its_corners(deploy
             assert response.status_code == status, (params, body[:8], response.text)
         assert admin.put(url, params=CORNERS, content=b"\x89PNG\r\n\x1a\n" + bytes(9 * 1024 * 1024),
                          headers=png_headers).status_code == 413
+        # Larger than the API's general body cap (BADGETRACK_MAX_BODY_BYTES), within the plan's own.
+        big = b"\x89PNG\r\n\x1a\n" + bytes(3 * 1024 * 1024)
+        assert len(big) > deployment.app.state.settings.max_body_bytes
+        assert admin.put(url, params=CORNERS, content=big, headers=png_headers).json()["site_plan"]["bytes"] == len(big)
+        assert admin.put(url, params=CORNERS, content=JPEG, headers=png_headers).status_code == 200
         assert manager.get(url).content == JPEG  # the refused uploads changed nothing
 
         tiles = {"tile_url": "https://tiles.site.example/{z}/{x}/{y}.png", "tile_attribution": "© site survey"}
