@@ -34,6 +34,10 @@ class Settings(BaseSettings):
     # Late uplinks older than this (badge time, behind the newest processed) are archived but not
     # replayed into the track.
     replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
+    # An uplink whose last badge time (segments, fix) lies more than this after its reception is
+    # archived as a decode error (a wrong badge clock or a forged payload), never processed.
+    uplink_future_tolerance_s: float = Field(default=300.0, ge=0.0, le=86400.0,
+                                             alias="BADGETRACK_UPLINK_FUTURE_TOLERANCE_S")
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
     # How often the retention job purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
@@ -53,6 +57,10 @@ class Settings(BaseSettings):
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
+    # Request bodies (app/api/body_guard.py): larger ones get 413, declared or streamed. A geofence
+    # of 2000 positions is ~80 KiB; a TTS uplink with a dozen gateways ~10 KiB.
+    max_body_bytes: int = Field(default=1024 * 1024, ge=1024, alias="BADGETRACK_MAX_BODY_BYTES")
+    max_ingest_body_bytes: int = Field(default=256 * 1024, ge=1024, alias="BADGETRACK_MAX_INGEST_BODY_BYTES")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
     # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that

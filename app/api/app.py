@@ -24,6 +24,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
+from app.api.body_guard import BodyGuardMiddleware
 from app.api.dashboard import mount_dashboard
 from app.db.engine import make_engine, make_session_factory
 from app.evacuations.watch import MusterWatch
@@ -251,6 +252,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Running evacuations' boards, recorded and streamed (app/evacuations/watch.py).
     app.state.muster_watch = MusterWatch(engine, app.state.live, settings.muster_interval_s)
     app.add_middleware(CatchAllMiddleware)
+    # Outermost: authenticates and bounds request bodies before anything reads them.
+    app.add_middleware(BodyGuardMiddleware, api_prefix=API_PREFIX, ingest_prefix=f"{API_PREFIX}/ingest/",
+                       route_limits={"/site-plan": basemap.MAX_PLAN_BYTES})
 
     routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]
