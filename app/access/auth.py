@@ -18,7 +18,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -91,6 +91,20 @@ def authenticate(session_factory: sessionmaker[Session], token: str | None) -> P
     return principal
 
 
+_EARLY_PRINCIPAL = "early_principal"
+
+
+def remember_principal(state: dict[str, Any], token: str | None, principal: Principal) -> None:
+    """Keep a request's principal, authenticated before its body was read (app/api/body_guard.py),
+    in the request state for :func:`require_role`, so that the key is looked up once."""
+    state[_EARLY_PRINCIPAL] = (token, principal)
+
+
+def _remembered(request: Request, token: str | None) -> Principal | None:
+    early = getattr(request.state, _EARLY_PRINCIPAL, None)
+    return early[1] if early is not None and early[0] == token else None
+
+
 def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]:
     """A dependency admitting keys whose role is in ``roles`` (plus operators unless ``operator=False``)."""
     unknown = set(roles) - set(ROLES)
@@ -101,7 +115,8 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
     def dependency(
         request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
     ) -> Principal:
-        principal = authenticate(request.app.state.session_factory, token_from_request(credentials))
+        token = token_from_request(credentials)
+        principal = _remembered(request, token) or authenticate(request.app.state.session_factory, token)
         if principal.role not in allowed:
             raise HTTPException(
                 status_code=status.HTTP_403_FORBIDDEN,
@@ -111,22 +126,30 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]
         return principal
 
     dependency.__name__ = f"require_role_{'_'.join(sorted(allowed))}"
-    # Read by app.api.app to publish each operation's roles in the OpenAPI document (x-roles).
+    # Read when the OpenAPI document is built, to publish each operation's roles (x-roles).
     dependency.allowed_roles = tuple(sorted(allowed))  # type: ignore[attr-defined]
     return dependency
 
 
-def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = True) -> Principal:
-    """The Principal of a WebSocket handshake (``Authorization: Bearer`` or ``?token=``).
-
-    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
-    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
-    violation) before the handshake is accepted, which clients see as a rejected upgrade.
-    """
+def websocket_token(websocket: WebSocket) -> str:
+    """The token of a WebSocket handshake: ``Authorization: Bearer``, else ``?token=``; "" if none."""
     header = websocket.headers.get("authorization", "")
     scheme, _, credentials = header.partition(" ")
     token = credentials.strip() if scheme.lower() == "bearer" else ""
-    token = token or websocket.query_params.get("token", "")
+    return token or websocket.query_params.get("token", "")
+
+
+def authenticate_websocket(
+    websocket: WebSocket, *roles: str, operator: bool = True, token: str | None = None
+) -> Principal:
+    """The Principal of a WebSocket (``token``, else the handshake's: :func:`websocket_token`).
+
+    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
+    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
+    violation): before the handshake is accepted, clients see a rejected upgrade; after it (a
+    token sent in a first message), a close frame.
+    """
+    token = websocket_token(websocket) if token is None else token
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
     try:
         principal = authenticate(websocket.app.state.session_factory, token or None)

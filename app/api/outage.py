@@ -25,6 +25,8 @@ import logging
 
 from fastapi import Request
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger(__name__)
@@ -49,8 +51,11 @@ class DeadlineMiddleware:
         self._abandoned: set[asyncio.Task[None]] = set()  # referenced until they finish
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not scope["path"].startswith(self.path_prefix):
+        if scope["type"] != "http":
             await self.app(scope, receive, send)
+            return
+        if not scope["path"].startswith(self.path_prefix):
+            await self._outage_as_503(scope, receive, send)
             return
         started = False
         late = False
@@ -63,7 +68,7 @@ class DeadlineMiddleware:
                 started = True
             await send(message)
 
-        task = asyncio.ensure_future(self.app(scope, receive, guarded_send))
+        task = asyncio.ensure_future(self._outage_as_503(scope, receive, guarded_send))
         done, _ = await asyncio.wait({task}, timeout=self.deadline_s)
         problem = None if done or started else await scope["app"].state.readiness.database_problem(self.probe_s)
         if problem is None or task.done() or started:
@@ -79,6 +84,24 @@ class DeadlineMiddleware:
             (b"content-length", str(len(_BODY)).encode()),
         ]})
         await send({"type": "http.response.body", "body": _BODY})
+
+    async def _outage_as_503(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """A database error raised by a middleware (outside the exception handlers) before the
+        response started: 503 too."""
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except (OperationalError, PoolTimeoutError) as error:
+            if started:
+                raise
+            response = await database_unavailable(Request(scope), error)
+            await response(scope, receive, send)
 
     def _finished(self, task: asyncio.Task[None]) -> None:
         self._abandoned.discard(task)

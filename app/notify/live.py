@@ -52,7 +52,8 @@ log = logging.getLogger(__name__)
 
 POSITION = "position"
 ALERT = "alert"
-MESSAGE_TYPES: frozenset[str] = frozenset({POSITION, ALERT})
+MUSTER = "muster"  # an evacuation's board (app/evacuations/watch.py)
+MESSAGE_TYPES: frozenset[str] = frozenset({POSITION, ALERT, MUSTER})
 
 DEFAULT_CHANNEL = "badgetrack:live"
 # Per subscriber: at one message per badge per ~30 s uplink, 256 queued messages are a fleet of
@@ -120,8 +121,8 @@ class _Outcome(Protocol):
     dev_eui: str | None
     facility_id: int | None
     replayed: bool
-    points: Any  # app.tracks.chunks.TrackArrays
-    newest: Any  # app.tracks.chunks.TrackArrays | None: a replay's recomputed newest point, if it changed
+    points: Any  # TrackArrays
+    newest: Any  # TrackArrays | None: a replay's recomputed newest point, if it changed
 
 
 def position_message(outcome: _Outcome) -> LiveMessage | None:

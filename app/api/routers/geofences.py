@@ -1,9 +1,9 @@
-"""``/geofences``: restricted and permitted zones of a facility (admins write, managers read).
+"""``/geofences``: restricted, permitted and muster zones of a facility (admins write, managers read).
 
 The geometry is a GeoJSON Polygon (``[lon, lat]`` rings, holes allowed), validated strictly by
-``app.alerts.geometry.parse_polygon``: a polygon that breaks a rule is a 422 naming the rule.
+``parse_polygon``: a polygon that breaks a rule is a 422 naming the rule.
 Every write bumps the facility's ``geofence_version`` in the same transaction, which is how the
-ingest's fence cache learns of it (``app.alerts.fences``); a change of geometry or kind forgets
+ingest's fence cache learns of it; a change of geometry or kind forgets
 the badges' inside/outside state for that fence, so the next point of each badge establishes it
 afresh against the new zone (raising an alert if the badge is then in the alarming state).
 """
@@ -31,7 +31,7 @@ READERS = ("manager", "admin")
 WRITERS = ("admin",)
 
 GeofenceId = Annotated[int, Path(ge=1, le=MAX_ID, description="geofence id")]
-Kind = Literal["restricted", "permitted"]
+Kind = Literal["restricted", "permitted", "muster"]
 
 _EXAMPLE_GEOMETRY: dict[str, Any] = {
     "type": "Polygon",
@@ -41,7 +41,8 @@ _EXAMPLE_GEOMETRY: dict[str, Any] = {
 
 
 class GeofenceIn(BaseModel):
-    """A zone: ``restricted`` (entering it alerts) or ``permitted`` (leaving it alerts)."""
+    """A zone: ``restricted`` (entering it alerts), ``permitted`` (leaving it alerts) or ``muster``
+    (an assembly point: no alert, a badge inside it is safe during an evacuation)."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"name": "crane 4 swing area", "kind": "restricted", "geometry": _EXAMPLE_GEOMETRY}]})
