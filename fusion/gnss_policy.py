@@ -7,10 +7,14 @@ and sets the badge's own fix interval (protocol command 0x01): the fixes' spacin
 target and the wearer's walking, and they cost no downlink each:
 
 - after every uplink, the walking seconds until the radius reaches the target come from the
-  filter's covariance (``fusion.radius_growth``; the radius grows only while walking);
-- the wearer's recent walking share w (exponentially weighted over ``memory_s``) turns walking
-  seconds into clock seconds: a fix is wanted ``elapsed + walking_left / w`` after the last
-  one, within ``[min_interval_s, max_interval_s]``;
+  filter's covariance (``fusion.radius_growth``; the radius grows only while walking), and the
+  wearer's recent walking share w (exponentially weighted over ``memory_s``) turns them into
+  clock seconds: the radius is predicted to cross ``elapsed + walking_left / w`` after the fix;
+- every fix cycle gives one crossing time: measured, when the filter's radius reaches the
+  target before the next fix, else the last prediction before that fix. The wanted interval is
+  their average in log over the last few cycles (``smoothing``), within ``[min_interval_s,
+  max_interval_s]``: a steady interval, because with the error growing faster than linearly in
+  the interval, a varying one costs accuracy at the same fixes/h;
 - a downlink's expected gain is the share of the badge's GNSS cycle its interval wastes against
   the wanted one, ``1 - min(I_badge, I_wanted) / max(I_badge, I_wanted)`` (fixes taken before
   they were needed, or time spent above the target); one is spent when that gain clears a
@@ -51,6 +55,7 @@ class PolicySettings:
     memory_s: float = 1800.0  # time constant of the walking share and speed
     min_walking_share: float = 0.05
     min_gain: float = 0.3  # a 10:7 mismatch, with a full allowance
+    smoothing: float = 0.25  # weight of a new cycle's crossing in the log average
     hold_s: float = 1200.0
     default_speed_m_s: float = 1.3  # until the wearer has walked
     default_step_rate_hz: float = 1.9
@@ -107,14 +112,22 @@ class IntervalPolicy:
         self.wanted_interval_s: float | None = None
         self._walking = _Walking()
         self._last_fix_s: float | None = None
+        self._crossed = False  # the radius reached the target in this fix cycle
+        self._predicted_crossing_s = math.inf  # seconds after the last fix, as of the last uplink
+        self._log_crossing: float | None = None
         self._sent_s: float | None = None
         self._fix_since_sent = True
+
+    @property
+    def predicted_crossing_s(self) -> float:
+        """When the radius is predicted to reach the target, seconds after the last fix."""
+        return self._predicted_crossing_s
 
     def walking_share(self) -> float:
         w = self._walking
         return max(w.walking_s / w.total_s if w.total_s > 0.0 else 1.0, self.settings.min_walking_share)
 
-    def _speed_and_rate(self, filter_state: FilterState) -> tuple[float, float]:
+    def _speed_and_rate(self) -> tuple[float, float]:
         w = self._walking
         if w.walking_s < 10.0:
             return self.settings.default_speed_m_s, self.settings.default_step_rate_hz
@@ -129,20 +142,29 @@ class IntervalPolicy:
         s = self.settings
         x = filter_state.x
         self._walking.add(segments, self.config.k_nominal - float(x[4]), s.memory_s)
+        crossing_s: float | None = None  # this cycle's crossing, once known
         if fix_time_s is not None:
+            if self._last_fix_s is not None and not self._crossed:
+                crossing_s = self._predicted_crossing_s  # the cycle ended before the radius crossed
             self._last_fix_s = fix_time_s
+            self._crossed = False
             if self._sent_s is not None and fix_time_s > self._sent_s:
                 self._fix_since_sent = True
         if self._last_fix_s is None:
             return None
-        speed_m_s, step_rate_hz = self._speed_and_rate(filter_state)
+        elapsed_s = end_s - self._last_fix_s
+        speed_m_s, step_rate_hz = self._speed_and_rate()
         walking_left_s = walking_time_to_radius_s(
             filter_state.P, float(x[2]), speed_m_s, step_rate_hz, s.target_m, self.config,
             horizon_s=s.max_interval_s,
         )
-        wanted = (end_s - self._last_fix_s) + walking_left_s / self.walking_share()
-        wanted = min(max(s.rounding_s * round(wanted / s.rounding_s), s.min_interval_s), s.max_interval_s)
-        self.wanted_interval_s = wanted
+        if walking_left_s == 0.0 and not self._crossed:
+            self._crossed = True
+            crossing_s = elapsed_s  # measured: the filter's radius has just reached the target
+        self._predicted_crossing_s = elapsed_s + walking_left_s / self.walking_share()
+        if crossing_s is None:
+            return None
+        wanted = self._smoothed(crossing_s)
         held = not self._fix_since_sent and self._sent_s is not None and received_s - self._sent_s < s.hold_s
         if held or self.gain(wanted) < self.threshold(received_s):
             return None
@@ -152,6 +174,19 @@ class IntervalPolicy:
         self._sent_s = received_s
         self._fix_since_sent = False
         return int(wanted)
+
+    def _smoothed(self, crossing_s: float) -> float:
+        """The wanted interval: crossing times averaged in log over the last few cycles, rounded
+        and within the limits."""
+        s = self.settings
+        crossing_s = min(max(crossing_s, s.min_interval_s), s.max_interval_s)
+        if self._log_crossing is None:
+            self._log_crossing = math.log(crossing_s)
+        else:
+            self._log_crossing += s.smoothing * (math.log(crossing_s) - self._log_crossing)
+        wanted = s.rounding_s * round(math.exp(self._log_crossing) / s.rounding_s)
+        self.wanted_interval_s = min(max(wanted, s.min_interval_s), s.max_interval_s)
+        return self.wanted_interval_s
 
     def gain(self, wanted_s: float) -> float:
         """Share of the badge's GNSS cycle its present interval wastes against ``wanted_s``."""

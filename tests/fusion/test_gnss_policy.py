@@ -131,14 +131,14 @@ def test_interval_follows_the_target_and_the_walking_share() -> None:
     assert tight.wanted_interval_s is not None and loose.wanted_interval_s is not None
     assert tight.wanted_interval_s < loose.wanted_interval_s
     # The same covariance with a wearer who then stood for an hour: the radius will take longer
-    # (in clock time) to reach the target, so the wanted interval grows.
+    # (in clock time) to reach the target, beyond the hour itself: the walking share fell.
     walking_share = loose.walking_share()
-    walking_interval_s = loose.wanted_interval_s
+    before_s = loose.predicted_crossing_s
     stand = (Segment(0, 600.0, 0.0, 0.0),) * 6
-    end_s = attempts.walk.uplinks[-1].end_s
-    loose.after_uplink(segments=stand, end_s=end_s, fix_time_s=end_s, filter_state=badge_filter, received_s=end_s)
+    end_s = attempts.walk.uplinks[-1].end_s + 3600.0
+    loose.after_uplink(segments=stand, end_s=end_s, fix_time_s=None, filter_state=badge_filter, received_s=end_s)
     assert loose.walking_share() < walking_share / 2
-    assert loose.wanted_interval_s > walking_interval_s
+    assert loose.predicted_crossing_s > before_s + 3600.0
 
 
 def test_no_downlink_without_an_allowance() -> None:
