@@ -31,6 +31,7 @@ bench: install
 	$(PY) bench/ekf.py
 	$(PY) bench/accuracy.py
 	$(PY) bench/gnss_on_demand.py
+	$(PY) bench/gnss_pareto.py
 	$(PY) bench/track_read.py
 	$(PY) bench/track_api.py
 

@@ -1,0 +1,364 @@
+"""The accuracy/energy front of GNSS: fixed schedules against on-demand policies.
+
+Every policy runs in a closed loop with the simulator on the same walks (``GnssAttempts``: a GNSS
+attempt in every uplink after the dense phase, with the simulator's errors, outliers and
+failures; a policy only chooses which attempts the badge makes, so every row sees the same truth,
+sensor errors and GNSS errors). The badge is modelled as firmware would behave:
+
+- **fixed schedule** (60, 120, 240, 480, 900 s): a fix at the first attempt at or after each
+  multiple of the interval after the dense phase, whatever the wearer does;
+- **0x02 on demand** (today's rule, ``FixOnDemand`` with the deployment defaults) on the 240-s
+  schedule: a request after an uplink whose radius exceeds the target; class A, so the badge
+  gets it after its next uplink and answers with the first attempt after that; one downlink per
+  request, no budget;
+- **walking clock** (a bound, not protocol v1: its firmware has no such mode): a fix at the first
+  attempt after every ``N`` seconds the badge has walked, what a firmware that counts walking
+  time would buy without any downlink (rows marked ``*``);
+- **0x01 by prediction** (``fusion.gnss_policy.IntervalPolicy``): the badge's interval set from
+  the predicted radius crossing, within the per-badge daily downlink budget; the command reaches
+  the badge after its next uplink and its GNSS timer restarts then.
+
+Scenarios: the thesis walk, the 60-minute shift, and a "mostly still" 60-minute shift (defined
+here: the worker walks short legs between stands and stands ~70 % of the time). Printed per row:
+GNSS fixes/h and downlinks after the dense phase, real-time p95 over all points of all seeds, the
+time share the 95 % radius is above the target, battery days (``fusion.energy``, default badge,
+``--sf``) estimated from the rates and integrated event by event (and their difference), then
+both fronts and the verdict against issue #15's goals. Usage::
+
+    .venv/bin/python bench/gnss_pareto.py [--seeds 20] [--targets 8,10,15,20] [--workers 2] [--sf 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing
+import sys
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app.gnss_on_demand import FixOnDemand  # noqa: E402
+from app.settings import Settings  # noqa: E402
+from fusion.downlink_budget import BudgetSettings  # noqa: E402
+from fusion.ekf import BadgeFilter  # noqa: E402
+from fusion.energy import (  # noqa: E402
+    BadgeEnergyModel,
+    Rates,
+    UplinkEvent,
+    estimated_days,
+    integrated_days,
+    usage_of,
+)
+from fusion.geodesy import LocalFrame  # noqa: E402
+from fusion.gnss_policy import IntervalPolicy, PolicySettings  # noqa: E402
+from fusion.simulator import (  # noqa: E402
+    GnssAttempts,
+    Scenario,
+    Stand,
+    StylePhase,
+    Walk,
+    shift_scenario,
+    simulate_gnss_attempts,
+    thesis_scenario,
+)
+from fusion.track import TrackPoints  # noqa: E402
+
+FRAME = LocalFrame(-27.6, -48.52, 10.0)
+START_TIME_S = 1_765_540_800
+RECEPTION_DELAY_S = 2.0  # network server to backend
+FIXED_INTERVALS_S = (60.0, 120.0, 240.0, 480.0, 900.0)
+WALKING_INTERVALS_S = (60.0, 120.0, 240.0, 480.0)
+DEFAULT_SCHEDULE_S = 240.0  # the badge's interval before any command (the scenarios' schedule)
+SEGMENT_BYTES, FIX_BYTES, STATUS_BYTES, HEADER_BYTES = 7, 17, 3, 6  # protocol v1
+
+# The mostly-still shift: short legs around a work area, each followed by a stand; walking
+# ~45 s a leg at ~1.3 m/s against ~105 s standing, i.e. standing ~70 % of the time.
+_STILL_LOOP = (
+    Walk(60.0, 0.0), Stand(150.0), Walk(60.0, 50.0), Stand(90.0), Walk(0.0, 50.0), Stand(120.0),
+    Walk(0.0, 110.0), Stand(60.0), Walk(-40.0, 110.0), Stand(180.0), Walk(-40.0, 30.0), Stand(90.0),
+    Walk(0.0, 0.0), Stand(60.0),
+)
+
+
+def mostly_still_scenario() -> Scenario:
+    """The shift's schedules and style blocks, with a worker who stands ~70 % of the time."""
+    shift = shift_scenario()
+    return replace(shift, name="mostly still", legs=_STILL_LOOP,
+                   styles=(StylePhase(1800.0, "medium"), StylePhase(math.inf, "short")))
+
+
+SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario, "mostly still": mostly_still_scenario}
+
+
+@dataclass(frozen=True, slots=True)
+class Policy:
+    kind: str  # "fixed", "walking", "0x02", "0x01"
+    value: float  # interval (fixed: clock seconds, walking: walking seconds) or target (on demand)
+
+    @property
+    def label(self) -> str:
+        if self.kind == "fixed":
+            return f"fixed every {self.value:g} s"
+        if self.kind == "walking":
+            return f"every {self.value:g} s walked *"
+        return f"{self.kind} {'on demand' if self.kind == '0x02' else 'predicted'} @ {self.value:g} m"
+
+
+@dataclass(slots=True)
+class BadgeGnss:
+    """The badge's GNSS timer: a fix at the first attempt at or after ``due_s``; a 0x02 request
+    makes the first attempt after ``request_s`` a fix too."""
+
+    interval_s: float
+    due_s: float
+    request_s: float = math.inf
+
+    def wants(self, fix_s: float) -> bool:
+        return fix_s >= self.due_s or fix_s >= self.request_s
+
+    def took_fix(self, fix_s: float) -> None:
+        while self.due_s <= fix_s:
+            self.due_s += self.interval_s
+        if fix_s >= self.request_s:
+            self.request_s = math.inf
+
+    def set_interval(self, interval_s: float, at_s: float) -> None:
+        self.interval_s = interval_s
+        self.due_s = at_s + interval_s
+
+
+@dataclass(slots=True)
+class Run:
+    points: TrackPoints
+    fix_times_s: list[float] = field(default_factory=list)  # after the dense phase
+    uplinks: list[UplinkEvent] = field(default_factory=list)  # after the dense phase
+    downlinks_s: list[float] = field(default_factory=list)  # reception times of the decisions
+
+
+def payload_bytes(n_segments: int, fix: bool, status: bool) -> int:
+    return HEADER_BYTES + SEGMENT_BYTES * n_segments + FIX_BYTES * fix + STATUS_BYTES * status
+
+
+def run_closed_loop(attempts: GnssAttempts, policy: Policy, sf: int) -> Run:
+    walk = attempts.walk
+    dense_until_s = attempts.dense_until_s
+    interval_s = policy.value if policy.kind == "fixed" else DEFAULT_SCHEDULE_S
+    badge = BadgeGnss(interval_s, math.inf if policy.kind == "walking" else dense_until_s + interval_s)
+    walked_s = 0.0  # the walking clock: walking seconds since the last fix
+    badge_filter = BadgeFilter()
+    rule = FixOnDemand(Settings(_env_file=None)) if policy.kind == "0x02" else None  # type: ignore[call-arg]
+    predictor = (IntervalPolicy(PolicySettings(target_m=policy.value), DEFAULT_SCHEDULE_S, walk.start_time_s)
+                 if policy.kind == "0x01" else None)
+    run = Run(TrackPoints.empty())
+    parts = []
+    last_request_at: datetime | None = None
+    last_fix_at: datetime | None = None
+    newest_accuracy_m: float | None = None
+    pending_interval_s: float | None = None  # a 0x01 waiting for the badge's next uplink
+    for index, candidate in enumerate(walk.uplinks):
+        fix_s = candidate.fix_time_s
+        steady = candidate.end_s >= dense_until_s
+        if pending_interval_s is not None and steady:
+            badge.set_interval(pending_interval_s, candidate.end_s)
+            pending_interval_s = None
+        walked_s += sum(s.duration_s for s in candidate.segments if s.steps)
+        keep = fix_s is not None and (fix_s < dense_until_s or badge.wants(fix_s)
+                                      or (policy.kind == "walking" and walked_s >= policy.value))
+        uplink = candidate if keep else replace(candidate, fix=None)
+        output = badge_filter.process(uplink, FRAME)
+        parts.append(output.points)
+        applied_fix_s = fix_s if keep and output.fixes and output.fixes[0].accepted else None
+        if keep and fix_s is not None:
+            last_fix_at = datetime.fromtimestamp(fix_s, UTC)
+            walked_s = 0.0
+            if fix_s >= dense_until_s:
+                badge.took_fix(fix_s)
+                run.fix_times_s.append(fix_s)
+        if steady and (keep or fix_s is None):  # an attempt the badge does not make sends nothing
+            run.uplinks.append(UplinkEvent(payload_bytes(len(uplink.segments), keep, uplink.status is not None), sf))
+        if index + 1 >= len(walk.uplinks):
+            continue
+        received_s = uplink.end_s + RECEPTION_DELAY_S
+        if predictor is not None:  # from the first fix on; the badge applies it after the dense phase
+            command = predictor.after_uplink(segments=uplink.segments, end_s=uplink.end_s, fix_time_s=applied_fix_s,
+                                             filter_state=badge_filter, received_s=received_s)
+            if command is not None:
+                run.downlinks_s.append(received_s)
+                pending_interval_s = float(command)
+        if rule is not None and steady:
+            received = datetime.fromtimestamp(received_s, UTC)
+            newest_accuracy_m = float(output.points.accuracy_m[-1]) if len(output.points) else newest_accuracy_m
+            if rule.wants_fix(active=True, target_m=policy.value, newest_accuracy_m=newest_accuracy_m,
+                              walking=any(s.steps for s in uplink.segments), last_request_at=last_request_at,
+                              last_fix_at=last_fix_at, received_at=received):
+                last_request_at = received
+                run.downlinks_s.append(received_s)
+                badge.request_s = min(badge.request_s, walk.uplinks[index + 1].end_s)
+    run.points = TrackPoints.concat(parts)
+    return run
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    error_m: np.ndarray
+    above_s: float  # time after the dense phase with the radius above the target
+    steady_s: float
+    fixes: int
+    downlinks: int
+    max_downlinks_24h: int
+    days_estimated: float
+    days_integrated: float
+    standing_share: float  # of the walk's whole duration, from the truth
+
+
+def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) -> Row:
+    run = run_closed_loop(attempts, policy, sf)
+    walk = attempts.walk
+    points = run.points
+    north, east = walk.truth.position_at(points.time_s)
+    error = np.hypot(points.north_m - north, points.east_m - east)
+    end_s = walk.start_time_s + walk.scenario.duration_s
+    steady = points.time_s >= attempts.dense_until_s
+    held_s = np.diff(np.append(points.time_s, end_s))  # each point's radius holds until the next
+    above_s = float(held_s[steady & (points.accuracy_m > target_m)].sum())
+    steady_s = end_s - attempts.dense_until_s
+    dense_fixes = [t for u in walk.uplinks if (t := u.fix_time_s) is not None and t < attempts.dense_until_s]
+    usage = usage_of(steady_s, run.fix_times_s, run.uplinks, previous_fix_s=max(dense_fixes, default=None))
+    model = BadgeEnergyModel()
+    downlinks = np.asarray(run.downlinks_s)
+    max_24h = max((int(((downlinks >= t) & (downlinks < t + 86400.0)).sum()) for t in downlinks), default=0)
+    walking_s = sum(b - a for a, b in walk.truth.walking_intervals_s)
+    return Row(error, above_s, steady_s, len(run.fix_times_s), len(run.downlinks_s), max_24h,
+               estimated_days(model, Rates.of(usage, sf)), integrated_days(model, usage),
+               1.0 - walking_s / walk.scenario.duration_s)
+
+
+def evaluate(args: tuple[str, int, tuple[Policy, ...], float, int]) -> list[Row]:
+    name, seed, policies, reference_target_m, sf = args
+    attempts = simulate_gnss_attempts(SCENARIOS[name](), seed, start_time_s=START_TIME_S, frame=FRAME)
+    return [measure(attempts, p, p.value if p.kind in ("0x01", "0x02") else reference_target_m, sf) for p in policies]
+
+
+@dataclass(frozen=True, slots=True)
+class Point:
+    policy: Policy
+    fixes_per_h: float
+    p95_m: float
+
+
+def interpolate_fixed(front: list[Point], fixes_per_h: float) -> float | None:
+    """The fixed front's p95 at ``fixes_per_h`` (linear in log fixes/h), None outside it."""
+    xs = np.log([p.fixes_per_h for p in front])
+    order = np.argsort(xs)
+    if not xs[order][0] <= math.log(fixes_per_h) <= xs[order][-1]:
+        return None
+    return float(np.interp(math.log(fixes_per_h), xs[order], np.asarray([p.p95_m for p in front])[order]))
+
+
+def fixes_for_p95(front: list[Point], p95_m: float) -> float | None:
+    """Fixes/h the fixed front needs for ``p95_m`` (p95 falls with fixes/h), None outside it."""
+    ordered = sorted(front, key=lambda p: p.p95_m)
+    p95s = [p.p95_m for p in ordered]
+    if not p95s[0] <= p95_m <= p95s[-1]:
+        return None
+    return float(math.exp(np.interp(p95_m, p95s, np.log([p.fixes_per_h for p in ordered]))))
+
+
+def verdict(front: list[Point], candidate: Point) -> str:
+    if candidate.fixes_per_h <= 0.0:
+        return "FAIL no fixes after the dense phase"
+    at_cost = interpolate_fixed(front, candidate.fixes_per_h)
+    at_accuracy = fixes_for_p95(front, candidate.p95_m)
+    parts = []
+    if at_cost is None:
+        parts.append("equal fixes/h: outside the fixed front")
+    else:
+        parts.append(f"equal fixes/h: p95 {100 * (1 - candidate.p95_m / at_cost):+.0f} % lower (fixed {at_cost:.1f} m)")
+    if at_accuracy is None:
+        best = min(front, key=lambda p: p.p95_m)
+        parts.append(f"equal p95: fixed never reaches {candidate.p95_m:.1f} m (best {best.p95_m:.1f} m at "
+                     f"{best.fixes_per_h:.1f}/h)" if candidate.p95_m < best.p95_m
+                     else "equal p95: outside the fixed front")
+    else:
+        parts.append(f"equal p95: {100 * (1 - candidate.fixes_per_h / at_accuracy):+.0f} % fewer fixes "
+                     f"(fixed {at_accuracy:.1f}/h)")
+    met = ((at_cost is not None and candidate.p95_m <= 0.7 * at_cost)
+           or (at_accuracy is not None and candidate.fixes_per_h <= 0.6 * at_accuracy)
+           or (at_accuracy is None and candidate.p95_m < min(p.p95_m for p in front)
+               and candidate.fixes_per_h <= 0.6 * max(p.fixes_per_h for p in front)))
+    return ("PASS " if met else "FAIL ") + "; ".join(parts)
+
+
+def describe(points: list[Point]) -> str:
+    return ", ".join(f"{p.policy.label}: {p.p95_m:.1f} m at {p.fixes_per_h:.1f}/h" for p in points) or "no such row"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--targets", default="8,10,15,20")
+    parser.add_argument("--scenarios", default=",".join(SCENARIOS))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--sf", type=int, default=7, help="spreading factor of every uplink (125 kHz)")
+    args = parser.parse_args()
+    targets = [float(t) for t in args.targets.split(",")]
+    reference_target_m = 10.0  # the fixed rows' "above target" share
+    policies = (*(Policy("fixed", i) for i in FIXED_INTERVALS_S), *(Policy("walking", i) for i in WALKING_INTERVALS_S),
+                *(Policy("0x02", t) for t in targets), *(Policy("0x01", t) for t in targets))
+    budget = BudgetSettings()
+    print(f"GNSS accuracy/energy front ({args.seeds} seeds, SF{args.sf}/125 kHz, uplink every 30 s, "
+          f"downlink budget {budget.per_day}/day; "
+          f"fixed and walking rows' 'above' share against {reference_target_m:g} m; * = not protocol v1, a bound)")
+    failures = 0
+    for name in args.scenarios.split(","):
+        with multiprocessing.Pool(args.workers) as pool:
+            results = pool.map(evaluate, [(name, seed, policies, reference_target_m, args.sf)
+                                          for seed in range(args.seeds)])
+        standing = float(np.mean([r[0].standing_share for r in results]))
+        print(f"\n{name} (standing {100 * standing:.0f} % of the time): real-time error over all points of all "
+              f"seeds; rates after the dense phase")
+        print(f"  {'policy':<26} {'fixes/h':>8} {'downl./h':>8} {'max/24h':>8} {'p95':>8} {'above':>7} "
+              f"{'days est.':>9} {'days int.':>9} {'diff':>6}")
+        points: dict[Policy, Point] = {}
+        for column, policy in enumerate(policies):
+            rows = [r[column] for r in results]
+            hours = sum(r.steady_s for r in rows) / 3600.0
+            fixes_per_h = sum(r.fixes for r in rows) / hours
+            downlinks_per_h = sum(r.downlinks for r in rows) / hours
+            p95 = float(np.percentile(np.concatenate([r.error_m for r in rows]), 95))
+            above = sum(r.above_s for r in rows) / sum(r.steady_s for r in rows)
+            estimated = float(np.mean([r.days_estimated for r in rows]))
+            integrated = float(np.mean([r.days_integrated for r in rows]))
+            difference = max(abs(r.days_estimated / r.days_integrated - 1.0) for r in rows)
+            max_24h = max(r.max_downlinks_24h for r in rows)
+            points[policy] = Point(policy, fixes_per_h, p95)
+            print(f"  {policy.label:<26} {fixes_per_h:>8.1f} {downlinks_per_h:>8.1f} {max_24h:>8d} {p95:>6.1f} m "
+                  f"{100 * above:>5.1f} % {estimated:>9.1f} {integrated:>9.1f} {100 * difference:>5.1f}%")
+            if policy.kind == "0x01" and max_24h > budget.per_day:
+                failures += 1
+                print(f"  FAIL {policy.label}: {max_24h} downlinks in 24 h > budget {budget.per_day}")
+            if difference > 0.10:
+                failures += 1
+                print(f"  FAIL {policy.label}: battery-days estimate {100 * difference:.1f} % off the integral")
+        front = [points[p] for p in policies if p.kind == "fixed" and points[p].fixes_per_h > 0.0]
+        print("  verdict against the fixed front (goal: >= 30 % lower p95 at equal fixes/h, or >= 40 % fewer fixes "
+              "at equal p95):")
+        for policy in policies:
+            if policy.kind != "fixed":
+                print(f"    {policy.label:<26} {verdict(front, points[policy])}")
+        if name == "mostly still":
+            best = [points[p] for p in policies if p.kind in ("0x01", "0x02", "fixed") and points[p].fixes_per_h <= 6.0]
+            ok = any(p.p95_m <= 10.0 for p in best)
+            bound = [points[p] for p in policies if p.kind == "walking" and points[p].fixes_per_h <= 6.0]
+            print(f"  {'PASS' if ok else 'FAIL'} mostly still: p95 <= 10 m with <= 6 fixes/h ({describe(best)})")
+            print(f"  bound, walking clock at <= 6 fixes/h: {describe(bound)}")
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
