@@ -42,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.gnss_on_demand import FixOnDemand  # noqa: E402
+from app.pipeline.gnss_on_demand import FixOnDemand  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from fusion.downlink_budget import BudgetSettings  # noqa: E402
 from fusion.ekf import BadgeFilter  # noqa: E402
