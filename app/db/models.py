@@ -99,6 +99,8 @@ class Facility(Base):
     # No-motion alert (app.alerts.engine): seconds without a step before it is raised; 0 = off.
     no_motion_alert_s: Mapped[int] = mapped_column(Integer, default=0, server_default=sql_text("0"))
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
+    # The cell of the facility's badges, for their battery-days estimate (fusion.energy).
+    battery_capacity_mah: Mapped[float] = mapped_column(Float, default=1000.0, server_default=sql_text("1000"))
     created_at: Mapped[datetime]
     # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
     # the badge lock and reloads its cached fences only when it changed (app.alerts.fences).

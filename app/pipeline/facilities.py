@@ -39,6 +39,7 @@ def _facility_defaults(name: str) -> dict[str, object]:
         "offline_timeout_s": 900,
         "no_motion_alert_s": 0,
         "retention_days": 90,
+        "battery_capacity_mah": 1000.0,
         "created_at": datetime.now(UTC),
     }
 

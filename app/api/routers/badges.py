@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
@@ -21,7 +21,8 @@ from app.api.deps import (
 )
 from app.api.paging import ListLimit, ListOffset
 from app.common.time import as_utc
-from app.db.models import Badge
+from app.db.models import Badge, Facility
+from app.tracks.energy import badge_energy
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)
 
@@ -222,3 +223,52 @@ def update_badge(
         setattr(badge, name, value)
     session.commit()
     return badge_out(badge)
+
+
+class BadgeEnergyOut(BaseModel):
+    """What the badge did over the span of its uplinks in the window, and the battery days it would
+    last doing so (fusion.energy with the facility's battery_capacity_mah; docs/energy.md)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "window_hours": 24, "first_uplink_at": "2026-12-12T05:00:00Z", "last_uplink_at": "2026-12-12T13:00:00Z",
+        "uplinks": 1080, "fixes": 120, "fixes_per_h": 15.0, "uplinks_per_h": 135.0, "airtime_s_per_h": 9.8,
+        "battery_capacity_mah": 1000.0, "battery_days": 39.1,
+    }]})
+
+    window_hours: int
+    first_uplink_at: datetime | None = None
+    last_uplink_at: datetime | None = None
+    uplinks: int = Field(description="uplinks received from the badge in the window")
+    fixes: int = Field(description="of them, uplinks carrying a GNSS fix")
+    fixes_per_h: float | None = None
+    uplinks_per_h: float | None = None
+    airtime_s_per_h: float | None = Field(
+        default=None, description="LoRa time on air per hour (SX127x formula; the network's SF/BW, else SF7/125 kHz)")
+    battery_capacity_mah: float
+    battery_days: float | None = Field(
+        default=None, description="rates and days cover the span from the first to the last uplink of the window; "
+                                  "null with fewer than two uplinks")
+
+
+@router.get(
+    "/badges/{dev_eui}/energy",
+    response_model=BadgeEnergyOut,
+    responses=error_responses(404, 422),
+    summary="A badge's GNSS fixes, uplinks, airtime per hour and estimated battery days",
+)
+def get_badge_energy(
+    dev_eui: DevEuiPath,
+    principal: Annotated[Principal, Depends(require_role(*READERS))],
+    session: Annotated[Session, Depends(get_session)],
+    hours: Annotated[int, Query(ge=1, le=24 * 30, description="window: uplinks received in the last hours")] = 24,
+) -> BadgeEnergyOut:
+    badge = find_badge(session, principal, dev_eui)
+    facility = session.get(Facility, badge.facility_id)
+    battery_mah = facility.battery_capacity_mah if facility is not None else 1000.0
+    energy = badge_energy(session, badge.id, battery_mah, datetime.now(UTC) - timedelta(hours=hours))
+    return BadgeEnergyOut(
+        window_hours=hours, first_uplink_at=energy.first_uplink_at, last_uplink_at=energy.last_uplink_at,
+        uplinks=energy.uplinks, fixes=energy.fixes, fixes_per_h=energy.fixes_per_h,
+        uplinks_per_h=energy.uplinks_per_h, airtime_s_per_h=energy.airtime_s_per_h,
+        battery_capacity_mah=battery_mah, battery_days=energy.battery_days,
+    )
