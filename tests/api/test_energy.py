@@ -63,3 +63,24 @@ def test_badge_energy_window_and_access(api: Deployment) -> None:
         assert manager.get("/api/v1/badges/ffffffffffffffff/energy").status_code == 404
     with api.client("manager_a") as other:
         assert other.get(f"/api/v1/badges/{dev_eui}/energy").status_code == 404
+
+
+def test_facility_gnss_cost_per_target(api: Deployment) -> None:
+    with api.client("manager_b") as manager:
+        response = manager.get(f"/api/v1/facilities/{api.facility_b}/gnss-cost")
+        assert response.status_code == 200, response.text
+        cost = response.json()
+        assert cost["battery_capacity_mah"] == 1000.0 and cost["accuracy_target_m"] == 10.0
+        for wearer in ("walking", "mostly still"):
+            rows = sorted((r for r in cost["targets"] if r["wearer"] == wearer), key=lambda r: r["target_m"])
+            assert len(rows) >= 4
+            # A looser target never costs more fixes, so never fewer battery days.
+            assert all(a["fixes_per_h"] >= b["fixes_per_h"] and a["battery_days"] <= b["battery_days"]
+                       for a, b in zip(rows, rows[1:]))
+        # The same fixes at SF12 cost the radio far more than at SF7.
+        slow = manager.get(f"/api/v1/facilities/{api.facility_b}/gnss-cost", params={"spreading_factor": 12}).json()
+        assert all(s["battery_days"] < 0.8 * f["battery_days"] for s, f in zip(slow["targets"], cost["targets"]))
+        for bad in ({"spreading_factor": 6}, {"uplinks_per_h": 0}, {"uplinks_per_h": "often"}):
+            assert manager.get(f"/api/v1/facilities/{api.facility_b}/gnss-cost", params=bad).status_code == 422
+    with api.client("manager_a") as other:
+        assert other.get(f"/api/v1/facilities/{api.facility_b}/gnss-cost").status_code == 404

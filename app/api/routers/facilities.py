@@ -13,6 +13,7 @@ from fastapi import (
     Depends,
     HTTPException,
     Path,
+    Query,
     Request,
     Response,
     status,
@@ -27,6 +28,8 @@ from app.api.paging import ListLimit, ListOffset
 from app.common.time import as_utc
 from app.db.models import Badge, Facility, FacilityApplication
 from app.pipeline.facilities import OriginLocked, move_origin
+from fusion.energy import BadgeEnergyModel
+from fusion.gnss_cost import target_costs
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
 
@@ -327,3 +330,48 @@ def delete_facility(
     session.delete(facility)
     session.commit()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+class TargetCostOut(BaseModel):
+    wearer: str = Field(description="walking: walks most of the time (the simulated shift); mostly still: stands "
+                                    "~70 % of the time", examples=["walking"])
+    target_m: float = Field(examples=[10.0])
+    fixes_per_h: float = Field(examples=[48.8])
+    p95_m: float = Field(description="real-time 95th percentile error measured on simulated walks", examples=[9.4])
+    battery_days: float = Field(examples=[26.0])
+
+
+class GnssCostOut(BaseModel):
+    """What each accuracy target costs with the GNSS interval policy (fusion.gnss_cost: its measured
+    accuracy/energy front, bench/gnss_pareto.py), in days of this facility's badge battery."""
+
+    accuracy_target_m: float = Field(description="the facility's current target", examples=[10.0])
+    battery_capacity_mah: float = Field(examples=[1000.0])
+    uplinks_per_h: float = Field(description="scheduled uplinks per hour assumed, besides one per fix",
+                                 examples=[120.0])
+    spreading_factor: int = Field(examples=[7])
+    targets: list[TargetCostOut]
+
+
+@router.get(
+    "/facilities/{facility_id}/gnss-cost",
+    response_model=GnssCostOut,
+    responses=error_responses(404, 422),
+    summary="What each accuracy target would cost: GNSS fixes per hour, p95 and days of battery",
+)
+def get_gnss_cost(
+    facility_id: FacilityId,
+    principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
+    session: Annotated[Session, Depends(get_session)],
+    uplinks_per_h: Annotated[float, Query(gt=0.0, le=3600.0, description="the badges' scheduled uplinks")] = 120.0,
+    spreading_factor: Annotated[int, Query(ge=7, le=12)] = 7,
+) -> GnssCostOut:
+    facility = visible_facility(session, principal, facility_id)
+    model = BadgeEnergyModel(battery_mah=facility.battery_capacity_mah)
+    return GnssCostOut(
+        accuracy_target_m=facility.accuracy_target_m, battery_capacity_mah=facility.battery_capacity_mah,
+        uplinks_per_h=uplinks_per_h, spreading_factor=spreading_factor,
+        targets=[TargetCostOut(wearer=c.wearer, target_m=c.target_m, fixes_per_h=c.fixes_per_h, p95_m=c.p95_m,
+                               battery_days=c.battery_days)
+                 for c in target_costs(model, uplinks_per_h, spreading_factor)],
+    )
