@@ -19,7 +19,9 @@ sensor errors and GNSS errors). The badge is modelled as firmware would behave:
   the badge after its next uplink and its GNSS timer restarts then.
 
 Scenarios: the thesis walk, the 60-minute shift, and a "mostly still" 60-minute shift (defined
-here: the worker walks short legs between stands and stands ~70 % of the time). Printed per row:
+here: the worker walks short legs between stands and stands ~70 % of the time); on request
+(``--scenarios "mostly still 8h"``) the same over an 8-hour wear day, where the downlink budget
+binds. Printed per row:
 GNSS fixes/h and downlinks after the dense phase, real-time p95 over all points of all seeds, the
 time share the 95 % radius is above the target, battery days (``fusion.energy``, default badge,
 ``--sf``) estimated from the rates and integrated event by event (and their difference), then
@@ -92,7 +94,14 @@ def mostly_still_scenario() -> Scenario:
                    styles=(StylePhase(1800.0, "medium"), StylePhase(math.inf, "short")))
 
 
-SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario, "mostly still": mostly_still_scenario}
+def mostly_still_day_scenario() -> Scenario:
+    """The mostly-still shift over an 8-hour wear day: the downlink budget over a whole day."""
+    return replace(mostly_still_scenario(), name="mostly still, 8 h", duration_s=8 * 3600.0)
+
+
+SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario, "mostly still": mostly_still_scenario,
+             "mostly still 8h": mostly_still_day_scenario}
+DEFAULT_SCENARIOS = ("thesis", "shift", "mostly still")
 
 
 @dataclass(frozen=True, slots=True)
@@ -302,7 +311,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--targets", default="8,10,15,20")
-    parser.add_argument("--scenarios", default=",".join(SCENARIOS))
+    parser.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
+                        help=f"comma-separated, of: {', '.join(SCENARIOS)}")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--sf", type=int, default=7, help="spreading factor of every uplink (125 kHz)")
     args = parser.parse_args()
@@ -351,7 +361,7 @@ def main() -> int:
         for policy in policies:
             if policy.kind != "fixed":
                 print(f"    {policy.label:<26} {verdict(front, points[policy])}")
-        if name == "mostly still":
+        if name.startswith("mostly still"):
             best = [points[p] for p in policies if p.kind in ("0x01", "0x02", "fixed") and points[p].fixes_per_h <= 6.0]
             ok = any(p.p95_m <= 10.0 for p in best)
             bound = [points[p] for p in policies if p.kind == "walking" and points[p].fixes_per_h <= 6.0]
