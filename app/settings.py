@@ -6,7 +6,7 @@ Names are those of ``shared/CONTRACT.md``; everything else is prefixed ``BADGETR
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -44,6 +44,11 @@ class Settings(BaseSettings):
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
+    # How GNSS on demand asks: "fix_on_demand" (the rule above, one 0x02 per fix) or "interval" (the
+    # predicted-interval policy of fusion.gnss_policy: the badge's interval set with 0x01 within the
+    # facility's daily_downlink_budget); the interval a badge runs before its first 0x01.
+    gnss_policy: Literal["fix_on_demand", "interval"] = Field(default="fix_on_demand", alias="BADGETRACK_GNSS_POLICY")
+    gnss_default_interval_s: float = Field(default=240.0, gt=0, le=65535, alias="BADGETRACK_GNSS_DEFAULT_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
     # Redis pub/sub fan-out of the live stream (app/notify/live.py) between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that

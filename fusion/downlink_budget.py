@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 DAY_S = 86400.0
 
@@ -61,3 +62,16 @@ class DownlinkBudget:
     def sent_in_last_day(self, now_s: float) -> int:
         self._refill(now_s)
         return len(self._sent_s)
+
+    def state(self) -> dict[str, Any]:
+        """What a restart needs (JSON-serialisable): tokens, their time, the day's downlinks."""
+        return {"tokens": self._tokens, "refilled_at_s": self._refilled_at_s, "sent_s": list(self._sent_s)}
+
+    @classmethod
+    def restore(cls, settings: BudgetSettings, state: dict[str, Any]) -> DownlinkBudget:
+        """The budget of :meth:`state`, under ``settings`` (a changed allowance applies at once:
+        the tokens are capped by the new burst and the window by the new ``per_day``)."""
+        budget = cls(settings, float(state["refilled_at_s"]))
+        budget._tokens = min(float(state["tokens"]), settings.burst)
+        budget._sent_s = deque(float(t) for t in state["sent_s"])
+        return budget

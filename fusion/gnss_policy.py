@@ -30,8 +30,8 @@ an uplink; the caller queues it for the badge's next one and the badge applies i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -122,6 +122,33 @@ class IntervalPolicy:
     def predicted_crossing_s(self) -> float:
         """When the radius is predicted to reach the target, seconds after the last fix."""
         return self._predicted_crossing_s
+
+    def state(self) -> dict[str, Any]:
+        """What the next uplink's policy needs (JSON-serialisable): kept with the badge."""
+        return {
+            "badge_interval_s": self.badge_interval_s, "wanted_interval_s": self.wanted_interval_s,
+            "walking": asdict(self._walking), "last_fix_s": self._last_fix_s, "crossed": self._crossed,
+            "predicted_crossing_s": None if math.isinf(self._predicted_crossing_s) else self._predicted_crossing_s,
+            "log_crossing": self._log_crossing, "sent_s": self._sent_s, "fix_since_sent": self._fix_since_sent,
+            "budget": self.budget.state(),
+        }
+
+    @classmethod
+    def restore(cls, settings: PolicySettings, state: dict[str, Any],
+                config: FilterConfig | None = None) -> IntervalPolicy:
+        """The policy of :meth:`state`, under ``settings`` (the facility's target and budget now)."""
+        policy = cls(settings, float(state["badge_interval_s"]), float(state["budget"]["refilled_at_s"]), config)
+        policy.budget = DownlinkBudget.restore(settings.budget, state["budget"])
+        policy.wanted_interval_s = state["wanted_interval_s"]
+        policy._walking = _Walking(**state["walking"])
+        policy._last_fix_s = state["last_fix_s"]
+        policy._crossed = bool(state["crossed"])
+        predicted = state["predicted_crossing_s"]
+        policy._predicted_crossing_s = math.inf if predicted is None else float(predicted)
+        policy._log_crossing = state["log_crossing"]
+        policy._sent_s = state["sent_s"]
+        policy._fix_since_sent = bool(state["fix_since_sent"])
+        return policy
 
     def walking_share(self) -> float:
         w = self._walking

@@ -101,6 +101,8 @@ class Facility(Base):
     retention_days: Mapped[int] = mapped_column(Integer, default=90)
     # The cell of the facility's badges, for their battery-days estimate (fusion.energy).
     battery_capacity_mah: Mapped[float] = mapped_column(Float, default=1000.0, server_default=sql_text("1000"))
+    # Downlinks the GNSS interval policy may send a badge in any 24 h (fusion.downlink_budget).
+    daily_downlink_budget: Mapped[int] = mapped_column(Integer, default=10, server_default=sql_text("10"))
     created_at: Mapped[datetime]
     # Bumped by every geofence write of the facility (same transaction): the ingest reads it with
     # the badge lock and reloads its cached fences only when it changed (app.alerts.fences).
@@ -174,6 +176,8 @@ class Badge(Base):
     # GNSS on demand (app/pipeline/gnss_on_demand.py): reception time of the uplink after which the badge
     # was last asked for a fix; requests are rate-limited from it.
     fix_requested_at: Mapped[datetime | None]
+    # The GNSS interval policy between uplinks (BADGETRACK_GNSS_POLICY=interval, fusion.gnss_policy).
+    gnss_policy_state: Mapped[dict[str, Any] | None]
     # No-motion alert state (app.alerts.engine): badge time of the newest step, and whether the
     # stillness since was reported (re-armed by the next step).
     last_step_at: Mapped[datetime | None]

@@ -6,7 +6,8 @@ the REST API and the webhook subscriptions read it from there):
 * every alert is published on the live hub as ``{"type": "alert", ...}`` (non-blocking);
 * an alarming geofence transition alerts the wearer with protocol command 0x04 (code 1: entered
   a restricted zone, 2: left the permitted area) through the badge's downlink route;
-* a GNSS request of the ingest (``app.pipeline.gnss_on_demand``) is sent as command 0x02 the same way.
+* a GNSS request of the ingest (``app.pipeline.gnss_on_demand``) is sent as command 0x02 the same way,
+  and a GNSS interval of the interval policy (``app.pipeline.gnss_interval``) as command 0x01.
 
 Sending can wait on a network server for seconds, so it runs on a small worker pool, never on
 the webhook's request; a badge without a route, or a refused downlink, is logged.
@@ -50,6 +51,10 @@ class AlertDispatcher:
         self.dispatch(getattr(outcome, "alerts", ()))
         if getattr(outcome, "fix_requested", False) and outcome.badge_id is not None:
             self._submit(outcome.badge_id, {"cmd": "fix_now"}, {"dev_eui": outcome.dev_eui, "why": "gnss_on_demand"})
+        interval_s = getattr(outcome, "gnss_interval_s", None)
+        if interval_s is not None and outcome.badge_id is not None:
+            self._submit(outcome.badge_id, {"cmd": "gnss_interval", "seconds": interval_s},
+                         {"dev_eui": outcome.dev_eui, "why": "gnss_interval"})
 
     def dispatch(self, alerts: Iterable[RaisedAlert]) -> None:
         for raised in alerts:

@@ -40,6 +40,7 @@ def _facility_defaults(name: str) -> dict[str, object]:
         "no_motion_alert_s": 0,
         "retention_days": 90,
         "battery_capacity_mah": 1000.0,
+        "daily_downlink_budget": 10,
         "created_at": datetime.now(UTC),
     }
 

@@ -44,6 +44,7 @@ from app.db.models import Badge, Facility, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
+from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FixOnDemand
 from app.pipeline.replay import (
     BadgeRunner,
@@ -93,6 +94,9 @@ class IngestOutcome:
     # The badge was asked for a GNSS fix (app.pipeline.gnss_on_demand), recorded with this uplink; the
     # downlink goes out after the commit (app.notify.dispatch).
     fix_requested: bool = False
+    # BADGETRACK_GNSS_POLICY=interval: the GNSS interval (command 0x01) to send the badge after the
+    # commit (app.pipeline.gnss_interval), or None.
+    gnss_interval_s: int | None = None
 
 
 class ForeignDeviceError(PermissionError):
@@ -142,6 +146,8 @@ class LockedBadge:
     active: bool
     fix_requested_at: datetime | None
     accuracy_target_m: float
+    gnss_policy_state: dict[str, Any] | None
+    daily_downlink_budget: int
     # No-motion alert (app.alerts.engine): the newest step, whether reported, the facility's limit.
     last_step_at: datetime | None
     no_motion_alerted: bool
@@ -171,7 +177,8 @@ _LOCK_BADGE = (
            Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
            Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
            Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
-           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s)
+           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s, Badge.gnss_policy_state,
+           Facility.daily_downlink_budget)
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -411,17 +418,26 @@ class Pipeline:
             changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
             # The newest point's radius; without new points the stored one (None: no position yet).
             points = result.arrays
-            fix_requested = self._fix_on_demand.wants_fix(
-                active=badge.active, target_m=badge.accuracy_target_m,
-                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
-                walking=any(segment.steps for segment in uplink.segments),
-                last_request_at=badge.fix_requested_at, last_fix_at=changes.get("last_fix_at", badge.last_fix_at),
-                received_at=message.received_at,
-            )
+            fix_requested, gnss_interval_s = False, None
+            if self._settings.gnss_policy == "interval":
+                if self._settings.fix_on_demand and badge.active:
+                    gnss_interval_s, changes["gnss_policy_state"] = interval_step(
+                        self._settings, self._config, state=badge.gnss_policy_state, state_after=result.state_after,
+                        uplink=uplink, target_m=badge.accuracy_target_m, daily_budget=badge.daily_downlink_budget,
+                        received_at=message.received_at,
+                    )
+            else:
+                fix_requested = self._fix_on_demand.wants_fix(
+                    active=badge.active, target_m=badge.accuracy_target_m,
+                    newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+                    walking=any(segment.steps for segment in uplink.segments),
+                    last_request_at=badge.fix_requested_at,
+                    last_fix_at=changes.get("last_fix_at", badge.last_fix_at), received_at=message.received_at,
+                )
             if fix_requested:
                 changes["fix_requested_at"] = message.received_at
             return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,
-                           fix_requested=fix_requested)
+                           fix_requested=fix_requested, gnss_interval_s=gnss_interval_s)
 
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:

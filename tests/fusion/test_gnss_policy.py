@@ -146,3 +146,26 @@ def test_no_downlink_without_an_allowance() -> None:
     assert policy.threshold(0.0) == math.inf
     assert policy.gain(240.0) == 0.0
     assert policy.gain(60.0) == pytest.approx(0.75)
+
+
+def test_policy_state_survives_a_restart_between_uplinks() -> None:
+    """The pipeline keeps the policy with the badge between uplinks (JSON): restored after every
+    uplink, it decides exactly as one kept in memory."""
+    import json
+
+    attempts = _attempts("shift", 2)
+    settings = PolicySettings(target_m=8.0)
+    kept = IntervalPolicy(settings, 240.0, attempts.walk.start_time_s)
+    state = kept.state()
+    badge_filter = BadgeFilter()
+    decisions: list[tuple[int | None, int | None]] = []
+    for uplink in attempts.walk.uplinks:
+        output = badge_filter.process(uplink, FRAME)
+        applied = uplink.fix_time_s if output.fixes and output.fixes[0].accepted else None
+        arguments = dict(segments=uplink.segments, end_s=uplink.end_s, fix_time_s=applied,
+                         filter_state=badge_filter, received_s=uplink.end_s + 2.0)
+        restored = IntervalPolicy.restore(settings, json.loads(json.dumps(state)))
+        decisions.append((kept.after_uplink(**arguments), restored.after_uplink(**arguments)))
+        state = restored.state()
+    assert all(a == b for a, b in decisions)
+    assert any(a is not None for a, _ in decisions)

@@ -80,6 +80,8 @@ OfflineTimeoutS = Annotated[int, Field(ge=1, le=30 * 86400)]
 NoMotionAlertS = Annotated[int, Field(ge=0, le=86400, description=(
     "seconds a wearer who has walked may take no step before a no_motion alert is raised; 0 = off"))]
 RetentionDays = Annotated[int, Field(ge=1, le=36500)]
+DailyDownlinkBudget = Annotated[int, Field(ge=0, le=1000, description=(
+    "downlinks the GNSS interval policy may send a badge in any 24 h (BADGETRACK_GNSS_POLICY=interval)"))]
 BatteryCapacityMah = Annotated[float, Field(gt=0.0, le=100_000.0, description=(
     "capacity of the badges' cell, for their battery-days estimate (GET /badges/{dev_eui}/energy)"))]
 ApplicationIds = Annotated[list[Annotated[Text, Field(min_length=1, max_length=200)]], Field(max_length=1000)]
@@ -109,6 +111,7 @@ class FacilityBase(_FacilityFields):
     no_motion_alert_s: NoMotionAlertS = Field(default=0, examples=[600])
     retention_days: RetentionDays = Field(default=90, description="raw uplinks and tracks kept this long")
     battery_capacity_mah: BatteryCapacityMah = Field(default=1000.0, examples=[1000.0])
+    daily_downlink_budget: DailyDownlinkBudget = Field(default=10, examples=[10])
     applications: ApplicationIds = Field(
         default_factory=list, description="network-server application ids mapped to this facility",
         examples=[["warehouse-badges"]],
@@ -133,6 +136,7 @@ class FacilityUpdate(_FacilityFields):
     no_motion_alert_s: NoMotionAlertS | None = None
     retention_days: RetentionDays | None = None
     battery_capacity_mah: BatteryCapacityMah | None = None
+    daily_downlink_budget: DailyDownlinkBudget | None = None
     applications: ApplicationIds | None = None
 
 
@@ -140,7 +144,8 @@ class FacilityOut(FacilityBase):
     model_config = ConfigDict(extra="ignore", json_schema_extra={"examples": [{
         "id": 1, "name": "sao-paulo-dc", "origin": {"lat": -23.5614, "lon": -46.6559}, "timezone": "America/Sao_Paulo",
         "accuracy_target_m": 10.0, "offline_timeout_s": 900, "no_motion_alert_s": 600, "retention_days": 90,
-        "battery_capacity_mah": 1000.0, "applications": ["warehouse-badges"], "created_at": "2026-12-01T08:00:00Z",
+        "battery_capacity_mah": 1000.0, "daily_downlink_budget": 10, "applications": ["warehouse-badges"],
+        "created_at": "2026-12-01T08:00:00Z",
         "badges": 120,
     }]})
 
@@ -152,7 +157,7 @@ class FacilityOut(FacilityBase):
 
 # Columns copied as they are from an update; none of them may be set to null.
 _PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "no_motion_alert_s", "retention_days",
-                 "battery_capacity_mah")
+                 "battery_capacity_mah", "daily_downlink_budget")
 
 
 def _conflict(detail: str) -> HTTPException:
@@ -181,6 +186,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         no_motion_alert_s=facility.no_motion_alert_s,
         retention_days=facility.retention_days,
         battery_capacity_mah=facility.battery_capacity_mah,
+        daily_downlink_budget=facility.daily_downlink_budget,
         applications=applications,
         created_at=as_utc(facility.created_at),
         badges=badge_count,
@@ -254,6 +260,7 @@ def create_facility(
         no_motion_alert_s=body.no_motion_alert_s,
         retention_days=body.retention_days or request.app.state.settings.retention_days,
         battery_capacity_mah=body.battery_capacity_mah,
+        daily_downlink_budget=body.daily_downlink_budget,
         created_at=datetime.now(UTC),
     )
     session.add(facility)
