@@ -16,8 +16,8 @@ import httpx
 import pytest
 
 from app.api.app import create_app
-from app.cli.demo import ttn_uplink_body
 from ingest.codec import encode_uplink
+from ingest.ttn import ttn_uplink_body
 from tests.api.conftest import ADMIN_TOKEN, INGEST_TOKEN, make_settings
 from tests.api.test_alerts_live import push_url, pushed_payloads
 from tests.api.test_live import TTN

@@ -20,13 +20,12 @@ from app.api.deps import (
     get_session,
 )
 from app.api.paging import ListLimit, ListOffset
-from app.common.time import as_utc
 from app.db.models import Badge, Facility
 from app.tracks.energy import badge_energy
+from ingest.messages import DEV_EUI_PATTERN
 
 router = APIRouter(tags=["badges"], responses=AUTH_ERRORS)
 
-DEV_EUI_PATTERN = r"^[0-9A-Fa-f]{16}$"
 DevEuiPath = Annotated[
     str, Path(pattern=DEV_EUI_PATTERN, description="16 hex digits, case-insensitive", examples=["70b3d57ed0001a2b"])
 ]
@@ -61,6 +60,9 @@ class FilterHealth(BaseModel):
     gap_seconds: float | None = Field(default=None, examples=[60.0])
     steps: int | None = Field(default=None, examples=[5321])
     fixes_used: int | None = Field(default=None, examples=[37])
+    hacc_scale: float | None = Field(
+        default=None, description="learnt ratio of a fix's true error to the hAcc it reports", examples=[1.2]
+    )
 
 
 class BadgeOut(BaseModel):
@@ -73,7 +75,7 @@ class BadgeOut(BaseModel):
                      "heading_deg": 87.5},
         "filter": {"gyro_bias_deg_s": 0.42, "step_constant_k": 0.51, "sigma_position_m": 2.1,
                    "outliers_rejected": 1, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
-                   "steps": 5321, "fixes_used": 37},
+                   "steps": 5321, "fixes_used": 37, "hacc_scale": 1.2},
     }]})
 
     dev_eui: str = Field(examples=["70b3d57ed0001a2b"])
@@ -115,7 +117,7 @@ def badge_out(badge: Badge) -> BadgeOut:
     position = None
     if badge.position_time is not None and badge.position_lat is not None and badge.position_lon is not None:
         position = Position(
-            time=as_utc(badge.position_time),
+            time=badge.position_time,
             lat=badge.position_lat,
             lon=badge.position_lon,
             accuracy_m=badge.position_accuracy_m,
@@ -133,10 +135,10 @@ def badge_out(badge: Badge) -> BadgeOut:
         active=bool(badge.active),
         network=badge.network,
         application_id=badge.application_id,
-        first_seen_at=as_utc(badge.first_seen_at),
-        last_uplink_at=as_utc(badge.last_uplink_at),
-        last_fix_at=as_utc(badge.last_fix_at),
-        fix_requested_at=as_utc(badge.fix_requested_at),
+        first_seen_at=badge.first_seen_at,
+        last_uplink_at=badge.last_uplink_at,
+        last_fix_at=badge.last_fix_at,
+        fix_requested_at=badge.fix_requested_at,
         battery_pct=badge.battery_pct,
         firmware=badge.firmware,
         temperature_c=badge.temperature_c,

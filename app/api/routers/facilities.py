@@ -25,7 +25,6 @@ from sqlalchemy.orm import Session
 from app.access.auth import Principal, facility_scope, require_role
 from app.api.deps import AUTH_ERRORS, MAX_ID, Text, error_responses, get_session
 from app.api.paging import ListLimit, ListOffset
-from app.common.time import as_utc
 from app.db.models import Badge, Facility, FacilityApplication
 from app.pipeline.facilities import OriginLocked, move_origin
 from fusion.energy import BadgeEnergyModel
@@ -188,7 +187,7 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         battery_capacity_mah=facility.battery_capacity_mah,
         daily_downlink_budget=facility.daily_downlink_budget,
         applications=applications,
-        created_at=as_utc(facility.created_at),
+        created_at=facility.created_at,
         badges=badge_count,
     )
 
