@@ -27,7 +27,7 @@ time share the 95 % radius is above the target, battery days (``fusion.energy``,
 ``--sf``) estimated from the rates and integrated event by event (and their difference), then
 both fronts and the verdict against issue #15's goals. Usage::
 
-    .venv/bin/python bench/gnss_pareto.py [--seeds 20] [--targets 8,10,15,20] [--workers 2] [--sf 7]
+    .venv/bin/python bench/gnss_pareto.py [--seeds 20] [--targets 8,10,15,20] [--profile nominal] [--workers 2] [--sf 7]
 """
 
 from __future__ import annotations
@@ -68,6 +68,7 @@ from fusion.simulator import (  # noqa: E402
     simulate_gnss_attempts,
     thesis_scenario,
 )
+from fusion.simulator.profiles import PROFILE_NAMES, sensor_profile  # noqa: E402
 from fusion.track import TrackPoints  # noqa: E402
 
 FRAME = LocalFrame(-27.6, -48.52, 10.0)
@@ -247,9 +248,10 @@ def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) ->
                1.0 - walking_s / walk.scenario.duration_s)
 
 
-def evaluate(args: tuple[str, int, tuple[Policy, ...], float, int]) -> list[Row]:
-    name, seed, policies, reference_target_m, sf = args
-    attempts = simulate_gnss_attempts(SCENARIOS[name](), seed, start_time_s=START_TIME_S, frame=FRAME)
+def evaluate(args: tuple[str, str, int, tuple[Policy, ...], float, int]) -> list[Row]:
+    name, profile, seed, policies, reference_target_m, sf = args
+    scenario = replace(SCENARIOS[name](), sensors=sensor_profile(profile, seed))
+    attempts = simulate_gnss_attempts(scenario, seed, start_time_s=START_TIME_S, frame=FRAME)
     return [measure(attempts, p, p.value if p.kind in ("0x01", "0x02") else reference_target_m, sf) for p in policies]
 
 
@@ -313,6 +315,8 @@ def main() -> int:
     parser.add_argument("--targets", default="8,10,15,20")
     parser.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
                         help=f"comma-separated, of: {', '.join(SCENARIOS)}")
+    parser.add_argument("--profile", default="nominal", choices=PROFILE_NAMES,
+                        help="sensor profile of the walks (fusion.simulator.profiles)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--sf", type=int, default=7, help="spreading factor of every uplink (125 kHz)")
     args = parser.parse_args()
@@ -321,13 +325,14 @@ def main() -> int:
     policies = (*(Policy("fixed", i) for i in FIXED_INTERVALS_S), *(Policy("walking", i) for i in WALKING_INTERVALS_S),
                 *(Policy("0x02", t) for t in targets), *(Policy("0x01", t) for t in targets))
     budget = BudgetSettings()
-    print(f"GNSS accuracy/energy front ({args.seeds} seeds, SF{args.sf}/125 kHz, uplink every 30 s, "
+    print(f"GNSS accuracy/energy front ({args.seeds} seeds, sensor profile {args.profile}, SF{args.sf}/125 kHz, "
+          f"uplink every 30 s, "
           f"downlink budget {budget.per_day}/day; "
           f"fixed and walking rows' 'above' share against {reference_target_m:g} m; * = not protocol v1, a bound)")
     failures = 0
     for name in args.scenarios.split(","):
         with multiprocessing.Pool(args.workers) as pool:
-            results = pool.map(evaluate, [(name, seed, policies, reference_target_m, args.sf)
+            results = pool.map(evaluate, [(name, args.profile, seed, policies, reference_target_m, args.sf)
                                           for seed in range(args.seeds)])
         standing = float(np.mean([r[0].standing_share for r in results]))
         print(f"\n{name} (standing {100 * standing:.0f} % of the time): real-time error over all points of all "
