@@ -23,7 +23,7 @@ from tests.api.test_alerts_live import push_url, pushed_payloads
 from tests.api.test_live import TTN
 from tests.conftest import BACKENDS, backend_database
 from tests.live_server import live_server
-from tests.mqtt.stand_in import tts_push_endpoint
+from tests.mqtt.stand_in import LOOPBACK_PUSH, tts_push_endpoint
 from tests.storage.test_fix_on_demand import dead_reckoning_walk
 
 
@@ -36,7 +36,7 @@ def test_a_drifting_badge_gets_its_gnss_interval_set(backend: str) -> None:
     shift_s = int(time.time() - 700) - walk.uplinks[0].t0  # the same walk, ending about now
     with tempfile.TemporaryDirectory(prefix="bt-interval-") as tmp, backend_database(backend, Path(tmp)) as url:
         upgrade(url)
-        app = create_app(make_settings(url, BADGETRACK_GNSS_POLICY="interval"))
+        app = create_app(make_settings(url, BADGETRACK_GNSS_POLICY="interval", **LOOPBACK_PUSH))
         with live_server(app) as base_url, tts_push_endpoint() as receiver:
             with httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}) as admin:
                 facility_id = app.state.default_facility_id
@@ -49,7 +49,8 @@ def test_a_drifting_badge_gets_its_gnss_interval_set(backend: str) -> None:
                     body = ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(moved),
                                            application_id="app-a",
                                            received_at=datetime.fromtimestamp(moved.end_s + 1.5, UTC))
-                    assert ingest.post(TTN, json=body).status_code == 200
+                    response = ingest.post(TTN, json=body)
+                    assert response.status_code == 200 and response.json()["status"] == "processed", response.text
             deadline = time.monotonic() + 10
             while not pushed_payloads(receiver, 0x01) and time.monotonic() < deadline:
                 time.sleep(0.05)

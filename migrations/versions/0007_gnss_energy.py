@@ -6,8 +6,8 @@ badges carry, for their battery-days estimate (``GET /badges/{dev_eui}/energy``)
 downlinks the GNSS interval policy sends a badge in any 24 h; ``badges.gnss_policy_state`` is
 that policy's state between uplinks (``BADGETRACK_GNSS_POLICY=interval``, fusion.gnss_policy).
 
-Revision ID: 0006
-Revises: 0005
+Revision ID: 0007
+Revises: 0006
 Create Date: 2026-12-18 01:15:00
 """
 
@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0006"
-down_revision: str | None = "0005"
+revision: str = "0007"
+down_revision: str | None = "0006"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
