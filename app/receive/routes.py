@@ -52,7 +52,8 @@ class IngestResult(BaseModel):
     """What the network server gets back; it only looks at the status code."""
 
     status: str = Field(
-        description="processed | duplicate | decode_error | ignored | late | event (409 answers: conflict)",
+        description="processed | duplicate | decode_error | ignored | late | simulated | event "
+                    "(409 answers: conflict)",
         examples=["processed"]
     )
     uplink_id: int | None = Field(default=None, description="id of the stored raw uplink")
