@@ -34,10 +34,14 @@ class Settings(BaseSettings):
     # Late uplinks older than this (badge time, behind the newest processed) are archived but not
     # replayed into the track.
     replay_window_s: float = Field(default=6 * 3600.0, alias="BADGETRACK_REPLAY_WINDOW_S")
+    # An uplink whose last badge time (segments, fix) lies more than this after its reception is
+    # archived as a decode error (a wrong badge clock or a forged payload), never processed.
+    uplink_future_tolerance_s: float = Field(default=300.0, ge=0.0, le=86400.0,
+                                             alias="BADGETRACK_UPLINK_FUTURE_TOLERANCE_S")
     retention_days: int = Field(default=90, alias="BADGETRACK_RETENTION_DAYS")
-    # How often the retention job (app/tracks/retention.py) purges expired data; 0 disables it.
+    # How often the retention job purges expired data; 0 disables it.
     retention_interval_s: float = Field(default=3600.0, alias="BADGETRACK_RETENTION_INTERVAL_S")
-    # Alerts (app/alerts): low battery below this percentage, re-armed once back at or above
+    # Alerts: low battery below this percentage, re-armed once back at or above
     # threshold + hysteresis; the offline checker runs every interval (0 disables it); the
     # geofence hysteresis margin is each point's 95 % radius clipped to [min, max] metres; alert
     # downlinks (protocol command 0x04) go to wearers when enabled.
@@ -49,7 +53,7 @@ class Settings(BaseSettings):
     geofence_margin_min_m: float = Field(default=2.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MIN_M")
     geofence_margin_max_m: float = Field(default=25.0, ge=0, alias="BADGETRACK_GEOFENCE_MARGIN_MAX_M")
     alert_downlinks: bool = Field(default=True, alias="BADGETRACK_ALERT_DOWNLINKS")
-    # GNSS on demand (app/pipeline/gnss_on_demand.py): a badge whose 95 % radius exceeds its facility's
+    # GNSS on demand: a badge whose 95 % radius exceeds its facility's
     # accuracy_target_m is asked for a fix (command 0x02), at most once per interval.
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
@@ -58,8 +62,12 @@ class Settings(BaseSettings):
     # facility's daily_downlink_budget); the interval a badge runs before its first 0x01.
     gnss_policy: Literal["fix_on_demand", "interval"] = Field(default="fix_on_demand", alias="BADGETRACK_GNSS_POLICY")
     gnss_default_interval_s: float = Field(default=240.0, gt=0, le=65535, alias="BADGETRACK_GNSS_DEFAULT_INTERVAL_S")
+    # Request bodies (app/api/body_guard.py): larger ones get 413, declared or streamed. A geofence
+    # of 2000 positions is ~80 KiB; a TTS uplink with a dozen gateways ~10 KiB.
+    max_body_bytes: int = Field(default=1024 * 1024, ge=1024, alias="BADGETRACK_MAX_BODY_BYTES")
+    max_ingest_body_bytes: int = Field(default=256 * 1024, ge=1024, alias="BADGETRACK_MAX_INGEST_BODY_BYTES")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
-    # Redis pub/sub fan-out of the live stream (app/notify/live.py) between processes (`badgetrack mqtt`
+    # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.
     redis_url: str | None = Field(default=None, alias="BADGETRACK_REDIS_URL")
@@ -69,11 +77,11 @@ class Settings(BaseSettings):
     mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
     mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
 
-    # Outgoing alert webhooks (app/notify/webhooks/): how often the delivery worker looks for new alerts
+    # Outgoing alert webhooks: how often the delivery worker looks for new alerts
     # (0 disables the worker in this process), the per-request timeout, the backoff cap after
     # failures, how long a gap in alert ids (a transaction still open, or rolled back) holds
     # delivery back, and the non-public networks webhook URLs may reach (comma-separated CIDRs;
-    # empty = public addresses only, the SSRF guard of app/notify/webhooks/urlpolicy.py).
+    # empty = public addresses only, the webhooks' SSRF guard).
     webhook_poll_interval_s: float = Field(default=1.0, ge=0.0, alias="BADGETRACK_WEBHOOK_POLL_INTERVAL_S")
     webhook_timeout_s: float = Field(default=10.0, gt=0.0, le=120.0, alias="BADGETRACK_WEBHOOK_TIMEOUT_S")
     webhook_max_backoff_s: float = Field(default=3600.0, gt=0.0, alias="BADGETRACK_WEBHOOK_MAX_BACKOFF_S")

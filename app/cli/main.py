@@ -60,15 +60,30 @@ class KeyValueFormatter(logging.Formatter):
         return " ".join(f"{key}={_format_value(value)}" for key, value in fields)
 
 
+# The packages whose loggers follow BADGETRACK_LOG_LEVEL; every other library stays at WARNING
+# (numba alone writes megabytes at DEBUG while compiling), the server's own lines at INFO or above.
+OUR_LOGGERS = ("app", "ingest", "fusion", "bench")
+SERVER_LOGGERS = ("uvicorn", "alembic")
+
+
 def configure_logging(level: str, stream: TextIO | None = None) -> None:
-    """Route every logger (ours, uvicorn's, alembic's) through one key=value handler on stderr."""
+    """Route every logger (ours, uvicorn's, alembic's) through one key=value handler on stderr,
+    tokens redacted (app/common/redact.py)."""
+    from app.common.redact import RedactingFilter
+
     handler = logging.StreamHandler(stream or sys.stderr)
     handler.setFormatter(KeyValueFormatter())
+    handler.addFilter(RedactingFilter())
     root = logging.getLogger()
     for existing in list(root.handlers):
         root.removeHandler(existing)
     root.addHandler(handler)
-    root.setLevel(level.upper())
+    chosen = logging.getLevelName(level.upper())
+    root.setLevel(max(chosen, logging.WARNING))
+    for name in OUR_LOGGERS:
+        logging.getLogger(name).setLevel(chosen)
+    for name in SERVER_LOGGERS:
+        logging.getLogger(name).setLevel(max(chosen, logging.INFO))
     # uvicorn and alembic install handlers of their own when asked to; we pass log_config=None to
     # uvicorn and make sure theirs propagate to ours instead of printing twice.
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access", "alembic"):
@@ -108,7 +123,7 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
                         "only the uplinks that worker ingested", extra={"workers": args.workers})
         # Each worker process builds its own app from the environment (factory below); the log
         # level chosen here reaches them through it.
-        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger().level)
+        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger("app").level)
         uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port, workers=args.workers,
                     log_config=None, proxy_headers=True)
         return 0
@@ -120,9 +135,12 @@ def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
 
 def worker_app() -> Any:
     """The app of one ``serve --workers N`` process (uvicorn imports this in each worker): the
-    settings from the environment, our logging, no migrations (the parent applied them)."""
+    settings from the environment, our logging, no migrations (the parent applied them); it exits
+    when the parent dies (app/cli/parent_watch.py)."""
     from app.api.app import create_app
+    from app.cli.parent_watch import exit_with_parent
 
+    exit_with_parent()
     settings = get_settings()
     configure_logging(settings.log_level)
     return create_app(settings)
