@@ -40,6 +40,8 @@ def _facility_defaults(name: str) -> dict[str, object]:
         "no_motion_alert_s": 0,
         "process_simulated_uplinks": False,
         "retention_days": 90,
+        "battery_capacity_mah": 1000.0,
+        "daily_downlink_budget": 10,
         "created_at": datetime.now(UTC),
     }
 

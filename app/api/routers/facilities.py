@@ -13,6 +13,7 @@ from fastapi import (
     Depends,
     HTTPException,
     Path,
+    Query,
     Request,
     Response,
     status,
@@ -26,6 +27,8 @@ from app.api.deps import AUTH_ERRORS, MAX_ID, Text, error_responses, get_session
 from app.api.paging import ListLimit, ListOffset
 from app.db.models import Badge, Facility, FacilityApplication
 from app.pipeline.facilities import OriginLocked, move_origin
+from fusion.energy import BadgeEnergyModel
+from fusion.gnss_cost import target_costs
 
 router = APIRouter(tags=["facilities"], responses=AUTH_ERRORS)
 
@@ -76,6 +79,10 @@ OfflineTimeoutS = Annotated[int, Field(ge=1, le=30 * 86400)]
 NoMotionAlertS = Annotated[int, Field(ge=0, le=86400, description=(
     "seconds a wearer who has walked may take no step before a no_motion alert is raised; 0 = off"))]
 RetentionDays = Annotated[int, Field(ge=1, le=36500)]
+DailyDownlinkBudget = Annotated[int, Field(ge=0, le=1000, description=(
+    "downlinks the GNSS interval policy may send a badge in any 24 h (BADGETRACK_GNSS_POLICY=interval)"))]
+BatteryCapacityMah = Annotated[float, Field(gt=0.0, le=100_000.0, description=(
+    "capacity of the badges' cell, for their battery-days estimate (GET /badges/{dev_eui}/energy)"))]
 ApplicationIds = Annotated[list[Annotated[Text, Field(min_length=1, max_length=200)]], Field(max_length=1000)]
 
 
@@ -106,6 +113,8 @@ class FacilityBase(_FacilityFields):
         "'Simulate uplink') into the live state; false: archive them apart (status 'simulated')",
     )
     retention_days: RetentionDays = Field(default=90, description="raw uplinks and tracks kept this long")
+    battery_capacity_mah: BatteryCapacityMah = Field(default=1000.0, examples=[1000.0])
+    daily_downlink_budget: DailyDownlinkBudget = Field(default=10, examples=[10])
     applications: ApplicationIds = Field(
         default_factory=list, description="network-server application ids mapped to this facility",
         examples=[["warehouse-badges"]],
@@ -130,6 +139,8 @@ class FacilityUpdate(_FacilityFields):
     no_motion_alert_s: NoMotionAlertS | None = None
     process_simulated_uplinks: StrictBool | None = None
     retention_days: RetentionDays | None = None
+    battery_capacity_mah: BatteryCapacityMah | None = None
+    daily_downlink_budget: DailyDownlinkBudget | None = None
     applications: ApplicationIds | None = None
 
 
@@ -137,7 +148,8 @@ class FacilityOut(FacilityBase):
     model_config = ConfigDict(extra="ignore", json_schema_extra={"examples": [{
         "id": 1, "name": "sao-paulo-dc", "origin": {"lat": -23.5614, "lon": -46.6559}, "timezone": "America/Sao_Paulo",
         "accuracy_target_m": 10.0, "offline_timeout_s": 900, "no_motion_alert_s": 600,
-        "process_simulated_uplinks": False, "retention_days": 90, "applications": ["warehouse-badges"],
+        "process_simulated_uplinks": False, "retention_days": 90, "battery_capacity_mah": 1000.0,
+        "daily_downlink_budget": 10, "applications": ["warehouse-badges"],
         "created_at": "2026-12-01T08:00:00Z", "badges": 120,
     }]})
 
@@ -149,7 +161,7 @@ class FacilityOut(FacilityBase):
 
 # Columns copied as they are from an update; none of them may be set to null.
 _PLAIN_FIELDS = ("timezone", "accuracy_target_m", "offline_timeout_s", "no_motion_alert_s",
-                 "process_simulated_uplinks", "retention_days")
+                 "process_simulated_uplinks", "retention_days", "battery_capacity_mah", "daily_downlink_budget")
 
 
 def _conflict(detail: str) -> HTTPException:
@@ -178,6 +190,8 @@ def facility_out(session: Session, facility: Facility) -> FacilityOut:
         no_motion_alert_s=facility.no_motion_alert_s,
         process_simulated_uplinks=facility.process_simulated_uplinks,
         retention_days=facility.retention_days,
+        battery_capacity_mah=facility.battery_capacity_mah,
+        daily_downlink_budget=facility.daily_downlink_budget,
         applications=applications,
         created_at=facility.created_at,
         badges=badge_count,
@@ -251,6 +265,8 @@ def create_facility(
         no_motion_alert_s=body.no_motion_alert_s,
         process_simulated_uplinks=body.process_simulated_uplinks,
         retention_days=body.retention_days or request.app.state.settings.retention_days,
+        battery_capacity_mah=body.battery_capacity_mah,
+        daily_downlink_budget=body.daily_downlink_budget,
         created_at=datetime.now(UTC),
     )
     session.add(facility)
@@ -327,3 +343,48 @@ def delete_facility(
     session.delete(facility)
     session.commit()
     return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+class TargetCostOut(BaseModel):
+    wearer: str = Field(description="walking: walks most of the time (the simulated shift); mostly still: stands "
+                                    "~70 % of the time", examples=["walking"])
+    target_m: float = Field(examples=[10.0])
+    fixes_per_h: float = Field(examples=[48.8])
+    p95_m: float = Field(description="real-time 95th percentile error measured on simulated walks", examples=[9.4])
+    battery_days: float = Field(examples=[26.0])
+
+
+class GnssCostOut(BaseModel):
+    """What each accuracy target costs with the GNSS interval policy (fusion.gnss_cost: its measured
+    accuracy/energy front, bench/gnss_pareto.py), in days of this facility's badge battery."""
+
+    accuracy_target_m: float = Field(description="the facility's current target", examples=[10.0])
+    battery_capacity_mah: float = Field(examples=[1000.0])
+    uplinks_per_h: float = Field(description="scheduled uplinks per hour assumed, besides one per fix",
+                                 examples=[120.0])
+    spreading_factor: int = Field(examples=[7])
+    targets: list[TargetCostOut]
+
+
+@router.get(
+    "/facilities/{facility_id}/gnss-cost",
+    response_model=GnssCostOut,
+    responses=error_responses(404, 422),
+    summary="What each accuracy target would cost: GNSS fixes per hour, p95 and days of battery",
+)
+def get_gnss_cost(
+    facility_id: FacilityId,
+    principal: Annotated[Principal, Depends(require_role("admin", "manager"))],
+    session: Annotated[Session, Depends(get_session)],
+    uplinks_per_h: Annotated[float, Query(gt=0.0, le=3600.0, description="the badges' scheduled uplinks")] = 120.0,
+    spreading_factor: Annotated[int, Query(ge=7, le=12)] = 7,
+) -> GnssCostOut:
+    facility = visible_facility(session, principal, facility_id)
+    model = BadgeEnergyModel(battery_mah=facility.battery_capacity_mah)
+    return GnssCostOut(
+        accuracy_target_m=facility.accuracy_target_m, battery_capacity_mah=facility.battery_capacity_mah,
+        uplinks_per_h=uplinks_per_h, spreading_factor=spreading_factor,
+        targets=[TargetCostOut(wearer=c.wearer, target_m=c.target_m, fixes_per_h=c.fixes_per_h, p95_m=c.p95_m,
+                               battery_days=c.battery_days)
+                 for c in target_costs(model, uplinks_per_h, spreading_factor)],
+    )
