@@ -1,4 +1,4 @@
-"""The ``badgetrack`` command line: serve, migrate, demo, mqtt, reprocess, keys.
+"""The ``badgetrack`` command line: serve, migrate, demo, mqtt, reprocess, keys, simulate.
 
 Each sub-command is a thin shell around a library call, so that everything it does is also
 reachable (and tested) from Python. Logging is configured here, once, as ``key=value`` lines
@@ -314,8 +314,10 @@ def build_parser() -> argparse.ArgumentParser:
     reprocess.set_defaults(handler=_cmd_reprocess)
 
     from app.cli import keys as keys_cli
+    from app.cli import simulate as simulate_cli
 
     keys_cli.register(commands)
+    simulate_cli.register(commands)
     return parser
 
 

@@ -1,0 +1,347 @@
+"""``badgetrack simulate``: a load generator a user points at any deployment.
+
+It posts what a network server would: simulated walks (``fusion.simulator``), encoded with the
+protocol codec, wrapped in The Things Stack v3 webhook bodies or ChirpStack v4 ``up`` events
+(the same builders the tests use, ``ingest.ttn`` / ``ingest.chirpstack``), with the given bearer
+token. Nothing about the target is assumed beyond the HTTP contract, so the figures are those of
+the deployment as its network servers see it.
+
+Badge time is wall time: each badge walks from the start of the run, sends an uplink every
+``--period-s`` and posts it when its last segment ends (the badges' phases are spread evenly
+over one period, as a real fleet's are). Each badge has at most one request in flight and sends
+its next uplink only once the previous one is answered, so per-badge order holds at any
+concurrency, as it does for a network server's per-device queue. ``--rate`` caps the total
+send rate; when the target answers slower than the schedule asks, the badges fall behind and
+the progress line says so.
+
+The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
+replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
+than the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import json
+import math
+import secrets
+import statistics
+import sys
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Literal, TextIO
+
+import httpx
+
+Network = Literal["tts", "chirpstack"]
+NETWORK_PATHS: dict[str, str] = {"tts": "/api/v1/ingest/ttn", "chirpstack": "/api/v1/ingest/chirpstack?event=up"}
+SIMULATE_APPLICATION_ID = "badgetrack-simulate"
+# The fleet's facility (fleet_scenario walks within +-150 m of it): the demo's origin.
+SIMULATE_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
+_FIX_EVERY_UPLINKS = 8  # a GNSS fix in about one uplink of eight (the badge's sparse schedule)
+
+
+@dataclass(frozen=True, slots=True)
+class SimulateOptions:
+    url: str
+    token: str
+    badges: int = 100
+    period_s: float = 30.0
+    duration_s: float = 60.0
+    network: Network = "tts"
+    rate: float | None = None  # total uplinks/s cap; None: the schedule's badges / period_s
+    connections: int = 64
+    walks: int = 32
+    seed: int = 0
+    timeout_s: float = 30.0
+    dev_eui_prefix: str = field(default_factory=lambda: secrets.token_hex(5))
+
+    def __post_init__(self) -> None:
+        if self.badges < 1 or self.badges > 16**6:
+            raise ValueError(f"--badges must be 1..{16**6}")
+        if self.period_s < 1.0 or self.duration_s <= 0:
+            raise ValueError("--period-s must be at least 1 and --duration-s positive")
+        if self.rate is not None and self.rate <= 0:
+            raise ValueError("--rate must be positive")
+        if self.connections < 1 or self.walks < 1:
+            raise ValueError("--connections and --walks must be at least 1")
+        if self.network not in NETWORK_PATHS:
+            raise ValueError(f"--network must be one of {', '.join(NETWORK_PATHS)}")
+        if len(self.dev_eui_prefix) != 10 or any(c not in "0123456789abcdef" for c in self.dev_eui_prefix):
+            raise ValueError("the DevEUI prefix must be 10 lower-case hex digits")
+
+    def dev_eui(self, badge: int) -> str:
+        return f"{self.dev_eui_prefix}{badge:06x}"
+
+
+@dataclass(frozen=True, slots=True)
+class ScheduledUplink:
+    """One uplink of one badge: when to post it (seconds from the run start) and its payload."""
+
+    due_s: float
+    f_cnt: int
+    payload: bytes
+
+
+def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[ScheduledUplink]]:
+    """Every badge's uplinks due within the run (Unix time ``run_start_s`` on), in order. The walks
+    start one period before the run, so the fleet's first uplinks are due in its first period."""
+    from fusion.geodesy import LocalFrame
+    from fusion.simulator import Phase, fleet_scenario, simulate
+    from ingest.codec import encode_uplink
+
+    frame = LocalFrame(*SIMULATE_ORIGIN)
+    walk_s = options.duration_s + 2 * options.period_s + 60.0  # room for every badge's phase shift
+    start_time_s = run_start_s - math.ceil(options.period_s)
+    templates = []
+    for index in range(min(options.walks, options.badges)):
+        scenario = dataclasses.replace(
+            fleet_scenario(index, walk_s),
+            uplink_schedule=(Phase(math.inf, options.period_s),),
+            fix_schedule=(Phase(math.inf, _FIX_EVERY_UPLINKS * options.period_s),),
+        )
+        templates.append(simulate(scenario, options.seed + index, start_time_s=start_time_s, frame=frame).uplinks)
+    schedule = []
+    for badge in range(options.badges):
+        phase_s = options.period_s * badge / options.badges  # spread evenly over one period
+        shift_s = int(phase_s)
+        uplinks = []
+        for f_cnt, uplink in enumerate(templates[badge % len(templates)]):
+            due_s = uplink.end_s + phase_s - run_start_s
+            if due_s > options.duration_s:
+                break
+            shifted = dataclasses.replace(uplink, t0=uplink.t0 + shift_s)
+            uplinks.append(ScheduledUplink(due_s, f_cnt, encode_uplink(shifted)))
+        schedule.append(uplinks)
+    return schedule
+
+
+def webhook_body(options: SimulateOptions, dev_eui: str, uplink: ScheduledUplink) -> bytes:
+    from ingest.chirpstack import chirpstack_up_body
+    from ingest.ttn import ttn_uplink_body
+
+    now = datetime.now(UTC)
+    if options.network == "tts":
+        body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=uplink.f_cnt, payload=uplink.payload, received_at=now,
+                               application_id=SIMULATE_APPLICATION_ID)
+    else:
+        body = chirpstack_up_body(dev_eui=dev_eui, f_cnt=uplink.f_cnt, payload=uplink.payload, received_at=now)
+    return json.dumps(body, separators=(",", ":")).encode()
+
+
+class Tally:
+    """What the run has done so far; the progress line and the summary read it."""
+
+    def __init__(self) -> None:
+        self.sent = 0
+        self.acknowledged = 0
+        self.failed = 0
+        self.in_flight = 0
+        self.behind_s = 0.0  # how late the latest send was against its badge's schedule
+        self.statuses: Counter[str] = Counter()
+        self.failures: Counter[str] = Counter()
+        self.latencies_s: list[float] = []
+
+    def record(self, latency_s: float, outcome: str, acknowledged: bool) -> None:
+        self.latencies_s.append(latency_s)
+        if acknowledged:
+            self.acknowledged += 1
+            self.statuses[outcome] += 1
+        else:
+            self.failed += 1
+            self.failures[outcome] += 1
+
+
+def _percentile_ms(values: Sequence[float], fraction: float) -> float:
+    if not values:
+        return float("nan")
+    ordered = sorted(values)
+    return 1000.0 * ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
+
+
+class RateLimit:
+    """At most ``rate`` sends per second in total (slots handed out in order); None: no cap."""
+
+    def __init__(self, rate: float | None) -> None:
+        self._interval_s = 1.0 / rate if rate else 0.0
+        self._next_s = 0.0
+
+    async def wait(self) -> None:
+        if not self._interval_s:
+            return
+        now = time.monotonic()
+        slot = max(now, self._next_s)
+        self._next_s = slot + self._interval_s
+        if slot > now:
+            await asyncio.sleep(slot - now)
+
+
+async def _badge(client: httpx.AsyncClient, options: SimulateOptions, badge: int,
+                 uplinks: list[ScheduledUplink], started: float, limit: RateLimit, tally: Tally) -> None:
+    dev_eui = options.dev_eui(badge)
+    path = NETWORK_PATHS[options.network]
+    for uplink in uplinks:
+        delay_s = started + uplink.due_s - time.monotonic()
+        if delay_s > 0:
+            await asyncio.sleep(delay_s)
+        await limit.wait()
+        tally.behind_s = max(0.0, time.monotonic() - started - uplink.due_s)
+        body = webhook_body(options, dev_eui, uplink)
+        tally.sent += 1
+        tally.in_flight += 1
+        sent_at = time.perf_counter()
+        try:
+            response = await client.post(path, content=body)
+        except httpx.HTTPError as error:
+            tally.record(time.perf_counter() - sent_at, type(error).__name__, False)
+        else:
+            latency_s = time.perf_counter() - sent_at
+            if response.is_success:
+                try:
+                    status = str(response.json().get("status", "ok"))
+                except ValueError:
+                    status = "ok"
+                tally.record(latency_s, status, True)
+            else:
+                tally.record(latency_s, str(response.status_code), False)
+        finally:
+            tally.in_flight -= 1
+
+
+class ProgressLine:
+    """The live display on stderr: one redrawn line on a terminal, a line every few seconds otherwise."""
+
+    def __init__(self, stream: TextIO, tally: Tally, duration_s: float) -> None:
+        self._stream = stream
+        self._tally = tally
+        self._duration_s = duration_s
+        self._tty = stream.isatty()
+        self._mark = (time.monotonic(), 0, 0)  # time, sent, latencies seen at the last draw
+
+    @property
+    def interval_s(self) -> float:
+        return 0.5 if self._tty else 5.0
+
+    def draw(self, elapsed_s: float) -> None:
+        tally = self._tally
+        now = time.monotonic()
+        then, sent_then, seen_then = self._mark
+        window = tally.latencies_s[seen_then:]
+        rate = (tally.sent - sent_then) / max(now - then, 1e-9)
+        self._mark = (now, tally.sent, len(tally.latencies_s))
+        text = (f"simulate {elapsed_s:5.0f}/{self._duration_s:.0f}s  sent {tally.sent}  acked {tally.acknowledged}  "
+                f"failed {tally.failed}  in flight {tally.in_flight}  rate {rate:6.1f}/s  "
+                f"p50 {_percentile_ms(window, 0.5):6.1f} ms  p99 {_percentile_ms(window, 0.99):6.1f} ms")
+        if tally.behind_s > 1.0:
+            text += f"  behind {tally.behind_s:.0f}s"
+        self._stream.write(("\r" + text + "\x1b[K") if self._tty else text + "\n")
+        self._stream.flush()
+
+    def close(self) -> None:
+        if self._tty:
+            self._stream.write("\n")
+            self._stream.flush()
+
+
+async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> dict[str, Any]:
+    """Run the fleet against ``options.url``; returns the summary (also what ``--json`` prints)."""
+    run_start_s = int(time.time())
+    schedule = fleet_schedule(options, run_start_s)
+    tally = Tally()
+    line = ProgressLine(progress, tally, options.duration_s) if progress is not None else None
+    limits = httpx.Limits(max_connections=options.connections, max_keepalive_connections=options.connections)
+    headers = {"Authorization": f"Bearer {options.token}", "Content-Type": "application/json"}
+    started = time.monotonic() - (time.time() - run_start_s)  # the schedule's time 0, on this clock
+    limit = RateLimit(options.rate)
+    async with httpx.AsyncClient(base_url=options.url.rstrip("/"), headers=headers, limits=limits,
+                                 timeout=options.timeout_s) as client:
+        badges = asyncio.gather(*(
+            _badge(client, options, badge, uplinks, started, limit, tally)
+            for badge, uplinks in enumerate(schedule)
+        ))
+        while line is not None and not badges.done():
+            await asyncio.wait([badges], timeout=line.interval_s)
+            line.draw(time.monotonic() - started)
+        await badges
+    elapsed_s = time.monotonic() - started
+    if line is not None:
+        line.close()
+    latencies = tally.latencies_s
+    return {
+        "url": options.url,
+        "network": options.network,
+        "badges": options.badges,
+        "period_s": options.period_s,
+        "duration_s": options.duration_s,
+        "dev_eui_prefix": options.dev_eui_prefix,
+        "scheduled": sum(len(uplinks) for uplinks in schedule),
+        "sent": tally.sent,
+        "acknowledged": tally.acknowledged,
+        "failed": tally.failed,
+        "statuses": dict(tally.statuses),
+        "failures": dict(tally.failures),
+        "elapsed_s": round(elapsed_s, 3),
+        "rate": round(tally.sent / elapsed_s, 1) if elapsed_s > 0 else 0.0,
+        "p50_ms": round(statistics.median(latencies) * 1000.0, 2) if latencies else None,
+        "p99_ms": round(_percentile_ms(latencies, 0.99), 2) if latencies else None,
+    }
+
+
+def _write_summary(stream: TextIO, summary: dict[str, Any]) -> None:
+    lines = [
+        f"badgetrack simulate: {summary['badges']} badges, one uplink per {summary['period_s']:g} s, "
+        f"{summary['elapsed_s']:.1f} s against {summary['url']} ({summary['network']})",
+        f"  sent          {summary['sent']} of {summary['scheduled']} scheduled",
+        f"  acknowledged  {summary['acknowledged']}  {summary['statuses']}",
+        f"  failed        {summary['failed']}  {summary['failures'] or ''}".rstrip(),
+        f"  rate          {summary['rate']:.1f} uplinks/s",
+        f"  latency       p50 {summary['p50_ms']} ms, p99 {summary['p99_ms']} ms",
+        f"  DevEUIs       {summary['dev_eui_prefix']}000000 ... (prefix {summary['dev_eui_prefix']})",
+    ]
+    stream.write("\n".join(lines) + "\n")
+    stream.flush()
+
+
+def register(subparsers: Any) -> None:
+    """Add ``simulate`` to the ``badgetrack`` sub-commands (app.cli.main)."""
+    simulate = subparsers.add_parser("simulate", help="post simulated badges' webhooks to a deployment (load test)")
+    simulate.add_argument("--url", required=True, help="base URL of the deployment, e.g. https://badges.example.com")
+    simulate.add_argument("--token", required=True, help="an ingest API key of the deployment")
+    simulate.add_argument("--badges", type=int, default=100, help="simulated badges (default 100)")
+    simulate.add_argument("--period-s", type=float, default=30.0, help="seconds between a badge's uplinks")
+    simulate.add_argument("--duration-s", type=float, default=60.0, help="length of the run, seconds")
+    simulate.add_argument("--network", choices=sorted(NETWORK_PATHS), default="tts",
+                          help="webhook format: The Things Stack (tts) or ChirpStack (default tts)")
+    simulate.add_argument("--rate", type=float, help="cap on the total uplinks/s (default: no cap)")
+    simulate.add_argument("--connections", type=int, default=64, help="HTTP connections at most (default 64)")
+    simulate.add_argument("--walks", type=int, default=32, help="distinct simulated walks the badges replay")
+    simulate.add_argument("--seed", type=int, default=0, help="first simulator seed")
+    simulate.add_argument("--dev-eui-prefix", help="10 hex digits the DevEUIs start with (default: random)")
+    simulate.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    simulate.add_argument("--quiet", action="store_true", help="no progress display")
+    simulate.set_defaults(handler=_cmd_simulate)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from app.cli.main import UsageError
+
+    try:
+        options = SimulateOptions(
+            url=args.url, token=args.token, badges=args.badges, period_s=args.period_s,
+            duration_s=args.duration_s, network=args.network, rate=args.rate, connections=args.connections,
+            walks=args.walks, seed=args.seed,
+            **({"dev_eui_prefix": args.dev_eui_prefix.lower()} if args.dev_eui_prefix else {}),
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    summary = asyncio.run(run_load(options, progress=None if args.quiet else sys.stderr))
+    if args.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        _write_summary(sys.stdout, summary)
+    return 0 if summary["failed"] == 0 and summary["sent"] == summary["scheduled"] else 1

@@ -1,0 +1,81 @@
+"""``badgetrack simulate`` against a real server on loopback: every uplink it reports as
+delivered is stored, in order per badge, on both databases and in both webhook formats."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from sqlalchemy import select
+
+from app.db.engine import make_engine, make_session_factory
+from app.db.models import Badge, Uplink
+from tests.e2e.conftest import serve
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _simulate(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")}
+    return subprocess.run([sys.executable, "-m", "app.cli", "simulate", *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=timeout_s)
+
+
+def _stored(database_url: str, prefix: str) -> dict[str, list[tuple[int, str]]]:
+    """(f_cnt, status) of every stored uplink per DevEUI starting with ``prefix``, in storage order
+    (The Things Stack leaves out an f_cnt of 0)."""
+    engine = make_engine(database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            rows = session.execute(
+                select(Badge.dev_eui, Uplink.f_cnt, Uplink.status)
+                .join(Badge, Badge.id == Uplink.badge_id)
+                .where(Badge.dev_eui.startswith(prefix))
+                .order_by(Uplink.id)
+            ).all()
+    finally:
+        engine.dispose()
+    stored: dict[str, list[tuple[int, str]]] = {}
+    for dev_eui, f_cnt, status in rows:
+        stored.setdefault(dev_eui, []).append((f_cnt or 0, status))
+    return stored
+
+
+@pytest.mark.parametrize("network", ["tts", "chirpstack"])
+def test_every_uplink_simulate_delivered_is_stored_in_order(database_url: str, network: str) -> None:
+    with serve(database_url) as server:
+        run = _simulate("--url", server.base_url, "--token", server.ingest_token, "--badges", "12",
+                        "--period-s", "1", "--duration-s", "4", "--network", network, "--connections", "4",
+                        "--walks", "3", "--json")
+        assert run.returncode == 0, run.stderr + run.stdout
+        summary = json.loads(run.stdout)
+        stored = _stored(database_url, summary["dev_eui_prefix"])
+    assert summary["failed"] == 0 and summary["sent"] == summary["scheduled"] >= 12 * 3
+    assert summary["acknowledged"] == summary["sent"] == sum(len(rows) for rows in stored.values())
+    assert summary["statuses"] == {"processed": summary["acknowledged"]}
+    assert len(stored) == 12
+    for rows in stored.values():  # one request in flight per badge: stored in sending order
+        assert rows == [(f_cnt, "processed") for f_cnt in range(len(rows))]
+    assert "sent" in run.stderr and "p99" in run.stderr  # the progress display
+
+
+def test_a_rate_cap_holds_and_refusals_are_counted_as_failed(database_url: str) -> None:
+    with serve(database_url) as server:
+        run = _simulate("--url", server.base_url, "--token", "not-a-key", "--badges", "20", "--period-s", "1",
+                        "--duration-s", "2", "--rate", "10", "--walks", "2", "--json", "--quiet")
+        summary = json.loads(run.stdout)
+        stored = _stored(database_url, summary["dev_eui_prefix"])
+    assert run.returncode == 1 and run.stderr == ""
+    assert summary["acknowledged"] == 0 and summary["failed"] == summary["sent"] == summary["scheduled"] >= 40
+    assert summary["failures"] == {"401": summary["sent"]} and stored == {}
+    assert summary["rate"] <= 10.5  # 40 sends at <= 10/s take >= 3.9 s
+
+
+def test_bad_options_are_one_line_usage_errors() -> None:
+    run = _simulate("--url", "http://127.0.0.1:9", "--token", "t", "--period-s", "0.1")
+    assert run.returncode == 2 and run.stderr.strip() == (
+        "badgetrack simulate: --period-s must be at least 1 and --duration-s positive")
