@@ -45,6 +45,9 @@ class Settings(BaseSettings):
     fix_on_demand: bool = Field(default=True, alias="BADGETRACK_FIX_ON_DEMAND")
     fix_request_interval_s: float = Field(default=120.0, ge=0, alias="BADGETRACK_FIX_REQUEST_INTERVAL_S")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
+    # API keys resolved once are trusted for this long per process (app/access/key_cache.py): a
+    # revoked key stops working within it. 0 looks every request's key up in the database.
+    key_cache_ttl_s: float = Field(default=10.0, ge=0.0, alias="BADGETRACK_KEY_CACHE_TTL_S")
     # Redis pub/sub fan-out of the live stream (app/notify/live.py) between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.

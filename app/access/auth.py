@@ -15,18 +15,20 @@ facility's objects so that their existence does not leak.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.access.keys import ROLES, find_active_key
+from app.access.key_cache import KeyCache
+from app.access.keys import ROLES, find_active_key, hash_token
 from app.db.models import ApiKey
 
 log = logging.getLogger(__name__)
@@ -68,10 +70,21 @@ def token_from_request(credentials: HTTPAuthorizationCredentials | None) -> str 
     return None
 
 
-def authenticate(session_factory: sessionmaker[Session], token: str | None) -> Principal:
-    """Resolve ``token`` to a Principal or raise 401. Usable outside FastAPI (WebSocket handlers)."""
+def cached_principal(cache: KeyCache[Principal] | None, token: str | None) -> Principal | None:
+    """The Principal of ``token`` if ``cache`` holds it (no database, no thread hop), else None."""
+    return cache.get(hash_token(token)) if cache is not None and token else None
+
+
+def authenticate(
+    session_factory: sessionmaker[Session], token: str | None, cache: KeyCache[Principal] | None = None
+) -> Principal:
+    """Resolve ``token`` to a Principal or raise 401. Usable outside FastAPI (WebSocket handlers).
+    With ``cache``, a key resolved within its TTL is not looked up again (app/access/key_cache.py)."""
     if not token:
         raise _unauthorized("missing bearer token")
+    principal = cached_principal(cache, token)
+    if principal is not None:
+        return principal
     with session_factory() as session:
         key = find_active_key(session, token)
         if key is None:
@@ -87,20 +100,26 @@ def authenticate(session_factory: sessionmaker[Session], token: str | None) -> P
             except SQLAlchemyError:  # best effort: a busy database must not fail the request
                 session.rollback()
                 log.debug("last_used_at not updated", extra={"key_id": principal.key_id}, exc_info=True)
+    if cache is not None:
+        cache.put(hash_token(token), principal)
     return principal
 
 
-def require_role(*roles: str, operator: bool = True) -> Callable[..., Principal]:
+def require_role(*roles: str, operator: bool = True) -> Callable[..., Awaitable[Principal]]:
     """A dependency admitting keys whose role is in ``roles`` (plus operators unless ``operator=False``)."""
     unknown = set(roles) - set(ROLES)
     if unknown:
         raise ValueError(f"unknown roles {sorted(unknown)}")
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
 
-    def dependency(
+    async def dependency(
         request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)]
     ) -> Principal:
-        principal = authenticate(request.app.state.session_factory, token_from_request(credentials))
+        token = token_from_request(credentials)
+        cache = request.app.state.key_cache
+        principal = cached_principal(cache, token)
+        if principal is None:  # the database lookup blocks: in the threadpool
+            principal = await run_in_threadpool(authenticate, request.app.state.session_factory, token, cache)
         if principal.role not in allowed:
             raise HTTPException(
                 status_code=status.HTTP_403_FORBIDDEN,
@@ -128,7 +147,7 @@ def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = T
     token = token or websocket.query_params.get("token", "")
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
     try:
-        principal = authenticate(websocket.app.state.session_factory, token or None)
+        principal = authenticate(websocket.app.state.session_factory, token or None, websocket.app.state.key_cache)
     except HTTPException as error:
         raise WebSocketException(code=status.WS_1008_POLICY_VIOLATION, reason=str(error.detail)) from None
     if principal.role not in allowed:

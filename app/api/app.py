@@ -22,6 +22,8 @@ from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.access.auth import Principal
+from app.access.key_cache import KeyCache
 from app.access.keys import ensure_bootstrap_key
 from app.alerts.offline import OfflineChecker
 from app.api.dashboard import mount_dashboard
@@ -226,6 +228,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.engine = engine
     app.state.session_factory = session_factory
+    app.state.key_cache = KeyCache[Principal](settings.key_cache_ttl_s)  # app/access/key_cache.py
     app.state.pipeline = Pipeline(session_factory, settings)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
     app.state.downlink_sender = DownlinkSender(mqtt=MqttOptions.from_settings(settings))

@@ -6,7 +6,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Path, status
+from fastapi import APIRouter, Depends, HTTPException, Path, Request, status
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
@@ -128,10 +128,12 @@ def post_key(
     "/keys/{key_id}", response_model=KeyOut, responses=error_responses(404, 422), summary="Revoke an API key"
 )
 def delete_key(
+    request: Request,
     key_id: KeyId,
     principal: Annotated[Principal, Depends(require_role("admin"))],
     session: Annotated[Session, Depends(get_session)],
 ) -> KeyOut:
     key = revoke_key(_visible_key(session, principal, key_id))
     session.commit()
+    request.app.state.key_cache.forget(key.secret_hash)  # other processes: within their TTL
     return key_out(key)
