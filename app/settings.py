@@ -57,6 +57,9 @@ class Settings(BaseSettings):
     mqtt_url: str | None = Field(default=None, alias="BADGETRACK_MQTT_URL")
     mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
     mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
+    # Several `badgetrack mqtt` processes (each with its own --client-id) with the same group share
+    # one subscription ($share/<group>/...): each message goes to one of them.
+    mqtt_share_group: str | None = Field(default=None, pattern=r"^[^/+#$][^/+#]*$", alias="BADGETRACK_MQTT_SHARE_GROUP")
 
     # Outgoing alert webhooks (app/notify/webhooks/): how often the delivery worker looks for new alerts
     # (0 disables the worker in this process), the per-request timeout, the backoff cap after

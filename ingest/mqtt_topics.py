@@ -92,3 +92,14 @@ def parse_mqtt(
             )
         return message
     return None
+
+
+def shared_subscription(topic_filter: str, group: str | None) -> str:
+    """``topic_filter`` as a member of the shared subscription ``group`` (``$share/<group>/...``,
+    MQTT v5 and Mosquitto/EMQX for v3.1.1 clients too): the broker hands each message to one of
+    the group's subscribers instead of to all of them. ``None`` or ``""``: the filter unchanged."""
+    if not group:
+        return topic_filter
+    if any(ch in group for ch in "/+#") or group.startswith("$"):
+        raise ValueError(f"shared subscription group {group!r}: no '/', '+', '#' or leading '$'")
+    return f"$share/{group}/{topic_filter}"

@@ -16,6 +16,7 @@ from app.notify.mqtt import MqttOptions
 from app.pipeline.ingest import Pipeline
 from app.receive.mqtt import DEFAULT_TOPICS, MqttIngestService
 from app.settings import Settings
+from ingest.mqtt_topics import shared_subscription
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +36,10 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     sender = DownlinkSender(mqtt=options)
     dispatcher = AlertDispatcher(live, make_session_factory(engine), sender,
                                  downlinks=settings.alert_downlinks)
-    service = MqttIngestService(
-        pipeline, options, tuple(topics) if topics else DEFAULT_TOPICS, on_outcome=dispatcher.publish_outcome
-    )
+    # With a share group, several processes split the messages; per-badge order across them is
+    # kept by the badge row lock and the replay of late uplinks (docs/ingest.md).
+    filters = tuple(shared_subscription(topic, settings.mqtt_share_group) for topic in (topics or DEFAULT_TOPICS))
+    service = MqttIngestService(pipeline, options, filters, on_outcome=dispatcher.publish_outcome)
     stop = threading.Event()
 
     def _request_stop(signum: int, _frame: object) -> None:

@@ -43,7 +43,9 @@ NETWORK_PATHS: dict[str, str] = {"tts": "/api/v1/ingest/ttn", "chirpstack": "/ap
 SIMULATE_APPLICATION_ID = "badgetrack-simulate"
 # The fleet's facility (fleet_scenario walks within +-150 m of it): the demo's origin.
 SIMULATE_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
-_FIX_EVERY_UPLINKS = 8  # a GNSS fix in about one uplink of eight (the badge's sparse schedule)
+# A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight.
+_FIRST_FIXES = 3
+_FIX_EVERY_UPLINKS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,7 +105,8 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
         scenario = dataclasses.replace(
             fleet_scenario(index, walk_s),
             uplink_schedule=(Phase(math.inf, options.period_s),),
-            fix_schedule=(Phase(math.inf, _FIX_EVERY_UPLINKS * options.period_s),),
+            fix_schedule=(Phase(_FIRST_FIXES * options.period_s, options.period_s),
+                          Phase(math.inf, _FIX_EVERY_UPLINKS * options.period_s)),
         )
         templates.append(simulate(scenario, options.seed + index, start_time_s=start_time_s, frame=frame).uplinks)
     schedule = []

@@ -1,0 +1,276 @@
+"""Ingest against the HTTP ceiling: the TTS webhook vs. an empty authenticated JSON endpoint on the
+same uvicorn, driven by the same efficient client (wrk, C, with a Lua script cycling through
+pre-built webhook bodies), in one run.
+
+The server is ``create_app`` (what ``badgetrack serve`` runs) in a subprocess on PostgreSQL, with
+one route added: ``POST /bench/empty``, which authenticates the ingest key exactly as the
+webhook does (same dependency, same key cache, same middleware) and answers ``{}``. Its rate is
+what this uvicorn, this client and this machine can do at all; ingest is reported as a fraction
+of it. Ceiling and ingest rows alternate (ceiling, first-seen, ceiling, steady, ceiling ...), so
+that a shared machine's load drifting over the run hits both alike.
+
+Rows:
+- ``first-seen``: the first uplink of each of ``--badges`` new badges (badge row created);
+- ``steady``: the next ``--uplinks-per-badge`` uplinks of those badges, interleaved (every
+  badge's n-th uplink, then every badge's (n+1)-th), so a badge's uplinks are ``--badges``
+  requests apart and never in flight together with ``--connections`` below that.
+Bodies come from ``badgetrack simulate``'s fleet (``app.cli.simulate.fleet_schedule``).
+
+Usage::
+
+    .venv/bin/python bench/ingest_ceiling.py --database-url postgresql+psycopg://postgres@127.0.0.1/test \
+        [--badges 1000] [--uplinks-per-badge 4] [--connections 16] [--ceiling-s 5] [--repeat 2]
+
+(also ``bench/ingest.py --modes ceiling``). Needs ``wrk`` (Debian: ``apt-get install wrk``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+EMPTY_PATH = "/bench/empty"
+INGEST_PATH = "/api/v1/ingest/ttn"
+
+# wrk: one Lua state per thread; request() hands out the bodies in order and the thread stops
+# once answers + the requests it may still have in flight reach the number of bodies, so no body
+# is sent twice; it then writes BENCH_DONE, on which _wrk interrupts wrk (SIGINT: wrk stops and
+# reports; on its own it would sit out its -d). done() prints the figures as one JSON line.
+_LUA = r"""
+local bodies, n, next_index, answered, failed = {}, 0, 0, 0, 0
+local limit = tonumber(os.getenv("BENCH_LIMIT") or "0")
+local connections = tonumber(os.getenv("BENCH_CONNECTIONS") or "1")
+for line in io.lines(os.getenv("BENCH_BODIES")) do n = n + 1; bodies[n] = line end
+wrk.method = "POST"
+wrk.headers["Content-Type"] = "application/json"
+wrk.headers["Authorization"] = "Bearer " .. os.getenv("BENCH_TOKEN")
+request = function()
+  next_index = next_index % n + 1
+  return wrk.format(nil, nil, nil, bodies[next_index])
+end
+response = function(status, headers, body)
+  answered = answered + 1
+  if status ~= 200 then failed = failed + 1 end
+  if limit > 0 and answered + connections >= limit then
+    local marker = io.open(os.getenv("BENCH_DONE"), "w"); marker:write("done"); marker:close()
+    wrk.thread:stop()
+  end
+end
+done = function(summary, latency, requests)
+  io.write(string.format(
+    '{"requests": %d, "duration_us": %d, "p50_us": %d, "p99_us": %d, "socket_errors": %d, "non_2xx": %d}\n',
+    summary.requests, summary.duration, latency:percentile(50), latency:percentile(99),
+    summary.errors.connect + summary.errors.read + summary.errors.write + summary.errors.timeout,
+    summary.errors.status))
+end
+"""
+
+
+def _serve(port: int) -> None:
+    """The child: create_app plus the empty endpoint, on uvicorn as ``badgetrack serve`` runs it."""
+    import uvicorn
+    from fastapi import Depends
+
+    from app.access.auth import require_role
+    from app.api.app import create_app
+    from app.cli.main import configure_logging
+    from app.settings import get_settings
+
+    settings = get_settings()
+    configure_logging(settings.log_level)
+    app = create_app(settings)
+
+    async def empty() -> dict[str, Any]:
+        return {}
+
+    app.add_api_route(EMPTY_PATH, empty, methods=["POST"],
+                      dependencies=[Depends(require_role("ingest", operator=False))])
+    uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, proxy_headers=True)).run()
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _bodies(badges: int, per_badge: int, run_start_s: int) -> tuple[list[bytes], list[bytes]]:
+    """(first uplink of every badge, the next ``per_badge`` of every badge interleaved)."""
+    from app.cli.simulate import SimulateOptions, fleet_schedule, webhook_body
+
+    options = SimulateOptions(url="http://unused", token="unused", badges=badges, period_s=30.0,
+                              duration_s=30.0 * (per_badge + 1))
+    schedule = fleet_schedule(options, run_start_s)
+    rounds = min(len(uplinks) for uplinks in schedule)
+    if rounds < per_badge + 1:
+        raise RuntimeError(f"the walks have {rounds} uplinks per badge, {per_badge + 1} needed")
+    body = [[webhook_body(options, options.dev_eui(b), schedule[b][n]) for b in range(badges)]
+            for n in range(per_badge + 1)]
+    return body[0], [item for round_ in body[1:] for item in round_]
+
+
+def _wrk(url: str, token: str, bodies_file: Path, script: Path, *, connections: int, limit: int,
+         duration_s: float) -> dict[str, float]:
+    done = script.with_name("done")
+    done.unlink(missing_ok=True)
+    env = {**os.environ, "BENCH_BODIES": str(bodies_file), "BENCH_TOKEN": token, "BENCH_LIMIT": str(limit),
+           "BENCH_CONNECTIONS": str(connections), "BENCH_DONE": str(done)}
+    wrk = subprocess.Popen(["wrk", "-t1", f"-c{connections}", f"-d{duration_s:.0f}s", "--timeout", "30s",
+                            "-s", str(script), url], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + duration_s + 60
+    while wrk.poll() is None and not done.exists() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    if wrk.poll() is None:
+        wrk.send_signal(signal.SIGINT)
+    stdout, stderr = wrk.communicate(timeout=60)
+    line = next((x for x in stdout.splitlines() if x.startswith("{")), None)
+    if wrk.returncode != 0 or line is None:
+        raise RuntimeError(f"wrk failed: {stdout}\n{stderr}")
+    figures = json.loads(line)
+    seconds = figures["duration_us"] / 1e6
+    return {"requests": figures["requests"], "seconds": seconds, "rate": figures["requests"] / seconds,
+            "p50_ms": figures["p50_us"] / 1000, "p99_ms": figures["p99_us"] / 1000,
+            "errors": figures["socket_errors"] + figures["non_2xx"]}
+
+
+def _stored(url: str) -> int:
+    from sqlalchemy import func, select
+
+    from app.db.engine import make_engine, make_session_factory
+    from app.db.models import Uplink
+
+    engine = make_engine(url)
+    with make_session_factory(engine)() as session:
+        count = int(session.scalar(select(func.count()).select_from(Uplink)) or 0)
+    engine.dispose()
+    return count
+
+
+def run(database_url: str, *, badges: int, per_badge: int, connections: int, ceiling_s: float, repeat: int) -> None:
+    from app.db.migrate import upgrade
+    from tests.databases import fresh_postgres_database
+
+    if shutil.which("wrk") is None:
+        raise SystemExit("bench/ingest_ceiling.py needs wrk (Debian: apt-get install wrk)")
+    print(f"bench/ingest_ceiling.py: {badges} badges, {per_badge} steady uplinks each, wrk -t1 -c{connections}, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; code from {REPO}\n")
+    print("| row | requests | seconds | per s | p50 ms | p99 ms | errors | vs ceiling |")
+    print("|---|---|---|---|---|---|---|---|")
+    ceilings: list[float] = []
+    ingest_rows: list[tuple[str, dict[str, float]]] = []
+    for attempt in range(repeat):
+        with fresh_postgres_database(database_url, prefix="bt_bench_ceiling") as url, \
+                tempfile.TemporaryDirectory(prefix="bt-ceiling-") as tmp:
+            upgrade(url)
+            token = secrets.token_urlsafe(16)
+            port = _free_port()
+            env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")}
+            env.update(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=token, BADGETRACK_LOG_LEVEL="WARNING",
+                       BADGETRACK_ORIGIN="-27.6008,-48.5187", BADGETRACK_OFFLINE_CHECK_INTERVAL_S="0")
+            server = subprocess.Popen([sys.executable, __file__, "--serve", str(port)], cwd=REPO, env=env)
+            try:
+                script = Path(tmp) / "cycle.lua"
+                script.write_text(_LUA)
+                first, steady = _bodies(badges, per_badge, int(time.time()))
+                files = {}
+                for name, items in (("first", first), ("steady", steady)):
+                    files[name] = Path(tmp) / f"{name}.jsonl"
+                    files[name].write_bytes(b"\n".join(items) + b"\n")
+                base = f"http://127.0.0.1:{port}"
+                _wait_ready(base, token, server)
+                # Warm-up: numba's filter kernel, the prepared statements of a few connections.
+                warm, _ = _bodies(connections, 0, int(time.time()))
+                files["warm"] = Path(tmp) / "warm.jsonl"
+                files["warm"].write_bytes(b"\n".join(warm) + b"\n")
+                _wrk(base + INGEST_PATH, token, files["warm"], script, connections=connections,
+                     limit=len(warm), duration_s=60)
+                _wrk(base + EMPTY_PATH, token, files["steady"], script, connections=connections, limit=0,
+                     duration_s=2)
+
+                def ceiling(base: str = base, token: str = token, bodies: Path = files["steady"],
+                            script: Path = script) -> None:
+                    figures = _wrk(base + EMPTY_PATH, token, bodies, script, connections=connections,
+                                   limit=0, duration_s=ceiling_s)
+                    ceilings.append(figures["rate"])
+                    _row(f"ceiling (empty endpoint) #{len(ceilings)}", figures, None)
+
+                ceiling()
+                for name, label in (("first", "first-seen badges"), ("steady", "steady state")):
+                    before = _stored(url)
+                    items = first if name == "first" else steady
+                    figures = _wrk(base + INGEST_PATH, token, files[name], script, connections=connections,
+                                   limit=len(items), duration_s=600)
+                    stored = _stored(url) - before
+                    figures["stored"] = stored
+                    ingest_rows.append((label, figures))
+                    _row(f"TTS webhook, {label} (run {attempt + 1}; {stored} stored)", figures, ceilings[-1])
+                    ceiling()
+            finally:
+                server.send_signal(signal.SIGTERM)
+                server.wait(timeout=30)
+    ceiling_rate = statistics.median(ceilings)
+    print(f"\nceiling: median {ceiling_rate:.0f} requests/s over {len(ceilings)} rows "
+          f"(min {min(ceilings):.0f}, max {max(ceilings):.0f})")
+    for label in ("first-seen badges", "steady state"):
+        rates = [f["rate"] for name, f in ingest_rows if name == label]
+        print(f"{label}: median {statistics.median(rates):.0f} uplinks/s = "
+              f"{100 * statistics.median(rates) / ceiling_rate:.1f} % of the ceiling")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
+
+
+def _row(label: str, figures: dict[str, float], ceiling_rate: float | None) -> None:
+    ratio = f"{100 * figures['rate'] / ceiling_rate:.1f} %" if ceiling_rate else ""
+    print(f"| {label} | {figures['requests']:.0f} | {figures['seconds']:.2f} | {figures['rate']:.0f} | "
+          f"{figures['p50_ms']:.1f} | {figures['p99_ms']:.1f} | {figures['errors']:.0f} | {ratio} |", flush=True)
+
+
+def _wait_ready(base: str, token: str, server: subprocess.Popen[bytes]) -> None:
+    import httpx
+
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            httpx.post(base + EMPTY_PATH, headers={"Authorization": f"Bearer {token}"}, timeout=10).raise_for_status()
+            return
+        except httpx.TransportError:
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("bench server did not start") from None
+            time.sleep(0.2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--serve", type=int, help=argparse.SUPPRESS)  # the child process
+    parser.add_argument("--database-url", default=os.environ.get("BENCH_DATABASE_URL"))
+    parser.add_argument("--badges", type=int, default=1000)
+    parser.add_argument("--uplinks-per-badge", type=int, default=4)
+    parser.add_argument("--connections", type=int, default=16)
+    parser.add_argument("--ceiling-s", type=float, default=5.0)
+    parser.add_argument("--repeat", type=int, default=1, help="runs, each on a fresh database")
+    args = parser.parse_args()
+    if args.serve:
+        _serve(args.serve)
+        return
+    if not args.database_url:
+        raise SystemExit("--database-url (PostgreSQL admin URL) is required")
+    run(args.database_url, badges=args.badges, per_badge=args.uplinks_per_badge, connections=args.connections,
+        ceiling_s=args.ceiling_s, repeat=args.repeat)
+
+
+if __name__ == "__main__":
+    main()
