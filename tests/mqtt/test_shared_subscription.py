@@ -52,7 +52,9 @@ def _messages(application_id: str, schedule: list[list[ScheduledUplink]]) -> lis
 
 
 @contextmanager
-def _mqtt_processes(database_url: str, application_id: str, client_ids: list[str], group: str) -> Iterator[list[CliRun]]:
+def _mqtt_processes(
+    database_url: str, application_id: str, client_ids: list[str], group: str
+) -> Iterator[list[CliRun]]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")}
     env.update(DATABASE_URL=database_url, BADGETRACK_ORIGIN=f"{ORIGIN[0]},{ORIGIN[1]}",
                BADGETRACK_MQTT_SHARE_GROUP=group, BADGETRACK_LOG_LEVEL="INFO",
