@@ -13,6 +13,10 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 3. ``mqtt``: ``badgetrack mqtt`` in a subprocess (4 workers), all messages published at QoS 1,
    time until the last one is committed.
 
+4. ``ceiling``: ``bench/ingest_ceiling.py`` (PostgreSQL only): the same uvicorn's empty
+   authenticated endpoint vs. the TTS webhook, both driven by wrk, alternately; first-seen and
+   steady-state rows apart, as a fraction of the ceiling.
+
 Each mode gets a fresh database. Usage::
 
     .venv/bin/python bench/ingest.py [--badges 24] [--database-url postgresql+psycopg://postgres@127.0.0.1/test]
@@ -363,6 +367,16 @@ def main() -> None:
                         help="restricted zones on a grid over the fleet's area (alert engine cost)")
     args = parser.parse_args()
     modes = set(args.modes.split(","))
+    if "ceiling" in modes:  # its own table first (bench/ingest_ceiling.py)
+        from bench.ingest_ceiling import run as run_ceiling
+
+        if not args.database_url:
+            raise SystemExit("--modes ceiling needs --database-url (PostgreSQL)")
+        run_ceiling(args.database_url, badges=1000, per_badge=4, connections=16, ceiling_s=5.0, repeat=args.repeat)
+        modes.discard("ceiling")
+        if not modes:
+            return
+        print()
     thread_counts = [int(n) for n in args.threads.split(",")]
 
     fleet = _fleet(args.badges, args.duration)
