@@ -10,9 +10,10 @@ from datetime import UTC, datetime
 
 from app.notify.mqtt import MqttOptions
 from app.receive.routes import MAX_BODY_BYTES
-from fusion.uplink import Segment, Uplink
+from fusion.uplink import Segment, Status, Uplink
 from ingest.chirpstack import chirpstack_up_body
 from ingest.codec import encode_uplink
+from ingest.device_identity import derived_dev_eui
 from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import Server, serve
 from tests.mqtt.broker import broker_options, broker_url, subscriber, unique
@@ -175,6 +176,91 @@ def test_uplinks_events_duplicates_and_decode_errors_are_2xx(server: Server) -> 
         assert item["payload_hex"] == "2065ad7a0000" and "version" in item["error"]
         badge = admin.get(f"/api/v1/badges/{cs_eui}")
         assert badge.status_code == 200 and badge.json()["battery_pct"] == 55
+
+    # ChirpStack's protobuf JSON omits zero values: a status event with no battery level is an
+    # unknown level, not an empty battery (no low_battery alert, the known level stays).
+    unknown_level = {"deduplicationId": "y", "time": datetime.now(UTC).isoformat(), "deviceInfo": up["deviceInfo"]}
+    with server.ingest() as client:
+        response = client.post(CHIRPSTACK, params={"event": "status"}, json=unknown_level)
+        assert response.status_code == 200 and response.json()["status"] == "event", response.text
+    with server.admin() as admin:
+        assert admin.get(f"/api/v1/badges/{cs_eui}").json()["battery_pct"] == 55
+        alerts = admin.get("/api/v1/alerts", params={"badge": cs_eui, "type": "low_battery"}).json()["items"]
+        assert alerts == []
+
+
+def test_uplinks_of_a_device_without_dev_eui_are_stored_and_processed(server: Server) -> None:
+    """A TTS ABP device registered without DevEUI: identified by application and device id,
+    under the EUI derived from them (ingest/device_identity.py), uplink after uplink."""
+    application_id, device_id = unique("abp-app"), unique("abp-badge")
+    key = derived_dev_eui("ttn", application_id, device_id)
+    t0 = int(time.time()) - 120
+    with server.ingest() as client:
+        for f_cnt, start in ((1, t0), (2, t0 + 30)):
+            body = ttn_uplink_body(dev_eui=_eui(), f_cnt=f_cnt, received_at=datetime.now(UTC),
+                                   payload=encode_uplink(Uplink(t0=start, segments=(Segment(12, 6.3, 7.25, 3.5),))),
+                                   application_id=application_id, device_id=device_id)
+            del body["end_device_ids"]["dev_eui"], body["end_device_ids"]["join_eui"]
+            response = client.post(TTN, json=body)
+            assert response.status_code == 200, response.text
+            assert response.json()["status"] == "processed" and response.json()["dev_eui"] == key
+    with server.admin() as admin:
+        badge = admin.get(f"/api/v1/badges/{key}")
+        assert badge.status_code == 200, badge.text
+        assert badge.json()["application_id"] == application_id and badge.json()["display_name"] == device_id
+        assert badge.json()["last_uplink_at"] is not None
+        archived = admin.get("/api/v1/uplinks", params={"badge": key}).json()["items"]
+        assert sorted(item["f_cnt"] for item in archived) == [1, 2]
+        assert {item["status"] for item in archived} == {"processed"}
+
+
+def _status_uplink(t0: int, battery_pct: int, *, panic: bool = False) -> bytes:
+    return encode_uplink(Uplink(t0=t0, segments=(Segment(12, 6.3, 7.25, 3.5),),
+                                status=Status(battery_pct, 3, 24), panic=panic))
+
+
+def test_simulated_uplinks_are_archived_apart_and_never_move_the_live_state(server: Server) -> None:
+    """The console's "Simulate uplink" on a real wearer's device: a flat battery and a panic that
+    never happened must not reach the badge, its track or its alerts."""
+    dev_eui, t0 = _eui(), int(time.time()) - 300
+    real = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(t0, 80), received_at=datetime.now(UTC))
+    simulated = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(t0 + 60, 5, panic=True),
+                                received_at=datetime.now(UTC))
+    simulated["simulated"] = True
+    with server.ingest() as client:
+        assert client.post(TTN, json=real).json()["status"] == "processed"
+        with server.admin() as admin:
+            before = admin.get(f"/api/v1/badges/{dev_eui}").json()
+        response = client.post(TTN, json=simulated)
+        assert response.status_code == 200, response.text
+        assert response.json()["status"] == "simulated" and isinstance(response.json()["uplink_id"], int)
+        assert client.post(TTN, json=simulated).json()["status"] == "duplicate"  # a retry stays one row
+    with server.admin() as admin:
+        after = admin.get(f"/api/v1/badges/{dev_eui}").json()
+        assert after == before
+        assert admin.get("/api/v1/alerts", params={"badge": dev_eui}).json()["items"] == []
+        (archived,) = admin.get("/api/v1/uplinks", params={"badge": dev_eui, "status": "simulated"}).json()["items"]
+        assert archived["id"] == response.json()["uplink_id"] and archived["simulated"] is True
+        (live,) = admin.get("/api/v1/uplinks", params={"badge": dev_eui, "status": "processed"}).json()["items"]
+        assert live["simulated"] is False
+
+
+def test_a_facility_can_opt_in_to_processing_simulated_uplinks(server: Server) -> None:
+    application_id, dev_eui = unique("sim-app"), _eui()
+    with server.client(server.operator_token) as operator:
+        site = operator.post("/api/v1/facilities", json={"name": unique("sim-site"), "applications": [application_id]})
+        assert site.status_code == 201 and site.json()["process_simulated_uplinks"] is False, site.text
+        changed = operator.put(f"/api/v1/facilities/{site.json()['id']}", json={"process_simulated_uplinks": True})
+        assert changed.status_code == 200 and changed.json()["process_simulated_uplinks"] is True, changed.text
+    body = ttn_uplink_body(dev_eui=dev_eui, f_cnt=1, payload=_status_uplink(int(time.time()) - 60, 55),
+                           received_at=datetime.now(UTC), application_id=application_id)
+    body["simulated"] = True
+    with server.ingest() as client:
+        assert client.post(TTN, json=body).json()["status"] == "processed"
+    with server.client(server.operator_token) as operator:
+        assert operator.get(f"/api/v1/badges/{dev_eui}").json()["battery_pct"] == 55
+        (item,) = operator.get("/api/v1/uplinks", params={"badge": dev_eui}).json()["items"]
+        assert item["status"] == "processed" and item["simulated"] is True
 
 
 # ----------------------------------------------------------------------------- downlinks
