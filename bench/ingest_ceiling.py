@@ -148,22 +148,9 @@ def _wrk(url: str, token: str, bodies_file: Path, script: Path, *, connections: 
             "errors": figures["socket_errors"] + figures["non_2xx"]}
 
 
-def _stored(url: str) -> int:
-    from sqlalchemy import func, select
-
-    from app.db.engine import make_engine, make_session_factory
-    from app.db.models import Uplink
-
-    engine = make_engine(url)
-    with make_session_factory(engine)() as session:
-        count = int(session.scalar(select(func.count()).select_from(Uplink)) or 0)
-    engine.dispose()
-    return count
-
-
 def run(database_url: str, *, badges: int, per_badge: int, connections: int, ceiling_s: float, repeat: int) -> None:
     from app.db.migrate import upgrade
-    from tests.databases import fresh_postgres_database
+    from tests.databases import fresh_postgres_database, stored_uplinks
 
     if shutil.which("wrk") is None:
         raise SystemExit("bench/ingest_ceiling.py needs wrk (Debian: apt-get install wrk)")
@@ -211,11 +198,11 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
 
                 ceiling()
                 for name, label in (("first", "first-seen badges"), ("steady", "steady state")):
-                    before = _stored(url)
+                    before = stored_uplinks(url)
                     items = first if name == "first" else steady
                     figures = _wrk(base + INGEST_PATH, token, files[name], script, connections=connections,
                                    limit=len(items), duration_s=600)
-                    stored = _stored(url) - before
+                    stored = stored_uplinks(url) - before
                     figures["stored"] = stored
                     ingest_rows.append((label, figures))
                     _row(f"TTS webhook, {label} (run {attempt + 1}; {stored} stored)", figures, ceilings[-1])

@@ -23,3 +23,18 @@ def fresh_postgres_database(admin_url: str, prefix: str = "bt_test") -> Iterator
         with admin.connect() as connection:
             connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
         admin.dispose()
+
+
+def stored_uplinks(database_url: str) -> int:
+    """How many raw uplinks the database at ``database_url`` holds (its own short-lived engine)."""
+    from sqlalchemy import func, select
+
+    from app.db.engine import make_engine, make_session_factory
+    from app.db.models import Uplink
+
+    engine = make_engine(database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            return int(session.scalar(select(func.count()).select_from(Uplink)) or 0)
+    finally:
+        engine.dispose()

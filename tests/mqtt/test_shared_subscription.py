@@ -17,16 +17,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from app.cli.simulate import ScheduledUplink, SimulateOptions, fleet_schedule
 from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
-from app.db.models import Badge, Uplink
+from app.db.models import Badge
 from app.tracks.reads import read_track
 from ingest.chirpstack import chirpstack_up_body
 from ingest.mqtt_topics import shared_subscription
-from tests.databases import fresh_postgres_database
+from tests.databases import fresh_postgres_database, stored_uplinks
 from tests.e2e.conftest import ORIGIN, CliRun, badgetrack_cli
 from tests.mqtt.broker import broker_options, broker_url, forget_session, publish, unique
 
@@ -75,14 +75,6 @@ def _mqtt_processes(
             run.process.wait(timeout=30)
 
 
-def _stored(url: str) -> int:
-    engine = make_engine(url)
-    with make_session_factory(engine)() as session:
-        count = int(session.scalar(select(func.count()).select_from(Uplink)) or 0)
-    engine.dispose()
-    return count
-
-
 def _tracks(url: str) -> dict[str, np.ndarray]:
     engine = make_engine(url)
     start, end = datetime(2000, 1, 1, tzinfo=UTC), datetime(2100, 1, 1, tzinfo=UTC)
@@ -102,12 +94,12 @@ def _run(url: str, schedule: list[list[ScheduledUplink]], client_ids: list[str],
     with _mqtt_processes(url, application_id, client_ids, group) as runs:
         publish(broker_options(), messages)
         deadline = time.monotonic() + 120
-        while _stored(url) < len(messages):
-            assert time.monotonic() < deadline, f"{_stored(url)} of {len(messages)} stored"
+        while stored_uplinks(url) < len(messages):
+            assert time.monotonic() < deadline, f"{stored_uplinks(url)} of {len(messages)} stored"
             time.sleep(0.2)
     for client_id in client_ids:
         forget_session(broker_options(client_id=client_id))
-    assert _stored(url) == len(messages)
+    assert stored_uplinks(url) == len(messages)
     return [int(re.findall(r'mqtt stopped".*?processed=(\d+)', run.stderr)[-1]) for run in runs]
 
 
