@@ -331,8 +331,6 @@ def register(subparsers: Any) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from app.cli.main import UsageError
-
     try:
         options = SimulateOptions(
             url=args.url, token=args.token, badges=args.badges, period_s=args.period_s,
@@ -341,7 +339,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             **({"dev_eui_prefix": args.dev_eui_prefix.lower()} if args.dev_eui_prefix else {}),
         )
     except ValueError as exc:
-        raise UsageError(str(exc)) from None
+        sys.stderr.write(f"badgetrack simulate: {exc}\n")
+        return 2
     summary = asyncio.run(run_load(options, progress=None if args.quiet else sys.stderr))
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")

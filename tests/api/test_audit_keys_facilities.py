@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -161,8 +162,12 @@ def test_keys_cli_create_list_revoke(api: Deployment) -> None:
     key_id = line.split()[0]
     revoked = _cli(api, "revoke", key_id)
     assert revoked.returncode == 0, revoked.stderr
+    # Revoked by another process: refused once this server's key cache lets the entry go (its TTL).
+    deadline = time.monotonic() + api.settings.key_cache_ttl_s + 1.0
     with api.client(token=token) as client:
-        assert client.get("/api/v1/badges").status_code == 401
+        while (status_code := client.get("/api/v1/badges").status_code) == 200 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert status_code == 401
     assert _cli(api, "create", "--role", "admin", "--facility", "no-such-place", "--name", "x").returncode == 2
     assert _cli(api, "create", "--role", "operator", "--facility", "facility-b", "--name", "x").returncode == 2
     assert _cli(api, "revoke", "999999").returncode == 2
