@@ -29,8 +29,8 @@ log = logging.getLogger(__name__)
 
 #: What is audited: reads of tracks, of positions, of badges (which carry their latest
 #: position), of alerts (their position at raising), of raw uplinks (payloads with fixes), opened
-#: live streams, downlinks sent.
-AuditAction = Literal["track", "positions", "badges", "alerts", "uplinks", "live", "downlink"]
+#: live streams, downlinks sent, evacuation boards and records read or ended.
+AuditAction = Literal["track", "positions", "badges", "alerts", "uplinks", "live", "downlink", "evacuation"]
 
 
 def record_access(
