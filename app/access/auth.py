@@ -18,7 +18,7 @@ import logging
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, WebSocket, WebSocketException, status
 from fastapi.concurrency import run_in_threadpool
@@ -106,6 +106,20 @@ def authenticate(
     return principal
 
 
+_EARLY_PRINCIPAL = "early_principal"
+
+
+def remember_principal(state: dict[str, Any], token: str | None, principal: Principal) -> None:
+    """Keep a request's principal, authenticated before its body was read (app/api/body_guard.py),
+    in the request state for :func:`require_role`, so that the key is looked up once."""
+    state[_EARLY_PRINCIPAL] = (token, principal)
+
+
+def _remembered(request: Request, token: str | None) -> Principal | None:
+    early = getattr(request.state, _EARLY_PRINCIPAL, None)
+    return early[1] if early is not None and early[0] == token else None
+
+
 def require_role(*roles: str, operator: bool = True) -> Callable[..., Awaitable[Principal]]:
     """A dependency admitting keys whose role is in ``roles`` (plus operators unless ``operator=False``)."""
     unknown = set(roles) - set(ROLES)
@@ -118,7 +132,7 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Awaitable[
     ) -> Principal:
         token = token_from_request(credentials)
         cache = request.app.state.key_cache
-        principal = cached_principal(cache, token)
+        principal = _remembered(request, token) or cached_principal(cache, token)
         if principal is None:  # the database lookup blocks: in the threadpool
             principal = await run_in_threadpool(authenticate, request.app.state.session_factory, token, cache)
         if principal.role not in allowed:
@@ -130,22 +144,30 @@ def require_role(*roles: str, operator: bool = True) -> Callable[..., Awaitable[
         return principal
 
     dependency.__name__ = f"require_role_{'_'.join(sorted(allowed))}"
-    # Read by app.api.app to publish each operation's roles in the OpenAPI document (x-roles).
+    # Read when the OpenAPI document is built, to publish each operation's roles (x-roles).
     dependency.allowed_roles = tuple(sorted(allowed))  # type: ignore[attr-defined]
     return dependency
 
 
-def authenticate_websocket(websocket: WebSocket, *roles: str, operator: bool = True) -> Principal:
-    """The Principal of a WebSocket handshake (``Authorization: Bearer`` or ``?token=``).
-
-    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
-    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
-    violation) before the handshake is accepted, which clients see as a rejected upgrade.
-    """
+def websocket_token(websocket: WebSocket) -> str:
+    """The token of a WebSocket handshake: ``Authorization: Bearer``, else ``?token=``; "" if none."""
     header = websocket.headers.get("authorization", "")
     scheme, _, credentials = header.partition(" ")
     token = credentials.strip() if scheme.lower() == "bearer" else ""
-    token = token or websocket.query_params.get("token", "")
+    return token or websocket.query_params.get("token", "")
+
+
+def authenticate_websocket(
+    websocket: WebSocket, *roles: str, operator: bool = True, token: str | None = None
+) -> Principal:
+    """The Principal of a WebSocket (``token``, else the handshake's: :func:`websocket_token`).
+
+    FastAPI's HTTP security dependencies do not run on WebSocket routes, so a ``/live`` handler
+    calls this first. Failures raise ``WebSocketException`` with close code 1008 (policy
+    violation): before the handshake is accepted, clients see a rejected upgrade; after it (a
+    token sent in a first message), a close frame.
+    """
+    token = websocket_token(websocket) if token is None else token
     allowed = frozenset(roles) | ({"operator"} if operator else frozenset())
     try:
         principal = authenticate(websocket.app.state.session_factory, token or None, websocket.app.state.key_cache)

@@ -14,16 +14,33 @@ time), so a badge where GNSS cannot get a fix (indoors, under a crane) is not as
 uplink; a badge standing still is asked until a fix comes, then not again until it walks (one
 fix is all a still wearer's position can get). Never for an inactive badge (not worn), never on a
 late uplink (its replay says nothing about where the badge is now). The decision is taken in the
-uplink's transaction and recorded with it; the downlink is sent after the commit
-(``app.notify.dispatch``), best effort.
+uplink's transaction and recorded with it; the downlink is sent after the commit, best effort.
 """
 
 from __future__ import annotations
 
 import math
 from datetime import datetime
+from typing import Protocol
 
+from app.db.models import Badge, Facility
 from app.settings import Settings
+
+
+class FixBadge(Protocol):
+    """What the rule reads of the locked badge row: is it worn, when was it last asked, its
+    facility's accuracy target."""
+
+    @property
+    def active(self) -> bool: ...
+    @property
+    def fix_requested_at(self) -> datetime | None: ...
+    @property
+    def accuracy_target_m(self) -> float: ...
+
+
+# The columns behind FixBadge, read by the ingest's lock query.
+FIX_BADGE_COLUMNS = (Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m)
 
 
 class FixOnDemand:

@@ -4,18 +4,18 @@
 MQTT message) afterwards never loses an uplink. Per uplink:
 
 1. Outside the transaction (no locks held): dedup key, payload decode, sanity check of t0, and
-   the PostgreSQL day partitions the rows will go to (``app.db.partitions``).
+   the PostgreSQL day partitions the rows will go to.
 2. In the transaction: the badge (get-or-create, then locked: ``SELECT ... FOR UPDATE`` on
    PostgreSQL; SQLite's single writer lock, taken at ``BEGIN IMMEDIATE``, behind a process lock);
    the raw row (``INSERT ... ON CONFLICT DO NOTHING`` on (dedup_key, day): a repeat is
    'duplicate' and nothing else happens); then one of
    - in order (ordering key past the badge's newest): filter restored from the badge row,
      one step, one chunk, badge updated: cost independent of the history size;
-   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay
-     (``app.pipeline.replay``), so that the track equals in-order processing bit for bit; the outcome
-     carries the badge's recomputed newest point (``IngestOutcome.newest``) when that changed;
-   - late beyond the window: archived with status 'late', not in the track (``app.pipeline.reprocess``
-     can put it in later).
+   - late, within ``settings.replay_window_s``: rewind to the checkpoint before it and replay,
+     so that the track equals in-order processing bit for bit; the outcome carries the badge's
+     recomputed newest point (``IngestOutcome.newest``) when that changed;
+   - late beyond the window: archived with status 'late', not in the track (``badgetrack reprocess``
+     puts it in).
 
 A message whose DevEUI is a badge of another facility than the one it claims the device for
 (``app.pipeline.ownership``) locks nothing and changes no badge: it is archived as ``conflict`` in
@@ -41,13 +41,13 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
-from typing import Any, Literal, cast
+from typing import Any, Literal, Protocol, cast
 
 from sqlalchemy import Connection, Engine, Table, bindparam, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.alerts.engine import AlertEngine
+from app.alerts.engine import ALERT_BADGE_COLUMNS, AlertBadge, AlertEngine
 from app.alerts.records import RaisedAlert
 from app.db import partitions
 from app.db.engine import writer_engine
@@ -55,7 +55,7 @@ from app.db.models import Badge, Facility, FacilityApplication, NetworkEventReco
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
-from app.pipeline.gnss_on_demand import FixOnDemand
+from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
 from app.pipeline.ownership import DeviceConflict, StoredDevice, claimed_facility_id
 from app.pipeline.replay import (
     BadgeRunner,
@@ -94,16 +94,15 @@ class IngestOutcome:
     points: LivePoints = field(default_factory=TrackArrays.empty)
     replayed: bool = False  # a late uplink was put in its place (points: its own, recomputed)
     # Replays only: the badge's recomputed newest track point (one point) when the replay changed
-    # it, else None; the live stream publishes it (app.notify.live.position_message). Never older than
+    # it, else None; the live stream publishes it. Never older than
     # the badge's newest point, because it IS the badge's newest point once this commits.
     newest: LivePoints | None = None
     error: str | None = None
     badge_id: int | None = None
-    # Alerts this uplink raised, committed with it; published and sent after the commit
-    # (app.notify.dispatch).
+    # Alerts this uplink raised, committed with it; published and sent after the commit.
     alerts: tuple[RaisedAlert, ...] = ()
-    # The badge was asked for a GNSS fix (app.pipeline.gnss_on_demand), recorded with this uplink; the
-    # downlink goes out after the commit (app.notify.dispatch).
+    # The badge was asked for a GNSS fix, recorded with this uplink; the
+    # downlink goes out after the commit.
     fix_requested: bool = False
 
 
@@ -124,88 +123,80 @@ def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes, *, simulated: boo
     return hashlib.sha256(f"{dev_eui.lower()}|{f_cnt or 0}|{payload.hex()}{suffix}".encode()).hexdigest()
 
 
-@dataclass(frozen=True, slots=True)
-class LockedBadge:
-    """The columns of a locked badge row the ingest needs, plus its facility's origin (Core row:
-    no ORM identity map or attribute instrumentation on the hot path)."""
+class LockedBadge(AlertBadge, FixBadge, Protocol):
+    """The locked badge row as the ingest reads it: what the pipeline itself needs (filter state,
+    ordering key, newest fix, its facility's origin, the stored newest point), plus the state of
+    each feature, declared by the feature (``AlertBadge``, ``FixBadge``). A Core row: no ORM
+    identity map or attribute instrumentation on the hot path."""
 
-    id: int
-    dev_eui: str
-    facility_id: int
+    @property
+    def last_fix_at(self) -> datetime | None: ...
+    @property
+    def filter_state(self) -> bytes | None: ...
+    @property
+    def filter_t0(self) -> int | None: ...
+    @property
+    def filter_time_s(self) -> float | None: ...
+    @property
+    def origin_lat(self) -> float | None: ...
+    @property
+    def origin_lon(self) -> float | None: ...
+    @property
+    def origin_alt_m(self) -> float | None: ...
+    @property
+    def position_heading_deg(self) -> float | None: ...
     # Ownership (app.pipeline.ownership): the badge's facility name and application, and the
     # facility the message's application is mapped to (None: not in facility_applications).
-    facility_name: str
-    application_id: str | None
-    mapped_facility_id: int | None
-    last_uplink_at: datetime | None
-    last_fix_at: datetime | None
-    filter_state: bytes | None
-    filter_t0: int | None
-    filter_time_s: float | None
-    origin_lat: float | None
-    origin_lon: float | None
-    origin_alt_m: float | None
-    # Alert state (app.alerts.engine): the badge's newest point time, its reported flags, and
-    # its facility's offline timeout and geofence version (read through the same join).
-    position_time: datetime | None
-    offline_alerted: bool
-    low_battery_alerted: bool
-    offline_timeout_s: int | None
-    geofence_version: int | None
-    # The rest of the badge's stored newest point (with position_time: what the live stream last
-    # showed; a replay publishes its recomputed newest point only when it differs).
-    position_lat: float | None
-    position_lon: float | None
-    position_accuracy_m: float | None
-    position_heading_deg: float | None
-    # GNSS on demand (app.pipeline.gnss_on_demand): is it worn, when was it last asked, its facility's target.
-    active: bool
-    fix_requested_at: datetime | None
-    accuracy_target_m: float
-    # No-motion alert (app.alerts.engine): the newest step, whether reported, the facility's limit.
-    last_step_at: datetime | None
-    no_motion_alerted: bool
-    no_motion_alert_s: int
+    @property
+    def facility_name(self) -> str: ...
+    @property
+    def application_id(self) -> str | None: ...
+    @property
+    def mapped_facility_id(self) -> int | None: ...
     # Simulated uplinks (NetworkUplink.simulated): processed like real ones, or archived apart.
-    process_simulated_uplinks: bool
-
     @property
-    def stored_position(self) -> tuple[Any, ...]:
-        """The stored newest point, in ``_POSITION_COLUMNS`` order."""
-        return (self.position_time, self.position_lat, self.position_lon, self.position_accuracy_m,
-                self.position_heading_deg)
-
-    @property
-    def device(self) -> StoredDevice:
-        return StoredDevice(self.facility_id, self.facility_name, self.application_id)
-
-    @property
-    def frame(self) -> LocalFrame | None:
-        """The facility's frame as of the lock (None while it has no origin)."""
-        if self.origin_lat is None or self.origin_lon is None:
-            return None
-        return local_frame(self.origin_lat, self.origin_lon, self.origin_alt_m or 0.0)
+    def process_simulated_uplinks(self) -> bool: ...
 
 
-_BADGES = cast(Table, Badge.__table__)
-_UPLINKS = cast(Table, UplinkRow.__table__)
-# A row becomes a LockedBadge by column name (``row._mapping``): the fields need not follow the
-# column order, and mypy accepts it (SQLAlchemy types select() positionally for 10 columns only).
 _MAPPED_FACILITY = (
     select(FacilityApplication.facility_id)
     .where(FacilityApplication.application_id == bindparam("lock_application_id"))
     .scalar_subquery()
     .label("mapped_facility_id")
 )
+
+
+_PIPELINE_COLUMNS = (
+    Badge.id, Badge.dev_eui, Badge.facility_id, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
+    Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
+    Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m, Badge.position_heading_deg,
+    Facility.name.label("facility_name"), Badge.application_id, _MAPPED_FACILITY, Facility.process_simulated_uplinks,
+)
+
+
+def _stored_position(badge: LockedBadge) -> tuple[Any, ...]:
+    """The stored newest point, in ``_POSITION_COLUMNS`` order (what the live stream last showed;
+    a replay publishes its recomputed newest point only when it differs)."""
+    return (badge.position_time, badge.position_lat, badge.position_lon, badge.position_accuracy_m,
+            badge.position_heading_deg)
+
+
+def _device(badge: LockedBadge) -> StoredDevice:
+    return StoredDevice(badge.facility_id, badge.facility_name, badge.application_id)
+
+
+def _frame(badge: LockedBadge) -> LocalFrame | None:
+    """The facility's frame as of the lock (None while it has no origin)."""
+    if badge.origin_lat is None or badge.origin_lon is None:
+        return None
+    return local_frame(badge.origin_lat, badge.origin_lon, badge.origin_alt_m or 0.0)
+
+
+_BADGES = cast(Table, Badge.__table__)
+_UPLINKS = cast(Table, UplinkRow.__table__)
+# One column per name: the features' columns overlap the pipeline's.
 _LOCK_BADGE = (
-    select(Badge.id, Badge.dev_eui, Badge.facility_id, Facility.name.label("facility_name"), Badge.application_id,
-           _MAPPED_FACILITY, Badge.last_uplink_at, Badge.last_fix_at, Badge.filter_state,
-           Badge.filter_t0, Badge.filter_time_s, Facility.origin_lat, Facility.origin_lon, Facility.origin_alt_m,
-           Badge.position_time, Badge.offline_alerted, Badge.low_battery_alerted, Facility.offline_timeout_s,
-           Facility.geofence_version, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
-           Badge.position_heading_deg, Badge.active, Badge.fix_requested_at, Facility.accuracy_target_m,
-           Badge.last_step_at, Badge.no_motion_alerted, Facility.no_motion_alert_s,
-           Facility.process_simulated_uplinks)
+    select(*{column.key: column for column in (*_PIPELINE_COLUMNS, *ALERT_BADGE_COLUMNS, *FIX_BADGE_COLUMNS)}.values())
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -236,17 +227,23 @@ def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
         uplink = decode_uplink(message.payload)
     except DecodeError as error:
         return _Prepared("decode_error", None, str(error), reception_day, key, frozenset())
-    # A t0 far from the reception time is a broken badge clock (or a forged payload): storing it
-    # as a track would create absurd partitions (1970) and poison the badge's ordering key.
+    # An uplink outside [reception - behind limit, reception + tolerance] is a broken badge clock
+    # (or a forged payload): storing it as a track would create absurd partitions (1970), and one
+    # that ends in the future (255 segments of 6553.5 s) would move the badge's ordering key and
+    # filter days ahead, so that every genuine uplink after it looked late. Its last badge time
+    # (segments and fix) is what must not lie ahead; t0 is what must not lie too far behind.
     behind_limit_s = settings.replay_window_s + DAY_S
-    if uplink.t0 > received_s + DAY_S or uplink.t0 < received_s - behind_limit_s:
+    ahead_limit_s = settings.uplink_future_tolerance_s
+    end_s = max(uplink.end_s, uplink.fix_time_s or 0.0)
+    if end_s > received_s + ahead_limit_s or uplink.t0 < received_s - behind_limit_s:
+        what, when = ("end time", end_s) if end_s > received_s + ahead_limit_s else ("t0", float(uplink.t0))
         far = (
-            f"t0 {partitions.iso(uplink.t0)} is far from reception time {partitions.iso(received_s)}"
-            f" (allowed: 1 day ahead, {behind_limit_s / 3600:.0f} h behind)"
+            f"{what} {partitions.iso(when)} is far from reception time {partitions.iso(received_s)}"
+            f" (allowed: {ahead_limit_s:g} s ahead, {behind_limit_s / 3600:.0f} h behind)"
         )
         return _Prepared("decode_error", None, far, reception_day, key, frozenset())
     first = partitions.utc_day(float(uplink.t0))
-    last = partitions.utc_day(max(uplink.end_s, uplink.fix_time_s or 0.0))
+    last = partitions.utc_day(end_s)
     days = frozenset(first + timedelta(days=n) for n in range((last - first).days + 1))
     return _Prepared("processed", uplink, None, first, key, days)
 
@@ -379,9 +376,9 @@ class Pipeline:
         lock = {"lock_dev_eui": dev_eui, "lock_application_id": message.application_id}
         row = connection.execute(_LOCK_BADGE, lock).one_or_none()
         if row is not None:
-            badge = LockedBadge(**row._mapping)
+            badge = cast(LockedBadge, row)  # the row has every column the protocol names
             claimed = claimed_facility_id(
-                session, self._settings, badge.device, application_id=message.application_id,
+                session, self._settings, _device(badge), application_id=message.application_id,
                 mapped_facility_id=badge.mapped_facility_id, key_facility_id=key_facility_id)
             self._check_key_scope(claimed, key_facility_id)
             return badge if claimed == badge.facility_id else DeviceConflict(dev_eui, message.application_id, claimed)
@@ -392,8 +389,7 @@ class Pipeline:
             "application_id": message.application_id, "display_name": message.device_name,
             "first_seen_at": message.received_at,
         }, ["dev_eui"]))
-        row = connection.execute(_LOCK_BADGE, lock).one()
-        badge = LockedBadge(**row._mapping)
+        badge = cast(LockedBadge, connection.execute(_LOCK_BADGE, lock).one())
         if badge.facility_id != facility.id:  # another facility's message created it first, concurrently
             return DeviceConflict(dev_eui, message.application_id, facility.id)
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
@@ -428,12 +424,12 @@ class Pipeline:
     def _uplink(
         self, session: Session, message: NetworkUplink, prepared: _Prepared, key_facility_id: int | None
     ) -> IngestOutcome:
+        """Archive the raw uplink, then take the one path its place in the badge's order asks for."""
         locked = self._lock_badge(session, message, key_facility_id)
         connection = session.connection()
         if isinstance(locked, DeviceConflict):
             return self._archive_conflict(connection, message, prepared, locked)
         badge = locked
-        dev_eui = badge.dev_eui
         apart = message.simulated and not badge.process_simulated_uplinks
         inserted = connection.execute(
             self._insert_uplink, {
@@ -441,8 +437,8 @@ class Pipeline:
                 "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
                 "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
                 "radio": message.radio or None, "dedup_key": prepared.dedup_key,
-                "status": "simulated" if apart else prepared.status,
-                "error": prepared.error, "t0": prepared.decoded.t0 if prepared.decoded else None,
+                "status": "simulated" if apart else prepared.status, "error": prepared.error,
+                "t0": prepared.decoded.t0 if prepared.decoded else None,
                 "t_end": prepared.decoded.end_s if prepared.decoded else None,
             }
         ).scalar_one_or_none()
@@ -450,78 +446,61 @@ class Pipeline:
             existing = connection.execute(
                 select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
             ).scalar_one()
-            return IngestOutcome("duplicate", existing, dev_eui, badge.facility_id, prepared.decoded, badge_id=badge.id)
-        uplink_id = int(inserted)
-        if apart:
-            log.info("simulated uplink archived apart", extra={"dev_eui": dev_eui, "uplink_id": uplink_id})
-            return IngestOutcome("simulated", uplink_id, dev_eui, badge.facility_id, error=prepared.error,
+            return IngestOutcome("duplicate", existing, badge.dev_eui, badge.facility_id, prepared.decoded,
                                  badge_id=badge.id)
-
-        # Every column the badge row gets for this uplink, written by ONE UPDATE at the end.
-        changes: dict[str, Any] = {"network": message.network}
-        if badge.last_uplink_at is None or message.received_at > badge.last_uplink_at:
-            changes["last_uplink_at"] = message.received_at
-        if message.application_id:
-            changes["application_id"] = message.application_id
-        if message.downlink is not None:
-            changes["downlink_push_url"] = message.downlink.push_url
-            changes["downlink_api_key"] = message.downlink.api_key
-        if message.mqtt_push_topic is not None:
-            changes["downlink_mqtt_topic"] = message.mqtt_push_topic
-
-        def outcome(status: Status, *, alert_points: TrackArrays | None = None, in_order: bool = False,
-                    **extra: Any) -> IngestOutcome:
-            raised = self.alerts.on_uplink(
-                connection, badge, received_at=message.received_at, changes=changes,
-                uplink=prepared.decoded if status in ("processed", "late") else None,
-                points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
-            )
-            connection.execute(_UPDATE_BADGE, {**changes, "update_badge_id": badge.id})
-            return IngestOutcome(status, uplink_id, dev_eui, badge.facility_id, prepared.decoded,
-                                 error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
-
+        if apart:
+            log.info("simulated uplink archived apart", extra={"dev_eui": badge.dev_eui, "uplink_id": int(inserted)})
+            return IngestOutcome("simulated", int(inserted), badge.dev_eui, badge.facility_id, error=prepared.error,
+                                 badge_id=badge.id)
+        current = _Ingesting(session, badge, message, prepared, int(inserted))
         uplink = prepared.decoded
         if uplink is None:
             if prepared.status == "decode_error":
-                log.info("uplink payload did not decode", extra={"dev_eui": dev_eui, "error": prepared.error})
-            return outcome(prepared.status)
-
-        frame = badge.frame
-        facility = None
-        if frame is None:
-            # Read again, in a statement of its own: the lock query's snapshot predates its wait
-            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
-            # wait, not the joined facility. The transaction that held the lock may just have set
-            # the facility's first origin. Only while the facility has no origin (rare).
-            facility = session.get(Facility, badge.facility_id, populate_existing=True)
-        runner = BadgeRunner(session, badge, facility, self._config, frame=frame)
-        archived = ArchivedUplink(uplink_id, prepared.day, uplink.t0, uplink.end_s, message.payload, "processed")
+                log.info("uplink payload did not decode", extra={"dev_eui": badge.dev_eui, "error": prepared.error})
+            return self._finish(current, prepared.status)
         if badge.filter_t0 is None or badge.filter_time_s is None or \
                 (uplink.t0, uplink.end_s) >= (badge.filter_t0, badge.filter_time_s):
-            result = runner.step(badge.filter_state, uplink_id, uplink)
-            changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
-            # The newest point's radius; without new points the stored one (None: no position yet).
-            points = result.arrays
-            fix_requested = self._fix_on_demand.wants_fix(
-                active=badge.active, target_m=badge.accuracy_target_m,
-                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
-                walking=any(segment.steps for segment in uplink.segments),
-                last_request_at=badge.fix_requested_at, last_fix_at=changes.get("last_fix_at", badge.last_fix_at),
-                received_at=message.received_at,
-            )
-            if fix_requested:
-                changes["fix_requested_at"] = message.received_at
-            return outcome("processed", points=result.arrays, alert_points=result.arrays, in_order=True,
-                           fix_requested=fix_requested)
-
+            return self._in_order(current, uplink)
         behind_s = badge.filter_time_s - uplink.t0
         if behind_s > self._settings.replay_window_s:
-            connection.execute(
-                update(_UPLINKS).where(_UPLINKS.c.id == uplink_id, _UPLINKS.c.day == prepared.day).values(status="late")
-            )
-            log.info("uplink too late to replay, archived", extra={"dev_eui": dev_eui, "behind_s": behind_s})
-            return outcome("late")
+            return self._archived_as_late(current, behind_s)
+        return self._replayed(current, uplink, behind_s)
 
+    def _in_order(self, current: _Ingesting, uplink: Uplink) -> IngestOutcome:
+        """One filter step from the badge's stored state; the GNSS-on-demand decision on its result."""
+        badge = current.badge
+        result = self._runner(current).step(badge.filter_state, current.uplink_id, uplink)
+        current.changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
+        # The newest point's radius; without new points the stored one (None: no position yet).
+        points = result.arrays
+        fix_requested = self._fix_on_demand.wants_fix(
+            active=badge.active, target_m=badge.accuracy_target_m,
+            newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+            walking=any(segment.steps for segment in uplink.segments),
+            last_request_at=badge.fix_requested_at,
+            last_fix_at=current.changes.get("last_fix_at", badge.last_fix_at),
+            received_at=current.message.received_at,
+        )
+        if fix_requested:
+            current.changes["fix_requested_at"] = current.message.received_at
+        return self._finish(current, "processed", points=points, alert_points=points, in_order=True,
+                            fix_requested=fix_requested)
+
+    def _archived_as_late(self, current: _Ingesting, behind_s: float) -> IngestOutcome:
+        """Too far behind the badge's newest to replay: kept in the archive as 'late', out of the track."""
+        current.session.connection().execute(
+            update(_UPLINKS)
+            .where(_UPLINKS.c.id == current.uplink_id, _UPLINKS.c.day == current.prepared.day)
+            .values(status="late")
+        )
+        log.info("uplink too late to replay, archived", extra={"dev_eui": current.badge.dev_eui, "behind_s": behind_s})
+        return self._finish(current, "late")
+
+    def _replayed(self, current: _Ingesting, uplink: Uplink, behind_s: float) -> IngestOutcome:
+        """Rewind to the checkpoint before the uplink and replay every stored uplink after it with it."""
+        session, badge, uplink_id = current.session, current.badge, current.uplink_id
+        archived = ArchivedUplink(uplink_id, current.prepared.day, uplink.t0, uplink.end_s,
+                                  current.message.payload, "processed")
         checkpoint, state = find_checkpoint(session, badge.id, archived.key)
         following = [item for item in archived_after(session, badge.id, checkpoint.key if checkpoint else None)
                      if item.id != uplink_id]
@@ -530,14 +509,65 @@ class Pipeline:
         steps.append((uplink_id, uplink))
         order = {item.id: item.key for item in [*following, archived]}
         steps.sort(key=lambda step: order[step[0]])
-        results = runner.run(state, steps)
-        changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
-        newest = _changed_newest(badge.stored_position, newest_point(results))
+        results = self._runner(current).run(state, steps)
+        current.changes.update(chain_end_values(badge.last_fix_at, results, newest_status=False))
+        newest = _changed_newest(_stored_position(badge), newest_point(results))
         own = next(result for result in results if result.uplink_id == uplink_id)
-        log.info("late uplink replayed", extra={"dev_eui": dev_eui, "behind_s": behind_s, "replayed": len(results),
-                                                "newest_changed": newest is not None})
-        return outcome("processed", points=own.arrays, replayed=True, newest=newest,
-                       alert_points=TrackArrays.concat([result.arrays for result in results]))
+        log.info("late uplink replayed", extra={"dev_eui": badge.dev_eui, "behind_s": behind_s,
+                                                "replayed": len(results), "newest_changed": newest is not None})
+        return self._finish(current, "processed", points=own.arrays, replayed=True, newest=newest,
+                            alert_points=TrackArrays.concat([result.arrays for result in results]))
+
+    def _runner(self, current: _Ingesting) -> BadgeRunner:
+        facility = None
+        frame = _frame(current.badge)
+        if frame is None:
+            # Read again, in a statement of its own: the lock query's snapshot predates its wait
+            # for the badge row, and PostgreSQL re-reads only the locked (badge) row after the
+            # wait, not the joined facility. The transaction that held the lock may just have set
+            # the facility's first origin. Only while the facility has no origin (rare).
+            facility = current.session.get(Facility, current.badge.facility_id, populate_existing=True)
+        return BadgeRunner(current.session, current.badge, facility, self._config, frame=frame)
+
+    def _finish(self, current: _Ingesting, status: Status, *, alert_points: TrackArrays | None = None,
+                in_order: bool = False, **extra: Any) -> IngestOutcome:
+        """Every path's end: the alert rules on what it produced, then ONE update of the badge row."""
+        badge, message, prepared = current.badge, current.message, current.prepared
+        connection = current.session.connection()
+        raised = self.alerts.on_uplink(
+            connection, badge, received_at=message.received_at, changes=current.changes,
+            uplink=prepared.decoded if status in ("processed", "late") else None,
+            points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
+        )
+        connection.execute(_UPDATE_BADGE, {**current.changes, "update_badge_id": badge.id})
+        return IngestOutcome(status, current.uplink_id, badge.dev_eui, badge.facility_id, prepared.decoded,
+                             error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
+
+
+@dataclass
+class _Ingesting:
+    """One uplink on its way through ``Pipeline._uplink``: its locked badge, its archived row, and
+    every column the badge row gets for it (``changes``, written by ONE UPDATE at the end)."""
+
+    session: Session
+    badge: LockedBadge
+    message: NetworkUplink
+    prepared: _Prepared
+    uplink_id: int
+    changes: dict[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        message = self.message
+        self.changes = {"network": message.network}
+        if self.badge.last_uplink_at is None or message.received_at > self.badge.last_uplink_at:
+            self.changes["last_uplink_at"] = message.received_at
+        if message.application_id:
+            self.changes["application_id"] = message.application_id
+        if message.downlink is not None:
+            self.changes["downlink_push_url"] = message.downlink.push_url
+            self.changes["downlink_api_key"] = message.downlink.api_key
+        if message.mqtt_push_topic is not None:
+            self.changes["downlink_mqtt_topic"] = message.mqtt_push_topic
 
 
 _POSITION_COLUMNS = (Badge.position_time, Badge.position_lat, Badge.position_lon, Badge.position_accuracy_m,
