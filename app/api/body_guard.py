@@ -93,8 +93,9 @@ class BodyGuardMiddleware:
             token = _bearer_token(scope)
             try:
                 cache = scope["app"].state.key_cache  # a hit: no database, no thread hop
-                principal = cached_principal(cache, token) or await run_in_threadpool(
-                    authenticate, scope["app"].state.session_factory, token, cache)
+                principal = cached_principal(cache, token)
+                if principal is None:
+                    principal = await run_in_threadpool(authenticate, scope["app"].state.session_factory, token, cache)
             except HTTPException as error:
                 await _answer(scope, receive, send, error)
                 return
