@@ -55,6 +55,7 @@ from app.db.models import Badge, Facility, FacilityApplication, NetworkEventReco
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
+from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
 from app.pipeline.ownership import DeviceConflict, StoredDevice, claimed_facility_id
 from app.pipeline.replay import (
@@ -104,6 +105,9 @@ class IngestOutcome:
     # The badge was asked for a GNSS fix, recorded with this uplink; the
     # downlink goes out after the commit.
     fix_requested: bool = False
+    # BADGETRACK_GNSS_POLICY=interval: the GNSS interval (command 0x01) to send the badge after the
+    # commit (app.pipeline.gnss_interval), or None.
+    gnss_interval_s: int | None = None
 
 
 class ForeignDeviceError(PermissionError):
@@ -153,6 +157,10 @@ class LockedBadge(AlertBadge, FixBadge, Protocol):
     def application_id(self) -> str | None: ...
     @property
     def mapped_facility_id(self) -> int | None: ...
+    @property
+    def gnss_policy_state(self) -> dict[str, Any] | None: ...
+    @property
+    def daily_downlink_budget(self) -> int: ...
     # Simulated uplinks (NetworkUplink.simulated): processed like real ones, or archived apart.
     @property
     def process_simulated_uplinks(self) -> bool: ...
@@ -196,7 +204,8 @@ _BADGES = cast(Table, Badge.__table__)
 _UPLINKS = cast(Table, UplinkRow.__table__)
 # One column per name: the features' columns overlap the pipeline's.
 _LOCK_BADGE = (
-    select(*{column.key: column for column in (*_PIPELINE_COLUMNS, *ALERT_BADGE_COLUMNS, *FIX_BADGE_COLUMNS)}.values())
+    select(*{column.key: column for column in (*_PIPELINE_COLUMNS, *ALERT_BADGE_COLUMNS, *FIX_BADGE_COLUMNS,
+                                                Badge.gnss_policy_state, Facility.daily_downlink_budget)}.values())
     .join(Facility, Facility.id == Badge.facility_id)
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
@@ -473,18 +482,27 @@ class Pipeline:
         current.changes.update(chain_end_values(badge.last_fix_at, [result], newest_status=True))
         # The newest point's radius; without new points the stored one (None: no position yet).
         points = result.arrays
-        fix_requested = self._fix_on_demand.wants_fix(
-            active=badge.active, target_m=badge.accuracy_target_m,
-            newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
-            walking=any(segment.steps for segment in uplink.segments),
-            last_request_at=badge.fix_requested_at,
-            last_fix_at=current.changes.get("last_fix_at", badge.last_fix_at),
-            received_at=current.message.received_at,
-        )
+        fix_requested, gnss_interval_s = False, None
+        if self._settings.gnss_policy == "interval":
+            if self._settings.fix_on_demand and badge.active:
+                gnss_interval_s, current.changes["gnss_policy_state"] = interval_step(
+                    self._settings, self._config, state=badge.gnss_policy_state, state_after=result.state_after,
+                    uplink=uplink, target_m=badge.accuracy_target_m, daily_budget=badge.daily_downlink_budget,
+                    received_at=current.message.received_at,
+                )
+        else:
+            fix_requested = self._fix_on_demand.wants_fix(
+                active=badge.active, target_m=badge.accuracy_target_m,
+                newest_accuracy_m=float(points.accuracy_m[-1]) if len(points) else badge.position_accuracy_m,
+                walking=any(segment.steps for segment in uplink.segments),
+                last_request_at=badge.fix_requested_at,
+                last_fix_at=current.changes.get("last_fix_at", badge.last_fix_at),
+                received_at=current.message.received_at,
+            )
         if fix_requested:
             current.changes["fix_requested_at"] = current.message.received_at
         return self._finish(current, "processed", points=points, alert_points=points, in_order=True,
-                            fix_requested=fix_requested)
+                            fix_requested=fix_requested, gnss_interval_s=gnss_interval_s)
 
     def _archived_as_late(self, current: _Ingesting, behind_s: float) -> IngestOutcome:
         """Too far behind the badge's newest to replay: kept in the archive as 'late', out of the track."""
