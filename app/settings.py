@@ -67,6 +67,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=1024 * 1024, ge=1024, alias="BADGETRACK_MAX_BODY_BYTES")
     max_ingest_body_bytes: int = Field(default=256 * 1024, ge=1024, alias="BADGETRACK_MAX_INGEST_BODY_BYTES")
     log_level: str = Field(default="INFO", alias="BADGETRACK_LOG_LEVEL")
+    # API keys resolved once are trusted for this long per process (app/access/key_cache.py): a
+    # revoked key stops working within it. 0 looks every request's key up in the database.
+    key_cache_ttl_s: float = Field(default=10.0, ge=0.0, alias="BADGETRACK_KEY_CACHE_TTL_S")
     # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.
@@ -76,6 +79,9 @@ class Settings(BaseSettings):
     mqtt_url: str | None = Field(default=None, alias="BADGETRACK_MQTT_URL")
     mqtt_username: str | None = Field(default=None, alias="BADGETRACK_MQTT_USERNAME")
     mqtt_password: str | None = Field(default=None, alias="BADGETRACK_MQTT_PASSWORD")
+    # Several `badgetrack mqtt` processes (each with its own --client-id) with the same group share
+    # one subscription ($share/<group>/...): each message goes to one of them.
+    mqtt_share_group: str | None = Field(default=None, pattern=r"^[^/+#$][^/+#]*$", alias="BADGETRACK_MQTT_SHARE_GROUP")
 
     # Outgoing alert webhooks: how often the delivery worker looks for new alerts
     # (0 disables the worker in this process), the per-request timeout, the backoff cap after

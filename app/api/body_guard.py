@@ -29,7 +29,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.access.auth import authenticate, remember_principal
+from app.access.auth import authenticate, cached_principal, remember_principal
 from app.common.strict_json import JsonRefused, loads_strict
 from app.settings import Settings
 
@@ -92,7 +92,10 @@ class BodyGuardMiddleware:
         if path.startswith(self.api_prefix):
             token = _bearer_token(scope)
             try:
-                principal = await run_in_threadpool(authenticate, scope["app"].state.session_factory, token)
+                cache = scope["app"].state.key_cache  # a hit: no database, no thread hop
+                principal = cached_principal(cache, token)
+                if principal is None:
+                    principal = await run_in_threadpool(authenticate, scope["app"].state.session_factory, token, cache)
             except HTTPException as error:
                 await _answer(scope, receive, send, error)
                 return

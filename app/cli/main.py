@@ -1,4 +1,4 @@
-"""The ``badgetrack`` command line: serve, migrate, demo, mqtt, reprocess, keys.
+"""The ``badgetrack`` command line: serve, migrate, demo, mqtt, reprocess, keys, simulate.
 
 Each sub-command is a thin shell around a library call, so that everything it does is also
 reachable (and tested) from Python. Logging is configured here, once, as ``key=value`` lines
@@ -372,9 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from app.cli import archive as archive_cli
     from app.cli import keys as keys_cli
+    from app.cli import simulate as simulate_cli
 
     keys_cli.register(commands)
     archive_cli.register(commands, ProgressBar, _parse_since)
+    simulate_cli.register(commands)
     return parser
 
 
