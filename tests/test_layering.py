@@ -28,14 +28,18 @@ FORBIDDEN = {
 
 # Inside app: the subpackages each one may not import (app.settings is importable by all).
 _ABOVE_THE_TRANSACTION = {"api", "receive", "notify", "cli"}
-_APP_SUBPACKAGES = {"common", "db", "pipeline", "alerts", "tracks", "notify", "access", "api", "receive", "cli"}
+_APP_SUBPACKAGES = {
+    "common", "db", "pipeline", "alerts", "tracks", "notify", "evacuations", "access", "api", "receive", "cli",
+}
 APP_FORBIDDEN = {
     "common": _APP_SUBPACKAGES - {"common"},
     "db": _APP_SUBPACKAGES - {"db", "common"},
     "pipeline": _ABOVE_THE_TRANSACTION,
     "alerts": _ABOVE_THE_TRANSACTION,
     "tracks": _ABOVE_THE_TRANSACTION,
-    "notify": {"receive", "api", "cli"},
+    "notify": {"receive", "api", "cli", "evacuations"},
+    # The muster watch runs beside the API (after commit, like notify) and streams through notify.
+    "evacuations": {"receive", "api", "cli"},
 }
 
 
@@ -177,3 +181,10 @@ def test_app_layering(package: str) -> None:
 
 def test_no_import_cycle_between_the_modules_of_app() -> None:
     assert list(_cycles(_app_graph())) == []
+
+
+def test_every_package_of_app_has_a_place_in_the_rules() -> None:
+    """A new package of ``app`` must be placed in the layering (``_APP_SUBPACKAGES``), so that no
+    package slips past the rules above by being unnamed."""
+    packages = {path.parent.name for path in (ROOT / "app").glob("*/__init__.py")}
+    assert packages - {"static"} == _APP_SUBPACKAGES
