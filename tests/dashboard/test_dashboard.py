@@ -63,7 +63,8 @@ def served() -> Iterator[Served]:
         with live_server(app) as base_url:
             frame = LocalFrame(*ORIGIN_A)
             admin = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
-            ingest = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {INGEST_TOKEN}"})
+            ingest = httpx.Client(base_url=base_url, headers={"Authorization": f"Bearer {INGEST_TOKEN}"},
+                                   timeout=30.0)  # the first uplink may compile the numba kernels (cold cache)
             with admin, ingest:
                 zone = {"name": ZONE, "kind": "restricted", "geometry": box(frame, ZONE_NORTH_M, ZONE_EAST_M)}
                 assert admin.post("/api/v1/geofences", json=zone).status_code == 201
