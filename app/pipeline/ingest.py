@@ -409,6 +409,27 @@ class Pipeline:
         log.info("badge first seen", extra={"dev_eui": dev_eui, "facility_id": badge.facility_id})
         return badge
 
+    def _archive(
+        self, connection: Connection, message: NetworkUplink, prepared: _Prepared, *, facility_id: int,
+        badge_id: int | None, dedup_key: str, status: str, error: str | None, dev_eui: str | None = None,
+    ) -> tuple[int, bool]:
+        """Insert the raw uplink unless its dedup key is stored already: (its id, whether it is new)."""
+        inserted = connection.execute(self._insert_uplink, {
+            "day": prepared.day, "badge_id": badge_id, "facility_id": facility_id,
+            "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
+            "f_port": message.f_port, "payload": message.payload, "raw": message.raw, "radio": message.radio or None,
+            "dedup_key": dedup_key, "status": status, "error": error,
+            "t0": prepared.decoded.t0 if prepared.decoded else None,
+            "t_end": prepared.decoded.end_s if prepared.decoded else None,
+            **({"dev_eui": dev_eui} if dev_eui is not None else {}),
+        }).scalar_one_or_none()
+        if inserted is not None:
+            return int(inserted), True
+        existing = connection.execute(
+            select(UplinkRow.id).where(UplinkRow.dedup_key == dedup_key, UplinkRow.day == prepared.day)
+        ).scalar_one()
+        return int(existing), False
+
     def _archive_conflict(
         self, connection: Connection, message: NetworkUplink, prepared: _Prepared, conflict: DeviceConflict
     ) -> IngestOutcome:
@@ -416,20 +437,10 @@ class Pipeline:
         facility_id = conflict.claimed_facility_id
         # Apart from the other facility's rows of the same uplink: both are kept.
         key = hashlib.sha256(f"conflict|{facility_id}|{prepared.dedup_key}".encode()).hexdigest()
-        inserted = connection.execute(self._insert_uplink, {
-            "day": prepared.day, "badge_id": None, "dev_eui": conflict.dev_eui, "facility_id": facility_id,
-            "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
-            "f_port": message.f_port, "payload": message.payload, "raw": message.raw, "radio": message.radio or None,
-            "dedup_key": key, "status": "conflict", "error": conflict.reason,
-            "t0": prepared.decoded.t0 if prepared.decoded else None,
-            "t_end": prepared.decoded.end_s if prepared.decoded else None,
-        }).scalar_one_or_none()
-        if inserted is None:
-            uplink_id = connection.execute(
-                select(UplinkRow.id).where(UplinkRow.dedup_key == key, UplinkRow.day == prepared.day)
-            ).scalar_one()
-        else:
-            uplink_id = int(inserted)
+        uplink_id, new = self._archive(connection, message, prepared, facility_id=facility_id, badge_id=None,
+                                       dedup_key=key, status="conflict", error=conflict.reason,
+                                       dev_eui=conflict.dev_eui)
+        if new:
             log.warning("uplink of a badge of another facility, archived as a conflict",
                         extra={"dev_eui": conflict.dev_eui, "application_id": conflict.application_id,
                                "claimed_facility_id": facility_id, "uplink_id": uplink_id})
@@ -445,28 +456,17 @@ class Pipeline:
             return self._archive_conflict(connection, message, prepared, locked)
         badge = locked
         apart = message.simulated and not badge.process_simulated_uplinks
-        inserted = connection.execute(
-            self._insert_uplink, {
-                "day": prepared.day, "badge_id": badge.id, "facility_id": badge.facility_id,
-                "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
-                "f_port": message.f_port, "payload": message.payload, "raw": message.raw,
-                "radio": message.radio or None, "dedup_key": prepared.dedup_key,
-                "status": "simulated" if apart else prepared.status, "error": prepared.error,
-                "t0": prepared.decoded.t0 if prepared.decoded else None,
-                "t_end": prepared.decoded.end_s if prepared.decoded else None,
-            }
-        ).scalar_one_or_none()
-        if inserted is None:
-            existing = connection.execute(
-                select(UplinkRow.id).where(UplinkRow.dedup_key == prepared.dedup_key, UplinkRow.day == prepared.day)
-            ).scalar_one()
-            return IngestOutcome("duplicate", existing, badge.dev_eui, badge.facility_id, prepared.decoded,
+        uplink_id, new = self._archive(connection, message, prepared, facility_id=badge.facility_id,
+                                       badge_id=badge.id, dedup_key=prepared.dedup_key,
+                                       status="simulated" if apart else prepared.status, error=prepared.error)
+        if not new:
+            return IngestOutcome("duplicate", uplink_id, badge.dev_eui, badge.facility_id, prepared.decoded,
                                  badge_id=badge.id)
         if apart:
-            log.info("simulated uplink archived apart", extra={"dev_eui": badge.dev_eui, "uplink_id": int(inserted)})
-            return IngestOutcome("simulated", int(inserted), badge.dev_eui, badge.facility_id, error=prepared.error,
+            log.info("simulated uplink archived apart", extra={"dev_eui": badge.dev_eui, "uplink_id": uplink_id})
+            return IngestOutcome("simulated", uplink_id, badge.dev_eui, badge.facility_id, error=prepared.error,
                                  badge_id=badge.id)
-        current = _Ingesting(session, badge, message, prepared, int(inserted))
+        current = _Ingesting(session, badge, message, prepared, uplink_id)
         uplink = prepared.decoded
         if uplink is None:
             if prepared.status == "decode_error":
