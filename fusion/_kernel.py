@@ -30,7 +30,16 @@ FS_AMP_REF = 2  # reference A^(1/4) of the recent walking (step-style change), 0
 # Noise learnt per badge (see ``learn_hacc_scale``); 0 = nothing learnt yet (the prior).
 FS_R_ALPHA = 3  # inverse-gamma shape of the R scale, in fixes (x 1/2 per axis)
 FS_R_BETA = 4  # its scale parameter: R scale = beta / alpha
-N_FS = 5
+# Step constant remembered per step style (see ``remember_style``): STYLE_SLOTS slots of
+# (A^(1/4) of the style, 0 = empty; its dK; the variance of that dK; IS_STEPS when stored).
+FS_STYLE_BANK = 5
+STYLE_SLOTS = 4
+STYLE_SLOT_SIZE = 4
+SLOT_AMP4 = 0
+SLOT_DK = 1
+SLOT_VAR = 2
+SLOT_STEPS = 3
+N_FS = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -268,28 +277,104 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
 
 
 @njit(cache=True)
-def track_step_style(P, state, fs, amp4, n_steps, initialised, prm):
+def track_step_style(x, P, state, fs, amp4, n_steps, initialised, prm):
     """Step-style change: compare a walking segment's mean A^(1/4) with the reference of the
     recent walking (fs[FS_AMP_REF]). A relative change beyond the threshold, on a segment of at
     least ``style_change_min_steps`` steps, is a new step style: dK gets process noise of
     sigma = min(gain * K * relative change, cap) and the reference restarts at the new amplitude; anything
-    else moves the reference towards the segment (weight n / ``style_reference_steps``)."""
+    else moves the reference towards the segment (weight n / ``style_reference_steps``).
+
+    With the style memory on, a change also stores the old style's dK (``remember_style``) and
+    returns the slot remembered for the new amplitude (-1: none), which the caller applies as a
+    measurement of dK (``recall_style``) at the segment's first step."""
     if amp4 <= 0.0:
-        return
+        return -1
     ref = fs[FS_AMP_REF]
     if ref <= 0.0:
         fs[FS_AMP_REF] = amp4
-        return
+        return -1
     relative = abs(amp4 / ref - 1.0)
+    slot = -1
     if n_steps >= prm[C.P_STYLE_MIN_STEPS] and relative > prm[C.P_STYLE_THRESHOLD] \
             and prm[C.P_STYLE_SIGMA_PER_REL] > 0.0:
         if initialised:
+            if prm[C.P_STYLE_MEMORY] != 0.0:
+                remember_style(fs, ref, x[4], P[4, 4], state[IS_STEPS], prm)
+                slot = _style_slot(fs, amp4, prm)
             sigma = min(prm[C.P_STYLE_SIGMA_PER_REL] * relative, prm[C.P_STYLE_MAX_SIGMA])
             P[4, 4] += sigma * sigma
             state[IS_STYLE_CHANGES] += 1
         fs[FS_AMP_REF] = amp4
-        return
+        return slot
     fs[FS_AMP_REF] = ref + (amp4 - ref) * min(1.0, n_steps / prm[C.P_STYLE_REF_STEPS])
+    return -1
+
+
+@njit(cache=True)
+def _style_slot(fs, amp4, prm):
+    """The remembered style nearest to ``amp4`` within the style-change threshold, or -1."""
+    best = -1
+    best_rel = prm[C.P_STYLE_THRESHOLD]
+    for i in range(STYLE_SLOTS):
+        stored = fs[FS_STYLE_BANK + i * STYLE_SLOT_SIZE + SLOT_AMP4]
+        if stored > 0.0:
+            rel = abs(amp4 / stored - 1.0)
+            if rel <= best_rel:
+                best = i
+                best_rel = rel
+    return best
+
+
+@njit(cache=True)
+def remember_style(fs, amp4, dk, var_dk, steps, prm):
+    """Store the step constant of the style being left (its A^(1/4) ``amp4``, dK and its
+    variance): into the slot of that style if one is within the threshold, else an empty slot,
+    else over the least certain one (largest variance once aged, see ``recall_style``)."""
+    slot = _style_slot(fs, amp4, prm)
+    if slot < 0:
+        worst = -1.0
+        for i in range(STYLE_SLOTS):
+            base = FS_STYLE_BANK + i * STYLE_SLOT_SIZE
+            if fs[base + SLOT_AMP4] <= 0.0:
+                slot = i
+                break
+            aged = fs[base + SLOT_VAR] + (steps - fs[base + SLOT_STEPS]) * prm[C.P_STYLE_MEMORY_Q]
+            if aged > worst:
+                worst = aged
+                slot = i
+    base = FS_STYLE_BANK + slot * STYLE_SLOT_SIZE
+    fs[base + SLOT_AMP4] = amp4
+    fs[base + SLOT_DK] = dk
+    fs[base + SLOT_VAR] = var_dk
+    fs[base + SLOT_STEPS] = steps
+
+
+@njit(cache=True)
+def recall_style(x, P, fs, slot, steps, prm):
+    """Back in a remembered style: its stored dK is a measurement of the current dK, z = dK_slot
+    with R = its variance when stored plus the per-step drift since (``style_memory_sigma_per_step``),
+    H = [0, 0, 0, 0, 1]; scalar Joseph update like the fix's. The stored estimate came from fixes
+    of an earlier visit, which the current dK (inflated at the change) no longer holds."""
+    base = FS_STYLE_BANK + slot * STYLE_SLOT_SIZE
+    r = fs[base + SLOT_VAR] + (steps - fs[base + SLOT_STEPS]) * prm[C.P_STYLE_MEMORY_Q]
+    y = fs[base + SLOT_DK] - x[4]
+    s = P[4, 4] + r
+    if not s > 0.0:
+        return
+    gain = np.empty(5)
+    for i in range(5):
+        gain[i] = P[i, 4] / s
+        x[i] += gain[i] * y
+    x[2] = wrap_2pi(x[2])
+    AP = np.empty((5, 5))
+    for i in range(5):
+        for j in range(5):
+            AP[i, j] = P[i, j] - gain[i] * P[4, j]
+    for i in range(5):
+        for j in range(i, 5):
+            value = AP[i, j] - AP[i, 4] * gain[j] + gain[i] * r * gain[j]
+            P[i, j] = value
+            P[j, i] = value
 
 
 @njit(cache=True)
@@ -536,21 +621,30 @@ def r_scale_of(fs, prm):
 
 
 @njit(cache=True)
-def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e):
-    """Learn the R scale s (true fix error variance / hacc^2) from one applied fix (its hacc^2
-    ``r_hacc_m2``; x, P after it).
+def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e, prior_var_m2, s_used, y_n, y_e):
+    """Learn the R scale s (true fix error variance / hacc^2) from one applied fix: its hacc^2
+    ``r_hacc_m2``, the scale ``s_used`` it was applied with, the mean per-axis position variance
+    a = ``prior_var_m2`` of the prediction and the innovation y = (``y_n``, ``y_e``) before it,
+    x and P after it.
 
-    s ~ inverse-gamma IG(alpha, beta), the variational-Bayes adaptive Kalman filter of Sarkka &
-    Nummenmaa (IEEE TAC 54(3), 2009) for R = s * diag(hacc^2, hacc^2), one fixed-point iteration
-    per fix (the fix was applied with the s learnt before it), their forgetting
-    alpha, beta <- rho alpha, rho beta: alpha += 1 (two axes, 1/2 each),
-    beta += ((z - H x+)^T (z - H x+) + tr(H P+ H^T)) / (2 hacc^2), s = beta / alpha. A fix far
-    below the prior's uncertainty (a sparse fix after dead reckoning) lands x+ on itself and
-    P+ on s R: it adds about s to beta and 1 to alpha and leaves s where it is, so only the fixes
-    the prediction can check teach s. It starts from the prior (``noise_prior_fixes`` fixes at
-    ``hacc_scale``), learns only from fixes the gate accepted, and is bounded when used
-    (``r_scale_of``), so an outlier burst cannot drive it to absurd values; without fixes it
-    does not move.
+    s ~ inverse-gamma IG(alpha, beta) with forgetting alpha, beta <- rho alpha, rho beta, s =
+    beta / alpha, starting from the prior (``noise_prior_fixes`` fixes at ``hacc_scale``).
+
+    - ``noise_information_weighting`` (default): covariance matching on the innovation (Mehra,
+      IEEE TAC 17(5), 1972), E[y^T y / 2] = a + s r per axis, each fix weighted by its share of
+      the information about s: the Fisher information of a + s r about s is r^2 / (2 (a + s r)^2),
+      a fraction w = (s r / (a + s r))^2 of that of a fix checked against a known position
+      (s at ``s_used``). alpha += w, beta += w (y^T y / 2 - a) / r. A sparse fix after minutes
+      of dead reckoning (a >> s r) counts for w ~ 0; a fix 1-5 s after another for nearly 1.
+    - otherwise: the variational-Bayes adaptive Kalman filter of Sarkka & Nummenmaa (IEEE TAC
+      54(3), 2009), one fixed-point iteration per fix: alpha += 1 (two axes, 1/2 each),
+      beta += ((z - H x+)^T (z - H x+) + tr(H P+ H^T)) / (2 r). Its term for a fix is
+      s_used + w (s_true - s_used) on average, counted as a whole fix: each fix the prediction
+      cannot check holds s at the value in use, so on the few dense fixes of a shift it stays
+      near its prior (docs/fusion.md, "Noise learnt per badge").
+
+    Only fixes the gate accepted are learnt from; s is bounded when used (``r_scale_of``), so an
+    outlier burst cannot drive it to absurd values; without fixes it does not move.
     """
     rho = prm[C.P_FORGET]
     if fs[FS_R_ALPHA] <= 0.0:
@@ -558,8 +652,16 @@ def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e):
         fs[FS_R_BETA] = prm[C.P_PRIOR_N] * prm[C.P_R_SCALE0]
     e_n = z_n - x[0]
     e_e = z_e - x[1]
+    if prm[C.P_NOISE_WEIGHTING] != 0.0:
+        c = s_used * r_hacc_m2
+        weight = (c / (prior_var_m2 + c)) ** 2
+        fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + weight
+        fs[FS_R_BETA] = rho * fs[FS_R_BETA] + weight * (
+            0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2) / r_hacc_m2
+        return
     fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + 1.0
-    fs[FS_R_BETA] = rho * fs[FS_R_BETA] + 0.5 * (e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2
+    fs[FS_R_BETA] = rho * fs[FS_R_BETA] + 0.5 * (
+        e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2
 
 
 @njit(cache=True)
@@ -606,7 +708,8 @@ def _fix(fi, x, P, state, fs, prm, fix, fix_res, omega_rad_s, duration_s, fracti
     """
     state[IS_FIXES_SEEN] += 1
     has_course = fix[fi, FIX_COURSE] != 0.0
-    r_pos = fix[fi, FIX_RPOS] * r_scale_of(fs, prm)
+    scale = r_scale_of(fs, prm)
+    r_pos = fix[fi, FIX_RPOS] * scale
     fix_res[fi, FR_RPOS] = r_pos
     if state[IS_INITIALISED] == 0:
         initialise(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI], has_course,
@@ -614,6 +717,9 @@ def _fix(fi, x, P, state, fs, prm, fix, fix_res, omega_rad_s, duration_s, fracti
         fix_res[fi, FR_STATUS] = FIX_INITIALISED
         fix_res[fi, FR_NIS] = 0.0
         return True, True
+    prior_var_m2 = 0.5 * (P[0, 0] + P[1, 1])
+    y_n = fix[fi, FIX_N] - x[0]
+    y_e = fix[fi, FIX_E] - x[1]
     rate = omega_rad_s - x[3]
     lag = prm[C.P_COURSE_LAG_S] * rate
     turn = rate * duration_s
@@ -623,7 +729,8 @@ def _fix(fi, x, P, state, fs, prm, fix, fix_res, omega_rad_s, duration_s, fracti
     fix_res[fi, FR_STATUS] = status
     fix_res[fi, FR_NIS] = nis
     if prm[C.P_ADAPT] != 0.0 and (status == FIX_ACCEPTED or status == FIX_COURSE_REJECTED):
-        learn_hacc_scale(fs, prm, fix[fi, FIX_RPOS], x, P, fix[fi, FIX_N], fix[fi, FIX_E])
+        learn_hacc_scale(fs, prm, fix[fi, FIX_RPOS], x, P, fix[fi, FIX_N], fix[fi, FIX_E],
+                         prior_var_m2, scale, y_n, y_e)
     return status != FIX_REJECTED, brk
 
 
@@ -731,7 +838,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         cut = False
                 else:
                     dt_step = dur / n
-                    track_step_style(P, state, FS[b], amp4, n, initialised, prm)
+                    recall = track_step_style(x, P, state, FS[b], amp4, n, initialised, prm)
                     q_turn = 0.0
                     if initialised and prm[C.P_TURN_SCALE] > 0.0:
                         q_turn = turn_variance_per_step(x, n, amp4, seg[s, SEG_DPSI], dur, prm)
@@ -767,7 +874,15 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                          state[IS_HEADING_KNOWN] != 0, prm, record, Facc, q_turn)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
-                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
+                            if recall >= 0:
+                                # the remembered dK, as this point's update (the smoother sees it)
+                                _snapshot(x, P, xpred, ppred)
+                                recall_style(x, P, FS[b], recall, state[IS_STEPS], prm)
+                                recall = -1
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp,
+                                      cut)
+                            else:
+                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, cut)
                             k += 1
                             cut = False
                 seg_t = seg_end

@@ -192,12 +192,18 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # ``fusion._kernel.learn_hacc_scale``). Older checkpoints still load: version 1 (written before the
 # model additions) without a reference amplitude (the next walking segment sets it) and with zero
 # counters; versions 1 and 2 with nothing learnt yet (the prior).
-_CHECKPOINT_VERSION = 3
+# Version 4 appends the step constant remembered per step style (``fusion._kernel.remember_style``:
+# STYLE_SLOTS slots of A^(1/4), dK, its variance, steps when stored); older versions load with
+# no style remembered (the next style changes fill it).
+_CHECKPOINT_VERSION = 4
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
 _CHECKPOINT_V2 = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
+_CHECKPOINT_V3 = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
+_BANK_FS = range(K.FS_STYLE_BANK, K.FS_STYLE_BANK + K.STYLE_SLOTS * K.STYLE_SLOT_SIZE)
+_CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}d")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
@@ -294,7 +300,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (252 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (380 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
@@ -323,6 +329,7 @@ class BadgeFilter:
             int(state[K.IS_COURSES_REJECTED]),
             min(int(state[K.IS_COURSE_CONSECUTIVE]), 255),
             *(float(self._fs[0, i]) for i in _NOISE_FS),
+            *(float(self._fs[0, i]) for i in _BANK_FS),
         )
 
     @classmethod
@@ -332,7 +339,7 @@ class BadgeFilter:
         if not data:
             raise ValueError("empty filter checkpoint")
         version = data[0]
-        expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size,
+        expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
                     _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
@@ -341,10 +348,14 @@ class BadgeFilter:
                 f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
             )
         nothing_learnt = (0.0, 0.0)
+        no_style = (0.0,) * len(_BANK_FS)
         if version == 1:
-            fields_ = _CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
+            fields_ = (_CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
+                       + no_style)
         elif version == 2:
-            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt
+            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style
+        elif version == 3:
+            fields_ = _CHECKPOINT_V3.unpack(data) + no_style
         else:
             fields_ = _CHECKPOINT.unpack(data)
         flags = fields_[1]
@@ -380,6 +391,8 @@ class BadgeFilter:
             state[K.IS_COURSE_CONSECUTIVE],
         ) = fields_[33:38]
         for i, value in zip(_NOISE_FS, fields_[38:40], strict=True):
+            self._fs[0, i] = value
+        for i, value in zip(_BANK_FS, fields_[40:], strict=True):
             self._fs[0, i] = value
         return self
 

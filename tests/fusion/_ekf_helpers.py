@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
+from fusion._kernel import STYLE_SLOTS
 from fusion.config import FilterConfig, chi2_quantile
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Fix, Segment, Uplink
@@ -182,6 +183,8 @@ class Oracle:
                        "courses_rejected": 0}
         self.course_consecutive = 0
         self.amp_ref = 0.0  # reference A^(1/4) of the step-style detector
+        # step constant remembered per style: [A^(1/4), dK, variance, steps when stored]
+        self.styles: list[list[float]] = []
         self.points: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.nis: list[float] = []
         d = math.pi / 180
@@ -202,16 +205,24 @@ class Oracle:
             return c.hacc_scale**2
         return min(max(self.beta / self.alpha, c.hacc_scale_min**2), c.hacc_scale_max**2)
 
-    def learn(self, r_hacc: float, z: np.ndarray) -> None:
-        """Variational-Bayes R scale (Sarkka & Nummenmaa 2009) from one applied fix, one
-        iteration, with forgetting, as docs/fusion.md writes it."""
+    def learn(self, r_hacc: float, z: np.ndarray, prior_var: float, s_used: float,
+              innovation: np.ndarray) -> None:
+        """R scale from one applied fix, with forgetting, as docs/fusion.md writes it: the
+        information-weighted innovation matching, or (without ``noise_information_weighting``)
+        the variational-Bayes update of Sarkka & Nummenmaa 2009, one iteration."""
         c = self.c
         if self.alpha <= 0.0:
             self.alpha = c.noise_prior_fixes
             self.beta = c.noise_prior_fixes * c.hacc_scale**2
+        rho = c.noise_forgetting
+        if c.noise_information_weighting:
+            w = (s_used * r_hacc / (prior_var + s_used * r_hacc)) ** 2
+            self.alpha = rho * self.alpha + w
+            self.beta = rho * self.beta + w * (0.5 * innovation @ innovation - prior_var) / r_hacc
+            return
         e = z - self.kf.x[:2, 0]
-        self.alpha = c.noise_forgetting * self.alpha + 1.0
-        self.beta = c.noise_forgetting * self.beta + 0.5 * (e @ e + self.kf.P[0, 0] + self.kf.P[1, 1]) / r_hacc
+        self.alpha = rho * self.alpha + 1.0
+        self.beta = rho * self.beta + 0.5 * (e @ e + self.kf.P[0, 0] + self.kf.P[1, 1]) / r_hacc
 
     # propagation -------------------------------------------------------------------------
     def _predict(self, x_next: np.ndarray, F: np.ndarray, q: list[float]) -> None:
@@ -269,24 +280,62 @@ class Oracle:
         self.kf.update(z, lambda x: H, lambda x: H @ x, R=R)
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
 
-    def style(self, amp4: float, n: int) -> None:
+    def style(self, amp4: float, n: int) -> int:
         """Step-style change: dK process noise when the segment's A^(1/4) departs from the
-        reference of the recent walking."""
+        reference of the recent walking; with the style memory, the old style's dK is stored and
+        the slot remembered for the new amplitude returned (-1: none)."""
         c = self.c
         if amp4 <= 0.0:
-            return
+            return -1
         if self.amp_ref <= 0.0:
             self.amp_ref = amp4
-            return
+            return -1
         relative = abs(amp4 / self.amp_ref - 1.0)
+        slot = -1
         if n >= c.style_change_min_steps and relative > c.style_change_threshold and c.style_change_k_gain > 0:
             if self.initialised:
+                if c.style_memory:
+                    self._remember(self.amp_ref)
+                    slot = self._slot(amp4)
                 sigma = min(c.style_change_k_gain * c.k_nominal * relative, c.style_change_max_k_sigma)
                 self.kf.P[4, 4] += sigma**2
                 self.counts["style_changes"] += 1
             self.amp_ref = amp4
-            return
+            return slot
         self.amp_ref += (amp4 - self.amp_ref) * min(1.0, n / c.style_reference_steps)
+        return -1
+
+    def _slot(self, amp4: float) -> int:
+        """Nearest remembered style within the style-change threshold (the last of equals)."""
+        best, best_rel = -1, self.c.style_change_threshold
+        for i, (stored, *_rest) in enumerate(self.styles):
+            rel = abs(amp4 / stored - 1.0)
+            if rel <= best_rel:
+                best, best_rel = i, rel
+        return best
+
+    def _aged_variance(self, i: int) -> float:
+        _amp, _dk, var, steps = self.styles[i]
+        return var + (self.counts["steps"] - steps) * self.c.style_memory_sigma_per_step**2
+
+    def _remember(self, amp4: float) -> None:
+        entry = [amp4, float(self.kf.x[4, 0]), float(self.kf.P[4, 4]), float(self.counts["steps"])]
+        slot = self._slot(amp4)
+        if slot < 0 and len(self.styles) < STYLE_SLOTS:
+            self.styles.append(entry)
+            return
+        if slot < 0:
+            aged = [self._aged_variance(i) for i in range(len(self.styles))]
+            slot = max(range(len(aged)), key=lambda i: (aged[i], -i))
+        self.styles[slot] = entry
+
+    def recall(self, slot: int) -> None:
+        """The remembered dK as a measurement of dK (H = e_4), R = its aged variance."""
+        H = np.zeros((1, 5))
+        H[0, 4] = 1.0
+        R = np.array([[self._aged_variance(slot)]])
+        self.kf.update(np.array([[self.styles[slot][1]]]), lambda x: H, lambda x: H @ x, R=R)
+        self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
 
     def turn_variance(self, n: int, amp4: float, dpsi_raw: float, duration: float) -> float:
         """Per-step share of (net turn * segment length)^2 / 12."""
@@ -383,10 +432,12 @@ class Oracle:
             return False
         self.consecutive = 0
         self.counts["fixes_used"] += 1
+        prior_var = 0.5 * (self.kf.P[0, 0] + self.kf.P[1, 1])
+        innovation = np.array([zn, ze]) - self.kf.x[:2, 0]
         self.kf.update(z, lambda x: H, lambda x: H @ x, R=R, residual=residual)
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
         if c.adapt_noise:
-            self.learn(r_hacc, np.array([zn, ze]))
+            self.learn(r_hacc, np.array([zn, ze]), prior_var, self.r_scale(), innovation)
         return True
 
     def _emit(self, t: float) -> None:
@@ -457,7 +508,7 @@ class Oracle:
                 n = seg.steps
                 dt_step = dur / n
                 amp4 = math.sqrt(math.sqrt(max(seg.amplitude_ms2, 0.0)))
-                self.style(amp4, n)
+                recall = self.style(amp4, n)
                 q_turn = 0.0
                 if self.initialised and c.turn_position_noise_scale > 0:
                     q_turn = self.turn_variance(n, amp4, math.radians(seg.dheading_deg), dur)
@@ -481,6 +532,9 @@ class Oracle:
                     if self.initialised:
                         self.step(amp4, step_dt, omega, q_turn)
                         t_last = max(seg_t + (k + 1) * dt_step, t_last)
+                        if recall >= 0:
+                            self.recall(recall)
+                            recall = -1
                         self._emit(t_last)
             seg_t = seg_end
         if pending:

@@ -12,11 +12,19 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fusion import _kernel as K
 from fusion.baselines import run_filter
 from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
-from fusion.simulator import Scenario, SimulatedWalk, shift_scenario, simulate, thesis_scenario
+from fusion.simulator import (
+    Scenario,
+    SimulatedWalk,
+    fleet_scenario,
+    shift_scenario,
+    simulate,
+    thesis_scenario,
+)
 from fusion.simulator.profiles import sensor_profile
 from fusion.smoother import smooth
 from fusion.track import TrackPoints
@@ -100,3 +108,59 @@ def test_fixed_tuning_ignores_what_the_fixes_say() -> None:
     walk = _walk("thesis", "high", 2)
     fixed = run_filter(walk.uplinks, FRAME, FilterConfig(adapt_noise=False, hacc_scale=1.5))
     assert fixed.summary["hacc_scale"] == pytest.approx(1.5)
+
+
+def test_the_shift_dense_fixes_teach_the_scale_without_the_pull_of_the_prior() -> None:
+    # 24 fixes 5 s apart, the first ones against a prediction that cannot check them. The
+    # information-weighted matching counts each for what it can tell (20 seeds: 10 % RMS, the
+    # sampling bound of 48 squared errors); the variational-Bayes update counted each as a whole
+    # fix confirming the scale in use and stayed near the prior 1 (0.60 true: 0.70 learnt).
+    weighted, unweighted = [], []
+    for seed in (1, 2, 3):
+        walk = _walk("shift", "low", seed)
+        true_scale = walk.scenario.sensors.gnss_sigma_scale
+        for config, out in ((FilterConfig(), weighted),
+                            (FilterConfig(noise_information_weighting=False), unweighted)):
+            learnt = run_filter(walk.uplinks, FRAME, config).summary["hacc_scale"]
+            assert isinstance(learnt, float)
+            out.append(learnt / true_scale - 1.0)
+    assert max(abs(e) for e in weighted) < 0.10
+    assert min(unweighted) > 0.10  # the pull of the prior that the weighting removes
+
+
+def test_a_fix_the_prediction_cannot_check_teaches_almost_nothing() -> None:
+    params = FilterConfig().kernel_parameters()
+    x, p = np.zeros(5), np.eye(5)
+    hacc2 = 9.0
+    for prior_var_m2, most in ((900.0, 1e-3), (0.0, 1.0)):  # 240 s of dead reckoning; none
+        fs = np.zeros(K.N_FS)
+        K.learn_hacc_scale(fs, params, hacc2, x, p, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0)  # prior + 1
+        alpha, beta = fs[K.FS_R_ALPHA], fs[K.FS_R_BETA]
+        # innovation of 40 m per axis: far beyond the fix's own 3 m, all of it the prediction's
+        K.learn_hacc_scale(fs, params, hacc2, x, p, 0.0, 0.0, prior_var_m2, 1.0, 40.0, 40.0)
+        weight = fs[K.FS_R_ALPHA] - FilterConfig().noise_forgetting * alpha
+        assert weight == pytest.approx((hacc2 / (prior_var_m2 + hacc2)) ** 2, rel=1e-12)
+        assert weight <= most
+        moved = fs[K.FS_R_BETA] / fs[K.FS_R_ALPHA] - beta / alpha
+        if prior_var_m2 > 0.0:
+            assert abs(moved) < 0.01  # 40 m where 30 m were expected: the scale barely moves
+        else:
+            assert moved > 10.0  # the same innovation against a known position: a bad receiver
+
+
+@pytest.mark.parametrize("profile", ["low", "high"])
+def test_the_step_constant_remembered_per_style_helps_and_never_diverges(profile: str) -> None:
+    # Fleet walks change style every 5-20 min, often back to one seen before (docs/fusion.md,
+    # "Step constant per style"). Seeds 2 and 4 return to a style: the remembered K must lower
+    # the real-time p95 there, and nowhere may it cost more than noise.
+    with_memory, without = [], []
+    for seed in (1, 2, 4):
+        scenario = dataclasses.replace(fleet_scenario(seed, 3600.0),
+                                       sensors=sensor_profile(profile, seed))
+        walk = simulate(scenario, seed, start_time_s=START, frame=FRAME)
+        for config, out in ((FilterConfig(), with_memory),
+                            (FilterConfig(style_memory=False), without)):
+            run = run_filter(walk.uplinks, FRAME, config)
+            out.append(float(np.percentile(_errors(walk, run.points), 95)))
+    assert all(a <= 1.02 * b for a, b in zip(with_memory, without, strict=True))
+    assert sum(with_memory) < sum(without)

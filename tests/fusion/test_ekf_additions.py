@@ -1,5 +1,6 @@
 """Model additions beyond FUSION.md (docs/fusion.md, "Model additions"): ZARU, step-style
-change, turn-induced position noise, course dropped at the gate, checkpoint version 1."""
+change and the step constant remembered per style, turn-induced position noise, course dropped
+at the gate, older checkpoint versions."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, BadgeFilter
+from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
@@ -125,7 +126,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) == 252 and data[0] == 3
+    assert len(data) == 380 and data[0] == 4
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -133,7 +134,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 3
+    assert old.to_bytes()[0] == 4
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -153,9 +154,78 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 3 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 4 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
+
+
+def _slots(f: BadgeFilter) -> np.ndarray:
+    bank = f._fs[0, K.FS_STYLE_BANK:K.FS_STYLE_BANK + K.STYLE_SLOTS * K.STYLE_SLOT_SIZE]
+    return bank.reshape(K.STYLE_SLOTS, K.STYLE_SLOT_SIZE)
+
+
+def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() -> None:
+    walk = make_walk(4, n_uplinks=30)  # many style changes (amplitudes 2-5)
+    f = BadgeFilter()
+    for u in walk.uplinks[:15]:
+        f.process(u, FRAME)
+    data = f.to_bytes()
+    assert np.count_nonzero(_slots(f)[:, K.SLOT_AMP4]) >= 2
+    v3 = bytes([3]) + data[1:_CHECKPOINT_V3.size]  # what version 3 wrote: the same prefix
+    old = BadgeFilter.from_bytes(v3)
+    assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
+    assert old.summary()["hacc_scale"] == f.summary()["hacc_scale"]  # v3's learnt noise kept
+    assert not np.any(_slots(old))
+    for u in walk.uplinks[15:]:
+        old.process(u, FRAME)
+    assert old.to_bytes()[0] == 4 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
+        BadgeFilter.from_bytes(v3 + b"\x00")
+
+
+def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,
+                start_north_m: float, fix_every: int = 0) -> float:
+    """Walk north in 10 s uplinks of 20 steps of the true length k_true * A^(1/4); a fix at the
+    true position every ``fix_every`` uplinks (0: none). Returns the true north at the end."""
+    north = start_north_m
+    for k in range(n_uplinks):
+        north += 20 * k_true * amplitude**0.25
+        fix = _fix_at(north, 0.0, 10.0) if fix_every and (k + 1) % fix_every == 0 else None
+        f.process(Uplink(t0=t0 + 10 * k, segments=(Segment(20, 10.0, amplitude, 0.0),), fix=fix),
+                  FRAME)
+    return north
+
+
+def test_a_return_to_a_remembered_style_restores_its_step_constant() -> None:
+    # Style A (amplitude 4, true K 0.55) then style B (amplitude 9: +22 % in A^(1/4), true
+    # K 0.45), each learnt from fixes, then back to A without a fix.
+    def history(config: FilterConfig) -> BadgeFilter:
+        f = _started(config)
+        north = _walk_north(f, T0 + 1, 4.0, 0.55, 30, 0.0, fix_every=3)
+        assert f.summary()["step_constant_k"] == pytest.approx(0.55, abs=0.01)
+        _walk_north(f, T0 + 301, 9.0, 0.45, 30, north, fix_every=3)
+        assert f.summary()["step_constant_k"] == pytest.approx(0.45, abs=0.01)
+        assert f.summary()["step_style_changes"] == 1
+        return f
+
+    remembering, forgetting = history(FilterConfig()), history(FilterConfig(style_memory=False))
+    stored = _slots(remembering)[0]
+    assert stored[K.SLOT_AMP4] == pytest.approx(4.0**0.25, rel=1e-9)
+    assert FilterConfig().k_nominal - stored[K.SLOT_DK] == pytest.approx(0.55, abs=0.01)
+    for f in (remembering, forgetting):
+        _walk_north(f, T0 + 601, 4.0, 0.55, 1, 0.0)
+        assert f.summary()["step_style_changes"] == 2
+    # Back in A: its K at once, about as certain as when it was left (the measurement of the
+    # stored dK on top of B's K opened by the change) ...
+    assert remembering.summary()["step_constant_k"] == pytest.approx(0.55, abs=0.01)
+    assert remembering.P[4, 4] < 1.1 * stored[K.SLOT_VAR]
+    # ... where without the memory the filter keeps B's K, wide open, until the next fix.
+    assert forgetting.summary()["step_constant_k"] == pytest.approx(0.45, abs=0.01)
+    assert forgetting.P[4, 4] > 10 * stored[K.SLOT_VAR]
+    # B was remembered in its turn, and both survive the checkpoint.
+    restored = BadgeFilter.from_bytes(remembering.to_bytes())
+    assert np.array_equal(_slots(restored), _slots(remembering))
+    assert np.count_nonzero(_slots(restored)[:, K.SLOT_AMP4]) == 2
 
 
 def test_simulated_stops_include_turns_in_place_seen_by_the_gyro() -> None:
