@@ -31,14 +31,14 @@ FS_AMP_REF = 2  # reference A^(1/4) of the recent walking (step-style change), 0
 FS_R_ALPHA = 3  # inverse-gamma shape of the R scale, in fixes (x 1/2 per axis)
 FS_R_BETA = 4  # its scale parameter: R scale = beta / alpha
 # Step constant remembered per step style (see ``remember_style``): STYLE_SLOTS slots of
-# (A^(1/4) of the style, 0 = empty; its dK; the variance of that dK; IS_STEPS when stored).
+# (A^(1/4) of the style, 0 = empty; its dK; the variance of that dK), stored at float32
+# precision so that the checkpoint keeps them in 4 bytes each and still restores them exactly.
 FS_STYLE_BANK = 5
 STYLE_SLOTS = 4
-STYLE_SLOT_SIZE = 4
+STYLE_SLOT_SIZE = 3
 SLOT_AMP4 = 0
 SLOT_DK = 1
 SLOT_VAR = 2
-SLOT_STEPS = 3
 N_FS = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
 # Integer state layout.
 IS_INITIALISED = 0
@@ -299,7 +299,7 @@ def track_step_style(x, P, state, fs, amp4, n_steps, initialised, prm):
             and prm[C.P_STYLE_SIGMA_PER_REL] > 0.0:
         if initialised:
             if prm[C.P_STYLE_MEMORY] != 0.0:
-                remember_style(fs, ref, x[4], P[4, 4], state[IS_STEPS], prm)
+                remember_style(fs, ref, x[4], P[4, 4], prm)
                 slot = _style_slot(fs, amp4, prm)
             sigma = min(prm[C.P_STYLE_SIGMA_PER_REL] * relative, prm[C.P_STYLE_MAX_SIGMA])
             P[4, 4] += sigma * sigma
@@ -326,10 +326,10 @@ def _style_slot(fs, amp4, prm):
 
 
 @njit(cache=True)
-def remember_style(fs, amp4, dk, var_dk, steps, prm):
+def remember_style(fs, amp4, dk, var_dk, prm):
     """Store the step constant of the style being left (its A^(1/4) ``amp4``, dK and its
-    variance): into the slot of that style if one is within the threshold, else an empty slot,
-    else over the least certain one (largest variance once aged, see ``recall_style``)."""
+    variance, at float32 precision): into the slot of that style if one is within the
+    threshold, else an empty slot, else over the least certain one (largest variance)."""
     slot = _style_slot(fs, amp4, prm)
     if slot < 0:
         worst = -1.0
@@ -338,25 +338,24 @@ def remember_style(fs, amp4, dk, var_dk, steps, prm):
             if fs[base + SLOT_AMP4] <= 0.0:
                 slot = i
                 break
-            aged = fs[base + SLOT_VAR] + (steps - fs[base + SLOT_STEPS]) * prm[C.P_STYLE_MEMORY_Q]
-            if aged > worst:
-                worst = aged
+            if fs[base + SLOT_VAR] > worst:
+                worst = fs[base + SLOT_VAR]
                 slot = i
     base = FS_STYLE_BANK + slot * STYLE_SLOT_SIZE
-    fs[base + SLOT_AMP4] = amp4
-    fs[base + SLOT_DK] = dk
-    fs[base + SLOT_VAR] = var_dk
-    fs[base + SLOT_STEPS] = steps
+    fs[base + SLOT_AMP4] = np.float32(amp4)
+    fs[base + SLOT_DK] = np.float32(dk)
+    fs[base + SLOT_VAR] = np.float32(var_dk)
 
 
 @njit(cache=True)
-def recall_style(x, P, fs, slot, steps, prm):
+def recall_style(x, P, fs, slot):
     """Back in a remembered style: its stored dK is a measurement of the current dK, z = dK_slot
-    with R = its variance when stored plus the per-step drift since (``style_memory_sigma_per_step``),
-    H = [0, 0, 0, 0, 1]; scalar Joseph update like the fix's. The stored estimate came from fixes
-    of an earlier visit, which the current dK (inflated at the change) no longer holds."""
+    with R = its variance when stored, H = [0, 0, 0, 0, 1]; scalar Joseph update like the fix's.
+    The stored estimate came from the fixes of an earlier visit, which the current dK (opened
+    by the style change) no longer holds; the K of a style is taken as constant between visits
+    (a drift allowance per step since the visit cost more than it gave, docs/fusion.md)."""
     base = FS_STYLE_BANK + slot * STYLE_SLOT_SIZE
-    r = fs[base + SLOT_VAR] + (steps - fs[base + SLOT_STEPS]) * prm[C.P_STYLE_MEMORY_Q]
+    r = fs[base + SLOT_VAR]
     y = fs[base + SLOT_DK] - x[4]
     s = P[4, 4] + r
     if not s > 0.0:
@@ -877,7 +876,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             if recall >= 0:
                                 # the remembered dK, as this point's update (the smoother sees it)
                                 _snapshot(x, P, xpred, ppred)
-                                recall_style(x, P, FS[b], recall, state[IS_STEPS], prm)
+                                recall_style(x, P, FS[b], recall)
                                 recall = -1
                                 _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp,
                                       cut)

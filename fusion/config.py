@@ -126,10 +126,9 @@ class FilterConfig:
     style_change_max_k_sigma: float = 0.07  # cap: K differs by at most ~0.11 between styles
     style_change_min_steps: int = 4  # shorter segments only feed the reference
     style_reference_steps: float = 20.0  # the reference A^(1/4) follows about this many steps
-    # Step constant remembered per style (docs/fusion.md, "Step constant per style"): a return to
-    # a style restores its learnt dK as a measurement; its variance grows by this per step since.
+    # Step constant remembered per style (docs/fusion.md, "Model additions"): a return to a
+    # style restores its learnt dK as a measurement.
     style_memory: bool = True
-    style_memory_sigma_per_step: float = 0.0
 
     # Turn-induced position noise (see the module docstring); 0 disables it.
     turn_position_noise_scale: float = 0.5
@@ -240,7 +239,6 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_R_SCALE_MAX] = config.hacc_scale_max**2
     params[P_NOISE_WEIGHTING] = 1.0 if config.noise_information_weighting else 0.0
     params[P_STYLE_MEMORY] = 1.0 if config.style_memory else 0.0
-    params[P_STYLE_MEMORY_Q] = config.style_memory_sigma_per_step**2
     return params
 
 
@@ -282,6 +280,5 @@ P_PRIOR_N = 33
 P_R_SCALE_MIN = 34
 P_R_SCALE_MAX = 35
 P_STYLE_MEMORY = 36
-P_STYLE_MEMORY_Q = 37
-P_NOISE_WEIGHTING = 38
-N_PARAMS = 39
+P_NOISE_WEIGHTING = 37
+N_PARAMS = 38

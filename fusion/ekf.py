@@ -193,8 +193,8 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # model additions) without a reference amplitude (the next walking segment sets it) and with zero
 # counters; versions 1 and 2 with nothing learnt yet (the prior).
 # Version 4 appends the step constant remembered per step style (``fusion._kernel.remember_style``:
-# STYLE_SLOTS slots of A^(1/4), dK, its variance, steps when stored); older versions load with
-# no style remembered (the next style changes fill it).
+# STYLE_SLOTS slots of A^(1/4), dK, its variance; float32, the precision the kernel stores them
+# at); older versions load with no style remembered (the next style changes fill it).
 _CHECKPOINT_VERSION = 4
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
@@ -202,7 +202,7 @@ _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
 _CHECKPOINT_V2 = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
 _CHECKPOINT_V3 = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
 _BANK_FS = range(K.FS_STYLE_BANK, K.FS_STYLE_BANK + K.STYLE_SLOTS * K.STYLE_SLOT_SIZE)
-_CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}d")
+_CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}f")
 _CHECKPOINT = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
@@ -300,7 +300,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (380 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (300 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)

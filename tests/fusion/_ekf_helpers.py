@@ -183,7 +183,7 @@ class Oracle:
                        "courses_rejected": 0}
         self.course_consecutive = 0
         self.amp_ref = 0.0  # reference A^(1/4) of the step-style detector
-        # step constant remembered per style: [A^(1/4), dK, variance, steps when stored]
+        # step constant remembered per style: [A^(1/4), dK, variance]
         self.styles: list[list[float]] = []
         self.points: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.nis: list[float] = []
@@ -314,26 +314,22 @@ class Oracle:
                 best, best_rel = i, rel
         return best
 
-    def _aged_variance(self, i: int) -> float:
-        _amp, _dk, var, steps = self.styles[i]
-        return var + (self.counts["steps"] - steps) * self.c.style_memory_sigma_per_step**2
-
     def _remember(self, amp4: float) -> None:
-        entry = [amp4, float(self.kf.x[4, 0]), float(self.kf.P[4, 4]), float(self.counts["steps"])]
+        # float32, the precision the kernel stores a remembered style at
+        entry = [float(np.float32(v)) for v in (amp4, self.kf.x[4, 0], self.kf.P[4, 4])]
         slot = self._slot(amp4)
         if slot < 0 and len(self.styles) < STYLE_SLOTS:
             self.styles.append(entry)
             return
         if slot < 0:
-            aged = [self._aged_variance(i) for i in range(len(self.styles))]
-            slot = max(range(len(aged)), key=lambda i: (aged[i], -i))
+            slot = max(range(len(self.styles)), key=lambda i: (self.styles[i][2], -i))
         self.styles[slot] = entry
 
     def recall(self, slot: int) -> None:
-        """The remembered dK as a measurement of dK (H = e_4), R = its aged variance."""
+        """The remembered dK as a measurement of dK (H = e_4), R = its variance when stored."""
         H = np.zeros((1, 5))
         H[0, 4] = 1.0
-        R = np.array([[self._aged_variance(slot)]])
+        R = np.array([[self.styles[slot][2]]])
         self.kf.update(np.array([[self.styles[slot][1]]]), lambda x: H, lambda x: H @ x, R=R)
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
 

@@ -126,7 +126,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) == 380 and data[0] == 4
+    assert len(data) == 300 and data[0] == 4
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -210,7 +210,7 @@ def test_a_return_to_a_remembered_style_restores_its_step_constant() -> None:
 
     remembering, forgetting = history(FilterConfig()), history(FilterConfig(style_memory=False))
     stored = _slots(remembering)[0]
-    assert stored[K.SLOT_AMP4] == pytest.approx(4.0**0.25, rel=1e-9)
+    assert stored[K.SLOT_AMP4] == np.float32(4.0**0.25)  # stored at float32 precision
     assert FilterConfig().k_nominal - stored[K.SLOT_DK] == pytest.approx(0.55, abs=0.01)
     for f in (remembering, forgetting):
         _walk_north(f, T0 + 601, 4.0, 0.55, 1, 0.0)

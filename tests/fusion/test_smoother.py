@@ -191,8 +191,18 @@ def _sim_errors(points, walk: SimulatedWalk) -> np.ndarray:
 def test_two_consecutive_late_outliers_are_dropped_in_hindsight() -> None:
     walk = _clean_shift(4)
     uplinks, (a, b) = _with_two_late_outliers(walk)
-    plain = smooth_outliers(None, uplinks, SIM_FRAME, max_outlier_iterations=0)
-    robust = smooth_outliers(None, uplinks, SIM_FRAME)
+    # At 1900 s the wearer is back in the step style of the first 15 minutes: the step constant
+    # remembered for it keeps the prediction narrow and the real-time gate rejects the first
+    # outlier already (NIS ~36), so the masked case does not arise: the second one, after 480 s
+    # of dead reckoning, passes the gate and the smoother drops it in hindsight ...
+    default = smooth_outliers(None, uplinks, SIM_FRAME, max_outlier_iterations=0)
+    outcome = {check.uplink_index: check for check in default.fixes}
+    assert not outcome[a].applied and outcome[a].nis > 30.0 and outcome[b].applied
+    assert smooth_outliers(None, uplinks, SIM_FRAME).dropped == (b,)
+    # ... it does on a style walked for the first time (K open): without the memory.
+    first_visit = FilterConfig(style_memory=False)
+    plain = smooth_outliers(None, uplinks, SIM_FRAME, first_visit, max_outlier_iterations=0)
+    robust = smooth_outliers(None, uplinks, SIM_FRAME, first_visit)
     # The real-time gate took the first outlier (240 s of dead reckoning made its prior wide)
     # and then rejected the second one and the good fix after it: the masked case.
     outcome = {check.uplink_index: check for check in plain.fixes}
@@ -286,9 +296,10 @@ def test_hindsight_statistic_is_the_deletion_residual_statistic() -> None:
     # H^T)^-1 d (the replay without it). Exact in a linear model; the EKF relinearises around a
     # slightly different track without the fix: in the 5 s phase (heading still being learnt
     # right after initialisation) within 10 %, over 240 s of dead reckoning a few tenths. With
-    # the hacc's scale fixed: a learnt one is another decision that a deletion changes.
+    # the hacc's scale fixed: a learnt one is another decision that a deletion changes; so is the
+    # step constant remembered per style (a function of the earlier fixes), off here too.
     walk = _clean_shift(2)
-    fixed = FilterConfig(adapt_noise=False)
+    fixed = FilterConfig(adapt_noise=False, style_memory=False)
     packed = pack([walk.uplinks], [SIM_FRAME], fixed)
     fixes = smoother._packed_fixes(packed)
     replay = smoother._replay(None, fixed, packed, fixes, [])
