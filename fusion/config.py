@@ -23,6 +23,8 @@ Additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model addi
   more than ``style_change_threshold`` (relative), dK gets process noise
   ``min(style_change_k_gain * K * relative change, style_change_max_k_sigma)`` (1 sigma): the
   Weinberg constant changes with the step style (FUSION.md), so the next fix may re-learn it;
+- step constant per style (``style_memory``): at a change the old style's dK and variance are
+  stored by its A^(1/4), and a return to a stored style applies them as a measurement of dK;
 - turn-induced position noise: protocol v1 spreads a segment's heading increment evenly over
   its steps although the turn may sit anywhere in it; per segment the position variance grows
   by ``turn_position_noise_scale * (net turn * segment length)^2 / 12`` per axis (the turn's
