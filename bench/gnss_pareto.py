@@ -76,6 +76,8 @@ START_TIME_S = 1_765_540_800
 RECEPTION_DELAY_S = 2.0  # network server to backend
 FIXED_INTERVALS_S = (60.0, 120.0, 240.0, 480.0, 900.0)
 WALKING_INTERVALS_S = (60.0, 120.0, 240.0, 480.0)
+STOP_INTERVALS_S = (0.0, 60.0, 120.0, 180.0, 300.0)
+DRIFT_BINS_S = (1.0, 15.0, 30.0, 60.0, 90.0, 120.0, 180.0, 240.0, 360.0)  # walking seconds since the last fix
 DEFAULT_SCHEDULE_S = 240.0  # the badge's interval before any command (the scenarios' schedule)
 SEGMENT_BYTES, FIX_BYTES, STATUS_BYTES, HEADER_BYTES = 7, 17, 3, 6  # protocol v1
 
@@ -107,8 +109,8 @@ DEFAULT_SCENARIOS = ("thesis", "shift", "mostly still")
 
 @dataclass(frozen=True, slots=True)
 class Policy:
-    kind: str  # "fixed", "walking", "0x02", "0x01"
-    value: float  # interval (fixed: clock seconds, walking: walking seconds) or target (on demand)
+    kind: str  # "fixed", "walking", "stop", "0x02", "0x01"
+    value: float  # interval (fixed: clock seconds, walking and stop: walking seconds) or target (on demand)
 
     @property
     def label(self) -> str:
@@ -116,6 +118,8 @@ class Policy:
             return f"fixed every {self.value:g} s"
         if self.kind == "walking":
             return f"every {self.value:g} s walked *"
+        if self.kind == "stop":
+            return f"stop after {self.value:g} s walked *"
         return f"{self.kind} {'on demand' if self.kind == '0x02' else 'predicted'} @ {self.value:g} m"
 
 
@@ -158,7 +162,7 @@ def run_closed_loop(attempts: GnssAttempts, policy: Policy, sf: int) -> Run:
     walk = attempts.walk
     dense_until_s = attempts.dense_until_s
     interval_s = policy.value if policy.kind == "fixed" else DEFAULT_SCHEDULE_S
-    badge = BadgeGnss(interval_s, math.inf if policy.kind == "walking" else dense_until_s + interval_s)
+    badge = BadgeGnss(interval_s, math.inf if policy.kind in ("walking", "stop") else dense_until_s + interval_s)
     walked_s = 0.0  # the walking clock: walking seconds since the last fix
     badge_filter = BadgeFilter()
     rule = FixOnDemand(Settings(_env_file=None)) if policy.kind == "0x02" else None  # type: ignore[call-arg]
@@ -177,8 +181,10 @@ def run_closed_loop(attempts: GnssAttempts, policy: Policy, sf: int) -> Run:
             badge.set_interval(pending_interval_s, candidate.end_s)
             pending_interval_s = None
         walked_s += sum(s.duration_s for s in candidate.segments if s.steps)
+        standing = not candidate.segments or candidate.segments[-1].steps == 0
         keep = fix_s is not None and (fix_s < dense_until_s or badge.wants(fix_s)
-                                      or (policy.kind == "walking" and walked_s >= policy.value))
+                                      or (policy.kind == "walking" and walked_s >= policy.value)
+                                      or (policy.kind == "stop" and standing and walked_s > policy.value))
         uplink = candidate if keep else replace(candidate, fix=None)
         output = badge_filter.process(uplink, FRAME)
         parts.append(output.points)
@@ -224,6 +230,17 @@ class Row:
     days_estimated: float
     days_integrated: float
     standing_share: float  # of the walk's whole duration, from the truth
+    walked_since_fix_s: np.ndarray  # per point after the dense phase: true walking seconds since the last fix
+    steady_error_m: np.ndarray
+    steady_radius_m: np.ndarray
+
+
+def walked_s_until(intervals_s: tuple[tuple[float, float], ...], times_s: np.ndarray) -> np.ndarray:
+    """True walking seconds from the walk's start up to each of ``times_s``."""
+    total = np.zeros_like(times_s, dtype=np.float64)
+    for start_s, end_s in intervals_s:
+        total += np.clip(times_s - start_s, 0.0, end_s - start_s)
+    return total
 
 
 def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) -> Row:
@@ -243,9 +260,15 @@ def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) ->
     downlinks = np.asarray(run.downlinks_s)
     max_24h = max((int(((downlinks >= t) & (downlinks < t + 86400.0)).sum()) for t in downlinks), default=0)
     walking_s = sum(b - a for a, b in walk.truth.walking_intervals_s)
+    fixes_s = np.asarray(sorted([*dense_fixes[-1:], *run.fix_times_s]))
+    steady_times_s = points.time_s[steady]
+    last_fix_s = fixes_s[np.maximum(np.searchsorted(fixes_s, steady_times_s, side="right") - 1, 0)]
+    intervals = walk.truth.walking_intervals_s
+    walked_since_fix_s = walked_s_until(intervals, steady_times_s) - walked_s_until(intervals, last_fix_s)
     return Row(error, above_s, steady_s, len(run.fix_times_s), len(run.downlinks_s), max_24h,
                estimated_days(model, Rates.of(usage, sf)), integrated_days(model, usage),
-               1.0 - walking_s / walk.scenario.duration_s)
+               1.0 - walking_s / walk.scenario.duration_s, walked_since_fix_s, error[steady],
+               np.asarray(points.accuracy_m)[steady])
 
 
 def evaluate(args: tuple[str, str, int, tuple[Policy, ...], float, int]) -> list[Row]:
@@ -309,6 +332,100 @@ def describe(points: list[Point]) -> str:
     return ", ".join(f"{p.policy.label}: {p.p95_m:.1f} m at {p.fixes_per_h:.1f}/h" for p in points) or "no such row"
 
 
+def pooled(rows: list[Row]) -> tuple[float, float]:
+    """A policy's fixes/h after the dense phase and real-time p95 over all points of all seeds."""
+    hours = sum(r.steady_s for r in rows) / 3600.0
+    return sum(r.fixes for r in rows) / hours, float(np.percentile(np.concatenate([r.error_m for r in rows]), 95))
+
+
+def run_seeds(name: str, profile: str, seeds: range, policies: tuple[Policy, ...], sf: int = 7,
+              workers: int = 1, reference_target_m: float = 10.0) -> list[list[Row]]:
+    """Every policy on every seed of one scenario: ``result[seed][policy]``."""
+    jobs = [(name, profile, seed, policies, reference_target_m, sf) for seed in seeds]
+    if workers <= 1:
+        return [evaluate(job) for job in jobs]
+    with multiprocessing.Pool(workers) as pool:
+        return pool.map(evaluate, jobs)
+
+
+def print_drift(rows: list[Row], walking_share: float) -> None:
+    """Dead-reckoning drift by the walking seconds since the last fix: the real error and the
+    filter's 95 % radius, and what they imply for the fixes a 10 m p95 needs."""
+    walked = np.concatenate([r.walked_since_fix_s for r in rows])
+    error = np.concatenate([r.steady_error_m for r in rows])
+    radius = np.concatenate([r.steady_radius_m for r in rows])
+    print("  dead-reckoning drift by true walking seconds since the last fix (all points after the dense phase):")
+    print(f"    {'walked':>11} {'points':>7} {'error p50':>10} {'error p95':>10} {'radius p50':>11}")
+    reach_s = 0.0  # the walking seconds up to which every bin's p95 is <= 10 m
+    edges = (0.0, *DRIFT_BINS_S, math.inf)
+    for low, high in zip(edges, edges[1:]):
+        inside = walked <= high if low == 0.0 else (walked > low) & (walked <= high)
+        if inside.sum() < 20:
+            continue
+        p95 = float(np.percentile(error[inside], 95))
+        label = f"<= {high:g} s" if low == 0.0 else f"{low:g}-{high:g} s"
+        print(f"    {label:>11} {int(inside.sum()):>7} {np.median(error[inside]):>8.1f} m {p95:>8.1f} m "
+              f"{np.median(radius[inside]):>9.1f} m")
+        if p95 <= 10.0 and reach_s == low:
+            reach_s = high
+    if math.isfinite(reach_s) and reach_s > 0.0:
+        print(f"    the error's p95 stays <= 10 m up to ~{reach_s:g} s walked: a 10 m p95 needs at least one fix per "
+              f"{reach_s:g} s walked, {walking_share * 3600.0 / reach_s:.1f} fixes/h at this walking share "
+              f"({100 * walking_share:.0f} %), even with every fix at the best moment")
+
+
+FRONT_SCENARIOS = {"walking": "shift", "mostly still": "mostly still"}  # gnss_cost's wearers
+FRONT_TARGETS_M = (6.0, 8.0, 10.0, 15.0, 20.0)
+FRESHNESS_SEEDS = 2  # the seeds whose figures fusion/gnss_front.py keeps for its freshness test
+
+
+def measure_front(seeds: range, profile: str = "nominal", workers: int = 1) -> dict[str, dict[float, list[Row]]]:
+    """The 0x01 policy's rows per wearer and target, what ``fusion/gnss_front.py`` is made of."""
+    policies = tuple(Policy("0x01", t) for t in FRONT_TARGETS_M)
+    front = {}
+    for wearer, name in FRONT_SCENARIOS.items():
+        results = run_seeds(name, profile, seeds, policies, workers=workers)
+        front[wearer] = {t: [r[column] for r in results] for column, t in enumerate(FRONT_TARGETS_M)}
+    return front
+
+
+def per_seed(row: Row) -> tuple[float, float]:
+    return row.fixes / (row.steady_s / 3600.0), float(np.percentile(row.error_m, 95))
+
+
+def write_front(path: Path, seeds: int, profile: str, workers: int) -> None:
+    """Generate ``fusion/gnss_front.py``: the front the facility API serves, with the per-seed
+    figures tests/fusion/test_gnss_front_fresh.py recomputes to catch a stale file."""
+    front = measure_front(range(seeds), profile, workers)
+    lines = [
+        '"""GENERATED by ``bench/gnss_pareto.py --write-front`` (do not edit): the 0x01 policy\'s',
+        "accuracy/energy front per wearer and accuracy target, measured in closed loop with the simulator and",
+        "the filter (docs/energy.md). ``FRONT``: (target m, fixes/h, real-time p95 m) pooled over all seeds;",
+        '``PER_SEED``: (fixes/h, p95 m) of the first seeds, which the freshness test recomputes."""',
+        "",
+        f"SEEDS = {seeds}",
+        f"PROFILE = {profile!r}",
+        "",
+        "FRONT: dict[str, tuple[tuple[float, float, float], ...]] = {",
+    ]
+    for wearer, targets in front.items():
+        lines.append(f"    {wearer!r}: (")
+        for target_m, rows in targets.items():
+            fixes_per_h, p95_m = pooled(rows)
+            lines.append(f"        ({target_m!r}, {round(fixes_per_h, 2)!r}, {round(p95_m, 2)!r}),")
+        lines.append("    ),")
+    lines += ["}", "", "PER_SEED: dict[str, dict[float, tuple[tuple[float, float], ...]]] = {"]
+    for wearer, targets in front.items():
+        lines.append(f"    {wearer!r}: {{")
+        for target_m, rows in targets.items():
+            figures = ", ".join(f"({round(f, 3)!r}, {round(p, 3)!r})" for f, p in map(per_seed, rows[:FRESHNESS_SEEDS]))
+            lines.append(f"        {target_m!r}: ({figures},),")
+        lines.append("    },")
+    lines += ["}", ""]
+    path.write_text("\n".join(lines))
+    print(f"wrote {path} ({seeds} seeds, profile {profile})")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
@@ -319,21 +436,26 @@ def main() -> int:
                         help="sensor profile of the walks (fusion.simulator.profiles)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--sf", type=int, default=7, help="spreading factor of every uplink (125 kHz)")
+    parser.add_argument("--write-front", type=Path, metavar="PATH",
+                        help="only generate the facility API's front (fusion/gnss_front.py) at --seeds and exit")
     args = parser.parse_args()
+    if args.write_front is not None:
+        write_front(args.write_front, args.seeds, args.profile, args.workers)
+        return 0
     targets = [float(t) for t in args.targets.split(",")]
     reference_target_m = 10.0  # the fixed rows' "above target" share
     policies = (*(Policy("fixed", i) for i in FIXED_INTERVALS_S), *(Policy("walking", i) for i in WALKING_INTERVALS_S),
+                *(Policy("stop", i) for i in STOP_INTERVALS_S),
                 *(Policy("0x02", t) for t in targets), *(Policy("0x01", t) for t in targets))
     budget = BudgetSettings()
     print(f"GNSS accuracy/energy front ({args.seeds} seeds, sensor profile {args.profile}, SF{args.sf}/125 kHz, "
           f"uplink every 30 s, "
           f"downlink budget {budget.per_day}/day; "
-          f"fixed and walking rows' 'above' share against {reference_target_m:g} m; * = not protocol v1, a bound)")
+          f"fixed, walking and stop rows' 'above' share against {reference_target_m:g} m; * = not protocol v1, "
+          f"a bound)")
     failures = 0
     for name in args.scenarios.split(","):
-        with multiprocessing.Pool(args.workers) as pool:
-            results = pool.map(evaluate, [(name, args.profile, seed, policies, reference_target_m, args.sf)
-                                          for seed in range(args.seeds)])
+        results = run_seeds(name, args.profile, range(args.seeds), policies, args.sf, args.workers, reference_target_m)
         standing = float(np.mean([r[0].standing_share for r in results]))
         print(f"\n{name} (standing {100 * standing:.0f} % of the time): real-time error over all points of all "
               f"seeds; rates after the dense phase")
@@ -342,10 +464,8 @@ def main() -> int:
         points: dict[Policy, Point] = {}
         for column, policy in enumerate(policies):
             rows = [r[column] for r in results]
-            hours = sum(r.steady_s for r in rows) / 3600.0
-            fixes_per_h = sum(r.fixes for r in rows) / hours
-            downlinks_per_h = sum(r.downlinks for r in rows) / hours
-            p95 = float(np.percentile(np.concatenate([r.error_m for r in rows]), 95))
+            fixes_per_h, p95 = pooled(rows)
+            downlinks_per_h = sum(r.downlinks for r in rows) / (sum(r.steady_s for r in rows) / 3600.0)
             above = sum(r.above_s for r in rows) / sum(r.steady_s for r in rows)
             estimated = float(np.mean([r.days_estimated for r in rows]))
             integrated = float(np.mean([r.days_integrated for r in rows]))
@@ -369,9 +489,11 @@ def main() -> int:
         if name.startswith("mostly still"):
             best = [points[p] for p in policies if p.kind in ("0x01", "0x02", "fixed") and points[p].fixes_per_h <= 6.0]
             ok = any(p.p95_m <= 10.0 for p in best)
-            bound = [points[p] for p in policies if p.kind == "walking" and points[p].fixes_per_h <= 6.0]
+            bound = [points[p] for p in policies if p.kind in ("walking", "stop") and points[p].fixes_per_h <= 6.0]
             print(f"  {'PASS' if ok else 'FAIL'} mostly still: p95 <= 10 m with <= 6 fixes/h ({describe(best)})")
-            print(f"  bound, walking clock at <= 6 fixes/h: {describe(bound)}")
+            print(f"  bound, badge-side rules at <= 6 fixes/h: {describe(bound)}")
+        open_loop = policies.index(Policy("fixed", max(FIXED_INTERVALS_S)))
+        print_drift([r[open_loop] for r in results], 1.0 - standing)
     return 1 if failures else 0
 
 
