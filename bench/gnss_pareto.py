@@ -22,12 +22,20 @@ Scenarios: the thesis walk, the 60-minute shift, and a "mostly still" 60-minute 
 here: the worker walks short legs between stands and stands ~70 % of the time); on request
 (``--scenarios "mostly still 8h"``) the same over an 8-hour wear day, where the downlink budget
 binds. Printed per row:
-GNSS fixes/h and downlinks after the dense phase, real-time p95 over all points of all seeds, the
-time share the 95 % radius is above the target, battery days (``fusion.energy``, default badge,
+GNSS fixes/h and downlinks after the dense phase, real-time p95 over all points of all seeds
+(the filter emits a point per step, so this is mostly a p95 while walking) and over time (each
+point weighted by how long it stands for), the time share the 95 % radius is above the target,
+battery days (``fusion.energy``, default badge,
 ``--sf``) estimated from the rates and integrated event by event (and their difference), then
-both fronts and the verdict against issue #15's goals. Usage::
+both fronts and the verdict against issue #15's goals, and the dead-reckoning drift by walking
+seconds since the last fix (from the 900-s schedule's long open loops: the real error and the
+filter's radius), which bounds the fixes/h any schedule needs for a p95. Usage::
 
     .venv/bin/python bench/gnss_pareto.py [--seeds 20] [--targets 8,10,15,20] [--profile nominal] [--workers 2] [--sf 7]
+
+``--write-front fusion/gnss_front.py`` only measures the 0x01 policy's front for the facility API
+(``fusion.gnss_cost``) at ``--seeds`` and writes it as a module (tests/fusion/test_gnss_front_fresh.py
+fails when it no longer matches the code).
 """
 
 from __future__ import annotations
@@ -222,6 +230,7 @@ def run_closed_loop(attempts: GnssAttempts, policy: Policy, sf: int) -> Run:
 @dataclass(frozen=True, slots=True)
 class Row:
     error_m: np.ndarray
+    held_s: np.ndarray  # per point: the time until the next point (the error over time weighs by it)
     above_s: float  # time after the dense phase with the radius above the target
     steady_s: float
     fixes: int
@@ -265,7 +274,7 @@ def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) ->
     last_fix_s = fixes_s[np.maximum(np.searchsorted(fixes_s, steady_times_s, side="right") - 1, 0)]
     intervals = walk.truth.walking_intervals_s
     walked_since_fix_s = walked_s_until(intervals, steady_times_s) - walked_s_until(intervals, last_fix_s)
-    return Row(error, above_s, steady_s, len(run.fix_times_s), len(run.downlinks_s), max_24h,
+    return Row(error, held_s, above_s, steady_s, len(run.fix_times_s), len(run.downlinks_s), max_24h,
                estimated_days(model, Rates.of(usage, sf)), integrated_days(model, usage),
                1.0 - walking_s / walk.scenario.duration_s, walked_since_fix_s, error[steady],
                np.asarray(points.accuracy_m)[steady])
@@ -338,6 +347,18 @@ def pooled(rows: list[Row]) -> tuple[float, float]:
     return sum(r.fixes for r in rows) / hours, float(np.percentile(np.concatenate([r.error_m for r in rows]), 95))
 
 
+def p95_over_time(rows: list[Row]) -> float:
+    """The real-time p95 over time rather than over points: each point's error weighted by how long
+    it stands for. The filter emits a point per step and one per standing segment, so ~88 % of the
+    points of the mostly-still shift are walking ones although the wearer walks 31 % of the time;
+    over time, the minutes spent standing count as minutes."""
+    error = np.concatenate([r.error_m for r in rows])
+    weight = np.concatenate([r.held_s for r in rows])
+    order = np.argsort(error)
+    cumulative = np.cumsum(weight[order])
+    return float(error[order][np.searchsorted(cumulative, 0.95 * cumulative[-1])])
+
+
 def run_seeds(name: str, profile: str, seeds: range, policies: tuple[Policy, ...], sf: int = 7,
               workers: int = 1, reference_target_m: float = 10.0) -> list[list[Row]]:
     """Every policy on every seed of one scenario: ``result[seed][policy]``."""
@@ -356,22 +377,23 @@ def print_drift(rows: list[Row], walking_share: float) -> None:
     radius = np.concatenate([r.steady_radius_m for r in rows])
     print("  dead-reckoning drift by true walking seconds since the last fix (all points after the dense phase):")
     print(f"    {'walked':>11} {'points':>7} {'error p50':>10} {'error p95':>10} {'radius p50':>11}")
-    reach_s = 0.0  # the walking seconds up to which every bin's p95 is <= 10 m
     edges = (0.0, *DRIFT_BINS_S, math.inf)
     for low, high in zip(edges, edges[1:]):
         inside = walked <= high if low == 0.0 else (walked > low) & (walked <= high)
         if inside.sum() < 20:
             continue
-        p95 = float(np.percentile(error[inside], 95))
         label = f"<= {high:g} s" if low == 0.0 else f"{low:g}-{high:g} s"
-        print(f"    {label:>11} {int(inside.sum()):>7} {np.median(error[inside]):>8.1f} m {p95:>8.1f} m "
-              f"{np.median(radius[inside]):>9.1f} m")
-        if p95 <= 10.0 and reach_s == low:
-            reach_s = high
-    if math.isfinite(reach_s) and reach_s > 0.0:
-        print(f"    the error's p95 stays <= 10 m up to ~{reach_s:g} s walked: a 10 m p95 needs at least one fix per "
-              f"{reach_s:g} s walked, {walking_share * 3600.0 / reach_s:.1f} fixes/h at this walking share "
-              f"({100 * walking_share:.0f} %), even with every fix at the best moment")
+        print(f"    {label:>11} {int(inside.sum()):>7} {np.median(error[inside]):>8.1f} m "
+              f"{np.percentile(error[inside], 95):>8.1f} m {np.median(radius[inside]):>9.1f} m")
+    # An estimate of what W walked seconds between fixes allow: fixes evenly spaced in walking
+    # time, so that the points see 0..W walked seconds since their fix; the p95 of the drift over
+    # them (the "stop" rows measure the same in closed loop).
+    walking_s_per_h = walking_share * 3600.0
+    print(f"    with a fix every W s walked ({walking_s_per_h:.0f} s walked an hour), the p95 of the drift over "
+          f"0..W s walked (fixes evenly spaced in walking time):")
+    spans_s = [w for w in (15.0, 30.0, 45.0, 60.0, 90.0, 120.0, 186.0, 240.0) if (walked <= w).sum() >= 20]
+    print("    " + ", ".join(f"W {w:g} s ({walking_s_per_h / w:.1f}/h): {np.percentile(error[walked <= w], 95):.1f} m"
+                           for w in spans_s))
 
 
 FRONT_SCENARIOS = {"walking": "shift", "mostly still": "mostly still"}  # gnss_cost's wearers
@@ -404,19 +426,19 @@ def write_front(path: Path, seeds: int, profile: str, workers: int) -> None:
         '``PER_SEED``: (fixes/h, p95 m) of the first seeds, which the freshness test recomputes."""',
         "",
         f"SEEDS = {seeds}",
-        f"PROFILE = {profile!r}",
+        f'PROFILE = "{profile}"',
         "",
         "FRONT: dict[str, tuple[tuple[float, float, float], ...]] = {",
     ]
     for wearer, targets in front.items():
-        lines.append(f"    {wearer!r}: (")
+        lines.append(f'    "{wearer}": (')
         for target_m, rows in targets.items():
             fixes_per_h, p95_m = pooled(rows)
             lines.append(f"        ({target_m!r}, {round(fixes_per_h, 2)!r}, {round(p95_m, 2)!r}),")
         lines.append("    ),")
     lines += ["}", "", "PER_SEED: dict[str, dict[float, tuple[tuple[float, float], ...]]] = {"]
     for wearer, targets in front.items():
-        lines.append(f"    {wearer!r}: {{")
+        lines.append(f'    "{wearer}": {{')
         for target_m, rows in targets.items():
             figures = ", ".join(f"({round(f, 3)!r}, {round(p, 3)!r})" for f, p in map(per_seed, rows[:FRESHNESS_SEEDS]))
             lines.append(f"        {target_m!r}: ({figures},),")
@@ -459,12 +481,14 @@ def main() -> int:
         standing = float(np.mean([r[0].standing_share for r in results]))
         print(f"\n{name} (standing {100 * standing:.0f} % of the time): real-time error over all points of all "
               f"seeds; rates after the dense phase")
-        print(f"  {'policy':<26} {'fixes/h':>8} {'downl./h':>8} {'max/24h':>8} {'p95':>8} {'above':>7} "
+        print(f"  {'policy':<26} {'fixes/h':>8} {'downl./h':>8} {'max/24h':>8} {'p95':>8} {'p95 time':>8} {'above':>7} "
               f"{'days est.':>9} {'days int.':>9} {'diff':>6}")
         points: dict[Policy, Point] = {}
+        over_time: dict[Policy, Point] = {}
         for column, policy in enumerate(policies):
             rows = [r[column] for r in results]
             fixes_per_h, p95 = pooled(rows)
+            p95_time = p95_over_time(rows)
             downlinks_per_h = sum(r.downlinks for r in rows) / (sum(r.steady_s for r in rows) / 3600.0)
             above = sum(r.above_s for r in rows) / sum(r.steady_s for r in rows)
             estimated = float(np.mean([r.days_estimated for r in rows]))
@@ -472,8 +496,10 @@ def main() -> int:
             difference = max(abs(r.days_estimated / r.days_integrated - 1.0) for r in rows)
             max_24h = max(r.max_downlinks_24h for r in rows)
             points[policy] = Point(policy, fixes_per_h, p95)
+            over_time[policy] = Point(policy, fixes_per_h, p95_time)
             print(f"  {policy.label:<26} {fixes_per_h:>8.1f} {downlinks_per_h:>8.1f} {max_24h:>8d} {p95:>6.1f} m "
-                  f"{100 * above:>5.1f} % {estimated:>9.1f} {integrated:>9.1f} {100 * difference:>5.1f}%")
+                  f"{p95_time:>6.1f} m {100 * above:>5.1f} % {estimated:>9.1f} {integrated:>9.1f} "
+                  f"{100 * difference:>5.1f}%")
             if policy.kind == "0x01" and max_24h > budget.per_day:
                 failures += 1
                 print(f"  FAIL {policy.label}: {max_24h} downlinks in 24 h > budget {budget.per_day}")
@@ -492,6 +518,10 @@ def main() -> int:
             bound = [points[p] for p in policies if p.kind in ("walking", "stop") and points[p].fixes_per_h <= 6.0]
             print(f"  {'PASS' if ok else 'FAIL'} mostly still: p95 <= 10 m with <= 6 fixes/h ({describe(best)})")
             print(f"  bound, badge-side rules at <= 6 fixes/h: {describe(bound)}")
+            timed = [over_time[p] for p in policies if over_time[p].fixes_per_h <= 6.0]
+            print(f"  over time (not the goal's measure), at <= 6 fixes/h: {describe(timed)}")
+            cheapest = sorted((p for p in over_time.values() if p.p95_m <= 10.0), key=lambda p: p.fixes_per_h)
+            print(f"  over time, the fewest fixes/h reaching 10 m: {describe(cheapest[:3])}")
         open_loop = policies.index(Policy("fixed", max(FIXED_INTERVALS_S)))
         print_drift([r[open_loop] for r in results], 1.0 - standing)
     return 1 if failures else 0

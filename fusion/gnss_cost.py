@@ -1,18 +1,21 @@
 """What a facility's accuracy target costs: GNSS fixes per hour and battery days.
 
-The fixes/h and p95 per target are the predicted-interval policy's (``fusion.gnss_policy``) as
-``bench/gnss_pareto.py`` measured them on the simulator's walks (20 seeds, bench/RESULTS.md,
-2026-12-18): a wearer who walks most of the time (the 60-minute shift, standing 17 %) and one
-who mostly stands (standing 69 %). Re-run the benchmark and update ``MEASURED_FRONT`` when the
-filter or the policy changes. Battery days follow from ``fusion.energy`` for the facility's
-battery and the badge's uplink schedule: the scheduled uplinks plus one short uplink per fix
-(the badge sends each fix at once).
+The fixes/h and p95 per target are the predicted-interval policy's (``fusion.gnss_policy``),
+measured in closed loop with the simulator and the filter on two kinds of wearer: one who walks
+most of the time (the 60-minute shift, standing 17 %) and one who mostly stands (standing 69 %).
+That measurement takes about a minute, too slow for a request, so it is generated into
+``fusion/gnss_front.py`` by ``bench/gnss_pareto.py --write-front fusion/gnss_front.py`` (20 seeds)
+and read here once per process; tests/fusion/test_gnss_front_fresh.py recomputes its first seeds
+from the current code and fails when the file is stale (regenerate it then). Battery days follow
+from ``fusion.energy`` for the facility's battery and the badge's uplink schedule, per request:
+the scheduled uplinks plus one short uplink per fix (the badge sends each fix at once).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fusion import gnss_front
 from fusion.energy import BadgeEnergyModel, Rates, estimated_days
 
 # Protocol v1 payloads: a 30-s uplink with two segments (6 + 2 * 7 bytes); a fix uplink with one
@@ -25,18 +28,13 @@ FIX_PAYLOAD_BYTES = 30
 class FrontPoint:
     target_m: float
     fixes_per_h: float
-    p95_m: float  # real-time, over all points of 20 simulated walks
+    p95_m: float  # real-time, over all points of the generated front's simulated walks
 
 
+FRONT_SEEDS = gnss_front.SEEDS
+FRONT_PROFILE = gnss_front.PROFILE
 MEASURED_FRONT: dict[str, tuple[FrontPoint, ...]] = {
-    "walking": (
-        FrontPoint(6.0, 59.9, 8.7), FrontPoint(8.0, 59.9, 8.7), FrontPoint(10.0, 48.8, 9.4),
-        FrontPoint(15.0, 35.8, 11.0), FrontPoint(20.0, 25.6, 14.1),
-    ),
-    "mostly still": (
-        FrontPoint(6.0, 45.1, 6.9), FrontPoint(8.0, 36.9, 7.0), FrontPoint(10.0, 28.4, 7.4),
-        FrontPoint(15.0, 20.9, 9.0), FrontPoint(20.0, 19.2, 8.7),
-    ),
+    wearer: tuple(FrontPoint(*row) for row in rows) for wearer, rows in gnss_front.FRONT.items()
 }
 
 

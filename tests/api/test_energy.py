@@ -71,6 +71,7 @@ def test_facility_gnss_cost_per_target(api: Deployment) -> None:
         assert response.status_code == 200, response.text
         cost = response.json()
         assert cost["battery_capacity_mah"] == 1000.0 and cost["accuracy_target_m"] == 10.0
+        assert cost["front_seeds"] >= 10 and cost["sensor_profile"] == "nominal"
         for wearer in ("walking", "mostly still"):
             rows = sorted((r for r in cost["targets"] if r["wearer"] == wearer), key=lambda r: r["target_m"])
             assert len(rows) >= 4
