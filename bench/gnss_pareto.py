@@ -234,6 +234,7 @@ class Row:
     above_s: float  # time after the dense phase with the radius above the target
     steady_s: float
     fixes: int
+    idle_fixes: int  # taken with no walking since the previous fix: a fix a better timing would save
     downlinks: int
     max_downlinks_24h: int
     days_estimated: float
@@ -274,7 +275,8 @@ def measure(attempts: GnssAttempts, policy: Policy, target_m: float, sf: int) ->
     last_fix_s = fixes_s[np.maximum(np.searchsorted(fixes_s, steady_times_s, side="right") - 1, 0)]
     intervals = walk.truth.walking_intervals_s
     walked_since_fix_s = walked_s_until(intervals, steady_times_s) - walked_s_until(intervals, last_fix_s)
-    return Row(error, held_s, above_s, steady_s, len(run.fix_times_s), len(run.downlinks_s), max_24h,
+    idle_fixes = int((np.diff(walked_s_until(intervals, fixes_s)) < 1.0).sum())
+    return Row(error, held_s, above_s, steady_s, len(run.fix_times_s), idle_fixes, len(run.downlinks_s), max_24h,
                estimated_days(model, Rates.of(usage, sf)), integrated_days(model, usage),
                1.0 - walking_s / walk.scenario.duration_s, walked_since_fix_s, error[steady],
                np.asarray(points.accuracy_m)[steady])
@@ -481,14 +483,15 @@ def main() -> int:
         standing = float(np.mean([r[0].standing_share for r in results]))
         print(f"\n{name} (standing {100 * standing:.0f} % of the time): real-time error over all points of all "
               f"seeds; rates after the dense phase")
-        print(f"  {'policy':<26} {'fixes/h':>8} {'downl./h':>8} {'max/24h':>8} {'p95':>8} {'p95 time':>8} {'above':>7} "
-              f"{'days est.':>9} {'days int.':>9} {'diff':>6}")
+        print(f"  {'policy':<26} {'fixes/h':>8} {'downl./h':>8} {'max/24h':>8} {'p95':>8} {'p95 time':>8} "
+              f"{'idle':>6} {'above':>7} {'days est.':>9} {'days int.':>9} {'diff':>6}")
         points: dict[Policy, Point] = {}
         over_time: dict[Policy, Point] = {}
         for column, policy in enumerate(policies):
             rows = [r[column] for r in results]
             fixes_per_h, p95 = pooled(rows)
             p95_time = p95_over_time(rows)
+            idle = sum(r.idle_fixes for r in rows) / max(sum(r.fixes for r in rows), 1)
             downlinks_per_h = sum(r.downlinks for r in rows) / (sum(r.steady_s for r in rows) / 3600.0)
             above = sum(r.above_s for r in rows) / sum(r.steady_s for r in rows)
             estimated = float(np.mean([r.days_estimated for r in rows]))
@@ -498,7 +501,7 @@ def main() -> int:
             points[policy] = Point(policy, fixes_per_h, p95)
             over_time[policy] = Point(policy, fixes_per_h, p95_time)
             print(f"  {policy.label:<26} {fixes_per_h:>8.1f} {downlinks_per_h:>8.1f} {max_24h:>8d} {p95:>6.1f} m "
-                  f"{p95_time:>6.1f} m {100 * above:>5.1f} % {estimated:>9.1f} {integrated:>9.1f} "
+                  f"{p95_time:>6.1f} m {100 * idle:>4.0f} % {100 * above:>5.1f} % {estimated:>9.1f} {integrated:>9.1f} "
                   f"{100 * difference:>5.1f}%")
             if policy.kind == "0x01" and max_24h > budget.per_day:
                 failures += 1
