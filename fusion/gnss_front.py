@@ -3,23 +3,23 @@ accuracy/energy front per wearer and accuracy target, measured in closed loop wi
 the filter (docs/energy.md). ``FRONT``: (target m, fixes/h, real-time p95 m) pooled over all seeds;
 ``PER_SEED``: (fixes/h, p95 m) of the first seeds, which the freshness test recomputes."""
 
-SEEDS = 2
+SEEDS = 20
 PROFILE = "nominal"
 
 FRONT: dict[str, tuple[tuple[float, float, float], ...]] = {
     "walking": (
-        (6.0, 60.0, 6.47),
-        (8.0, 60.0, 6.47),
-        (10.0, 48.1, 7.78),
-        (15.0, 35.17, 10.04),
-        (20.0, 25.34, 11.51),
+        (6.0, 59.9, 8.67),
+        (8.0, 59.9, 8.67),
+        (10.0, 48.62, 9.5),
+        (15.0, 36.21, 11.27),
+        (20.0, 25.45, 14.02),
     ),
     "mostly still": (
-        (6.0, 46.55, 7.49),
-        (8.0, 38.79, 8.0),
-        (10.0, 28.45, 8.15),
-        (15.0, 22.76, 8.74),
-        (20.0, 19.66, 8.13),
+        (6.0, 45.72, 6.7),
+        (8.0, 37.09, 7.21),
+        (10.0, 27.36, 7.64),
+        (15.0, 21.36, 9.95),
+        (20.0, 19.19, 8.59),
     ),
 }
 
