@@ -21,7 +21,7 @@ sensor errors and GNSS errors). The badge is modelled as firmware would behave:
 Scenarios: the thesis walk, the 60-minute shift, and a "mostly still" 60-minute shift (defined
 here: the worker walks short legs between stands and stands ~70 % of the time); on request
 (``--scenarios "mostly still 8h"``) the same over an 8-hour wear day, where the downlink budget
-binds. Printed per row:
+binds; ``--scenarios "long stands"``: a worker who walks ~12 minutes, then stands 40. Printed per row:
 GNSS fixes/h and downlinks after the dense phase, real-time p95 over all points of all seeds
 (the filter emits a point per step, so this is mostly a p95 while walking) and over time (each
 point weighted by how long it stands for), the time share the 95 % radius is above the target,
@@ -110,8 +110,17 @@ def mostly_still_day_scenario() -> Scenario:
     return replace(mostly_still_scenario(), name="mostly still, 8 h", duration_s=8 * 3600.0)
 
 
+def long_stands_scenario() -> Scenario:
+    """A machine operator: the shift's patrol loop without its stops (~12 minutes walking), then
+    40 minutes standing, over 4 hours. Stands long enough for a downlink per walk start and stop
+    to pay, which the issue's scenarios do not have."""
+    shift = shift_scenario()
+    walk_loop = tuple(leg for leg in shift.legs if isinstance(leg, Walk))
+    return replace(shift, name="long stands", duration_s=4 * 3600.0, legs=(*walk_loop, Stand(2400.0)))
+
+
 SCENARIOS = {"thesis": thesis_scenario, "shift": shift_scenario, "mostly still": mostly_still_scenario,
-             "mostly still 8h": mostly_still_day_scenario}
+             "mostly still 8h": mostly_still_day_scenario, "long stands": long_stands_scenario}
 DEFAULT_SCENARIOS = ("thesis", "shift", "mostly still")
 
 
