@@ -29,7 +29,7 @@ battery days (``fusion.energy``, default badge,
 ``--sf``) estimated from the rates and integrated event by event (and their difference), then
 both fronts and the verdict against issue #15's goals, and the dead-reckoning drift by walking
 seconds since the last fix (from the 900-s schedule's long open loops: the real error and the
-filter's radius), which bounds the fixes/h any schedule needs for a p95. Usage::
+filter's radius), from which the fixes/h a p95 needs can be estimated. Usage::
 
     .venv/bin/python bench/gnss_pareto.py [--seeds 20] [--targets 8,10,15,20] [--profile nominal] [--workers 2] [--sf 7]
 
