@@ -280,6 +280,7 @@ class _Replay:
     status: npt.NDArray[np.float64]  # per fix: kernel FIX_* code, or _DROPPED
     nis: npt.NDArray[np.float64]
     r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
+    r_test_m2: npt.NDArray[np.float64]  # per fix: the variance it is tested with (end scale)
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -316,13 +317,15 @@ def _replay(
     xs, accuracy, ps_pos = _rts(history.hx, history.hp)
     status = run.fix_res[:, K.FR_STATUS].copy()
     nis = run.fix_res[:, K.FR_NIS].copy()
-    # R of the hindsight test: the variance each fix was applied with, its hacc^2 times the R
-    # scale the badge had learnt by then (C = R - H P^s H^T needs the R the replay used).
+    # The variance each fix was applied with, its hacc^2 times the R scale the badge had learnt
+    # by then (C = R - H P^s H^T needs the R the replay used); the test itself uses r_test_m2.
     r_m2 = run.fix_res[:, K.FR_RPOS].copy()
     status[list(dropped)] = _DROPPED  # never processed: fix_res holds garbage there
     nis[list(dropped)] = math.nan
     r_m2[list(dropped)] = fixes.r_m2[list(dropped)] * flt.config.hacc_scale**2
-    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2)
+    # The run leaves the filter at the end of the stretch: its R scale is learnt from every fix.
+    r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2)
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -352,6 +355,13 @@ def _hindsight_statistics(
     Fix without a point (rejected by the gate, or dropped): the smoothed track never saw it, so
     its deletion residual is the prediction residual d = z - H x^s_k at the last point before it
     (the model position at the fix time: only time passes in between), Var(d) = R + H P^s_k H^T.
+
+    The R of the test is the fix's hacc^2 times the R scale learnt by the end of the stretch
+    (``_Replay.r_test_m2``), not the scale it was applied with: the smoother has hindsight of
+    the noise too, and a fix applied while the scale was still its prior (the first fixes of a
+    walk) is otherwise judged with a variance the badge's later fixes disown. d and M follow
+    from the replay's own R (R_u, what P^s was computed with): d = R_u C^-1 e and
+    M + R_u = R_u C^-1 R_u, so Var(d) = R_u C^-1 R_u + R - R_u; R = R_u gives e^T C^-1 e.
     """
     n_fix = fixes.uplink.shape[0]
     statistic = np.full(n_fix, np.nan)
@@ -365,20 +375,27 @@ def _hindsight_statistics(
     e_n = fixes.ne_m[:, 0] - replay.xs[k, 0]
     e_e = fixes.ne_m[:, 1] - replay.xs[k, 1]
     sign = np.where(applied, -1.0, 1.0)
-    r = replay.r_m2
-    c_nn = r + sign * replay.ps_pos[k, 0]
+    r_u = replay.r_m2
+    r = replay.r_test_m2
+    c_nn = r_u + sign * replay.ps_pos[k, 0]
     c_ne = sign * replay.ps_pos[k, 1]
-    c_ee = r + sign * replay.ps_pos[k, 2]
+    c_ee = r_u + sign * replay.ps_pos[k, 2]
     det = c_nn * c_ee - c_ne * c_ne
-    floor = _MIN_DELETION_SHARE * r
+    floor = _MIN_DELETION_SHARE * r_u
     ok = has_point & (c_nn > floor) & (c_ee > floor) & (det > floor * floor)
     with np.errstate(divide="ignore", invalid="ignore"):
-        w_n = (c_ee * e_n - c_ne * e_e) / det  # C^-1 e
-        w_e = (c_nn * e_e - c_ne * e_n) / det
-        quadratic = e_n * w_n + e_e * w_e
-        deletion = np.where(applied, r * np.hypot(w_n, w_e), np.hypot(e_n, e_e))
+        # applied: d = R_u C^-1 e, Var(d) = R_u^2 C^-1 + (R - R_u) I; otherwise d = e and
+        # Var(d) = R + H P^s H^T
+        d_n = np.where(applied, r_u * (c_ee * e_n - c_ne * e_e) / det, e_n)
+        d_e = np.where(applied, r_u * (c_nn * e_e - c_ne * e_n) / det, e_e)
+        v_nn = np.where(applied, r_u * r_u * c_ee / det + (r - r_u), r + replay.ps_pos[k, 0])
+        v_ne = np.where(applied, -r_u * r_u * c_ne / det, replay.ps_pos[k, 1])
+        v_ee = np.where(applied, r_u * r_u * c_nn / det + (r - r_u), r + replay.ps_pos[k, 2])
+        v_det = v_nn * v_ee - v_ne * v_ne
+        quadratic = (v_ee * d_n * d_n - 2.0 * v_ne * d_n * d_e + v_nn * d_e * d_e) / v_det
+    ok &= v_det > 0.0
     statistic[ok] = quadratic[ok]
-    residual_m[ok] = deletion[ok]
+    residual_m[ok] = np.hypot(d_n, d_e)[ok]
     return statistic, residual_m
 
 

@@ -321,6 +321,40 @@ def test_hindsight_statistic_is_the_deletion_residual_statistic() -> None:
     assert compared > 30
 
 
+def test_hindsight_test_uses_the_scale_learnt_by_the_end_of_the_stretch() -> None:
+    # A receiver at 0.6 x its hacc: the first fixes are applied with the prior scale 1, the
+    # end of the walk knows better. The test's R is every fix's hacc^2 times the end scale
+    # (what the real-time filter reports after the walk); with R = the applied R the statistic
+    # is the plain e^T C^-1 e of the smoothed disturbance.
+    scenario = shift_scenario()
+    scenario = dataclasses.replace(
+        scenario, sensors=dataclasses.replace(scenario.sensors, outlier_rate=0.0, gnss_sigma_scale=0.6))
+    walk = simulate(scenario, 2, start_time_s=SIM_START_S, frame=SIM_FRAME)
+    config = FilterConfig()
+    flt = BadgeFilter(config)
+    flt.process_many(walk.uplinks, SIM_FRAME)
+    end_scale = float(flt.summary()["hacc_scale"]) ** 2  # type: ignore[arg-type]
+    assert end_scale < 0.8
+    packed = pack([walk.uplinks], [SIM_FRAME], config)
+    fixes = smoother._packed_fixes(packed)
+    replay = smoother._replay(None, config, packed, fixes, [])
+    np.testing.assert_allclose(replay.r_test_m2, fixes.r_m2 * end_scale, rtol=1e-12)
+    applied = smoother._applied(replay.status)
+    assert replay.r_m2[applied][0] == pytest.approx(fixes.r_m2[applied][0])  # the prior, 1
+    at_end, _ = smoother._hindsight_statistics(replay, fixes)
+    as_applied = dataclasses.replace(replay, r_test_m2=replay.r_m2)
+    plain, plain_m = smoother._hindsight_statistics(as_applied, fixes)
+    k = np.searchsorted(replay.time_s, fixes.time_s, side="right") - 1
+    for i in np.flatnonzero(applied & ~np.isnan(plain)).tolist():
+        e = fixes.ne_m[i] - replay.xs[k[i], :2]
+        nn, ne, ee = replay.ps_pos[k[i]]
+        c = replay.r_m2[i] * np.eye(2) - np.array([[nn, ne], [ne, ee]])
+        assert plain[i] == pytest.approx(float(e @ np.linalg.solve(c, e)), rel=1e-9)
+        assert plain_m[i] == pytest.approx(float(np.hypot(*(replay.r_m2[i] * np.linalg.solve(c, e)))), rel=1e-9)
+    first = int(np.flatnonzero(applied & ~np.isnan(plain))[0])
+    assert at_end[first] > plain[first]  # judged with the smaller variance the walk learnt
+
+
 def test_outlier_options_are_validated() -> None:
     walk = make_walk(4, n_uplinks=5)
     with pytest.raises(ValueError):
