@@ -119,7 +119,7 @@ class Settings(BaseSettings):
     metrics_token: str | None = Field(default=None, alias="BADGETRACK_METRICS_TOKEN")
     ingest_deadline_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_DEADLINE_S")
     ingest_probe_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_PROBE_S")
-    # After SIGTERM, `serve` answers /readyz 503 and keeps serving this long before it closes its
+    # After SIGTERM, `serve` (each worker) answers /readyz 503 and keeps serving this long before it closes its
     # listener (a load balancer stops sending meanwhile: no connection is reset in the backlog).
     shutdown_drain_s: float = Field(default=0.0, ge=0.0, le=300.0, alias="BADGETRACK_SHUTDOWN_DRAIN_S")
 

@@ -11,13 +11,11 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
+import socket
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
-from types import FrameType
 from typing import Any, TextIO
 
 import uvicorn
@@ -26,10 +24,6 @@ from app.common.time import as_utc
 from app.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
-
-# SIGTERM: the listener closes at once, requests in flight get this long to finish (each ingest is
-# committed or not; an ingest webhook answers within its deadline), then the background jobs stop.
-GRACEFUL_SHUTDOWN_S = 10
 
 # Attributes every LogRecord has; anything else on a record came in through ``extra=`` and is
 # printed as a key=value field of its own.
@@ -118,79 +112,49 @@ def _cmd_migrate(args: argparse.Namespace, settings: Settings) -> int:
 def _cmd_serve(args: argparse.Namespace, settings: Settings) -> int:
     from app.api.app import create_app
     from app.cli.metrics import multiprocess_directory
+    from app.cli.server import GRACEFUL_SHUTDOWN_S, run_server
+    from app.cli.supervisor import WORKER_EXIT_S, Supervisor
     from app.db.migrate import upgrade
 
     if args.workers < 1:
         raise UsageError("--workers must be at least 1")
     upgrade(settings.database_url)  # once, before any worker starts
-    if args.workers > 1:
-        if not settings.redis_url:
-            log.warning("several workers without BADGETRACK_REDIS_URL: each worker's live stream carries "
-                        "only the uplinks that worker ingested", extra={"workers": args.workers})
-        # Each worker process builds its own app from the environment (factory below); the log
-        # level chosen here reaches them through it.
-        os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger("app").level)
-        with multiprocess_directory():  # /metrics of any worker reports all of them
-            uvicorn.run("app.cli.main:worker_app", factory=True, host=args.host, port=args.port,
-                        workers=args.workers, log_config=None, proxy_headers=True,
-                        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
+    if args.workers == 1:
+        run_server(create_app(settings), drain_s=settings.shutdown_drain_s, host=args.host, port=args.port)
         return 0
-    app = create_app(settings)
-    config = uvicorn.Config(app, host=args.host, port=args.port, log_config=None, proxy_headers=True,
-                            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
-    DrainingServer(config, drain_s=settings.shutdown_drain_s, on_drain=lambda: draining(app)).run()
-    return 0
+    if not settings.redis_url:
+        log.warning("several workers without BADGETRACK_REDIS_URL: each worker's live stream carries "
+                    "only the uplinks that worker ingested", extra={"workers": args.workers})
+    # Each worker process builds its own app from the environment (serve_worker below); the log
+    # level chosen here reaches them through it.
+    os.environ["BADGETRACK_LOG_LEVEL"] = logging.getLevelName(logging.getLogger("app").level)
+    # Bound here once, shared by the workers; each builds its own app (the Config only binds).
+    sock = uvicorn.Config("badgetrack", host=args.host, port=args.port, log_config=None).bind_socket()
+    stop_timeout_s = settings.shutdown_drain_s + GRACEFUL_SHUTDOWN_S + WORKER_EXIT_S
+    with multiprocess_directory():  # /metrics of any worker reports all of them
+        return Supervisor(sock, serve_worker, workers=args.workers, stop_timeout_s=stop_timeout_s).run()
 
 
-def worker_app() -> Any:
-    """The app of one ``serve --workers N`` process (uvicorn imports this in each worker): the
-    settings from the environment, our logging, no migrations (the parent applied them); it exits
-    when the parent dies (app/cli/parent_watch.py)."""
+def serve_worker(sock: socket.socket) -> None:
+    """One worker of ``serve --workers N`` (app/cli/supervisor.py starts it in a fresh
+    interpreter): the settings from the environment, our logging, no migrations (the parent
+    applied them), the server of a single-worker ``serve`` on the parent's listening socket; it
+    exits when the parent dies (app/cli/parent_watch.py)."""
+    from uvicorn.config import STARTUP_FAILURE
+
     from app.api.app import create_app
     from app.cli.parent_watch import exit_with_parent
+    from app.cli.server import run_server
 
     exit_with_parent()
     settings = get_settings()
     configure_logging(settings.log_level)
-    return create_app(settings)
-
-
-def draining(app: Any) -> None:
-    readiness = getattr(app.state, "readiness", None)
-    if readiness is not None:
-        readiness.draining = True
-
-
-class GracefulServer(uvicorn.Server):
-    """uvicorn re-raises SIGINT/SIGTERM after its graceful shutdown, so the process dies by the
-    signal; a requested stop that completed cleanly should exit with status 0 instead."""
-
-    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        if self.should_exit and sig == signal.SIGINT:
-            self.force_exit = True  # second Ctrl-C: do not wait for open connections
-        else:
-            self.should_exit = True
-
-
-class DrainingServer(GracefulServer):
-    """The first SIGTERM/SIGINT makes /readyz answer 503 (``on_drain``) and closes the listener
-    only ``drain_s`` later, so that the load balancer has taken the process out of rotation."""
-
-    def __init__(self, config: uvicorn.Config, *, drain_s: float, on_drain: Callable[[], None]) -> None:
-        super().__init__(config)
-        self.drain_s = drain_s
-        self.on_drain = on_drain
-        self._drain_timer: threading.Timer | None = None
-
-    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
-        if self.drain_s <= 0 or self._drain_timer is not None:
-            super().handle_exit(sig, frame)
-            return
-        log.info("draining before shutdown", extra={"drain_s": self.drain_s})
-        self.on_drain()
-        self._drain_timer = threading.Timer(self.drain_s, super().handle_exit, args=(sig, frame))
-        self._drain_timer.daemon = True
-        self._drain_timer.start()
+    try:
+        app = create_app(settings)
+    except Exception:
+        log.exception("worker could not build the app")
+        sys.exit(STARTUP_FAILURE)  # the supervisor stops instead of starting it again
+    run_server(app, drain_s=settings.shutdown_drain_s, sockets=[sock])
 
 
 def _cmd_mqtt(args: argparse.Namespace, settings: Settings) -> int:

@@ -24,6 +24,7 @@ class Answer:
     elapsed_s: float
     retry_after: str | None = None
     error: str | None = None
+    sent_at: float = 0.0  # time.monotonic() when the request began
 
 
 @dataclass
@@ -66,7 +67,10 @@ class WebhookLoad:
     def _post_loop(self, dev_eui: str) -> None:
         t0 = int(time.time()) - 6 * 3600
         headers = {"Authorization": f"Bearer {self.token}"}
-        client = httpx.Client(base_url=self.base_url, headers=headers, timeout=10.0)
+        # A fresh connection per request without a fresh client: building one (its TLS context)
+        # takes a loaded machine long enough to blur when the request really reached the server.
+        limits = httpx.Limits(max_keepalive_connections=0) if self.fresh_connections else httpx.Limits()
+        client = httpx.Client(base_url=self.base_url, headers=headers, timeout=10.0, limits=limits)
         f_cnt = 0
         try:
             while not self._stop.is_set():
@@ -79,15 +83,12 @@ class WebhookLoad:
                                        received_at=datetime.now(UTC))
                 started = time.monotonic()
                 try:
-                    if self.fresh_connections:
-                        response = httpx.post(f"{self.base_url}/api/v1/ingest/ttn", json=body, headers=headers,
-                                              timeout=10.0)
-                    else:
-                        response = client.post("/api/v1/ingest/ttn", json=body)
+                    response = client.post("/api/v1/ingest/ttn", json=body)
                     answer = Answer(dev_eui, f_cnt, response.status_code, time.monotonic() - started,
-                                    response.headers.get("retry-after"))
+                                    response.headers.get("retry-after"), sent_at=started)
                 except httpx.HTTPError as error:
-                    answer = Answer(dev_eui, f_cnt, None, time.monotonic() - started, error=type(error).__name__)
+                    answer = Answer(dev_eui, f_cnt, None, time.monotonic() - started, error=type(error).__name__,
+                                    sent_at=started)
                     time.sleep(0.05)
                 with self._lock:
                     self.answers.append(answer)
