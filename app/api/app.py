@@ -31,7 +31,7 @@ from app.api.body_guard import BodyGuardMiddleware
 from app.api.dashboard import mount_dashboard
 from app.api.outage import DeadlineMiddleware, database_unavailable
 from app.api.readiness import Readiness
-from app.db.engine import make_engine, make_session_factory
+from app.db.engine import make_engine, make_session_factory, writer_engine
 from app.evacuations.watch import MusterWatch
 from app.notify.dispatch import AlertDispatcher
 from app.notify.downlinks import DownlinkSender
@@ -79,7 +79,9 @@ def bootstrap(app: FastAPI) -> None:
 
 def _bootstrap_once(app: FastAPI) -> None:
     settings: Settings = app.state.settings
-    with app.state.session_factory() as session:
+    # The writer lock up front on SQLite: two workers starting at once both read, then write, and
+    # a deferred transaction's upgrade fails at once with "database is locked" (no busy wait).
+    with make_session_factory(writer_engine(app.state.engine))() as session:
         facility = ensure_default_facility(session, settings)
         wanted = [
             ("operator", settings.operator_token, None),
