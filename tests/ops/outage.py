@@ -63,3 +63,14 @@ def stored_frames(database_url: str) -> dict[tuple[str, int], int]:
         return {(dev_eui, int(f_cnt or 0)): int(count) for dev_eui, f_cnt, count in rows}
     finally:
         engine.dispose()
+
+
+def stored_statuses(database_url: str) -> dict[str, int]:
+    """How many raw uplinks the archive holds of each status (processed, duplicate, decode_error, ...)."""
+    engine = make_engine(database_url)
+    try:
+        with make_session_factory(engine)() as session:
+            rows = session.execute(select(UplinkRow.status, func.count()).group_by(UplinkRow.status)).all()
+        return {str(status): int(count) for status, count in rows}
+    finally:
+        engine.dispose()

@@ -1,11 +1,13 @@
 """The MQTT path loses nothing: 500 uplinks published while ``badgetrack mqtt`` is stopped (and
 stopped again by SIGTERM while it works through them) and 500 while PostgreSQL is unreachable are
 all stored, each exactly once, by the real command against the real broker (persistent session,
-QoS 1, acknowledgement after the commit)."""
+QoS 1, acknowledgement after the commit). Every one is processed (badge times in the past, in
+order), and the metrics port of the process that ended the test counts exactly what it did."""
 
 from __future__ import annotations
 
 import json
+import re
 import secrets
 import signal
 import time
@@ -21,13 +23,18 @@ from tests.e2e.conftest import CliRun, badgetrack_cli
 from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, forget_session, publish, unique
 from tests.ops.cli import REPO, cli_env
-from tests.ops.outage import proxied_postgres, stored_frames
+from tests.ops.outage import proxied_postgres, stored_frames, stored_statuses
+from tests.ops.test_health import sample
 
 BADGES = 10
 PER_PHASE = 500
+FRAMES_PER_BADGE = PER_PHASE // BADGES
 
 
 def _messages(application_id: str, badges: list[str], first_f_cnt: int) -> list[tuple[str, bytes]]:
+    """``PER_PHASE`` uplinks, 30 s of badge time apart per badge from ``first_f_cnt``: both phases
+    lie hours in the past (well inside the replay window, never past the future tolerance, which
+    would archive them as ``decode_error`` instead of processing them)."""
     t0 = int(time.time()) - 5 * 3600
     messages = []
     for n in range(PER_PHASE // len(badges)):
@@ -87,7 +94,7 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
                        120, "the uplinks queued while stopped did not all arrive")
                 _wait_subscribed(run)  # running (the previous one may have stored them all): now the outage
                 database.proxy.cut()
-                publish(options, _messages(application_id, badges, first_f_cnt=1001))
+                publish(options, _messages(application_id, badges, first_f_cnt=1 + FRAMES_PER_BADGE))
                 time.sleep(3.0)  # retried with backoff, unacknowledged
                 assert len(stored_frames(database.url)) == PER_PHASE
                 database.proxy.start()
@@ -96,6 +103,7 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
                 scraped = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).text
                 _stop(run)
             stored = stored_frames(database.url)
+            statuses = stored_statuses(database.url)
         finally:
             forget_session(options)
 
@@ -103,5 +111,18 @@ def test_nothing_is_lost_while_the_ingester_is_stopped_or_the_database_is_down()
     assert set(stored.values()) == {1}  # each once (a redelivery is recognised as a duplicate)
     assert {dev_eui for dev_eui, _ in stored} == set(badges)
     assert stored_before_restart <= PER_PHASE
-    assert "# TYPE badgetrack_uplinks" in scraped  # the ingester's own metrics port answered
+    assert statuses == {"processed": 2 * PER_PHASE}
+    # The last process's metrics port: it processed all that the one stopped by SIGTERM had not,
+    # the outage's uplinks included (committed on a retry), and saw as duplicates what it was
+    # redelivered of the earlier session (committed there, not yet acknowledged).
+    def uplinks_counted(outcome: str) -> float:
+        return sample(scraped, "badgetrack_uplinks_total", network="chirpstack", outcome=outcome)
+
+    print(f"\nrun 2 stored {stored_before_restart}; run 3 counted {uplinks_counted('processed')} processed, "
+          f"{uplinks_counted('duplicate')} duplicate")
+    assert uplinks_counted("processed") == 2 * PER_PHASE - stored_before_restart
+    committed = re.findall(r'msg="mqtt stopped".* processed=(\d+)', run.stderr)  # any outcome, by this process
+    assert len(committed) == 1, run.stderr
+    assert uplinks_counted("duplicate") == int(committed[0]) - uplinks_counted("processed")
+    assert [outcome for outcome in ("late", "decode_error", "ignored") if uplinks_counted(outcome)] == []
     assert "database unavailable, retrying" in run.stderr
