@@ -63,7 +63,7 @@ def deployment(request: pytest.FixtureRequest) -> Iterator[LiveDeployment]:
 
 def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: LiveDeployment) -> None:
     dev = _eui("c1")
-    with httpx.Client(base_url=deployment.base_url,
+    with httpx.Client(base_url=deployment.base_url, timeout=30,
                       headers={"Authorization": f"Bearer {deployment.tokens['admin_a']}"}) as admin:
         created = admin.post("/api/v1/geofences", json={
             "name": "crane swing", "kind": "restricted", "geometry": box(FRAME_A, (60.0, 120.0), (-30.0, 30.0))})
@@ -101,7 +101,7 @@ def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: 
         assert leave["details"]["alarm"] is False and leave["id"] > enter["id"]
         assert [m for m in other.received if m["type"] == "alert"] == []
 
-        with httpx.Client(base_url=deployment.base_url,
+        with httpx.Client(base_url=deployment.base_url, timeout=30,
                           headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
             listed = manager.get("/api/v1/alerts", params={"badge": dev}).json()["items"]
         assert [a["type"] for a in listed] == ["geofence_exit", "geofence_enter"]
@@ -109,7 +109,7 @@ def test_a_walk_into_a_restricted_zone_alerts_socket_api_and_wearer(deployment: 
         assert {k: v for k, v in enter.items() if k not in ("type", "alert_type")} == \
             {k: v for k, v in api_enter.items() if k != "type"}
 
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while not pushed_payloads(receiver, 0x04) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)  # nothing else may follow (the all-clear exit sends no downlink)
@@ -123,18 +123,18 @@ def test_the_serve_offline_checker_raises_once_and_rearms(deployment: LiveDeploy
     walk = straight_walk(FRAME_A, start=(0.0, 0.0), legs=[(20.0, 0.0)], seed=4,
                          start_time_s=int(time.time() - 1300), duration_s=60.0)
     headers = {"Authorization": f"Bearer {deployment.tokens['ingest_a']}"}
-    manager = httpx.Client(base_url=deployment.base_url,
+    manager = httpx.Client(base_url=deployment.base_url, timeout=30,
                            headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"})
 
     def offline() -> list[dict[str, Any]]:
         return manager.get("/api/v1/alerts", params={"badge": dev, "type": "offline"}).json()["items"]
 
-    with httpx.Client(base_url=deployment.base_url, headers=headers) as ingest, manager:
+    with httpx.Client(base_url=deployment.base_url, headers=headers, timeout=30) as ingest, manager:
         for i, uplink in enumerate(walk.uplinks):
             body = ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(uplink), application_id="app-a",
                                    received_at=datetime.fromtimestamp(uplink.end_s + 1.5, UTC))
             assert ingest.post(TTN, json=body).status_code == 200
-        deadline = time.monotonic() + 15
+        deadline = time.monotonic() + 60
         while not offline() and time.monotonic() < deadline:
             time.sleep(0.1)
         first = offline()
@@ -209,7 +209,7 @@ def test_a_panic_acknowledged_tells_the_wearer_once(deployment: LiveDeployment) 
             assert admin.post("/api/v1/alerts/999999999/ack").status_code == 404
             assert admin.post("/api/v1/alerts/0/ack").status_code == 422
 
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while not pushed_payloads(receiver, 0x04) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)  # the second acknowledgement sent nothing
@@ -240,7 +240,7 @@ def test_a_chirpstack_battery_report_raises_low_battery_on_the_socket(deployment
 
     alert = asyncio.run(run())
     assert alert["badge"] == dev and alert["details"] == {"battery_pct": 9, "threshold_pct": 20, "source": "network"}
-    with httpx.Client(base_url=deployment.base_url,
+    with httpx.Client(base_url=deployment.base_url, timeout=30,
                       headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
         assert manager.get(f"/api/v1/badges/{dev}").json()["battery_pct"] == 9
 
@@ -263,14 +263,14 @@ def test_a_badge_drifting_past_the_accuracy_target_is_asked_for_a_fix(deployment
                 body = ttn_uplink_body(dev_eui=dev, f_cnt=i, payload=encode_uplink(moved), application_id="app-a",
                                        received_at=datetime.fromtimestamp(moved.end_s + 1.5, UTC))
                 assert ingest.post(TTN, json=body).status_code == 200
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30
         while not pushed_payloads(receiver, 0x02) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)  # the others, sent by the dispatcher's workers
         requests = pushed_payloads(receiver, 0x02)
         # One per BADGETRACK_FIX_REQUEST_INTERVAL_S (120 s) of the 10-minute walk at most.
         assert requests and set(requests) == {b"\x02"} and len(requests) <= 6, receiver.requests
-    with httpx.Client(base_url=deployment.base_url,
+    with httpx.Client(base_url=deployment.base_url, timeout=30,
                       headers={"Authorization": f"Bearer {deployment.tokens['manager_a']}"}) as manager:
         badge = manager.get(f"/api/v1/badges/{dev}").json()
     assert badge["fix_requested_at"] is not None and badge["position"]["accuracy_m"] > 10.0

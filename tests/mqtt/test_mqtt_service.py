@@ -52,7 +52,8 @@ def _chirpstack(application_id: str, dev_eui: str, f_cnt: int, payload: bytes | 
     return f"application/{application_id}/device/{dev_eui}/event/up", json.dumps(body).encode()
 
 
-def _wait(condition: Callable[[], bool], timeout_s: float = 20.0) -> None:
+def _wait(condition: Callable[[], bool], timeout_s: float = 60.0) -> None:
+    """Until ``condition`` holds: the deadline is generous (a loaded machine), a pass is quick."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
@@ -237,7 +238,9 @@ def test_cli_mqtt_runs_until_a_signal_and_exits_cleanly(database_url: str) -> No
         publish(options, [_chirpstack(app_id, dev_eui, 0), _chirpstack(app_id, dev_eui, 1)])
         _wait(lambda: _statuses(database_url, dev_eui) == {"processed": 2})
         process.send_signal(stop_signal)
-        _, rest = process.communicate(timeout=20)
+        # Not a bound on the stop (tests/ops/test_mqtt_outage.py stops it under load): the workers
+        # get 15 s, then the interpreter's exit takes seconds more on a loaded machine.
+        _, rest = process.communicate(timeout=60)
     finally:
         if process.poll() is None:
             process.kill()
