@@ -32,6 +32,9 @@ from tests.live_server import live_server
 
 # Bounded for the suite (~5 s per backend); BADGETRACK_FUZZ_EXAMPLES=200 for a deeper run.
 MAX_EXAMPLES = int(os.environ.get("BADGETRACK_FUZZ_EXAMPLES", "15"))
+# schemathesis' own default is 10 s per request: a generated week-long track of the seeded badge
+# took longer once on a loaded machine. The checks are about what the server answers, not how fast.
+REQUEST_TIMEOUT_S = 60
 # "Schema-valid request rejected": a request can be valid per OpenAPI and still be a bad
 # request by rules a JSON schema cannot state (end after start, at most 7 days, a badge that
 # exists). Those get a documented 4xx with a message, which is what this API promises.
@@ -76,6 +79,7 @@ def _run_operation(operation: Any, base_url: str, token: str, fixed: dict[str, A
     def check(case: Any) -> None:
         case.call_and_validate(
             base_url=base_url, headers={"Authorization": f"Bearer {token}"}, excluded_checks=EXCLUDED_CHECKS,
+            timeout=REQUEST_TIMEOUT_S,
         )
 
     check()
