@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
+from prometheus_client.multiprocess import mark_process_dead
+
 from app.api.routers.health import metrics_authorised
 from app.common import metrics
 
@@ -44,6 +46,14 @@ def multiprocess_directory() -> Iterator[Path]:
     finally:
         os.environ.pop(metrics.MULTIPROC_ENV, None)
         shutil.rmtree(directory, ignore_errors=True)
+
+
+def forget_process(pid: int) -> None:
+    """A ``serve`` worker died: drop its values of the gauges that only count live processes
+    (``livesum``, ``livemostrecent``: WebSocket clients, live badges), or a crashed worker's
+    WebSocket clients would stay in the sum. Its counters stay: they did happen."""
+    if metrics.multiprocess():
+        mark_process_dead(pid)  # type: ignore[no-untyped-call]
 
 
 class _QuietHandler(WSGIRequestHandler):

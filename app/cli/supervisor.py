@@ -10,8 +10,9 @@ Here each worker runs the server of a single-worker ``serve`` (app/cli/server.py
 graceful stop, exit 0). On SIGTERM or SIGINT the parent closes its copy of the listening socket
 (the workers keep theirs until they stop accepting, so a connection is served or refused, never
 left in a queue), forwards SIGTERM to every worker, waits at most ``stop_timeout_s`` for them and
-kills the ones still running. A worker that dies on its own is replaced; one that fails to start
-(uvicorn's exit status 3) stops the whole service, as it would fail the same way again.
+kills the ones still running. A worker that dies on its own is replaced (its live-process gauges
+dropped); one that fails to start (uvicorn's exit status 3) stops the whole service, as it would
+fail the same way again.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from multiprocessing.context import SpawnProcess
 from types import FrameType
 
 from uvicorn.config import STARTUP_FAILURE
+
+from app.cli.metrics import forget_process
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +87,8 @@ class Supervisor:
                     log.error("worker failed to start; stopping", extra={"pid": worker.pid})
                     return STARTUP_FAILURE
                 log.warning("worker died; starting another", extra={"pid": worker.pid, "exitcode": worker.exitcode})
+                if worker.pid is not None:
+                    forget_process(worker.pid)
                 self._workers[index] = self._start()
         log.info("stopping workers", extra={"signal": signal.Signals(self._signalled).name,
                                             "timeout_s": self._stop_timeout_s})
