@@ -40,7 +40,9 @@ services:
   api:
     build: .
     # Two worker processes (multi-process metrics: every scrape of /metrics covers both); after
-    # SIGTERM /readyz answers 503 for the drain time while serving goes on, then the listener closes.
+    # SIGTERM each answers /readyz 503 for BADGETRACK_SHUTDOWN_DRAIN_S (set it to your load
+    # balancer's health-check interval) while serving goes on, then closes. The parent kills a
+    # worker still running after that drain + 25 s: keep stop_grace_period above it.
     command: ["badgetrack", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "2"]
     stop_grace_period: 30s
     environment: &badgetrack-env
