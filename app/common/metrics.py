@@ -14,12 +14,18 @@ report the most recent value of a live process; the WebSocket client gauge is su
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.multiprocess import MultiProcessCollector
 
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
 CONTENT_TYPE = CONTENT_TYPE_LATEST
+
+# In multi-process mode every metric below opens its value file in the directory as it is
+# defined: an operator's directory that does not exist yet is made here, not a traceback.
+if os.environ.get(MULTIPROC_ENV):
+    Path(os.environ[MULTIPROC_ENV]).mkdir(parents=True, exist_ok=True)
 
 UPLINKS = Counter(
     "badgetrack_uplinks_total", "Uplinks committed by the pipeline, by network server and outcome",
@@ -79,7 +85,7 @@ def record_fixes(used: int, rejected: int, reinitialised: int) -> None:
 
 
 def multiprocess() -> bool:
-    return MULTIPROC_ENV in os.environ
+    return bool(os.environ.get(MULTIPROC_ENV))  # prometheus_client ignores an empty value too
 
 
 def render() -> bytes:

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from tests.e2e.conftest import badgetrack_cli
 from tests.live_server import free_port
@@ -17,10 +18,15 @@ from tests.ops.test_health import sample, uplink_body
 UPLINKS = 20
 
 
-def test_metrics_of_every_worker_in_one_scrape(tmp_path: Path) -> None:
+@pytest.mark.parametrize("operator_directory", [False, True], ids=["temporary", "operator-dir-not-made-yet"])
+def test_metrics_of_every_worker_in_one_scrape(tmp_path: Path, operator_directory: bool) -> None:
+    """With no directory configured ``serve`` makes a temporary one; an operator's
+    ``PROMETHEUS_MULTIPROC_DIR`` that does not exist yet is made (it used to be a traceback at start)."""
     port = free_port()
     ingest = f"ingest-{secrets.token_hex(8)}"
     env = cli_env(DATABASE_URL=f"sqlite:///{tmp_path / 'workers.db'}", BADGETRACK_INGEST_TOKEN=ingest)
+    if operator_directory:
+        env["PROMETHEUS_MULTIPROC_DIR"] = str(tmp_path / "metrics" / "serve")
     with badgetrack_cli(["serve", "--port", str(port), "--workers", "2"], cwd=REPO, env=env) as run:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60
