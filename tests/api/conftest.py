@@ -108,6 +108,9 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
         "BADGETRACK_ORIGIN": f"{ORIGIN_A[0]},{ORIGIN_A[1]}",
         "BADGETRACK_RETENTION_INTERVAL_S": 0,  # the retention tests run it explicitly
         "BADGETRACK_OFFLINE_CHECK_INTERVAL_S": 0,  # so does the offline test (app/alerts/offline.py)
+        # A database that answers, however slowly on a loaded CI machine, is not an outage: the
+        # deadline still fires at 0.4 s, but its probe waits up to 10 s (tests/ops test outages).
+        "BADGETRACK_INGEST_PROBE_S": 10,
     }
     values.update(overrides)
     return Settings(_env_file=None, **values)  # type: ignore[call-arg]

@@ -84,6 +84,9 @@ def make_settings(database_url: str, **overrides: Any) -> Settings:
         "BADGETRACK_OPERATOR_TOKEN": f"operator-{secrets.token_urlsafe(12)}",
         "BADGETRACK_ORIGIN": f"{ORIGIN[0]},{ORIGIN[1]}",
         "BADGETRACK_MQTT_URL": None,  # no broker: ChirpStack badges cannot be reached
+        # A database that answers, however slowly on a loaded CI machine, is not an outage: the
+        # deadline still fires at 0.4 s, but its probe waits up to 10 s (tests/ops test outages).
+        "BADGETRACK_INGEST_PROBE_S": 10,
     }
     values.update(overrides)
     return Settings(**values)
