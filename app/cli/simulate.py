@@ -6,11 +6,13 @@ protocol codec, wrapped in The Things Stack v3 webhook bodies or ChirpStack v4 `
 token. Nothing about the target is assumed beyond the HTTP contract, so the figures are those of
 the deployment as its network servers see it.
 
-Badge time is wall time: each badge walks from the start of the run, sends an uplink every
-``--period-s`` and posts it when its last segment ends (the badges' phases are spread evenly
-over one period, as a real fleet's are). Each badge has at most one request in flight and sends
-its next uplink only once the previous one is answered, so per-badge order holds at any
-concurrency, as it does for a network server's per-device queue. ``--rate`` caps the total
+Badge time is wall time (less the seconds the schedule took to prepare): each badge walks from
+the start of the run, sends an uplink every ``--period-s`` and posts it when its last segment
+ends (the badges' phases are spread evenly over one period, as a real fleet's are; a GNSS fix
+goes up at once, in an uplink of its own, so a fleet "at 30 s" sends somewhat more than one
+uplink per badge per 30 s). Each badge has at most one request in flight and sends its next
+uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
+it does for a network server's per-device queue (app/cli/load_client.py: the connections). ``--rate`` caps the total
 send rate; when the target answers slower than the schedule asks, the badges fall behind and
 the progress line says so.
 
@@ -34,9 +36,12 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any, Literal, TextIO
+from typing import TYPE_CHECKING, Any, Literal, TextIO
 
-import httpx
+from app.cli.load_client import Connection, LoadClientError, Target
+
+if TYPE_CHECKING:
+    from fusion.uplink import Uplink
 
 Network = Literal["tts", "chirpstack"]
 NETWORK_PATHS: dict[str, str] = {"tts": "/api/v1/ingest/ttn", "chirpstack": "/api/v1/ingest/chirpstack?event=up"}
@@ -83,11 +88,21 @@ class SimulateOptions:
 
 @dataclass(frozen=True, slots=True)
 class ScheduledUplink:
-    """One uplink of one badge: when to post it (seconds from the run start) and its payload."""
+    """One uplink of one badge: when to post it (seconds from the run start) and its payload, the
+    template walk's uplink shifted by ``shift_s`` and encoded when asked for: a fleet of 10,000
+    badges holds a quarter of a million of these, and encoding them all up front took longer
+    than the run's first period."""
 
     due_s: float
     f_cnt: int
-    payload: bytes
+    template: Uplink
+    shift_s: int
+
+    @property
+    def payload(self) -> bytes:
+        from ingest.codec import encode_uplink
+
+        return encode_uplink(dataclasses.replace(self.template, t0=self.template.t0 + self.shift_s))
 
 
 def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[ScheduledUplink]]:
@@ -95,7 +110,6 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
     start one period before the run, so the fleet's first uplinks are due in its first period."""
     from fusion.geodesy import LocalFrame
     from fusion.simulator import Phase, fleet_scenario, simulate
-    from ingest.codec import encode_uplink
 
     frame = LocalFrame(*SIMULATE_ORIGIN)
     walk_s = options.duration_s + 2 * options.period_s + 60.0  # room for every badge's phase shift
@@ -118,8 +132,7 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
             due_s = uplink.end_s + phase_s - run_start_s
             if due_s > options.duration_s:
                 break
-            shifted = dataclasses.replace(uplink, t0=uplink.t0 + shift_s)
-            uplinks.append(ScheduledUplink(due_s, f_cnt, encode_uplink(shifted)))
+            uplinks.append(ScheduledUplink(due_s, f_cnt, uplink, shift_s))
         schedule.append(uplinks)
     return schedule
 
@@ -184,8 +197,18 @@ class RateLimit:
             await asyncio.sleep(slot - now)
 
 
-async def _badge(client: httpx.AsyncClient, options: SimulateOptions, badge: int,
-                 uplinks: list[ScheduledUplink], started: float, limit: RateLimit, tally: Tally) -> None:
+@dataclass(slots=True)
+class _Lane:
+    """One of ``--connections`` HTTP connections, used by one request at a time; badge b posts
+    on lane b mod N. (Requests queue on the lanes' locks, O(1) each, not in a connection pool:
+    thousands of badges due at once while the target lags is the normal case of a load test.)"""
+
+    connection: Connection
+    busy: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+
+async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
+                 started: float, limit: RateLimit, tally: Tally) -> None:
     dev_eui = options.dev_eui(badge)
     path = NETWORK_PATHS[options.network]
     for uplink in uplinks:
@@ -193,27 +216,33 @@ async def _badge(client: httpx.AsyncClient, options: SimulateOptions, badge: int
         if delay_s > 0:
             await asyncio.sleep(delay_s)
         await limit.wait()
-        tally.behind_s = max(0.0, time.monotonic() - started - uplink.due_s)
-        body = webhook_body(options, dev_eui, uplink)
-        tally.sent += 1
-        tally.in_flight += 1
-        sent_at = time.perf_counter()
-        try:
-            response = await client.post(path, content=body)
-        except httpx.HTTPError as error:
-            tally.record(time.perf_counter() - sent_at, type(error).__name__, False)
+        async with lane.busy:
+            await _post(lane.connection, path, webhook_body(options, dev_eui, uplink), tally,
+                        behind_s=time.monotonic() - started - uplink.due_s)
+
+
+async def _post(connection: Connection, path: str, body: bytes, tally: Tally, *, behind_s: float) -> None:
+    """One request, on the caller's lane (held)."""
+    tally.behind_s = max(0.0, behind_s)
+    tally.sent += 1
+    tally.in_flight += 1
+    sent_at = time.perf_counter()
+    try:
+        status, content = await connection.post(path, body)
+    except LoadClientError as error:
+        tally.record(time.perf_counter() - sent_at, type(error).__name__, False)
+    else:
+        latency_s = time.perf_counter() - sent_at
+        if 200 <= status < 300:
+            try:
+                outcome = str(json.loads(content).get("status", "ok"))
+            except (ValueError, AttributeError):
+                outcome = "ok"
+            tally.record(latency_s, outcome, True)
         else:
-            latency_s = time.perf_counter() - sent_at
-            if response.is_success:
-                try:
-                    status = str(response.json().get("status", "ok"))
-                except ValueError:
-                    status = "ok"
-                tally.record(latency_s, status, True)
-            else:
-                tally.record(latency_s, str(response.status_code), False)
-        finally:
-            tally.in_flight -= 1
+            tally.record(latency_s, str(status), False)
+    finally:
+        tally.in_flight -= 1
 
 
 class ProgressLine:
@@ -257,20 +286,29 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> 
     schedule = fleet_schedule(options, run_start_s)
     tally = Tally()
     line = ProgressLine(progress, tally, options.duration_s) if progress is not None else None
-    limits = httpx.Limits(max_connections=options.connections, max_keepalive_connections=options.connections)
-    headers = {"Authorization": f"Bearer {options.token}", "Content-Type": "application/json"}
-    started = time.monotonic() - (time.time() - run_start_s)  # the schedule's time 0, on this clock
+    target = Target.parse(options.url)
+    headers = {"Authorization": f"Bearer {options.token}", "Content-Type": "application/json",
+               "User-Agent": "badgetrack-simulate"}
+    # The schedule's time 0 is now, when sending starts, not run_start_s: what preparing the
+    # schedule took (seconds, for 10,000 badges) would otherwise fall due at once, as a burst no
+    # real fleet sends. Badge time trails wall time by that much, which nothing relies on.
+    started = time.monotonic()
     limit = RateLimit(options.rate)
-    async with httpx.AsyncClient(base_url=options.url.rstrip("/"), headers=headers, limits=limits,
-                                 timeout=options.timeout_s) as client:
+    # Badge b on lane b mod N: consecutive badges (consecutive phases) on different lanes.
+    lanes = [_Lane(Connection(target, headers, options.timeout_s))
+             for _ in range(min(options.connections, options.badges))]
+    try:
         badges = asyncio.gather(*(
-            _badge(client, options, badge, uplinks, started, limit, tally)
+            _badge(lanes[badge % len(lanes)], options, badge, uplinks, started, limit, tally)
             for badge, uplinks in enumerate(schedule)
         ))
         while line is not None and not badges.done():
             await asyncio.wait([badges], timeout=line.interval_s)
             line.draw(time.monotonic() - started)
         await badges
+    finally:
+        for lane in lanes:
+            lane.connection.close()
     elapsed_s = time.monotonic() - started
     if line is not None:
         line.close()
