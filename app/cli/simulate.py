@@ -12,9 +12,9 @@ ends (the badges' phases are spread evenly over one period, as a real fleet's ar
 goes up at once, in an uplink of its own, so a fleet "at 30 s" sends somewhat more than one
 uplink per badge per 30 s). Each badge has at most one request in flight and sends its next
 uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
-it does for a network server's per-device queue (app/cli/load_client.py: the connections). ``--rate`` caps the total
-send rate; when the target answers slower than the schedule asks, the badges fall behind and
-the progress line says so.
+it does for a network server's per-device queue (the connections: app/cli/load_client.py).
+``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
+badges fall behind and the progress line says so.
 
 The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
 replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
