@@ -81,26 +81,112 @@ end
 """
 
 
-def _serve(port: int) -> None:
-    """The child: create_app plus the empty endpoint, on uvicorn as ``badgetrack serve`` runs it."""
-    import uvicorn
+def _with_empty(app: Any) -> Any:
+    """``app`` plus ``POST /bench/empty``: the ingest key's authentication, then ``{}``."""
     from fastapi import Depends
 
     from app.access.auth import require_role
-    from app.api.app import create_app
-    from app.cli.main import configure_logging
-    from app.settings import get_settings
-
-    settings = get_settings()
-    configure_logging(settings.log_level)
-    app = create_app(settings)
 
     async def empty() -> dict[str, Any]:
         return {}
 
     app.add_api_route(EMPTY_PATH, empty, methods=["POST"],
                       dependencies=[Depends(require_role("ingest", operator=False))])
+    return app
+
+
+def _serve(port: int) -> None:
+    """The child: create_app plus the empty endpoint, on uvicorn as ``badgetrack serve`` runs it."""
+    import uvicorn
+
+    from app.api.app import create_app
+    from app.cli.main import configure_logging
+    from app.settings import get_settings
+
+    settings = get_settings()
+    configure_logging(settings.log_level)
+    app = _with_empty(create_app(settings))
     uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, proxy_headers=True)).run()
+
+
+def worker_app_with_empty() -> Any:
+    """One worker of :func:`_serve_workers`: ``badgetrack serve --workers N``'s worker app plus
+    the empty endpoint (uvicorn imports this by name in each worker)."""
+    from app.cli.main import worker_app
+
+    return _with_empty(worker_app())
+
+
+def _serve_workers(port: int, workers: int) -> None:
+    """The child: the empty endpoint on ``workers`` uvicorn workers, as ``serve --workers N`` runs."""
+    import uvicorn
+
+    from app.cli.metrics import multiprocess_directory
+
+    with multiprocess_directory():
+        uvicorn.run("bench.ingest_ceiling:worker_app_with_empty", factory=True, host="127.0.0.1", port=port,
+                    workers=workers, log_config=None, proxy_headers=True)
+
+
+def _client_ceilings(database_url: str, *, connections: int, seconds: float, workers: int) -> float:
+    """What the client can do here, printed as rows: wrk, with the same script, bodies and
+    connections as every other row, against (1) bench/http_responder.py, a responder that only
+    answers ``{}`` (the client's own ceiling: nothing on the server side to wait for), and (2) the
+    empty endpoint on ``workers`` uvicorn workers (the server ceiling with both cores serving).
+    Returns (1)'s rate."""
+    from app.db.migrate import upgrade
+    from tests.databases import fresh_postgres_database
+
+    with fresh_postgres_database(database_url, prefix="bt_bench_ceiling") as url, \
+            tempfile.TemporaryDirectory(prefix="bt-client-ceiling-") as tmp:
+        script = Path(tmp) / "cycle.lua"
+        script.write_text(_LUA)
+        _, steady = _bodies(200, 1, int(time.time()))
+        bodies = Path(tmp) / "steady.jsonl"
+        bodies.write_bytes(b"\n".join(steady) + b"\n")
+        token = secrets.token_urlsafe(16)
+        port = _free_port()
+        responder = subprocess.Popen([sys.executable, str(REPO / "bench" / "http_responder.py"), str(port)])
+        try:
+            _wait_listening(port, responder)
+            _wrk(f"http://127.0.0.1:{port}/", token, bodies, script, connections=connections, limit=0, duration_s=1)
+            client = _wrk(f"http://127.0.0.1:{port}/", token, bodies, script, connections=connections, limit=0,
+                          duration_s=seconds)
+            _row("client ceiling (wrk vs bench/http_responder.py)", client, None)
+        finally:
+            responder.send_signal(signal.SIGTERM)
+            responder.wait(timeout=30)
+        upgrade(url)
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("BADGETRACK_", "PROMETHEUS_"))}
+        env.update(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=token, BADGETRACK_LOG_LEVEL="WARNING",
+                   BADGETRACK_ORIGIN="-27.6008,-48.5187", BADGETRACK_OFFLINE_CHECK_INTERVAL_S="0")
+        port = _free_port()
+        server = subprocess.Popen([sys.executable, __file__, "--serve-workers", str(port), "--workers",
+                                   str(workers)], cwd=REPO, env=env)
+        try:
+            base = f"http://127.0.0.1:{port}"
+            _wait_ready(base, token, server)
+            time.sleep(2.0)  # every worker up, not just the first
+            _wrk(base + EMPTY_PATH, token, bodies, script, connections=connections, limit=0, duration_s=2)
+            empty = _wrk(base + EMPTY_PATH, token, bodies, script, connections=connections, limit=0,
+                         duration_s=seconds)
+            _row(f"ceiling (empty endpoint, {workers} uvicorn workers)", empty, client["rate"])
+        finally:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=30)
+    return client["rate"]
+
+
+def _wait_listening(port: int, process: subprocess.Popen[bytes]) -> None:
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return
+        except OSError:
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("bench/http_responder.py did not start") from None
+            time.sleep(0.1)
 
 
 def _free_port() -> int:
@@ -158,6 +244,7 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; code from {REPO}\n")
     print("| row | requests | seconds | per s | p50 ms | p99 ms | errors | vs ceiling |")
     print("|---|---|---|---|---|---|---|---|")
+    client_rate = _client_ceilings(database_url, connections=connections, seconds=ceiling_s, workers=2)
     ceilings: list[float] = []
     ingest_rows: list[tuple[str, dict[str, float]]] = []
     for attempt in range(repeat):
@@ -217,6 +304,8 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
         rates = [f["rate"] for name, f in ingest_rows if name == label]
         print(f"{label}: median {statistics.median(rates):.0f} uplinks/s = "
               f"{100 * statistics.median(rates) / ceiling_rate:.1f} % of the ceiling")
+    print(f"client ceiling: {client_rate:.0f} requests/s (wrk alone); the one-worker ceiling is "
+          f"{100 * ceiling_rate / client_rate:.0f} % of it")
     print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 
@@ -243,6 +332,8 @@ def _wait_ready(base: str, token: str, server: subprocess.Popen[bytes]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--serve", type=int, help=argparse.SUPPRESS)  # the child process
+    parser.add_argument("--serve-workers", type=int, help=argparse.SUPPRESS)  # the child of the 2-worker row
+    parser.add_argument("--workers", type=int, default=2, help=argparse.SUPPRESS)
     parser.add_argument("--database-url", default=os.environ.get("BENCH_DATABASE_URL"))
     parser.add_argument("--badges", type=int, default=1000)
     parser.add_argument("--uplinks-per-badge", type=int, default=4)
@@ -252,6 +343,9 @@ def main() -> None:
     args = parser.parse_args()
     if args.serve:
         _serve(args.serve)
+        return
+    if args.serve_workers:
+        _serve_workers(args.serve_workers, args.workers)
         return
     if not args.database_url:
         raise SystemExit("--database-url (PostgreSQL admin URL) is required")
