@@ -14,7 +14,8 @@ uplink per badge per 30 s). Each badge has at most one request in flight and sen
 uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
 it does for a network server's per-device queue (the connections: app/cli/load_client.py).
 ``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
-badges fall behind and the progress line says so.
+badges fall behind and the progress line says so. The run ends one period after
+``--duration-s`` all the same: uplinks still unsent then are counted as such, not sent late.
 
 The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
 replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
@@ -217,6 +218,8 @@ async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: lis
             await asyncio.sleep(delay_s)
         await limit.wait()
         async with lane.busy:
+            if time.monotonic() - started > options.duration_s + options.period_s:
+                return  # the run is over; what the target was too slow to take stays unsent
             await _post(lane.connection, path, webhook_body(options, dev_eui, uplink), tally,
                         behind_s=time.monotonic() - started - uplink.due_s)
 
