@@ -320,20 +320,27 @@ def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[st
     duplicates = stored.pop("__duplicate_keys__")
     stored_total = sum(stored.values())
     acknowledged = summary["acknowledged"] + probes["acknowledged"]
-    five_xx = sum(n for status, n in {**summary["failures"], **probes["failed"]}.items() if status.startswith("5"))
+    sent = summary["sent"] + probes["acknowledged"] + sum(probes["failed"].values())
+    failures = Counter(summary["failures"]) + Counter(probes["failed"])
+    five_xx = sum(n for status, n in failures.items() if status.startswith("5"))
     latencies = probes["latencies_ms"]
     p50, p99 = _percentile(latencies, 0.50), _percentile(latencies, 0.99)
     growth_mb = figures["loaded_end_mb"] - figures["idle_warm_mb"]
     peak_growth_mb = figures["loaded_peak_mb"] - figures["idle_warm_mb"]
     owed = figures["fleet_positions_owed"]
     unsent = summary["scheduled"] - summary["sent"]
-    lost = summary["failed"] + sum(probes["failed"].values()) + (acknowledged - stored_total) + duplicates
+    # By counts: every acknowledged uplink stored (a request answered 5xx may have been stored
+    # all the same, committed after its deadline answer; a network server's retry of it is then
+    # a duplicate), nothing stored that was not sent, nothing twice. Per uplink and badge order:
+    # tests/e2e/test_simulate.py.
+    intact = acknowledged <= stored_total <= sent and duplicates == 0
     rows = [
         ("nothing lost",
          f"{summary['sent']}/{summary['scheduled']} sent, {summary['acknowledged']} + {probes['acknowledged']} probe "
-         f"acknowledged, {stored_total} stored {dict(stored)}, {duplicates} stored twice, "
-         f"failed {summary['failures'] or 0} / probes {probes['failed'] or 0}, 5xx {five_xx}",
-         "0 lost, 0 5xx", lost == 0 and five_xx == 0 and figures["server_alive"]),
+         f"acknowledged, {stored_total} stored {dict(stored)} (acknowledged + {stored_total - acknowledged} of "
+         f"the {sum(failures.values())} failed), {duplicates} stored twice; failed {dict(failures) or 0}",
+         "every acknowledged uplink stored once, no 5xx",
+         intact and five_xx == 0 and not failures and figures["server_alive"]),
         ("live stream keeps up",
          f"probe webhook-to-WebSocket p50 {p50:.1f} ms, p99 {p99:.1f} ms (n={len(latencies)}; "
          f"{probes['positions']} of {figures['probe_positions_owed']} probe positions arrived); "

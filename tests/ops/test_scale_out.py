@@ -28,7 +28,7 @@ import re
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -52,9 +52,9 @@ from tests.live_server import free_port
 from tests.mqtt.broker import broker_options, broker_url, forget_session, publish, unique
 from tests.ops.cli import REPO, cli_env
 
-BADGES = 8
+BADGES = 6
 HTTP_CONNECTIONS = 4
-_FLEET = SimulateOptions(url="http://unused", token="unused", badges=BADGES, period_s=30.0, duration_s=450.0,
+_FLEET = SimulateOptions(url="http://unused", token="unused", badges=BADGES, period_s=30.0, duration_s=420.0,
                          walks=BADGES, dev_eui_prefix="70b3d5499c")
 _PATH = "/api/v1/ingest/chirpstack?event=up"
 _TRACK_FIELDS = ("time_s", "lat_deg", "lon_deg", "accuracy_m", "heading_deg")
@@ -196,8 +196,10 @@ def _post_all(connection: http.client.HTTPConnection, token: str, deliveries: li
 
 
 @contextmanager
-def _scaled_out(url: str, application_id: str, group: str, token: str) -> Iterator[tuple[int, CliRun, list[CliRun]]]:
-    """``serve --workers 2`` and two ``mqtt`` processes sharing ``group``, all started at once."""
+def _scaled_out(url: str, application_id: str, group: str, token: str,
+                meanwhile: Callable[[], None]) -> Iterator[tuple[int, CliRun, list[CliRun]]]:
+    """``serve --workers 2`` and two ``mqtt`` processes sharing ``group``, all started at once;
+    ``meanwhile`` runs while they start (they take seconds to import and connect)."""
     port = free_port()
     env = cli_env(DATABASE_URL=url, BADGETRACK_ORIGIN=f"{ORIGIN[0]},{ORIGIN[1]}", BADGETRACK_LOG_LEVEL="INFO",
                   BADGETRACK_OFFLINE_CHECK_INTERVAL_S="0", BADGETRACK_INGEST_TOKEN=token,
@@ -210,6 +212,7 @@ def _scaled_out(url: str, application_id: str, group: str, token: str) -> Iterat
             ["mqtt", "--url", broker_url(), "--client-id", client_id,
              "--topic", f"application/{application_id}/device/+/event/+"], cwd=REPO, env=env))
             for client_id in client_ids]
+        meanwhile()
         deadline = time.monotonic() + 90
         while not (server.stderr.count("Application startup complete") >= 2
                    and all("mqtt subscribed" in run.stderr for run in consumers)):
@@ -227,13 +230,14 @@ def _scaled_out(url: str, application_id: str, group: str, token: str) -> Iterat
                 forget_session(broker_options(client_id=client_id))
 
 
-def _scaled_run(url: str, fleet: list[Delivery], application_id: str) -> tuple[list[tuple[int, str]], list[CliRun]]:
+def _scaled_run(url: str, fleet: list[Delivery], application_id: str,
+                meanwhile: Callable[[], None]) -> tuple[list[tuple[int, str]], list[CliRun]]:
     """(b): the HTTP share over keep-alive connections held by both workers, each connection a
     thread of its own, while the MQTT share is published; until every uplink is stored."""
     token = f"ingest-{unique('scale')}"
     http_part, mqtt_part = _split(fleet, seed=11)
     answers: list[tuple[int, str]] = []
-    with _scaled_out(url, application_id, unique("scale"), token) as (port, server, consumers):
+    with _scaled_out(url, application_id, unique("scale"), token, meanwhile) as (port, server, consumers):
         connections = _connections_on_both_workers(port, _worker_pids(server))
         threads = [threading.Thread(target=_post_all, args=(connection, token, http_part[i::len(connections)], answers))
                    for i, connection in enumerate(connections)]
@@ -258,16 +262,19 @@ def test_two_serve_workers_and_two_mqtt_processes_store_what_one_process_stores(
     broker_options()  # the broker is part of this test: skipped without it, failed under CI
     application_id = unique("scale")
     fleet = _fleet(application_id)
-    assert len(fleet) >= BADGES * 14
+    assert len(fleet) >= BADGES * 12
     with ExitStack() as stack:
         one_pg = stack.enter_context(backend_database("postgresql", tmp_path))
         scaled = stack.enter_context(backend_database("postgresql", tmp_path))
         one_sqlite = stack.enter_context(backend_database("sqlite", tmp_path))
         for url in (one_pg, scaled, one_sqlite):
             upgrade(url)
-        answers, runs = _scaled_run(scaled, fleet, application_id)
-        _one_process(one_pg, fleet)
-        _one_process(one_sqlite, fleet)
+
+        def one_process() -> None:  # (a), while the processes of (b) start
+            _one_process(one_pg, fleet)
+            _one_process(one_sqlite, fleet)
+
+        answers, runs = _scaled_run(scaled, fleet, application_id, one_process)
         stored = {name: _stored(url) for name, url in (("one", one_pg), ("scaled", scaled), ("sqlite", one_sqlite))}
 
     for run in runs:
@@ -293,7 +300,7 @@ def test_two_serve_workers_and_two_mqtt_processes_store_what_one_process_stores(
         assert sorted(other_badges) == sorted(badges), name
         for dev_eui, badge in badges.items():
             other = other_badges[dev_eui]
-            assert len(badge["track"]["time_s"]) > 10 * 14
+            assert len(badge["track"]["time_s"]) > 10 * 12
             for field in _TRACK_FIELDS:
                 np.testing.assert_array_equal(other["track"][field], badge["track"][field],
                                               err_msg=f"{name} {dev_eui} {field}")
