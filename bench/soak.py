@@ -262,6 +262,11 @@ async def soak(args: argparse.Namespace, database_url: str) -> dict[str, Any]:
             while not communicate.done():
                 await asyncio.wait([communicate], timeout=args.memory_every_s)
                 memory.append((time.monotonic() - t0, rss_mb(server.pid)))
+                if time.monotonic() - t0 > args.duration_s + args.period_s and simulate.returncode is None:
+                    # A server slower than the schedule would stretch the run: the soak lasts its
+                    # duration; what simulate could not send by then it reports as unsent.
+                    with contextlib.suppress(ProcessLookupError):
+                        simulate.send_signal(signal.SIGINT)
             stdout, _ = communicate.result()
             probing.cancel()  # the probes' schedule ends with the fleet's
             with contextlib.suppress(asyncio.CancelledError):

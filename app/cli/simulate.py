@@ -14,8 +14,8 @@ uplink per badge per 30 s). Each badge has at most one request in flight and sen
 uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
 it does for a network server's per-device queue (the connections: app/cli/load_client.py).
 ``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
-badges fall behind and the progress line says so. The run ends one period after
-``--duration-s`` all the same: uplinks still unsent then are counted as such, not sent late.
+badges fall behind and the progress line says so. SIGINT (Ctrl-C) or SIGTERM stops a run early:
+the requests in flight are answered, then the summary counts what was not sent.
 
 The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
 replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import json
 import math
 import secrets
+import signal
 import statistics
 import sys
 import time
@@ -209,17 +211,20 @@ class _Lane:
 
 
 async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
-                 started: float, limit: RateLimit, tally: Tally) -> None:
+                 started: float, limit: RateLimit, tally: Tally, stop: asyncio.Event) -> None:
     dev_eui = options.dev_eui(badge)
     path = NETWORK_PATHS[options.network]
     for uplink in uplinks:
         delay_s = started + uplink.due_s - time.monotonic()
         if delay_s > 0:
-            await asyncio.sleep(delay_s)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), delay_s)
+        if stop.is_set():
+            return
         await limit.wait()
         async with lane.busy:
-            if time.monotonic() - started > options.duration_s + options.period_s:
-                return  # the run is over; what the target was too slow to take stays unsent
+            if stop.is_set():
+                return  # stopped while waiting for the lane: this one stays unsent
             await _post(lane.connection, path, webhook_body(options, dev_eui, uplink), tally,
                         behind_s=time.monotonic() - started - uplink.due_s)
 
@@ -283,8 +288,11 @@ class ProgressLine:
             self._stream.flush()
 
 
-async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> dict[str, Any]:
-    """Run the fleet against ``options.url``; returns the summary (also what ``--json`` prints)."""
+async def run_load(options: SimulateOptions, progress: TextIO | None = None, *,
+                   stop_on_signals: bool = False) -> dict[str, Any]:
+    """Run the fleet against ``options.url``; returns the summary (also what ``--json`` prints).
+    ``stop_on_signals``: SIGINT / SIGTERM stop sending (the requests in flight are answered),
+    and the summary says so (``stopped``; what was not sent counts as unsent)."""
     run_start_s = int(time.time())
     schedule = fleet_schedule(options, run_start_s)
     tally = Tally()
@@ -297,12 +305,16 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> 
     # real fleet sends. Badge time trails wall time by that much, which nothing relies on.
     started = time.monotonic()
     limit = RateLimit(options.rate)
+    stop = asyncio.Event()
+    signals = (signal.SIGINT, signal.SIGTERM) if stop_on_signals else ()
+    for number in signals:
+        asyncio.get_running_loop().add_signal_handler(number, stop.set)
     # Badge b on lane b mod N: consecutive badges (consecutive phases) on different lanes.
     lanes = [_Lane(Connection(target, headers, options.timeout_s))
              for _ in range(min(options.connections, options.badges))]
     try:
         badges = asyncio.gather(*(
-            _badge(lanes[badge % len(lanes)], options, badge, uplinks, started, limit, tally)
+            _badge(lanes[badge % len(lanes)], options, badge, uplinks, started, limit, tally, stop)
             for badge, uplinks in enumerate(schedule)
         ))
         while line is not None and not badges.done():
@@ -312,6 +324,8 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> 
     finally:
         for lane in lanes:
             lane.connection.close()
+        for number in signals:
+            asyncio.get_running_loop().remove_signal_handler(number)
     elapsed_s = time.monotonic() - started
     if line is not None:
         line.close()
@@ -324,6 +338,7 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None) -> 
         "duration_s": options.duration_s,
         "dev_eui_prefix": options.dev_eui_prefix,
         "scheduled": sum(len(uplinks) for uplinks in schedule),
+        "stopped": stop.is_set(),
         "sent": tally.sent,
         "acknowledged": tally.acknowledged,
         "failed": tally.failed,
@@ -340,7 +355,8 @@ def _write_summary(stream: TextIO, summary: dict[str, Any]) -> None:
     lines = [
         f"badgetrack simulate: {summary['badges']} badges, one uplink per {summary['period_s']:g} s, "
         f"{summary['elapsed_s']:.1f} s against {summary['url']} ({summary['network']})",
-        f"  sent          {summary['sent']} of {summary['scheduled']} scheduled",
+        f"  sent          {summary['sent']} of {summary['scheduled']} scheduled"
+        + (" (stopped by a signal)" if summary["stopped"] else ""),
         f"  acknowledged  {summary['acknowledged']}  {summary['statuses']}",
         f"  failed        {summary['failed']}  {summary['failures'] or ''}".rstrip(),
         f"  rate          {summary['rate']:.1f} uplinks/s",
@@ -382,7 +398,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         sys.stderr.write(f"badgetrack simulate: {exc}\n")
         return 2
-    summary = asyncio.run(run_load(options, progress=None if args.quiet else sys.stderr))
+    summary = asyncio.run(run_load(options, progress=None if args.quiet else sys.stderr, stop_on_signals=True))
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -73,6 +75,25 @@ def test_a_rate_cap_holds_and_refusals_are_counted_as_failed(database_url: str) 
     assert summary["acknowledged"] == 0 and summary["failed"] == summary["sent"] == summary["scheduled"] >= 40
     assert summary["failures"] == {"401": summary["sent"]} and stored == {}
     assert summary["rate"] <= 10.5  # 40 sends at <= 10/s take >= 3.9 s
+
+
+def test_a_signal_stops_the_run_with_its_summary(database_url: str) -> None:
+    with serve(database_url) as server:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")}
+        process = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "simulate", "--url", server.base_url, "--token", server.ingest_token,
+             "--badges", "4", "--period-s", "1", "--duration-s", "600", "--walks", "2", "--json", "--quiet"],
+            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        while not _stored(database_url, "") and time.monotonic() < deadline:  # it is sending
+            time.sleep(0.2)
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=60)
+        summary = json.loads(stdout)
+        stored = _stored(database_url, summary["dev_eui_prefix"])
+    assert process.returncode == 1 and stderr == "", stderr
+    assert summary["stopped"] and 0 < summary["sent"] < summary["scheduled"] and summary["failed"] == 0
+    assert summary["acknowledged"] == summary["sent"] == sum(len(rows) for rows in stored.values())
 
 
 def test_bad_options_are_one_line_usage_errors() -> None:
