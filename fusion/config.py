@@ -23,6 +23,8 @@ Additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model addi
   more than ``style_change_threshold`` (relative), dK gets process noise
   ``min(style_change_k_gain * K * relative change, style_change_max_k_sigma)`` (1 sigma): the
   Weinberg constant changes with the step style (FUSION.md), so the next fix may re-learn it;
+- step constant per style (``style_memory``): at a change the old style's dK and variance are
+  stored by its A^(1/4), and a return to a stored style applies them as a measurement of dK;
 - turn-induced position noise: protocol v1 spreads a segment's heading increment evenly over
   its steps although the turn may sit anywhere in it; per segment the position variance grows
   by ``turn_position_noise_scale * (net turn * segment length)^2 / 12`` per axis (the turn's
@@ -126,6 +128,9 @@ class FilterConfig:
     style_change_max_k_sigma: float = 0.07  # cap: K differs by at most ~0.11 between styles
     style_change_min_steps: int = 4  # shorter segments only feed the reference
     style_reference_steps: float = 20.0  # the reference A^(1/4) follows about this many steps
+    # Step constant remembered per style (docs/fusion.md, "Model additions"): a return to a
+    # style restores its learnt dK as a measurement.
+    style_memory: bool = True
 
     # Turn-induced position noise (see the module docstring); 0 disables it.
     turn_position_noise_scale: float = 0.5
@@ -138,6 +143,8 @@ class FilterConfig:
     hacc_scale: float = 1.0
     noise_forgetting: float = 0.99  # per fix: a memory of about 100 fixes
     noise_prior_fixes: float = 3.0  # weight of the prior, in fixes
+    # each fix counts for its share of information about the scale (docs/fusion.md)
+    noise_information_weighting: bool = True
     hacc_scale_min: float = 0.4
     hacc_scale_max: float = 3.0
 
@@ -232,6 +239,8 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_PRIOR_N] = config.noise_prior_fixes
     params[P_R_SCALE_MIN] = config.hacc_scale_min**2
     params[P_R_SCALE_MAX] = config.hacc_scale_max**2
+    params[P_NOISE_WEIGHTING] = 1.0 if config.noise_information_weighting else 0.0
+    params[P_STYLE_MEMORY] = 1.0 if config.style_memory else 0.0
     return params
 
 
@@ -272,4 +281,6 @@ P_FORGET = 32
 P_PRIOR_N = 33
 P_R_SCALE_MIN = 34
 P_R_SCALE_MAX = 35
-N_PARAMS = 36
+P_STYLE_MEMORY = 36
+P_NOISE_WEIGHTING = 37
+N_PARAMS = 38
