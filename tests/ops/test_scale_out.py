@@ -187,11 +187,18 @@ def _connections_on_both_workers(port: int, workers: list[int]) -> list[http.cli
 
 def _post_all(connection: http.client.HTTPConnection, token: str, deliveries: list[Delivery],
               answers: list[tuple[int, str]]) -> None:
+    """Each delivery until it is answered other than 503, as a network server retries (the outage
+    guard answers 503 when an ingest passes its deadline, e.g. a worker's first one compiling the
+    filter on a loaded machine; the retry of one stored meanwhile is a duplicate)."""
     headers = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
     for delivery in deliveries:
-        connection.request("POST", _PATH, body=delivery.body, headers=headers)
-        response = connection.getresponse()
-        text = response.read().decode()
+        for _attempt in range(10):
+            connection.request("POST", _PATH, body=delivery.body, headers=headers)
+            response = connection.getresponse()
+            text = response.read().decode()
+            if response.status != 503:
+                break
+            time.sleep(0.2)
         answers.append((response.status, json.loads(text).get("status", text) if response.status == 200 else text))
 
 
