@@ -61,6 +61,10 @@ LIVE_BADGES = Gauge(
 )
 WEBSOCKET_CLIENTS = Gauge("badgetrack_websocket_clients", "Open live-stream WebSocket connections",
                           multiprocess_mode="livesum")
+LIVE_MESSAGES_DROPPED = Counter(
+    "badgetrack_live_messages_dropped_total",
+    "Live-stream messages dropped (oldest first) because a subscriber's socket did not drain",
+)
 
 
 def record_ingest(network: str, status: str, duration_s: float, points: int) -> None:

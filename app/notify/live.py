@@ -382,6 +382,7 @@ class LiveHub:
     def _count_drop(self, subscription: Subscription) -> None:
         with self._counter_lock:
             self._counters.dropped += 1
+        metrics.LIVE_MESSAGES_DROPPED.inc()
         if subscription.dropped == 1 or subscription.dropped % 1000 == 0:
             log.warning(
                 "live subscriber lagging: dropped oldest messages",

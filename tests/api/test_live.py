@@ -33,6 +33,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets
+from prometheus_client import REGISTRY
 from sqlalchemy import select
 
 from app.api.app import create_app
@@ -779,7 +780,13 @@ def _message(facility_id: int | None, badge: str, index: int, type_: str = POSIT
     return LiveMessage.make(type_, facility_id, badge, {"time": rfc3339_ms(1.7e9 + index), "index": index})
 
 
+def _dropped_total() -> float:
+    return REGISTRY.get_sample_value("badgetrack_live_messages_dropped_total") or 0.0
+
+
 def test_slow_subscriber_drops_oldest_and_counts_without_holding_up_others() -> None:
+    dropped_before = _dropped_total()
+
     async def run() -> tuple[list[int], list[int], int, int, dict]:
         hub = LiveHub()
         hub.start(asyncio.get_running_loop())
@@ -804,6 +811,7 @@ def test_slow_subscriber_drops_oldest_and_counts_without_holding_up_others() -> 
     assert fast_got == list(range(10)) and fast_dropped == 0
     assert slow_got == [6, 7, 8, 9] and slow_dropped == 6  # the newest kept, the oldest counted
     assert stats["dropped"] == 6 and stats["published"] == 10 and stats["delivered"] == 20
+    assert _dropped_total() - dropped_before == 6  # what /metrics shows operators
 
 
 def test_hub_routes_by_facility_badge_and_type_and_closes_on_stop() -> None:

@@ -97,6 +97,7 @@ def test_metrics_count_what_the_pipeline_committed(server: Server) -> None:
     assert delta("badgetrack_fixes_total", result="used") + delta("badgetrack_fixes_total", result="rejected") == 3
     for name in ("badgetrack_alerts_total", "badgetrack_webhook_deliveries_total", "badgetrack_downlinks_total",
                  "badgetrack_subscription_backlog", "badgetrack_live_badges", "badgetrack_websocket_clients",
+                 "badgetrack_live_messages_dropped_total",
                  "badgetrack_filter_reinitialisations_total"):
         assert f"# TYPE {name.removesuffix('_total')}" in after, name
 
