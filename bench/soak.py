@@ -287,6 +287,9 @@ async def soak(args: argparse.Namespace, database_url: str) -> dict[str, Any]:
         figures["fleet_positions"] = sum(stream.fleet_positions.values())
         figures["fleet_badges_seen"] = len(stream.fleet_positions)
         figures["server_alive"] = server.poll() is None
+        scrape = httpx.get(f"{base_url}/metrics", timeout=30).text  # any worker answers for all of them
+        figures["live_dropped"] = sum(float(line.split()[-1]) for line in scrape.splitlines()
+                                      if line.startswith("badgetrack_live_messages_dropped_total"))
     finally:
         server.send_signal(signal.SIGTERM)
         try:
@@ -350,7 +353,8 @@ def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[st
          f"probe webhook-to-WebSocket p50 {p50:.1f} ms, p99 {p99:.1f} ms (n={len(latencies)}; "
          f"{probes['positions']} of {figures['probe_positions_owed']} probe positions arrived); "
          f"fleet positions received {figures['fleet_positions']} of the {owed} its uplinks with track "
-         f"points owe ({figures['fleet_badges_seen']} badges)", f"p99 < {LATENCY_GOAL_MS:.0f} ms, every position",
+         f"points owe ({figures['fleet_badges_seen']} badges; the server dropped "
+         f"{figures['live_dropped']:.0f} to this client lagging)", f"p99 < {LATENCY_GOAL_MS:.0f} ms, every position",
          p99 < LATENCY_GOAL_MS and bool(latencies) and figures["fleet_positions"] == owed
          and probes["positions"] == figures["probe_positions_owed"]),
         ("memory",
