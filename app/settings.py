@@ -70,6 +70,12 @@ class Settings(BaseSettings):
     # API keys resolved once are trusted for this long per process (app/access/key_cache.py): a
     # revoked key stops working within it. 0 looks every request's key up in the database.
     key_cache_ttl_s: float = Field(default=10.0, ge=0.0, alias="BADGETRACK_KEY_CACHE_TTL_S")
+    # Group commit (app/pipeline/group_commit.py): concurrent uplinks (webhook requests, MQTT
+    # messages) are gathered for up to this many milliseconds, or until the batch holds
+    # ``group_commit_max`` of them, and stored in ONE transaction; each caller is answered after
+    # the commit that holds its uplink. A batch size of 1 turns it off (one transaction per uplink).
+    group_commit_ms: float = Field(default=2.0, ge=0.0, le=1000.0, alias="BADGETRACK_GROUP_COMMIT_MS")
+    group_commit_max: int = Field(default=64, ge=1, le=1000, alias="BADGETRACK_GROUP_COMMIT_MAX")
     # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.

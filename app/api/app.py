@@ -40,6 +40,7 @@ from app.notify.mqtt import MqttOptions
 from app.notify.push_policy import PushPolicy
 from app.notify.webhooks.worker import WebhookWorker
 from app.pipeline.facilities import ensure_default_facility
+from app.pipeline.group_commit import GroupCommit
 from app.pipeline.ingest import Pipeline
 from app.settings import Settings, get_settings
 from app.tracks.retention import RetentionJob
@@ -107,6 +108,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
+        state.group_commit.close()  # what the last requests handed in is committed first
         state.readiness.close()
         state.muster_watch.stop()
         state.offline_checker.stop()
@@ -244,6 +246,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.session_factory = session_factory
     app.state.key_cache = KeyCache[Principal](settings.key_cache_ttl_s)  # app/access/key_cache.py
     app.state.pipeline = Pipeline(session_factory, settings)
+    # The ingest webhooks go through it: concurrent uplinks share one transaction (app/pipeline/group_commit.py).
+    app.state.group_commit = GroupCommit.from_pipeline(app.state.pipeline)
     app.state.live = LiveHub.from_settings(settings)  # GET /api/v1/live; ingest publishes to it
     # The push URLs of TTS webhooks are checked when stored (app/receive/routes.py) and when followed.
     app.state.push_policy = PushPolicy.from_settings(settings)

@@ -16,6 +16,7 @@ from app.notify.downlinks import DownlinkSender
 from app.notify.live import LiveHub
 from app.notify.mqtt import MqttOptions
 from app.notify.push_policy import PushPolicy
+from app.pipeline.group_commit import GroupCommit
 from app.pipeline.ingest import Pipeline
 from app.receive.mqtt import DEFAULT_TOPICS, MqttIngestService
 from app.settings import Settings
@@ -44,7 +45,9 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     # With a share group, several processes split the messages; per-badge order across them is
     # kept by the badge row lock and the replay of late uplinks (docs/ingest.md).
     filters = tuple(shared_subscription(topic, settings.mqtt_share_group) for topic in (topics or DEFAULT_TOPICS))
-    service = MqttIngestService(pipeline, options, filters, on_outcome=dispatcher.publish_outcome)
+    # The workers' concurrent messages share transactions (app/pipeline/group_commit.py).
+    group_commit = GroupCommit.from_pipeline(pipeline)
+    service = MqttIngestService(group_commit, options, filters, on_outcome=dispatcher.publish_outcome)
     stop = threading.Event()
 
     def _request_stop(signum: int, _frame: object) -> None:
@@ -61,6 +64,7 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
             log.info("mqtt stats", extra=service.counters())
     finally:
         service.stop()
+        group_commit.close()
         exporter.close()
         live.stop()
         dispatcher.close()

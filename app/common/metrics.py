@@ -35,6 +35,10 @@ INGEST_BATCH_POINTS = Histogram(
     "badgetrack_ingest_batch_points", "Track points one uplink added to its badge's track (the fusion batch)",
     buckets=(0, 1, 2, 5, 10, 20, 50, 100, 200),
 )
+GROUP_COMMIT_BATCH_SIZE = Histogram(
+    "badgetrack_group_commit_batch_size", "Uplinks and events one group commit stored in one transaction",
+    buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+)
 FIXES = Counter("badgetrack_fixes_total", "GNSS fixes seen by the filter, used (gate passed) or rejected",
                 ["result"])
 FILTER_REINITIALISATIONS = Counter(
@@ -66,6 +70,11 @@ def record_ingest(network: str, status: str, duration_s: float, points: int) -> 
         UPLINKS.labels(network, status).inc()
         if status == "processed":
             INGEST_BATCH_POINTS.observe(points)
+
+
+def record_group_commit(size: int) -> None:
+    """One group-commit batch (app/pipeline/group_commit.py) of ``size`` messages."""
+    GROUP_COMMIT_BATCH_SIZE.observe(size)
 
 
 def record_fixes(used: int, rejected: int, reinitialised: int) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from sqlalchemy import ColumnElement, Dialect, Table, func, select
+from sqlalchemy import ColumnElement, Connection, Dialect, Table, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session
 from sqlalchemy.sql.dml import Insert
@@ -45,3 +45,22 @@ def next_uplink_id(dialect: Dialect) -> ColumnElement[int]:
     from app.db.models import Uplink  # here, not at the top: keeps this helper module free of model imports
 
     return select(func.coalesce(func.max(Uplink.id), 0) + 1).scalar_subquery()
+
+
+def allocate_uplink_ids(connection: Connection, count: int) -> list[int]:
+    """``count`` new ``uplinks.id`` values in one round trip, for a batch's multi-row INSERT.
+
+    PostgreSQL: drawn from the BIGSERIAL sequence (never reused, even if the batch rolls back);
+    SQLite: max + 1 .. max + count, race-free under the writer lock of the batch's transaction
+    (the same rule as ``next_uplink_id``).
+    """
+    if count <= 0:
+        return []
+    if connection.dialect.name == "postgresql":
+        drawn = connection.execute(
+            text("SELECT nextval('uplinks_id_seq') FROM generate_series(1, :count)"), {"count": count})
+        return [int(value) for value in drawn.scalars()]
+    from app.db.models import Uplink  # as in next_uplink_id
+
+    highest = int(connection.execute(select(func.coalesce(func.max(Uplink.id), 0))).scalar_one())
+    return list(range(highest + 1, highest + 1 + count))

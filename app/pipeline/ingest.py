@@ -38,7 +38,7 @@ import hashlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
@@ -55,7 +55,7 @@ from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import insert_ignore, next_uplink_id
+from app.db.sql import allocate_uplink_ids, insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
@@ -65,6 +65,7 @@ from app.pipeline.replay import (
     chain_end_values,
     decode_archived,
     delete_chunks,
+    insert_chunks,
     newest_point,
     position_values,
 )
@@ -110,6 +111,42 @@ class IngestOutcome:
     # BADGETRACK_GNSS_POLICY=interval: the GNSS interval (command 0x01) to send the badge after the
     # commit (app.pipeline.gnss_interval), or None.
     gnss_interval_s: int | None = None
+
+
+@dataclass(frozen=True)
+class IngestRequest:
+    """One message of a group-commit batch (``Pipeline.ingest_batch``), as its caller handed it in."""
+
+    message: NetworkUplink | NetworkEvent
+    key_facility_id: int | None = None
+    started_s: float = field(default_factory=time.perf_counter)  # for the ingest duration metric
+
+
+class _NotBatchable(Exception):  # noqa: N818 - control flow inside ingest_batch, never escapes it
+    """These messages of the batch turned out not to fit the batched path: roll back, retry without them."""
+
+    def __init__(self, indexes: list[int]) -> None:
+        super().__init__(indexes)
+        self.indexes = indexes
+
+
+class _BadgeView:
+    """A locked badge row as the batch's earlier uplinks of that badge left it (in memory): the
+    row's values, then each uplink's badge ``changes`` applied in arrival order."""
+
+    __slots__ = ("_values",)
+
+    def __init__(self, values: dict[str, Any]) -> None:
+        self._values = values
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def apply(self, changes: dict[str, Any]) -> None:
+        self._values.update(changes)
 
 
 class ForeignDeviceError(PermissionError):
@@ -212,6 +249,18 @@ _LOCK_BADGE = (
     .where(Badge.dev_eui == bindparam("lock_dev_eui"))
     .with_for_update(of=Badge)
 )
+# Group commit: every badge of a batch locked by one statement, in dev_eui order (two processes
+# locking overlapping sets take the rows in the same order: no deadlock). Without the mapped
+# facility of the message's application, which differs per message: read by _MAPPED_FACILITIES.
+_LOCK_BADGES = (
+    select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"])
+    .join(Facility, Facility.id == Badge.facility_id)
+    .where(Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
+    .order_by(Badge.dev_eui)
+    .with_for_update(of=Badge)
+)
+_MAPPED_FACILITIES = select(FacilityApplication.application_id, FacilityApplication.facility_id).where(
+    FacilityApplication.application_id.in_(bindparam("application_ids", expanding=True)))
 # Executed with the changed columns as parameters (the SET list follows the dictionary's keys).
 _UPDATE_BADGE = update(_BADGES).where(_BADGES.c.id == bindparam("update_badge_id"))
 
@@ -259,6 +308,22 @@ def _prepare(message: NetworkUplink, settings: Settings) -> _Prepared:
     return _Prepared("processed", uplink, None, first, key, days)
 
 
+def _archive_row(
+    message: NetworkUplink, prepared: _Prepared, *, facility_id: int, badge_id: int | None, dedup_key: str,
+    status: str, error: str | None, dev_eui: str | None = None,
+) -> dict[str, Any]:
+    """The ``uplinks`` row of a raw uplink (its id drawn by the INSERT, or given by the batch)."""
+    return {
+        "day": prepared.day, "badge_id": badge_id, "facility_id": facility_id,
+        "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
+        "f_port": message.f_port, "payload": message.payload, "raw": message.raw, "radio": message.radio or None,
+        "dedup_key": dedup_key, "status": status, "error": error,
+        "t0": prepared.decoded.t0 if prepared.decoded else None,
+        "t_end": prepared.decoded.end_s if prepared.decoded else None,
+        **({"dev_eui": dev_eui} if dev_eui is not None else {}),
+    }
+
+
 class Pipeline:
     """Stores and processes network-server messages; thread-safe, one instance per process."""
 
@@ -283,6 +348,10 @@ class Pipeline:
         self._insert_uplink = insert_ignore(
             engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
         ).returning(_UPLINKS.c.id)
+        # A batch's rows, with ids drawn beforehand (allocate_uplink_ids): one multi-row INSERT.
+        self._insert_uplinks = insert_ignore(engine.dialect, _UPLINKS, {}, ["dedup_key", "day"]).returning(
+            _UPLINKS.c.id)
+        self._insert_badges = insert_ignore(engine.dialect, _BADGES, {}, ["dev_eui"])
 
     @property
     def settings(self) -> Settings:
@@ -321,6 +390,220 @@ class Pipeline:
                                                 "uplink_id": outcome.uplink_id, "replayed": outcome.replayed})
         metrics.record_ingest(message.network, outcome.status, time.perf_counter() - started_s, len(outcome.points))
         return outcome
+
+    # ------------------------------------------------------------------ batches (group commit)
+
+    def ingest_batch(self, requests: Sequence[IngestRequest]) -> list[IngestOutcome | Exception]:
+        """Ingest several messages, the common ones in ONE transaction; one result per request,
+        in order: its outcome, or the exception ``ingest`` would have raised for it.
+
+        Returns after every commit that holds one of them (``app.pipeline.group_commit`` answers
+        each caller then). The batched path takes the common case: an uplink that decodes, of a
+        badge that exists (or is created here, in bulk) and that this message may feed, in order
+        (past the badge's newest, counting the batch's earlier uplinks of that badge). For those:
+        one lock statement over the batch's badges in dev_eui order, one multi-row INSERT of the
+        raw rows, the filter steps in arrival order against the in-memory badge state, one
+        executemany of the chunks and of the badge updates, one commit. Everything else (late
+        uplinks, duplicates, decode errors, simulated uplinks, events, conflicts), and every later
+        message of the same badge in the batch (per-badge order), is then ingested one by one by
+        ``ingest``, the exact single path. If the batch's transaction fails, nothing of it is
+        stored and every message is ingested one by one: a bad message fails alone.
+        """
+        results: list[IngestOutcome | Exception | None] = [None] * len(requests)
+        prepared = {index: _prepare(request.message, self._settings) for index, request in enumerate(requests)
+                    if isinstance(request.message, NetworkUplink)}
+        forced: set[int] = set()  # found not to fit the batched path (a stored dedup key): one by one
+        batched: dict[int, IngestOutcome] = {}
+        try:
+            partitions.ensure_days(self._engine, {day for item in prepared.values()
+                                                  for day in (item.day, *item.chunk_days)})
+            for attempt in range(1, MAX_ATTEMPTS + len(requests) + 1):
+                try:
+                    with self._transaction() as session:
+                        batched, refused = self._batch(session, requests, prepared, forced)
+                    break
+                except _NotBatchable as reclassify:
+                    forced.update(reclassify.indexes)
+                except DBAPIError as error:
+                    sqlstate = getattr(error.orig, "sqlstate", None)
+                    if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
+                        log.warning("ingest batch retried", extra={"sqlstate": sqlstate, "attempt": attempt})
+                        continue
+                    raise
+        except Exception:  # noqa: BLE001 - the batch is rolled back; each message gets its own answer
+            log.warning("ingest batch failed, its messages are ingested one by one",
+                        extra={"batch_size": len(requests)}, exc_info=True)
+            batched, refused = {}, {}
+        for index, outcome in batched.items():
+            results[index] = outcome
+            metrics.record_ingest(requests[index].message.network, outcome.status,
+                                  time.perf_counter() - requests[index].started_s, len(outcome.points))
+        for index, refusal in refused.items():
+            results[index] = refusal
+        for index, request in enumerate(requests):
+            if results[index] is None:  # in arrival order: per-badge order kept
+                try:
+                    results[index] = self.ingest(request.message, key_facility_id=request.key_facility_id)
+                except Exception as error:  # noqa: BLE001 - handed to that message's caller
+                    results[index] = error
+        return cast(list[IngestOutcome | Exception], results)
+
+    def _batch(
+        self, session: Session, requests: Sequence[IngestRequest], prepared: dict[int, _Prepared], forced: set[int],
+    ) -> tuple[dict[int, IngestOutcome], dict[int, Exception]]:
+        """The batched path in the open transaction: (outcomes of the batched messages, the
+        messages refused with ForeignDeviceError); the rest is left to ``ingest``."""
+        connection = session.connection()
+        refused: dict[int, Exception] = {}
+        candidates = [
+            index for index, request in enumerate(requests)
+            if index not in forced and isinstance(request.message, NetworkUplink) and not request.message.simulated
+            and prepared[index].status == "processed"
+        ]
+        if not candidates:
+            return {}, refused
+        uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
+        dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
+        rows = {row.dev_eui: row for row in connection.execute(_LOCK_BADGES, {"lock_dev_euis": dev_euis})}
+        application_ids = sorted({application_id for index in candidates
+                                  if (application_id := uplinks[index].application_id)})
+        mapped: dict[str, int] = {
+            row.application_id: row.facility_id
+            for row in connection.execute(_MAPPED_FACILITIES, {"application_ids": application_ids})
+        } if application_ids else {}
+        creators = self._create_badges(session, requests, [index for index in candidates
+                                                           if uplinks[index].dev_eui.lower() not in rows],
+                                       rows, refused)
+        # Arrival order: which messages take the batched path.
+        views: dict[str, _BadgeView] = {}
+        order_key: dict[str, tuple[float, float]] = {}
+        held: set[str] = set()  # badges with an earlier message left to the single path
+        dedup_keys: set[str] = set()
+        chosen: list[int] = []
+        for index, request in enumerate(requests):
+            dev_eui = request.message.dev_eui.lower() if request.message.dev_eui else None
+            if index in refused:
+                continue
+            row = rows.get(dev_eui) if dev_eui is not None and index in uplinks else None
+            if row is None or dev_eui in held or prepared[index].dedup_key in dedup_keys or \
+                    not self._claims_badge(session, index, request, row, mapped, refused,
+                                           created=creators.get(dev_eui or "") == index):
+                if dev_eui is not None and index not in refused:
+                    held.add(dev_eui)
+                continue
+            assert dev_eui is not None
+            decoded = prepared[index].decoded
+            assert decoded is not None
+            newest = order_key.get(dev_eui, (row.filter_t0, row.filter_time_s))
+            if newest[0] is not None and newest[1] is not None and (decoded.t0, decoded.end_s) < newest:
+                held.add(dev_eui)  # late: replayed by the single path
+                continue
+            order_key[dev_eui] = (decoded.t0, decoded.end_s)
+            dedup_keys.add(prepared[index].dedup_key)
+            views.setdefault(dev_eui, _BadgeView(dict(row._mapping)))
+            chosen.append(index)
+        if not chosen:
+            return {}, refused
+        # The raw rows first (one statement), then the steps in arrival order.
+        ids = allocate_uplink_ids(connection, len(chosen))
+        archived = [_archive_row(uplinks[index], prepared[index], facility_id=views[dev_eui].facility_id,
+                                 badge_id=views[dev_eui].id, dedup_key=prepared[index].dedup_key,
+                                 status="processed", error=None, dev_eui=None) | {"id": uplink_id}
+                    for index, uplink_id in zip(chosen, ids, strict=True)
+                    for dev_eui in (uplinks[index].dev_eui.lower(),)]
+        inserted = set(connection.execute(self._insert_uplinks, archived).scalars())
+        stored_before = [index for index, uplink_id in zip(chosen, ids, strict=True) if uplink_id not in inserted]
+        if stored_before:  # a repeat of an uplink stored earlier: the single path says 'duplicate'
+            raise _NotBatchable(stored_before)
+        chunks: list[dict[str, Any]] = []
+        changes: dict[int, dict[str, Any]] = {}
+        outcomes: dict[int, IngestOutcome] = {}
+        for index, uplink_id in zip(chosen, ids, strict=True):
+            view = views[uplinks[index].dev_eui.lower()]
+            decoded = prepared[index].decoded
+            assert decoded is not None
+            current = _Ingesting(session, cast(LockedBadge, view), uplinks[index], prepared[index], uplink_id,
+                                 chunk_sink=chunks)
+            outcomes[index] = self._in_order(current, decoded)
+            view.apply(current.changes)
+            changes.setdefault(view.id, {}).update(current.changes)
+        insert_chunks(session, chunks)
+        by_columns: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+        for badge_id, values in changes.items():
+            by_columns.setdefault(tuple(sorted(values)), []).append({**values, "update_badge_id": badge_id})
+        for parameters in by_columns.values():
+            connection.execute(_UPDATE_BADGE, parameters)
+        return outcomes, refused
+
+    def _create_badges(
+        self, session: Session, requests: Sequence[IngestRequest], indexes: list[int], rows: dict[str, Any],
+        refused: dict[int, Exception],
+    ) -> dict[str, int]:
+        """Create the batch's first-seen badges in one INSERT and lock them; ``rows`` gains them.
+
+        Returns, per created badge, the index of the message that created it (the single path's
+        first message, whose facility it gets); a message whose key may not feed the facility
+        its badge would get is refused (``refused``) and creates nothing.
+        """
+        facilities: dict[tuple[str | None, int | None], Facility] = {}
+        creators: dict[str, int] = {}
+        values: dict[str, dict[str, Any]] = {}
+        for index in indexes:
+            message = cast(NetworkUplink, requests[index].message)
+            dev_eui = message.dev_eui.lower()
+            if dev_eui in values:
+                continue
+            key_facility_id = requests[index].key_facility_id
+            where = (message.application_id, key_facility_id)
+            if where not in facilities:
+                facilities[where] = resolve_facility(session, message.application_id, self._settings,
+                                                     key_facility_id=key_facility_id)
+            facility = facilities[where]
+            try:
+                self._check_key_scope(facility.id, key_facility_id)
+            except ForeignDeviceError as error:
+                refused[index] = error
+                continue
+            creators[dev_eui] = index
+            values[dev_eui] = {
+                "dev_eui": dev_eui, "facility_id": facility.id, "active": True, "network": message.network,
+                "application_id": message.application_id, "display_name": message.device_name,
+                "first_seen_at": message.received_at,
+            }
+        if not values:
+            return {}
+        connection = session.connection()
+        connection.execute(self._insert_badges, [values[dev_eui] for dev_eui in sorted(values)])
+        for row in connection.execute(_LOCK_BADGES, {"lock_dev_euis": sorted(values)}):
+            if row.facility_id != values[row.dev_eui]["facility_id"]:
+                creators.pop(row.dev_eui)  # another facility's message created it first: the single path
+                continue
+            rows[row.dev_eui] = row
+            log.info("badge first seen", extra={"dev_eui": row.dev_eui, "facility_id": row.facility_id})
+        return creators
+
+    def _claims_badge(
+        self, session: Session, index: int, request: IngestRequest, row: Any, mapped: dict[str, int],
+        refused: dict[int, Exception], *, created: bool,
+    ) -> bool:
+        """Whether this message feeds the locked badge ``row`` (``ownership``); False for a
+        conflict (left to the single path, which archives it); a key that may not deliver to the
+        claimed facility is recorded in ``refused``. The message that created the badge in this
+        batch claims it by construction (as on the single path)."""
+        if created:
+            return True
+        message = cast(NetworkUplink, request.message)
+        claimed = claimed_facility_id(
+            session, self._settings, StoredDevice(row.facility_id, row.facility_name, row.application_id),
+            application_id=message.application_id,
+            mapped_facility_id=mapped.get(message.application_id) if message.application_id else None,
+            key_facility_id=request.key_facility_id)
+        try:
+            self._check_key_scope(claimed, request.key_facility_id)
+        except ForeignDeviceError as error:
+            refused[index] = error
+            return False
+        return bool(claimed == row.facility_id)
 
     # ------------------------------------------------------------------ events
 
@@ -414,15 +697,9 @@ class Pipeline:
         badge_id: int | None, dedup_key: str, status: str, error: str | None, dev_eui: str | None = None,
     ) -> tuple[int, bool]:
         """Insert the raw uplink unless its dedup key is stored already: (its id, whether it is new)."""
-        inserted = connection.execute(self._insert_uplink, {
-            "day": prepared.day, "badge_id": badge_id, "facility_id": facility_id,
-            "network": message.network, "received_at": message.received_at, "f_cnt": message.f_cnt,
-            "f_port": message.f_port, "payload": message.payload, "raw": message.raw, "radio": message.radio or None,
-            "dedup_key": dedup_key, "status": status, "error": error,
-            "t0": prepared.decoded.t0 if prepared.decoded else None,
-            "t_end": prepared.decoded.end_s if prepared.decoded else None,
-            **({"dev_eui": dev_eui} if dev_eui is not None else {}),
-        }).scalar_one_or_none()
+        inserted = connection.execute(self._insert_uplink, _archive_row(
+            message, prepared, facility_id=facility_id, badge_id=badge_id, dedup_key=dedup_key, status=status,
+            error=error, dev_eui=dev_eui)).scalar_one_or_none()
         if inserted is not None:
             return int(inserted), True
         existing = connection.execute(
@@ -550,7 +827,8 @@ class Pipeline:
             # wait, not the joined facility. The transaction that held the lock may just have set
             # the facility's first origin. Only while the facility has no origin (rare).
             facility = current.session.get(Facility, current.badge.facility_id, populate_existing=True)
-        return BadgeRunner(current.session, current.badge, facility, self._config, frame=frame)
+        return BadgeRunner(current.session, current.badge, facility, self._config, frame=frame,
+                           chunk_sink=current.chunk_sink)
 
     def _finish(self, current: _Ingesting, status: Status, *, alert_points: TrackArrays | None = None,
                 in_order: bool = False, **extra: Any) -> IngestOutcome:
@@ -562,7 +840,8 @@ class Pipeline:
             uplink=prepared.decoded if status in ("processed", "late") else None,
             points=alert_points if alert_points is not None else TrackArrays.empty(), in_order=in_order,
         )
-        connection.execute(_UPDATE_BADGE, {**current.changes, "update_badge_id": badge.id})
+        if current.chunk_sink is None:  # batched: the batch writes the badge row (ingest_batch)
+            connection.execute(_UPDATE_BADGE, {**current.changes, "update_badge_id": badge.id})
         return IngestOutcome(status, current.uplink_id, badge.dev_eui, badge.facility_id, prepared.decoded,
                              error=prepared.error, badge_id=badge.id, alerts=tuple(raised), **extra)
 
@@ -577,6 +856,9 @@ class _Ingesting:
     message: NetworkUplink
     prepared: _Prepared
     uplink_id: int
+    # Group commit (``Pipeline.ingest_batch``): chunk rows are collected here and the badge row is
+    # written once per batch by the caller, instead of per uplink. None: written at once.
+    chunk_sink: list[dict[str, Any]] | None = None
     changes: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:

@@ -58,6 +58,14 @@ class BadgeKey(Protocol):
 
 
 _CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
+
+
+def insert_chunks(session: Session, rows: list[dict[str, Any]]) -> None:
+    """Insert chunk rows a ``BadgeRunner`` collected (one executemany: pipelined by psycopg 3)."""
+    if rows:
+        session.connection().execute(_CHUNK_INSERT, rows)
+
+
 def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:
     """Delete the chunk rows of these uplinks (bounded by their t0 range for index/partition use)."""
     items = list(uplinks)
@@ -102,7 +110,8 @@ class BadgeRunner:
     ``frame`` (the facility's frame, if the caller read it already, e.g. with the badge lock)
     spares loading the facility; the ``Facility`` row is then only loaded when a fix must set a
     still-missing origin. Chunks are written with Core on the session's connection (no ORM
-    bulk-insert machinery: this is the hot path of every uplink).
+    bulk-insert machinery: this is the hot path of every uplink), or, given ``chunk_sink``,
+    appended to it for the caller to insert with the rest of its batch (group commit).
     """
 
     def __init__(
@@ -113,8 +122,10 @@ class BadgeRunner:
         config: FilterConfig | None,
         *,
         frame: LocalFrame | None = None,
+        chunk_sink: list[dict[str, Any]] | None = None,
     ) -> None:
         self._session = session
+        self._chunk_sink = chunk_sink
         self._badge_id = badge.id
         self._facility_id = badge.facility_id
         self._facility = facility
@@ -156,8 +167,10 @@ class BadgeRunner:
             state_after=state_after,
             events=events_json(output, uplink),
         )
-        # One row (the usual case) as a single execute; several as one executemany.
-        self._session.connection().execute(_CHUNK_INSERT, rows[0] if len(rows) == 1 else rows)
+        if self._chunk_sink is not None:
+            self._chunk_sink.extend(rows)
+        else:  # one row (the usual case) as a single execute; several as one executemany
+            self._session.connection().execute(_CHUNK_INSERT, rows[0] if len(rows) == 1 else rows)
         return StepResult(uplink_id, uplink, state_after, arrays, filt.summary())
 
     def run(self, state: bytes | None, steps: Sequence[tuple[int, Uplink]]) -> list[StepResult]:

@@ -8,12 +8,16 @@ forever) or a 4xx with a reason (a body that is not a message of that server at 
 conflict (the DevEUI is a badge of another facility, ``app.pipeline.ownership``) is a 409 answered
 after the raw message was committed as ``conflict``: nothing is lost, nothing is merged.
 
-The pipeline is synchronous and DB-bound, so it runs in the threadpool; the event loop only reads
-the body and parses JSON.
+The pipeline is synchronous and DB-bound: the event loop only reads the body and parses JSON, and
+hands the message to the group commit (app/pipeline/group_commit.py), whose thread stores it with
+the concurrent requests' messages in one transaction; the request awaits that commit. With group
+commit off (``BADGETRACK_GROUP_COMMIT_MAX=1``) the pipeline runs in the threadpool, one message
+per transaction.
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import logging
 import re
@@ -27,7 +31,8 @@ from sqlalchemy.exc import DataError, OperationalError
 from app.access.auth import Principal, require_role
 from app.common.strict_json import JsonRefused, loads_strict
 from app.notify.push_policy import PushPolicy, RefusedPushUrl
-from app.pipeline.ingest import ForeignDeviceError, IngestOutcome
+from app.pipeline.group_commit import GroupCommit
+from app.pipeline.ingest import ForeignDeviceError
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
@@ -130,10 +135,13 @@ async def _read_json_object(request: Request) -> dict[str, Any]:
 
 
 async def _ingest(request: Request, principal: Principal, message: NetworkUplink | NetworkEvent) -> IngestResult:
-    pipeline = request.app.state.pipeline
+    group: GroupCommit = request.app.state.group_commit
     facility_id = principal.facility_id
     try:
-        outcome: IngestOutcome = await run_in_threadpool(pipeline.ingest, message, key_facility_id=facility_id)
+        if group.enabled:  # batched with concurrent requests; resolved after the commit that holds it
+            outcome = await asyncio.wrap_future(group.submit(message, key_facility_id=facility_id))
+        else:
+            outcome = await run_in_threadpool(group.pipeline.ingest, message, key_facility_id=facility_id)
     except ForeignDeviceError as exc:
         log.warning("ingest refused: device of another facility", extra={"dev_eui": message.dev_eui,
                                                                           "key_facility_id": facility_id})

@@ -1,0 +1,133 @@
+"""Group commit: concurrent ingests gathered for a few milliseconds and stored in one transaction.
+
+Per uplink, one transaction costs a handful of database round trips and a commit (a WAL flush)
+whatever it holds; a batch of N uplinks pays them once (``Pipeline.ingest_batch``). Callers (the
+webhook routes, the MQTT workers) hand their message to ``GroupCommit`` and get its outcome back
+only after the commit that holds it, so "2xx / ack only after commit" is unchanged.
+
+One committer thread per process drains a queue: it takes the first waiting message, then
+gathers more for up to ``BADGETRACK_GROUP_COMMIT_MS`` or until ``BADGETRACK_GROUP_COMMIT_MAX``
+are in hand, and runs the batch. Messages that arrive while a batch is being stored wait in the
+queue and form the next one, so under load batches grow by themselves and the window matters
+only when the server is nearly idle (it then adds at most that much latency). Arrival order in
+the queue is the batch's order, which ``ingest_batch`` keeps per badge.
+
+``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
+thread (one transaction per uplink, several in parallel), as before group commit.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import Future
+
+from app.common import metrics
+from app.pipeline.ingest import IngestOutcome, IngestRequest, Pipeline
+from ingest.messages import NetworkEvent, NetworkUplink
+
+log = logging.getLogger(__name__)
+
+_STOP = None
+
+
+class GroupCommit:
+    """Thread-safe; one per process, in front of its ``Pipeline``. ``close()`` stores what was
+    handed in before it and stops the committer thread (started by the first ``submit``)."""
+
+    def __init__(self, pipeline: Pipeline, *, window_ms: float, max_batch: int) -> None:
+        self._pipeline = pipeline
+        self._window_s = window_ms / 1000.0
+        self._max_batch = max_batch
+        self._queue: queue.SimpleQueue[tuple[IngestRequest, Future[IngestOutcome]] | None] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    @classmethod
+    def from_pipeline(cls, pipeline: Pipeline) -> GroupCommit:
+        settings = pipeline.settings
+        return cls(pipeline, window_ms=settings.group_commit_ms, max_batch=settings.group_commit_max)
+
+    @property
+    def enabled(self) -> bool:
+        return self._max_batch > 1
+
+    @property
+    def pipeline(self) -> Pipeline:
+        return self._pipeline
+
+    def submit(
+        self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None
+    ) -> Future[IngestOutcome]:
+        """Queue ``message``; the future resolves after the commit that holds it (or with the
+        exception ``Pipeline.ingest`` would raise for it). Never blocks."""
+        future: Future[IngestOutcome] = Future()
+        request = IngestRequest(message, key_facility_id)
+        with self._lock:
+            if not self._closed:
+                if self._thread is None:
+                    self._thread = threading.Thread(target=self._run, name="group-commit", daemon=True)
+                    self._thread.start()
+                self._queue.put((request, future))
+                return future
+        # After close (shutdown): stored alone, in this thread.
+        self._resolve([(request, future)], self._pipeline.ingest_batch([request]))
+        return future
+
+    def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
+        """``Pipeline.ingest``'s contract, batched with concurrent callers; blocks until committed."""
+        if not self.enabled:
+            return self._pipeline.ingest(message, key_facility_id=key_facility_id)
+        return self.submit(message, key_facility_id=key_facility_id).result()
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        with self._lock:
+            self._closed = True
+            thread = self._thread
+        if thread is not None:
+            self._queue.put(_STOP)
+            thread.join(timeout_s)
+
+    # ------------------------------------------------------------------ committer thread
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            first = self._queue.get()
+            if first is _STOP:
+                return
+            batch = [first]
+            deadline_s = time.monotonic() + self._window_s
+            while len(batch) < self._max_batch:
+                try:
+                    remaining_s = deadline_s - time.monotonic()
+                    item = self._queue.get(timeout=remaining_s) if remaining_s > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stopping = True
+                    break
+                batch.append(item)
+            self._store(batch)
+
+    def _store(self, batch: list[tuple[IngestRequest, Future[IngestOutcome]]]) -> None:
+        metrics.record_group_commit(len(batch))
+        try:
+            results = self._pipeline.ingest_batch([request for request, _future in batch])
+        except Exception as error:  # noqa: BLE001 - a bug; every caller must still get an answer
+            log.exception("group commit failed", extra={"batch_size": len(batch)})
+            results = [error] * len(batch)
+        self._resolve(batch, results)
+
+    @staticmethod
+    def _resolve(
+        batch: list[tuple[IngestRequest, Future[IngestOutcome]]], results: list[IngestOutcome | Exception]
+    ) -> None:
+        for (_request, future), result in zip(batch, results, strict=True):
+            if isinstance(result, Exception):
+                future.set_exception(result)
+            else:
+                future.set_result(result)
