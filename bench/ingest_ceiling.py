@@ -55,6 +55,8 @@ _LUA = r"""
 local bodies, n, next_index, answered, failed = {}, 0, 0, 0, 0
 local limit = tonumber(os.getenv("BENCH_LIMIT") or "0")
 local connections = tonumber(os.getenv("BENCH_CONNECTIONS") or "1")
+local pace_ms = tonumber(os.getenv("BENCH_PACE_MS") or "0")
+if pace_ms > 0 then delay = function() return pace_ms end end
 for line in io.lines(os.getenv("BENCH_BODIES")) do n = n + 1; bodies[n] = line end
 wrk.method = "POST"
 wrk.headers["Content-Type"] = "application/json"
@@ -111,6 +113,7 @@ def _free_port() -> int:
 
 def _bodies(badges: int, per_badge: int, run_start_s: int) -> tuple[list[bytes], list[bytes]]:
     """(first uplink of every badge, the next ``per_badge`` of every badge interleaved)."""
+    # (The paced row takes the last rounds of the second list: ``_split_paced``.)
     from app.cli.simulate import SimulateOptions, fleet_schedule, webhook_body
 
     options = SimulateOptions(url="http://unused", token="unused", badges=badges, period_s=30.0,
@@ -125,11 +128,13 @@ def _bodies(badges: int, per_badge: int, run_start_s: int) -> tuple[list[bytes],
 
 
 def _wrk(url: str, token: str, bodies_file: Path, script: Path, *, connections: int, limit: int,
-         duration_s: float) -> dict[str, float]:
+         duration_s: float, pace_ms: float = 0.0) -> dict[str, float]:
+    """wrk's figures; ``pace_ms`` > 0: each connection waits that long before each request (wrk's
+    ``delay()``), offering about ``connections / pace`` requests/s instead of as many as it can."""
     done = script.with_name("done")
     done.unlink(missing_ok=True)
     env = {**os.environ, "BENCH_BODIES": str(bodies_file), "BENCH_TOKEN": token, "BENCH_LIMIT": str(limit),
-           "BENCH_CONNECTIONS": str(connections), "BENCH_DONE": str(done)}
+           "BENCH_CONNECTIONS": str(connections), "BENCH_DONE": str(done), "BENCH_PACE_MS": f"{pace_ms:.3f}"}
     wrk = subprocess.Popen(["wrk", "-t1", f"-c{connections}", f"-d{duration_s:.0f}s", "--timeout", "30s",
                             "-s", str(script), url], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + duration_s + 60
@@ -148,19 +153,24 @@ def _wrk(url: str, token: str, bodies_file: Path, script: Path, *, connections: 
             "errors": figures["socket_errors"] + figures["non_2xx"]}
 
 
-def run(database_url: str, *, badges: int, per_badge: int, connections: int, ceiling_s: float, repeat: int) -> None:
+PACED_ROUNDS = 2  # rounds of every badge's uplinks kept for the paced row
+
+
+def run(database_url: str, *, badges: int, per_badge: int, connections: int, ceiling_s: float, repeat: int,
+        variants: list[str], paced_rate: float) -> None:
     from app.db.migrate import upgrade
     from tests.databases import fresh_postgres_database, stored_uplinks
 
     if shutil.which("wrk") is None:
         raise SystemExit("bench/ingest_ceiling.py needs wrk (Debian: apt-get install wrk)")
     print(f"bench/ingest_ceiling.py: {badges} badges, {per_badge} steady uplinks each, wrk -t1 -c{connections}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; code from {REPO}\n")
+          f"group commit {'/'.join(variants)}, paced row at {paced_rate:g}/s offered, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f} at start; code from {REPO}\n")
     print("| row | requests | seconds | per s | p50 ms | p99 ms | errors | vs ceiling |")
     print("|---|---|---|---|---|---|---|---|")
     ceilings: list[float] = []
     ingest_rows: list[tuple[str, dict[str, float]]] = []
-    for attempt in range(repeat):
+    for attempt, variant in ((attempt, variant) for attempt in range(repeat) for variant in variants):
         with fresh_postgres_database(database_url, prefix="bt_bench_ceiling") as url, \
                 tempfile.TemporaryDirectory(prefix="bt-ceiling-") as tmp:
             upgrade(url)
@@ -169,13 +179,16 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
             env = {k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")}
             env.update(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=token, BADGETRACK_LOG_LEVEL="WARNING",
                        BADGETRACK_ORIGIN="-27.6008,-48.5187", BADGETRACK_OFFLINE_CHECK_INTERVAL_S="0")
+            if variant == "off":  # one transaction per uplink, as before group commit
+                env["BADGETRACK_GROUP_COMMIT_MAX"] = "1"
             server = subprocess.Popen([sys.executable, __file__, "--serve", str(port)], cwd=REPO, env=env)
             try:
                 script = Path(tmp) / "cycle.lua"
                 script.write_text(_LUA)
-                first, steady = _bodies(badges, per_badge, int(time.time()))
+                first, steady = _bodies(badges, per_badge + PACED_ROUNDS, int(time.time()))
+                steady, paced = steady[:badges * per_badge], steady[badges * per_badge:]
                 files = {}
-                for name, items in (("first", first), ("steady", steady)):
+                for name, items in (("first", first), ("steady", steady), ("paced", paced)):
                     files[name] = Path(tmp) / f"{name}.jsonl"
                     files[name].write_bytes(b"\n".join(items) + b"\n")
                 base = f"http://127.0.0.1:{port}"
@@ -197,26 +210,37 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
                     _row(f"ceiling (empty endpoint) #{len(ceilings)}", figures, None)
 
                 ceiling()
-                for name, label in (("first", "first-seen badges"), ("steady", "steady state")):
+                rows = (("first", "first-seen badges"), ("steady", "steady state"),
+                        ("paced", f"steady at {paced_rate:g}/s offered"))
+                for name, label in rows:
                     before = stored_uplinks(url)
-                    items = first if name == "first" else steady
+                    items = {"first": first, "steady": steady, "paced": paced}[name]
+                    pace_ms = 1000.0 * connections / paced_rate if name == "paced" else 0.0
                     figures = _wrk(base + INGEST_PATH, token, files[name], script, connections=connections,
-                                   limit=len(items), duration_s=600)
+                                   limit=len(items), duration_s=600, pace_ms=pace_ms)
                     stored = stored_uplinks(url) - before
                     figures["stored"] = stored
+                    label = f"{label}, group commit {variant}"
                     ingest_rows.append((label, figures))
-                    _row(f"TTS webhook, {label} (run {attempt + 1}; {stored} stored)", figures, ceilings[-1])
-                    ceiling()
+                    _row(f"TTS webhook, {label} (run {attempt + 1}; {stored} stored)", figures,
+                         None if name == "paced" else ceilings[-1])
+                    if name != "paced":
+                        ceiling()
             finally:
                 server.send_signal(signal.SIGTERM)
                 server.wait(timeout=30)
     ceiling_rate = statistics.median(ceilings)
     print(f"\nceiling: median {ceiling_rate:.0f} requests/s over {len(ceilings)} rows "
           f"(min {min(ceilings):.0f}, max {max(ceilings):.0f})")
-    for label in ("first-seen badges", "steady state"):
-        rates = [f["rate"] for name, f in ingest_rows if name == label]
-        print(f"{label}: median {statistics.median(rates):.0f} uplinks/s = "
-              f"{100 * statistics.median(rates) / ceiling_rate:.1f} % of the ceiling")
+    for variant in variants:
+        for label in ("first-seen badges", "steady state"):
+            rates = [f["rate"] for name, f in ingest_rows if name == f"{label}, group commit {variant}"]
+            print(f"group commit {variant}, {label}: median {statistics.median(rates):.0f} uplinks/s = "
+                  f"{100 * statistics.median(rates) / ceiling_rate:.1f} % of the ceiling")
+        paced_label = f"steady at {paced_rate:g}/s offered, group commit {variant}"
+        paced_rows = [f for name, f in ingest_rows if name == paced_label]
+        print(f"group commit {variant}, paced: {statistics.median(f['rate'] for f in paced_rows):.0f} uplinks/s "
+              f"answered, p99 {max(f['p99_ms'] for f in paced_rows):.1f} ms (worst run)")
     print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 
@@ -249,6 +273,11 @@ def main() -> None:
     parser.add_argument("--connections", type=int, default=16)
     parser.add_argument("--ceiling-s", type=float, default=5.0)
     parser.add_argument("--repeat", type=int, default=1, help="runs, each on a fresh database")
+    parser.add_argument("--group-commit", default="on",
+                        help="comma-separated off,on: a server per variant in each run "
+                             "(off: BADGETRACK_GROUP_COMMIT_MAX=1, one transaction per uplink)")
+    parser.add_argument("--paced-rate", type=float, default=333.0,
+                        help="requests/s the paced steady-state row offers (its p99 is the latency goal)")
     args = parser.parse_args()
     if args.serve:
         _serve(args.serve)
@@ -256,7 +285,8 @@ def main() -> None:
     if not args.database_url:
         raise SystemExit("--database-url (PostgreSQL admin URL) is required")
     run(args.database_url, badges=args.badges, per_badge=args.uplinks_per_badge, connections=args.connections,
-        ceiling_s=args.ceiling_s, repeat=args.repeat)
+        ceiling_s=args.ceiling_s, repeat=args.repeat, variants=args.group_commit.split(","),
+        paced_rate=args.paced_rate)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,8 @@ from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
 from typing import Any, Literal, Protocol, cast
 
-from sqlalchemy import Connection, Engine, Table, bindparam, select, update
+from sqlalchemy import Connection, Dialect, Engine, Select, String, Table, any_, bindparam, select, update
+from sqlalchemy.dialects import postgresql
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -252,13 +253,21 @@ _LOCK_BADGE = (
 # Group commit: every badge of a batch locked by one statement, in dev_eui order (two processes
 # locking overlapping sets take the rows in the same order: no deadlock). Without the mapped
 # facility of the message's application, which differs per message: read by _MAPPED_FACILITIES.
-_LOCK_BADGES = (
-    select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"])
-    .join(Facility, Facility.id == Badge.facility_id)
-    .where(Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
-    .order_by(Badge.dev_eui)
-    .with_for_update(of=Badge)
-)
+def _lock_badges(dialect: Dialect) -> Select[Any]:
+    """PostgreSQL: ``dev_eui = ANY(:array)``, one SQL text whatever the batch size (psycopg
+    parses and prepares it once; an ``IN (...)`` list would be a new statement per size)."""
+    badges = (bindparam("lock_dev_euis", type_=postgresql.ARRAY(String)) if dialect.name == "postgresql"
+              else None)
+    return (
+        select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"])
+        .join(Facility, Facility.id == Badge.facility_id)
+        .where(Badge.dev_eui == any_(badges) if badges is not None
+               else Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
+        .order_by(Badge.dev_eui)
+        .with_for_update(of=Badge)
+    )
+
+
 _MAPPED_FACILITIES = select(FacilityApplication.application_id, FacilityApplication.facility_id).where(
     FacilityApplication.application_id.in_(bindparam("application_ids", expanding=True)))
 # Executed with the changed columns as parameters (the SET list follows the dictionary's keys).
@@ -348,10 +357,13 @@ class Pipeline:
         self._insert_uplink = insert_ignore(
             engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
         ).returning(_UPLINKS.c.id)
-        # A batch's rows, with ids drawn beforehand (allocate_uplink_ids): one multi-row INSERT.
-        self._insert_uplinks = insert_ignore(engine.dialect, _UPLINKS, {}, ["dedup_key", "day"]).returning(
-            _UPLINKS.c.id)
+        # A batch's rows, with ids drawn beforehand (allocate_uplink_ids), as one executemany: one
+        # SQL text, which psycopg 3 prepares once and pipelines (no RETURNING: with it SQLAlchemy
+        # would build a multi-row VALUES text per batch size). The row count tells the common
+        # case (all inserted) from a repeat of a stored uplink.
+        self._insert_uplinks = insert_ignore(engine.dialect, _UPLINKS, {}, ["dedup_key", "day"])
         self._insert_badges = insert_ignore(engine.dialect, _BADGES, {}, ["dev_eui"])
+        self._lock_badges = _lock_badges(engine.dialect)
 
     @property
     def settings(self) -> Settings:
@@ -423,6 +435,8 @@ class Pipeline:
                         batched, refused = self._batch(session, requests, prepared, forced)
                     break
                 except _NotBatchable as reclassify:
+                    if not reclassify.indexes:
+                        raise RuntimeError("the batch's insert count does not add up") from None
                     forced.update(reclassify.indexes)
                 except DBAPIError as error:
                     sqlstate = getattr(error.orig, "sqlstate", None)
@@ -430,6 +444,8 @@ class Pipeline:
                         log.warning("ingest batch retried", extra={"sqlstate": sqlstate, "attempt": attempt})
                         continue
                     raise
+            else:
+                raise RuntimeError("ingest batch retried too often")
         except Exception:  # noqa: BLE001 - the batch is rolled back; each message gets its own answer
             log.warning("ingest batch failed, its messages are ingested one by one",
                         extra={"batch_size": len(requests)}, exc_info=True)
@@ -464,7 +480,7 @@ class Pipeline:
             return {}, refused
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
-        rows = {row.dev_eui: row for row in connection.execute(_LOCK_BADGES, {"lock_dev_euis": dev_euis})}
+        rows = {row.dev_eui: row for row in connection.execute(self._lock_badges, {"lock_dev_euis": dev_euis})}
         application_ids = sorted({application_id for index in candidates
                                   if (application_id := uplinks[index].application_id)})
         mapped: dict[str, int] = {
@@ -511,10 +527,13 @@ class Pipeline:
                                  status="processed", error=None, dev_eui=None) | {"id": uplink_id}
                     for index, uplink_id in zip(chosen, ids, strict=True)
                     for dev_eui in (uplinks[index].dev_eui.lower(),)]
-        inserted = set(connection.execute(self._insert_uplinks, archived).scalars())
-        stored_before = [index for index, uplink_id in zip(chosen, ids, strict=True) if uplink_id not in inserted]
-        if stored_before:  # a repeat of an uplink stored earlier: the single path says 'duplicate'
-            raise _NotBatchable(stored_before)
+        if connection.execute(self._insert_uplinks, archived,
+                              execution_options={"preserve_rowcount": True}).rowcount != len(archived):
+            # A repeat of an uplink stored earlier (rare: it would be behind the badge's newest):
+            # roll back, and the single path says 'duplicate'.
+            inserted = set(connection.execute(select(_UPLINKS.c.id).where(_UPLINKS.c.id.in_(ids))).scalars())
+            raise _NotBatchable([index for index, uplink_id in zip(chosen, ids, strict=True)
+                                 if uplink_id not in inserted])
         chunks: list[dict[str, Any]] = []
         changes: dict[int, dict[str, Any]] = {}
         outcomes: dict[int, IngestOutcome] = {}
@@ -574,7 +593,7 @@ class Pipeline:
             return {}
         connection = session.connection()
         connection.execute(self._insert_badges, [values[dev_eui] for dev_eui in sorted(values)])
-        for row in connection.execute(_LOCK_BADGES, {"lock_dev_euis": sorted(values)}):
+        for row in connection.execute(self._lock_badges, {"lock_dev_euis": sorted(values)}):
             if row.facility_id != values[row.dev_eui]["facility_id"]:
                 creators.pop(row.dev_eui)  # another facility's message created it first: the single path
                 continue
