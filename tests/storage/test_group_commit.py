@@ -1,0 +1,203 @@
+"""Group commit (``Pipeline.ingest_batch``, ``app.pipeline.group_commit``): a batch stores what
+one-by-one ingestion stores, keeps per-badge order, and one bad message does not fail the others."""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+from sqlalchemy import func, select
+
+from app.db.models import Badge, TrackChunk
+from app.db.models import Uplink as UplinkRow
+from app.pipeline.facilities import get_or_create_facility
+from app.pipeline.group_commit import GroupCommit
+from app.pipeline.ingest import ForeignDeviceError, IngestOutcome, IngestRequest, Pipeline
+from ingest.messages import NetworkUplink
+from tests.storage.helpers import ingest_all, messages, pipeline_for, stored_chunks, walk
+
+
+def _batch(pipeline: Pipeline, items: list[NetworkUplink], key_facility_id: int | None = None) -> list[object]:
+    return list(pipeline.ingest_batch([IngestRequest(item, key_facility_id) for item in items]))
+
+
+def _statuses(results: list[object]) -> list[str]:
+    return [result.status if isinstance(result, IngestOutcome) else type(result).__name__ for result in results]
+
+
+def _same_track(factory: object, dev_eui: str, reference_dev_eui: str) -> bool:
+    """The two badges' stored chunks (times, positions, accuracies, filter states) are equal."""
+    chunks = stored_chunks(factory, dev_eui)  # type: ignore[arg-type]
+    return bool(chunks) and chunks == stored_chunks(factory, reference_dev_eui)  # type: ignore[arg-type]
+
+
+def _count(factory: object, table: type) -> int:
+    with factory() as session:  # type: ignore[operator]
+        return int(session.scalar(select(func.count()).select_from(table)))
+
+
+def test_a_batch_stores_what_one_by_one_ingestion_stores(database_url: str) -> None:
+    """Three badges, their uplinks interleaved in batches of 12 (first-seen badges created in
+    bulk by the first batch): every track equals the track of the same uplinks ingested one by one,
+    bit for bit, and every uplink took the batched path (no replay)."""
+    walks = [walk(index, 200.0) for index in range(3)]
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        for index, sim in enumerate(walks):
+            assert set(ingest_all(pipeline, messages(sim, f"aa0000000000000{index}"))) == {"processed"}
+        streams = [messages(sim, f"bb0000000000000{index}") for index, sim in enumerate(walks)]
+        interleaved = [item for round_ in zip(*streams, strict=False) for item in round_]
+        outcomes = []
+        for start in range(0, len(interleaved), 12):
+            outcomes += _batch(pipeline, interleaved[start:start + 12])
+        assert _statuses(outcomes) == ["processed"] * len(interleaved)
+        assert not any(outcome.replayed for outcome in outcomes if isinstance(outcome, IngestOutcome))
+        for index in range(3):
+            assert _same_track(factory, f"bb0000000000000{index}", f"aa0000000000000{index}")
+        with factory() as session:
+            badge = session.scalars(select(Badge).where(Badge.dev_eui == "bb00000000000002")).one()
+            reference = session.scalars(select(Badge).where(Badge.dev_eui == "aa00000000000002")).one()
+            assert (badge.filter_state, badge.position_lat, badge.battery_pct, badge.last_uplink_at) == (
+                reference.filter_state, reference.position_lat, reference.battery_pct, reference.last_uplink_at)
+
+
+def test_per_badge_order_in_a_batch_and_late_and_repeated_batch_mates(database_url: str) -> None:
+    """One badge's uplinks in one batch apply in arrival order; a late one in the same batch is
+    replayed into place (single path), a repeat is a duplicate: the track equals in-order ingest."""
+    sim = walk(7, 150.0)
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        assert set(ingest_all(pipeline, messages(sim, "cc00000000000001"))) == {"processed"}
+        items = messages(sim, "cc00000000000002")
+        first = _batch(pipeline, items[:1])
+        assert _statuses(first) == ["processed"]
+        # In order, then one behind the batch's newest, then a repeat within the batch.
+        batch = [*items[1:5], items[6], items[5], items[2], *items[7:10]]
+        results = _batch(pipeline, batch)
+        assert _statuses(results) == ["processed"] * 6 + ["duplicate"] + ["processed"] * 3
+        late = results[5]
+        assert isinstance(late, IngestOutcome) and late.replayed
+        assert set(_statuses(_batch(pipeline, items[10:]))) == {"processed"}
+        assert stored_chunks(factory, "cc00000000000002") == stored_chunks(factory, "cc00000000000001")
+        assert _count(factory, UplinkRow) == 2 * len(items)
+
+
+def test_a_bad_message_does_not_fail_its_batch_mates(database_url: str) -> None:
+    """A message that fails inside the batch's transaction (a raw body the database cannot take)
+    gets its own error; its batch-mates are stored all the same, and so is everything else."""
+    sims = [walk(index, 60.0) for index in (3, 4)]
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        good = [messages(sim, f"dd0000000000000{index}") for index, sim in enumerate(sims)]
+        bad = dataclasses.replace(messages(walk(5, 60.0), "dd00000000000009")[0], raw={"unserialisable": object()})
+        batch = [good[0][0], good[1][0], bad, good[0][1], good[1][1]]
+        results = _batch(pipeline, batch)
+        statuses = _statuses(results)
+        assert statuses[:2] + statuses[3:] == ["processed"] * 4
+        assert isinstance(results[2], Exception)
+        assert _count(factory, UplinkRow) == 4
+        with factory() as session:
+            assert session.scalars(select(Badge).where(Badge.dev_eui == "dd00000000000009")).all() == []
+
+
+def test_a_key_of_another_facility_is_refused_alone(database_url: str) -> None:
+    """A message whose ingest key may not feed the facility its application maps to is refused
+    (403 on the webhook) and writes nothing; its batch-mates are stored."""
+    with pipeline_for(database_url, BADGETRACK_APPLICATIONS="badges-app=default") as (pipeline, factory, _engine):
+        items = messages(walk(1, 60.0), "ee00000000000001")
+        assert _statuses(_batch(pipeline, items[:1])) == ["processed"]
+        with factory() as session, session.begin():
+            other = get_or_create_facility(session, "other").id
+        refused = pipeline.ingest_batch([IngestRequest(items[1], other), IngestRequest(items[2]),
+                                         IngestRequest(messages(walk(2, 60.0), "ee00000000000002")[0], other)])
+        assert isinstance(refused[0], ForeignDeviceError) and isinstance(refused[2], ForeignDeviceError)
+        assert isinstance(refused[1], IngestOutcome) and refused[1].status == "processed"
+        assert _count(factory, UplinkRow) == 2
+        assert _count(factory, Badge) == 1
+
+
+def _ingest_concurrently(group: GroupCommit, streams: list[list[NetworkUplink]]) -> list[str]:
+    """One thread per badge, each its badge's uplinks in order (one request at a time, as a
+    network server delivers one device): batches mix the badges."""
+    def run(stream: list[NetworkUplink]) -> list[str]:
+        return [group.ingest(item).status for item in stream]
+
+    with ThreadPoolExecutor(len(streams)) as pool:
+        return [status for statuses in pool.map(run, streams) for status in statuses]
+
+
+def test_concurrent_callers_share_batches_and_store_the_sequential_tracks(database_url: str) -> None:
+    sims = [walk(20 + index, 150.0) for index in range(6)]
+    with pipeline_for(database_url, BADGETRACK_GROUP_COMMIT_MS=5) as (pipeline, factory, _engine):
+        for index, sim in enumerate(sims):
+            assert set(ingest_all(pipeline, messages(sim, f"f100000000000{index:03d}"))) == {"processed"}
+        group = GroupCommit.from_pipeline(pipeline)
+        sizes: list[int] = []
+        original = pipeline.ingest_batch
+
+        def recording(requests: list[IngestRequest]) -> list[IngestOutcome | Exception]:
+            sizes.append(len(requests))
+            return original(requests)
+
+        pipeline.ingest_batch = recording  # type: ignore[method-assign]
+        try:
+            statuses = _ingest_concurrently(group, [messages(sim, f"f200000000000{index:03d}")
+                                                    for index, sim in enumerate(sims)])
+        finally:
+            group.close()
+        assert set(statuses) == {"processed"}
+        assert max(sizes) > 1, sizes  # the threads' uplinks did share transactions
+        for index in range(len(sims)):
+            assert _same_track(factory, f"f200000000000{index:03d}", f"f100000000000{index:03d}")
+
+
+def _process_ingest(database_url: str, streams: list[list[NetworkUplink]], result: object) -> None:
+    """A second ``badgetrack`` process: its own engine, pipeline and group commit."""
+    with pipeline_for(database_url, BADGETRACK_GROUP_COMMIT_MS=3) as (pipeline, _factory, _engine):
+        group = GroupCommit.from_pipeline(pipeline)
+        try:
+            result.put(sorted(_ingest_concurrently(group, streams)))  # type: ignore[attr-defined]
+        finally:
+            group.close()
+
+
+def test_two_processes_on_overlapping_badges_do_not_deadlock(database_url: str) -> None:
+    """Both processes get every uplink of the same 8 badges (each delivered twice, in different
+    orders across badges): no deadlock, every uplink stored once, the sequential tracks."""
+    if not database_url.startswith("postgresql"):
+        pytest.skip("two processes writing at once: PostgreSQL (SQLite serialises writers anyway)")
+    sims = [walk(40 + index, 150.0) for index in range(8)]
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        for index, sim in enumerate(sims):
+            assert set(ingest_all(pipeline, messages(sim, f"a1000000000000{index:02d}"))) == {"processed"}
+        streams = [messages(sim, f"a2000000000000{index:02d}") for index, sim in enumerate(sims)]
+        context = multiprocessing.get_context("spawn")
+        results = context.Queue()
+        others = [context.Process(target=_process_ingest, args=(database_url, order, results))
+                  for order in (streams, streams[::-1])]
+        for process in others:
+            process.start()
+        outcomes = [results.get(timeout=300) for _ in others]
+        for process in others:
+            process.join(timeout=60)
+            assert process.exitcode == 0
+        total = sum(len(stream) for stream in streams)
+        combined = sorted(outcomes[0] + outcomes[1])
+        assert combined.count("processed") == total and combined.count("duplicate") == total
+        assert _count(factory, UplinkRow) == 2 * total
+        for index in range(len(sims)):
+            assert _same_track(factory, f"a2000000000000{index:02d}", f"a1000000000000{index:02d}")
+        with factory() as session:
+            assert session.scalar(select(func.count()).select_from(TrackChunk)) > 0
+
+
+def test_group_commit_off_is_the_single_path(database_url: str) -> None:
+    with pipeline_for(database_url, BADGETRACK_GROUP_COMMIT_MAX=1) as (pipeline, factory, _engine):
+        group = GroupCommit.from_pipeline(pipeline)
+        assert not group.enabled
+        calls: list[str] = []
+        original = pipeline.ingest_batch
+        pipeline.ingest_batch = lambda requests: calls.append("batch") or original(requests)  # type: ignore[method-assign]
+        items = messages(walk(2, 60.0), "ab00000000000001")
+        assert [group.ingest(item).status for item in items] == ["processed"] * len(items)
+        assert calls == []
+        group.close()
