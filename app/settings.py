@@ -76,6 +76,9 @@ class Settings(BaseSettings):
     # the commit that holds its uplink. A batch size of 1 turns it off (one transaction per uplink).
     group_commit_ms: float = Field(default=2.0, ge=0.0, le=1000.0, alias="BADGETRACK_GROUP_COMMIT_MS")
     group_commit_max: int = Field(default=64, ge=1, le=1000, alias="BADGETRACK_GROUP_COMMIT_MAX")
+    # Batches stored at once per process (PostgreSQL; SQLite has one writer and uses 1): while one
+    # batch waits for the database, the next is gathered and sent, as the threads did before.
+    group_commit_workers: int = Field(default=4, ge=1, le=64, alias="BADGETRACK_GROUP_COMMIT_WORKERS")
     # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.

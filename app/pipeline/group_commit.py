@@ -5,12 +5,19 @@ whatever it holds; a batch of N uplinks pays them once (``Pipeline.ingest_batch`
 webhook routes, the MQTT workers) hand their message to ``GroupCommit`` and get its outcome back
 only after the commit that holds it, so "2xx / ack only after commit" is unchanged.
 
-One committer thread per process drains a queue: it takes the first waiting message, then
-gathers more for up to ``BADGETRACK_GROUP_COMMIT_MS`` or until ``BADGETRACK_GROUP_COMMIT_MAX``
-are in hand, and runs the batch. Messages that arrive while a batch is being stored wait in the
-queue and form the next one, so under load batches grow by themselves and the window matters
-only when the server is nearly idle (it then adds at most that much latency). Arrival order in
-the queue is the batch's order, which ``ingest_batch`` keeps per badge.
+Committer threads drain one queue: each takes the first waiting message, then gathers more for
+up to ``BADGETRACK_GROUP_COMMIT_MS`` or until ``BADGETRACK_GROUP_COMMIT_MAX`` are in hand, and
+runs the batch. Messages that arrive while batches are being stored wait in the queue and form
+the next ones, so under load batches grow by themselves and the window matters only when the
+server is nearly idle (it then adds at most that much latency). Arrival order in the queue is
+the batch's order, which ``ingest_batch`` keeps per badge. On PostgreSQL
+``BADGETRACK_GROUP_COMMIT_WORKERS`` (4) batches are stored at once: a batch spends most of its
+time waiting for its round trips and its commit, and one committer alone would leave the
+database idle meanwhile (measured: fewer uplinks/s than one transaction per uplink from the
+request threads). Two batches holding uplinks of one badge are serialised by its row lock, and a
+later one committing first makes the earlier one late, which the replay puts in place: the track
+is the same, as with concurrent requests without group commit. SQLite has one writer: one
+committer.
 
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.
@@ -35,21 +42,24 @@ _STOP = None
 
 class GroupCommit:
     """Thread-safe; one per process, in front of its ``Pipeline``. ``close()`` stores what was
-    handed in before it and stops the committer thread (started by the first ``submit``)."""
+    handed in before it and stops the committer threads (started by the first ``submit``)."""
 
-    def __init__(self, pipeline: Pipeline, *, window_ms: float, max_batch: int) -> None:
+    def __init__(self, pipeline: Pipeline, *, window_ms: float, max_batch: int, workers: int = 1) -> None:
         self._pipeline = pipeline
+        self._workers = workers
         self._window_s = window_ms / 1000.0
         self._max_batch = max_batch
         self._queue: queue.SimpleQueue[tuple[IngestRequest, Future[IngestOutcome]] | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._closed = False
 
     @classmethod
     def from_pipeline(cls, pipeline: Pipeline) -> GroupCommit:
         settings = pipeline.settings
-        return cls(pipeline, window_ms=settings.group_commit_ms, max_batch=settings.group_commit_max)
+        workers = settings.group_commit_workers if pipeline.dialect_name == "postgresql" else 1
+        return cls(pipeline, window_ms=settings.group_commit_ms, max_batch=settings.group_commit_max,
+                   workers=workers)
 
     @property
     def enabled(self) -> bool:
@@ -68,9 +78,11 @@ class GroupCommit:
         request = IngestRequest(message, key_facility_id)
         with self._lock:
             if not self._closed:
-                if self._thread is None:
-                    self._thread = threading.Thread(target=self._run, name="group-commit", daemon=True)
-                    self._thread.start()
+                if not self._threads:
+                    self._threads = [threading.Thread(target=self._run, name=f"group-commit-{index}", daemon=True)
+                                     for index in range(self._workers)]
+                    for thread in self._threads:
+                        thread.start()
                 self._queue.put((request, future))
                 return future
         # After close (shutdown): stored alone, in this thread.
@@ -86,10 +98,12 @@ class GroupCommit:
     def close(self, timeout_s: float = 30.0) -> None:
         with self._lock:
             self._closed = True
-            thread = self._thread
-        if thread is not None:
-            self._queue.put(_STOP)
-            thread.join(timeout_s)
+            threads = list(self._threads)
+        for _thread in threads:
+            self._queue.put(_STOP)  # one per committer, after everything handed in before
+        deadline_s = time.monotonic() + timeout_s
+        for thread in threads:
+            thread.join(max(0.0, deadline_s - time.monotonic()))
 
     # ------------------------------------------------------------------ committer thread
 

@@ -369,6 +369,10 @@ class Pipeline:
     def settings(self) -> Settings:
         return self._settings
 
+    @property
+    def dialect_name(self) -> str:
+        return self._engine.dialect.name
+
     @contextmanager
     def _transaction(self) -> Iterator[Session]:
         with self._sqlite_lock or nullcontext():
