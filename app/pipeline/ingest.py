@@ -450,9 +450,11 @@ class Pipeline:
                     raise
             else:
                 raise RuntimeError("ingest batch retried too often")
-        except Exception:  # noqa: BLE001 - the batch is rolled back; each message gets its own answer
+        except Exception as error:  # noqa: BLE001 - the batch is rolled back; each message gets its own answer
+            # No traceback here: the one-by-one ingest raises the same error to the caller of the
+            # message that causes it, which reports it (a database outage is a 503, not a bug).
             log.warning("ingest batch failed, its messages are ingested one by one",
-                        extra={"batch_size": len(requests)}, exc_info=True)
+                        extra={"batch_size": len(requests), "error": repr(error)[:500]})
             batched, refused = {}, {}
         for index, outcome in batched.items():
             results[index] = outcome
