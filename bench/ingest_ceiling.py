@@ -111,23 +111,29 @@ def _serve(port: int) -> None:
     uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, proxy_headers=True)).run()
 
 
-def worker_app_with_empty() -> Any:
-    """One worker of :func:`_serve_workers`: ``badgetrack serve --workers N``'s worker app plus
-    the empty endpoint (uvicorn imports this by name in each worker)."""
-    from app.cli.main import worker_app
+def _worker_with_empty(sock: socket.socket) -> None:
+    """One worker of :func:`_serve_workers` (started by the supervisor of ``serve --workers N`` in
+    a fresh interpreter): a single-worker ``serve``'s app plus the empty endpoint, on the socket."""
+    from app.api.app import create_app
+    from app.cli.main import configure_logging
+    from app.cli.server import run_server
+    from app.settings import get_settings
 
-    return _with_empty(worker_app())
+    settings = get_settings()
+    configure_logging(settings.log_level)
+    run_server(_with_empty(create_app(settings)), drain_s=0.0, sockets=[sock])
 
 
 def _serve_workers(port: int, workers: int) -> None:
-    """The child: the empty endpoint on ``workers`` uvicorn workers, as ``serve --workers N`` runs."""
+    """The child: the empty endpoint on ``workers`` workers, as ``serve --workers N`` runs them."""
     import uvicorn
 
     from app.cli.metrics import multiprocess_directory
+    from app.cli.supervisor import Supervisor
 
+    sock = uvicorn.Config("bench", host="127.0.0.1", port=port, log_config=None).bind_socket()
     with multiprocess_directory():
-        uvicorn.run("bench.ingest_ceiling:worker_app_with_empty", factory=True, host="127.0.0.1", port=port,
-                    workers=workers, log_config=None, proxy_headers=True)
+        Supervisor(sock, _worker_with_empty, workers=workers, stop_timeout_s=30.0).run()
 
 
 def _client_ceilings(database_url: str, *, connections: int, seconds: float, workers: int) -> float:
