@@ -17,8 +17,13 @@ from app.db.engine import make_engine, make_session_factory
 from app.db.migrate import upgrade
 from app.db.models import Badge
 from app.db.models import Uplink as UplinkRow
+from app.settings import Settings
 from tests.databases import fresh_postgres_database
 from tests.mqtt.proxy import TcpProxy
+
+# The outage tests check the production answer times: the test servers' make_settings give the
+# ingest deadline's database probe 10 s (a slow CI machine is not an outage); these put it back.
+PRODUCTION_PROBE = {"BADGETRACK_INGEST_PROBE_S": Settings.model_fields["ingest_probe_s"].default}
 
 
 @dataclass

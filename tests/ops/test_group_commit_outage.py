@@ -20,7 +20,7 @@ from ingest.codec import encode_uplink
 from ingest.ttn import ttn_uplink_body
 from tests.e2e.conftest import make_settings
 from tests.live_server import live_server
-from tests.ops.outage import proxied_postgres
+from tests.ops.outage import PRODUCTION_PROBE, proxied_postgres
 
 BADGES = [f"0e00000000000{index:03d}" for index in range(6)]
 
@@ -34,7 +34,7 @@ def test_an_outage_mid_batch_answers_503_to_every_caller_and_stores_nothing() ->
     with proxied_postgres() as database:
         # A long window, so that the concurrent requests below form one batch.
         settings = make_settings(database.proxied_url, BADGETRACK_GROUP_COMMIT_MS=300,
-                                 BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0)
+                                 BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0, **PRODUCTION_PROBE)
         app = create_app(settings)
         headers = {"Authorization": f"Bearer {settings.ingest_token}"}
         t0 = int(time.time()) - 3600

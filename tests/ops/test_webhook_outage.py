@@ -13,7 +13,7 @@ from app.api.app import create_app
 from tests.e2e.conftest import make_settings
 from tests.live_server import live_server
 from tests.ops.load import Answer, WebhookLoad
-from tests.ops.outage import proxied_postgres, stored_frames
+from tests.ops.outage import PRODUCTION_PROBE, proxied_postgres, stored_frames
 
 STALL_S = 10.0
 CUT_S = 3.0
@@ -32,7 +32,7 @@ def _until(condition: Callable[[], bool], timeout_s: float, what: str) -> float:
 
 def test_stall_and_restart_under_load_answer_503_and_recover() -> None:
     with proxied_postgres() as database:
-        settings = make_settings(database.proxied_url, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=1)
+        settings = make_settings(database.proxied_url, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=1, **PRODUCTION_PROBE)
         app = create_app(settings)
         assert settings.ingest_token
         with live_server(app) as base_url:
