@@ -32,9 +32,11 @@ def _body(dev_eui: str, f_cnt: int, t0: int) -> dict[str, object]:
 
 def test_an_outage_mid_batch_answers_503_to_every_caller_and_stores_nothing() -> None:
     with proxied_postgres() as database:
-        # A long window, so that the concurrent requests below form one batch.
+        # A long window and one committer, so that the concurrent requests below form ONE batch
+        # (several committers each gather their own: 1 run in 10 stored one badge's batch apart).
         settings = make_settings(database.proxied_url, BADGETRACK_GROUP_COMMIT_MS=300,
-                                 BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0, **PRODUCTION_PROBE)
+                                 BADGETRACK_GROUP_COMMIT_WORKERS=1, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0,
+                                 **PRODUCTION_PROBE)
         app = create_app(settings)
         headers = {"Authorization": f"Bearer {settings.ingest_token}"}
         t0 = int(time.time()) - 3600
