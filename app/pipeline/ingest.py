@@ -84,6 +84,7 @@ log = logging.getLogger(__name__)
 Status = Literal["processed", "duplicate", "decode_error", "ignored", "late", "simulated", "event", "conflict"]
 DAY_S = 86400.0
 MAX_ATTEMPTS = 3  # deadlock / serialization failures are retried (PostgreSQL SQLSTATE 40P01, 40001)
+_RETRYABLE_SQLSTATES = frozenset({"40P01", "40001"})
 
 # The track points an ingest produced, geodetic, for the WebSocket stream and alerting.
 LivePoints = TrackArrays
@@ -158,6 +159,13 @@ class ForeignDeviceError(PermissionError):
     mapping; an ingest key of a facility (the default one included) feeds that facility only, so
     one tenant cannot write another's tracks.
     """
+
+
+def _retryable_sqlstate(error: DBAPIError) -> str | None:
+    """The SQLSTATE of a deadlock or serialization failure (the transaction may simply be run
+    again), else None."""
+    sqlstate = getattr(error.orig, "sqlstate", None)
+    return sqlstate if sqlstate in _RETRYABLE_SQLSTATES else None
 
 
 def dedup_key(dev_eui: str, f_cnt: int | None, payload: bytes, *, simulated: bool = False) -> str:
@@ -385,8 +393,7 @@ class Pipeline:
                 with self._transaction() as session:
                     return work(session)
             except DBAPIError as error:
-                sqlstate = getattr(error.orig, "sqlstate", None)
-                if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
+                if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
                     log.warning("ingest transaction retried", extra={"sqlstate": sqlstate, "attempt": attempt})
                     continue
                 raise
@@ -443,8 +450,7 @@ class Pipeline:
                         raise RuntimeError("the batch's insert count does not add up") from None
                     forced.update(reclassify.indexes)
                 except DBAPIError as error:
-                    sqlstate = getattr(error.orig, "sqlstate", None)
-                    if sqlstate in ("40P01", "40001") and attempt < MAX_ATTEMPTS:
+                    if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
                         log.warning("ingest batch retried", extra={"sqlstate": sqlstate, "attempt": attempt})
                         continue
                     raise
