@@ -97,31 +97,31 @@ def _with_empty(app: Any) -> Any:
     return app
 
 
-def _serve(port: int) -> None:
-    """The child: create_app plus the empty endpoint, on uvicorn as ``badgetrack serve`` runs it."""
-    import uvicorn
-
+def _bench_app() -> Any:
+    """``badgetrack serve``'s app, from the environment, plus the empty endpoint."""
     from app.api.app import create_app
     from app.cli.main import configure_logging
     from app.settings import get_settings
 
     settings = get_settings()
     configure_logging(settings.log_level)
-    app = _with_empty(create_app(settings))
-    uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_config=None, proxy_headers=True)).run()
+    return _with_empty(create_app(settings))
+
+
+def _serve(port: int) -> None:
+    """The child: the bench app on uvicorn as ``badgetrack serve`` runs it."""
+    import uvicorn
+
+    uvicorn.Server(uvicorn.Config(_bench_app(), host="127.0.0.1", port=port, log_config=None,
+                                  proxy_headers=True)).run()
 
 
 def _worker_with_empty(sock: socket.socket) -> None:
     """One worker of :func:`_serve_workers` (started by the supervisor of ``serve --workers N`` in
-    a fresh interpreter): a single-worker ``serve``'s app plus the empty endpoint, on the socket."""
-    from app.api.app import create_app
-    from app.cli.main import configure_logging
+    a fresh interpreter): the bench app on the supervisor's socket."""
     from app.cli.server import run_server
-    from app.settings import get_settings
 
-    settings = get_settings()
-    configure_logging(settings.log_level)
-    run_server(_with_empty(create_app(settings)), drain_s=0.0, sockets=[sock])
+    run_server(_bench_app(), drain_s=0.0, sockets=[sock])
 
 
 def _serve_workers(port: int, workers: int) -> None:
