@@ -11,6 +11,7 @@ exactly what cannot be printed.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 Path = tuple[str | int, ...]
@@ -29,14 +30,14 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"{name} is not valid JSON")
 
 
+_UNSTORABLE = re.compile("[\x00\ud800-\udfff]")
+
+
 def _unstorable(text: str) -> str | None:
-    for char in text:
-        code = ord(char)
-        if code == 0:
-            return "a NUL control character"
-        if 0xD800 <= code <= 0xDFFF:
-            return "an unpaired surrogate"
-    return None
+    found = _UNSTORABLE.search(text)
+    if found is None:
+        return None
+    return "a NUL control character" if found.group() == "\x00" else "an unpaired surrogate"
 
 
 def _check_strings(value: Any) -> None:
@@ -67,5 +68,10 @@ def loads_strict(data: bytes | str) -> Any:
         raise JsonRefused("is not JSON: nested too deeply") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise JsonRefused(f"is not JSON: {exc}") from None
-    _check_strings(value)
+    if isinstance(data, str) or b"\\u" in data or b"\x00" in data or b"\xed" in data:
+        # In UTF-8 bytes, a NUL or a surrogate can only come from a backslash-u escape (the parser
+        # refuses raw control characters) or from a surrogate's own UTF-8 form, which starts with
+        # 0xED (json.loads decodes bytes with "surrogatepass"); other encodings (UTF-16/32, which
+        # json.loads detects) have NUL bytes. Only bodies with none of these skip the walk.
+        _check_strings(value)
     return value

@@ -38,5 +38,13 @@ def rfc3339_ms_each(time_s: npt.NDArray[np.float64]) -> list[str]:
 
 
 def rfc3339_ms(time_s: float) -> str:
-    """Unix seconds -> ``2026-12-12T14:04:58.500Z``: the REST API's and the live stream's time of a point."""
-    return rfc3339_ms_each(np.array([time_s], dtype=np.float64))[0]
+    """Unix seconds -> ``2026-12-12T14:04:58.500Z``: the REST API's and the live stream's time of a point.
+
+    ``rfc3339_ms_each``'s result for one value (``round`` rounds half to even, as ``np.rint``),
+    in plain integer arithmetic: the live stream formats one time per uplink, and a one-element
+    numpy conversion costs about 15 times as much."""
+    try:
+        seconds, millis = divmod(round(time_s * 1000.0), 1000)
+        return f"{datetime.fromtimestamp(seconds, UTC):%Y-%m-%dT%H:%M:%S}.{millis:03d}Z"
+    except (OverflowError, ValueError, OSError):  # beyond datetime's years 1-9999, or not finite
+        return rfc3339_ms_each(np.array([time_s], dtype=np.float64))[0]

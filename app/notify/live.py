@@ -427,7 +427,12 @@ class LiveHub:
             self._outbox.put(message)
 
     def publish_outcome(self, outcome: _Outcome) -> None:
-        """The position message of an ingest outcome, if it has one (see :func:`position_message`)."""
+        """The position message of an ingest outcome, if it has one (see :func:`position_message`).
+
+        Not even built when no one can receive it: no subscriber in this process and no Redis to
+        hand it to other processes (once per uplink, building it is a real share of an ingest)."""
+        if not self._running or (self.redis_url is None and self._subscriber_count == 0):
+            return
         try:
             message = position_message(outcome)
             if message is not None:

@@ -19,17 +19,25 @@ later one committing first makes the earlier one late, which the replay puts in 
 is the same, as with concurrent requests without group commit. SQLite has one writer: one
 committer.
 
+A webhook request waits on an asyncio future of its event loop (``ingest_async``), not on a
+thread future wrapped for the loop: a batch's answers reach each loop in one
+``call_soon_threadsafe``, where wrapping cost a thread future, a chained asyncio future and a
+wake-up of the loop per request (together about a tenth of the server's time per uplink).
+
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
 import time
 from concurrent.futures import Future
+
+from starlette.concurrency import run_in_threadpool
 
 from app.common import metrics
 from app.pipeline.ingest import IngestOutcome, IngestRequest, Pipeline
@@ -38,6 +46,11 @@ from ingest.messages import NetworkEvent, NetworkUplink
 log = logging.getLogger(__name__)
 
 _STOP = None
+
+# Who waits for a message's outcome: a thread (``submit``) or a task of an event loop (``ingest_async``).
+_Waiter = Future[IngestOutcome] | asyncio.Future[IngestOutcome]
+_Item = tuple[IngestRequest, _Waiter]
+_Settled = list[tuple["asyncio.Future[IngestOutcome]", IngestOutcome | Exception]]
 
 
 class GroupCommit:
@@ -49,7 +62,7 @@ class GroupCommit:
         self._workers = workers
         self._window_s = window_ms / 1000.0
         self._max_batch = max_batch
-        self._queue: queue.SimpleQueue[tuple[IngestRequest, Future[IngestOutcome]] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._closed = False
@@ -76,17 +89,8 @@ class GroupCommit:
         exception ``Pipeline.ingest`` would raise for it). Never blocks."""
         future: Future[IngestOutcome] = Future()
         request = IngestRequest(message, key_facility_id)
-        with self._lock:
-            if not self._closed:
-                if not self._threads:
-                    self._threads = [threading.Thread(target=self._run, name=f"group-commit-{index}", daemon=True)
-                                     for index in range(self._workers)]
-                    for thread in self._threads:
-                        thread.start()
-                self._queue.put((request, future))
-                return future
-        # After close (shutdown): stored alone, in this thread.
-        self._resolve([(request, future)], self._pipeline.ingest_batch([request]))
+        if not self._enqueue(request, future):  # after close (shutdown): stored alone, in this thread
+            self._resolve([(request, future)], self._pipeline.ingest_batch([request]))
         return future
 
     def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
@@ -94,6 +98,34 @@ class GroupCommit:
         if not self.enabled:
             return self._pipeline.ingest(message, key_facility_id=key_facility_id)
         return self.submit(message, key_facility_id=key_facility_id).result()
+
+    async def ingest_async(
+        self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None
+    ) -> IngestOutcome:
+        """``ingest`` for a task of an event loop: awaits the commit without holding a thread."""
+        if not self.enabled:
+            return await run_in_threadpool(self._pipeline.ingest, message, key_facility_id=key_facility_id)
+        future: asyncio.Future[IngestOutcome] = asyncio.get_running_loop().create_future()
+        request = IngestRequest(message, key_facility_id)
+        if not self._enqueue(request, future):  # after close (shutdown): stored alone, in a thread
+            result = (await run_in_threadpool(self._pipeline.ingest_batch, [request]))[0]
+            if isinstance(result, Exception):
+                raise result
+            return result
+        return await future
+
+    def _enqueue(self, request: IngestRequest, waiter: _Waiter) -> bool:
+        """Hand ``request`` to the committers (started on first use); False once closed."""
+        with self._lock:
+            if self._closed:
+                return False
+            if not self._threads:
+                self._threads = [threading.Thread(target=self._run, name=f"group-commit-{index}", daemon=True)
+                                 for index in range(self._workers)]
+                for thread in self._threads:
+                    thread.start()
+            self._queue.put((request, waiter))
+            return True
 
     def close(self, timeout_s: float = 30.0) -> None:
         with self._lock:
@@ -127,7 +159,7 @@ class GroupCommit:
                 batch.append(item)
             self._store(batch)
 
-    def _store(self, batch: list[tuple[IngestRequest, Future[IngestOutcome]]]) -> None:
+    def _store(self, batch: list[_Item]) -> None:
         metrics.record_group_commit(len(batch))
         try:
             results = self._pipeline.ingest_batch([request for request, _future in batch])
@@ -137,11 +169,29 @@ class GroupCommit:
         self._resolve(batch, results)
 
     @staticmethod
-    def _resolve(
-        batch: list[tuple[IngestRequest, Future[IngestOutcome]]], results: list[IngestOutcome | Exception]
-    ) -> None:
-        for (_request, future), result in zip(batch, results, strict=True):
-            if isinstance(result, Exception):
-                future.set_exception(result)
+    def _resolve(batch: list[_Item], results: list[IngestOutcome | Exception]) -> None:
+        """Each waiter gets its result: threads' futures here, each event loop's in one callback."""
+        by_loop: dict[asyncio.AbstractEventLoop, _Settled] = {}
+        for (_request, waiter), result in zip(batch, results, strict=True):
+            if isinstance(waiter, asyncio.Future):
+                by_loop.setdefault(waiter.get_loop(), []).append((waiter, result))
+            elif isinstance(result, Exception):
+                waiter.set_exception(result)
             else:
-                future.set_result(result)
+                waiter.set_result(result)
+        for loop, settled in by_loop.items():
+            try:
+                loop.call_soon_threadsafe(_settle, settled)
+            except RuntimeError:  # that loop is closed: its server is gone, no one to answer
+                log.warning("group commit: answers to a closed event loop dropped", extra={"count": len(settled)})
+
+
+def _settle(settled: _Settled) -> None:
+    """In the waiters' event loop: each future its result (one whose request went away is skipped)."""
+    for future, result in settled:
+        if future.done():
+            continue
+        if isinstance(result, Exception):
+            future.set_exception(result)
+        else:
+            future.set_result(result)

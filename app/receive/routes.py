@@ -17,14 +17,12 @@ per transaction.
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import logging
 import re
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
-from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError, OperationalError
 
@@ -138,10 +136,8 @@ async def _ingest(request: Request, principal: Principal, message: NetworkUplink
     group: GroupCommit = request.app.state.group_commit
     facility_id = principal.facility_id
     try:
-        if group.enabled:  # batched with concurrent requests; resolved after the commit that holds it
-            outcome = await asyncio.wrap_future(group.submit(message, key_facility_id=facility_id))
-        else:
-            outcome = await run_in_threadpool(group.pipeline.ingest, message, key_facility_id=facility_id)
+        # Batched with concurrent requests; resolved after the commit that holds it.
+        outcome = await group.ingest_async(message, key_facility_id=facility_id)
     except ForeignDeviceError as exc:
         log.warning("ingest refused: device of another facility", extra={"dev_eui": message.dev_eui,
                                                                           "key_facility_id": facility_id})

@@ -57,3 +57,28 @@ def test_scalar_fix_conversion_matches_pymap3d() -> None:
             n, e = frame.ned_of_fix(lat, lon, alt)
             ref_n, ref_e, _ = pymap3d.geodetic2ned(lat, lon, alt, frame.lat0_deg, frame.lon0_deg, frame.alt0_m)
             assert abs(n - ref_n) < 1e-6 and abs(e - ref_e) < 1e-6
+
+
+@pytest.mark.parametrize("frame", [FRAME, LocalFrame(64.1, -21.9, 50.0), LocalFrame(0.0, 179.99),
+                                   LocalFrame(89.99, 10.0), LocalFrame(-45.0, -180.0, -30.0)])
+def test_compiled_to_geodetic_matches_pymap3d(frame: LocalFrame) -> None:
+    """The compiled conversion is pymap3d's ``ned2geodetic`` (down = 0), to far below a millimetre
+    (1e-9 degrees of latitude is 0.1 mm), across hemispheres, the antimeridian and near a pole."""
+    rng = np.random.default_rng(11)
+    north = rng.uniform(-3000, 3000, 400)
+    east = rng.uniform(-3000, 3000, 400)
+    lat, lon = frame.to_geodetic(north, east)
+    ref_lat, ref_lon, _ = pymap3d.ned2geodetic(north, east, np.zeros_like(north), frame.lat0_deg,
+                                               frame.lon0_deg, frame.alt0_m)
+    assert np.max(np.abs(lat - ref_lat)) < 1e-9
+    assert np.max(np.abs(((lon - ref_lon) + 180.0) % 360.0 - 180.0)) < 1e-9
+    grid_lat, grid_lon = frame.to_geodetic(north.reshape(20, 20), east.reshape(20, 20))
+    assert grid_lat.shape == (20, 20) and np.array_equal(grid_lat.reshape(-1), lat)
+    assert np.array_equal(grid_lon.reshape(-1), lon)
+    one_lat, one_lon = frame.to_geodetic(float(north[7]), float(east[7]))
+    assert isinstance(one_lat, float) and (one_lat, one_lon) == (lat[7], lon[7])
+
+
+def test_to_geodetic_refuses_mismatched_shapes() -> None:
+    with pytest.raises(ValueError, match="shape"):
+        FRAME.to_geodetic(np.zeros(3), np.zeros(4))
