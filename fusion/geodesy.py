@@ -149,9 +149,10 @@ class LocalFrame:
         east = np.asarray(east_m, dtype=np.float64)
         if north.shape != east.shape:
             raise ValueError(f"north and east differ in shape: {north.shape} and {east.shape}")
-        lat_deg, lon_deg = _ned_to_geodetic(np.ascontiguousarray(north.reshape(-1)), np.ascontiguousarray(east.reshape(-1)),
-                                            math.radians(self.lat0_deg),
-                                            math.radians(self.lon0_deg), self.alt0_m)
+        lat_deg, lon_deg = _ned_to_geodetic(
+            np.ascontiguousarray(north.reshape(-1)), np.ascontiguousarray(east.reshape(-1)),
+            math.radians(self.lat0_deg), math.radians(self.lon0_deg), self.alt0_m,
+        )
         if north.ndim == 0:
             return float(lat_deg[0]), float(lon_deg[0])  # type: ignore[return-value]
         return lat_deg.reshape(north.shape), lon_deg.reshape(north.shape)  # type: ignore[return-value]
