@@ -20,6 +20,7 @@ from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.alerts.records import RaisedAlert, live_body
@@ -30,6 +31,10 @@ from app.notify.live import LiveHub
 from ingest.codec import Alert, Command, FixNow, GnssInterval, command_to_json, encode_downlink
 
 log = logging.getLogger(__name__)
+
+
+_ROUTE = select(Badge.dev_eui, Badge.network, Badge.application_id, Badge.downlink_push_url,
+                Badge.downlink_api_key, Badge.downlink_mqtt_topic)
 
 
 class AlertDispatcher:
@@ -75,7 +80,9 @@ class AlertDispatcher:
         extra = {**context, **command_to_json(command)}
         try:
             with self._session_factory() as session:
-                badge = session.get(Badge, badge_id)
+                # The route's columns only (Core): loading the ORM object cost more than the rest
+                # of a first-seen badge's ingest, and every first uplink sends its GNSS schedule.
+                badge = session.execute(_ROUTE.where(Badge.id == badge_id)).first()
                 if badge is None:
                     return
                 route = DownlinkRoute.from_badge(badge)
