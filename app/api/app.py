@@ -279,7 +279,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for outage in (OperationalError, PoolTimeoutError):
         app.add_exception_handler(outage, database_unavailable)
 
-    routers = [m.router for m in (badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, ingest, live)]
+    # The ingest webhooks first: routes are matched in order, and they are nearly every request.
+    routers = [m.router for m in (ingest, badges, tracks, positions, uplinks, facilities, keys, audit, downlinks, live)]
     routers += [geofences.router, alerts.router, subscriptions.router, evacuate.router]
     routers += [evacuations.router, basemap.router, me.router]
     for router in routers:
