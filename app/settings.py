@@ -77,8 +77,10 @@ class Settings(BaseSettings):
     group_commit_ms: float = Field(default=2.0, ge=0.0, le=1000.0, alias="BADGETRACK_GROUP_COMMIT_MS")
     group_commit_max: int = Field(default=64, ge=1, le=1000, alias="BADGETRACK_GROUP_COMMIT_MAX")
     # Batches stored at once per process (PostgreSQL; SQLite has one writer and uses 1): while one
-    # batch waits for the database, the next is gathered and sent, as the threads did before.
-    group_commit_workers: int = Field(default=4, ge=1, le=64, alias="BADGETRACK_GROUP_COMMIT_WORKERS")
+    # batch waits for the database, the next is gathered and sent. Two overlap the database's work
+    # with ours; more only split the same arrivals into smaller batches, each paying a
+    # transaction's fixed cost (docs/storage.md, "Group commit").
+    group_commit_workers: int = Field(default=2, ge=1, le=64, alias="BADGETRACK_GROUP_COMMIT_WORKERS")
     # Redis pub/sub fan-out of the live stream between processes (`badgetrack mqtt`
     # and every `serve` worker); None = in-process only. The channel separates deployments that
     # share one Redis.

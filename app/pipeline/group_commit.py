@@ -11,10 +11,12 @@ runs the batch. Messages that arrive while batches are being stored wait in the 
 the next ones, so under load batches grow by themselves and the window matters only when the
 server is nearly idle (it then adds at most that much latency). Arrival order in the queue is
 the batch's order, which ``ingest_batch`` keeps per badge. On PostgreSQL
-``BADGETRACK_GROUP_COMMIT_WORKERS`` (4) batches are stored at once: a batch spends most of its
+``BADGETRACK_GROUP_COMMIT_WORKERS`` (2) batches are stored at once: a batch spends much of its
 time waiting for its round trips and its commit, and one committer alone would leave the
-database idle meanwhile (measured: fewer uplinks/s than one transaction per uplink from the
-request threads). Two batches holding uplinks of one badge are serialised by its row lock, and a
+database idle meanwhile. More committers split the same arrivals into smaller batches: a batch
+costs about 2 ms of our CPU whatever it holds (its round trips through SQLAlchemy and psycopg)
+plus about 0.35 ms per uplink, so 4 committers (batches of 6 in the steady-state bench) spent
+1.3 ms per uplink where 2 (batches of 12) spend 1.0 ms. Two batches holding uplinks of one badge are serialised by its row lock, and a
 later one committing first makes the earlier one late, which the replay puts in place: the track
 is the same, as with concurrent requests without group commit. SQLite has one writer: one
 committer.
