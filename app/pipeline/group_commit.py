@@ -16,9 +16,10 @@ time waiting for its round trips and its commit, and one committer alone would l
 database idle meanwhile. More committers split the same arrivals into smaller batches: a batch
 costs about 2 ms of our CPU whatever it holds (its round trips through SQLAlchemy and psycopg)
 plus about 0.35 ms per uplink, so 4 committers (batches of 6 in the steady-state bench) spent
-1.3 ms per uplink where 2 (batches of 12) spend 1.0 ms. Two batches holding uplinks of one badge are serialised by its row lock, and a
-later one committing first makes the earlier one late, which the replay puts in place: the track
-is the same, as with concurrent requests without group commit. SQLite has one writer: one
+1.3 ms per uplink where 2 (batches of 12) spend 1.0 ms. Two batches holding uplinks of one
+badge are serialised by its row lock, and a later one committing first makes the earlier one
+late, which the replay puts in place: the track is the same, as with concurrent requests without
+group commit. SQLite has one writer: one
 committer.
 
 A webhook request waits on an asyncio future of its event loop (``ingest_async``), not on a
