@@ -417,7 +417,8 @@ def main() -> None:
         if not args.database_url:
             raise SystemExit("--modes ceiling needs --database-url (PostgreSQL)")
         run_ceiling(args.database_url, badges=1000, per_badge=4, connections=16, ceiling_s=5.0, repeat=args.repeat,
-                    variants=["off", "on"], paced_rate=TARGET_UPLINKS_S)
+                    variants=["off", "on"], paced_rates=[TARGET_UPLINKS_S],
+                    serve_workers=[int(n) for n in args.serve_workers.split(",")])
         modes.discard("ceiling")
         if not modes:
             return
