@@ -18,7 +18,8 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 
 4. ``ceiling``: ``bench/ingest_ceiling.py`` (PostgreSQL only): the same uvicorn's empty
    authenticated endpoint vs. the TTS webhook, both driven by wrk, alternately; first-seen and
-   steady-state rows apart, as a fraction of the ceiling.
+   steady-state rows apart, as a fraction of the ceiling; an open-loop row at 333 uplinks/s offered;
+   CPU ms per uplink of the server and of PostgreSQL; with ``--serve-workers`` per worker count.
 
 Each mode gets a fresh database. Usage::
 

@@ -287,28 +287,32 @@ def _tree_cpu_s(root_pid: int, table: dict[int, tuple[int, float, float, str]]) 
     return total
 
 
-def _postgres_cpu_s(database: str, table: dict[int, tuple[int, float, float, str]]) -> float:
-    """CPU seconds of the PostgreSQL processes that serve ``database``: its backends (the process
-    title names the database: ``postgres: 15/main: user db host(port) state``), autovacuum
-    workers on it, and the cluster's own processes (postmaster, checkpointer, WAL writer, ...),
-    which work for every database. Other databases' backends are left out (other people's tests
-    share the cluster). A backend of ``database`` that exits during a row takes its CPU with it
-    (only the postmaster's cutime would have it, mixed with everyone's): the server's pool keeps
-    its connections for the whole run, and the bench's own counting connections are opened
-    outside the measured window."""
-    total = 0.0
-    for _, own, _, command in table.values():
+def _postgres_cpu(database: str, table: dict[int, tuple[int, float, float, str]]) -> dict[int, float]:
+    """pid -> CPU seconds of the PostgreSQL processes that serve ``database``: its backends (the
+    process title names the database: ``postgres: 15/main: user db host(port) state``),
+    autovacuum workers on it, and the cluster's own processes (postmaster, checkpointer, WAL
+    writer, ...), which work for every database. Other databases' backends are left out (other
+    people's tests share the cluster)."""
+    found: dict[int, float] = {}
+    for pid, (_, own, _, command) in table.items():
         if command.startswith("/") and "postgres" in command.split(" ", 1)[0]:  # the postmaster
-            total += own
+            found[pid] = own
         elif command.startswith("postgres: "):
             words = command.split()
             # "postgres: 15/main: walwriter" (cluster) vs "postgres: 15/main: user db ..." (backend)
             is_backend = len(words) >= 5 and ("(" in command or "[local]" in command)
-            if not is_backend and "autovacuum worker" not in command:
-                total += own
-            elif database in words:
-                total += own
-    return total
+            if (not is_backend and "autovacuum worker" not in command) or database in words:
+                found[pid] = own
+    return found
+
+
+def _cpu_delta_s(before: dict[int, float], after: dict[int, float]) -> float:
+    """CPU seconds spent between two :func:`_postgres_cpu` readings by the processes alive at the
+    second (a process started in between counts in full). A backend that exits in between takes
+    its CPU with it (only the postmaster's cutime would have it, mixed with everyone's), so
+    totals would go down: the server's pool keeps its connections for the whole run, and the
+    bench's own counting connections are opened outside the measured window."""
+    return sum(cpu_s - before.get(pid, 0.0) for pid, cpu_s in after.items())
 
 
 class CpuMeter:
@@ -318,12 +322,12 @@ class CpuMeter:
     def __init__(self, server_pid: int, database: str | None) -> None:
         self._server_pid = server_pid
         self._database = database
-        self._start: tuple[float, float] = (0.0, 0.0)
+        self._start: tuple[float, dict[int, float]] = (0.0, {})
 
-    def _now(self) -> tuple[float, float]:
+    def _now(self) -> tuple[float, dict[int, float]]:
         table = _processes()
         return (_tree_cpu_s(self._server_pid, table),
-                _postgres_cpu_s(self._database, table) if self._database else 0.0)
+                _postgres_cpu(self._database, table) if self._database else {})
 
     def start(self) -> None:
         self._start = self._now()
@@ -331,9 +335,9 @@ class CpuMeter:
     def stop(self, figures: dict[str, Any]) -> dict[str, Any]:
         """``figures`` plus ``server_ms`` and ``pg_ms``: CPU ms per answered request (see
         :meth:`per`)."""
-        server_s, pg_s = self._now()
+        server_s, pg = self._now()
         figures["server_s"] = server_s - self._start[0]
-        figures["pg_s"] = pg_s - self._start[1] if self._database else float("nan")
+        figures["pg_s"] = _cpu_delta_s(self._start[1], pg) if self._database else float("nan")
         return self.per(figures, figures["requests"])
 
     @staticmethod
@@ -451,8 +455,12 @@ def _paced_label(rate: float, figures: dict[str, Any]) -> str:
         notes.append(f"{figures['order_waits']} waited for their badge")
     label = f"steady at {rate:g}/s offered ({', '.join(notes)})"
     if not figures["kept"]:
-        why = "connections exhausted" if figures["pool_waits"] else "generator behind"
-        label = f"**SCHEDULE NOT KEPT ({why})** {label}"
+        why = []
+        if figures["offered"] < PACED_DISPATCH_KEPT * rate or figures["loop_late_p99_ms"] > PACED_LOOP_LATE_MS:
+            why.append("generator behind")
+        if figures["pool_waits"]:
+            why.append(f"{figures['pool_waits']} found all {figures['peak_connections']} connections busy")
+        label = f"**SCHEDULE NOT KEPT ({'; '.join(why)})** {label}"
     return label
 
 
@@ -649,6 +657,11 @@ def _summary(ingest_rows: list[tuple[str, dict[str, Any]]], ceilings: dict[int, 
                       f"({min(f['offered'] for f in found):.0f}/s achieved): "
                       f"{statistics.median(f['rate'] for f in found):.0f} uplinks/s answered, "
                       f"p99 {worst['p99_ms']:.1f} ms from the scheduled send (worst run){kept}")
+                server_ms = statistics.median(f["server_ms"] for f in found)
+                pg_ms = statistics.median(f["pg_ms"] for f in found)
+                bounds.append(f"group commit {variant}{note}, paced at {paced_rate:g}/s: {cores} cores / "
+                              f"({server_ms:.2f} + {pg_ms:.2f}) ms = {1000.0 * cores / (server_ms + pg_ms):.0f} "
+                              f"uplinks/s")
     print(f"client ceiling: {client_rate:.0f} requests/s (wrk alone); the one-worker ceiling is "
           f"{100 * statistics.median(f['rate'] for f in ceilings[serve_workers[0]]) / client_rate:.0f} % of it"
           if serve_workers[0] == 1 else f"client ceiling: {client_rate:.0f} requests/s (wrk alone)")

@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from bench.ingest_ceiling import _paced, _postgres_cpu_s, _processes, _tree_cpu_s
+from bench.ingest_ceiling import _cpu_delta_s, _paced, _postgres_cpu, _processes, _tree_cpu_s
 from tests.databases import fresh_postgres_database
 
 
@@ -142,6 +142,6 @@ def test_postgres_cpu_counts_the_backends_of_its_database_only() -> None:
                 after = _processes()
         finally:
             engine.dispose()
-    ours = _postgres_cpu_s(name, after) - _postgres_cpu_s(name, before)
-    others = _postgres_cpu_s("no_such_database", after) - _postgres_cpu_s("no_such_database", before)
+    ours = _cpu_delta_s(_postgres_cpu(name, before), _postgres_cpu(name, after))
+    others = _cpu_delta_s(_postgres_cpu("no_such_database", before), _postgres_cpu("no_such_database", after))
     assert ours - others >= 0.5 * wall_s > 0.05  # the query's backend, at least half its wall time on CPU
