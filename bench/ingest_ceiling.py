@@ -65,6 +65,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -393,6 +394,7 @@ async def _paced_run(base: str, token: str, bodies: list[bytes], *, badges: int,
     loop_late_s: list[float] = []
     counts = {"errors": 0, "pool_waits": 0, "order_waits": 0, "in_use": 0, "peak": 0}
     previous: dict[int, asyncio.Task[None]] = {}
+    failures: list[tuple[int, str, float]] = []  # (body index, status or error class, seconds from due)
 
     async def send(index: int, due: float, before: asyncio.Task[None] | None) -> None:
         if before is not None and not before.done():
@@ -407,8 +409,10 @@ async def _paced_run(base: str, token: str, bodies: list[bytes], *, badges: int,
             status, _ = await connection.post(INGEST_PATH, bodies[index])
             if status != 200:
                 counts["errors"] += 1
-        except LoadClientError:
+                failures.append((index, str(status), time.perf_counter() - due))
+        except LoadClientError as error:
             counts["errors"] += 1
+            failures.append((index, type(error).__name__, time.perf_counter() - due))
         finally:
             counts["in_use"] -= 1
             idle.put_nowait(connection)
@@ -444,7 +448,8 @@ async def _paced_run(base: str, token: str, bodies: list[bytes], *, badges: int,
     return {"requests": len(latencies_s), "seconds": seconds, "rate": len(latencies_s) / seconds,
             "p50_ms": pct(latencies_s, 0.50), "p99_ms": pct(latencies_s, 0.99), "errors": counts["errors"],
             "offered": offered, "loop_late_p99_ms": loop_late_p99_ms, "pool_waits": counts["pool_waits"],
-            "order_waits": counts["order_waits"], "peak_connections": counts["peak"], "kept": kept}
+            "order_waits": counts["order_waits"], "peak_connections": counts["peak"], "kept": kept,
+            "failures": failures}
 
 
 def _paced_label(rate: float, figures: dict[str, Any]) -> str:
@@ -453,6 +458,9 @@ def _paced_label(rate: float, figures: dict[str, Any]) -> str:
              f"client {figures['client_ms']:.2f} ms CPU/req", f"{figures['peak_connections']} conns"]
     if figures["order_waits"]:
         notes.append(f"{figures['order_waits']} waited for their badge")
+    if figures["failures"]:
+        kinds = Counter(kind for _, kind, _ in figures["failures"])
+        notes.append("failed: " + ", ".join(f"{count} {kind}" for kind, count in sorted(kinds.items())))
     label = f"steady at {rate:g}/s offered ({', '.join(notes)})"
     if not figures["kept"]:
         why = []
@@ -656,7 +664,8 @@ def _summary(ingest_rows: list[tuple[str, dict[str, Any]]], ceilings: dict[int, 
                 print(f"group commit {variant}{note}, paced at {paced_rate:g}/s offered "
                       f"({min(f['offered'] for f in found):.0f}/s achieved): "
                       f"{statistics.median(f['rate'] for f in found):.0f} uplinks/s answered, "
-                      f"p99 {worst['p99_ms']:.1f} ms from the scheduled send (worst run){kept}")
+                      f"p99 {worst['p99_ms']:.1f} ms from the scheduled send (worst run), "
+                      f"{sum(f['errors'] for f in found)} errors{kept}")
                 server_ms = statistics.median(f["server_ms"] for f in found)
                 pg_ms = statistics.median(f["pg_ms"] for f in found)
                 bounds.append(f"group commit {variant}{note}, paced at {paced_rate:g}/s: {cores} cores / "
