@@ -83,8 +83,6 @@ _LUA = r"""
 local bodies, n, next_index, answered, failed = {}, 0, 0, 0, 0
 local limit = tonumber(os.getenv("BENCH_LIMIT") or "0")
 local connections = tonumber(os.getenv("BENCH_CONNECTIONS") or "1")
-local pace_ms = tonumber(os.getenv("BENCH_PACE_MS") or "0")
-if pace_ms > 0 then delay = function() return pace_ms end end
 for line in io.lines(os.getenv("BENCH_BODIES")) do n = n + 1; bodies[n] = line end
 wrk.method = "POST"
 wrk.headers["Content-Type"] = "application/json"
@@ -489,13 +487,13 @@ def _bodies(badges: int, per_badge: int, run_start_s: int) -> tuple[list[bytes],
 
 
 def _wrk(url: str, token: str, bodies_file: Path, script: Path, *, connections: int, limit: int,
-         duration_s: float, pace_ms: float = 0.0) -> dict[str, float]:
-    """wrk's figures; ``pace_ms`` > 0: each connection waits that long before each request (wrk's
-    ``delay()``), offering about ``connections / pace`` requests/s instead of as many as it can."""
+         duration_s: float) -> dict[str, float]:
+    """wrk's figures (closed loop: each connection sends its next request on the answer; the
+    paced rows are :func:`_paced`'s, since wrk's ``delay()`` waits after each answer too)."""
     done = script.with_name("done")
     done.unlink(missing_ok=True)
     env = {**os.environ, "BENCH_BODIES": str(bodies_file), "BENCH_TOKEN": token, "BENCH_LIMIT": str(limit),
-           "BENCH_CONNECTIONS": str(connections), "BENCH_DONE": str(done), "BENCH_PACE_MS": f"{pace_ms:.3f}"}
+           "BENCH_CONNECTIONS": str(connections), "BENCH_DONE": str(done)}
     wrk = subprocess.Popen(["wrk", "-t1", f"-c{connections}", f"-d{duration_s:.0f}s", "--timeout", "30s",
                             "-s", str(script), url], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + duration_s + 60
