@@ -110,7 +110,10 @@ end
 
 
 def _with_empty(app: Any) -> Any:
-    """``app`` plus ``POST /bench/empty``: the ingest key's authentication, then ``{}``."""
+    """``app`` plus ``POST /bench/empty``: the ingest key's authentication, then ``{}``.
+
+    The route goes first, as the ingest routes do in ``create_app`` (routes are matched in order:
+    at the end of the list it would pay ~40 us of matching that a webhook does not)."""
     from fastapi import Depends
 
     from app.access.auth import require_role
@@ -120,6 +123,7 @@ def _with_empty(app: Any) -> Any:
 
     app.add_api_route(EMPTY_PATH, empty, methods=["POST"],
                       dependencies=[Depends(require_role("ingest", operator=False))])
+    app.router.routes.insert(0, app.router.routes.pop())
     return app
 
 
