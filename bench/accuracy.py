@@ -43,6 +43,7 @@ from fusion.baselines import (  # noqa: E402
     track_length_m,
 )
 from fusion.config import FilterConfig  # noqa: E402
+from fusion.distance import StepLengths, walked_distance  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import (  # noqa: E402
     STEP_STYLES,
@@ -106,7 +107,9 @@ class Cell:
 
     real_time: dict[str, list[Errors]] = field(default_factory=dict)
     smoothed: dict[str, list[Errors]] = field(default_factory=dict)
-    # per seed: {style: (estimated_m, true_m)} of ours, real-time K and smoothed track length
+    # per seed: {style: (estimated_m, true_m)} of ours: smoothed K (the product's figure,
+    # fusion.distance), real-time K and smoothed track length (information)
+    distance_k: list[dict[str, tuple[float, float]]] = field(default_factory=list)
     distance_rt: list[dict[str, tuple[float, float]]] = field(default_factory=list)
     distance_sm: list[dict[str, tuple[float, float]]] = field(default_factory=list)
     learnt: list[tuple[float, float]] = field(default_factory=list)  # sigma/hacc: true, learnt
@@ -141,13 +144,19 @@ def _style_intervals(walk: SimulatedWalk) -> dict[str, list[tuple[float, float]]
 
 
 def _distances(
-    walk: SimulatedWalk, estimate: TrackPoints | FloatArray
+    walk: SimulatedWalk, estimate: TrackPoints | StepLengths | FloatArray
 ) -> dict[str, tuple[float, float]]:
-    """Per style (estimated, true) walked distance; ``estimate`` is the filter's step constant
-    per uplink (real-time K) or a smoothed track (its polyline length)."""
+    """Per style (estimated, true) walked distance over the steps ending in (a, b] of each of
+    its intervals; ``estimate`` is the smoothed step lengths (``fusion.distance``), a smoothed
+    track (its polyline length) or the filter's step constant per uplink (real-time K)."""
     out: dict[str, tuple[float, float]] = {}
     for style, intervals in _style_intervals(walk).items():
-        if isinstance(estimate, TrackPoints):
+        if isinstance(estimate, StepLengths):
+            estimated = sum(
+                float(estimate.length_m[(estimate.time_s > a) & (estimate.time_s <= b)].sum())
+                for a, b in intervals
+            )
+        elif isinstance(estimate, TrackPoints):
             estimated = sum(track_length_m(estimate, a, b) for a, b in intervals)
         else:
             estimated = sum(
@@ -208,8 +217,10 @@ def evaluate(args: tuple[str, str, int, dict[str, float]]) -> dict[str, object]:
         rt, sm, run = _run_both(walk, cfg)
         result[method] = (_errors(walk, rt), _errors(walk, sm))
         if method == "ours":
-            result["distance"] = (_distances(walk, run.step_constant_before),
-                                  _distances(walk, sm))
+            result["distance"] = (
+                _distances(walk, walked_distance(None, walk.uplinks, FRAME, cfg)),
+                _distances(walk, run.step_constant_before), _distances(walk, sm),
+            )
             result["learnt"] = (sensors.gnss_sigma_scale, run.summary["hacc_scale"])
             result["last_fix"] = (_errors(walk, last_fix_held(walk.uplinks, FRAME, rt.time_s)),
                                   None)
@@ -276,7 +287,8 @@ def collect(
             cell.real_time.setdefault(method, []).append(rt)
             if sm is not None:
                 cell.smoothed.setdefault(method, []).append(sm)
-        d_rt, d_sm = result["distance"]  # type: ignore[misc]
+        d_k, d_rt, d_sm = result["distance"]  # type: ignore[misc]
+        cell.distance_k.append(d_k)
         cell.distance_rt.append(d_rt)
         cell.distance_sm.append(d_sm)
         cell.learnt.append(result["learnt"])  # type: ignore[arg-type]
@@ -324,13 +336,18 @@ def print_goals(cells: dict[tuple[str, str], Cell]) -> tuple[int, int]:
                 goal(f"{where} {kind} p95 {ratio:.3f} x fixed tuning <= {NOMINAL_REGRESSION_GOAL}",
                      ratio <= NOMINAL_REGRESSION_GOAL)
         if profile in ("low", "nominal"):
-            for kind, per_seed in (("real-time K", cell.distance_rt),
-                                   ("smoothed track", cell.distance_sm)):
-                for style in STYLE_NAMES:
-                    value = _distance_error(per_seed, style)
-                    if value is not None:
-                        goal(f"{where} walked distance {style}, {kind} {100 * value:.2f} % <= 3 %",
-                             value <= DISTANCE_GOAL)
+            for style in STYLE_NAMES:
+                value = _distance_error(cell.distance_k, style)
+                if value is None:
+                    continue
+                goal(f"{where} walked distance {style}, smoothed K {100 * value:.2f} % <= 3 %",
+                     value <= DISTANCE_GOAL)
+                for kind, per_seed in (("real-time K", cell.distance_rt),
+                                       ("smoothed track", cell.distance_sm)):
+                    other = _distance_error(per_seed, style)
+                    print(f"  - info {where} walked distance {style}, {kind} "
+                          f"{_fmt(None if other is None else 100 * other, 2)} % (not a goal: "
+                          "docs/fusion.md, \"Walked distance\")")
         rt = _p95(cell.real_time["ours"], "fix_follows")
         sm = _p95(cell.smoothed["ours"], "fix_follows")
         gain = 1.0 - sm / rt

@@ -89,7 +89,7 @@ class _History:
     P_post and the non-identity entries of the transition Jacobian from point k-1 to k.
     """
 
-    hx: npt.NDArray[np.float64]  # (n, 11)
+    hx: npt.NDArray[np.float64]  # (n, 13)
     hp: npt.NDArray[np.float64]  # (n, 37)
 
 

@@ -65,9 +65,12 @@ def _unpack_upper(row, offset, out):
 
 @njit(cache=True)
 def _store_position_block(ps, ps_pos, k):
+    """The smoothed (P_NN, P_NE, P_EE, P_dKdK) of point k: the position block for the hindsight
+    outlier test, the step constant's variance for the walked distance (``fusion.distance``)."""
     ps_pos[k, 0] = ps[0, 0]
     ps_pos[k, 1] = ps[0, 1]
     ps_pos[k, 2] = ps[1, 1]
+    ps_pos[k, 3] = ps[4, 4]
 
 
 @njit(cache=True)
@@ -103,7 +106,7 @@ def _cholesky_solve(A, B, L, out):
 @njit(cache=True)
 def _rts_backward(hx, hp, xs, accuracy, ps_pos):
     """Backward pass over the recorded history; writes smoothed states, 95 % radii and the
-    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) per point."""
+    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) and dK variance P^s_dKdK per point."""
     n = hx.shape[0]
     if n == 0:
         return
@@ -181,11 +184,11 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos):
 def _rts(
     hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """(smoothed states (n, 5), 95 % radii (n,), smoothed position covariances (n, 3))."""
+    """(smoothed states (n, 5), 95 % radii (n,), smoothed (P_NN, P_NE, P_EE, P_dKdK) (n, 4))."""
     n = hx.shape[0]
     xs = np.empty((n, 5))
     accuracy = np.empty(n)
-    ps_pos = np.empty((n, 3))
+    ps_pos = np.empty((n, 4))
     _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos)
     return xs, accuracy, ps_pos
 
@@ -251,12 +254,24 @@ class FixCheck:
 @dataclass(frozen=True)
 class SmoothedTrack:
     """``smooth_outliers``' result: the smoothed points of the replay kept, the uplinks whose fix
-    was removed (in removal order), the hindsight test of every fix and the re-runs made."""
+    was removed (in removal order), the hindsight test of every fix and the re-runs made.
+
+    Per point also the smoothed step constant K - dK^s and its sigma sqrt(P^s_dKdK), and per
+    uplink the number of points its replay wrote: what ``fusion.distance`` needs to give every
+    step the step length the whole stretch reveals (the hindsight walked distance).
+    """
 
     points: TrackPoints
     dropped: tuple[int, ...]
     fixes: tuple[FixCheck, ...]
     reruns: int
+    step_constant: npt.NDArray[np.float64]
+    step_constant_sigma: npt.NDArray[np.float64]
+    points_per_uplink: npt.NDArray[np.intp]
+    #: per point: step-style changes the filter had detected (one count = one visit of a style)
+    #: and its reference A^(1/4) after the point (fusion._kernel.HX_STYLE_CHANGES, HX_AMP_REF)
+    style_changes: npt.NDArray[np.float64]
+    style_amp4: npt.NDArray[np.float64]
 
 
 @dataclass
@@ -276,11 +291,15 @@ class _Replay:
     time_s: npt.NDArray[np.float64]
     xs: npt.NDArray[np.float64]
     accuracy: npt.NDArray[np.float64]
-    ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE) per point, m^2
+    ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE, P_dKdK) per point, m^2 / -
     status: npt.NDArray[np.float64]  # per fix: kernel FIX_* code, or _DROPPED
     nis: npt.NDArray[np.float64]
     r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
     r_test_m2: npt.NDArray[np.float64]  # per fix: the variance it is tested with (end scale)
+    points_per_uplink: npt.NDArray[np.intp]
+    k_nominal: float
+    style_changes: npt.NDArray[np.float64]
+    style_amp4: npt.NDArray[np.float64]
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -325,7 +344,10 @@ def _replay(
     r_m2[list(dropped)] = fixes.r_m2[list(dropped)] * flt.config.hacc_scale**2
     # The run leaves the filter at the end of the stretch: its R scale is learnt from every fix.
     r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
-    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2)
+    points_per_uplink = run.up_res[:, K.UR_NPTS].astype(np.intp)
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2, points_per_uplink,
+                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy(),
+                   history.hx[:, K.HX_AMP_REF].copy())
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -509,6 +531,11 @@ def smooth_outliers(
         dropped=tuple(int(fixes.uplink[i]) for i in dropped),
         fixes=checks,
         reruns=reruns,
+        step_constant=replay.k_nominal - replay.xs[:, 4],
+        step_constant_sigma=np.sqrt(np.maximum(replay.ps_pos[:, 3], 0.0)),
+        points_per_uplink=replay.points_per_uplink,
+        style_changes=replay.style_changes,
+        style_amp4=replay.style_amp4,
     )
 
 

@@ -347,7 +347,7 @@ def test_hindsight_test_uses_the_scale_learnt_by_the_end_of_the_stretch() -> Non
     k = np.searchsorted(replay.time_s, fixes.time_s, side="right") - 1
     for i in np.flatnonzero(applied & ~np.isnan(plain)).tolist():
         e = fixes.ne_m[i] - replay.xs[k[i], :2]
-        nn, ne, ee = replay.ps_pos[k[i]]
+        nn, ne, ee = replay.ps_pos[k[i], :3]
         c = replay.r_m2[i] * np.eye(2) - np.array([[nn, ne], [ne, ee]])
         assert plain[i] == pytest.approx(float(e @ np.linalg.solve(c, e)), rel=1e-9)
         assert plain_m[i] == pytest.approx(float(np.hypot(*(replay.r_m2[i] * np.linalg.solve(c, e)))), rel=1e-9)
