@@ -152,10 +152,7 @@ def _distances(
     out: dict[str, tuple[float, float]] = {}
     for style, intervals in _style_intervals(walk).items():
         if isinstance(estimate, StepLengths):
-            estimated = sum(
-                float(estimate.length_m[(estimate.time_s > a) & (estimate.time_s <= b)].sum())
-                for a, b in intervals
-            )
+            estimated = sum(estimate.walked_m(a, b) for a, b in intervals)
         elif isinstance(estimate, TrackPoints):
             estimated = sum(track_length_m(estimate, a, b) for a, b in intervals)
         else:

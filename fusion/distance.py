@@ -69,8 +69,10 @@ class StepLengths:
         return int(self.time_s.shape[0])
 
     def walked_m(self, start_s: float | None = None, end_s: float | None = None) -> float:
-        """Sum of the lengths of the steps ending in [start_s, end_s) (None: open), the
-        convention of ``TrackPoints.between``."""
+        """Sum of the lengths of the steps ending in (start_s, end_s] (None: open): a step that
+        ends at ``start_s`` was walked before it, and a range read from a checkpoint (the state
+        after the newest uplink that ended at or before ``start_s``) replays none of the steps
+        that end by then, so consecutive ranges count every step once."""
         return float(self.length_m[self._mask(start_s, end_s)].sum())
 
     def walked_sigma_m(self, start_s: float | None = None, end_s: float | None = None) -> float:
@@ -94,13 +96,13 @@ class StepLengths:
     def _mask(self, start_s: float | None, end_s: float | None) -> npt.NDArray[np.bool_]:
         mask = np.ones(len(self), dtype=bool)
         if start_s is not None:
-            mask &= self.time_s >= start_s
+            mask &= self.time_s > start_s
         if end_s is not None:
-            mask &= self.time_s < end_s
+            mask &= self.time_s <= end_s
         return mask
 
     def count(self, start_s: float | None = None, end_s: float | None = None) -> int:
-        """Steps ending in [start_s, end_s)."""
+        """Steps ending in (start_s, end_s]."""
         return int(self._mask(start_s, end_s).sum())
 
 

@@ -9,6 +9,7 @@ day's track (~170,000 points) is never held as ORM objects.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import datetime, timedelta
@@ -24,7 +25,10 @@ from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from ingest.codec import decode_uplink
 
-__all__ = ["BadgePosition", "TrackArrays", "iter_track", "positions_at", "read_track", "smoothed_track"]
+__all__ = [
+    "BadgePosition", "SmoothedRange", "TrackArrays", "iter_track", "positions_at", "read_track", "smoothed_range",
+    "smoothed_track",
+]
 
 CHUNKS_PER_FETCH = 256
 DEFAULT_POSITION_WINDOW_S = 3600.0
@@ -63,31 +67,66 @@ def read_track(session: Session, badge_id: int, start: datetime, end: datetime) 
     return TrackArrays.concat(list(iter_track(session, badge_id, start, end)))
 
 
-def smoothed_track(
+@dataclass(frozen=True, slots=True)
+class SmoothedRange:
+    """The smoothed track of a range and the distance walked in it, in hindsight.
+
+    ``walked_m``: the steps ending in (start, end], each counted with the RTS-smoothed step
+    constant of its own point (``fusion.distance.walked_distance``); ``walked_sigma_m`` its
+    standard deviation from the smoothed uncertainty of K; ``steps`` how many. None when no
+    fix ever placed the badge in the replay (no K to count steps with)."""
+
+    points: TrackArrays
+    walked_m: float | None
+    walked_sigma_m: float | None
+    steps: int
+
+
+def smoothed_range(
     session: Session, badge_id: int, start: datetime, end: datetime, frame: LocalFrame,
-    config: FilterConfig | None = None,
-) -> TrackArrays:
-    """The fixed-interval (RTS) smoothed track in [start, end).
+    config: FilterConfig | None = None, *, distance: bool = True,
+) -> SmoothedRange:
+    """The fixed-interval (RTS) smoothed track in [start, end) and the distance walked in it.
 
     Replays the stored raw uplinks from the checkpoint of the newest processed uplink that ended
     at or before ``start`` (a fresh filter if none) up to ``end`` through ``fusion.smoother.smooth``;
     the smoothed points use the timestamps of the real-time ones of that replay, except where the
     smoother dropped a multipath fix in hindsight (its point goes; a fix the real-time gate had
-    rejected may then pass and add one). Only ``between(start, end)`` is relied on here.
+    rejected may then pass and add one). Only ``between(start, end)`` is relied on here. The
+    distance comes from a second replay of the same uplinks with the hindsight style detector
+    (``fusion.distance``; the smoothed track's polyline would round the corners); without
+    ``distance`` that replay is skipped and the walked figures are None.
     """
-    from fusion.smoother import smooth  # heavy (numba) and only needed here
+    from fusion.distance import walked_distance  # heavy (numba) and only needed here
+    from fusion.smoother import smooth
 
     start, end = as_utc(start), as_utc(end)
     if end <= start:
-        return TrackArrays.empty()
+        return SmoothedRange(TrackArrays.empty(), None, None, 0)
     start_s, end_s = start.timestamp(), end.timestamp()
     checkpoint, state = checkpoint_ending_by(session, badge_id, start_s)
     after = checkpoint.key if checkpoint is not None else None
     uplinks = [decode_uplink(item.payload) for item in archived_after(session, badge_id, after, before_t0=end_s)]
     if not uplinks:
-        return TrackArrays.empty()
+        return SmoothedRange(TrackArrays.empty(), None, None, 0)
     points = smooth(state, uplinks, frame, config)
-    return TrackArrays.from_points(points.between(start_s, end_s), frame)
+    track = TrackArrays.from_points(points.between(start_s, end_s), frame)
+    if not distance:
+        return SmoothedRange(track, None, None, 0)
+    steps = walked_distance(state, uplinks, frame, config)
+    walked_m = steps.walked_m(start_s, end_s)
+    count = steps.count(start_s, end_s)
+    sigma_m = steps.walked_sigma_m(start_s, end_s)
+    known = math.isfinite(walked_m) and math.isfinite(sigma_m)
+    return SmoothedRange(track, walked_m if known else None, sigma_m if known else None, count)
+
+
+def smoothed_track(
+    session: Session, badge_id: int, start: datetime, end: datetime, frame: LocalFrame,
+    config: FilterConfig | None = None,
+) -> TrackArrays:
+    """The points of ``smoothed_range`` (no distance replay)."""
+    return smoothed_range(session, badge_id, start, end, frame, config, distance=False).points
 
 
 @dataclass(frozen=True, slots=True)

@@ -26,6 +26,7 @@ from sqlalchemy import select
 from app.db.models import Badge
 from app.tracks.export import GPX_EXTENSION_NS
 from app.tracks.reads import read_track
+from fusion.geodesy import LocalFrame
 from tests.api.conftest import ORIGIN_A, Deployment, simulated_messages
 
 GPX_NS = "http://www.topografix.com/GPX/1/1"
@@ -288,3 +289,51 @@ def test_long_track_streams_in_pieces_and_is_complete(
     assert len(document["features"]) == len(stored)
     last = document["features"][-1]
     assert parse_time(last["properties"]["time"]) == pytest.approx(stored.time_s[-1], abs=1e-3)
+
+
+def _seeded_walk(api: Deployment, seed: int) -> Any:
+    """The simulated walk the fixture posted for badge ``a<seed>`` (same scenario, seed and start)."""
+    from fusion.simulator import fleet_scenario, simulate
+    from tests.api.conftest import WALK_S
+
+    frame = LocalFrame(*ORIGIN_A)
+    return simulate(fleet_scenario(seed, WALK_S), seed, start_time_s=api.walk_start_s, frame=frame)
+
+
+def test_smoothed_track_reports_the_distance_walked_in_hindsight(api: Deployment) -> None:
+    dev_eui = api.badges["a"][0]  # seeded with seed 1
+    walk = _seeded_walk(api, 1)
+    start, end = window(api)
+    with api.client("manager_a") as client:
+        url = f"/api/v1/badges/{dev_eui}/track"
+        smoothed = client.get(url, params=params(start, end, smooth="true"))
+        realtime = client.get(url, params=params(start, end)).json()
+        mid = datetime.fromtimestamp(api.walk_start_s + 450, UTC)
+        first = client.get(url, params=params(start, mid, smooth="true")).json()
+        second = client.get(url, params=params(mid, end, smooth="true")).json()
+        before = client.get(url, params=params(start - timedelta(hours=2), start, smooth="true")).json()
+        gpx = client.get(url, params=params(start, end, smooth="true", format="gpx"))
+        rows = client.get(url, params=params(start, end, smooth="true", format="csv"))
+    assert smoothed.status_code == 200
+    document = smoothed.json()
+    assert document["type"] == "FeatureCollection" and document["smoothed"] is True
+    assert document["walked_basis"] == "smoothed_step_constant"
+    steps = sum(seg.steps for uplink in walk.uplinks for seg in uplink.segments)
+    assert document["walked_steps"] == steps  # the whole walk is inside the window
+    true_m = walk.truth.walked_distance_m(start.timestamp(), end.timestamp())
+    assert true_m > 500.0
+    assert abs(document["walked_m"] - true_m) < 0.05 * true_m
+    assert 0.0 < document["walked_sigma_m"] < 0.05 * true_m
+    # the real-time track does not claim a distance (it would need the hindsight replay)
+    assert "walked_m" not in realtime
+    # two halves (the second replayed from a checkpoint) add up to the whole, within its sigma
+    assert first["walked_steps"] + second["walked_steps"] == steps
+    halves_m = first["walked_m"] + second["walked_m"]
+    assert abs(halves_m - document["walked_m"]) < 0.02 * true_m
+    # before the walk: no steps, no fix, no distance
+    assert before["features"] == [] and before["walked_m"] is None and before["walked_steps"] == 0
+    # GPX and CSV of the smoothed track stay what they were: valid GPX 1.1, the same points
+    assert gpx.status_code == 200 and xmlschema.XMLSchema(GPX_XSD).is_valid(gpx.text)
+    table = list(csv.reader(io.StringIO(rows.text)))
+    assert table[0] == ["time", "lat", "lon", "accuracy_m", "heading_deg"]
+    assert len(table) - 1 == len(document["features"])

@@ -89,7 +89,7 @@ def test_whole_walk_distance_and_its_sigma_are_honest() -> None:
     sigma_m = steps.walked_sigma_m(start, end)
     assert 0.002 * true_m < sigma_m < 0.05 * true_m
     assert abs(estimate_m - true_m) < 3.0 * sigma_m
-    assert steps.count(start, end) == int(((steps.time_s >= start) & (steps.time_s < end)).sum())
+    assert steps.count(start, end) == int(((steps.time_s > start) & (steps.time_s <= end)).sum())
 
 
 def test_sigma_adds_linearly_within_a_visit_and_in_quadrature_between_visits() -> None:
@@ -101,9 +101,9 @@ def test_sigma_adds_linearly_within_a_visit_and_in_quadrature_between_visits() -
         visit=np.array([0.0, 0.0, 1.0, 1.0, 1.0]),
     )
     assert steps.walked_m() == pytest.approx(3.5)
-    assert steps.walked_m(2.0, 4.0) == pytest.approx(1.4)  # [2, 4): steps 2 and 3
+    assert steps.walked_m(2.0, 4.0) == pytest.approx(1.4)  # (2, 4]: steps 3 and 4
     assert steps.walked_sigma_m() == pytest.approx(math.hypot(0.02, 0.06))
-    assert steps.walked_sigma_m(2.0, 4.0) == pytest.approx(math.hypot(0.01, 0.02))
+    assert steps.walked_sigma_m(1.0, 3.0) == pytest.approx(math.hypot(0.01, 0.02))  # steps 2, 3
     assert steps.walked_sigma_m(10.0, 20.0) == 0.0
 
 

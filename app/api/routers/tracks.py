@@ -34,7 +34,7 @@ from app.tracks.export import (
     geojson_stream,
     gpx_stream,
 )
-from app.tracks.reads import iter_track, smoothed_track
+from app.tracks.reads import SmoothedRange, iter_track, smoothed_range
 
 router = APIRouter(tags=["tracks"], responses=AUTH_ERRORS)
 
@@ -67,22 +67,50 @@ class TrackCollection(BaseModel):
     start: datetime
     end: datetime
     smoothed: bool
+    walked_m: float | None = Field(
+        default=None,
+        description=(
+            "smooth=true only: distance walked by the steps ending in (start, end], in hindsight: every step "
+            "counted with the step constant the fixes before and after it reveal (RTS-smoothed); null when no "
+            "fix placed the badge"
+        ),
+        examples=[1874.3],
+    )
+    walked_sigma_m: float | None = Field(
+        default=None, description="smooth=true only: standard deviation of walked_m (uncertainty of the step constant)",
+        examples=[31.5],
+    )
+    walked_steps: int | None = Field(default=None, description="smooth=true only: steps counted in walked_m",
+                                     examples=[2710])
+    walked_basis: Literal["smoothed_step_constant"] | None = Field(
+        default=None, description="smooth=true only: how walked_m is computed (docs/api.md, \"Walked distance\")",
+    )
     features: list[TrackFeature]
 
 
-def _track_chunks(
+def _smoothed(
     session_factory: sessionmaker[Session], badge_id: int, facility_id: int, start: datetime, end: datetime,
-    smooth: bool,
-) -> Iterator[TrackColumns]:
-    """The points to export, chunk by chunk; the smoothed track is one array (computed up front)."""
-    if smooth:
-        with session_factory() as session:
-            facility = session.get(Facility, facility_id)
-            frame = facility_frame(facility) if facility is not None else None
-            if frame is None:  # no origin yet: no fix was ever seen, hence no track
-                return iter(())
-            return iter([smoothed_track(session, badge_id, start, end, frame)])
-    return _stored_chunks(session_factory, badge_id, start, end)
+    distance: bool,
+) -> SmoothedRange | None:
+    """The smoothed track (one array, computed up front) and, with ``distance``, the distance walked;
+    None while the facility has no origin (no fix was ever seen, hence no track)."""
+    with session_factory() as session:
+        facility = session.get(Facility, facility_id)
+        frame = facility_frame(facility) if facility is not None else None
+        if frame is None:
+            return None
+        return smoothed_range(session, badge_id, start, end, frame, distance=distance)
+
+
+def _walked_header(smoothed: SmoothedRange | None) -> str:
+    """The GeoJSON foreign members of the walked distance (smooth=true)."""
+    if smoothed is None or smoothed.walked_m is None or smoothed.walked_sigma_m is None:
+        return f'"walked_m":null,"walked_sigma_m":null,"walked_steps":{smoothed.steps if smoothed else 0},' \
+               '"walked_basis":"smoothed_step_constant",'
+    return (
+        f'"walked_m":{smoothed.walked_m:.1f},"walked_sigma_m":{smoothed.walked_sigma_m:.1f},'
+        f'"walked_steps":{smoothed.steps},"walked_basis":"smoothed_step_constant",'
+    )
 
 
 # Stored chunks hold one uplink each (~60 points); formatting pays a fixed cost per batch, so
@@ -181,13 +209,22 @@ def get_track(
         session_factory, principal, action="track", facility_id=facility_id, badge=dev_eui_lower,
         range_start=range_start, range_end=range_end, detail={"format": format, "smooth": smooth},
     )
-    chunks = _track_chunks(session_factory, badge_id, facility_id, range_start, range_end, smooth)
+    smoothed: SmoothedRange | None = None
+    chunks: Iterator[TrackColumns]
+    if smooth:
+        # the walked distance is a second replay: only the GeoJSON carries it (GPX and CSV are points)
+        smoothed = _smoothed(session_factory, badge_id, facility_id, range_start, range_end, format == "geojson")
+        chunks = iter([smoothed.points] if smoothed is not None else [])
+    else:
+        chunks = _stored_chunks(session_factory, badge_id, range_start, range_end)
     start_text, end_text = rfc3339(range_start), rfc3339(range_end)
     if format == "geojson":
         header = (
             f'"badge":{json.dumps(dev_eui_lower)},"start":"{start_text}","end":"{end_text}",'
             f'"smoothed":{"true" if smooth else "false"},'
         )
+        if smooth:
+            header += _walked_header(smoothed)
         body = geojson_stream(chunks, header=header)
     elif format == "gpx":
         body = gpx_stream(
