@@ -455,6 +455,43 @@ def _next_candidate(
     return None
 
 
+#: A fix is sparse when no other fix came within this many seconds before it: after minutes of
+#: dead reckoning the gate's prior is wide enough for multipath to pass and pull the track, so
+#: that deleting it re-decides the fixes after it (the cascade ``_cascade_favours_deletion``
+#: judges). Dense fixes (1-5 s apart) are decided against a tight prior: the plain test.
+SPARSE_FIX_GAP_S = 30.0
+
+
+def _sparse(fixes: _Fixes, index: int) -> bool:
+    return index > 0 and float(fixes.time_s[index] - fixes.time_s[index - 1]) > SPARSE_FIX_GAP_S
+
+
+def _trimmed_cost(statistic: npt.NDArray[np.float64], threshold: float, exclude: int) -> float:
+    """Sum over the fixes other than ``exclude`` of min(statistic, threshold): a fix beyond the
+    threshold is explained as an outlier, at the threshold's cost (trimmed likelihood)."""
+    values = np.delete(statistic, exclude)
+    values = values[~np.isnan(values)]
+    return float(np.minimum(values, threshold).sum())
+
+
+def _cascade_favours_deletion(
+    replay: _Replay, statistic: npt.NDArray[np.float64], rerun: _Replay,
+    rerun_statistic: npt.NDArray[np.float64], candidate: int, threshold: float,
+) -> bool:
+    """When deleting the candidate changes the gate's decision on another fix, its own
+    statistic after the deletion no longer answers whether it is an outlier: the re-run's track
+    may be pulled by a fix the candidate had kept out. Compare the two explanations of all the
+    fixes instead, each fix at min(statistic, threshold): the candidate good (its statistic in
+    the replay with it) or an outlier (the threshold), the others as each replay sees them."""
+    others = np.ones(statistic.shape[0], dtype=bool)
+    others[candidate] = False
+    if np.array_equal(replay.status[others], rerun.status[others]):
+        return False
+    keep_cost = float(statistic[candidate]) + _trimmed_cost(statistic, threshold, candidate)
+    drop_cost = threshold + _trimmed_cost(rerun_statistic, threshold, candidate)
+    return drop_cost < keep_cost
+
+
 def _chi2_2dof_quantile(probability: float) -> float:
     """Quantile of chi-square with 2 dof (the exponential law): -2 ln(1 - p)."""
     return -2.0 * math.log1p(-probability)
@@ -506,6 +543,9 @@ def smooth_outliers(
         rerun_statistic, rerun_residual = _hindsight_statistics(rerun, fixes)
         reruns += 1
         outlier = bool(rerun_statistic[candidate] > threshold)  # NaN: False
+        if not outlier and _sparse(fixes, candidate):
+            outlier = _cascade_favours_deletion(replay, statistic, rerun, rerun_statistic, candidate,
+                                                threshold)
         log.debug(
             "hindsight deletion test",
             extra={"fix_time_s": float(fixes.time_s[candidate]),
