@@ -24,8 +24,10 @@ real-time gate's decisions, and after long dead reckoning that gate can accept m
 then reject the good fix after it). With the whole stretch known, every fix gets its deletion
 statistic against the smoothed track, in closed form from the smoothed residual and P^s (de
 Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``); a candidate is confirmed by an
-actual deletion (replay without it) and dropped if still beyond the chi-square threshold. No
-candidate, no re-run: a clean track costs one replay and equals the plain RTS result exactly.
+actual deletion (replay without it) and dropped if still beyond the chi-square threshold, or,
+for a sparse fix whose deletion re-decides other fixes at the gate, if all the fixes are
+explained better without it (``_cascade_favours_deletion``). No candidate, no re-run: a clean
+track costs one replay and equals the plain RTS result exactly.
 """
 
 from __future__ import annotations
@@ -517,9 +519,10 @@ def smooth_outliers(
     makes the replay depend non-linearly on its fixes (removing one re-decides the others), the
     test itself is exact: replay without the candidate (its uplink's fix removed), RTS-smooth,
     and compute its statistic against that track. It is dropped iff that statistic exceeds the
-    chi-square (2 dof) quantile of ``outlier_probability``, and the re-run becomes the current
-    replay; otherwise the re-run is discarded. Each fix is tested at most once, with at most
-    ``max_outlier_iterations`` re-runs in all. Deterministic (ties: the earliest fix).
+    chi-square (2 dof) quantile of ``outlier_probability``, or, when the candidate is sparse and
+    the re-run changed the gate's decision on another fix, iff ``_cascade_favours_deletion``;
+    the re-run then becomes the current replay, otherwise it is discarded. Each fix is tested
+    at most once, with at most ``max_outlier_iterations`` re-runs in all. Deterministic (ties: the earliest fix).
     """
     if not 0.0 < outlier_probability < 1.0 or not 0.0 < suspect_probability < 1.0:
         raise ValueError("outlier_probability and suspect_probability must be in (0, 1)")
