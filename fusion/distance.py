@@ -14,7 +14,7 @@ point is the K of the style it was walked in.
 
 The length of the smoothed polyline is not this figure: the smoother rounds the corners of a
 dead-reckoned path between sparse fixes, which shortens it (fleet walks on a 20 m aisle grid:
-4-5 % short). Pure computation: no I/O.
+up to 5 % RMS per style). Pure computation: no I/O.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ _TIME_TOLERANCE_S = 1e-6
 
 @dataclass(frozen=True, slots=True)
 class StepLengths:
-    """One entry per step, in badge-time order: the step's end (``time_s``; step i of a segment
+    """One entry per step, in uplink order (badge time; an uplink's whole-second t0 may start up
+    to the continuity tolerance before the previous one ended): the step's end (``time_s``; step i of a segment
     of n steps and duration D starting at t_s ends at t_s + i·D/n), the step constant it is
     counted with, its length ``step_constant * A^(1/4)`` in metres, that length's sigma from
     the smoothed variance of dK (``sigma(K^s) * A^(1/4)``) and the visit of a step style it
