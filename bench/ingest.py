@@ -18,7 +18,8 @@ fleet (``fleet_scenario``, 30-minute walks, in order per badge) goes through
 
 4. ``ceiling``: ``bench/ingest_ceiling.py`` (PostgreSQL only): the same uvicorn's empty
    authenticated endpoint vs. the TTS webhook, both driven by wrk, alternately; first-seen and
-   steady-state rows apart, as a fraction of the ceiling.
+   steady-state rows apart, as a fraction of the ceiling; an open-loop row at 333 uplinks/s offered;
+   CPU ms per uplink of the server and of PostgreSQL; with ``--serve-workers`` per worker count.
 
 Each mode gets a fresh database. Usage::
 
@@ -417,7 +418,8 @@ def main() -> None:
         if not args.database_url:
             raise SystemExit("--modes ceiling needs --database-url (PostgreSQL)")
         run_ceiling(args.database_url, badges=1000, per_badge=4, connections=16, ceiling_s=5.0, repeat=args.repeat,
-                    variants=["off", "on"], paced_rate=TARGET_UPLINKS_S)
+                    variants=["off", "on"], paced_rates=[TARGET_UPLINKS_S],
+                    serve_workers=[int(n) for n in args.serve_workers.split(",")])
         modes.discard("ceiling")
         if not modes:
             return
