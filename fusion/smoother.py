@@ -24,8 +24,10 @@ real-time gate's decisions, and after long dead reckoning that gate can accept m
 then reject the good fix after it). With the whole stretch known, every fix gets its deletion
 statistic against the smoothed track, in closed form from the smoothed residual and P^s (de
 Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``); a candidate is confirmed by an
-actual deletion (replay without it) and dropped if still beyond the chi-square threshold. No
-candidate, no re-run: a clean track costs one replay and equals the plain RTS result exactly.
+actual deletion (replay without it) and dropped if still beyond the chi-square threshold, or,
+for a sparse fix whose deletion re-decides other fixes at the gate, if all the fixes are
+explained better without it (``_cascade_favours_deletion``). No candidate, no re-run: a clean
+track costs one replay and equals the plain RTS result exactly.
 """
 
 from __future__ import annotations
@@ -65,9 +67,12 @@ def _unpack_upper(row, offset, out):
 
 @njit(cache=True)
 def _store_position_block(ps, ps_pos, k):
+    """The smoothed (P_NN, P_NE, P_EE, P_dKdK) of point k: the position block for the hindsight
+    outlier test, the step constant's variance for the walked distance (``fusion.distance``)."""
     ps_pos[k, 0] = ps[0, 0]
     ps_pos[k, 1] = ps[0, 1]
     ps_pos[k, 2] = ps[1, 1]
+    ps_pos[k, 3] = ps[4, 4]
 
 
 @njit(cache=True)
@@ -103,7 +108,7 @@ def _cholesky_solve(A, B, L, out):
 @njit(cache=True)
 def _rts_backward(hx, hp, xs, accuracy, ps_pos):
     """Backward pass over the recorded history; writes smoothed states, 95 % radii and the
-    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) per point."""
+    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) and dK variance P^s_dKdK per point."""
     n = hx.shape[0]
     if n == 0:
         return
@@ -181,11 +186,11 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos):
 def _rts(
     hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """(smoothed states (n, 5), 95 % radii (n,), smoothed position covariances (n, 3))."""
+    """(smoothed states (n, 5), 95 % radii (n,), smoothed (P_NN, P_NE, P_EE, P_dKdK) (n, 4))."""
     n = hx.shape[0]
     xs = np.empty((n, 5))
     accuracy = np.empty(n)
-    ps_pos = np.empty((n, 3))
+    ps_pos = np.empty((n, 4))
     _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos)
     return xs, accuracy, ps_pos
 
@@ -251,12 +256,24 @@ class FixCheck:
 @dataclass(frozen=True)
 class SmoothedTrack:
     """``smooth_outliers``' result: the smoothed points of the replay kept, the uplinks whose fix
-    was removed (in removal order), the hindsight test of every fix and the re-runs made."""
+    was removed (in removal order), the hindsight test of every fix and the re-runs made.
+
+    Per point also the smoothed step constant K - dK^s and its sigma sqrt(P^s_dKdK), and per
+    uplink the number of points its replay wrote: what ``fusion.distance`` needs to give every
+    step the step length the whole stretch reveals (the hindsight walked distance).
+    """
 
     points: TrackPoints
     dropped: tuple[int, ...]
     fixes: tuple[FixCheck, ...]
     reruns: int
+    step_constant: npt.NDArray[np.float64]
+    step_constant_sigma: npt.NDArray[np.float64]
+    points_per_uplink: npt.NDArray[np.intp]
+    #: per point: step-style changes the filter had detected (one count = one visit of a style)
+    #: and its reference A^(1/4) after the point (fusion._kernel.HX_STYLE_CHANGES, HX_AMP_REF)
+    style_changes: npt.NDArray[np.float64]
+    style_amp4: npt.NDArray[np.float64]
 
 
 @dataclass
@@ -276,11 +293,15 @@ class _Replay:
     time_s: npt.NDArray[np.float64]
     xs: npt.NDArray[np.float64]
     accuracy: npt.NDArray[np.float64]
-    ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE) per point, m^2
+    ps_pos: npt.NDArray[np.float64]  # smoothed (P_NN, P_NE, P_EE, P_dKdK) per point, m^2 / -
     status: npt.NDArray[np.float64]  # per fix: kernel FIX_* code, or _DROPPED
     nis: npt.NDArray[np.float64]
     r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
     r_test_m2: npt.NDArray[np.float64]  # per fix: the variance it is tested with (end scale)
+    points_per_uplink: npt.NDArray[np.intp]
+    k_nominal: float
+    style_changes: npt.NDArray[np.float64]
+    style_amp4: npt.NDArray[np.float64]
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -325,7 +346,10 @@ def _replay(
     r_m2[list(dropped)] = fixes.r_m2[list(dropped)] * flt.config.hacc_scale**2
     # The run leaves the filter at the end of the stretch: its R scale is learnt from every fix.
     r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
-    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2)
+    points_per_uplink = run.up_res[:, K.UR_NPTS].astype(np.intp)
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2, points_per_uplink,
+                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy(),
+                   history.hx[:, K.HX_AMP_REF].copy())
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -433,6 +457,43 @@ def _next_candidate(
     return None
 
 
+#: A fix is sparse when no other fix came within this many seconds before it: after minutes of
+#: dead reckoning the gate's prior is wide enough for multipath to pass and pull the track, so
+#: that deleting it re-decides the fixes after it (the cascade ``_cascade_favours_deletion``
+#: judges). Dense fixes (1-5 s apart) are decided against a tight prior: the plain test.
+SPARSE_FIX_GAP_S = 30.0
+
+
+def _sparse(fixes: _Fixes, index: int) -> bool:
+    return index > 0 and float(fixes.time_s[index] - fixes.time_s[index - 1]) > SPARSE_FIX_GAP_S
+
+
+def _trimmed_cost(statistic: npt.NDArray[np.float64], threshold: float, exclude: int) -> float:
+    """Sum over the fixes other than ``exclude`` of min(statistic, threshold): a fix beyond the
+    threshold is explained as an outlier, at the threshold's cost (trimmed likelihood)."""
+    values = np.delete(statistic, exclude)
+    values = values[~np.isnan(values)]
+    return float(np.minimum(values, threshold).sum())
+
+
+def _cascade_favours_deletion(
+    replay: _Replay, statistic: npt.NDArray[np.float64], rerun: _Replay,
+    rerun_statistic: npt.NDArray[np.float64], candidate: int, threshold: float,
+) -> bool:
+    """When deleting the candidate changes the gate's decision on another fix, its own
+    statistic after the deletion no longer answers whether it is an outlier: the re-run's track
+    may be pulled by a fix the candidate had kept out. Compare the two explanations of all the
+    fixes instead, each fix at min(statistic, threshold): the candidate good (its statistic in
+    the replay with it) or an outlier (the threshold), the others as each replay sees them."""
+    others = np.ones(statistic.shape[0], dtype=bool)
+    others[candidate] = False
+    if np.array_equal(replay.status[others], rerun.status[others]):
+        return False
+    keep_cost = float(statistic[candidate]) + _trimmed_cost(statistic, threshold, candidate)
+    drop_cost = threshold + _trimmed_cost(rerun_statistic, threshold, candidate)
+    return drop_cost < keep_cost
+
+
 def _chi2_2dof_quantile(probability: float) -> float:
     """Quantile of chi-square with 2 dof (the exponential law): -2 ln(1 - p)."""
     return -2.0 * math.log1p(-probability)
@@ -458,9 +519,10 @@ def smooth_outliers(
     makes the replay depend non-linearly on its fixes (removing one re-decides the others), the
     test itself is exact: replay without the candidate (its uplink's fix removed), RTS-smooth,
     and compute its statistic against that track. It is dropped iff that statistic exceeds the
-    chi-square (2 dof) quantile of ``outlier_probability``, and the re-run becomes the current
-    replay; otherwise the re-run is discarded. Each fix is tested at most once, with at most
-    ``max_outlier_iterations`` re-runs in all. Deterministic (ties: the earliest fix).
+    chi-square (2 dof) quantile of ``outlier_probability``, or, when the candidate is sparse and
+    the re-run changed the gate's decision on another fix, iff ``_cascade_favours_deletion``;
+    the re-run then becomes the current replay, otherwise it is discarded. Each fix is tested
+    at most once, with at most ``max_outlier_iterations`` re-runs in all. Deterministic (ties: the earliest fix).
     """
     if not 0.0 < outlier_probability < 1.0 or not 0.0 < suspect_probability < 1.0:
         raise ValueError("outlier_probability and suspect_probability must be in (0, 1)")
@@ -484,6 +546,9 @@ def smooth_outliers(
         rerun_statistic, rerun_residual = _hindsight_statistics(rerun, fixes)
         reruns += 1
         outlier = bool(rerun_statistic[candidate] > threshold)  # NaN: False
+        if not outlier and _sparse(fixes, candidate):
+            outlier = _cascade_favours_deletion(replay, statistic, rerun, rerun_statistic, candidate,
+                                                threshold)
         log.debug(
             "hindsight deletion test",
             extra={"fix_time_s": float(fixes.time_s[candidate]),
@@ -509,6 +574,11 @@ def smooth_outliers(
         dropped=tuple(int(fixes.uplink[i]) for i in dropped),
         fixes=checks,
         reruns=reruns,
+        step_constant=replay.k_nominal - replay.xs[:, 4],
+        step_constant_sigma=np.sqrt(np.maximum(replay.ps_pos[:, 3], 0.0)),
+        points_per_uplink=replay.points_per_uplink,
+        style_changes=replay.style_changes,
+        style_amp4=replay.style_amp4,
     )
 
 
