@@ -11,13 +11,21 @@ runs the batch. Messages that arrive while batches are being stored wait in the 
 the next ones, so under load batches grow by themselves and the window matters only when the
 server is nearly idle (it then adds at most that much latency). Arrival order in the queue is
 the batch's order, which ``ingest_batch`` keeps per badge. On PostgreSQL
-``BADGETRACK_GROUP_COMMIT_WORKERS`` (4) batches are stored at once: a batch spends most of its
+``BADGETRACK_GROUP_COMMIT_WORKERS`` (2) batches are stored at once: a batch spends much of its
 time waiting for its round trips and its commit, and one committer alone would leave the
-database idle meanwhile (measured: fewer uplinks/s than one transaction per uplink from the
-request threads). Two batches holding uplinks of one badge are serialised by its row lock, and a
-later one committing first makes the earlier one late, which the replay puts in place: the track
-is the same, as with concurrent requests without group commit. SQLite has one writer: one
+database idle meanwhile. More committers split the same arrivals into smaller batches: a batch
+costs about 2 ms of our CPU whatever it holds (its round trips through SQLAlchemy and psycopg)
+plus about 0.35 ms per uplink, so 4 committers (batches of 6 in the steady-state bench) spent
+1.3 ms per uplink where 2 (batches of 12) spend 1.0 ms. Two batches holding uplinks of one
+badge are serialised by its row lock, and a later one committing first makes the earlier one
+late, which the replay puts in place: the track is the same, as with concurrent requests without
+group commit. SQLite has one writer: one
 committer.
+
+A webhook request waits on an asyncio future of its event loop (``ingest_async``), not on a
+thread future wrapped for the loop: a batch's answers reach each loop in one
+``call_soon_threadsafe``, where wrapping cost a thread future, a chained asyncio future and a
+wake-up of the loop per request (together about a tenth of the server's time per uplink).
 
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.
@@ -25,11 +33,14 @@ thread (one transaction per uplink, several in parallel), as before group commit
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
 import time
 from concurrent.futures import Future
+
+from starlette.concurrency import run_in_threadpool
 
 from app.common import metrics
 from app.pipeline.ingest import IngestOutcome, IngestRequest, Pipeline
@@ -38,6 +49,11 @@ from ingest.messages import NetworkEvent, NetworkUplink
 log = logging.getLogger(__name__)
 
 _STOP = None
+
+# Who waits for a message's outcome: a thread (``submit``) or a task of an event loop (``ingest_async``).
+_Waiter = Future[IngestOutcome] | asyncio.Future[IngestOutcome]
+_Item = tuple[IngestRequest, _Waiter]
+_Settled = list[tuple["asyncio.Future[IngestOutcome]", IngestOutcome | Exception]]
 
 
 class GroupCommit:
@@ -49,7 +65,7 @@ class GroupCommit:
         self._workers = workers
         self._window_s = window_ms / 1000.0
         self._max_batch = max_batch
-        self._queue: queue.SimpleQueue[tuple[IngestRequest, Future[IngestOutcome]] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._closed = False
@@ -76,17 +92,8 @@ class GroupCommit:
         exception ``Pipeline.ingest`` would raise for it). Never blocks."""
         future: Future[IngestOutcome] = Future()
         request = IngestRequest(message, key_facility_id)
-        with self._lock:
-            if not self._closed:
-                if not self._threads:
-                    self._threads = [threading.Thread(target=self._run, name=f"group-commit-{index}", daemon=True)
-                                     for index in range(self._workers)]
-                    for thread in self._threads:
-                        thread.start()
-                self._queue.put((request, future))
-                return future
-        # After close (shutdown): stored alone, in this thread.
-        self._resolve([(request, future)], self._pipeline.ingest_batch([request]))
+        if not self._enqueue(request, future):  # after close (shutdown): stored alone, in this thread
+            self._resolve([(request, future)], self._pipeline.ingest_batch([request]))
         return future
 
     def ingest(self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None) -> IngestOutcome:
@@ -94,6 +101,34 @@ class GroupCommit:
         if not self.enabled:
             return self._pipeline.ingest(message, key_facility_id=key_facility_id)
         return self.submit(message, key_facility_id=key_facility_id).result()
+
+    async def ingest_async(
+        self, message: NetworkUplink | NetworkEvent, *, key_facility_id: int | None = None
+    ) -> IngestOutcome:
+        """``ingest`` for a task of an event loop: awaits the commit without holding a thread."""
+        if not self.enabled:
+            return await run_in_threadpool(self._pipeline.ingest, message, key_facility_id=key_facility_id)
+        future: asyncio.Future[IngestOutcome] = asyncio.get_running_loop().create_future()
+        request = IngestRequest(message, key_facility_id)
+        if not self._enqueue(request, future):  # after close (shutdown): stored alone, in a thread
+            result = (await run_in_threadpool(self._pipeline.ingest_batch, [request]))[0]
+            if isinstance(result, Exception):
+                raise result
+            return result
+        return await future
+
+    def _enqueue(self, request: IngestRequest, waiter: _Waiter) -> bool:
+        """Hand ``request`` to the committers (started on first use); False once closed."""
+        with self._lock:
+            if self._closed:
+                return False
+            if not self._threads:
+                self._threads = [threading.Thread(target=self._run, name=f"group-commit-{index}", daemon=True)
+                                 for index in range(self._workers)]
+                for thread in self._threads:
+                    thread.start()
+            self._queue.put((request, waiter))
+            return True
 
     def close(self, timeout_s: float = 30.0) -> None:
         with self._lock:
@@ -127,7 +162,7 @@ class GroupCommit:
                 batch.append(item)
             self._store(batch)
 
-    def _store(self, batch: list[tuple[IngestRequest, Future[IngestOutcome]]]) -> None:
+    def _store(self, batch: list[_Item]) -> None:
         metrics.record_group_commit(len(batch))
         try:
             results = self._pipeline.ingest_batch([request for request, _future in batch])
@@ -137,11 +172,29 @@ class GroupCommit:
         self._resolve(batch, results)
 
     @staticmethod
-    def _resolve(
-        batch: list[tuple[IngestRequest, Future[IngestOutcome]]], results: list[IngestOutcome | Exception]
-    ) -> None:
-        for (_request, future), result in zip(batch, results, strict=True):
-            if isinstance(result, Exception):
-                future.set_exception(result)
+    def _resolve(batch: list[_Item], results: list[IngestOutcome | Exception]) -> None:
+        """Each waiter gets its result: threads' futures here, each event loop's in one callback."""
+        by_loop: dict[asyncio.AbstractEventLoop, _Settled] = {}
+        for (_request, waiter), result in zip(batch, results, strict=True):
+            if isinstance(waiter, asyncio.Future):
+                by_loop.setdefault(waiter.get_loop(), []).append((waiter, result))
+            elif isinstance(result, Exception):
+                waiter.set_exception(result)
             else:
-                future.set_result(result)
+                waiter.set_result(result)
+        for loop, settled in by_loop.items():
+            try:
+                loop.call_soon_threadsafe(_settle, settled)
+            except RuntimeError:  # that loop is closed: its server is gone, no one to answer
+                log.warning("group commit: answers to a closed event loop dropped", extra={"count": len(settled)})
+
+
+def _settle(settled: _Settled) -> None:
+    """In the waiters' event loop: each future its result (one whose request went away is skipped)."""
+    for future, result in settled:
+        if future.done():
+            continue
+        if isinstance(result, Exception):
+            future.set_exception(result)
+        else:
+            future.set_result(result)
