@@ -220,14 +220,20 @@ def _client_ceilings(database_url: str, *, connections: int, seconds: float, wor
     return float(client["rate"])
 
 
+# ``--server-env KEY=VALUE``: settings every bench server gets on top (a tuning to compare).
+_SERVER_SETTINGS: dict[str, str] = {}
+
+
 def _server_env(url: str, token: str, variant: str) -> dict[str, str]:
     """The bench server's environment: ``url``, ``token`` as the ingest key, no background jobs;
-    ``variant`` "off": one transaction per uplink (``BADGETRACK_GROUP_COMMIT_MAX=1``)."""
+    ``variant`` "off": one transaction per uplink (``BADGETRACK_GROUP_COMMIT_MAX=1``); then
+    ``--server-env``'s settings."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("BADGETRACK_", "PROMETHEUS_"))}
     env.update(DATABASE_URL=url, BADGETRACK_INGEST_TOKEN=token, BADGETRACK_LOG_LEVEL="WARNING",
                BADGETRACK_ORIGIN="-27.6008,-48.5187", BADGETRACK_OFFLINE_CHECK_INTERVAL_S="0")
     if variant == "off":  # one transaction per uplink, as before group commit
         env["BADGETRACK_GROUP_COMMIT_MAX"] = "1"
+    env.update(_SERVER_SETTINGS)
     return env
 
 
@@ -540,7 +546,8 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
     print(f"bench/ingest_ceiling.py: {badges} badges, {per_badge} steady uplinks each, wrk -t1 -c{connections}, "
           f"group commit {'/'.join(variants)}, serve --workers {'/'.join(map(str, serve_workers))}, "
           f"paced rows at {rates}/s offered (open loop, {paced_s:g} s, <= {paced_connections} connections), "
-          f"{os.cpu_count()} CPUs, load average {_load()} at start; code from {REPO}\n")
+          f"{os.cpu_count()} CPUs, load average {_load()} at start; code from {REPO}"
+          + "".join(f"; {key}={value}" for key, value in _SERVER_SETTINGS.items()) + "\n")
     print("| row | requests | seconds | per s | p50 ms | p99 ms | errors | vs ceiling "
           "| server ms CPU/uplink | PostgreSQL ms CPU/uplink |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -733,7 +740,14 @@ def main() -> None:
     parser.add_argument("--serve-workers", default="1",
                         help="comma-separated `serve --workers` counts, e.g. 1,2: every run once per count, "
                              "against the ceiling of the same count")
+    parser.add_argument("--server-env", action="append", default=[], metavar="KEY=VALUE",
+                        help="a setting for every bench server, e.g. BADGETRACK_GROUP_COMMIT_MS=10 (repeatable)")
     args = parser.parse_args()
+    for setting in args.server_env:
+        key, sep, value = setting.partition("=")
+        if not sep or not key.startswith("BADGETRACK_"):
+            raise SystemExit(f"--server-env {setting!r}: expected BADGETRACK_NAME=VALUE")
+        _SERVER_SETTINGS[key] = value
     if args.serve:
         _serve(args.serve)
         return

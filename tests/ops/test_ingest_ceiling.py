@@ -145,3 +145,20 @@ def test_postgres_cpu_counts_the_backends_of_its_database_only() -> None:
     ours = _cpu_delta_s(_postgres_cpu(name, before), _postgres_cpu(name, after))
     others = _cpu_delta_s(_postgres_cpu("no_such_database", before), _postgres_cpu("no_such_database", after))
     assert ours - others >= 0.5 * wall_s > 0.05  # the query's backend, at least half its wall time on CPU
+
+
+
+@pytest.mark.parametrize("setting", ["BADGETRACK_GROUP_COMMIT_MS", "DATABASE_URL=sqlite://", "=5"])
+def test_a_malformed_server_env_stops_the_bench_before_it_runs(setting: str) -> None:
+    done = subprocess.run([sys.executable, "bench/ingest_ceiling.py", "--database-url", "postgresql+psycopg://unused/x",
+                           "--server-env", setting], capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and "expected BADGETRACK_NAME=VALUE" in done.stderr, done.stderr
+
+
+def test_server_env_settings_go_to_every_bench_server(monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench import ingest_ceiling
+
+    monkeypatch.setitem(ingest_ceiling._SERVER_SETTINGS, "BADGETRACK_GROUP_COMMIT_MS", "10")
+    env = ingest_ceiling._server_env("postgresql+psycopg://h/db", "token", "off")
+    assert env["BADGETRACK_GROUP_COMMIT_MS"] == "10" and env["BADGETRACK_GROUP_COMMIT_MAX"] == "1"
+    assert env["DATABASE_URL"] == "postgresql+psycopg://h/db" and env["BADGETRACK_INGEST_TOKEN"] == "token"
