@@ -19,8 +19,7 @@ plus about 0.35 ms per uplink, so 4 committers (batches of 6 in the steady-state
 1.3 ms per uplink where 2 (batches of 12) spend 1.0 ms. Two batches holding uplinks of one
 badge are serialised by its row lock, and a later one committing first makes the earlier one
 late, which the replay puts in place: the track is the same, as with concurrent requests without
-group commit. SQLite has one writer: one
-committer.
+group commit. SQLite has one writer: one committer.
 
 A webhook request waits on an asyncio future of its event loop (``ingest_async``), not on a
 thread future wrapped for the loop: a batch's answers reach each loop in one
@@ -178,6 +177,8 @@ class GroupCommit:
         for (_request, waiter), result in zip(batch, results, strict=True):
             if isinstance(waiter, asyncio.Future):
                 by_loop.setdefault(waiter.get_loop(), []).append((waiter, result))
+            elif waiter.cancelled():  # its caller gave up; setting it would raise in this thread
+                continue
             elif isinstance(result, Exception):
                 waiter.set_exception(result)
             else:
