@@ -844,6 +844,25 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         cut = False
                 else:
                     dt_step = dur / n
+                    # Where the segment's turn goes (``segment_turn_place``): 0 spread evenly
+                    # over its steps; 1 after its last step (closed by the heading rule);
+                    # 2 before its first step (it follows, in this uplink, a segment the heading
+                    # rule closed, so it starts with the rest of that turn). The steps then
+                    # integrate the gyro at the estimated bias (no mean turn, same Jacobian) and
+                    # the net turn dpsi - b D is applied at its place.
+                    place = 0
+                    if prm[C.P_TURN_PLACE] != 0.0 and dur > 0.0:
+                        if abs(seg[s, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]:
+                            place = 1
+                        elif (s > up_i[u, UI_SEG]
+                              and abs(seg[s - 1, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]):
+                            place = 2
+                    jump = 0.0
+                    if place != 0:
+                        jump = seg[s, SEG_DPSI] - x[3] * dur
+                        omega = x[3]
+                    if place == 2 and initialised:
+                        x[2] = wrap_2pi(x[2] + jump)
                     recall = track_step_style(x, P, state, FS[b], amp4, n, initialised, prm)
                     q_turn = 0.0
                     if initialised and prm[C.P_TURN_SCALE] > 0.0:
@@ -878,6 +897,8 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         if initialised:
                             predict_step(x, P, amp4, step_dt, omega,
                                          state[IS_HEADING_KNOWN] != 0, prm, record, Facc, q_turn)
+                            if place == 1 and step == n - 1:
+                                x[2] = wrap_2pi(x[2] + jump)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
                             if recall >= 0:

@@ -45,6 +45,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import numpy.typing as npt
 
+from fusion.uplink import SEGMENT_HEADING_LIMIT_DEG
+
 
 @functools.lru_cache(maxsize=64)
 def chi2_quantile(probability: float, dof: int) -> float:
@@ -134,6 +136,11 @@ class FilterConfig:
 
     # Turn-induced position noise (see the module docstring); 0 disables it.
     turn_position_noise_scale: float = 0.5
+    # Place a segment's turn where protocol v1's closing rule puts it instead of spreading it
+    # evenly over the steps: after the last step of a segment the +-15 deg rule closed, before
+    # the first step of the segment that follows one in the same uplink (docs/fusion.md,
+    # "Walked distance"). Off in real time; the distance replay (``fusion.distance``) sets it.
+    segment_turn_place: bool = False
 
     # Noise learnt per badge (docs/fusion.md, "Noise learnt per badge"): the ratio of a fix's
     # true error to its reported hacc, by the variational-Bayes update of Sarkka & Nummenmaa
@@ -241,6 +248,9 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_R_SCALE_MAX] = config.hacc_scale_max**2
     params[P_NOISE_WEIGHTING] = 1.0 if config.noise_information_weighting else 0.0
     params[P_STYLE_MEMORY] = 1.0 if config.style_memory else 0.0
+    params[P_TURN_PLACE] = 1.0 if config.segment_turn_place else 0.0
+    # a hair below the limit: the increment is sent at 0.01 deg
+    params[P_CLOSE_TURN_RAD] = (SEGMENT_HEADING_LIMIT_DEG - 0.005) * deg
     return params
 
 
@@ -283,4 +293,6 @@ P_R_SCALE_MIN = 34
 P_R_SCALE_MAX = 35
 P_STYLE_MEMORY = 36
 P_NOISE_WEIGHTING = 37
-N_PARAMS = 38
+P_TURN_PLACE = 38
+P_CLOSE_TURN_RAD = 39
+N_PARAMS = 40

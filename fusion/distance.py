@@ -157,9 +157,13 @@ def smoothed_step_lengths(uplinks: Sequence[Uplink], track: SmoothedTrack) -> St
 
 
 def hindsight_config(config: FilterConfig | None = None) -> FilterConfig:
-    """``config`` with the distance replay's step-style detector (``HINDSIGHT_STYLE_*``)."""
+    """``config`` with the distance replay's step-style detector (``HINDSIGHT_STYLE_*``) and
+    each segment's turn where protocol v1's +-15 deg closing rule puts it
+    (``FilterConfig.segment_turn_place``): spread evenly over a segment closed in mid-turn, the
+    turn bends its dead-reckoned path early, which puts the track ahead along the new leg and
+    the fixes then learn K short (noise-free walks: -1.0 % on thesis, docs/fusion.md)."""
     return replace(config or FilterConfig(), style_change_threshold=HINDSIGHT_STYLE_THRESHOLD,
-                   style_change_min_steps=HINDSIGHT_STYLE_MIN_STEPS)
+                   style_change_min_steps=HINDSIGHT_STYLE_MIN_STEPS, segment_turn_place=True)
 
 
 def walked_distance(

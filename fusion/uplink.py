@@ -21,6 +21,9 @@ STATUS_SIZE: Final = 3
 DURATION_TICKS_PER_S: Final = 10  # segment duration and fix offset resolution 0.1 s
 SEGMENT_MAX_STEPS: Final = 255  # u8
 SEGMENT_MAX_TICKS: Final = 65535  # u16
+# A segment closes when its raw gyro integral reaches +-15 deg (badge-uplink-v1.md), so a segment
+# with |dheading| >= 15 deg ended at that crossing: in mid-turn, its turn at its end.
+SEGMENT_HEADING_LIMIT_DEG: Final = 15.0
 
 
 def payload_size(n_segments: int, has_fix: bool, has_status: bool) -> int:

@@ -26,6 +26,7 @@ from fusion.simulator.truth import TrueWalk, Wearer
 from fusion.uplink import (
     DURATION_TICKS_PER_S,
     MAX_PAYLOAD_BYTES,
+    SEGMENT_HEADING_LIMIT_DEG,
     SEGMENT_MAX_STEPS,
     SEGMENT_MAX_TICKS,
     Fix,
@@ -37,7 +38,6 @@ from fusion.uplink import (
 FloatArray = npt.NDArray[np.float64]
 
 TICKS_PER_S = DURATION_TICKS_PER_S
-SEGMENT_HEADING_LIMIT_DEG = 15.0
 FIRMWARE_VERSION = 3
 
 

@@ -11,10 +11,11 @@ import pytest
 from fusion.baselines import filter_walked_distance_m, run_filter
 from fusion.config import FilterConfig
 from fusion.distance import StepLengths, hindsight_config, smoothed_step_lengths, walked_distance
+from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import shift_scenario, simulate
 from fusion.smoother import smooth, smooth_outliers
-from fusion.uplink import Uplink
+from fusion.uplink import Fix, Segment, Uplink
 
 FRAME = LocalFrame(-27.6, -48.52, 10.0)
 START_S = 1_765_540_800
@@ -118,9 +119,46 @@ def test_no_fix_no_distance_and_foreign_tracks_are_refused() -> None:
         smoothed_step_lengths(walk.uplinks[:-1], track)
 
 
-def test_hindsight_config_only_changes_the_style_detector() -> None:
+def test_hindsight_config_only_changes_the_style_detector_and_the_turn_place() -> None:
     base = FilterConfig()
     config = hindsight_config(base)
     changed = {f.name for f in dataclasses.fields(base) if getattr(base, f.name) != getattr(config, f.name)}
-    assert changed == {"style_change_threshold", "style_change_min_steps"}
+    assert changed == {"style_change_threshold", "style_change_min_steps", "segment_turn_place"}
     assert config.style_change_threshold < base.style_change_threshold
+
+
+def _turn_uplinks() -> list[Uplink]:
+    """A fix heading north, then one uplink: 20 straight steps whose segment the +-15 deg rule
+    closed in the first step of a turn (16 deg), and the 10 steps after it, which start with the
+    rest of that turn (6 deg)."""
+    fix = Fix(offset_s=0.0, lat=FRAME.lat0_deg, lon=FRAME.lon0_deg, alt_m=10, hacc_m=3.0,
+              course_deg=0.0, cacc_deg=2)
+    return [Uplink(t0=START_S, segments=(Segment(20, 10.0, 4.0, 16.0), Segment(10, 5.0, 4.0, 6.0)),
+                   fix=fix)]
+
+
+def test_segment_turn_place_puts_the_turn_where_the_closing_rule_left_it() -> None:
+    uplinks = _turn_uplinks()
+    spread = BadgeFilter(FilterConfig()).process(uplinks[0], FRAME).points
+    placed_filter = BadgeFilter(FilterConfig(segment_turn_place=True))
+    placed = placed_filter.process(uplinks[0], FRAME).points
+    steps = slice(1, 21)  # point 0 is the fix; then one point per step
+    # spread evenly, the 16 deg bend the first segment's path towards the turn (east)
+    assert spread.east_m[20] > 1.0
+    # placed: the bias estimate is 0 at the first fix, so its 20 steps go straight north
+    # (to the bias estimate's rounding) and the turn comes after them
+    np.testing.assert_allclose(placed.east_m[steps], 0.0, atol=1e-9)
+    step_m = float(placed.north_m[2] - placed.north_m[1])
+    # the next segment starts with the rest of the turn: every step along 16 + 6 = 22 deg
+    de = np.diff(placed.east_m[20:31])
+    np.testing.assert_allclose(de, step_m * math.sin(math.radians(22.0)), rtol=1e-6)
+    # the total turn is the same either way (the segments' increments), and one uplink at a time
+    # (the real-time path) and a batch give the same points
+    assert placed.heading_deg[-1] == pytest.approx(spread.heading_deg[-1], abs=1e-9)
+    batch = BadgeFilter(FilterConfig(segment_turn_place=True)).process_many(uplinks, FRAME).points
+    np.testing.assert_array_equal(batch.east_m, placed.east_m)
+
+
+def test_the_distance_replay_places_the_turns() -> None:
+    assert hindsight_config().segment_turn_place
+    assert not FilterConfig().segment_turn_place
