@@ -12,6 +12,11 @@ added before a segment's first step and a remembered style's dK is that step's u
 (``fusion._kernel.track_step_style``, ``recall_style``), so the smoothed dK of each step's own
 point is the K of the style it was walked in.
 
+The replay also places each segment's turn where protocol v1's +-15 deg closing rule left it
+(``FilterConfig.segment_turn_place``): spread evenly over a segment that closed in the first
+step of a turn, the turn shifts the dead-reckoned path towards the new leg and the fixes learn K
+short (about -1 % on every scenario and style, noise-free walks included; docs/fusion.md).
+
 The length of the smoothed polyline is not this figure: the smoother rounds the corners of a
 dead-reckoned path between sparse fixes, which shortens it (fleet walks on a 20 m aisle grid:
 up to 5 % RMS per style). Pure computation: no I/O.
