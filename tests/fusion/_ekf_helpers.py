@@ -18,7 +18,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from fusion._kernel import STYLE_SLOTS
 from fusion.config import FilterConfig, chi2_quantile
 from fusion.geodesy import LocalFrame
-from fusion.uplink import Fix, Segment, Uplink
+from fusion.uplink import SEGMENT_HEADING_LIMIT_DEG, Fix, Segment, Uplink
 
 FRAME = LocalFrame(-27.6, -48.5, 10.0)
 T_START = 1_760_000_000
@@ -334,7 +334,7 @@ class Oracle:
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
 
     def turn_variance(self, n: int, amp4: float, dpsi_raw: float, duration: float) -> float:
-        """Per-step share of (net turn * segment length)^2 / 12."""
+        """Per-step share of (net turn * segment length)^2 / 12 (the same for a placed turn)."""
         x = self.kf.x[:, 0]
         net = dpsi_raw - x[3] * duration
         d = (self.c.k_nominal - x[4]) * amp4
@@ -477,8 +477,9 @@ class Oracle:
             return self.fix(zn, ze, fix.course_deg, fix.hacc_m, fix.cacc_deg, omega, duration, fraction)
 
         own = c.apply_fix_at_own_time
+        close_rad = math.radians(SEGMENT_HEADING_LIMIT_DEG - 0.005)
         seg_t = t0
-        for seg in uplink.segments:
+        for index, seg in enumerate(uplink.segments):
             dur = seg.duration_s
             seg_end = seg_t + dur
             omega = math.radians(seg.dheading_deg) / dur
@@ -504,6 +505,21 @@ class Oracle:
                 n = seg.steps
                 dt_step = dur / n
                 amp4 = math.sqrt(math.sqrt(max(seg.amplitude_ms2, 0.0)))
+                # The turn at its place (segment_turn_place): after the last step of a segment
+                # the +-15 deg rule closed, before the first step of the segment after one in
+                # this uplink; the steps integrate the gyro at the estimated bias.
+                place = 0
+                if c.segment_turn_place and dur > 0.0:
+                    if abs(math.radians(seg.dheading_deg)) >= close_rad:
+                        place = 1
+                    elif index > 0 and abs(math.radians(uplink.segments[index - 1].dheading_deg)) >= close_rad:
+                        place = 2
+                jump = 0.0
+                if place:
+                    jump = math.radians(seg.dheading_deg) - self.kf.x[3, 0] * dur
+                    omega = self.kf.x[3, 0]
+                if place == 2 and self.initialised:
+                    self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0] + jump)
                 recall = self.style(amp4, n)
                 q_turn = 0.0
                 if self.initialised and c.turn_position_noise_scale > 0:
@@ -527,6 +543,8 @@ class Oracle:
                         break
                     if self.initialised:
                         self.step(amp4, step_dt, omega, q_turn)
+                        if place == 1 and k == n - 1:
+                            self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0] + jump)
                         t_last = max(seg_t + (k + 1) * dt_step, t_last)
                         if recall >= 0:
                             self.recall(recall)

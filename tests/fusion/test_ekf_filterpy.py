@@ -91,8 +91,12 @@ def test_equal_to_filterpy_with_repeated_outliers() -> None:
     assert summary["reinitialisations"] >= 1
 
 
+@pytest.mark.parametrize("turn_place", [True, False], ids=["placed", "spread"])
 @pytest.mark.parametrize("scenario", ["thesis", "fleet", "shift"])
-def test_equal_to_filterpy_on_simulator_walks(scenario: str) -> None:
+def test_equal_to_filterpy_on_simulator_walks(scenario: str, turn_place: bool) -> None:
+    """The simulator's corners close segments at +-15 deg: the oracle models the even spread
+    (the real-time default) and the placed turn (``segment_turn_place``, the distance replay's
+    ``hindsight_config``)."""
     if scenario == "thesis":
         sc = simulator.thesis_scenario()
     elif scenario == "fleet":
@@ -100,7 +104,14 @@ def test_equal_to_filterpy_on_simulator_walks(scenario: str) -> None:
     else:  # stops with turns in place (ZARU rejections) and a step-style change
         sc = dataclasses.replace(simulator.shift_scenario(), duration_s=1200.0)
     walk = simulator.simulate(sc, 4 if scenario != "shift" else 0, start_time_s=1_760_000_000, frame=FRAME)
-    ours, _ = _compare(walk.uplinks)
+    closed = [
+        (i, j) for i, u in enumerate(walk.uplinks) for j, seg in enumerate(u.segments)
+        if seg.steps > 1 and abs(seg.dheading_deg) >= 15.0
+    ]
+    followers = [(i, j) for i, j in closed if j + 1 < len(walk.uplinks[i].segments)
+                 and walk.uplinks[i].segments[j + 1].steps > 0]
+    assert len(closed) >= 2 and followers  # both places occur
+    ours, _ = _compare(walk.uplinks, FilterConfig(segment_turn_place=turn_place))
     assert ours.summary()["steps"] > 300
     if scenario != "thesis":
         assert ours.summary()["zero_rate_rejected"] >= 1 and ours.summary()["zero_rate_updates"] >= 5
