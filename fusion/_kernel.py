@@ -240,6 +240,28 @@ def turn_variance_per_step(x, n_steps, amp4, dpsi_raw_rad, duration_s, prm):
 
 
 @njit(cache=True)
+def scalar_update(x, P, col, h, y, r, s):
+    """A scalar measurement of one state, H = h e_col (innovation y, variance r, innovation
+    variance s = h^2 P[col, col] + r), in Joseph form like the fix update:
+    (I - K H) P (I - K H)^T + K r K^T with K = P H^T / s and (K H)[i, j] = K_i h [j == col].
+    P stays exactly symmetric (upper triangle computed, mirrored)."""
+    gain = np.empty(5)
+    for i in range(5):
+        gain[i] = P[i, col] * h / s
+        x[i] += gain[i] * y
+    x[2] = wrap_2pi(x[2])
+    AP = np.empty((5, 5))
+    for i in range(5):
+        for j in range(5):
+            AP[i, j] = P[i, j] - gain[i] * h * P[col, j]
+    for i in range(5):
+        for j in range(i, 5):
+            value = AP[i, j] - AP[i, col] * h * gain[j] + gain[i] * r * gain[j]
+            P[i, j] = value
+            P[j, i] = value
+
+
+@njit(cache=True)
 def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
     """Zero-angular-rate update at the end of a standing segment of duration D.
 
@@ -247,8 +269,8 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
     z = dpsi_raw is a measurement of b_z with H = [0, 0, 0, D, 0] and R = sigma_rot^2 + the
     config's own heading noise over D. The chi-square gate (1 dof) rejects segments in which the
     wearer turned in place (counted, state unchanged). Heading follows through P's psi-b_z
-    cross term (the propagation over the segment used the old b_z). Joseph form, like the fix
-    update. Returns whether the update was applied.
+    cross term (the propagation over the segment used the old b_z); ``scalar_update``.
+    Returns whether the update was applied.
     """
     h = duration_s
     y = dpsi_raw_rad - x[3] * h
@@ -258,21 +280,7 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
         state[IS_ZARU_REJECTED] += 1
         return False
     state[IS_ZARU_USED] += 1
-    gain = np.empty(5)
-    for i in range(5):
-        gain[i] = P[i, 3] * h / s
-        x[i] += gain[i] * y
-    x[2] = wrap_2pi(x[2])
-    # (I - K H) P (I - K H)^T + K r K^T with (K H)[i, j] = K_i h [j == 3].
-    AP = np.empty((5, 5))
-    for i in range(5):
-        for j in range(5):
-            AP[i, j] = P[i, j] - gain[i] * h * P[3, j]
-    for i in range(5):
-        for j in range(i, 5):
-            value = AP[i, j] - AP[i, 3] * h * gain[j] + gain[i] * r * gain[j]
-            P[i, j] = value
-            P[j, i] = value
+    scalar_update(x, P, 3, h, y, r, s)
     return True
 
 
@@ -350,7 +358,7 @@ def remember_style(fs, amp4, dk, var_dk, prm):
 @njit(cache=True)
 def recall_style(x, P, fs, slot):
     """Back in a remembered style: its stored dK is a measurement of the current dK, z = dK_slot
-    with R = its variance when stored, H = [0, 0, 0, 0, 1]; scalar Joseph update like the fix's.
+    with R = its variance when stored, H = [0, 0, 0, 0, 1] (``scalar_update``).
     The stored estimate came from the fixes of an earlier visit, which the current dK (opened
     by the style change) no longer holds; the K of a style is taken as constant between visits
     (a drift allowance per step since the visit cost more than it gave, docs/fusion.md)."""
@@ -360,20 +368,7 @@ def recall_style(x, P, fs, slot):
     s = P[4, 4] + r
     if not s > 0.0:
         return
-    gain = np.empty(5)
-    for i in range(5):
-        gain[i] = P[i, 4] / s
-        x[i] += gain[i] * y
-    x[2] = wrap_2pi(x[2])
-    AP = np.empty((5, 5))
-    for i in range(5):
-        for j in range(5):
-            AP[i, j] = P[i, j] - gain[i] * P[4, j]
-    for i in range(5):
-        for j in range(i, 5):
-            value = AP[i, j] - AP[i, 4] * gain[j] + gain[i] * r * gain[j]
-            P[i, j] = value
-            P[j, i] = value
+    scalar_update(x, P, 4, 1.0, y, r, s)
 
 
 @njit(cache=True)
