@@ -103,14 +103,15 @@ def _smoothed(
 
 
 def _walked_header(smoothed: SmoothedRange | None) -> str:
-    """The GeoJSON foreign members of the walked distance (smooth=true)."""
-    if smoothed is None or smoothed.walked_m is None or smoothed.walked_sigma_m is None:
-        return f'"walked_m":null,"walked_sigma_m":null,"walked_steps":{smoothed.steps if smoothed else 0},' \
-               '"walked_basis":"smoothed_step_constant",'
-    return (
-        f'"walked_m":{smoothed.walked_m:.1f},"walked_sigma_m":{smoothed.walked_sigma_m:.1f},'
-        f'"walked_steps":{smoothed.steps},"walked_basis":"smoothed_step_constant",'
-    )
+    """The GeoJSON foreign members of the walked distance (smooth=true); null figures while no
+    fix placed the badge."""
+    walked, sigma, steps = "null", "null", 0
+    if smoothed is not None:
+        steps = smoothed.steps
+        if smoothed.walked_m is not None and smoothed.walked_sigma_m is not None:
+            walked, sigma = f"{smoothed.walked_m:.1f}", f"{smoothed.walked_sigma_m:.1f}"
+    return (f'"walked_m":{walked},"walked_sigma_m":{sigma},"walked_steps":{steps},'
+            '"walked_basis":"smoothed_step_constant",')
 
 
 # Stored chunks hold one uplink each (~60 points); formatting pays a fixed cost per batch, so
