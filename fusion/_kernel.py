@@ -594,11 +594,10 @@ FR_RPOS = 2  # the position variance the fix was applied with (its hacc^2 times 
 N_FR = 3
 HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
 # ... then the step-style changes detected so far (a visit of one style is a run of points with
-# one count) and the reference A^(1/4) after the point: what fusion.distance needs to give the
-# steps of every visit of a style the step constant of that style.
+# one count): what fusion.distance needs to give the steps of every visit of a style the step
+# constant of that style.
 HX_STYLE_CHANGES = 11
-HX_AMP_REF = 12
-N_HX = 13
+N_HX = 12
 # hp columns: upper triangles (row-major, i <= j) of P_pred and P_post, then the 7 entries of the
 # interval's transition Jacobian that can differ from the identity (a product of step Jacobians
 # I + E keeps rows 3, 4 and the diagonal of the identity, row 2 gains only (2, 3), rows 0 and 1
@@ -664,7 +663,7 @@ def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e, prior_var_m2, s_used, y
 
 
 @njit(cache=True)
-def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, fsb, brk):
+def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk):
     out[OUT_T, k] = t
     out[OUT_N, k] = x[0]
     out[OUT_E, k] = x[1]
@@ -691,7 +690,6 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, fsb, brk):
                 Facc[i, j] = 1.0 if i == j else 0.0
         hx[k, HX_BREAK] = 1.0 if brk else 0.0
         hx[k, HX_STYLE_CHANGES] = state[IS_STYLE_CHANGES]
-        hx[k, HX_AMP_REF] = fsb[FS_AMP_REF]
 
 
 @njit(cache=True)
@@ -822,7 +820,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], brk or cut)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
                             k += 1
                             cut = False
                         initialised = state[IS_INITIALISED] != 0
@@ -832,9 +830,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         if zaru and dur >= zaru_min_s:
                             _snapshot(x, P, xpred, ppred)
                             update_zero_rate(x, P, state, seg[s, SEG_DPSI], dur, prm)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], cut)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
                         else:
-                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, FS[b], cut)
+                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
                         k += 1
                         cut = False
                 else:
@@ -882,7 +880,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             fix_pending = False
                             if emit:
                                 t_last = max(step_start + part, t_last)
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b],
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
                                       brk or cut)
                                 k += 1
                                 cut = False
@@ -901,10 +899,10 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 _snapshot(x, P, xpred, ppred)
                                 recall_style(x, P, FS[b], recall)
                                 recall = -1
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b],
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
                                       cut)
                             else:
-                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, FS[b], cut)
+                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
                             k += 1
                             cut = False
                 seg_t = seg_end
@@ -914,7 +912,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                 emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
                 if emit:
                     t_last = max(end, t_last)
-                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], brk or cut)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
                     k += 1
                     cut = False
             up_res[u, UR_NPTS] = k - k_start

@@ -85,12 +85,12 @@ class _History:
 
     hx[k] = x_pred (state before the point's update; equals x_post when there was none), x_post,
     chain-break flag (the point does not follow from its predecessor by the model:
-    initialisation, re-initialisation, first course), the step-style changes detected so far and
-    the reference A^(1/4) after the point (``fusion.distance``); hp[k] = upper triangles of P_pred
-    and P_post and the non-identity entries of the transition Jacobian from point k-1 to k.
+    initialisation, re-initialisation, first course), the step-style changes detected so far
+    (``fusion.distance``); hp[k] = upper triangles of P_pred and P_post and the non-identity
+    entries of the transition Jacobian from point k-1 to k.
     """
 
-    hx: npt.NDArray[np.float64]  # (n, 13)
+    hx: npt.NDArray[np.float64]  # (n, 12)
     hp: npt.NDArray[np.float64]  # (n, 37)
 
 

@@ -270,10 +270,9 @@ class SmoothedTrack:
     step_constant: npt.NDArray[np.float64]
     step_constant_sigma: npt.NDArray[np.float64]
     points_per_uplink: npt.NDArray[np.intp]
-    #: per point: step-style changes the filter had detected (one count = one visit of a style)
-    #: and its reference A^(1/4) after the point (fusion._kernel.HX_STYLE_CHANGES, HX_AMP_REF)
+    #: per point: step-style changes the filter had detected (one count = one visit of a style,
+    #: fusion._kernel.HX_STYLE_CHANGES)
     style_changes: npt.NDArray[np.float64]
-    style_amp4: npt.NDArray[np.float64]
 
 
 @dataclass
@@ -301,7 +300,6 @@ class _Replay:
     points_per_uplink: npt.NDArray[np.intp]
     k_nominal: float
     style_changes: npt.NDArray[np.float64]
-    style_amp4: npt.NDArray[np.float64]
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -348,8 +346,7 @@ def _replay(
     r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
     points_per_uplink = run.up_res[:, K.UR_NPTS].astype(np.intp)
     return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2, points_per_uplink,
-                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy(),
-                   history.hx[:, K.HX_AMP_REF].copy())
+                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy())
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -578,7 +575,6 @@ def smooth_outliers(
         step_constant_sigma=np.sqrt(np.maximum(replay.ps_pos[:, 3], 0.0)),
         points_per_uplink=replay.points_per_uplink,
         style_changes=replay.style_changes,
-        style_amp4=replay.style_amp4,
     )
 
 
