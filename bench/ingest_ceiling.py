@@ -281,19 +281,24 @@ def _processes() -> dict[int, tuple[int, float, float, str]]:
     return table
 
 
-def _tree_cpu_s(root_pid: int, table: dict[int, tuple[int, float, float, str]]) -> float:
-    """CPU seconds of ``root_pid`` and all its descendants so far, the ones already reaped
-    included (their parent's cutime/cstime)."""
+def process_tree(root_pid: int, table: dict[int, tuple[int, float, float, str]]) -> list[int]:
+    """``root_pid`` and all its descendants alive in ``table`` (:func:`_processes`)."""
     children: dict[int, list[int]] = {}
     for pid, (ppid, *_) in table.items():
         children.setdefault(ppid, []).append(pid)
-    total, stack = 0.0, [root_pid]
+    tree, stack = [], [root_pid]
     while stack:
         pid = stack.pop()
         if pid in table:
-            total += table[pid][1] + table[pid][2]
+            tree.append(pid)
         stack.extend(children.get(pid, ()))
-    return total
+    return tree
+
+
+def _tree_cpu_s(root_pid: int, table: dict[int, tuple[int, float, float, str]]) -> float:
+    """CPU seconds of ``root_pid`` and all its descendants so far, the ones already reaped
+    included (their parent's cutime/cstime)."""
+    return sum(table[pid][1] + table[pid][2] for pid in process_tree(root_pid, table))
 
 
 def _postgres_cpu(database: str, table: dict[int, tuple[int, float, float, str]]) -> dict[int, float]:

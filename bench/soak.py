@@ -57,19 +57,10 @@ MEMORY_GOAL_MB = 150.0
 
 def rss_mb(root_pid: int) -> float:
     """Resident memory of ``root_pid`` and all its descendants (``/proc``), MiB."""
-    children: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        children.setdefault(int(fields[1]), []).append(int(entry.name))
-    total_kb, todo = 0, [root_pid]
-    while todo:
-        pid = todo.pop()
-        todo.extend(children.get(pid, []))
+    from bench.ingest_ceiling import _processes, process_tree
+
+    total_kb = 0
+    for pid in process_tree(root_pid, _processes()):
         with contextlib.suppress(OSError):
             for line in Path(f"/proc/{pid}/status").read_text().splitlines():
                 if line.startswith("VmRSS:"):
