@@ -240,6 +240,28 @@ def turn_variance_per_step(x, n_steps, amp4, dpsi_raw_rad, duration_s, prm):
 
 
 @njit(cache=True)
+def scalar_update(x, P, col, h, y, r, s):
+    """A scalar measurement of one state, H = h e_col (innovation y, variance r, innovation
+    variance s = h^2 P[col, col] + r), in Joseph form like the fix update:
+    (I - K H) P (I - K H)^T + K r K^T with K = P H^T / s and (K H)[i, j] = K_i h [j == col].
+    P stays exactly symmetric (upper triangle computed, mirrored)."""
+    gain = np.empty(5)
+    for i in range(5):
+        gain[i] = P[i, col] * h / s
+        x[i] += gain[i] * y
+    x[2] = wrap_2pi(x[2])
+    AP = np.empty((5, 5))
+    for i in range(5):
+        for j in range(5):
+            AP[i, j] = P[i, j] - gain[i] * h * P[col, j]
+    for i in range(5):
+        for j in range(i, 5):
+            value = AP[i, j] - AP[i, col] * h * gain[j] + gain[i] * r * gain[j]
+            P[i, j] = value
+            P[j, i] = value
+
+
+@njit(cache=True)
 def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
     """Zero-angular-rate update at the end of a standing segment of duration D.
 
@@ -247,8 +269,8 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
     z = dpsi_raw is a measurement of b_z with H = [0, 0, 0, D, 0] and R = sigma_rot^2 + the
     config's own heading noise over D. The chi-square gate (1 dof) rejects segments in which the
     wearer turned in place (counted, state unchanged). Heading follows through P's psi-b_z
-    cross term (the propagation over the segment used the old b_z). Joseph form, like the fix
-    update. Returns whether the update was applied.
+    cross term (the propagation over the segment used the old b_z); ``scalar_update``.
+    Returns whether the update was applied.
     """
     h = duration_s
     y = dpsi_raw_rad - x[3] * h
@@ -258,21 +280,7 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
         state[IS_ZARU_REJECTED] += 1
         return False
     state[IS_ZARU_USED] += 1
-    gain = np.empty(5)
-    for i in range(5):
-        gain[i] = P[i, 3] * h / s
-        x[i] += gain[i] * y
-    x[2] = wrap_2pi(x[2])
-    # (I - K H) P (I - K H)^T + K r K^T with (K H)[i, j] = K_i h [j == 3].
-    AP = np.empty((5, 5))
-    for i in range(5):
-        for j in range(5):
-            AP[i, j] = P[i, j] - gain[i] * h * P[3, j]
-    for i in range(5):
-        for j in range(i, 5):
-            value = AP[i, j] - AP[i, 3] * h * gain[j] + gain[i] * r * gain[j]
-            P[i, j] = value
-            P[j, i] = value
+    scalar_update(x, P, 3, h, y, r, s)
     return True
 
 
@@ -350,7 +358,7 @@ def remember_style(fs, amp4, dk, var_dk, prm):
 @njit(cache=True)
 def recall_style(x, P, fs, slot):
     """Back in a remembered style: its stored dK is a measurement of the current dK, z = dK_slot
-    with R = its variance when stored, H = [0, 0, 0, 0, 1]; scalar Joseph update like the fix's.
+    with R = its variance when stored, H = [0, 0, 0, 0, 1] (``scalar_update``).
     The stored estimate came from the fixes of an earlier visit, which the current dK (opened
     by the style change) no longer holds; the K of a style is taken as constant between visits
     (a drift allowance per step since the visit cost more than it gave, docs/fusion.md)."""
@@ -360,20 +368,7 @@ def recall_style(x, P, fs, slot):
     s = P[4, 4] + r
     if not s > 0.0:
         return
-    gain = np.empty(5)
-    for i in range(5):
-        gain[i] = P[i, 4] / s
-        x[i] += gain[i] * y
-    x[2] = wrap_2pi(x[2])
-    AP = np.empty((5, 5))
-    for i in range(5):
-        for j in range(5):
-            AP[i, j] = P[i, j] - gain[i] * P[4, j]
-    for i in range(5):
-        for j in range(i, 5):
-            value = AP[i, j] - AP[i, 4] * gain[j] + gain[i] * r * gain[j]
-            P[i, j] = value
-            P[j, i] = value
+    scalar_update(x, P, 4, 1.0, y, r, s)
 
 
 @njit(cache=True)
@@ -599,11 +594,10 @@ FR_RPOS = 2  # the position variance the fix was applied with (its hacc^2 times 
 N_FR = 3
 HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
 # ... then the step-style changes detected so far (a visit of one style is a run of points with
-# one count) and the reference A^(1/4) after the point: what fusion.distance needs to give the
-# steps of every visit of a style the step constant of that style.
+# one count): what fusion.distance needs to give the steps of every visit of a style the step
+# constant of that style.
 HX_STYLE_CHANGES = 11
-HX_AMP_REF = 12
-N_HX = 13
+N_HX = 12
 # hp columns: upper triangles (row-major, i <= j) of P_pred and P_post, then the 7 entries of the
 # interval's transition Jacobian that can differ from the identity (a product of step Jacobians
 # I + E keeps rows 3, 4 and the diagonal of the identity, row 2 gains only (2, 3), rows 0 and 1
@@ -669,7 +663,7 @@ def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e, prior_var_m2, s_used, y
 
 
 @njit(cache=True)
-def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, fsb, brk):
+def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk):
     out[OUT_T, k] = t
     out[OUT_N, k] = x[0]
     out[OUT_E, k] = x[1]
@@ -696,7 +690,6 @@ def _emit(k, t, x, P, out, record, xpred, ppred, Facc, hx, hp, state, fsb, brk):
                 Facc[i, j] = 1.0 if i == j else 0.0
         hx[k, HX_BREAK] = 1.0 if brk else 0.0
         hx[k, HX_STYLE_CHANGES] = state[IS_STYLE_CHANGES]
-        hx[k, HX_AMP_REF] = fsb[FS_AMP_REF]
 
 
 @njit(cache=True)
@@ -827,7 +820,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         fix_pending = False
                         if emit:
                             t_last = max(t_fix if own_time else seg_t, t_last)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], brk or cut)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
                             k += 1
                             cut = False
                         initialised = state[IS_INITIALISED] != 0
@@ -837,9 +830,9 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                         if zaru and dur >= zaru_min_s:
                             _snapshot(x, P, xpred, ppred)
                             update_zero_rate(x, P, state, seg[s, SEG_DPSI], dur, prm)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], cut)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
                         else:
-                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, FS[b], cut)
+                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
                         k += 1
                         cut = False
                 else:
@@ -887,7 +880,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                             fix_pending = False
                             if emit:
                                 t_last = max(step_start + part, t_last)
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b],
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
                                       brk or cut)
                                 k += 1
                                 cut = False
@@ -906,10 +899,10 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 _snapshot(x, P, xpred, ppred)
                                 recall_style(x, P, FS[b], recall)
                                 recall = -1
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b],
+                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
                                       cut)
                             else:
-                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, FS[b], cut)
+                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
                             k += 1
                             cut = False
                 seg_t = seg_end
@@ -919,7 +912,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                 emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
                 if emit:
                     t_last = max(end, t_last)
-                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, FS[b], brk or cut)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
                     k += 1
                     cut = False
             up_res[u, UR_NPTS] = k - k_start
