@@ -131,16 +131,19 @@ def _gain(hx, hp, k, p_post, p_pred, fp, L, ct):
 
 
 @njit(cache=True)
-def _congruence(g, a, out):
-    """out = g^T a g (a symmetric)."""
+def _congruence(ct, a, forward, tmp, out):
+    """out = C^T a C (``forward``) or C a C^T, for a symmetric and ``ct`` = C^T."""
+    for i in range(5):
+        for j in range(5):
+            acc = 0.0
+            for m in range(5):
+                acc += a[i, m] * (ct[j, m] if forward else ct[m, j])
+            tmp[i, j] = acc  # a C or a C^T
     for i in range(5):
         for j in range(i, 5):
             acc = 0.0
             for m in range(5):
-                gm = g[m, i]
-                if gm != 0.0:
-                    for q in range(5):
-                        acc += gm * a[m, q] * g[q, j]
+                acc += (ct[i, m] if forward else ct[m, i]) * tmp[m, j]
             out[i, j] = acc
             out[j, i] = acc
 
@@ -164,8 +167,9 @@ def _add_pwp(ps, w, a):
 
 @njit(cache=True)
 def _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, k):
-    """ps_sens[k] = position block of P^s_k (U_k + W_k) P^s_k + T_k (``_rts_backward``)."""
-    _unpack_upper(before[k], 0, tmp)
+    """ps_sens[k] = position block of P^s_k (U_k + W_k) P^s_k + T_k (``_rts_backward``), U_k in
+    ``before``."""
+    _unpack_upper(before, 0, tmp)
     _add_w(tmp, fix_info[k])
     for i in range(2):
         for j in range(i, 2):
@@ -177,12 +181,13 @@ def _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, k):
 
 
 @njit(cache=True)
-def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
+def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
     """Backward pass over the recorded history; writes smoothed states, 95 % radii and the
     smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) and dK variance P^s_dKdK per point.
 
     With ``fix_info`` (per point: w = 1 / R of the GNSS position applied there, 0 none; empty:
-    not wanted) also ``ps_sens``, per point the position block of s dP^s/ds, how the smoothed
+    not wanted) also ``ps_sens``, at each point with a ``slot`` >= 0 (the points some fix is
+    tested at) the position block of s dP^s/ds, how the smoothed
     covariance grows with a common scale s of every fix's R (the hindsight test's share of the
     learnt scale, ``_scale_share``). The RTS covariances are the blocks of the joint posterior
     covariance S = J^-1 of the linearised model, whose information J holds sum_j H^T R_j^-1 H
@@ -208,7 +213,7 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
     L = np.zeros((5, 5))
     dx = np.empty(5)
     # the fix information before each point, carried forward (U_k above) ...
-    before = np.zeros((n, 15)) if sens else np.zeros((0, 15))
+    before = np.zeros((slot.max() + 1 if sens else 0, 15))
     u = np.zeros((5, 5))
     after = np.zeros((5, 5))  # ... and after it, carried backward (T_k)
     carried = np.zeros((5, 5))
@@ -216,27 +221,24 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
         for k in range(n - 1):
             _add_w(u, fix_info[k])
             if _gain(hx, hp, k, p_post, p_pred, fp, L, ct):
-                # U_{k+1} = C_k^T (U_k + W_k) C_k
-                for i in range(5):
-                    for j in range(5):
-                        diff[i, j] = ct[j, i]
-                _congruence(diff, u, tmp)
+                _congruence(ct, u, True, diff, tmp)  # U_{k+1} = C_k^T (U_k + W_k) C_k
                 u[:, :] = tmp
             else:
                 u[:, :] = 0.0
-            c = 0
-            for i in range(5):
-                for j in range(i, 5):
-                    before[k + 1, c] = u[i, j]
-                    c += 1
+            if slot[k + 1] >= 0:
+                c = 0
+                for i in range(5):
+                    for j in range(i, 5):
+                        before[slot[k + 1], c] = u[i, j]
+                        c += 1
     last = n - 1
     _unpack_upper(hp[last], K.HP_POST, ps)
     for i in range(5):
         xs[last, i] = hx[last, 5 + i]
     accuracy[last] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
     _store_position_block(ps, ps_pos, last)
-    if sens:
-        _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, last)
+    if sens and slot[last] >= 0:
+        _store_sensitivity(ps, before[slot[last]], fix_info, after, tmp, ps_sens, last)
     for k in range(n - 2, -1, -1):
         ok = _gain(hx, hp, k, p_post, p_pred, fp, L, ct)
         if sens:
@@ -244,7 +246,7 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
             if ok:
                 carried[:, :] = after
                 _add_pwp(ps, fix_info[k + 1], carried)
-                _congruence(ct, carried, after)
+                _congruence(ct, carried, False, diff, after)
             else:
                 after[:, :] = 0.0
         if not ok:
@@ -254,8 +256,8 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
                     ps[i, j] = p_post[i, j]
             accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
             _store_position_block(ps, ps_pos, k)
-            if sens:
-                _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, k)
+            if sens and slot[k] >= 0:
+                _store_sensitivity(ps, before[slot[k]], fix_info, after, tmp, ps_sens, k)
             continue
         for i in range(5):
             dx[i] = xs[k + 1, i] - hx[k + 1, i]
@@ -285,25 +287,29 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, ps_sens):
                 ps[j, i] = acc
         accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
         _store_position_block(ps, ps_pos, k)
-        if sens:
-            _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, k)
+        if sens and slot[k] >= 0:
+            _store_sensitivity(ps, before[slot[k]], fix_info, after, tmp, ps_sens, k)
 
 
 def _rts(
     hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64],
-    fix_info: npt.NDArray[np.float64] | None = None,
+    fix_info: tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]] | None = None,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
            npt.NDArray[np.float64]]:
     """(smoothed states (n, 5), 95 % radii (n,), smoothed (P_NN, P_NE, P_EE, P_dKdK) (n, 4),
-    and with ``fix_info`` the position block of s dP^s/ds (n, 3), else an empty array)."""
+    and with ``fix_info`` (``_fix_information``) the position block of s dP^s/ds (n, 3; NaN at
+    the points no fix is tested at), else an empty array)."""
     n = hx.shape[0]
     xs = np.empty((n, 5))
     accuracy = np.empty(n)
     ps_pos = np.empty((n, 4))
-    info = np.zeros(0) if fix_info is None else np.ascontiguousarray(fix_info, dtype=np.float64)
-    ps_sens = np.zeros((n if fix_info is not None else 0, 3))
+    if fix_info is None:
+        info, slot = np.zeros(0), np.full(n, -1, dtype=np.intp)
+    else:
+        info, slot = fix_info
+    ps_sens = np.full((n if fix_info is not None else 0, 3), np.nan)
     _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos, info,
-                  ps_sens)
+                  slot, ps_sens)
     return xs, accuracy, ps_pos, ps_sens
 
 
@@ -480,14 +486,19 @@ _POSITION_APPLIED = (K.FIX_ACCEPTED, K.FIX_COURSE_REJECTED, K.FIX_INITIALISED,
 def _fix_information(
     time_s: npt.NDArray[np.float64], status: npt.NDArray[np.float64],
     r_m2: npt.NDArray[np.float64], fixes: _Fixes,
-) -> npt.NDArray[np.float64]:
-    """Per point: 1 / R (per axis) of the GNSS position applied at that point, 0 where none."""
-    info = np.zeros(time_s.shape[0])
-    applied = np.flatnonzero(np.isin(status, _POSITION_APPLIED))
-    k = np.searchsorted(time_s, fixes.time_s[applied], side="right") - 1
-    ok = k >= 0
-    np.add.at(info, k[ok], 1.0 / r_m2[applied[ok]])
-    return info
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]]:
+    """Per point: 1 / R (per axis) of the GNSS position applied at that point (0 where none),
+    and its slot (>= 0) if a fix is tested at it (the last point at or before the fix), else -1:
+    what ``_rts_backward`` needs for s dP^s/ds."""
+    n = time_s.shape[0]
+    info = np.zeros(n)
+    k = np.searchsorted(time_s, fixes.time_s, side="right") - 1
+    applied = np.isin(status, _POSITION_APPLIED) & (k >= 0)
+    np.add.at(info, k[applied], 1.0 / r_m2[applied])
+    slot = np.full(n, -1, dtype=np.intp)
+    tested = np.unique(k[k >= 0])
+    slot[tested] = np.arange(tested.shape[0])
+    return info, slot
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:

@@ -426,12 +426,14 @@ def test_scale_sensitivity_is_the_derivative_of_the_smoothed_covariance() -> Non
     status, ps, sens = _fixed_scale_rts(walk, 1.0)
     status_up, ps_up, _ = _fixed_scale_rts(walk, 1.0 + eps)
     assert np.array_equal(status, status_up)
+    tested = ~np.isnan(sens[:, 0])  # written at the points the fixes are tested at
+    assert tested.sum() > 30
     numerical = (ps_up - ps) / math.log1p(eps)
     scale = ps[:, [0, 0, 2]]  # P_NN, P_NN, P_EE: the off-diagonal measured against P_NN
-    relative = np.abs(numerical - sens) / scale
+    relative = (np.abs(numerical - sens) / scale)[tested]
     assert np.median(relative) < 0.005
     assert np.max(relative) < 0.03
-    share = sens[:, 0] / ps[:, 0]
+    share = sens[tested, 0] / ps[tested, 0]
     assert 0.2 < share.min() and share.max() < 1.0  # dead reckoning adds what the fixes do not
 
 
