@@ -24,11 +24,11 @@ real-time gate's decisions, and after long dead reckoning that gate can accept m
 then reject the good fix after it). With the whole stretch known, every fix gets its deletion
 statistic against the smoothed track, in closed form from the smoothed residual and P^s (de
 Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``), judged under the uncertainty of
-the learnt R scale (its inverse-gamma posterior, Sarkka & Nummenmaa 2009); a candidate is confirmed by an
-actual deletion (replay without it) and dropped if still beyond the chi-square threshold, or,
-for a sparse fix whose deletion re-decides other fixes at the gate, if all the fixes are
-explained better without it (``_cascade_favours_deletion``). No candidate, no re-run: a clean
-track costs one replay and equals the plain RTS result exactly.
+the learnt R scale (its inverse-gamma posterior, Sarkka & Nummenmaa 2009); a candidate is
+confirmed by an actual deletion (replay without it) and dropped if still beyond the chi-square
+threshold, or, for a sparse fix whose deletion re-decides other fixes at the gate, if all the
+fixes are explained better without it (``_cascade_favours_deletion``). No candidate, no re-run:
+a clean track costs one replay and equals the plain RTS result exactly.
 """
 
 from __future__ import annotations
@@ -187,9 +187,8 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
 
     With ``fix_info`` (per point: w = 1 / R of the GNSS position applied there, 0 none; empty:
     not wanted) also ``ps_sens``, at each point with a ``slot`` >= 0 (the points some fix is
-    tested at) the position block of s dP^s/ds, how the smoothed
-    covariance grows with a common scale s of every fix's R (the hindsight test's share of the
-    learnt scale, ``_scale_share``). The RTS covariances are the blocks of the joint posterior
+    tested at) the position block of s dP^s/ds: how the smoothed covariance grows with a common
+    scale s of every fix's R (the hindsight test's share of the learnt scale, ``_scale_share``). The RTS covariances are the blocks of the joint posterior
     covariance S = J^-1 of the linearised model, whose information J holds sum_j H^T R_j^-1 H
     over the fixes (the first fix's R is P0's position block); with R_j proportional to s,
     s dS/ds = S (sum_j H^T R_j^-1 H) S, so at point k:
@@ -418,6 +417,7 @@ class _Replay:
     r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
     r_test_m2: npt.NDArray[np.float64]  # per fix: the variance it is tested with (end scale)
     # the inverse-gamma shape of that scale's estimate (fixes' worth); inf: the scale is fixed
+    # (adapt_noise off), or no fix taught anything yet (the prior, taken as known)
     scale_alpha: float
     # per point: position block of s dP^s/ds (P_NN, P_NE, P_EE), empty when the scale is fixed
     ps_sens: npt.NDArray[np.float64]
