@@ -188,9 +188,10 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
     With ``fix_info`` (per point: w = 1 / R of the GNSS position applied there, 0 none; empty:
     not wanted) also ``ps_sens``, at each point with a ``slot`` >= 0 (the points some fix is
     tested at) the position block of s dP^s/ds: how the smoothed covariance grows with a common
-    scale s of every fix's R (the hindsight test's share of the learnt scale, ``_scale_share``). The RTS covariances are the blocks of the joint posterior
-    covariance S = J^-1 of the linearised model, whose information J holds sum_j H^T R_j^-1 H
-    over the fixes (the first fix's R is P0's position block); with R_j proportional to s,
+    scale s of every fix's R (the hindsight test's share of the learnt scale, ``_scale_share``).
+    The RTS covariances are the blocks of the joint posterior covariance S = J^-1 of the
+    linearised model, whose information J holds sum_j H^T R_j^-1 H over the fixes (the first
+    fix's R is P0's position block); with R_j proportional to s,
     s dS/ds = S (sum_j H^T R_j^-1 H) S, so at point k:
         s dP^s_k/ds = sum_j S_kj W_j S_jk,  W_j = H^T R_j^-1 H.
     With the RTS cross-covariances S_jk = C_j ... C_{k-1} P^s_k (j < k) it is
