@@ -1,13 +1,14 @@
 """The hindsight walked distance on noise-free walks: what is left is the model, not estimation.
 
-Every sensor and GNSS error of the simulator is off (no gyro bias, drift or noise, no sway, step
-length or amplitude scatter, no amplitude noise, missed or extra steps, exact fixes and courses,
-no outliers or failed fixes, no turns or sway while standing), so the estimate's steps are the
-truth's one to one and any error of ``fusion.distance.walked_distance`` is a mismatch between the
-filter's model and what the simulated badge does (docs/fusion.md, "Walked distance"). Prints,
-per scenario and style, the mean and RMS over seeds of the relative error of the distance walked
-after the 1 Hz phase (120 s), with each segment's turn placed (the distance replay's default) and
-spread evenly (the real-time filter's model). Usage:
+Every sensor and GNSS error of the simulator is off (``fusion.simulator.profiles.noise_free``),
+so the estimate's steps are the truth's one to one and any error of
+``fusion.distance.walked_distance`` is a mismatch between the filter's model and what the
+simulated badge does (docs/fusion.md, "Walked distance"). Prints, per scenario, the mean, RMS,
+min and max over seeds of the relative error of the distance walked after the 1 Hz phase
+(120 s), for the whole walk and, where the walk changes style, per step style (each step
+counted in its true style), with the distance replay as it is (``hindsight_config``), with the
+real-time filter's step-style prior instead (its dK opening at a change and its reference) and
+with each segment's turn spread evenly (the real-time filter's model). Usage:
 
     .venv/bin/python bench/distance_noise_free.py [--seeds 10]
 """
@@ -24,41 +25,50 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import fusion.distance as distance  # noqa: E402
+from fusion.config import FilterConfig  # noqa: E402
 from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import (  # noqa: E402
     STYLE_NAMES,
     Scenario,
-    SensorModel,
     fleet_scenario,
     shift_scenario,
     simulate,
     thesis_scenario,
 )
+from fusion.simulator.profiles import noise_free  # noqa: E402
 
 FRAME = LocalFrame(-27.6, -48.52, 10.0)
 START_TIME_S = 1_765_540_800
 ONE_HZ_PHASE_S = 120.0
-NOISE_FREE = SensorModel(
-    gyro_bias_min_deg_s=0.0, gyro_bias_max_deg_s=0.0, gyro_bias_drift_deg_s_per_sqrt_s=0.0,
-    gyro_arw_deg_per_sqrt_s=0.0, sway_sigma_deg=0.0, step_length_sigma=0.0,
-    amplitude_variation_sigma=0.0, amplitude_noise_sigma=0.0, step_period_sigma=0.0,
-    missed_step_rate=0.0, extra_step_rate=0.0, gnss_sigma_scale=0.0, course_sigma_deg=0.0,
-    outlier_rate=0.0, fix_failure_rate=0.0,
-)
 
 
-def relative_error(scenario: Scenario, seed: int, place_turns: bool) -> float:
-    """(estimated - true) / true of the distance walked after the 1 Hz phase."""
-    quiet = dataclasses.replace(scenario, sensors=NOISE_FREE, stand_sway_sigma_deg=0.0,
-                                stand_turn_probability=0.0)
-    walk = simulate(quiet, seed, start_time_s=START_TIME_S, frame=FRAME)
-    config = dataclasses.replace(distance.hindsight_config(), segment_turn_place=place_turns)
+REAL_TIME = FilterConfig()
+VARIANTS = {
+    "hindsight": distance.hindsight_config(),
+    "real-time style prior": dataclasses.replace(
+        distance.hindsight_config(), style_change_k_gain=REAL_TIME.style_change_k_gain,
+        style_change_max_k_sigma=REAL_TIME.style_change_max_k_sigma,
+        style_reference_steps=REAL_TIME.style_reference_steps),
+    "turn spread": dataclasses.replace(distance.hindsight_config(), segment_turn_place=False),
+}
+
+
+def relative_errors(scenario: Scenario, seed: int, config: FilterConfig) -> dict[str, float]:
+    """(estimated - true) / true of the distance walked after the 1 Hz phase: "all" and, for a
+    walk in more than one style, each style's steps (the estimate's steps are the truth's)."""
+    walk = simulate(noise_free(scenario), seed, start_time_s=START_TIME_S, frame=FRAME)
     steps = distance.smoothed_step_lengths(
         walk.uplinks, distance.smooth_outliers(None, walk.uplinks, FRAME, config))
-    if len(steps) != len(walk.truth.step_time_s):
+    truth = walk.truth
+    if len(steps) != len(truth.step_time_s):
         raise AssertionError("a noise-free walk must have the truth's steps")
-    start, end = START_TIME_S + ONE_HZ_PHASE_S, START_TIME_S + scenario.duration_s
-    return steps.walked_m(start, end) / walk.truth.walked_distance_m(start, end) - 1.0
+    after = truth.step_time_s > START_TIME_S + ONE_HZ_PHASE_S
+    parts = {"all": after}
+    styles = np.unique(truth.step_style[after])
+    if styles.size > 1:
+        parts.update({STYLE_NAMES[s]: after & (truth.step_style == s) for s in styles})
+    return {name: float(steps.length_m[mask].sum() / truth.step_length_m[mask].sum() - 1.0)
+            for name, mask in parts.items()}
 
 
 def main() -> None:
@@ -70,12 +80,17 @@ def main() -> None:
     cases += [("shift", lambda _seed: shift_scenario()),
               ("fleet", lambda seed: fleet_scenario(seed, 3600.0))]
     print(f"bench/distance_noise_free.py: {options.seeds} seeds, error after {ONE_HZ_PHASE_S:.0f} s")
-    print("| walk | turn | mean | RMS | min | max |\n|---|---|---|---|---|---|")
+    print("| walk | steps | replay | mean | RMS | min | max |\n|---|---|---|---|---|---|---|")
     for name, make in cases:
-        for place_turns in (False, True):
-            errors = 100.0 * np.array([relative_error(make(seed), seed, place_turns) for seed in seeds])
-            print(f"| {name} | {'placed' if place_turns else 'spread'} | {errors.mean():+.2f} % | "
-                  f"{np.sqrt(np.mean(errors**2)):.2f} % | {errors.min():+.2f} % | {errors.max():+.2f} % |")
+        per_variant = {label: [relative_errors(make(seed), seed, config) for seed in seeds]
+                       for label, config in VARIANTS.items()}
+        seen = {part for e in per_variant["hindsight"] for part in e}
+        for part in [p for p in ("all", *STYLE_NAMES) if p in seen]:
+            for label, per_seed in per_variant.items():
+                errors = 100.0 * np.array([e[part] for e in per_seed if part in e])
+                print(f"| {name} | {part} | {label} | {errors.mean():+.2f} % | "
+                      f"{np.sqrt(np.mean(errors**2)):.2f} % | {errors.min():+.2f} % | "
+                      f"{errors.max():+.2f} % |")
 
 
 if __name__ == "__main__":

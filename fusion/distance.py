@@ -37,8 +37,9 @@ from fusion.uplink import Uplink
 
 FloatArray = npt.NDArray[np.float64]
 
-__all__ = ["HINDSIGHT_STYLE_MIN_STEPS", "HINDSIGHT_STYLE_THRESHOLD", "StepLengths", "hindsight_config",
-           "smoothed_step_lengths", "walked_distance"]
+__all__ = ["HINDSIGHT_STYLE_K_GAIN", "HINDSIGHT_STYLE_MAX_K_SIGMA", "HINDSIGHT_STYLE_MIN_STEPS",
+           "HINDSIGHT_STYLE_REFERENCE_STEPS", "HINDSIGHT_STYLE_THRESHOLD", "StepLengths",
+           "hindsight_config", "smoothed_step_lengths", "walked_distance"]
 
 #: The step-style detector of the distance replay: more sensitive than the real-time one (4 %,
 #: 4 steps). The simulator's medium and long styles differ by 6.5 % in A^(1/4), and a segment
@@ -50,6 +51,30 @@ __all__ = ["HINDSIGHT_STYLE_MIN_STEPS", "HINDSIGHT_STYLE_THRESHOLD", "StepLength
 #: 4.30 -> 3.64 %, thesis and shift unchanged to 0.01 %.
 HINDSIGHT_STYLE_THRESHOLD = 0.03
 HINDSIGHT_STYLE_MIN_STEPS = 8
+
+#: The dK opening at a style change in the distance replay: sigma = min(gain * K * relative
+#: change, cap), 8 and 0.2 instead of the real-time 2 and 0.07, i.e. 0.12-0.2 for any change
+#: the detector takes (3 % or more). The opening is the prior of the new style's K, centred on
+#: the K of the style just left; the styles' K differ by up to ~0.11 (0.45 to 0.56), so the
+#: real-time 0.07 is 1-1.6 sigma, and where the sparse fixes tell little about K (fleet
+#: `nominal` seed 4: two fixes in an 820-s visit of "long") the smoothed K stays near the
+#: previous style's: long, the largest K, came out low (mean -2.61 %). In real time a wide
+#: opening costs positions until the next fix; this replay's positions are not served.
+#: Measured (bench/accuracy.py, 20 seeds, fleet `nominal` long): 3.46 -> 2.41 %, with the slower
+#: reference below 2.20 %.
+HINDSIGHT_STYLE_K_GAIN = 8.0
+HINDSIGHT_STYLE_MAX_K_SIGMA = 0.2
+#: The reference A^(1/4) follows about this many steps (20 in real time). The reference is also
+#: the key under which the style memory stores the K of the style being left; following 20
+#: steps it is set by the last segments before the change, which a segment holding both styles
+#: (or a few steps of the new one, too few to count as a change) has already moved towards the
+#: new style, and a later return to the new style then recalls the old style's K under that key
+#: (noise-free fleet seed 4: medium's K stored at 1.455 against its 1.408, recalled for a
+#: return to long at 1.459: that visit -8 %). Over 200 steps a change of style still resets it
+#: (the detector compares each segment with it), so only the key gets steadier.
+#: Measured (20 seeds, with the opening above): fleet `nominal` long 2.41 -> 2.20 %, `low`
+#: long 2.00 -> 1.75 %.
+HINDSIGHT_STYLE_REFERENCE_STEPS = 200.0
 
 # A step ends exactly on a point's time; the point is found by a sorted search on times that
 # went through the same float arithmetic, so a tolerance far below a step (0.1 s resolution).
@@ -162,13 +187,19 @@ def smoothed_step_lengths(uplinks: Sequence[Uplink], track: SmoothedTrack) -> St
 
 
 def hindsight_config(config: FilterConfig | None = None) -> FilterConfig:
-    """``config`` with the distance replay's step-style detector (``HINDSIGHT_STYLE_*``) and
-    each segment's turn where protocol v1's +-15 deg closing rule puts it
+    """``config`` with the distance replay's step-style handling (``HINDSIGHT_STYLE_*``: a more
+    sensitive detector, a wider dK opening at a change and a slower reference) and each
+    segment's turn where protocol v1's +-15 deg closing rule puts it
     (``FilterConfig.segment_turn_place``): spread evenly over a segment closed in mid-turn, the
     turn bends its dead-reckoned path early, which puts the track ahead along the new leg and
-    the fixes then learn K short (noise-free walks: -1.0 % on thesis, docs/fusion.md)."""
+    the fixes then learn K short (noise-free walks: -1.0 % on thesis, docs/fusion.md). The
+    style settings only make sense in hindsight: a false or wide opening costs positions until
+    the next fix in real time, while here the fixes after it close dK again."""
     return replace(config or FilterConfig(), style_change_threshold=HINDSIGHT_STYLE_THRESHOLD,
-                   style_change_min_steps=HINDSIGHT_STYLE_MIN_STEPS, segment_turn_place=True)
+                   style_change_min_steps=HINDSIGHT_STYLE_MIN_STEPS,
+                   style_change_k_gain=HINDSIGHT_STYLE_K_GAIN,
+                   style_change_max_k_sigma=HINDSIGHT_STYLE_MAX_K_SIGMA,
+                   style_reference_steps=HINDSIGHT_STYLE_REFERENCE_STEPS, segment_turn_place=True)
 
 
 def walked_distance(

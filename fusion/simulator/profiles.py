@@ -22,6 +22,7 @@ import math
 
 from numpy.random import PCG64, Generator
 
+from fusion.simulator.scenario import Scenario
 from fusion.simulator.sensor_model import SensorModel
 
 PROFILE_NAMES: tuple[str, ...] = ("low", "nominal", "high", "mixed")
@@ -60,6 +61,28 @@ _SWEPT = (
     "outlier_max_m",
     "fix_failure_rate",
 )
+
+#: Every sensor and GNSS error off: no gyro bias, drift or noise, no sway, step-length or
+#: amplitude scatter, no amplitude noise, missed or extra steps, exact fixes and courses, no
+#: outliers or failed fixes. Not a profile of the sweep: a check of the filter's model, since
+#: on such a walk the badge's steps are the truth's one to one and what is left of an error is
+#: a mismatch between the model and what the simulated badge does (docs/fusion.md, "Walked
+#: distance").
+NOISE_FREE = SensorModel(
+    gyro_bias_min_deg_s=0.0, gyro_bias_max_deg_s=0.0, gyro_bias_drift_deg_s_per_sqrt_s=0.0,
+    gyro_arw_deg_per_sqrt_s=0.0, sway_sigma_deg=0.0, step_length_sigma=0.0,
+    amplitude_variation_sigma=0.0, amplitude_noise_sigma=0.0, step_period_sigma=0.0,
+    missed_step_rate=0.0, extra_step_rate=0.0, gnss_sigma_scale=0.0, course_sigma_deg=0.0,
+    outlier_rate=0.0, fix_failure_rate=0.0,
+)
+
+
+def noise_free(scenario: Scenario) -> Scenario:
+    """``scenario`` with ``NOISE_FREE`` sensors and a wearer who neither sways nor turns while
+    standing (the body's rotation in place is behaviour, not a sensor error, but a model check
+    wants it off too)."""
+    return dataclasses.replace(scenario, sensors=NOISE_FREE, stand_sway_sigma_deg=0.0,
+                               stand_turn_probability=0.0)
 
 
 def sensor_profile(name: str, seed: int) -> SensorModel:

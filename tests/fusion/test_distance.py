@@ -13,7 +13,8 @@ from fusion.config import FilterConfig
 from fusion.distance import StepLengths, hindsight_config, smoothed_step_lengths, walked_distance
 from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
-from fusion.simulator import shift_scenario, simulate
+from fusion.simulator import STYLE_NAMES, fleet_scenario, shift_scenario, simulate
+from fusion.simulator.profiles import noise_free
 from fusion.smoother import smooth, smooth_outliers
 from fusion.uplink import Fix, Segment, Uplink
 
@@ -119,12 +120,33 @@ def test_no_fix_no_distance_and_foreign_tracks_are_refused() -> None:
         smoothed_step_lengths(walk.uplinks[:-1], track)
 
 
-def test_hindsight_config_only_changes_the_style_detector_and_the_turn_place() -> None:
+def test_hindsight_config_only_changes_the_style_handling_and_the_turn_place() -> None:
     base = FilterConfig()
     config = hindsight_config(base)
     changed = {f.name for f in dataclasses.fields(base) if getattr(base, f.name) != getattr(config, f.name)}
-    assert changed == {"style_change_threshold", "style_change_min_steps", "segment_turn_place"}
+    assert changed == {"style_change_threshold", "style_change_min_steps", "style_change_k_gain",
+                       "style_change_max_k_sigma", "style_reference_steps", "segment_turn_place"}
     assert config.style_change_threshold < base.style_change_threshold
+    assert config.style_change_max_k_sigma > base.style_change_max_k_sigma
+    assert config.style_reference_steps > base.style_reference_steps
+
+
+def test_a_style_after_a_change_gets_its_own_k_on_a_noise_free_walk() -> None:
+    # Fleet walk 4 without any sensor or GNSS error walks medium, long, medium, short, long,
+    # short. With the real-time filter's step-style prior in the replay (a dK opening of at most
+    # 0.07 around the K of the style just left, a reference that follows 20 steps) its long
+    # steps came out 3.9 % short: the first visit's K stayed near medium's, and the return to
+    # long recalled medium's K, stored under a reference the segment holding the change had
+    # moved towards long (docs/fusion.md, "Walked distance"). Every style is now within 1 %.
+    walk = simulate(noise_free(fleet_scenario(4, 3600.0)), 4, start_time_s=START_S, frame=FRAME)
+    steps = walked_distance(None, walk.uplinks, FRAME)
+    truth = walk.truth
+    assert len(steps) == len(truth.step_time_s)  # noise-free: the truth's steps, one to one
+    after = truth.step_time_s > START_S + 120.0
+    for index, style in enumerate(STYLE_NAMES):
+        mask = after & (truth.step_style == index)
+        error = steps.length_m[mask].sum() / truth.step_length_m[mask].sum() - 1.0
+        assert abs(error) < 0.01, style
 
 
 def _turn_uplinks() -> list[Uplink]:
