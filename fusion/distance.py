@@ -17,6 +17,14 @@ The replay also places each segment's turn where protocol v1's +-15 deg closing 
 step of a turn, the turn shifts the dead-reckoned path towards the new leg and the fixes learn K
 short (about -1 % on every scenario and style, noise-free walks included; docs/fusion.md).
 
+Its step-style handling is wider than the real-time filter's (``hindsight_config``): a more
+sensitive detector, dK opened at a change by up to 0.2 instead of 0.07 and a reference that
+follows 200 steps. The opening is the prior of a new style's K, centred on the style just
+left's, and where the sparse fixes after a change say little about K a narrow one kept the
+smoothed K near the previous style's (fleet `nominal` "long": mean -2.61 %); the reference is
+the key under which the style memory stores a style's K, and a fast one let a segment holding
+a change move it, so that a return recalled the wrong style's K.
+
 The length of the smoothed polyline is not this figure: the smoother rounds the corners of a
 dead-reckoned path between sparse fixes, which shortens it (fleet walks on a 20 m aisle grid:
 up to 5 % RMS per style). Pure computation: no I/O.
