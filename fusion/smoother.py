@@ -23,12 +23,11 @@ Outliers in hindsight (``smooth`` = ``smooth_outliers(...).points``): the replay
 real-time gate's decisions, and after long dead reckoning that gate can accept multipath (and
 then reject the good fix after it). With the whole stretch known, every fix gets its deletion
 statistic against the smoothed track, in closed form from the smoothed residual and P^s (de
-Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``), judged under the uncertainty of
-the learnt R scale (its inverse-gamma posterior, Sarkka & Nummenmaa 2009); a candidate is
-confirmed by an actual deletion (replay without it) and dropped if still beyond the chi-square
-threshold, or, for a sparse fix whose deletion re-decides other fixes at the gate, if all the
-fixes are explained better without it (``_cascade_favours_deletion``). No candidate, no re-run:
-a clean track costs one replay and equals the plain RTS result exactly.
+Jong 1989; Harvey & Koopman 1992; ``_hindsight_statistics``); a candidate is confirmed by an
+actual deletion (replay without it) and dropped if still beyond the chi-square threshold, or,
+for a sparse fix whose deletion re-decides other fixes at the gate, if all the fixes are
+explained better without it (``_cascade_favours_deletion``). No candidate, no re-run: a clean
+track costs one replay and equals the plain RTS result exactly.
 """
 
 from __future__ import annotations
@@ -107,102 +106,12 @@ def _cholesky_solve(A, B, L, out):
 
 
 @njit(cache=True)
-def _gain(hx, hp, k, p_post, p_pred, fp, L, ct):
-    """C_k^T of the RTS pass into ``ct`` (with P_k in ``p_post``, P^-_{k+1} in ``p_pred``);
-    False where the chain is cut (point k + 1 does not follow from k by the model, or P^- is
-    not positive definite)."""
-    _unpack_upper(hp[k], K.HP_POST, p_post)
-    if hx[k + 1, K.HX_BREAK] != 0.0:
-        return False
-    _unpack_upper(hp[k + 1], K.HP_PRED, p_pred)
-    # F P_k with F = I + the 7 recorded entries (see fusion._kernel.F_ENTRIES)
-    f = hp[k + 1, K.HP_F:K.HP_F + 7]
-    for j in range(5):
-        p2 = p_post[2, j]
-        p3 = p_post[3, j]
-        p4 = p_post[4, j]
-        fp[0, j] = p_post[0, j] + f[0] * p2 + f[1] * p3 + f[2] * p4
-        fp[1, j] = p_post[1, j] + f[3] * p2 + f[4] * p3 + f[5] * p4
-        fp[2, j] = p2 + f[6] * p3
-        fp[3, j] = p3
-        fp[4, j] = p4
-    # P^-_{k+1} C_k^T = F P_k  (P^- and P_k symmetric)
-    return _cholesky_solve(p_pred, fp, L, ct)
-
-
-@njit(cache=True)
-def _congruence(ct, a, forward, tmp, out):
-    """out = C^T a C (``forward``) or C a C^T, for a symmetric and ``ct`` = C^T."""
-    for i in range(5):
-        for j in range(5):
-            acc = 0.0
-            for m in range(5):
-                acc += a[i, m] * (ct[j, m] if forward else ct[m, j])
-            tmp[i, j] = acc  # a C or a C^T
-    for i in range(5):
-        for j in range(i, 5):
-            acc = 0.0
-            for m in range(5):
-                acc += (ct[i, m] if forward else ct[m, i]) * tmp[m, j]
-            out[i, j] = acc
-            out[j, i] = acc
-
-
-@njit(cache=True)
-def _add_w(a, w):
-    """a += W, the position information W = w diag(1, 1, 0, 0, 0) of a fix (w = 1 / R)."""
-    a[0, 0] += w
-    a[1, 1] += w
-
-
-@njit(cache=True)
-def _add_pwp(ps, w, a):
-    """a += P W P for the position information W = w diag(1, 1, 0, 0, 0) of a fix."""
-    if w == 0.0:
-        return
-    for i in range(5):
-        for j in range(5):
-            a[i, j] += w * (ps[i, 0] * ps[j, 0] + ps[i, 1] * ps[j, 1])
-
-
-@njit(cache=True)
-def _store_sensitivity(ps, before, fix_info, after, tmp, ps_sens, k):
-    """ps_sens[k] = position block of P^s_k (U_k + W_k) P^s_k + T_k (``_rts_backward``), U_k in
-    ``before``."""
-    _unpack_upper(before, 0, tmp)
-    _add_w(tmp, fix_info[k])
-    for i in range(2):
-        for j in range(i, 2):
-            acc = after[i, j]
-            for m in range(5):
-                for q in range(5):
-                    acc += ps[i, m] * tmp[m, q] * ps[q, j]
-            ps_sens[k, i + j] = acc
-
-
-@njit(cache=True)
-def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
+def _rts_backward(hx, hp, xs, accuracy, ps_pos):
     """Backward pass over the recorded history; writes smoothed states, 95 % radii and the
-    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) and dK variance P^s_dKdK per point.
-
-    With ``fix_info`` (per point: w = 1 / R of the GNSS position applied there, 0 none; empty:
-    not wanted) also ``ps_sens``, at each point with a ``slot`` >= 0 (the points some fix is
-    tested at) the position block of s dP^s/ds: how the smoothed covariance grows with a common
-    scale s of every fix's R (the hindsight test's share of the learnt scale, ``_scale_share``).
-    The RTS covariances are the blocks of the joint posterior covariance S = J^-1 of the
-    linearised model, whose information J holds sum_j H^T R_j^-1 H over the fixes (the first
-    fix's R is P0's position block); with R_j proportional to s,
-    s dS/ds = S (sum_j H^T R_j^-1 H) S, so at point k:
-        s dP^s_k/ds = sum_j S_kj W_j S_jk,  W_j = H^T R_j^-1 H.
-    With the RTS cross-covariances S_jk = C_j ... C_{k-1} P^s_k (j < k) it is
-    P^s_k (U_k + W_k) P^s_k + T_k, U_{k+1} = C_k^T (U_k + W_k) C_k (forward) and
-    T_k = C_k (T_{k+1} + P^s_{k+1} W_{k+1} P^s_{k+1}) C_k^T (backward), both 0 across a cut (the
-    smoothing is cut there too). Tested against a numerical derivative (replays at two fixed
-    scales)."""
+    smoothed position covariance (P^s_NN, P^s_NE, P^s_EE) and dK variance P^s_dKdK per point."""
     n = hx.shape[0]
     if n == 0:
         return
-    sens = fix_info.shape[0] == n
     ps = np.empty((5, 5))  # smoothed covariance of point k + 1, then k
     p_post = np.empty((5, 5))
     p_pred = np.empty((5, 5))
@@ -212,43 +121,30 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
     tmp = np.empty((5, 5))
     L = np.zeros((5, 5))
     dx = np.empty(5)
-    # the fix information before each point, carried forward (U_k above) ...
-    before = np.zeros((slot.max() + 1 if sens else 0, 15))
-    u = np.zeros((5, 5))
-    after = np.zeros((5, 5))  # ... and after it, carried backward (T_k)
-    carried = np.zeros((5, 5))
-    if sens:
-        for k in range(n - 1):
-            _add_w(u, fix_info[k])
-            if _gain(hx, hp, k, p_post, p_pred, fp, L, ct):
-                _congruence(ct, u, True, diff, tmp)  # U_{k+1} = C_k^T (U_k + W_k) C_k
-                u[:, :] = tmp
-            else:
-                u[:, :] = 0.0
-            if slot[k + 1] >= 0:
-                c = 0
-                for i in range(5):
-                    for j in range(i, 5):
-                        before[slot[k + 1], c] = u[i, j]
-                        c += 1
     last = n - 1
     _unpack_upper(hp[last], K.HP_POST, ps)
     for i in range(5):
         xs[last, i] = hx[last, 5 + i]
     accuracy[last] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
     _store_position_block(ps, ps_pos, last)
-    if sens and slot[last] >= 0:
-        _store_sensitivity(ps, before[slot[last]], fix_info, after, tmp, ps_sens, last)
     for k in range(n - 2, -1, -1):
-        ok = _gain(hx, hp, k, p_post, p_pred, fp, L, ct)
-        if sens:
-            # T_k = C_k (T_{k+1} + P^s_{k+1} W_{k+1} P^s_{k+1}) C_k^T, 0 across a cut
-            if ok:
-                carried[:, :] = after
-                _add_pwp(ps, fix_info[k + 1], carried)
-                _congruence(ct, carried, False, diff, after)
-            else:
-                after[:, :] = 0.0
+        _unpack_upper(hp[k], K.HP_POST, p_post)
+        ok = hx[k + 1, K.HX_BREAK] == 0.0
+        if ok:
+            _unpack_upper(hp[k + 1], K.HP_PRED, p_pred)
+            # F P_k with F = I + the 7 recorded entries (see fusion._kernel.F_ENTRIES)
+            f = hp[k + 1, K.HP_F:K.HP_F + 7]
+            for j in range(5):
+                p2 = p_post[2, j]
+                p3 = p_post[3, j]
+                p4 = p_post[4, j]
+                fp[0, j] = p_post[0, j] + f[0] * p2 + f[1] * p3 + f[2] * p4
+                fp[1, j] = p_post[1, j] + f[3] * p2 + f[4] * p3 + f[5] * p4
+                fp[2, j] = p2 + f[6] * p3
+                fp[3, j] = p3
+                fp[4, j] = p4
+            # P^-_{k+1} C_k^T = F P_k  (P^- and P_k symmetric)
+            ok = _cholesky_solve(p_pred, fp, L, ct)
         if not ok:
             for i in range(5):
                 xs[k, i] = hx[k, 5 + i]
@@ -256,8 +152,6 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
                     ps[i, j] = p_post[i, j]
             accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
             _store_position_block(ps, ps_pos, k)
-            if sens and slot[k] >= 0:
-                _store_sensitivity(ps, before[slot[k]], fix_info, after, tmp, ps_sens, k)
             continue
         for i in range(5):
             dx[i] = xs[k + 1, i] - hx[k + 1, i]
@@ -287,30 +181,18 @@ def _rts_backward(hx, hp, xs, accuracy, ps_pos, fix_info, slot, ps_sens):
                 ps[j, i] = acc
         accuracy[k] = K.radius95(ps[0, 0], ps[0, 1], ps[1, 1])
         _store_position_block(ps, ps_pos, k)
-        if sens and slot[k] >= 0:
-            _store_sensitivity(ps, before[slot[k]], fix_info, after, tmp, ps_sens, k)
 
 
 def _rts(
-    hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64],
-    fix_info: tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]] | None = None,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64],
-           npt.NDArray[np.float64]]:
-    """(smoothed states (n, 5), 95 % radii (n,), smoothed (P_NN, P_NE, P_EE, P_dKdK) (n, 4),
-    and with ``fix_info`` (``_fix_information``) the position block of s dP^s/ds (n, 3; NaN at
-    the points no fix is tested at), else an empty array)."""
+    hx: npt.NDArray[np.float64], hp: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(smoothed states (n, 5), 95 % radii (n,), smoothed (P_NN, P_NE, P_EE, P_dKdK) (n, 4))."""
     n = hx.shape[0]
     xs = np.empty((n, 5))
     accuracy = np.empty(n)
     ps_pos = np.empty((n, 4))
-    if fix_info is None:
-        info, slot = np.zeros(0), np.full(n, -1, dtype=np.intp)
-    else:
-        info, slot = fix_info
-    ps_sens = np.full((n if fix_info is not None else 0, 3), np.nan)
-    _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos, info,
-                  slot, ps_sens)
-    return xs, accuracy, ps_pos, ps_sens
+    _rts_backward(np.ascontiguousarray(hx), np.ascontiguousarray(hp), xs, accuracy, ps_pos)
+    return xs, accuracy, ps_pos
 
 
 def _points(
@@ -324,7 +206,7 @@ def smooth_history(
 ) -> TrackPoints:
     """RTS-smooth a recorded replay (``points`` and its history rows, same length); no outlier
     decisions (those need the fixes: ``smooth``)."""
-    xs, accuracy, _, _ = _rts(hx, hp)
+    xs, accuracy, _ = _rts(hx, hp)
     return _points(points.time_s, xs, accuracy)
 
 
@@ -356,9 +238,7 @@ class FixCheck:
     """The hindsight test of one fix, in the replay ``smooth_outliers`` kept.
 
     ``statistic``: the fix's deletion statistic against the smoothed track (chi-square, 2 dof,
-    if the fix is good; with a learnt R scale, the chi-square value of the same tail
-    probability under the scale's uncertainty; ``_hindsight_statistics``), NaN when not
-    computable; ``residual_m`` the
+    if the fix is good; ``_hindsight_statistics``), NaN when not computable; ``residual_m`` the
     length of its deletion residual. ``applied``: the fix produced a point in that replay
     (accepted, course dropped, initialising or re-initialising); otherwise the real-time gate
     rejected it (``nis`` its gate statistic) or, ``dropped``, this smoother removed it.
@@ -417,11 +297,6 @@ class _Replay:
     nis: npt.NDArray[np.float64]
     r_m2: npt.NDArray[np.float64]  # per fix: the position variance it was applied with
     r_test_m2: npt.NDArray[np.float64]  # per fix: the variance it is tested with (end scale)
-    # the inverse-gamma shape of that scale's estimate (fixes' worth); inf: the scale is fixed
-    # (adapt_noise off), or no fix taught anything yet (the prior, taken as known)
-    scale_alpha: float
-    # per point: position block of s dP^s/ds (P_NN, P_NE, P_EE), empty when the scale is fixed
-    ps_sens: npt.NDArray[np.float64]
     points_per_uplink: npt.NDArray[np.intp]
     k_nominal: float
     style_changes: npt.NDArray[np.float64]
@@ -458,6 +333,7 @@ def _replay(
                dataclasses.replace(packed, up_i=up_i), True)
     history = run.history(0)
     time_s = run.out[K.OUT_T, run.rows(0)]
+    xs, accuracy, ps_pos = _rts(history.hx, history.hp)
     status = run.fix_res[:, K.FR_STATUS].copy()
     nis = run.fix_res[:, K.FR_NIS].copy()
     # The variance each fix was applied with, its hacc^2 times the R scale the badge had learnt
@@ -468,38 +344,9 @@ def _replay(
     r_m2[list(dropped)] = fixes.r_m2[list(dropped)] * flt.config.hacc_scale**2
     # The run leaves the filter at the end of the stretch: its R scale is learnt from every fix.
     r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
-    alpha = float(flt._fs[0, K.FS_R_ALPHA])
-    learnt = flt.config.adapt_noise and alpha > 0.0
-    fix_info = _fix_information(time_s, status, r_m2, fixes) if learnt else None
-    xs, accuracy, ps_pos, ps_sens = _rts(history.hx, history.hp, fix_info)
     points_per_uplink = run.up_res[:, K.UR_NPTS].astype(np.intp)
-    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2,
-                   alpha if learnt else math.inf, ps_sens, points_per_uplink,
+    return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2, points_per_uplink,
                    flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy())
-
-
-#: Kernel fix codes whose position was applied with its R (the scale's information): accepted,
-#: course dropped, initialising (P0's position block is R) and re-initialising (likewise).
-_POSITION_APPLIED = (K.FIX_ACCEPTED, K.FIX_COURSE_REJECTED, K.FIX_INITIALISED,
-                     K.FIX_REINITIALISED)
-
-
-def _fix_information(
-    time_s: npt.NDArray[np.float64], status: npt.NDArray[np.float64],
-    r_m2: npt.NDArray[np.float64], fixes: _Fixes,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]]:
-    """Per point: 1 / R (per axis) of the GNSS position applied at that point (0 where none),
-    and its slot (>= 0) if a fix is tested at it (the last point at or before the fix), else -1:
-    what ``_rts_backward`` needs for s dP^s/ds."""
-    n = time_s.shape[0]
-    info = np.zeros(n)
-    k = np.searchsorted(time_s, fixes.time_s, side="right") - 1
-    applied = np.isin(status, _POSITION_APPLIED) & (k >= 0)
-    np.add.at(info, k[applied], 1.0 / r_m2[applied])
-    slot = np.full(n, -1, dtype=np.intp)
-    tested = np.unique(k[k >= 0])
-    slot[tested] = np.arange(tested.shape[0])
-    return info, slot
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -507,7 +354,7 @@ def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
 
 
 def _hindsight_statistics(
-    replay: _Replay, fixes: _Fixes, *, scale_known: bool = False
+    replay: _Replay, fixes: _Fixes
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Per fix: (deletion statistic, length of the deletion residual in m); NaN: not computable.
 
@@ -536,15 +383,6 @@ def _hindsight_statistics(
     walk) is otherwise judged with a variance the badge's later fixes disown. d and M follow
     from the replay's own R (R_u, what P^s was computed with): d = R_u C^-1 e and
     M + R_u = R_u C^-1 R_u, so Var(d) = R_u C^-1 R_u + R - R_u; R = R_u gives e^T C^-1 e.
-
-    That scale is an estimate from a few dozen fixes' worth (inverse-gamma shape alpha), not a
-    known number: a good fix's deletion residual is then not Gaussian with Var(d) but a scale
-    mixture, with heavier tails while alpha is small. Each fix's test is the chi-square (2 dof)
-    statistic of the same tail probability under that predictive law
-    (``_scale_predictive_statistic``, with the share of Var(d) the scale carries,
-    ``_scale_share``); it equals d^T Var(d)^-1 d when the scale is fixed (``adapt_noise`` off)
-    and tends to it as alpha grows. ``scale_known``: the statistic at the learnt scale taken as
-    known (``_cascade_favours_deletion``'s joint comparison).
     """
     n_fix = fixes.uplink.shape[0]
     statistic = np.full(n_fix, np.nan)
@@ -577,84 +415,9 @@ def _hindsight_statistics(
         v_det = v_nn * v_ee - v_ne * v_ne
         quadratic = (v_ee * d_n * d_n - 2.0 * v_ne * d_n * d_e + v_nn * d_e * d_e) / v_det
     ok &= v_det > 0.0
-    if not scale_known and math.isfinite(replay.scale_alpha) and ok.any():
-        share = _scale_share(replay, k[ok], applied[ok], r_u[ok], r[ok], v_nn[ok], v_ne[ok],
-                             v_ee[ok])
-        quadratic[ok] = _scale_predictive_statistic(quadratic[ok], share, replay.scale_alpha)
     statistic[ok] = quadratic[ok]
     residual_m[ok] = np.hypot(d_n, d_e)[ok]
     return statistic, residual_m
-
-
-def _sym2(nn: npt.NDArray[np.float64], ne: npt.NDArray[np.float64],
-          ee: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    return np.stack([np.stack([nn, ne], -1), np.stack([ne, ee], -1)], -2)
-
-
-def _inv2(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    det = a[:, 0, 0] * a[:, 1, 1] - a[:, 0, 1] * a[:, 1, 0]
-    return _sym2(a[:, 1, 1], -a[:, 0, 1], a[:, 0, 0]) / det[:, None, None]
-
-
-def _scale_share(
-    replay: _Replay, k: npt.NDArray[np.intp], applied: npt.NDArray[np.bool_],
-    r_u: npt.NDArray[np.float64], r: npt.NDArray[np.float64], v_nn: npt.NDArray[np.float64],
-    v_ne: npt.NDArray[np.float64], v_ee: npt.NDArray[np.float64],
-) -> npt.NDArray[np.float64]:
-    """Per fix: phi = tr(V^-1 s dV/ds) / 2 in [0, 1], the share of its deletion variance
-    V = M + R that scales with the learnt R scale s: R itself, and the part of M (the smoothing
-    of the other fixes) their own R put there (``_rts_backward``'s s dP^s/ds).
-
-    Without the fix (rejected or dropped) M is H P^s H^T, whose s-derivative the RTS pass
-    wrote. With it applied (P^s holds its own information too), M^-1 = (H P^s H^T)^-1 - R_u^-1
-    (information), so s dM/ds = M ((H P^s H^T)^-1 S (H P^s H^T)^-1 - R_u^-1) M with
-    S = H s dP^s/ds H^T.
-    """
-    eye = np.eye(2)[None, :, :]
-    v = _sym2(v_nn, v_ne, v_ee)
-    sens = _sym2(replay.ps_sens[k, 0], replay.ps_sens[k, 1], replay.ps_sens[k, 2])
-    m = v - r[:, None, None] * eye
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pi_inv = _inv2(_sym2(replay.ps_pos[k, 0], replay.ps_pos[k, 1], replay.ps_pos[k, 2]))
-        dm_applied = m @ (pi_inv @ sens @ pi_inv - eye / r_u[:, None, None]) @ m
-        dv = np.where(applied[:, None, None], dm_applied, sens) + r[:, None, None] * eye
-        share = 0.5 * np.trace(_inv2(v) @ dv, axis1=1, axis2=2)
-    return np.clip(np.nan_to_num(share, nan=0.0), 0.0, 1.0)  # not computable: as if known
-
-
-#: Nodes of the scale's posterior in z = sqrt(alpha) ln(s_hat / s) (``_scale_predictive_
-#: statistic``): the posterior's sd is about 1 in z; the far left (large s) is where a large
-#: statistic's tail probability comes from.
-_SCALE_NODES_Z = np.arange(-60.0, 12.0 + 1e-9, 0.1)
-
-
-def _scale_predictive_statistic(
-    statistic: npt.NDArray[np.float64], share: npt.NDArray[np.float64], alpha: float
-) -> npt.NDArray[np.float64]:
-    """The chi-square (2 dof) statistic of the same tail probability as ``statistic`` has
-    under the predictive law of a good fix when the R scale is learnt, not known.
-
-    The test's V is computed at the learnt s_hat = beta / alpha; the scale's posterior is
-    inverse-gamma IG(alpha, beta) (Sarkka & Nummenmaa 2009; alpha counts the fixes' worth that
-    taught it, prior included), so g = s_hat / s ~ Gamma(alpha, rate alpha). Given s, V(s) =
-    V(s_hat) (1 - phi + phi s / s_hat) (the share phi of V that scales with s,
-    ``_scale_share``), and the statistic is V(s) / V(s_hat) times chi-square(2):
-    P(T > t | s) = exp(-t/2 g / (phi + (1 - phi) g)). Its mean over the posterior (a uniform
-    grid in ln g, normalised) is the tail probability p; the result is -2 ln p. phi = 0 or alpha -> inf
-    give the statistic back; phi = 1 is the F(2, 2 alpha) law of a fix whose whole V scales
-    (a Student-t innovation). Monotone in ``statistic``, so every threshold keeps its meaning.
-    """
-    t = _SCALE_NODES_Z / math.sqrt(alpha)
-    g = np.exp(t)
-    log_density = alpha * t - alpha * g  # of ln g, up to a constant (normalised below)
-    log_density -= np.logaddexp.reduce(log_density)
-    out = np.empty_like(statistic)
-    for start in range(0, statistic.shape[0], 256):
-        part = slice(start, start + 256)
-        phi = share[part, None]
-        exponent = -0.5 * statistic[part, None] * g / (phi + (1.0 - phi) * g)
-        out[part] = -2.0 * np.logaddexp.reduce(log_density + exponent, axis=1)
-    return out
 
 
 def _next_candidate(
@@ -781,12 +544,8 @@ def smooth_outliers(
         reruns += 1
         outlier = bool(rerun_statistic[candidate] > threshold)  # NaN: False
         if not outlier and _sparse(fixes, candidate):
-            # Both explanations of all the fixes share one R scale, whose uncertainty weighs on
-            # them alike: compared at the learnt scale (marginalised fix by fix, the one
-            # uncertainty would be counted once per fix).
-            outlier = _cascade_favours_deletion(
-                replay, _hindsight_statistics(replay, fixes, scale_known=True)[0], rerun,
-                _hindsight_statistics(rerun, fixes, scale_known=True)[0], candidate, threshold)
+            outlier = _cascade_favours_deletion(replay, statistic, rerun, rerun_statistic, candidate,
+                                                threshold)
         log.debug(
             "hindsight deletion test",
             extra={"fix_time_s": float(fixes.time_s[candidate]),

@@ -13,7 +13,7 @@ from fusion import smoother
 from fusion._kernel import radius95
 from fusion._pack import pack
 from fusion.config import FilterConfig
-from fusion.ekf import BadgeFilter, _run
+from fusion.ekf import BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import SimulatedWalk, shift_scenario, simulate
 from fusion.smoother import smooth, smooth_history, smooth_outliers
@@ -341,9 +341,9 @@ def test_hindsight_test_uses_the_scale_learnt_by_the_end_of_the_stretch() -> Non
     np.testing.assert_allclose(replay.r_test_m2, fixes.r_m2 * end_scale, rtol=1e-12)
     applied = smoother._applied(replay.status)
     assert replay.r_m2[applied][0] == pytest.approx(fixes.r_m2[applied][0])  # the prior, 1
-    at_end, _ = smoother._hindsight_statistics(replay, fixes, scale_known=True)
+    at_end, _ = smoother._hindsight_statistics(replay, fixes)
     as_applied = dataclasses.replace(replay, r_test_m2=replay.r_m2)
-    plain, plain_m = smoother._hindsight_statistics(as_applied, fixes, scale_known=True)
+    plain, plain_m = smoother._hindsight_statistics(as_applied, fixes)
     k = np.searchsorted(replay.time_s, fixes.time_s, side="right") - 1
     for i in np.flatnonzero(applied & ~np.isnan(plain)).tolist():
         e = fixes.ne_m[i] - replay.xs[k[i], :2]
@@ -396,90 +396,3 @@ def test_a_sparse_multipath_fix_whose_deletion_cascades_is_judged_on_all_the_fix
     tn, te = walk.truth.position_at(result.points.time_s)
     error = np.hypot(result.points.north_m - tn, result.points.east_m - te)
     assert np.percentile(error, 95) < 15.0  # 22.0 m with the multipath fix kept
-
-
-# --- the learnt R scale's uncertainty in the hindsight test ---------------------------------------
-
-
-def _fixed_scale_rts(walk: SimulatedWalk, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(fix statuses, smoothed P position blocks, s dP^s/ds position blocks) of the replay with
-    every fix's R = scale x hacc^2, no learning."""
-    config = FilterConfig(adapt_noise=False, hacc_scale=math.sqrt(scale))
-    flt = BadgeFilter(config)
-    packed = pack([walk.uplinks], [SIM_FRAME], config)
-    fixes = smoother._packed_fixes(packed)
-    run = _run(flt._x, flt._p, flt._fs, flt._is, flt._params, packed, True)
-    history = run.history(0)
-    time_s = run.out[K.OUT_T, run.rows(0)]
-    status = run.fix_res[:, K.FR_STATUS].copy()
-    info = smoother._fix_information(time_s, status, run.fix_res[:, K.FR_RPOS].copy(), fixes)
-    _, _, ps_pos, ps_sens = smoother._rts(history.hx, history.hp, info)
-    return status, ps_pos[:, :3], ps_sens
-
-
-def test_scale_sensitivity_is_the_derivative_of_the_smoothed_covariance() -> None:
-    # s dP^s/ds from the RTS recursions (joint-covariance identity) against replays at two R
-    # scales: the same decisions, so the difference is the derivative (the EKF relinearises
-    # around a slightly different track: within a few per cent of P).
-    walk = _clean_shift(3)
-    eps = 1e-4
-    status, ps, sens = _fixed_scale_rts(walk, 1.0)
-    status_up, ps_up, _ = _fixed_scale_rts(walk, 1.0 + eps)
-    assert np.array_equal(status, status_up)
-    tested = ~np.isnan(sens[:, 0])  # written at the points the fixes are tested at
-    assert tested.sum() > 30
-    numerical = (ps_up - ps) / math.log1p(eps)
-    scale = ps[:, [0, 0, 2]]  # P_NN, P_NN, P_EE: the off-diagonal measured against P_NN
-    relative = (np.abs(numerical - sens) / scale)[tested]
-    assert np.median(relative) < 0.005
-    assert np.max(relative) < 0.03
-    share = sens[tested, 0] / ps[tested, 0]
-    assert 0.2 < share.min() and share.max() < 1.0  # dead reckoning adds what the fixes do not
-
-
-def test_scale_predictive_statistic_between_chi_square_and_student_t() -> None:
-    q = np.array([0.5, 5.99, 18.42, 40.0, 200.0])
-    f = smoother._scale_predictive_statistic
-    # no share of the variance scales, or a scale learnt from very many fixes: chi-square
-    np.testing.assert_allclose(f(q, np.zeros(5), 12.0), q, rtol=1e-9)
-    np.testing.assert_allclose(f(q, np.full(5, 0.5), 1e7), q, rtol=1e-3)
-    # the whole variance scales: F(2, 2 alpha), P(T > t) = (1 + t / (2 alpha))^-alpha
-    alpha = 12.0
-    np.testing.assert_allclose(f(q, np.ones(5), alpha), 2 * alpha * np.log1p(q / (2 * alpha)),
-                               rtol=1e-6)
-    # monotone in the statistic (thresholds keep their meaning), more lenient with more share
-    # and less evidence
-    assert np.all(np.diff(f(q, np.full(5, 0.5), alpha)) > 0)
-    at = [float(f(np.array([18.42]), np.array([phi]), a)[0])
-          for phi, a in ((0.2, alpha), (0.5, alpha), (0.5, 4 * alpha))]
-    assert at[1] < at[0] < 18.42 and at[1] < at[2] < 18.42
-
-
-def test_a_good_fix_is_kept_while_the_scale_is_still_uncertain() -> None:
-    # Shift seed 3 (`nominal`): a good fix at 362 s (error 8.2 m, 2.95 x its hacc) after 240 s
-    # of dead reckoning whose smoothing is 16 m off. The walk learnt the R scale 0.84 from
-    # alpha = 12.4 fixes' worth (true 1.0). Taken as known, that scale makes the fix's deletion
-    # statistic 19.8 > 18.42 and drops it (that walk's p95 7.5 -> 14.5 m); under the scale's
-    # posterior (with the share of the deletion variance that scales with it: its R, and the
-    # dead reckoning's uncertainty that the fixes' R set) it is 17.7 (17.5 in the replay with
-    # it: not even a candidate). With the evidence of 100 times as many fixes the test would
-    # drop it: the decision follows the scale's evidence.
-    walk = simulate(shift_scenario(), 3, start_time_s=SIM_START_S, frame=SIM_FRAME)
-    config = FilterConfig()
-    result = smooth_outliers(None, walk.uplinks, SIM_FRAME, config)
-    dropped_s = {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in result.dropped}
-    outliers = {round(f.time_s - SIM_START_S) for f in walk.fixes if f.outlier and not f.failed}
-    assert dropped_s == {2043, 2284} and dropped_s <= outliers
-    packed = pack([walk.uplinks], [SIM_FRAME], config)
-    fixes = smoother._packed_fixes(packed)
-    good = int(np.flatnonzero(np.round(fixes.time_s - SIM_START_S) == 362)[0])
-    without = smoother._replay(None, config, packed, fixes, [good])
-    assert 8.0 < without.scale_alpha < 20.0
-    threshold = smoother._chi2_2dof_quantile(smoother.OUTLIER_PROBABILITY)
-    known, _ = smoother._hindsight_statistics(without, fixes, scale_known=True)
-    learnt, _ = smoother._hindsight_statistics(without, fixes)
-    assert known[good] > threshold > learnt[good]
-    more_evidence = dataclasses.replace(without, scale_alpha=100 * without.scale_alpha)
-    assert smoother._hindsight_statistics(more_evidence, fixes)[0][good] > threshold
-    error = _sim_errors(result.points, walk)
-    assert np.percentile(error, 95) < 9.0  # 14.5 m with the good fix dropped
