@@ -14,8 +14,12 @@ fleet (60 min facility walks), each under the sensor profiles low / nominal / hi
 Each p95 real-time / smoothed and the coverage of the 95 % circle, ratios to oracle-tuned, and
 the goals of issue #9 (PASS/FAIL). Definitions: docs/simulator.md ("Accuracy benchmark"). Usage:
 
-    .venv/bin/python bench/accuracy.py [--seeds 20] [--workers 2] [--scenario thesis ...]
-        [--profile low ...] [--set FIELD=VALUE ...]
+    .venv/bin/python bench/accuracy.py [--seeds 20] [--first-seed 0] [--workers 2]
+        [--scenario thesis ...] [--profile low ...] [--set FIELD=VALUE ...]
+
+The goals are judged on seeds 0-19, the walks every change was measured on. ``--first-seed 20``
+draws walks no change was ever looked at on: a held-out check that the goals were not met by
+fitting those 20 draws.
 """
 
 from __future__ import annotations
@@ -368,6 +372,8 @@ def print_learnt(cells: dict[tuple[str, str], Cell]) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="first simulator seed (20: held-out walks, see the docstring)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), action="append")
     parser.add_argument("--profile", choices=PROFILE_NAMES, action="append")
@@ -382,14 +388,15 @@ def main() -> int:
         overrides[key] = float(value)
     FilterConfig(**overrides)  # fail early on an unknown field
     config_text = ", ".join(f"{k}={v:g}" for k, v in overrides.items()) or "defaults"
-    print(f"bench/accuracy.py: {options.seeds} seeds, {options.workers} workers, "
+    seeds = range(options.first_seed, options.first_seed + options.seeds)
+    print(f"bench/accuracy.py: {options.seeds} seeds ({seeds.start}-{seeds.stop - 1}), {options.workers} workers, "
           f"FilterConfig {config_text}")
     started = time.perf_counter()
     cells: dict[tuple[str, str], Cell] = {}
     with multiprocessing.Pool(options.workers) as pool:
         for name in options.scenario or list(SCENARIOS):
             for profile in options.profile or list(PROFILE_NAMES):
-                cells[(name, profile)] = collect(name, profile, range(options.seeds), pool,
+                cells[(name, profile)] = collect(name, profile, seeds, pool,
                                                  overrides)
     print_table(cells)
     print_learnt(cells)
