@@ -219,8 +219,8 @@ def smooth_history(
 #: on bench/accuracy.py's walks the good applied fixes follow chi-square(2) closely (0.999
 #: quantile 13-14, max 17.9 of 3,000) and multipath is 20-50 m.
 OUTLIER_PROBABILITY = 0.9999
-#: The applied fix just before a masked fix (a gate-rejected fix beyond the threshold in
-#: hindsight) is tested if its own statistic exceeds this quantile (5.99).
+#: Masking: the applied fix just before a gate-rejected fix is tested when both statistics
+#: exceed this quantile (5.99): the two disagree, and one of them is the outlier.
 SUSPECT_PROBABILITY = 0.95
 #: At most this many re-runs (replay + RTS pass without the fix under test). Nothing is re-run
 #: while no fix is a candidate (``_next_candidate``); 0 = the plain RTS smoother over the
@@ -428,13 +428,18 @@ def _next_candidate(
     closed-form statistics, most evident first.
 
     1. Applied fixes beyond ``threshold``, largest statistic first.
-    2. Masking: the applied fix just before a gate-rejected fix beyond ``threshold``, if it is
-       suspect itself (beyond ``suspect``); largest rejected statistic first. Two outliers in a
-       row after long dead reckoning both pass the gate, agree with each other and pull the
-       track; the good fix after them fails the gate, and the track then disagrees with the
-       rejected fix rather than with the outliers. The applied fix just before it is the prior
-       the gate judged it against; once it is gone the gate decides the rejected fix again and
-       rule 1 can take the other outlier.
+    2. Masking: the applied fix just before a gate-rejected fix, when both are suspect (beyond
+       ``suspect``); largest rejected statistic first. Multipath after long dead reckoning
+       passes the gate and pulls the track; the good fix after it fails the gate, and the
+       track then disagrees with the rejected fix rather than with the outlier, so neither
+       statistic need reach ``threshold`` (two outliers in a row agree with each other; one
+       is shared between the outlier and the good fix the track was pulled away from). The
+       applied fix just before it is the prior the gate judged it against; its deletion
+       re-decides the rejected fix (a cascade, judged on all the fixes by
+       ``_cascade_favours_deletion``), and rule 1 can then take another outlier. Requiring the
+       rejected one beyond ``threshold`` missed the single outlier: shift `high` seeds 118 and
+       65 (held-out) kept 39 m and 26 m of multipath, smoothed p95 28 and 14 m against the
+       oracle-tuned 8 and 11 m (docs/fusion.md, "Outliers decided in hindsight").
     """
     applied = _applied(replay.status)
     known = ~np.isnan(statistic)
@@ -443,7 +448,7 @@ def _next_candidate(
         if i not in tested:
             return int(i)
     rejected = replay.status == float(K.FIX_REJECTED)
-    masked = np.flatnonzero(rejected & known & (statistic > threshold))
+    masked = np.flatnonzero(rejected & known & (statistic > suspect))
     applied_index = np.flatnonzero(applied)
     for j in masked[np.argsort(-statistic[masked], kind="stable")].tolist():
         before = applied_index[applied_index < j]

@@ -396,3 +396,34 @@ def test_a_sparse_multipath_fix_whose_deletion_cascades_is_judged_on_all_the_fix
     tn, te = walk.truth.position_at(result.points.time_s)
     error = np.hypot(result.points.north_m - tn, result.points.east_m - te)
     assert np.percentile(error, 95) < 15.0  # 22.0 m with the multipath fix kept
+
+
+def test_an_applied_fix_before_a_gate_rejected_fix_that_its_hindsight_test_doubts_is_tested() -> None:
+    # Shift seed 118 on the `high` profile (a held-out walk of bench/accuracy.py, seeds 60-119):
+    # 39 m of multipath at ~1323 s passes the gate after 240 s of dead reckoning (NIS 7.9) and
+    # the good fix at ~1565 s is then rejected (NIS 20.1). In hindsight the rejected fix is
+    # doubtful (beyond chi-square(2) 0.95) but not beyond the outlier threshold: it is judged
+    # against a track the multipath pulled. The pair disagrees, so the applied one is the
+    # candidate, and its deletion (which lets the good fix in: a cascade) is judged on all fixes.
+    from fusion.simulator.profiles import sensor_profile
+
+    scenario = dataclasses.replace(shift_scenario(), sensors=sensor_profile("high", 118))
+    walk = simulate(scenario, 118, start_time_s=SIM_START_S, frame=SIM_FRAME)
+    config = FilterConfig()
+    plain = smooth_outliers(None, walk.uplinks, SIM_FRAME, config, max_outlier_iterations=0)
+    by_time = {round(walk.uplinks[c.uplink_index].fix_time_s - SIM_START_S): c for c in plain.fixes}
+    multipath, good = by_time[1323], by_time[1565]
+    threshold = smoother._chi2_2dof_quantile(smoother.OUTLIER_PROBABILITY)
+    suspect = smoother._chi2_2dof_quantile(smoother.SUSPECT_PROBABILITY)
+    assert multipath.applied and suspect < multipath.statistic < threshold
+    assert not good.applied and suspect < good.statistic < threshold
+    outliers = {round(f.time_s - SIM_START_S) for f in walk.fixes if f.outlier and not f.failed}
+    assert 1323 in outliers and 1565 not in outliers
+    robust = smooth_outliers(None, walk.uplinks, SIM_FRAME, config)
+    dropped_s = {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in robust.dropped}
+    assert dropped_s == {1323}
+    assert {round(walk.uplinks[c.uplink_index].fix_time_s - SIM_START_S)
+            for c in robust.fixes if c.applied} >= {1565}
+    # smoothed p95 28.3 m with the multipath kept; the oracle-tuned filter's is 8.1 m
+    assert np.percentile(_sim_errors(robust.points, walk), 95) < 10.0
+    assert np.percentile(_sim_errors(plain.points, walk), 95) > 20.0
