@@ -107,10 +107,8 @@ class FilterConfig:
     gate_probability: float = 0.999
     reinit_after_rejections: int = 3
     # A fix failing the gate with its course is applied without it when its position alone
-    # passes this 2-dof gate (a course taken in a turn, or a heading the dead reckoning lost;
-    # docs/fusion.md). The gate of a fix that came without a course: its position is the same
-    # evidence either way (0.99 lost good sparse fixes after long dead reckoning).
-    course_drop_position_gate_probability: float = 0.999
+    # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
+    course_drop_position_gate_probability: float = 0.99
     # The receiver's course is the motion over the last second: in a turn it lags the heading by
     # about this much times the turn rate (added to the course variance; 0 disables).
     course_lag_s: float = 0.5

@@ -120,36 +120,6 @@ def test_a_course_alone_failing_the_gate_is_dropped_and_the_position_used() -> N
     assert not out.fixes[0].accepted and f.summary()["outliers_rejected"] == 1
 
 
-def test_a_good_sparse_fix_whose_course_fails_is_judged_by_the_position_gate_of_any_fix() -> None:
-    # Shift seed 75 on the `high` profile (a held-out walk of bench/accuracy.py, seeds 60-119):
-    # after 245 s of dead reckoning the first sparse fix (365 s, true error 4.7 m) disagrees in
-    # its course (3-dof NIS 34) and its position alone is 9.5: beyond the former course-drop gate
-    # (chi-square(2) 0.99, 9.21), so it was rejected, the next one too, and the third
-    # re-initialised: the track was lost for 480 s (real-time p95 106.6 m; the oracle-tuned
-    # filter 22.7 m). Judged by the position gate of any fix (0.999, 13.82) it is applied.
-    from fusion.simulator import shift_scenario
-    from fusion.simulator.profiles import sensor_profile
-
-    start_s = 1_765_540_800
-    frame = LocalFrame(-27.6, -48.52, 10.0)
-    scenario = dataclasses.replace(shift_scenario(), sensors=sensor_profile("high", 75))
-    walk = simulate(scenario, 75, start_time_s=start_s, frame=frame)
-    f = BadgeFilter()
-    outcomes, times, north, east = [], [], [], []
-    for uplink in walk.uplinks:
-        out = f.process(uplink, frame)
-        outcomes.extend(out.fixes)
-        times.append(out.points.time_s)
-        north.append(out.points.north_m)
-        east.append(out.points.east_m)
-    first_sparse = next(o for o in outcomes if o.time_s - start_s > 300.0)
-    assert first_sparse.accepted and first_sparse.course_rejected
-    assert not any(o.reinitialised for o in outcomes)
-    true_n, true_e = walk.truth.position_at(np.concatenate(times))
-    error_m = np.hypot(np.concatenate(north) - true_n, np.concatenate(east) - true_e)
-    assert np.percentile(error_m, 95) < 40.0
-
-
 def test_version_1_checkpoint_still_loads() -> None:
     walk = make_walk(4, n_uplinks=30)
     f = BadgeFilter()

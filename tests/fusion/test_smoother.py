@@ -218,7 +218,7 @@ def test_two_consecutive_late_outliers_are_dropped_in_hindsight() -> None:
     e_plain, e_robust = window_errors(plain.points), window_errors(robust.points)
     print("error around the outliers (mean, max), plain:", e_plain.mean(), e_plain.max(),
           "robust:", e_robust.mean(), e_robust.max())
-    assert e_plain.max() > 30.0  # the plain smoother follows the multipath (30 m and 42 m)
+    assert e_plain.max() > 40.0  # the plain smoother follows the multipath
     assert e_robust.max() < 15.0
     assert e_robust.mean() < 0.25 * e_plain.mean()
     # Over the whole walk too, and the 95 % circles stay honest around the outliers.
