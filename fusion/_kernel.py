@@ -39,7 +39,11 @@ STYLE_SLOT_SIZE = 3
 SLOT_AMP4 = 0
 SLOT_DK = 1
 SLOT_VAR = 2
-N_FS = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
+# The stand in progress (consecutive standing segments, across uplinks; see
+# ``update_zero_rate``): its raw gyro integral, rad, and its duration, s (0: none).
+FS_STAND_DPSI = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
+FS_STAND_S = FS_STAND_DPSI + 1
+N_FS = FS_STAND_S + 1
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -53,7 +57,7 @@ IS_OVERLAPS = 8
 IS_CONSECUTIVE = 9
 IS_FIXES_SEEN = 10
 IS_ZARU_USED = 11  # zero-angular-rate updates applied
-IS_ZARU_REJECTED = 12  # standing segments the ZARU gate rejected (turns in place)
+IS_ZARU_REJECTED = 12  # standing segments and stands the ZARU gate rejected (turns in place)
 IS_STYLE_CHANGES = 13  # step-style changes detected
 IS_COURSES_REJECTED = 14  # courses dropped from fixes whose position passed the gate
 IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised after N)
@@ -263,25 +267,51 @@ def scalar_update(x, P, col, h, y, r, s):
 
 @njit(cache=True)
 def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
-    """Zero-angular-rate update at the end of a standing segment of duration D.
+    """Zero-angular-rate update for a whole stand of duration D (all its standing segments,
+    applied when the wearer walks again; docs/fusion.md, "One update per stand").
 
     A standing wearer's raw gyro integral is b_z D plus the body's rotation in place, so
     z = dpsi_raw is a measurement of b_z with H = [0, 0, 0, D, 0] and R = sigma_rot^2 + the
-    config's own heading noise over D. The chi-square gate (1 dof) rejects segments in which the
-    wearer turned in place (counted, state unchanged). Heading follows through P's psi-b_z
-    cross term (the propagation over the segment used the old b_z); ``scalar_update``.
-    Returns whether the update was applied.
+    config's own heading noise over D + q_b D^3 / 3 (the integral over the stand of the bias
+    random walk relative to its value at the end, which is what H measures). The body's sway
+    does not accumulate, so sigma_rot is per stand, not per segment: the 1 s segments of a
+    1 Hz phase carry together what one long segment does. The chi-square gate (1 dof) rejects
+    stands in which the wearer turned in place (counted, state unchanged). Heading follows
+    through P's psi-b_z cross term (the propagation over the stand used the old b_z);
+    ``scalar_update``. Returns whether the update was applied.
     """
     h = duration_s
     y = dpsi_raw_rad - x[3] * h
-    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h
+    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h + prm[C.P_Q_BIAS_S] * h * h * h / 3.0
     s = h * h * P[3, 3] + r
-    if not y * y <= prm[C.P_ZARU_GATE] * s:  # NIS = y^2 / s; also catches NaN
+    if not zero_rate_passes(x, P, dpsi_raw_rad, duration_s, prm):
         state[IS_ZARU_REJECTED] += 1
         return False
     state[IS_ZARU_USED] += 1
     scalar_update(x, P, 3, h, y, r, s)
     return True
+
+
+@njit(cache=True)
+def zero_rate_passes(x, P, dpsi_raw_rad, duration_s, prm) -> bool:
+    """The ZARU gate of ``update_zero_rate``: is the raw gyro integral over ``duration_s`` a
+    zero rate (NIS y^2 / s within the 1-dof gate; also False on NaN)? Each standing segment is
+    tested alone before it joins the stand: one that fails is a turn in place, which ends the
+    stand and is no part of one (fleet seed 79: a 21 deg turn in 0.3 s when walking off)."""
+    h = duration_s
+    y = dpsi_raw_rad - x[3] * h
+    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h + prm[C.P_Q_BIAS_S] * h * h * h / 3.0
+    return y * y <= prm[C.P_ZARU_GATE] * (h * h * P[3, 3] + r)
+
+
+@njit(cache=True)
+def _take_stand(fs):
+    """The stand so far (raw gyro integral rad, duration s), which ends here: reset to none."""
+    dpsi_rad = fs[FS_STAND_DPSI]
+    duration_s = fs[FS_STAND_S]
+    fs[FS_STAND_DPSI] = 0.0
+    fs[FS_STAND_S] = 0.0
+    return dpsi_rad, duration_s
 
 
 @njit(cache=True)
@@ -785,6 +815,7 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     if state[IS_INITIALISED] != 0:
                         # a lost heading is reset, not propagated: the smoother must cut there
                         cut = inflate_gap(x, P, state, dt, prm)
+                    _take_stand(FS[b])  # what the gyro saw in the gap is unknown: no stand
                     t_last = t0
                 else:
                     if dt < -tolerance:
@@ -827,12 +858,19 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     if initialised:
                         predict_time(x, P, rest, omega, prm, record, Facc)
                         t_last = max(seg_end, t_last)
-                        if zaru and dur >= zaru_min_s:
-                            _snapshot(x, P, xpred, ppred)
-                            update_zero_rate(x, P, state, seg[s, SEG_DPSI], dur, prm)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
-                        else:
+                        if not zaru or zero_rate_passes(x, P, seg[s, SEG_DPSI], dur, prm):
+                            FS[b, FS_STAND_DPSI] += seg[s, SEG_DPSI]  # the stand goes on
+                            FS[b, FS_STAND_S] += dur
                             _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
+                        else:
+                            # A turn in place: it ends the stand before it (whose update goes
+                            # with this point) and is no part of one.
+                            state[IS_ZARU_REJECTED] += 1
+                            stand_dpsi, stand_s = _take_stand(FS[b])
+                            _snapshot(x, P, xpred, ppred)
+                            if stand_s >= zaru_min_s:
+                                update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
+                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
                         k += 1
                         cut = False
                 else:
@@ -857,6 +895,10 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                     if place == 2 and initialised:
                         x[2] = wrap_2pi(x[2] + jump)
                     recall = track_step_style(x, P, state, FS[b], amp4, n, initialised, prm)
+                    # The wearer walks: the stand before is over (shorter ones are pauses
+                    # between steps, no information), its update goes with the first step.
+                    stand_dpsi, stand_s = _take_stand(FS[b])
+                    stand = zaru and initialised and stand_s >= zaru_min_s
                     q_turn = 0.0
                     if initialised and prm[C.P_TURN_SCALE] > 0.0:
                         q_turn = turn_variance_per_step(x, n, amp4, seg[s, SEG_DPSI], dur, prm)
@@ -894,11 +936,16 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                                 x[2] = wrap_2pi(x[2] + jump)
                             state[IS_STEPS] += 1
                             t_last = max(seg_t + (step + 1) * dt_step, t_last)
-                            if recall >= 0:
-                                # the remembered dK, as this point's update (the smoother sees it)
+                            if recall >= 0 or stand:
+                                # the remembered dK and the stand's bias measurement, as this
+                                # point's update (the smoother sees it)
                                 _snapshot(x, P, xpred, ppred)
-                                recall_style(x, P, FS[b], recall)
+                                if recall >= 0:
+                                    recall_style(x, P, FS[b], recall)
+                                if stand:
+                                    update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
                                 recall = -1
+                                stand = False
                                 _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
                                       cut)
                             else:

@@ -15,10 +15,11 @@ while a wearer stands still (no steps) and a stale position is never reported as
 - step-constant error dK: random walk ``step_constant_sigma_per_step`` per step.
 
 Additions beyond FUSION.md's model (state unchanged; docs/fusion.md, "Model additions"):
-- zero-angular-rate update (ZARU): a standing (0-step) segment's raw gyro integral is
-  b_z * duration plus the body's rotation in place, so it is a pseudo-measurement of b_z with
-  the body-rotation variance ``zaru_rotation_sigma_deg``^2; a chi-square gate (1 dof,
-  ``zaru_gate_probability``) rejects segments in which the wearer turned in place;
+- zero-angular-rate update (ZARU): a stand's (consecutive 0-step segments, across uplinks)
+  raw gyro integral is b_z * duration plus the body's rotation in place, so it is a
+  pseudo-measurement of b_z with the body-rotation variance ``zaru_rotation_sigma_deg``^2, once
+  per stand when the wearer walks again; a chi-square gate (1 dof, ``zaru_gate_probability``)
+  on each segment and on the stand rejects turns in place;
 - step-style change: when a walking segment's mean A^(1/4) differs from the recent walking by
   more than ``style_change_threshold`` (relative), dK gets process noise
   ``min(style_change_k_gain * K * relative change, style_change_max_k_sigma)`` (1 sigma): the
@@ -121,7 +122,7 @@ class FilterConfig:
     # (the config's own heading noise over the segment is added to it).
     zero_rate_update: bool = True
     zaru_rotation_sigma_deg: float = 3.0
-    zaru_min_duration_s: float = 2.0  # shorter 0-step segments: pauses between steps, no info
+    zaru_min_duration_s: float = 2.0  # shorter stands: pauses between steps, no info
     zaru_gate_probability: float = 0.99
 
     # Step-style change (see the module docstring); gain 0 disables it.

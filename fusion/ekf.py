@@ -13,7 +13,7 @@ Model summary (details and choices: docs/fusion.md):
 - each fix is applied at its own time t0 + offset (segment split there), position always,
   course when given; chi-square gate; re-initialisation after consecutive rejections;
 - lost uplinks inflate the position covariance by v_max * gap;
-- additions (docs/fusion.md, "Model additions"): zero-angular-rate update on standing segments,
+- additions (docs/fusion.md, "Model additions"): zero-angular-rate update once per stand,
   dK noise at step-style changes, turn-induced position and course noise, a fix's course dropped
   when only the course fails the gate.
 """
@@ -196,7 +196,9 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # Version 4 appends the step constant remembered per step style (``fusion._kernel.remember_style``:
 # STYLE_SLOTS slots of A^(1/4), dK, its variance; float32, the precision the kernel stores them
 # at); older versions load with no style remembered (the next style changes fill it).
-_CHECKPOINT_VERSION = 4
+# Version 5 appends the stand in progress (``fusion._kernel.update_zero_rate``: its raw gyro
+# integral and duration); older versions load with none (the stand restarts).
+_CHECKPOINT_VERSION = 5
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -204,7 +206,10 @@ _CHECKPOINT_V2 = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.forma
 _CHECKPOINT_V3 = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
 _BANK_FS = range(K.FS_STYLE_BANK, K.FS_STYLE_BANK + K.STYLE_SLOTS * K.STYLE_SLOT_SIZE)
 _CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}f")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
+_CHECKPOINT_V4 = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
+_STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
+_CHECKPOINT_V5_TAIL = struct.Struct("<dd")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
@@ -301,7 +306,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (300 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (316 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
@@ -331,6 +336,7 @@ class BadgeFilter:
             min(int(state[K.IS_COURSE_CONSECUTIVE]), 255),
             *(float(self._fs[0, i]) for i in _NOISE_FS),
             *(float(self._fs[0, i]) for i in _BANK_FS),
+            *(float(self._fs[0, i]) for i in _STAND_FS),
         )
 
     @classmethod
@@ -341,7 +347,7 @@ class BadgeFilter:
             raise ValueError("empty filter checkpoint")
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+                    4: _CHECKPOINT_V4.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         if len(data) != expected:
@@ -350,13 +356,16 @@ class BadgeFilter:
             )
         nothing_learnt = (0.0, 0.0)
         no_style = (0.0,) * len(_BANK_FS)
+        no_stand = (0.0,) * len(_STAND_FS)
         if version == 1:
             fields_ = (_CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
-                       + no_style)
+                       + no_style + no_stand)
         elif version == 2:
-            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style
+            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
         elif version == 3:
-            fields_ = _CHECKPOINT_V3.unpack(data) + no_style
+            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand
+        elif version == 4:
+            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand
         else:
             fields_ = _CHECKPOINT.unpack(data)
         flags = fields_[1]
@@ -393,7 +402,10 @@ class BadgeFilter:
         ) = fields_[33:38]
         for i, value in zip(_NOISE_FS, fields_[38:40], strict=True):
             self._fs[0, i] = value
-        for i, value in zip(_BANK_FS, fields_[40:], strict=True):
+        bank_end = 40 + len(_BANK_FS)
+        for i, value in zip(_BANK_FS, fields_[40:bank_end], strict=True):
+            self._fs[0, i] = value
+        for i, value in zip(_STAND_FS, fields_[bank_end:], strict=True):
             self._fs[0, i] = value
         return self
 

@@ -183,6 +183,7 @@ class Oracle:
                        "courses_rejected": 0}
         self.course_consecutive = 0
         self.amp_ref = 0.0  # reference A^(1/4) of the step-style detector
+        self.stand = (0.0, 0.0)  # the stand in progress: raw gyro integral rad, duration s
         # step constant remembered per style: [A^(1/4), dK, variance]
         self.styles: list[list[float]] = []
         self.points: list[tuple[float, np.ndarray, np.ndarray]] = []
@@ -264,21 +265,29 @@ class Oracle:
 
     # model additions (docs/fusion.md, "Model additions") ---------------------------------
     def zero_rate(self, dpsi_raw: float, duration: float) -> None:
-        """ZARU: z = raw gyro integral of a standing segment = b_z * D + body rotation."""
+        """ZARU: z = raw gyro integral of a whole stand = b_z * D + body rotation (+ the bias
+        random walk's integral relative to its end, q_b D^3 / 3)."""
         c = self.c
         H = np.zeros((1, 5))
         H[0, 3] = duration
-        R = np.array([[math.radians(c.zaru_rotation_sigma_deg) ** 2 + self.q_psi_s * duration]])
+        R = np.array([[math.radians(c.zaru_rotation_sigma_deg) ** 2 + self.q_psi_s * duration
+                       + self.q_b * duration**3 / 3.0]])
         z = np.array([[dpsi_raw]])
-        y = z - H @ self.kf.x
-        S = H @ self.kf.P @ H.T + R
-        nis = float(y[0, 0] ** 2 / S[0, 0])
-        if not nis <= chi2_quantile(c.zaru_gate_probability, 1):
+        if not self.zero_rate_passes(dpsi_raw, duration):
             self.counts["zaru_rejected"] += 1
             return
         self.counts["zaru_used"] += 1
         self.kf.update(z, lambda x: H, lambda x: H @ x, R=R)
         self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0])
+
+    def zero_rate_passes(self, dpsi_raw: float, duration: float) -> bool:
+        """The ZARU gate (1 dof) on a raw gyro integral over ``duration``."""
+        c = self.c
+        R = (math.radians(c.zaru_rotation_sigma_deg) ** 2 + self.q_psi_s * duration
+             + self.q_b * duration**3 / 3.0)
+        y = dpsi_raw - duration * self.kf.x[3, 0]
+        S = duration**2 * self.kf.P[3, 3] + R
+        return bool(y**2 / S <= chi2_quantile(c.zaru_gate_probability, 1))
 
     def style(self, amp4: float, n: int) -> int:
         """Step-style change: dK process noise when the segment's A^(1/4) departs from the
@@ -461,6 +470,7 @@ class Oracle:
                         self.kf.P[:, 2] = 0.0
                         self.kf.P[2, 2] = unknown
                 t_last = t0
+                self.stand = (0.0, 0.0)
             else:
                 t_last = self.time
         else:
@@ -498,8 +508,15 @@ class Oracle:
                 if self.initialised:
                     self.time_only(rest, omega)
                     t_last = max(seg_end, t_last)
-                    if c.zero_rate_update and dur >= c.zaru_min_duration_s:
-                        self.zero_rate(math.radians(seg.dheading_deg), dur)
+                    dpsi = math.radians(seg.dheading_deg)
+                    if not c.zero_rate_update or self.zero_rate_passes(dpsi, dur):  # standing on
+                        self.stand = (self.stand[0] + dpsi, self.stand[1] + dur)
+                    else:  # a turn in place ends the stand
+                        self.counts["zaru_rejected"] += 1
+                        stand_dpsi, stand_s = self.stand
+                        self.stand = (0.0, 0.0)
+                        if stand_s >= c.zaru_min_duration_s:
+                            self.zero_rate(stand_dpsi, stand_s)
                     self._emit(t_last)
             else:
                 n = seg.steps
@@ -521,6 +538,9 @@ class Oracle:
                 if place == 2 and self.initialised:
                     self.kf.x[2, 0] = _wrap_2pi(self.kf.x[2, 0] + jump)
                 recall = self.style(amp4, n)
+                stand_dpsi, stand_s = self.stand  # walking again: the stand is over
+                self.stand = (0.0, 0.0)
+                stand = c.zero_rate_update and self.initialised and stand_s >= c.zaru_min_duration_s
                 q_turn = 0.0
                 if self.initialised and c.turn_position_noise_scale > 0:
                     q_turn = self.turn_variance(n, amp4, math.radians(seg.dheading_deg), dur)
@@ -549,6 +569,9 @@ class Oracle:
                         if recall >= 0:
                             self.recall(recall)
                             recall = -1
+                        if stand:
+                            self.zero_rate(stand_dpsi, stand_s)
+                            stand = False
                         self._emit(t_last)
             seg_t = seg_end
         if pending:

@@ -91,6 +91,31 @@ def test_shortened_shift_real_time_accuracy() -> None:
     assert float(np.concatenate(covered).mean()) >= 0.80
 
 
+def test_a_stand_in_the_dense_phase_calibrates_the_gyro_fleet_seed_79() -> None:
+    """Held-out fleet walk 79 (``nominal``; docs/fusion.md, "One zero-rate update per stand"):
+    the wearer stands for 100 s of the 1 Hz phase, whose 1 s standing segments were each too
+    short for a zero-rate update, so a gyro bias learnt 0.4 deg/s wrong in the first seconds
+    stayed; the heading drifted 45 deg before the sparse fixes, every later fix failed the gate
+    and each re-initialisation kept the wrong bias: p95 288 m real-time, 372 m smoothed, and a
+    95 % circle that held the truth 29 % of the time. One update for the whole stand: 21 / 7 m
+    (oracle-known, no gyro bias: 18 / 6 m)."""
+    from fusion.simulator import fleet_scenario
+    from fusion.simulator.profiles import sensor_profile
+    from fusion.smoother import smooth
+
+    seed = 79
+    scenario = dataclasses.replace(fleet_scenario(seed, 3600.0),
+                                   sensors=sensor_profile("nominal", seed))
+    walk = simulate(scenario, seed, start_time_s=START, frame=FRAME)
+    run = run_filter(walk.uplinks, FRAME)
+    error = _errors(walk, run.points)
+    smoothed = _errors(walk, smooth(None, walk.uplinks, FRAME))
+    assert float(np.percentile(error, 95)) <= 2 * 25.0
+    assert float(np.percentile(smoothed, 95)) <= 2 * 10.0
+    assert float(np.mean(error <= run.points.accuracy_m)) >= 0.90
+    assert run.summary["reinitialisations"] == 0
+
+
 @pytest.mark.skipif(
     importlib.util.find_spec("fusion.smoother") is None, reason="fusion.smoother not written yet"
 )

@@ -276,7 +276,7 @@ def test_checkpoint_round_trip_continues_bit_exactly() -> None:
     first = BadgeFilter()
     points = [first.process(u, FRAME).points for u in walk.uplinks[:half]]
     data = first.to_bytes()
-    assert len(data) <= 300  # stored with every uplink (docs/storage.md): keep it compact
+    assert len(data) <= 320  # stored with every uplink (docs/storage.md): keep it compact
     restored = BadgeFilter.from_bytes(data)
     assert restored.to_bytes() == data
     assert restored.summary() == first.summary()

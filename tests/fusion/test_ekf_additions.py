@@ -12,7 +12,7 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, BadgeFilter
+from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, _CHECKPOINT_V4, BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
@@ -32,34 +32,104 @@ def _started(config: FilterConfig | None = None) -> BadgeFilter:
     return f
 
 
-def test_zero_rate_update_learns_the_bias_of_a_standing_wearer_and_rejects_a_turn() -> None:
+def _stand(f: BadgeFilter, t0: int, seconds: int, per_uplink_s: int, rate_deg_s: float) -> int:
+    """Standing from t0 for ``seconds`` in uplinks of ``per_uplink_s`` (raw gyro = rate * D);
+    returns the time it ends."""
+    for t in range(t0, t0 + seconds, per_uplink_s):
+        segment = Segment(0, float(per_uplink_s), 0.0, rate_deg_s * per_uplink_s)
+        f.process(Uplink(t0=t, segments=(segment,)), FRAME)
+    return t0 + seconds
+
+
+def _walk_on(f: BadgeFilter, t0: int, rate_deg_s: float) -> None:
+    """Ten steps in 5 s, straight (the raw gyro sees only the bias)."""
+    f.process(Uplink(t0=t0, segments=(Segment(10, 5.0, 3.0, rate_deg_s * 5.0),)), FRAME)
+
+
+def test_zero_rate_update_takes_the_whole_stand_when_the_wearer_walks_again() -> None:
     bias_deg_s = 0.5
     f = _started()
     heading_before = math.degrees(f.x[2])
-    for k in range(6):  # 6 x 30 s standing, the raw gyro integral is bias * duration
-        f.process(Uplink(t0=T0 + 1 + 30 * k, segments=(Segment(0, 30.0, 0.0, bias_deg_s * 30.0),)), FRAME)
+    end = _stand(f, T0 + 1, 180, 30, bias_deg_s)
+    # the stand goes on over seven uplinks: no update yet, its integral and duration are kept
+    assert f.summary()["zero_rate_updates"] == 0
+    assert f._fs[0, K.FS_STAND_S] == 181.0  # with the starting uplink's second
+    _walk_on(f, end, bias_deg_s)
     s = f.summary()
-    assert s["zero_rate_updates"] == 6 and s["zero_rate_rejected"] == 0
-    # prior sigma 1 deg/s; six 30 s segments with a 3 deg body-rotation sigma each: ~0.04 deg/s
-    assert s["gyro_bias_deg_s"] == pytest.approx(bias_deg_s, abs=0.05)
-    assert s["gyro_bias_sigma_deg_s"] < 0.06
+    assert s["zero_rate_updates"] == 1 and s["zero_rate_rejected"] == 0
+    assert f._fs[0, K.FS_STAND_S] == 0.0
+    # prior sigma 1 deg/s; one 180 s stand with a 3 deg body-rotation sigma: ~0.017 deg/s
+    assert s["gyro_bias_deg_s"] == pytest.approx(bias_deg_s, abs=0.03)
+    assert s["gyro_bias_sigma_deg_s"] < 0.03
     # the heading follows through the psi-b_z cross-covariance: no drift from the bias
     assert abs(((math.degrees(f.x[2]) - heading_before + 180) % 360) - 180) < 2.0
-    # A 90 deg turn in place within 5 s is no zero rate: rejected, the heading turns with it.
-    bias_before = f.x[3]
-    f.process(Uplink(t0=T0 + 181, segments=(Segment(0, 5.0, 0.0, 90.0 + bias_deg_s * 5.0),)), FRAME)
-    assert f.summary()["zero_rate_rejected"] == 1 and f.x[3] == bias_before
-    assert math.degrees(f.x[2]) == pytest.approx((heading_before + 90.0) % 360, abs=3.0)
     # switched off: no update at all
     g = _started(FilterConfig(zero_rate_update=False))
-    g.process(Uplink(t0=T0 + 1, segments=(Segment(0, 30.0, 0.0, 15.0),)), FRAME)
+    _walk_on(g, _stand(g, T0 + 1, 30, 30, 0.5), 0.5)
     assert g.summary()["zero_rate_updates"] == 0 and g.x[3] == 0.0
 
 
-def test_short_pauses_between_steps_are_no_zero_rate_measurement() -> None:
+def test_a_stand_in_one_second_uplinks_measures_the_bias_as_one_long_segment() -> None:
+    """The 1 Hz phase: a 100 s stand arrives as 100 segments of 1 s. The body's sway does not
+    accumulate, so they carry what one 100 s segment does (fleet seed 79, docs/fusion.md)."""
+    bias_deg_s = -0.25
+    results = []
+    for per_uplink_s in (1, 100):
+        f = _started()
+        _walk_on(f, _stand(f, T0 + 1, 100, per_uplink_s, bias_deg_s), bias_deg_s)
+        assert f.summary()["zero_rate_updates"] == 1
+        results.append((f.x[3], f.P[3, 3], f.x[2]))
+    (b1, v1, psi1), (b100, v100, psi100) = results
+    assert math.degrees(b1) == pytest.approx(bias_deg_s, abs=0.05)
+    assert b1 == pytest.approx(b100, abs=1e-9) and v1 == pytest.approx(v100, rel=1e-6)
+    assert psi1 == pytest.approx(psi100, abs=1e-4)  # the per-second heading noise, differently cut
+
+
+def test_a_turn_in_place_ends_the_stand_and_the_gate_rejects_a_slow_one() -> None:
+    bias_deg_s = 0.5
     f = _started()
-    f.process(Uplink(t0=T0 + 1, segments=(Segment(0, 1.5, 0.0, 10.0),)), FRAME)
+    heading = math.degrees(f.x[2])  # the stand's update undoes the drift at the prior bias
+    end = _stand(f, T0 + 1, 300, 30, bias_deg_s)
+    # A segment that fails the gate alone is a turn, not standing: the stand before it is
+    # applied there and the turn is no part of it (the heading turns with it).
+    f.process(Uplink(t0=end, segments=(Segment(0, 2.0, 0.0, 40.0 + bias_deg_s * 2.0),)), FRAME)
+    s = f.summary()
+    assert s["zero_rate_updates"] == 1 and s["zero_rate_rejected"] == 1
+    assert f._fs[0, K.FS_STAND_S] == 0.0
+    assert s["gyro_bias_deg_s"] == pytest.approx(bias_deg_s, abs=0.02)
+    assert math.degrees(f.x[2]) == pytest.approx((heading + 40.0) % 360, abs=3.0)
+    # A slow turn within a stand (12 deg over 3 segments, each passing alone) is no zero rate:
+    # the gate rejects the whole stand, and the state is unchanged.
+    end = _stand(f, end + 2, 60, 30, bias_deg_s)
+    for k in range(3):
+        segment = Segment(0, 10.0, 0.0, 4.0 + bias_deg_s * 10.0)
+        f.process(Uplink(t0=end + 10 * k, segments=(segment,)), FRAME)
+    assert f.summary()["zero_rate_rejected"] == 1 and f._fs[0, K.FS_STAND_S] == 90.0
+    bias_before = f.x[3]
+    _walk_on(f, end + 30, bias_deg_s)
+    assert f.summary()["zero_rate_rejected"] == 2 and f.x[3] == bias_before
+
+
+def test_short_pauses_between_steps_and_stands_across_a_gap_are_no_zero_rate_measurement() -> None:
+    f = _started()
+    _walk_on(f, T0 + 1, 0.0)  # walking: the starting uplink's second (a 1 s stand) is skipped
+    pause = (Segment(0, 1.5, 0.0, 2.0), Segment(10, 5.0, 3.0, 0.0))
+    f.process(Uplink(t0=T0 + 6, segments=pause), FRAME)
     assert f.summary()["zero_rate_updates"] == 0 and f.summary()["zero_rate_rejected"] == 0
+    # the uplinks of a stand are lost: what the gyro saw then is unknown, the stand restarts
+    _stand(f, T0 + 13, 30, 30, 0.5)
+    _walk_on(f, T0 + 13 + 30 + 60, 0.5)
+    assert f.summary()["zero_rate_updates"] == 0 and f.summary()["gaps"] == 1
+
+
+def test_a_stand_in_progress_survives_a_checkpoint() -> None:
+    f = _started()
+    _stand(f, T0 + 1, 60, 30, 0.5)
+    restored = BadgeFilter.from_bytes(f.to_bytes())
+    for g in (f, restored):
+        _walk_on(g, T0 + 61, 0.5)
+        assert g.summary()["zero_rate_updates"] == 1
+    assert np.array_equal(f.x, restored.x) and np.array_equal(f.P, restored.P)
 
 
 def _walking(f: BadgeFilter, t0: int, amplitude: float, n_uplinks: int) -> None:
@@ -126,7 +196,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) == 300 and data[0] == 4
+    assert len(data) == 316 and data[0] == 5
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -134,7 +204,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 4
+    assert old.to_bytes()[0] == 5
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -154,7 +224,7 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 4 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 5 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
 
@@ -178,9 +248,23 @@ def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() 
     assert not np.any(_slots(old))
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 4 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    assert old.to_bytes()[0] == 5 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
     with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
         BadgeFilter.from_bytes(v3 + b"\x00")
+
+
+def test_version_4_checkpoint_loads_with_no_stand_in_progress() -> None:
+    f = _started()
+    _stand(f, T0 + 1, 60, 30, 0.5)
+    data = f.to_bytes()
+    v4 = bytes([4]) + data[1:_CHECKPOINT_V4.size]  # what version 4 wrote: the same prefix
+    old = BadgeFilter.from_bytes(v4)
+    assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
+    assert old._fs[0, K.FS_STAND_S] == 0.0 and f._fs[0, K.FS_STAND_S] == 61.0
+    _walk_on(old, T0 + 61, 0.5)
+    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 5
+    with pytest.raises(ValueError, match="version 4 must be 300 bytes"):
+        BadgeFilter.from_bytes(v4 + b"\x00")
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,
