@@ -114,7 +114,8 @@ def test_equal_to_filterpy_on_simulator_walks(scenario: str, turn_place: bool) -
     ours, _ = _compare(walk.uplinks, FilterConfig(segment_turn_place=turn_place))
     assert ours.summary()["steps"] > 300
     if scenario != "thesis":
-        assert ours.summary()["zero_rate_rejected"] >= 1 and ours.summary()["zero_rate_updates"] >= 5
+        # one update per stand (docs/fusion.md), rejections per turning segment or stand
+        assert ours.summary()["zero_rate_rejected"] >= 1 and ours.summary()["zero_rate_updates"] >= 2
     if scenario == "shift":
         assert ours.summary()["step_style_changes"] >= 1
 

@@ -363,14 +363,14 @@ def test_outlier_options_are_validated() -> None:
         smooth(None, walk.uplinks, FRAME, max_outlier_iterations=-1)
 
 
-def test_a_sparse_multipath_fix_whose_deletion_cascades_is_judged_on_all_the_fixes() -> None:
+def test_a_sparse_multipath_fix_after_dead_reckoning_is_dropped_and_the_next_one_rejected() -> None:
     # Shift seed 3 on the `high` profile (bench/accuracy.py's worst smoothed walk): a 28.7 m
     # multipath fix at 2043 s passes the gate after 240 s of dead reckoning and a 72 m one at
-    # 2284 s is rejected. Deleting the first lets the second in (the prior after 480 s is wide),
-    # which pulls the track and makes the gate reject the good fixes after it: against that
-    # track the first fix's own statistic falls below the threshold. Judged on all the fixes
-    # (each at most the threshold, the candidate good or an outlier), it is an outlier, and the
-    # second one goes with it.
+    # 2284 s is rejected. Until the per-stand zero-rate update (docs/fusion.md) deleting the
+    # first let the second in, the cascade the rule "judged on all the fixes" exists for; with
+    # the stands now calibrating the gyro the gate rejects the second either way, and the first
+    # fails its own deletion test. (No walk of shift / fleet seeds 0-59 exercises the cascade
+    # rule any more: docs/fusion.md, "Known limits".)
     from fusion.simulator.profiles import sensor_profile
 
     sensors = sensor_profile("high", 3)
@@ -380,19 +380,17 @@ def test_a_sparse_multipath_fix_whose_deletion_cascades_is_judged_on_all_the_fix
     result = smooth_outliers(None, walk.uplinks, SIM_FRAME, config)
     outliers = {round(f.time_s - SIM_START_S) for f in walk.fixes if f.outlier and not f.failed}
     dropped_s = {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in result.dropped}
-    assert dropped_s == {2043, 2284}
-    assert dropped_s <= outliers
+    assert dropped_s == {2043} and dropped_s <= outliers and 2284 in outliers
     packed = pack([walk.uplinks], [SIM_FRAME], config)
     fixes = smoother._packed_fixes(packed)
     first = int(np.flatnonzero(np.round(fixes.time_s - SIM_START_S) == 2043)[0])
+    second = int(np.flatnonzero(np.round(fixes.time_s - SIM_START_S) == 2284)[0])
     assert smoother._sparse(fixes, first)
     rerun = smoother._replay(None, config, packed, fixes, [first])
     own, _ = smoother._hindsight_statistics(rerun, fixes)
-    threshold = smoother._chi2_2dof_quantile(smoother.OUTLIER_PROBABILITY)
-    assert own[first] < threshold  # the plain deletion test alone would keep it
+    assert own[first] > smoother._chi2_2dof_quantile(smoother.OUTLIER_PROBABILITY)
     before = smoother._replay(None, config, packed, fixes, [])
-    others = np.arange(fixes.time_s.size) != first
-    assert not np.array_equal(before.status[others], rerun.status[others])  # the cascade
+    assert before.status[second] == rerun.status[second] == K.FIX_REJECTED
     tn, te = walk.truth.position_at(result.points.time_s)
     error = np.hypot(result.points.north_m - tn, result.points.east_m - te)
     assert np.percentile(error, 95) < 15.0  # 22.0 m with the multipath fix kept
