@@ -281,10 +281,8 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
     ``scalar_update``. Returns whether the update was applied.
     """
     h = duration_s
-    y = dpsi_raw_rad - x[3] * h
-    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h + prm[C.P_Q_BIAS_S] * h * h * h / 3.0
-    s = h * h * P[3, 3] + r
-    if not zero_rate_passes(x, P, dpsi_raw_rad, duration_s, prm):
+    y, r, s = _zero_rate_innovation(x, P, dpsi_raw_rad, h, prm)
+    if not y * y <= prm[C.P_ZARU_GATE] * s:  # NIS = y^2 / s; also catches NaN
         state[IS_ZARU_REJECTED] += 1
         return False
     state[IS_ZARU_USED] += 1
@@ -293,15 +291,22 @@ def update_zero_rate(x, P, state, dpsi_raw_rad, duration_s, prm) -> bool:
 
 
 @njit(cache=True)
+def _zero_rate_innovation(x, P, dpsi_raw_rad, duration_s, prm):
+    """(y, R, S) of the zero-rate measurement over ``duration_s`` (``update_zero_rate``)."""
+    h = duration_s
+    y = dpsi_raw_rad - x[3] * h
+    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h + prm[C.P_Q_BIAS_S] * h * h * h / 3.0
+    return y, r, h * h * P[3, 3] + r
+
+
+@njit(cache=True)
 def zero_rate_passes(x, P, dpsi_raw_rad, duration_s, prm) -> bool:
     """The ZARU gate of ``update_zero_rate``: is the raw gyro integral over ``duration_s`` a
     zero rate (NIS y^2 / s within the 1-dof gate; also False on NaN)? Each standing segment is
     tested alone before it joins the stand: one that fails is a turn in place, which ends the
     stand and is no part of one (fleet seed 79: a 21 deg turn in 0.3 s when walking off)."""
-    h = duration_s
-    y = dpsi_raw_rad - x[3] * h
-    r = prm[C.P_ZARU_VAR] + prm[C.P_Q_PSI_S] * h + prm[C.P_Q_BIAS_S] * h * h * h / 3.0
-    return y * y <= prm[C.P_ZARU_GATE] * (h * h * P[3, 3] + r)
+    y, _r, s = _zero_rate_innovation(x, P, dpsi_raw_rad, duration_s, prm)
+    return y * y <= prm[C.P_ZARU_GATE] * s
 
 
 @njit(cache=True)
