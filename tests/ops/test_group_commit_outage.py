@@ -33,8 +33,11 @@ def _body(dev_eui: str, f_cnt: int, t0: int) -> dict[str, object]:
 def test_an_outage_mid_batch_answers_503_to_every_caller_and_stores_nothing() -> None:
     with proxied_postgres() as database:
         # A long window and one committer, so that the concurrent requests below form ONE batch
-        # (several committers each gather their own: 1 run in 10 stored one badge's batch apart).
-        settings = make_settings(database.proxied_url, BADGETRACK_GROUP_COMMIT_MS=300,
+        # (several committers each gather their own: 1 run in 10 stored one badge's batch apart),
+        # sent through one client: an httpx client per request builds an SSL context each, ~35 ms
+        # of CPU under the GIL, and six of them on a loaded CI machine spread the requests over
+        # more than a 300 ms window (CI, 2026-12-18: three badges committed in a batch of their own).
+        settings = make_settings(database.proxied_url, BADGETRACK_GROUP_COMMIT_MS=1000,
                                  BADGETRACK_GROUP_COMMIT_WORKERS=1, BADGETRACK_OFFLINE_CHECK_INTERVAL_S=0,
                                  **PRODUCTION_PROBE)
         app = create_app(settings)
@@ -47,9 +50,10 @@ def test_an_outage_mid_batch_answers_503_to_every_caller_and_stores_nothing() ->
                 assert httpx.post(url, json=_body(dev_eui, 1, t0), headers=headers, timeout=30).status_code == 200
             with direct.connect() as blocker:
                 blocker.execute(select(Badge.id).where(Badge.dev_eui == BADGES[3]).with_for_update())
-                with ThreadPoolExecutor(len(BADGES)) as pool:
-                    answers = [pool.submit(httpx.post, url, json=_body(dev_eui, 2, t0), headers=headers, timeout=30)
-                               for dev_eui in BADGES]
+                limits = httpx.Limits(max_connections=len(BADGES))
+                with ThreadPoolExecutor(len(BADGES)) as pool, \
+                        httpx.Client(headers=headers, timeout=30, limits=limits) as client:
+                    answers = [pool.submit(client.post, url, json=_body(dev_eui, 2, t0)) for dev_eui in BADGES]
                     deadline = time.monotonic() + 20
                     with direct.connect() as watcher:
                         while not watcher.execute(text(
