@@ -25,8 +25,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import fusion.distance as distance  # noqa: E402
+from bench.accuracy import FRAME, ONE_HZ_PHASE_S, START_TIME_S  # noqa: E402  (the same walks' window)
 from fusion.config import FilterConfig  # noqa: E402
-from fusion.geodesy import LocalFrame  # noqa: E402
 from fusion.simulator import (  # noqa: E402
     STYLE_NAMES,
     Scenario,
@@ -36,11 +36,6 @@ from fusion.simulator import (  # noqa: E402
     thesis_scenario,
 )
 from fusion.simulator.profiles import noise_free  # noqa: E402
-
-FRAME = LocalFrame(-27.6, -48.52, 10.0)
-START_TIME_S = 1_765_540_800
-ONE_HZ_PHASE_S = 120.0
-
 
 REAL_TIME = FilterConfig()
 VARIANTS = {
