@@ -61,7 +61,10 @@ IS_ZARU_REJECTED = 12  # standing segments and stands the ZARU gate rejected (tu
 IS_STYLE_CHANGES = 13  # step-style changes detected
 IS_COURSES_REJECTED = 14  # courses dropped from fixes whose position passed the gate
 IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised after N)
-N_IS = 16
+# 1 while the position rests on its (re-)initialising fix alone: no fix accepted since (an origin
+# that later fixes reject is outvoted sooner, ``reinit_after_rejections_of_origin``).
+IS_ORIGIN_ALONE = 16
+N_IS = 17
 
 # Fix outcome codes (fix_status).
 FIX_NOT_PROCESSED = -1
@@ -521,9 +524,13 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
         state[IS_COURSE_CONSECUTIVE] = 0
     if not course_dropped and not nis <= threshold:  # also catches NaN
         state[IS_CONSECUTIVE] += 1
-        if state[IS_CONSECUTIVE] >= int(prm[C.P_REINIT_N]):
+        # An origin no later fix has confirmed is one fix against the rejected ones: two that
+        # both reject it outvote it (a multipath first fix is an outlier, not the origin).
+        needed = prm[C.P_REINIT_ORIGIN_N] if state[IS_ORIGIN_ALONE] != 0 else prm[C.P_REINIT_N]
+        if state[IS_CONSECUTIVE] >= int(needed):
             # Stuck on a wrong position: restart position (and heading) from this fix.
             state[IS_CONSECUTIVE] = 0
+            state[IS_ORIGIN_ALONE] = 1
             state[IS_REINITS] += 1
             state[IS_FIXES_USED] += 1
             x[0] = z_n
@@ -537,6 +544,7 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
         state[IS_OUTLIERS] += 1
         return FIX_REJECTED, nis, chain_break
     state[IS_CONSECUTIVE] = 0
+    state[IS_ORIGIN_ALONE] = 0
     state[IS_FIXES_USED] += 1
     # K = P H^T S^-1 (5 x m); x += K y.
     K = np.zeros((5, 3))
@@ -595,6 +603,7 @@ def initialise(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
     state[IS_INITIALISED] = 1
     state[IS_HEADING_KNOWN] = 1 if has_course else 0
     state[IS_CONSECUTIVE] = 0
+    state[IS_ORIGIN_ALONE] = 1
     state[IS_FIXES_USED] += 1
 
 

@@ -107,6 +107,9 @@ class FilterConfig:
     # Chi-square innovation gate and re-initialisation after consecutive rejections.
     gate_probability: float = 0.999
     reinit_after_rejections: int = 3
+    # ... or after this many while the position rests on its (re-)initialising fix alone (no fix
+    # accepted since): one fix against two that reject it (docs/fusion.md "Initialisation").
+    reinit_after_rejections_of_origin: int = 1
     # A fix failing the gate with its course is applied without it when its position alone
     # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
     course_drop_position_gate_probability: float = 0.99
@@ -170,6 +173,8 @@ class FilterConfig:
             raise ValueError("gate_probability must be in (0, 1)")
         if self.reinit_after_rejections < 1:
             raise ValueError("reinit_after_rejections must be >= 1")
+        if self.reinit_after_rejections_of_origin < 1:
+            raise ValueError("reinit_after_rejections_of_origin must be >= 1")
         if self.min_position_sigma_m <= 0.0 or self.min_course_sigma_deg <= 0.0:
             raise ValueError("measurement sigma floors must be positive")
         if not 0.0 <= self.course_drop_position_gate_probability < 1.0:
@@ -221,6 +226,7 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_GATE3] = config.gate_threshold_3dof
     params[P_GATE2] = config.gate_threshold_2dof
     params[P_REINIT_N] = float(config.reinit_after_rejections)
+    params[P_REINIT_ORIGIN_N] = float(config.reinit_after_rejections_of_origin)
     params[P_OWN_TIME] = 1.0 if config.apply_fix_at_own_time else 0.0
     params[P_TOLERANCE] = config.continuity_tolerance_s
     params[P_VMAX] = config.max_walking_speed_m_s
@@ -296,4 +302,5 @@ P_STYLE_MEMORY = 36
 P_NOISE_WEIGHTING = 37
 P_TURN_PLACE = 38
 P_CLOSE_TURN_RAD = 39
-N_PARAMS = 40
+P_REINIT_ORIGIN_N = 40
+N_PARAMS = 41

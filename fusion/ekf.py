@@ -59,7 +59,8 @@ class FixOutcome:
 
     ``accepted``: the fix passed the gate and updated the state (or initialised it, then
     ``initialised`` is True and ``nis`` is 0). ``reinitialised``: it failed the gate as the
-    ``reinit_after_rejections``-th in a row and the position was restarted on it.
+    ``reinit_after_rejections``-th in a row (or rejected an origin no fix had confirmed,
+    ``reinit_after_rejections_of_origin``) and the position was restarted on it.
     ``course_rejected``: the fix failed the gate with its course but passed without it, and was
     applied as a position-only fix (``nis`` is the failed 3-dof statistic).
     """
@@ -198,7 +199,9 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # at); older versions load with no style remembered (the next style changes fill it).
 # Version 5 appends the stand in progress (``fusion._kernel.update_zero_rate``: its raw gyro
 # integral and duration); older versions load with none (the stand restarts).
-_CHECKPOINT_VERSION = 5
+# Version 6 appends whether the position rests on its (re-)initialising fix alone (u8); older
+# versions load as confirmed (a badge with a checkpoint has been running on accepted fixes).
+_CHECKPOINT_VERSION = 6
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -209,7 +212,9 @@ _CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}f")
 _CHECKPOINT_V4 = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
 _STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
 _CHECKPOINT_V5_TAIL = struct.Struct("<dd")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
+_CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
+_CHECKPOINT_V6_TAIL = struct.Struct("<B")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
@@ -306,7 +311,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (316 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (317 bytes). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
@@ -337,6 +342,7 @@ class BadgeFilter:
             *(float(self._fs[0, i]) for i in _NOISE_FS),
             *(float(self._fs[0, i]) for i in _BANK_FS),
             *(float(self._fs[0, i]) for i in _STAND_FS),
+            1 if state[K.IS_ORIGIN_ALONE] else 0,
         )
 
     @classmethod
@@ -347,7 +353,8 @@ class BadgeFilter:
             raise ValueError("empty filter checkpoint")
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    4: _CHECKPOINT_V4.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size,
+                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         if len(data) != expected:
@@ -357,15 +364,19 @@ class BadgeFilter:
         nothing_learnt = (0.0, 0.0)
         no_style = (0.0,) * len(_BANK_FS)
         no_stand = (0.0,) * len(_STAND_FS)
+        confirmed = (0,)
         if version == 1:
             fields_ = (_CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
-                       + no_style + no_stand)
+                       + no_style + no_stand + confirmed)
         elif version == 2:
-            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
+            fields_ = (_CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
+                       + confirmed)
         elif version == 3:
-            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand
+            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand + confirmed
         elif version == 4:
-            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand
+            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand + confirmed
+        elif version == 5:
+            fields_ = _CHECKPOINT_V5.unpack(data) + confirmed
         else:
             fields_ = _CHECKPOINT.unpack(data)
         flags = fields_[1]
@@ -405,8 +416,10 @@ class BadgeFilter:
         bank_end = 40 + len(_BANK_FS)
         for i, value in zip(_BANK_FS, fields_[40:bank_end], strict=True):
             self._fs[0, i] = value
-        for i, value in zip(_STAND_FS, fields_[bank_end:], strict=True):
+        stand_end = bank_end + len(_STAND_FS)
+        for i, value in zip(_STAND_FS, fields_[bank_end:stand_end], strict=True):
             self._fs[0, i] = value
+        state[K.IS_ORIGIN_ALONE] = fields_[stand_end]
         return self
 
     def copy(self) -> BadgeFilter:

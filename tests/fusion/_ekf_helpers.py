@@ -178,6 +178,7 @@ class Oracle:
         self.heading_known = False
         self.time: float | None = None
         self.consecutive = 0
+        self.origin_alone = False  # the position rests on its (re-)initialising fix alone
         self.counts = {"outliers": 0, "reinits": 0, "gaps": 0, "fixes_used": 0, "steps": 0,
                        "zaru_used": 0, "zaru_rejected": 0, "style_changes": 0,
                        "courses_rejected": 0}
@@ -370,6 +371,7 @@ class Oracle:
                                  math.radians(c.initial_gyro_bias_sigma_deg_s) ** 2, c.initial_step_constant_sigma**2])
             self.initialised = True
             self.heading_known = has_course
+            self.origin_alone = True
             self.counts["fixes_used"] += 1
             return True
         if has_course and not self.heading_known:
@@ -420,8 +422,11 @@ class Oracle:
             self.course_consecutive = 0
         if not course_dropped and not nis <= threshold:
             self.consecutive += 1
-            if self.consecutive >= c.reinit_after_rejections:
+            needed = (c.reinit_after_rejections_of_origin if self.origin_alone
+                      else c.reinit_after_rejections)
+            if self.consecutive >= needed:
                 self.consecutive = 0
+                self.origin_alone = True
                 self.counts["reinits"] += 1
                 self.counts["fixes_used"] += 1
                 rows = [0, 1, 2] if has_course else [0, 1]
@@ -436,6 +441,7 @@ class Oracle:
             self.counts["outliers"] += 1
             return False
         self.consecutive = 0
+        self.origin_alone = False
         self.counts["fixes_used"] += 1
         prior_var = 0.5 * (self.kf.P[0, 0] + self.kf.P[1, 1])
         innovation = np.array([zn, ze]) - self.kf.x[:2, 0]

@@ -164,3 +164,42 @@ def test_the_step_constant_remembered_per_style_helps_and_never_diverges(profile
             out.append(float(np.percentile(_errors(walk, run.points), 95)))
     assert all(a <= 1.02 * b for a, b in zip(with_memory, without, strict=True))
     assert sum(with_memory) < sum(without)
+
+
+def _multipath_at_switch_on(walk: SimulatedWalk) -> list[Uplink]:
+    """The walk's uplinks with multipath at switch-on: the first fix (the origin) displaced by
+    25 m and the fourth by 34 m (held-out shift seed 38 starts like this: docs/fusion.md,
+    "Initialisation")."""
+    offsets_m = {0: (25.0, 0.0), 3: (-20.0, 28.0)}
+    uplinks, k = list(walk.uplinks), 0
+    for i, uplink in enumerate(uplinks):
+        if uplink.fix is None:
+            continue
+        if k in offsets_m:
+            north, east = FRAME.ned_of_fix(uplink.fix.lat, uplink.fix.lon, uplink.fix.alt_m)
+            lat, lon = FRAME.to_geodetic(north + offsets_m[k][0], east + offsets_m[k][1])
+            fix = dataclasses.replace(uplink.fix, lat=float(lat), lon=float(lon))
+            uplinks[i] = dataclasses.replace(uplink, fix=fix)
+        k += 1
+    return uplinks
+
+
+def test_a_multipath_origin_is_replaced_and_teaches_the_scale_nothing() -> None:
+    # A fix that rejects an origin no fix has confirmed replaces it: the origin is one fix against
+    # one. Otherwise the next fix is accepted half-way between them, the good fixes then look like
+    # large innovations and the R scale learns them as noise (shift `high` seed 1 without the
+    # rule: scale 2.09 where the clean start learns 1.34, track 14 m off in the dense phase).
+    for seed in (1, 2, 3, 4):
+        scenario = dataclasses.replace(shift_scenario(), sensors=sensor_profile("high", seed))
+        walk = simulate(scenario, seed, start_time_s=START, frame=FRAME)
+        clean = run_filter(walk.uplinks, FRAME)
+        bad = run_filter(_multipath_at_switch_on(walk), FRAME)
+        ratio = bad.summary["hacc_scale"] / clean.summary["hacc_scale"]
+        assert 1 / 1.2 < ratio < 1.2, (seed, ratio)
+        worst_clean, worst_bad = (  # in the dense phase after its first 30 s
+            float(np.max(_errors(walk, run.points)[
+                (run.points.time_s > START + 30) & (run.points.time_s <= START + 130)]))
+            for run in (clean, bad))
+        assert worst_bad <= 1.25 * worst_clean + 3.0, (seed, worst_bad, worst_clean)
+        # the second fix rejects the origin and replaces it
+        assert bad.summary["reinitialisations"] > clean.summary["reinitialisations"]

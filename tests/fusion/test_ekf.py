@@ -30,6 +30,16 @@ def _started(course_deg: float = 0.0) -> BadgeFilter:
     return f
 
 
+def _confirmed() -> BadgeFilter:
+    """Started, and its origin confirmed by a second fix (a run of rejections then needs
+    ``reinit_after_rejections`` fixes to re-initialise; an unconfirmed origin, one)."""
+    f = _started()
+    out = f.process(Uplink(t0=T0 + 1, segments=(Segment(0, 1.0, 0.0, 0.0),),
+                           fix=_fix_at(0.5, -0.5, 0.5, None)), FRAME)
+    assert out.fixes[0].accepted
+    return f
+
+
 # --- Jacobians ---------------------------------------------------------------------------
 
 def _transition(x: np.ndarray, amp4: float, dt: float, omega: float) -> np.ndarray:
@@ -147,11 +157,11 @@ def test_gate_rejects_a_50_m_multipath_fix() -> None:
 
 
 def test_reinitialises_after_three_consecutive_outliers() -> None:
-    f = _started()
+    f = _confirmed()
     outcomes = []
     for k in range(3):
         out = f.process(
-            Uplink(t0=T0 + 1 + 10 * k, segments=(Segment(0, 10.0, 0.0, 0.0),),
+            Uplink(t0=T0 + 2 + 10 * k, segments=(Segment(0, 10.0, 0.0, 0.0),),
                    fix=_fix_at(200.0, 100.0, 5.0, 90.0, hacc_m=2.0)),
             FRAME,
         )
@@ -164,21 +174,45 @@ def test_reinitialises_after_three_consecutive_outliers() -> None:
     assert math.degrees(x[2]) == pytest.approx(90.0, abs=0.2)  # heading from the course too
     s = f.summary()
     assert s["outliers_rejected"] == 2 and s["reinitialisations"] == 1
-    # After re-initialisation the position covariance is the fix's, decoupled from the rest.
-    assert f.P[0, 0] == pytest.approx(4.0 + FilterConfig().position_sigma_m_per_sqrt_s**2 * 5.0)
+    # After re-initialisation the position covariance is the fix's (its hacc^2 times the R scale
+    # the confirming fix taught), decoupled from the rest.
+    r_pos = 4.0 * s["hacc_scale"] ** 2
+    assert f.P[0, 0] == pytest.approx(r_pos + FilterConfig().position_sigma_m_per_sqrt_s**2 * 5.0)
     # A following consistent fix is accepted again.
-    out = f.process(Uplink(t0=T0 + 31, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(201.0, 99.0, 1.0, None)),
+    out = f.process(Uplink(t0=T0 + 32, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(201.0, 99.0, 1.0, None)),
                     FRAME)
     assert out.fixes[0].accepted
 
 
 def test_a_good_fix_between_outliers_resets_the_count() -> None:
-    f = _started()
+    f = _confirmed()
     fixes = [(100.0, 0.0), (100.0, 0.0), (0.5, 0.5), (100.0, 0.0), (100.0, 0.0)]
     for k, (n, e) in enumerate(fixes):
-        f.process(Uplink(t0=T0 + 1 + 5 * k, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(n, e, 1.0, None)), FRAME)
+        f.process(Uplink(t0=T0 + 2 + 5 * k, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(n, e, 1.0, None)), FRAME)
     s = f.summary()
     assert s["reinitialisations"] == 0 and s["outliers_rejected"] == 4
+
+
+def test_a_fix_rejecting_an_unconfirmed_origin_replaces_it() -> None:
+    # The origin is one fix; a fix that rejects it is one against one and replaces it. The fix
+    # that agrees with the new origin confirms it, and then outliers need three in a row.
+    f = _started()
+    fixes = [(60.0, 0.0), (60.5, 0.5), (0.0, 0.0), (0.0, 0.0)]
+    outcomes = []
+    for k, (n, e) in enumerate(fixes):
+        out = f.process(Uplink(t0=T0 + 1 + 5 * k, segments=(Segment(0, 5.0, 0.0, 0.0),),
+                               fix=_fix_at(n, e, 1.0, None)), FRAME)
+        outcomes.extend(out.fixes)
+    assert [(o.accepted, o.reinitialised) for o in outcomes] == [
+        (False, True), (True, False), (False, False), (False, False)]
+    assert f.x[0] == pytest.approx(60.25, abs=0.5)
+    s = f.summary()
+    assert s["reinitialisations"] == 1 and s["outliers_rejected"] == 2
+    # the same start with the rule off: the origin holds until three fixes reject it
+    g = BadgeFilter(FilterConfig(reinit_after_rejections_of_origin=3))
+    g.process(Uplink(t0=T0, segments=(Segment(0, 1.0, 0.0, 0.0),), fix=_fix_at(0, 0, 0.0, 0.0)), FRAME)
+    g.process(Uplink(t0=T0 + 1, segments=(Segment(0, 5.0, 0.0, 0.0),), fix=_fix_at(60.0, 0.0, 1.0, None)), FRAME)
+    assert g.summary()["reinitialisations"] == 0 and g.x[0] == pytest.approx(0.0, abs=1e-9)
 
 
 # --- lost uplinks ------------------------------------------------------------------------
