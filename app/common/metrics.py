@@ -48,7 +48,8 @@ GROUP_COMMIT_BATCH_SIZE = Histogram(
 FIXES = Counter("badgetrack_fixes_total", "GNSS fixes seen by the filter, used (gate passed) or rejected",
                 ["result"])
 FILTER_REINITIALISATIONS = Counter(
-    "badgetrack_filter_reinitialisations_total", "Filter positions restarted on a fix after consecutive rejections"
+    "badgetrack_filter_reinitialisations_total",
+    "Filter positions restarted on a fix after consecutive rejections (one, against an origin no fix confirmed)",
 )
 ALERTS = Counter("badgetrack_alerts_total", "Alerts raised, by type", ["type"])
 WEBHOOK_DELIVERIES = Counter("badgetrack_webhook_deliveries_total", "Outgoing alert webhook POSTs, by result",
