@@ -524,8 +524,9 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
         state[IS_COURSE_CONSECUTIVE] = 0
     if not course_dropped and not nis <= threshold:  # also catches NaN
         state[IS_CONSECUTIVE] += 1
-        # An origin no later fix has confirmed is one fix against the rejected ones: two that
-        # both reject it outvote it (a multipath first fix is an outlier, not the origin).
+        # An origin no later fix has confirmed is one fix against the one rejecting it, and the
+        # newer is no less credible: it replaces the origin (a multipath first fix is an
+        # outlier, not the origin; docs/fusion.md "A multipath origin").
         needed = prm[C.P_REINIT_ORIGIN_N] if state[IS_ORIGIN_ALONE] != 0 else prm[C.P_REINIT_N]
         if state[IS_CONSECUTIVE] >= int(needed):
             # Stuck on a wrong position: restart position (and heading) from this fix.

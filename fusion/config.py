@@ -108,7 +108,7 @@ class FilterConfig:
     gate_probability: float = 0.999
     reinit_after_rejections: int = 3
     # ... or after this many while the position rests on its (re-)initialising fix alone (no fix
-    # accepted since): one fix against two that reject it (docs/fusion.md "Initialisation").
+    # accepted since): one fix against the one rejecting it (docs/fusion.md "A multipath origin").
     reinit_after_rejections_of_origin: int = 1
     # A fix failing the gate with its course is applied without it when its position alone
     # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
