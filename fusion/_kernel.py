@@ -536,7 +536,11 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
             return FIX_REINITIALISED, nis, True
         state[IS_OUTLIERS] += 1
         return FIX_REJECTED, nis, chain_break
-    state[IS_CONSECUTIVE] = 0
+    if not course_dropped:
+        # Only a fix that agrees in everything it measured ends a run of rejections: a position
+        # that passes with its course dropped does not say the heading is right, and the track
+        # drifts off again on it (held-out fleet seed 74, docs/fusion.md "Gate").
+        state[IS_CONSECUTIVE] = 0
     state[IS_FIXES_USED] += 1
     # K = P H^T S^-1 (5 x m); x += K y.
     K = np.zeros((5, 3))

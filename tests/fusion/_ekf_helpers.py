@@ -435,7 +435,8 @@ class Oracle:
                 return True
             self.counts["outliers"] += 1
             return False
-        self.consecutive = 0
+        if not course_dropped:
+            self.consecutive = 0
         self.counts["fixes_used"] += 1
         prior_var = 0.5 * (self.kf.P[0, 0] + self.kf.P[1, 1])
         innovation = np.array([zn, ze]) - self.kf.x[:2, 0]

@@ -181,6 +181,121 @@ def test_a_good_fix_between_outliers_resets_the_count() -> None:
     assert s["reinitialisations"] == 0 and s["outliers_rejected"] == 4
 
 
+def test_a_position_accepted_with_its_course_dropped_does_not_end_a_run_of_rejections() -> None:
+    f = _started()
+    # rejected, rejected, the position passes with its course dropped, rejected: the third
+    # rejection of the run re-initialises (a dropped course says the heading disagrees)
+    fixes = [(100.0, 0.0, None), (100.0, 0.0, None), (0.5, 0.5, 90.0), (100.0, 0.0, None)]
+    outcomes = []
+    for k, (n, e, course) in enumerate(fixes):
+        out = f.process(Uplink(t0=T0 + 1 + 5 * k, segments=(Segment(0, 5.0, 0.0, 0.0),),
+                               fix=_fix_at(n, e, 1.0, course)), FRAME)
+        outcomes.extend(out.fixes)
+    assert [(o.accepted, o.course_rejected) for o in outcomes[:3]] == [
+        (False, False), (False, False), (True, True)]
+    assert outcomes[3].reinitialised
+    assert f.x[0] == pytest.approx(100.0, abs=0.01)
+
+
+# A straight out-and-back patrol (250 m legs, U-turns of 12 steps of 15 degrees), one uplink per
+# 5 s for the first 120 s and then per 30 s, fixes every 5 s and then every 240 s (the shift
+# schedule), gyro bias 0.3 deg/s; each fix 2.5 m of noise (seeded per fix) and 3 deg of course.
+_PATROL_STEP_S = 0.5
+_PATROL_AMP = 3.0
+_PATROL_K = 0.5
+
+
+def _patrol(duration_s: float, fix_times_s: list[float], outlier: tuple[int, float, float]
+            ) -> tuple[list[Uplink], np.ndarray]:
+    """Uplinks and the truth (t, N, E) of the patrol; fix number ``outlier[0]`` is moved by
+    ``outlier[1]`` m towards bearing ``outlier[2]`` deg (multipath)."""
+    length = _PATROL_K * _PATROL_AMP**0.25
+    t = n = e = psi = along = 0.0
+    truth = [(t, n, e, psi)]
+    steps: list[tuple[float, float]] = []  # (end time, turn in deg)
+    while t < duration_s:
+        turning = along >= 250.0
+        for _ in range(12 if turning else 1):
+            if turning:
+                psi = (psi + math.radians(15.0)) % (2 * math.pi)
+            n += length * math.cos(psi)
+            e += length * math.sin(psi)
+            t += _PATROL_STEP_S
+            truth.append((t, n, e, psi))
+            steps.append((t, 15.0 if turning else 0.0))
+        along = 0.0 if turning else along + length
+    track = np.array(truth)
+    uplinks = []
+    start = 0.0
+    fixes = iter(enumerate(fix_times_s))
+    index, t_fix = next(fixes)
+    while start < duration_s:
+        span = 5.0 if start < 120.0 else 30.0
+        groups: list[list[tuple[float, float]]] = []
+        for step in (s for s in steps if start < s[0] <= start + span + 1e-9):
+            if step[1] != 0.0 or not groups or groups[-1][-1][1] != 0.0:
+                groups.append([step])  # a turning step is a segment of its own
+            else:
+                groups[-1].append(step)
+        segments = tuple(
+            Segment(len(g), len(g) * _PATROL_STEP_S, _PATROL_AMP,
+                    round(sum(turn for _, turn in g) + 0.3 * len(g) * _PATROL_STEP_S, 2))
+            for g in groups)
+        fix = None
+        if start < t_fix <= start + span:
+            _, fn, fe, heading = track[np.searchsorted(track[:, 0], t_fix, side="right") - 1]
+            rng = np.random.default_rng(int(t_fix))
+            fn, fe = fn + rng.normal(0, 2.5), fe + rng.normal(0, 2.5)
+            course = math.degrees(heading) + rng.normal(0, 3.0)
+            if index == outlier[0]:
+                fn += outlier[1] * math.cos(math.radians(outlier[2]))
+                fe += outlier[1] * math.sin(math.radians(outlier[2]))
+            lat, lon = FRAME.to_geodetic(fn, fe)
+            fix = Fix(round(t_fix - start, 1), lat, lon, int(FRAME.alt0_m), 2.5,
+                      round(course % 360.0, 2) % 360.0, 4)
+            index, t_fix = next(fixes, (-1, math.inf))
+        uplinks.append(Uplink(t0=T0 + int(start), segments=segments, fix=fix))
+        start += span
+    return uplinks, track[:, :3]
+
+
+def test_an_accepted_multipath_fix_does_not_lock_the_good_fixes_out() -> None:
+    """Held-out fleet seed 74's failure on a constructed walk: a 35 m multipath fix after 240 s
+    of dead reckoning passes the gate and pulls position and heading; the good fixes after it
+    fail the gate, and one whose position passes with its course dropped must not restart the
+    count of rejections, or the track stays off for three more fixes (docs/fusion.md, "Gate")."""
+    dense = [5.0 * k + 2.5 for k in range(24)]
+    sparse = [123.0 + 240.0 * k for k in range(14)]
+    outlier = len(dense) + 1  # the second sparse fix (363 s)
+    uplinks, truth = _patrol(3480.0, dense + sparse, (outlier, 35.0, 270.0))
+    f = BadgeFilter()
+    outcomes = []
+    points = []
+    for uplink in uplinks:
+        out = f.process(uplink, FRAME)
+        outcomes.extend(out.fixes)
+        points.append(out.points)
+    track = TrackPoints.concat(points)
+    after = outcomes[outlier:]
+    # the situation: the multipath fix accepted, the next good fixes rejected, one position
+    # accepted with its course dropped among them
+    assert after[0].accepted
+    assert not after[1].accepted and not after[2].accepted
+    assert any(o.course_rejected for o in after[1:4])
+    # recovered within 4 fixes of the outlier (on the run of rejections, not 3 in a row after
+    # the dropped course: 6), and every fix from there on is used
+    recovered = sparse[outlier - len(dense) + 4]
+    assert any(o.reinitialised for o in after[1:5])
+    assert all(o.accepted for o in after[5:])
+    t = track.time_s - T0
+    north = np.interp(t, truth[:, 0], truth[:, 1])
+    east = np.interp(t, truth[:, 0], truth[:, 2])
+    error = np.hypot(track.north_m - north, track.east_m - east)
+    assert error[(t > sparse[outlier - len(dense)]) & (t < recovered)].max() > 50.0  # it was lost
+    # (the outlier also pulled the gyro bias and K, which the restart keeps: "Known limits")
+    assert error[t > recovered].max() < 40.0
+
+
 # --- lost uplinks ------------------------------------------------------------------------
 
 def test_gap_is_recorded_and_inflates_position_covariance() -> None:

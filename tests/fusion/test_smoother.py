@@ -370,7 +370,7 @@ def test_a_sparse_multipath_fix_after_dead_reckoning_is_dropped_and_the_next_one
     # first let the second in, the cascade the rule "judged on all the fixes" exists for; with
     # the stands now calibrating the gyro the gate rejects the second either way, and the first
     # fails its own deletion test. (No walk of shift / fleet seeds 0-59 exercises the cascade
-    # rule any more: docs/fusion.md, "Known limits".)
+    # rule any more: the injected pair of the next test does.)
     from fusion.simulator.profiles import sensor_profile
 
     sensors = sensor_profile("high", 3)
@@ -394,6 +394,48 @@ def test_a_sparse_multipath_fix_after_dead_reckoning_is_dropped_and_the_next_one
     tn, te = walk.truth.position_at(result.points.time_s)
     error = np.hypot(result.points.north_m - tn, result.points.east_m - te)
     assert np.percentile(error, 95) < 15.0  # 22.0 m with the multipath fix kept
+
+
+def test_a_sparse_outlier_whose_deletion_lets_the_next_one_in_is_judged_on_all_fixes() -> None:
+    # The cascade rule (docs/fusion.md, "A deletion that cascades") on an injected pair: on the
+    # clean shift walk, 35 m of multipath at the sparse fix of ~1084 s passes the gate after
+    # 240 s of dead reckoning and pulls the track; 50 m of multipath at the next sparse fix
+    # (~1323 s, another direction) is rejected against it. Deleting the first lets the second
+    # in (480 s of dead reckoning), which pulls the re-run's track towards the first one's
+    # side of the truth, so against that track the first passes its own deletion test: the
+    # plain test keeps it. Judged on all the fixes, "the first an outlier" explains them better;
+    # the second is then dropped in turn.
+    walk = _clean_shift(0)
+    sparse = [i for i, u in enumerate(walk.uplinks)
+              if u.fix is not None and 1000.0 < u.fix_time_s - SIM_START_S < 1400.0]
+    a, b = sparse[0], sparse[1]
+    uplinks = list(walk.uplinks)
+    for index, north_m, east_m in ((a, 35.0, 0.0), (b, 0.0, 50.0)):
+        u = uplinks[index]
+        assert u.fix is not None and u.fix_time_s is not None
+        true_n, true_e = walk.truth.position_at(np.array([u.fix_time_s]))
+        lat, lon = SIM_FRAME.to_geodetic(true_n + north_m, true_e + east_m)
+        uplinks[index] = dataclasses.replace(u, fix=dataclasses.replace(u.fix, lat=float(lat[0]), lon=float(lon[0])))
+    config = FilterConfig()
+    packed = pack([uplinks], [SIM_FRAME], config)
+    fixes = smoother._packed_fixes(packed)
+    first = int(np.flatnonzero(fixes.uplink == a)[0])
+    second = int(np.flatnonzero(fixes.uplink == b)[0])
+    assert smoother._sparse(fixes, first)
+    threshold = smoother._chi2_2dof_quantile(smoother.OUTLIER_PROBABILITY)
+    replay = smoother._replay(None, config, packed, fixes, [])
+    statistic, _ = smoother._hindsight_statistics(replay, fixes)
+    assert replay.status[first] == K.FIX_ACCEPTED and replay.status[second] == K.FIX_REJECTED
+    rerun = smoother._replay(None, config, packed, fixes, [first])
+    rerun_statistic, _ = smoother._hindsight_statistics(rerun, fixes)
+    assert rerun.status[second] == K.FIX_ACCEPTED  # the deletion cascades
+    assert rerun_statistic[first] <= threshold  # the plain deletion test would keep it
+    assert smoother._cascade_favours_deletion(replay, statistic, rerun, rerun_statistic, first, threshold)
+    result = smooth_outliers(None, uplinks, SIM_FRAME, config)
+    assert sorted(result.dropped) == [a, b]
+    plain = smooth_outliers(None, uplinks, SIM_FRAME, config, max_outlier_iterations=0)
+    p95_plain = np.percentile(_sim_errors(plain.points, walk), 95)
+    assert np.percentile(_sim_errors(result.points, walk), 95) < 0.5 * p95_plain
 
 
 def test_an_applied_fix_before_a_gate_rejected_fix_that_its_hindsight_test_doubts_is_tested() -> None:
