@@ -43,7 +43,20 @@ SLOT_VAR = 2
 # ``update_zero_rate``): its raw gyro integral, rad, and its duration, s (0: none).
 FS_STAND_DPSI = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
 FS_STAND_S = FS_STAND_DPSI + 1
-N_FS = FS_STAND_S + 1
+N_FS_FILTER = FS_STAND_S + 1  # what one filter's processing reads and writes
+# Withdrawing an accepted fix (see ``run``): the time of the last fix seen, then the copy of the
+# filter without the last accepted sparse fix (x, P, its float state, its integer state stored as
+# floats) and the two explanations' costs since that fix.
+FS_LAST_FIX_T = N_FS_FILTER
+FS_SH_ACTIVE = FS_LAST_FIX_T + 1  # 1: a copy is carried
+FS_SH_COST_KEEP = FS_SH_ACTIVE + 1  # the fix good: its NIS + the trimmed costs of the fixes since
+FS_SH_COST_DROP = FS_SH_COST_KEEP + 1  # the fix an outlier: the gate threshold + the copy's costs
+FS_SH_REJECTED = FS_SH_COST_DROP + 1  # fixes the gate rejected since the fix
+FS_SH_X = FS_SH_REJECTED + 1
+FS_SH_P = FS_SH_X + 5
+FS_SH_FS = FS_SH_P + 25
+FS_SH_IS = FS_SH_FS + N_FS_FILTER
+N_FS = FS_SH_IS + 16  # N_IS
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -62,6 +75,7 @@ IS_STYLE_CHANGES = 13  # step-style changes detected
 IS_COURSES_REJECTED = 14  # courses dropped from fixes whose position passed the gate
 IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised after N)
 N_IS = 16
+assert FS_SH_IS + N_IS == N_FS
 
 # Fix outcome codes (fix_status).
 FIX_NOT_PROCESSED = -1
@@ -630,7 +644,11 @@ UR_GAP = 1
 FR_STATUS = 0  # fix_res columns
 FR_NIS = 1
 FR_RPOS = 2  # the position variance the fix was applied with (its hacc^2 times the R scale)
-N_FR = 3
+# applied after withdrawing an earlier accepted fix: that fix's index in this run, or
+# WITHDREW_EARLIER (a fix of an earlier run); -1: nothing withdrawn
+FR_WITHDREW = 3
+WITHDREW_EARLIER = -2.0
+N_FR = 4
 HX_BREAK = 10  # hx columns: x_pred 0..4, x_post 5..9, chain break flag 10
 # ... then the step-style changes detected so far (a visit of one style is a run of points with
 # one count): what fusion.distance needs to give the steps of every visit of a style the step
@@ -749,6 +767,7 @@ def _fix(fi, x, P, state, fs, prm, fix, fix_res, omega_rad_s, duration_s, fracti
     scale = r_scale_of(fs, prm)
     r_pos = fix[fi, FIX_RPOS] * scale
     fix_res[fi, FR_RPOS] = r_pos
+    fix_res[fi, FR_WITHDREW] = -1.0
     if state[IS_INITIALISED] == 0:
         initialise(x, P, state, fix[fi, FIX_N], fix[fi, FIX_E], fix[fi, FIX_PSI], has_course,
                    r_pos, fix[fi, FIX_RPSI], prm)
@@ -781,6 +800,217 @@ def _snapshot(x, P, xpred, ppred):
 
 
 @njit(cache=True)
+def _copy_filter(x, P, state, fs, to_x, to_P, to_state, to_fs):
+    """Copy one filter's x, P, integer state and float state (its first N_FS_FILTER entries)."""
+    for i in range(5):
+        to_x[i] = x[i]
+        for j in range(5):
+            to_P[i, j] = P[i, j]
+    for i in range(N_IS):
+        to_state[i] = state[i]
+    for i in range(N_FS_FILTER):
+        to_fs[i] = fs[i]
+
+
+@njit(cache=True)
+def _load_copy(fs, sx, sP, s_is, s_fs):
+    """The carried copy (stored in the badge's float state) into working arrays."""
+    for i in range(5):
+        sx[i] = fs[FS_SH_X + i]
+        for j in range(5):
+            sP[i, j] = fs[FS_SH_P + 5 * i + j]
+    for i in range(N_FS_FILTER):
+        s_fs[i] = fs[FS_SH_FS + i]
+    for i in range(N_IS):
+        s_is[i] = int(fs[FS_SH_IS + i])
+
+
+@njit(cache=True)
+def _store_copy(fs, sx, sP, s_is, s_fs):
+    for i in range(5):
+        fs[FS_SH_X + i] = sx[i]
+        for j in range(5):
+            fs[FS_SH_P + 5 * i + j] = sP[i, j]
+    for i in range(N_FS_FILTER):
+        fs[FS_SH_FS + i] = s_fs[i]
+    for i in range(N_IS):
+        fs[FS_SH_IS + i] = float(s_is[i])
+
+
+@njit(cache=True)
+def _uplink(x, P, state, fs, prm, u, fi, up_f, up_i, seg, fix, out, up_res, fix_res, record, hx, hp,
+            Facc, xpred, ppred, k, cut):
+    """One uplink u of one badge (its fix fi, or -1: processed without it), points from row k.
+    Returns (next row, cut)."""
+    own_time = prm[C.P_OWN_TIME] != 0.0
+    tolerance = prm[C.P_TOLERANCE]
+    zaru = prm[C.P_ZARU_ON] != 0.0
+    zaru_min_s = prm[C.P_ZARU_MIN_S]
+    t0 = up_f[u, UP_T0]
+    end = up_f[u, UP_END]
+    k_start = k
+    up_res[u, UR_GAP] = 0.0
+    if state[IS_HAS_TIME] != 0:
+        dt = t0 - fs[FS_TIME]
+        if dt > tolerance:
+            up_res[u, UR_GAP] = dt
+            state[IS_GAPS] += 1
+            fs[FS_GAP_SECONDS] += dt
+            if state[IS_INITIALISED] != 0:
+                # a lost heading is reset, not propagated: the smoother must cut there
+                cut = inflate_gap(x, P, state, dt, prm)
+            _take_stand(fs)  # what the gyro saw in the gap is unknown: no stand
+            t_last = t0
+        else:
+            if dt < -tolerance:
+                state[IS_OVERLAPS] += 1
+            t_last = fs[FS_TIME]
+    else:
+        t_last = t0
+    state[IS_HAS_TIME] = 1
+    fix_pending = fi >= 0
+    t_fix = 0.0
+    if fix_pending:
+        t_fix = min(max(fix[fi, FIX_T], t0), end)
+    seg_t = t0
+    for s in range(up_i[u, UI_SEG], up_i[u + 1, UI_SEG]):
+        n = int(seg[s, SEG_STEPS])
+        dur = seg[s, SEG_DUR]
+        amp4 = seg[s, SEG_AMP4]
+        seg_end = seg_t + dur
+        omega = seg[s, SEG_DPSI] / dur if dur > 0.0 else 0.0
+        here = fix_pending and t_fix <= seg_end + 1e-9
+        initialised = state[IS_INITIALISED] != 0
+        if n == 0:
+            rest = dur
+            if here:
+                part = min(max(t_fix - seg_t, 0.0), dur) if own_time else 0.0
+                if initialised:
+                    predict_time(x, P, part, omega, prm, record, Facc)
+                rest = dur - part
+                _snapshot(x, P, xpred, ppred)
+                emit, brk = _fix(fi, x, P, state, fs, prm, fix, fix_res, omega, dur,
+                                 part / dur if dur > 0.0 else 0.0)
+                fix_pending = False
+                if emit:
+                    t_last = max(t_fix if own_time else seg_t, t_last)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
+                    k += 1
+                    cut = False
+                initialised = state[IS_INITIALISED] != 0
+            if initialised:
+                predict_time(x, P, rest, omega, prm, record, Facc)
+                t_last = max(seg_end, t_last)
+                if not zaru or zero_rate_passes(x, P, seg[s, SEG_DPSI], dur, prm):
+                    fs[FS_STAND_DPSI] += seg[s, SEG_DPSI]  # the stand goes on
+                    fs[FS_STAND_S] += dur
+                    _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
+                else:
+                    # A turn in place: it ends the stand before it (whose update goes
+                    # with this point) and is no part of one.
+                    state[IS_ZARU_REJECTED] += 1
+                    stand_dpsi, stand_s = _take_stand(fs)
+                    _snapshot(x, P, xpred, ppred)
+                    if stand_s >= zaru_min_s:
+                        update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
+                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
+                k += 1
+                cut = False
+        else:
+            dt_step = dur / n
+            # Where the segment's turn goes (``segment_turn_place``): 0 spread evenly
+            # over its steps; 1 after its last step (closed by the heading rule);
+            # 2 before its first step (it follows, in this uplink, a segment the heading
+            # rule closed, so it starts with the rest of that turn). The steps then
+            # integrate the gyro at the estimated bias (no mean turn, same Jacobian) and
+            # the net turn dpsi - b D is applied at its place.
+            place = 0
+            if prm[C.P_TURN_PLACE] != 0.0 and dur > 0.0:
+                if abs(seg[s, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]:
+                    place = 1
+                elif (s > up_i[u, UI_SEG]
+                      and abs(seg[s - 1, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]):
+                    place = 2
+            jump = 0.0
+            if place != 0:
+                jump = seg[s, SEG_DPSI] - x[3] * dur
+                omega = x[3]
+            if place == 2 and initialised:
+                x[2] = wrap_2pi(x[2] + jump)
+            recall = track_step_style(x, P, state, fs, amp4, n, initialised, prm)
+            # The wearer walks: the stand before is over (shorter ones are pauses
+            # between steps, no information), its update goes with the first step.
+            stand_dpsi, stand_s = _take_stand(fs)
+            stand = zaru and initialised and stand_s >= zaru_min_s
+            q_turn = 0.0
+            if initialised and prm[C.P_TURN_SCALE] > 0.0:
+                q_turn = turn_variance_per_step(x, n, amp4, seg[s, SEG_DPSI], dur, prm)
+            m = n + 1  # the fix goes before step m (n + 1: not in this segment)
+            if here:
+                m = int(math.floor((t_fix - seg_t) / dt_step + 1e-9))
+                m = min(max(m, 0), n)
+            for step in range(n + 1):
+                step_dt = dt_step
+                if step == m:
+                    step_start = seg_t + m * dt_step
+                    part = 0.0
+                    if own_time:
+                        part = min(max(t_fix - step_start, 0.0), dt_step)
+                    if initialised:
+                        predict_time(x, P, part, omega, prm, record, Facc)
+                    step_dt = dt_step - part
+                    _snapshot(x, P, xpred, ppred)
+                    emit, brk = _fix(fi, x, P, state, fs, prm, fix, fix_res, omega, dur,
+                                     (m * dt_step + part) / dur)
+                    fix_pending = False
+                    if emit:
+                        t_last = max(step_start + part, t_last)
+                        _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
+                              brk or cut)
+                        k += 1
+                        cut = False
+                    initialised = state[IS_INITIALISED] != 0
+                if step == n:
+                    break
+                if initialised:
+                    predict_step(x, P, amp4, step_dt, omega,
+                                 state[IS_HEADING_KNOWN] != 0, prm, record, Facc, q_turn)
+                    if place == 1 and step == n - 1:
+                        x[2] = wrap_2pi(x[2] + jump)
+                    state[IS_STEPS] += 1
+                    t_last = max(seg_t + (step + 1) * dt_step, t_last)
+                    if recall >= 0 or stand:
+                        # the remembered dK and the stand's bias measurement, as this
+                        # point's update (the smoother sees it)
+                        _snapshot(x, P, xpred, ppred)
+                        if recall >= 0:
+                            recall_style(x, P, fs, recall)
+                        if stand:
+                            update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
+                        recall = -1
+                        stand = False
+                        _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
+                              cut)
+                    else:
+                        _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
+                    k += 1
+                    cut = False
+        seg_t = seg_end
+    if fix_pending:
+        # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
+        _snapshot(x, P, xpred, ppred)
+        emit, brk = _fix(fi, x, P, state, fs, prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
+        if emit:
+            t_last = max(end, t_last)
+            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
+            k += 1
+            cut = False
+    up_res[u, UR_NPTS] = k - k_start
+    fs[FS_TIME] = max(end, t_last)
+    return k, cut
+
+
+@njit(cache=True)
 def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res, record, hx, hp):
     """Process uplinks badge_up[b]..badge_up[b+1] of every badge b, in badge-time order.
 
@@ -793,186 +1023,102 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
     With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, P_post, F
     (layouts HX_*, HP_*).
     """
-    own_time = prm[C.P_OWN_TIME] != 0.0
-    tolerance = prm[C.P_TOLERANCE]
-    zaru = prm[C.P_ZARU_ON] != 0.0
-    zaru_min_s = prm[C.P_ZARU_MIN_S]
     Facc = np.eye(5)
     xpred = np.empty(5)
     ppred = np.empty((5, 5))
+    withdraw = prm[C.P_WITHDRAW_GAP_S] > 0.0
+    # The copy's pass writes into scratch outputs; pre_* / sh0_*: a filter before the uplink.
+    out_sh = np.empty_like(out)
+    up_res_sh = np.empty_like(up_res)
+    fix_res_sh = np.empty_like(fix_res)
+    Facc_sh = np.eye(5)
+    sx = np.empty(5)
+    sP = np.empty((5, 5))
+    s_is = np.empty(N_IS, dtype=np.int64)
+    s_fs = np.empty(N_FS_FILTER)
+    pre_x = np.empty(5)
+    pre_P = np.empty((5, 5))
+    pre_is = np.empty(N_IS, dtype=np.int64)
+    pre_fs = np.empty(N_FS_FILTER)
+    sh0_x = np.empty(5)
+    sh0_P = np.empty((5, 5))
+    sh0_is = np.empty(N_IS, dtype=np.int64)
+    sh0_fs = np.empty(N_FS_FILTER)
     for b in range(badge_up.shape[0] - 1):
         x = X[b]
         P = PP[b]
         state = IS[b]
+        fs = FS[b]
         for i in range(5):
             for j in range(5):
                 Facc[i, j] = 1.0 if i == j else 0.0
         # Points of a badge are written contiguously from its first reserved row.
         k = up_i[badge_up[b], UI_OUT]
         cut = False  # the next point does not follow from the previous one by the model
+        candidate = -1  # index in this run of the fix the copy is without (-1: none or earlier)
         for u in range(badge_up[b], badge_up[b + 1]):
-            t0 = up_f[u, UP_T0]
-            end = up_f[u, UP_END]
-            k_start = k
-            up_res[u, UR_GAP] = 0.0
-            if state[IS_HAS_TIME] != 0:
-                dt = t0 - FS[b, FS_TIME]
-                if dt > tolerance:
-                    up_res[u, UR_GAP] = dt
-                    state[IS_GAPS] += 1
-                    FS[b, FS_GAP_SECONDS] += dt
-                    if state[IS_INITIALISED] != 0:
-                        # a lost heading is reset, not propagated: the smoother must cut there
-                        cut = inflate_gap(x, P, state, dt, prm)
-                    _take_stand(FS[b])  # what the gyro saw in the gap is unknown: no stand
-                    t_last = t0
-                else:
-                    if dt < -tolerance:
-                        state[IS_OVERLAPS] += 1
-                    t_last = FS[b, FS_TIME]
-            else:
-                t_last = t0
-            state[IS_HAS_TIME] = 1
             fi = up_i[u, UI_FIX]
-            fix_pending = fi >= 0
-            t_fix = 0.0
-            if fix_pending:
-                t_fix = min(max(fix[fi, FIX_T], t0), end)
-            seg_t = t0
-            for s in range(up_i[u, UI_SEG], up_i[u + 1, UI_SEG]):
-                n = int(seg[s, SEG_STEPS])
-                dur = seg[s, SEG_DUR]
-                amp4 = seg[s, SEG_AMP4]
-                seg_end = seg_t + dur
-                omega = seg[s, SEG_DPSI] / dur if dur > 0.0 else 0.0
-                here = fix_pending and t_fix <= seg_end + 1e-9
-                initialised = state[IS_INITIALISED] != 0
-                if n == 0:
-                    rest = dur
-                    if here:
-                        part = min(max(t_fix - seg_t, 0.0), dur) if own_time else 0.0
-                        if initialised:
-                            predict_time(x, P, part, omega, prm, record, Facc)
-                        rest = dur - part
-                        _snapshot(x, P, xpred, ppred)
-                        emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, omega, dur,
-                                         part / dur if dur > 0.0 else 0.0)
-                        fix_pending = False
-                        if emit:
-                            t_last = max(t_fix if own_time else seg_t, t_last)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
-                            k += 1
-                            cut = False
-                        initialised = state[IS_INITIALISED] != 0
-                    if initialised:
-                        predict_time(x, P, rest, omega, prm, record, Facc)
-                        t_last = max(seg_end, t_last)
-                        if not zaru or zero_rate_passes(x, P, seg[s, SEG_DPSI], dur, prm):
-                            FS[b, FS_STAND_DPSI] += seg[s, SEG_DPSI]  # the stand goes on
-                            FS[b, FS_STAND_S] += dur
-                            _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
-                        else:
-                            # A turn in place: it ends the stand before it (whose update goes
-                            # with this point) and is no part of one.
-                            state[IS_ZARU_REJECTED] += 1
-                            stand_dpsi, stand_s = _take_stand(FS[b])
-                            _snapshot(x, P, xpred, ppred)
-                            if stand_s >= zaru_min_s:
-                                update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
-                            _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, cut)
-                        k += 1
-                        cut = False
+            k_start = k
+            carried = withdraw and fs[FS_SH_ACTIVE] != 0.0
+            if fi >= 0 and withdraw:
+                _copy_filter(x, P, state, fs, pre_x, pre_P, pre_is, pre_fs)
+            if carried:
+                _load_copy(fs, sx, sP, s_is, s_fs)
+                if fi >= 0:
+                    _copy_filter(sx, sP, s_is, s_fs, sh0_x, sh0_P, sh0_is, sh0_fs)
+                _uplink(sx, sP, s_is, s_fs, prm, u, fi, up_f, up_i, seg, fix, out_sh, up_res_sh,
+                        fix_res_sh, False, hx, hp, Facc_sh, xpred, ppred, k_start, False)
+            k, cut = _uplink(x, P, state, fs, prm, u, fi, up_f, up_i, seg, fix, out, up_res, fix_res,
+                             record, hx, hp, Facc, xpred, ppred, k, cut)
+            if fi < 0 or not withdraw:
+                if carried:
+                    _store_copy(fs, sx, sP, s_is, s_fs)
+                continue
+            status = fix_res[fi, FR_STATUS]
+            t_fix = min(max(fix[fi, FIX_T], up_f[u, UP_T0]), up_f[u, UP_END])
+            sparse = t_fix - fs[FS_LAST_FIX_T] > prm[C.P_WITHDRAW_GAP_S]
+            fs[FS_LAST_FIX_T] = t_fix
+            fs[FS_SH_ACTIVE] = 0.0
+            base_x, base_P, base_is, base_fs = pre_x, pre_P, pre_is, pre_fs
+            if carried and status == FIX_REJECTED:
+                threshold = prm[C.P_GATE3] if fix[fi, FIX_COURSE] != 0.0 else prm[C.P_GATE2]
+                keep = fs[FS_SH_COST_KEEP] + threshold  # rejected: explained as an outlier
+                s_status = fix_res_sh[fi, FR_STATUS]
+                s_used = s_status == FIX_ACCEPTED or s_status == FIX_COURSE_REJECTED
+                drop = fs[FS_SH_COST_DROP] + (min(fix_res_sh[fi, FR_NIS], threshold) if s_used
+                                              else threshold)
+                rejected = fs[FS_SH_REJECTED] + 1.0
+                if s_used and drop < keep and rejected >= prm[C.P_WITHDRAW_N]:
+                    # The copy explains the fixes better: continue from it, this uplink again.
+                    _copy_filter(sh0_x, sh0_P, sh0_is, sh0_fs, x, P, state, fs)
+                    k, cut = _uplink(x, P, state, fs, prm, u, fi, up_f, up_i, seg, fix, out,
+                                     up_res, fix_res, record, hx, hp, Facc, xpred, ppred, k_start,
+                                     True)
+                    state[IS_FIXES_SEEN] += 1  # the withdrawn fix, now an outlier
+                    state[IS_OUTLIERS] += 1
+                    fs[FS_LAST_FIX_T] = t_fix
+                    fix_res[fi, FR_WITHDREW] = candidate if candidate >= 0 else WITHDREW_EARLIER
+                    status = fix_res[fi, FR_STATUS]
+                    base_x, base_P, base_is, base_fs = sh0_x, sh0_P, sh0_is, sh0_fs
+                    candidate = -1
                 else:
-                    dt_step = dur / n
-                    # Where the segment's turn goes (``segment_turn_place``): 0 spread evenly
-                    # over its steps; 1 after its last step (closed by the heading rule);
-                    # 2 before its first step (it follows, in this uplink, a segment the heading
-                    # rule closed, so it starts with the rest of that turn). The steps then
-                    # integrate the gyro at the estimated bias (no mean turn, same Jacobian) and
-                    # the net turn dpsi - b D is applied at its place.
-                    place = 0
-                    if prm[C.P_TURN_PLACE] != 0.0 and dur > 0.0:
-                        if abs(seg[s, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]:
-                            place = 1
-                        elif (s > up_i[u, UI_SEG]
-                              and abs(seg[s - 1, SEG_DPSI]) >= prm[C.P_CLOSE_TURN_RAD]):
-                            place = 2
-                    jump = 0.0
-                    if place != 0:
-                        jump = seg[s, SEG_DPSI] - x[3] * dur
-                        omega = x[3]
-                    if place == 2 and initialised:
-                        x[2] = wrap_2pi(x[2] + jump)
-                    recall = track_step_style(x, P, state, FS[b], amp4, n, initialised, prm)
-                    # The wearer walks: the stand before is over (shorter ones are pauses
-                    # between steps, no information), its update goes with the first step.
-                    stand_dpsi, stand_s = _take_stand(FS[b])
-                    stand = zaru and initialised and stand_s >= zaru_min_s
-                    q_turn = 0.0
-                    if initialised and prm[C.P_TURN_SCALE] > 0.0:
-                        q_turn = turn_variance_per_step(x, n, amp4, seg[s, SEG_DPSI], dur, prm)
-                    m = n + 1  # the fix goes before step m (n + 1: not in this segment)
-                    if here:
-                        m = int(math.floor((t_fix - seg_t) / dt_step + 1e-9))
-                        m = min(max(m, 0), n)
-                    for step in range(n + 1):
-                        step_dt = dt_step
-                        if step == m:
-                            step_start = seg_t + m * dt_step
-                            part = 0.0
-                            if own_time:
-                                part = min(max(t_fix - step_start, 0.0), dt_step)
-                            if initialised:
-                                predict_time(x, P, part, omega, prm, record, Facc)
-                            step_dt = dt_step - part
-                            _snapshot(x, P, xpred, ppred)
-                            emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, omega, dur,
-                                             (m * dt_step + part) / dur)
-                            fix_pending = False
-                            if emit:
-                                t_last = max(step_start + part, t_last)
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
-                                      brk or cut)
-                                k += 1
-                                cut = False
-                            initialised = state[IS_INITIALISED] != 0
-                        if step == n:
-                            break
-                        if initialised:
-                            predict_step(x, P, amp4, step_dt, omega,
-                                         state[IS_HEADING_KNOWN] != 0, prm, record, Facc, q_turn)
-                            if place == 1 and step == n - 1:
-                                x[2] = wrap_2pi(x[2] + jump)
-                            state[IS_STEPS] += 1
-                            t_last = max(seg_t + (step + 1) * dt_step, t_last)
-                            if recall >= 0 or stand:
-                                # the remembered dK and the stand's bias measurement, as this
-                                # point's update (the smoother sees it)
-                                _snapshot(x, P, xpred, ppred)
-                                if recall >= 0:
-                                    recall_style(x, P, FS[b], recall)
-                                if stand:
-                                    update_zero_rate(x, P, state, stand_dpsi, stand_s, prm)
-                                recall = -1
-                                stand = False
-                                _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state,
-                                      cut)
-                            else:
-                                _emit(k, t_last, x, P, out, record, x, P, Facc, hx, hp, state, cut)
-                            k += 1
-                            cut = False
-                seg_t = seg_end
-            if fix_pending:
-                # No segment reaches the fix time (e.g. a fix-only uplink): apply it at the end.
-                _snapshot(x, P, xpred, ppred)
-                emit, brk = _fix(fi, x, P, state, FS[b], prm, fix, fix_res, x[3], 0.0, 0.0)  # no turn
-                if emit:
-                    t_last = max(end, t_last)
-                    _emit(k, t_last, x, P, out, record, xpred, ppred, Facc, hx, hp, state, brk or cut)
-                    k += 1
-                    cut = False
-            up_res[u, UR_NPTS] = k - k_start
-            FS[b, FS_TIME] = max(end, t_last)
+                    _store_copy(fs, sx, sP, s_is, s_fs)
+                    fs[FS_SH_ACTIVE] = 1.0
+                    fs[FS_SH_COST_KEEP] = keep
+                    fs[FS_SH_COST_DROP] = drop
+                    fs[FS_SH_REJECTED] = rejected
+                    continue
+            if sparse and (status == FIX_ACCEPTED or status == FIX_COURSE_REJECTED):
+                # A new candidate: carry the filter without this fix along.
+                _copy_filter(base_x, base_P, base_is, base_fs, sx, sP, s_is, s_fs)
+                _uplink(sx, sP, s_is, s_fs, prm, u, -1, up_f, up_i, seg, fix, out_sh, up_res_sh,
+                        fix_res_sh, False, hx, hp, Facc_sh, xpred, ppred, k_start, False)
+                _store_copy(fs, sx, sP, s_is, s_fs)
+                fs[FS_SH_ACTIVE] = 1.0
+                fs[FS_SH_COST_KEEP] = fix_res[fi, FR_NIS]
+                fs[FS_SH_COST_DROP] = prm[C.P_GATE3] if fix[fi, FIX_COURSE] != 0.0 else prm[C.P_GATE2]
+                fs[FS_SH_REJECTED] = 0.0
+                candidate = fi
 
 
 # Flat layout of one uplink for run_one (built by fusion._pack.flat_one).
@@ -988,7 +1134,7 @@ FLAT_SEG = FLAT_FIX + N_FIX_COLS  # then 4 values per segment
 def run_one(X, PP, FS, IS, prm, flat, out, res):
     """``run`` for one uplink of one badge given as one flat array (the real-time path, where
     building five small arrays in Python would cost more than the filtering). res receives
-    (points written, gap s, fix status, fix NIS)."""
+    (points written, gap s, fix status, fix NIS, FR_WITHDREW)."""
     n_seg = int(flat[FLAT_N_SEG])
     up_f = np.empty((1, 2))
     up_f[0, UP_T0] = flat[FLAT_T0]
@@ -1015,3 +1161,4 @@ def run_one(X, PP, FS, IS, prm, flat, out, res):
     res[1] = up_res[0, UR_GAP]
     res[2] = fix_res[0, FR_STATUS]
     res[3] = fix_res[0, FR_NIS]
+    res[4] = fix_res[0, FR_WITHDREW]

@@ -110,6 +110,14 @@ class FilterConfig:
     # A fix failing the gate with its course is applied without it when its position alone
     # passes this stricter 2-dof gate (a course taken in a turn; docs/fusion.md).
     course_drop_position_gate_probability: float = 0.99
+    # At a rejected fix, test whether the last accepted sparse fix (more than this many seconds
+    # after the fix before it) was the outlier instead: a copy of the filter without it is
+    # carried along, and the filter continues from the copy when the copy explains the fixes
+    # since better (docs/fusion.md, "Withdrawing an accepted fix"); 0 disables.
+    withdraw_min_gap_s: float = 30.0
+    # ... judged at the withdraw_after_rejections-th fix since it that the gate rejects: with one,
+    # which of two fixes is the outlier is a coin toss when the copy's prior is wide.
+    withdraw_after_rejections: int = 2
     # The receiver's course is the motion over the last second: in a turn it lags the heading by
     # about this much times the turn rate (added to the course variance; 0 disables).
     course_lag_s: float = 0.5
@@ -170,6 +178,8 @@ class FilterConfig:
             raise ValueError("gate_probability must be in (0, 1)")
         if self.reinit_after_rejections < 1:
             raise ValueError("reinit_after_rejections must be >= 1")
+        if self.withdraw_after_rejections < 1 or self.withdraw_min_gap_s < 0.0:
+            raise ValueError("withdraw_after_rejections must be >= 1, withdraw_min_gap_s >= 0")
         if self.min_position_sigma_m <= 0.0 or self.min_course_sigma_deg <= 0.0:
             raise ValueError("measurement sigma floors must be positive")
         if not 0.0 <= self.course_drop_position_gate_probability < 1.0:
@@ -237,6 +247,8 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_TURN_SCALE] = config.turn_position_noise_scale
     params[P_COURSE_LAG_S] = config.course_lag_s
     params[P_TURN_COURSE_SCALE] = config.turn_course_noise_scale
+    params[P_WITHDRAW_GAP_S] = config.withdraw_min_gap_s
+    params[P_WITHDRAW_N] = float(config.withdraw_after_rejections)
     params[P_GATE_COURSE_DROP] = (
         chi2_quantile(config.course_drop_position_gate_probability, 2)
         if config.course_drop_position_gate_probability > 0.0 else -1.0
@@ -296,4 +308,6 @@ P_STYLE_MEMORY = 36
 P_NOISE_WEIGHTING = 37
 P_TURN_PLACE = 38
 P_CLOSE_TURN_RAD = 39
-N_PARAMS = 40
+P_WITHDRAW_GAP_S = 40  # 0: no withdrawal
+P_WITHDRAW_N = 41
+N_PARAMS = 42

@@ -62,6 +62,9 @@ class FixOutcome:
     ``reinit_after_rejections``-th in a row and the position was restarted on it.
     ``course_rejected``: the fix failed the gate with its course but passed without it, and was
     applied as a position-only fix (``nis`` is the failed 3-dof statistic).
+    ``withdrew_previous``: the fix failed the gate, but the filter without the last accepted
+    sparse fix explained the fixes since better; the filter continued from that copy and applied
+    this one (``nis`` is against the copy).
     """
 
     time_s: float
@@ -70,6 +73,9 @@ class FixOutcome:
     reinitialised: bool
     initialised: bool = False
     course_rejected: bool = False  # accepted, but its course failed the gate and was dropped
+    # accepted after withdrawing the last accepted fix, which the filter now takes for an outlier
+    # (docs/fusion.md, "Withdrawing an accepted fix")
+    withdrew_previous: bool = False
 
 
 @dataclass
@@ -129,8 +135,9 @@ class _RunResult:
         if with_fix.size:
             fi = fix_index[with_fix]
             times = np.minimum(np.maximum(p.fix[fi, K.FIX_T], t0[with_fix]), p.up_f[u_lo:u_hi, K.UP_END][with_fix])
-            for time_s, status, nis in zip(
-                times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(), strict=True
+            for time_s, status, nis, withdrew in zip(
+                times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(),
+                self.fix_res[fi, K.FR_WITHDREW].tolist(), strict=True
             ):
                 initialised = status == K.FIX_INITIALISED
                 fixes.append(
@@ -141,6 +148,7 @@ class _RunResult:
                         reinitialised=status == K.FIX_REINITIALISED,
                         initialised=initialised,
                         course_rejected=status == K.FIX_COURSE_REJECTED,
+                        withdrew_previous=withdrew != -1.0,
                     )
                 )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
@@ -198,7 +206,12 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # at); older versions load with no style remembered (the next style changes fill it).
 # Version 5 appends the stand in progress (``fusion._kernel.update_zero_rate``: its raw gyro
 # integral and duration); older versions load with none (the stand restarts).
-_CHECKPOINT_VERSION = 5
+# Version 6 appends the time of the last fix seen and whether a copy of the filter without the
+# last accepted sparse fix is carried (``fusion._kernel.run``, "Withdrawing an accepted fix"),
+# then, only when one is, the two explanations' costs and the copy: x, the upper triangle of P,
+# its float state (N_FS_FILTER doubles) and its integer state (N_IS int64). Older versions load
+# with no copy and no last fix (the next fix counts as sparse).
+_CHECKPOINT_VERSION = 6
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -209,7 +222,10 @@ _CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}f")
 _CHECKPOINT_V4 = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
 _STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
 _CHECKPOINT_V5_TAIL = struct.Struct("<dd")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
+_CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
+_CHECKPOINT_V6_TAIL = struct.Struct("<dB")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
+_COPY = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.N_IS}q")
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
@@ -263,9 +279,9 @@ class BadgeFilter:
         was ever seen; a fix arriving without a frame is ignored with a warning."""
         flat, rows, has_fix = flat_one(uplink, frame, self.config)
         out = np.empty((5, rows))
-        res = np.empty(4)
+        res = np.empty(5)
         K.run_one(self._x, self._p, self._fs, self._is, self._params, np.array(flat), out, res)
-        n_points, gap_s, status, nis = res.tolist()
+        n_points, gap_s, status, nis, withdrew = res.tolist()
         used = out[:, : int(n_points)]
         points = TrackPoints.trusted(used[0], used[1], used[2], used[3], used[4])
         t0 = float(uplink.t0)
@@ -281,6 +297,7 @@ class BadgeFilter:
                     reinitialised=status == K.FIX_REINITIALISED,
                     initialised=initialised,
                     course_rejected=status == K.FIX_COURSE_REJECTED,
+                    withdrew_previous=withdrew != -1.0,
                 )
             )
             if status == K.FIX_REINITIALISED:
@@ -306,14 +323,16 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (316 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (325 bytes; 789 while a copy of the filter is carried, see
+        ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
             | (_FLAG_HEADING_KNOWN if state[K.IS_HEADING_KNOWN] else 0)
             | (_FLAG_HAS_TIME if state[K.IS_HAS_TIME] else 0)
         )
-        return _CHECKPOINT.pack(
+        carried = self._fs[0, K.FS_SH_ACTIVE] != 0.0
+        data = _CHECKPOINT.pack(
             _CHECKPOINT_VERSION,
             flags,
             float(self._fs[0, K.FS_TIME]),
@@ -337,6 +356,21 @@ class BadgeFilter:
             *(float(self._fs[0, i]) for i in _NOISE_FS),
             *(float(self._fs[0, i]) for i in _BANK_FS),
             *(float(self._fs[0, i]) for i in _STAND_FS),
+            float(self._fs[0, K.FS_LAST_FIX_T]),
+            1 if carried else 0,
+        )
+        if not carried:
+            return data
+        fs = self._fs[0]
+        copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+        return data + _COPY.pack(
+            float(fs[K.FS_SH_COST_KEEP]),
+            float(fs[K.FS_SH_COST_DROP]),
+            float(fs[K.FS_SH_REJECTED]),
+            *fs[K.FS_SH_X:K.FS_SH_X + 5].tolist(),
+            *copy_p[_UPPER].tolist(),
+            *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
+            *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS].tolist()),
         )
 
     @classmethod
@@ -347,9 +381,15 @@ class BadgeFilter:
             raise ValueError("empty filter checkpoint")
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    4: _CHECKPOINT_V4.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size,
+                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
+        copy_block = b""
+        if version == _CHECKPOINT_VERSION and len(data) == _CHECKPOINT.size + _COPY.size:
+            data, copy_block = data[:_CHECKPOINT.size], data[_CHECKPOINT.size:]
+            if data[-1] != 1:
+                raise ValueError("filter checkpoint: a copy without its flag")
         if len(data) != expected:
             raise ValueError(
                 f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
@@ -366,8 +406,13 @@ class BadgeFilter:
             fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand
         elif version == 4:
             fields_ = _CHECKPOINT_V4.unpack(data) + no_stand
+        elif version == 5:
+            fields_ = _CHECKPOINT_V5.unpack(data)
         else:
             fields_ = _CHECKPOINT.unpack(data)
+            if fields_[-1] == 1 and not copy_block:
+                raise ValueError(f"filter checkpoint of version {version} with a copy must be "
+                                 f"{_CHECKPOINT.size + _COPY.size} bytes, got {len(data)}")
         flags = fields_[1]
         self = cls(config)
         self._fs[0, K.FS_TIME] = fields_[2]
@@ -405,8 +450,24 @@ class BadgeFilter:
         bank_end = 40 + len(_BANK_FS)
         for i, value in zip(_BANK_FS, fields_[40:bank_end], strict=True):
             self._fs[0, i] = value
-        for i, value in zip(_STAND_FS, fields_[bank_end:], strict=True):
+        stand_end = bank_end + len(_STAND_FS)
+        for i, value in zip(_STAND_FS, fields_[bank_end:stand_end], strict=True):
             self._fs[0, i] = value
+        if version >= 6:
+            self._fs[0, K.FS_LAST_FIX_T] = fields_[stand_end]
+        if copy_block:
+            block = _COPY.unpack(copy_block)
+            fs = self._fs[0]
+            fs[K.FS_SH_ACTIVE] = 1.0
+            fs[K.FS_SH_COST_KEEP], fs[K.FS_SH_COST_DROP], fs[K.FS_SH_REJECTED] = block[0:3]
+            fs[K.FS_SH_X:K.FS_SH_X + 5] = block[3:8]
+            copy_p = np.zeros((5, 5))
+            copy_p[_UPPER] = block[8:23]
+            copy_p.T[_UPPER] = block[8:23]
+            fs[K.FS_SH_P:K.FS_SH_P + 25] = copy_p.reshape(25)
+            fs_end = 23 + K.N_FS_FILTER
+            fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] = block[23:fs_end]
+            fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] = block[fs_end:]
         return self
 
     def copy(self) -> BadgeFilter:

@@ -300,6 +300,8 @@ class _Replay:
     points_per_uplink: npt.NDArray[np.intp]
     k_nominal: float
     style_changes: npt.NDArray[np.float64]
+    # fixes the real-time filter applied and later withdrew (took for outliers) in this replay
+    withdrawn: list[int]
 
 
 def _packed_fixes(packed: Packed) -> _Fixes:
@@ -345,8 +347,11 @@ def _replay(
     # The run leaves the filter at the end of the stretch: its R scale is learnt from every fix.
     r_test_m2 = fixes.r_m2 * K.r_scale_of(flt._fs[0], flt._params)
     points_per_uplink = run.up_res[:, K.UR_NPTS].astype(np.intp)
+    withdrew = run.fix_res[:, K.FR_WITHDREW].copy()
+    withdrew[list(dropped)] = -1.0
+    withdrawn = sorted(int(c) for c in withdrew[withdrew >= 0.0].tolist())
     return _Replay(time_s, xs, accuracy, ps_pos, status, nis, r_m2, r_test_m2, points_per_uplink,
-                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy())
+                   flt.config.k_nominal, history.hx[:, K.HX_STYLE_CHANGES].copy(), withdrawn)
 
 
 def _applied(status: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -532,11 +537,21 @@ def smooth_outliers(
         raise ValueError("max_outlier_iterations must be >= 0")
     threshold = _chi2_2dof_quantile(outlier_probability)
     suspect = _chi2_2dof_quantile(suspect_probability)
-    packed = pack([uplinks], [frame], config if config is not None else FilterConfig())
+    config = config if config is not None else FilterConfig()
+    packed = pack([uplinks], [frame], config)
     fixes = _packed_fixes(packed)
     dropped: list[int] = []
     tested: set[int] = set()
     replay = _replay(state, config, packed, fixes, dropped)
+    # Every replay after this one decides the fixes in hindsight alone, without the real-time
+    # withdrawal (where none happened the two replays are the same). The fixes the real-time
+    # filter withdrew (it continued from a copy without them, which cuts the chain there) are
+    # dropped first (docs/fusion.md, "Withdrawing an accepted fix"); the plain RTS keeps the
+    # real-time history and its cut.
+    hindsight = dataclasses.replace(config, withdraw_min_gap_s=0.0)
+    if max_outlier_iterations > 0 and replay.withdrawn:
+        dropped.extend(replay.withdrawn)
+        replay = _replay(state, hindsight, packed, fixes, dropped)
     statistic, residual = _hindsight_statistics(replay, fixes)
     reruns = 0
     while reruns < max_outlier_iterations:
@@ -544,7 +559,7 @@ def smooth_outliers(
         if candidate is None:
             break
         tested.add(candidate)
-        rerun = _replay(state, config, packed, fixes, [*dropped, candidate])
+        rerun = _replay(state, hindsight, packed, fixes, [*dropped, candidate])
         rerun_statistic, rerun_residual = _hindsight_statistics(rerun, fixes)
         reruns += 1
         outlier = bool(rerun_statistic[candidate] > threshold)  # NaN: False

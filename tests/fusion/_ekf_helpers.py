@@ -9,6 +9,8 @@ around an independent, plain-Python rendering of the timing rules of docs/fusion
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -198,6 +200,14 @@ class Oracle:
         self.q_dk = c.step_constant_sigma_per_step**2
         # Noise learnt per badge (docs/fusion.md): the R scale ~ IG(alpha, beta).
         self.alpha = self.beta = 0.0
+        self.last_status = ""
+        self.last_nis = 0.0
+        # Withdrawing an accepted fix (docs/fusion.md): the filter without the last accepted
+        # sparse fix, carried along, and the two explanations' costs since it.
+        self.last_fix_t = 0.0
+        self.copy: Oracle | None = None
+        self.cost_keep = self.cost_drop = 0.0
+        self.rejected_since = 0  # fixes the gate rejected since the one the copy is without
 
     def r_scale(self) -> float:
         """R scale in use: the prior until a fix taught something, bounded."""
@@ -371,6 +381,7 @@ class Oracle:
             self.initialised = True
             self.heading_known = has_course
             self.counts["fixes_used"] += 1
+            self.last_status = "initialised"
             return True
         if has_course and not self.heading_known:
             self.kf.x[2, 0] = _wrap_2pi(psi_z)
@@ -395,6 +406,7 @@ class Oracle:
         S = H @ self.kf.P @ H.T + R
         nis = float((y.T @ np.linalg.inv(S) @ y)[0, 0])
         self.nis.append(nis)
+        self.last_nis = nis
         threshold = c.gate_threshold_3dof if m == 3 else c.gate_threshold_2dof
         course_dropped = False
         if m == 3 and not nis <= threshold:
@@ -432,9 +444,12 @@ class Oracle:
                     self.kf.P[i, :] = 0.0
                     self.kf.P[:, i] = 0.0
                     self.kf.P[i, i] = variances[i]
+                self.last_status = "reinitialised"
                 return True
             self.counts["outliers"] += 1
+            self.last_status = "rejected"
             return False
+        self.last_status = "course_dropped" if course_dropped else "accepted"
         if not course_dropped:
             self.consecutive = 0
         self.counts["fixes_used"] += 1
@@ -450,7 +465,70 @@ class Oracle:
         self.points.append((t, self.kf.x[:, 0].copy(), self.kf.P.copy()))
 
     # uplinks -----------------------------------------------------------------------------
+    def _clone(self) -> Oracle:
+        """The filter alone: no points, no statistics, no copy of its own."""
+        kept = self.points, self.nis, self.copy
+        self.points, self.nis, self.copy = [], [], None
+        try:
+            return copy.deepcopy(self)
+        finally:
+            self.points, self.nis, self.copy = kept
+
+    def _become(self, other: Oracle) -> None:
+        """Continue as ``other`` (a clone), keeping this one's points and statistics."""
+        kept = self.points, self.nis, self.last_fix_t
+        self.__dict__.update(copy.deepcopy(other).__dict__)
+        self.points, self.nis, self.last_fix_t = kept
+
     def process(self, uplink: Uplink, frame: LocalFrame) -> None:
+        """One uplink; at a fix, the test of the last accepted sparse fix against a copy of the
+        filter without it (docs/fusion.md, "Withdrawing an accepted fix")."""
+        c = self.c
+        fix = uplink.fix
+        carried, self.copy = self.copy, None
+        if c.withdraw_min_gap_s <= 0.0 or fix is None:
+            if carried is not None:
+                carried._process(uplink, frame)
+                self.copy = carried
+            self._process(uplink, frame)
+            return
+        before = self._clone()
+        carried_before = carried._clone() if carried is not None else None
+        if carried is not None:
+            carried._process(uplink, frame)
+        n_points, n_nis = len(self.points), len(self.nis)
+        self._process(uplink, frame)
+        t0 = float(uplink.t0)
+        t_fix = min(max(t0 + fix.offset_s, t0), t0 + sum(seg.duration_s for seg in uplink.segments))
+        sparse = t_fix - self.last_fix_t > c.withdraw_min_gap_s
+        self.last_fix_t = t_fix
+        base = before
+        if carried is not None and carried_before is not None and self.last_status == "rejected":
+            threshold = c.gate_threshold_3dof if fix.course_deg is not None else c.gate_threshold_2dof
+            keep = self.cost_keep + threshold
+            used = carried.last_status in ("accepted", "course_dropped")
+            drop = self.cost_drop + (min(carried.last_nis, threshold) if used else threshold)
+            rejected = self.rejected_since + 1
+            if used and drop < keep and rejected >= c.withdraw_after_rejections:
+                del self.points[n_points:]
+                del self.nis[n_nis:]
+                self._become(carried_before)
+                self._process(uplink, frame)
+                self.counts["outliers"] += 1  # the withdrawn fix
+                base = carried_before
+            else:
+                self.copy = carried
+                self.cost_keep, self.cost_drop, self.rejected_since = keep, drop, rejected
+                return
+        if sparse and self.last_status in ("accepted", "course_dropped"):
+            shadow = base._clone()
+            shadow._process(dataclasses.replace(uplink, fix=None), frame)
+            self.copy = shadow
+            self.cost_keep = self.last_nis
+            self.cost_drop = c.gate_threshold_3dof if fix.course_deg is not None else c.gate_threshold_2dof
+            self.rejected_since = 0
+
+    def _process(self, uplink: Uplink, frame: LocalFrame) -> None:
         c = self.c
         t0 = float(uplink.t0)
         end = t0 + sum(s.duration_s for s in uplink.segments)

@@ -259,16 +259,15 @@ def _patrol(duration_s: float, fix_times_s: list[float], outlier: tuple[int, flo
     return uplinks, track[:, :3]
 
 
-def test_an_accepted_multipath_fix_does_not_lock_the_good_fixes_out() -> None:
-    """Held-out fleet seed 74's failure on a constructed walk: a 35 m multipath fix after 240 s
-    of dead reckoning passes the gate and pulls position and heading; the good fixes after it
-    fail the gate, and one whose position passes with its course dropped must not restart the
-    count of rejections, or the track stays off for three more fixes (docs/fusion.md, "Gate")."""
+def _patrol_with_multipath(config: FilterConfig) -> tuple[list, np.ndarray, np.ndarray, list[float], int]:
+    """The patrol with 35 m of multipath at its second sparse fix (363 s), after 240 s of dead
+    reckoning, through a filter: (fix outcomes from the outlier on, point times from T0, point
+    errors, the sparse fix times, the outlier's index among the sparse fixes)."""
     dense = [5.0 * k + 2.5 for k in range(24)]
     sparse = [123.0 + 240.0 * k for k in range(14)]
-    outlier = len(dense) + 1  # the second sparse fix (363 s)
+    outlier = len(dense) + 1
     uplinks, truth = _patrol(3480.0, dense + sparse, (outlier, 35.0, 270.0))
-    f = BadgeFilter()
+    f = BadgeFilter(config)
     outcomes = []
     points = []
     for uplink in uplinks:
@@ -276,22 +275,41 @@ def test_an_accepted_multipath_fix_does_not_lock_the_good_fixes_out() -> None:
         outcomes.extend(out.fixes)
         points.append(out.points)
     track = TrackPoints.concat(points)
-    after = outcomes[outlier:]
-    # the situation: the multipath fix accepted, the next good fixes rejected, one position
-    # accepted with its course dropped among them
+    t = track.time_s - T0
+    north = np.interp(t, truth[:, 0], truth[:, 1])
+    east = np.interp(t, truth[:, 0], truth[:, 2])
+    return outcomes[outlier:], t, np.hypot(track.north_m - north, track.east_m - east), sparse, 1
+
+
+def test_an_accepted_multipath_fix_is_withdrawn_at_the_good_fix_after_it() -> None:
+    """Held-out fleet seed 74's failure on a constructed walk: multipath after 240 s of dead
+    reckoning passes the gate and pulls position and heading, and the good fixes after it fail
+    the gate. The filter without the multipath fix, carried along, explains them better
+    (docs/fusion.md, "Withdrawing an accepted fix"): the filter continues from it."""
+    after, t, error, sparse, i = _patrol_with_multipath(FilterConfig())
+    assert after[0].accepted and not after[0].withdrew_previous
+    # one rejected fix is not enough to tell which of the two is the outlier; the second is
+    assert not after[1].accepted
+    assert after[2].accepted and after[2].withdrew_previous and not after[2].reinitialised
+    assert all(o.accepted and not o.withdrew_previous for o in after[3:])
+    assert error[(t > sparse[i]) & (t < sparse[i + 2])].max() > 30.0  # pulled until then
+    assert error[t > sparse[i + 2]].max() < 20.0
+
+
+def test_an_accepted_multipath_fix_does_not_lock_the_good_fixes_out() -> None:
+    """The same walk without the withdrawal: the good fixes after the multipath fail the gate,
+    and one whose position passes with its course dropped must not restart the count of
+    rejections, or the track stays off for three more fixes (docs/fusion.md, "Gate")."""
+    after, t, error, sparse, i = _patrol_with_multipath(FilterConfig(withdraw_min_gap_s=0.0))
     assert after[0].accepted
     assert not after[1].accepted and not after[2].accepted
     assert any(o.course_rejected for o in after[1:4])
     # recovered within 4 fixes of the outlier (on the run of rejections, not 3 in a row after
     # the dropped course: 6), and every fix from there on is used
-    recovered = sparse[outlier - len(dense) + 4]
+    recovered = sparse[i + 4]
     assert any(o.reinitialised for o in after[1:5])
     assert all(o.accepted for o in after[5:])
-    t = track.time_s - T0
-    north = np.interp(t, truth[:, 0], truth[:, 1])
-    east = np.interp(t, truth[:, 0], truth[:, 2])
-    error = np.hypot(track.north_m - north, track.east_m - east)
-    assert error[(t > sparse[outlier - len(dense)]) & (t < recovered)].max() > 50.0  # it was lost
+    assert error[(t > sparse[i]) & (t < recovered)].max() > 50.0  # it was lost
     # (the outlier also pulled the gyro bias and K, which the restart keeps: "Known limits")
     assert error[t > recovered].max() < 40.0
 
@@ -391,7 +409,9 @@ def test_checkpoint_round_trip_continues_bit_exactly() -> None:
     first = BadgeFilter()
     points = [first.process(u, FRAME).points for u in walk.uplinks[:half]]
     data = first.to_bytes()
-    assert len(data) <= 320  # stored with every uplink (docs/storage.md): keep it compact
+    # stored with every uplink (docs/storage.md): keep it compact (a carried copy of the filter,
+    # "Withdrawing an accepted fix" in docs/fusion.md, adds 464 bytes while it is carried)
+    assert len(data) <= (789 if first._fs[0, K.FS_SH_ACTIVE] else 325)
     restored = BadgeFilter.from_bytes(data)
     assert restored.to_bytes() == data
     assert restored.summary() == first.summary()

@@ -12,7 +12,14 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import _CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, _CHECKPOINT_V4, BadgeFilter
+from fusion.ekf import (
+    _CHECKPOINT_V1,
+    _CHECKPOINT_V2,
+    _CHECKPOINT_V3,
+    _CHECKPOINT_V4,
+    _CHECKPOINT_V5,
+    BadgeFilter,
+)
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
@@ -196,7 +203,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) == 316 and data[0] == 5
+    assert len(data) in (325, 789) and data[0] == 6
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -204,7 +211,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 5
+    assert old.to_bytes()[0] == 6
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -224,7 +231,7 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 5 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 6 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
 
@@ -248,7 +255,7 @@ def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() 
     assert not np.any(_slots(old))
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 5 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    assert old.to_bytes()[0] == 6 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
     with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
         BadgeFilter.from_bytes(v3 + b"\x00")
 
@@ -262,9 +269,53 @@ def test_version_4_checkpoint_loads_with_no_stand_in_progress() -> None:
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_STAND_S] == 0.0 and f._fs[0, K.FS_STAND_S] == 61.0
     _walk_on(old, T0 + 61, 0.5)
-    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 5
+    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 6
     with pytest.raises(ValueError, match="version 4 must be 300 bytes"):
         BadgeFilter.from_bytes(v4 + b"\x00")
+
+
+def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
+    """A filter right after an accepted sparse fix (carrying a copy without it), and the rest
+    of the walk."""
+    walk = make_walk(21, n_uplinks=40, fix_every=3)
+    f = BadgeFilter()
+    for n, u in enumerate(walk.uplinks):
+        f.process(u, FRAME)
+        if n > 10 and f._fs[0, K.FS_SH_ACTIVE] != 0.0:
+            return f, walk.uplinks[n + 1:]
+    raise AssertionError("no sparse fix accepted")
+
+
+def test_version_5_checkpoint_loads_with_no_copy_and_no_last_fix() -> None:
+    f, rest = _after_a_sparse_fix()
+    data = f.to_bytes()
+    assert len(data) == 789 and data[0] == 6  # the copy goes with the checkpoint
+    v5 = bytes([5]) + data[1:_CHECKPOINT_V5.size]  # what version 5 wrote: the same prefix
+    old = BadgeFilter.from_bytes(v5)
+    assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
+    assert old._fs[0, K.FS_SH_ACTIVE] == 0.0 and old._fs[0, K.FS_LAST_FIX_T] == 0.0
+    for u in rest:
+        old.process(u, FRAME)
+    assert old.to_bytes()[0] == 6
+    with pytest.raises(ValueError, match="version 5 must be 316 bytes"):
+        BadgeFilter.from_bytes(v5 + b"\x00")
+
+
+def test_a_checkpoint_carrying_a_copy_restores_it_bit_exactly() -> None:
+    f, rest = _after_a_sparse_fix()
+    data = f.to_bytes()
+    restored = BadgeFilter.from_bytes(data)
+    assert restored.to_bytes() == data
+    np.testing.assert_array_equal(restored._fs, f._fs)
+    np.testing.assert_array_equal(restored._is, f._is)
+    for u in rest:
+        a, b = restored.process(u, FRAME), f.process(u, FRAME)
+        assert a.fixes == b.fixes
+        for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
+            np.testing.assert_array_equal(getattr(a.points, name), getattr(b.points, name))
+    assert restored.to_bytes() == f.to_bytes()
+    with pytest.raises(ValueError, match="with a copy must be 789 bytes"):
+        BadgeFilter.from_bytes(data[:-1][:325])
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,

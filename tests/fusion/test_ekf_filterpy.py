@@ -65,6 +65,17 @@ def test_equal_to_filterpy_over_whole_walks(seed: int) -> None:
     assert ours.summary()["fixes_used"] > 10
 
 
+@pytest.mark.parametrize("seed", [7, 27])
+def test_equal_to_filterpy_when_an_accepted_fix_is_withdrawn(seed: int) -> None:
+    # sparse fixes (every 4th uplink) with multipath: the filter withdraws an accepted fix at
+    # the second rejected one after it (docs/fusion.md, "Withdrawing an accepted fix")
+    walk = make_walk(seed, n_uplinks=60, fix_every=4, multipath_prob=0.15)
+    ours = BadgeFilter()
+    withdrawn = sum(o.withdrew_previous for u in walk.uplinks for o in ours.process(u, FRAME).fixes)
+    assert withdrawn >= 1
+    _compare(walk.uplinks)
+
+
 def test_equal_to_filterpy_with_long_gaps_that_lose_the_heading() -> None:
     walk = make_walk(13, n_uplinks=50, gap_prob=0.1, gap_range_s=(700, 1500))
     ours, oracle = _compare(walk.uplinks)

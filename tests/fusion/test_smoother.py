@@ -404,7 +404,8 @@ def test_a_sparse_outlier_whose_deletion_lets_the_next_one_in_is_judged_on_all_f
     # in (480 s of dead reckoning), which pulls the re-run's track towards the first one's
     # side of the truth, so against that track the first passes its own deletion test: the
     # plain test keeps it. Judged on all the fixes, "the first an outlier" explains them better;
-    # the second is then dropped in turn.
+    # the second is then dropped in turn. (The real-time filter withdraws the first itself at the
+    # rejected second, docs/fusion.md "Withdrawing an accepted fix": tested without that.)
     walk = _clean_shift(0)
     sparse = [i for i, u in enumerate(walk.uplinks)
               if u.fix is not None and 1000.0 < u.fix_time_s - SIM_START_S < 1400.0]
@@ -416,7 +417,7 @@ def test_a_sparse_outlier_whose_deletion_lets_the_next_one_in_is_judged_on_all_f
         true_n, true_e = walk.truth.position_at(np.array([u.fix_time_s]))
         lat, lon = SIM_FRAME.to_geodetic(true_n + north_m, true_e + east_m)
         uplinks[index] = dataclasses.replace(u, fix=dataclasses.replace(u.fix, lat=float(lat[0]), lon=float(lon[0])))
-    config = FilterConfig()
+    config = FilterConfig(withdraw_min_gap_s=0.0)
     packed = pack([uplinks], [SIM_FRAME], config)
     fixes = smoother._packed_fixes(packed)
     first = int(np.flatnonzero(fixes.uplink == a)[0])
@@ -445,11 +446,13 @@ def test_an_applied_fix_before_a_gate_rejected_fix_that_its_hindsight_test_doubt
     # doubtful (beyond chi-square(2) 0.95) but not beyond the outlier threshold: it is judged
     # against a track the multipath pulled. The pair disagrees, so the applied one is the
     # candidate, and its deletion (which lets the good fix in: a cascade) is judged on all fixes.
+    # (The real-time filter now withdraws that fix itself at the rejected one, docs/fusion.md
+    # "Withdrawing an accepted fix"; the smoother's rule is tested without that.)
     from fusion.simulator.profiles import sensor_profile
 
     scenario = dataclasses.replace(shift_scenario(), sensors=sensor_profile("high", 118))
     walk = simulate(scenario, 118, start_time_s=SIM_START_S, frame=SIM_FRAME)
-    config = FilterConfig()
+    config = FilterConfig(withdraw_min_gap_s=0.0)
     plain = smooth_outliers(None, walk.uplinks, SIM_FRAME, config, max_outlier_iterations=0)
     by_time = {round(walk.uplinks[c.uplink_index].fix_time_s - SIM_START_S): c for c in plain.fixes}
     multipath, good = by_time[1323], by_time[1565]
@@ -467,3 +470,8 @@ def test_an_applied_fix_before_a_gate_rejected_fix_that_its_hindsight_test_doubt
     # smoothed p95 28.3 m with the multipath kept; the oracle-tuned filter's is 8.1 m
     assert np.percentile(_sim_errors(robust.points, walk), 95) < 10.0
     assert np.percentile(_sim_errors(plain.points, walk), 95) > 20.0
+    # With the default config the real-time filter withdraws it at the good fix, and the smoother
+    # replays without it.
+    default = smooth_outliers(None, walk.uplinks, SIM_FRAME)
+    assert {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in default.dropped} == {1323}
+    assert np.percentile(_sim_errors(default.points, walk), 95) < 10.0
