@@ -827,6 +827,7 @@ def _load_copy(fs, sx, sP, s_is, s_fs):
 
 @njit(cache=True)
 def _store_copy(fs, sx, sP, s_is, s_fs):
+    """Working arrays into the carried copy (the inverse of ``_load_copy``)."""
     for i in range(5):
         fs[FS_SH_X + i] = sx[i]
         for j in range(5):
@@ -1019,9 +1020,18 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
     duration s, A^(1/4), dheading rad); fix[f] = (time, N, E, course rad, has course, R_pos,
     R_psi). Outputs: out[:, k] = (t, N, E, psi, 95 % radius), each badge's points contiguous
     from the first row reserved for its first uplink; up_res[u] = (points written for uplink u,
-    gap before it in s, 0 = none); fix_res[f] = (status, NIS).
+    gap before it in s, 0 = none); fix_res[f] = (status, NIS, R_pos, FR_WITHDREW).
     With ``record``, hx/hp receive per point x_pred, x_post, break flag / P_pred, P_post, F
     (layouts HX_*, HP_*).
+
+    Withdrawing an accepted fix (``withdraw_min_gap_s`` > 0; docs/fusion.md): after each
+    accepted sparse fix z1 a copy of the filter without it (its uplink processed again with the
+    fix removed) is carried in FS (FS_SH_*) through the next uplinks, by the same ``_uplink``.
+    Costs, each fix at min(NIS, gate threshold T): z1 good = NIS1 + T per fix the gate rejects
+    since; z1 an outlier = T + each such fix's cost in the copy. At the
+    ``withdraw_after_rejections``-th rejection, if the copy's gate accepts the fix and its cost
+    is lower, the filter continues from the copy (the uplink processed again from the copy's
+    state before it, the chain cut). An accepted fix or a re-initialisation drops the copy.
     """
     Facc = np.eye(5)
     xpred = np.empty(5)
