@@ -63,6 +63,9 @@ class FixOutcome:
     ``reinit_after_rejections_of_origin``) and the position was restarted on it.
     ``course_rejected``: the fix failed the gate with its course but passed without it, and was
     applied as a position-only fix (``nis`` is the failed 3-dof statistic).
+    ``withdrew_previous``: the fix failed the gate, but the filter without the last accepted
+    sparse fix explained the fixes since better; the filter continued from that copy and applied
+    this one (``nis`` is against the copy).
     """
 
     time_s: float
@@ -71,6 +74,9 @@ class FixOutcome:
     reinitialised: bool
     initialised: bool = False
     course_rejected: bool = False  # accepted, but its course failed the gate and was dropped
+    # accepted after withdrawing the last accepted fix, which the filter now takes for an outlier
+    # (docs/fusion.md, "Withdrawing an accepted fix")
+    withdrew_previous: bool = False
 
 
 @dataclass
@@ -130,8 +136,9 @@ class _RunResult:
         if with_fix.size:
             fi = fix_index[with_fix]
             times = np.minimum(np.maximum(p.fix[fi, K.FIX_T], t0[with_fix]), p.up_f[u_lo:u_hi, K.UP_END][with_fix])
-            for time_s, status, nis in zip(
-                times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(), strict=True
+            for time_s, status, nis, withdrew in zip(
+                times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(),
+                self.fix_res[fi, K.FR_WITHDREW].tolist(), strict=True
             ):
                 initialised = status == K.FIX_INITIALISED
                 fixes.append(
@@ -142,6 +149,7 @@ class _RunResult:
                         reinitialised=status == K.FIX_REINITIALISED,
                         initialised=initialised,
                         course_rejected=status == K.FIX_COURSE_REJECTED,
+                        withdrew_previous=withdrew != -1.0,
                     )
                 )
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
@@ -199,9 +207,15 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # at); older versions load with no style remembered (the next style changes fill it).
 # Version 5 appends the stand in progress (``fusion._kernel.update_zero_rate``: its raw gyro
 # integral and duration); older versions load with none (the stand restarts).
-# Version 6 appends whether the position rests on its (re-)initialising fix alone (u8); older
-# versions load as confirmed (a badge with a checkpoint has been running on accepted fixes).
-_CHECKPOINT_VERSION = 6
+# Version 6 appends the time of the last fix seen and whether a copy of the filter without the
+# last accepted sparse fix is carried (``fusion._kernel.run``, "Withdrawing an accepted fix"),
+# then, only when one is, the two explanations' costs and the copy: x, the upper triangle of P,
+# its float state (N_FS_FILTER doubles) and its integer state (N_IS int64). Older versions load
+# with no copy and no last fix (the next fix counts as sparse).
+# Version 7 inserts, before the copy flag, whether the position rests on its (re-)initialising fix
+# alone (u8; its copy's integer state has that entry too); older versions load as confirmed (a
+# badge with a checkpoint has been running on accepted fixes).
+_CHECKPOINT_VERSION = 7
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -213,8 +227,12 @@ _CHECKPOINT_V4 = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.forma
 _STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
 _CHECKPOINT_V5_TAIL = struct.Struct("<dd")
 _CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
-_CHECKPOINT_V6_TAIL = struct.Struct("<B")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
+_CHECKPOINT_V6_TAIL = struct.Struct("<dB")
+_CHECKPOINT_V6 = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
+_COPY_V6 = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.IS_ORIGIN_ALONE}q")
+_CHECKPOINT_V7_TAIL = struct.Struct("<dBB")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V7_TAIL.format[1:])
+_COPY = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.N_IS}q")
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
 _FLAG_INITIALISED = 1
@@ -268,9 +286,9 @@ class BadgeFilter:
         was ever seen; a fix arriving without a frame is ignored with a warning."""
         flat, rows, has_fix = flat_one(uplink, frame, self.config)
         out = np.empty((5, rows))
-        res = np.empty(4)
+        res = np.empty(5)
         K.run_one(self._x, self._p, self._fs, self._is, self._params, np.array(flat), out, res)
-        n_points, gap_s, status, nis = res.tolist()
+        n_points, gap_s, status, nis, withdrew = res.tolist()
         used = out[:, : int(n_points)]
         points = TrackPoints.trusted(used[0], used[1], used[2], used[3], used[4])
         t0 = float(uplink.t0)
@@ -286,6 +304,7 @@ class BadgeFilter:
                     reinitialised=status == K.FIX_REINITIALISED,
                     initialised=initialised,
                     course_rejected=status == K.FIX_COURSE_REJECTED,
+                    withdrew_previous=withdrew != -1.0,
                 )
             )
             if status == K.FIX_REINITIALISED:
@@ -311,14 +330,16 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (317 bytes). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (326 bytes; 798 while a copy of the filter is carried, see
+        ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
             (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
             | (_FLAG_HEADING_KNOWN if state[K.IS_HEADING_KNOWN] else 0)
             | (_FLAG_HAS_TIME if state[K.IS_HAS_TIME] else 0)
         )
-        return _CHECKPOINT.pack(
+        carried = self._fs[0, K.FS_SH_ACTIVE] != 0.0
+        data = _CHECKPOINT.pack(
             _CHECKPOINT_VERSION,
             flags,
             float(self._fs[0, K.FS_TIME]),
@@ -342,7 +363,22 @@ class BadgeFilter:
             *(float(self._fs[0, i]) for i in _NOISE_FS),
             *(float(self._fs[0, i]) for i in _BANK_FS),
             *(float(self._fs[0, i]) for i in _STAND_FS),
+            float(self._fs[0, K.FS_LAST_FIX_T]),
             1 if state[K.IS_ORIGIN_ALONE] else 0,
+            1 if carried else 0,
+        )
+        if not carried:
+            return data
+        fs = self._fs[0]
+        copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+        return data + _COPY.pack(
+            float(fs[K.FS_SH_COST_KEEP]),
+            float(fs[K.FS_SH_COST_DROP]),
+            float(fs[K.FS_SH_REJECTED]),
+            *fs[K.FS_SH_X:K.FS_SH_X + 5].tolist(),
+            *copy_p[_UPPER].tolist(),
+            *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
+            *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS].tolist()),
         )
 
     @classmethod
@@ -353,10 +389,16 @@ class BadgeFilter:
             raise ValueError("empty filter checkpoint")
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size,
+                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size, 6: _CHECKPOINT_V6.size,
                     _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
+        copy_block = b""
+        copy_struct = _COPY if version == _CHECKPOINT_VERSION else _COPY_V6
+        if version >= 6 and expected is not None and len(data) == expected + copy_struct.size:
+            data, copy_block = data[:expected], data[expected:]
+            if data[-1] != 1:
+                raise ValueError("filter checkpoint: a copy without its flag")
         if len(data) != expected:
             raise ValueError(
                 f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
@@ -364,21 +406,26 @@ class BadgeFilter:
         nothing_learnt = (0.0, 0.0)
         no_style = (0.0,) * len(_BANK_FS)
         no_stand = (0.0,) * len(_STAND_FS)
-        confirmed = (0,)
         if version == 1:
             fields_ = (_CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
-                       + no_style + no_stand + confirmed)
+                       + no_style + no_stand)
         elif version == 2:
-            fields_ = (_CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
-                       + confirmed)
+            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
         elif version == 3:
-            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand + confirmed
+            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand
         elif version == 4:
-            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand + confirmed
+            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand
         elif version == 5:
-            fields_ = _CHECKPOINT_V5.unpack(data) + confirmed
+            fields_ = _CHECKPOINT_V5.unpack(data)
         else:
-            fields_ = _CHECKPOINT.unpack(data)
+            if version == 6:
+                v6 = _CHECKPOINT_V6.unpack(data)
+                fields_ = v6[:-1] + (0,) + v6[-1:]  # the origin confirmed
+            else:
+                fields_ = _CHECKPOINT.unpack(data)
+            if fields_[-1] == 1 and not copy_block:
+                raise ValueError(f"filter checkpoint of version {version} with a copy must be "
+                                 f"{expected + copy_struct.size} bytes, got {len(data)}")
         flags = fields_[1]
         self = cls(config)
         self._fs[0, K.FS_TIME] = fields_[2]
@@ -419,7 +466,24 @@ class BadgeFilter:
         stand_end = bank_end + len(_STAND_FS)
         for i, value in zip(_STAND_FS, fields_[bank_end:stand_end], strict=True):
             self._fs[0, i] = value
-        state[K.IS_ORIGIN_ALONE] = fields_[stand_end]
+        if version >= 6:
+            self._fs[0, K.FS_LAST_FIX_T] = fields_[stand_end]
+            state[K.IS_ORIGIN_ALONE] = fields_[stand_end + 1]
+        if copy_block:
+            block = copy_struct.unpack(copy_block)
+            if version == 6:
+                block = block + (0,)  # the copy's origin confirmed
+            fs = self._fs[0]
+            fs[K.FS_SH_ACTIVE] = 1.0
+            fs[K.FS_SH_COST_KEEP], fs[K.FS_SH_COST_DROP], fs[K.FS_SH_REJECTED] = block[0:3]
+            fs[K.FS_SH_X:K.FS_SH_X + 5] = block[3:8]
+            copy_p = np.zeros((5, 5))
+            copy_p[_UPPER] = block[8:23]
+            copy_p.T[_UPPER] = block[8:23]
+            fs[K.FS_SH_P:K.FS_SH_P + 25] = copy_p.reshape(25)
+            fs_end = 23 + K.N_FS_FILTER
+            fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] = block[23:fs_end]
+            fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] = block[fs_end:]
         return self
 
     def copy(self) -> BadgeFilter:
