@@ -9,6 +9,7 @@ and the webhook delivery worker.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -46,6 +47,14 @@ from app.settings import Settings, get_settings
 from app.tracks.retention import RetentionJob
 
 log = logging.getLogger(__name__)
+
+# FastAPI's native OpenTelemetry (FastAPI >= 0.16x) asks OpenTelemetry's global providers on every
+# request whether anything listens (8.5 us per request here, ~1 % of a webhook's server CPU;
+# docs/storage.md). badgetrack publishes Prometheus metrics and no traces: off where it exists.
+_NO_NATIVE_TELEMETRY: dict[str, Any] = (
+    {"telemetry": {"tracing": False, "metrics": False, "logs": False}}
+    if "telemetry" in inspect.signature(FastAPI.__init__).parameters else {}
+)
 
 API_PREFIX = "/api/v1"
 
@@ -242,6 +251,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         ),
         openapi_tags=OPENAPI_TAGS,
         lifespan=_lifespan,
+        **_NO_NATIVE_TELEMETRY,
     )
     app.state.settings = settings
     app.state.engine = engine

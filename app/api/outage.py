@@ -14,8 +14,9 @@ running after ``deadline_s`` makes this middleware ask the database (the readine
 first filter step compiling its kernels, a busy machine) and is left to finish; if not, the
 middleware answers 503 itself while the request goes on in the background. Should it commit after
 all, the network server's retry is recognised as a duplicate, so "2xx means stored" still holds.
-(A thread blocked in the driver cannot be cancelled; the task is left to finish and its response
-dropped.)
+(A thread blocked in the driver cannot be cancelled; the request is left to finish in its task and
+its response dropped.) The request runs in the middleware's own task and a timer starts that check
+only at the deadline, so a request that finishes in time pays one timer.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ class DeadlineMiddleware:
         self.path_prefix = path_prefix
         self.deadline_s = deadline_s
         self.probe_s = probe_s
-        self._abandoned: set[asyncio.Task[None]] = set()  # referenced until they finish
+        self._checks: set[asyncio.Future[None]] = set()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -59,6 +60,7 @@ class DeadlineMiddleware:
             return
         started = False
         late = False
+        finished = False
 
         async def guarded_send(message: Message) -> None:
             nonlocal started
@@ -68,22 +70,39 @@ class DeadlineMiddleware:
                 started = True
             await send(message)
 
-        task = asyncio.ensure_future(self._outage_as_503(scope, receive, guarded_send))
-        done, _ = await asyncio.wait({task}, timeout=self.deadline_s)
-        problem = None if done or started else await scope["app"].state.readiness.database_problem(self.probe_s)
-        if problem is None or task.done() or started:
-            await task
-            return
-        late = True
-        self._abandoned.add(task)
-        task.add_done_callback(self._finished)
-        log.error("ingest past its deadline, database not usable: answered 503",
-                  extra={"path": scope["path"], "deadline_s": self.deadline_s, "problem": problem})
-        await send({"type": "http.response.start", "status": 503, "headers": [
-            (b"content-type", b"application/json"), (b"retry-after", str(RETRY_AFTER_S).encode()),
-            (b"content-length", str(len(_BODY)).encode()),
-        ]})
-        await send({"type": "http.response.body", "body": _BODY})
+        async def past_deadline() -> None:
+            """The request is still running at its deadline: 503 unless the database answers."""
+            nonlocal late
+            problem = await scope["app"].state.readiness.database_problem(self.probe_s)
+            if problem is None or finished or started:
+                return
+            late = True
+            log.error("ingest past its deadline, database not usable: answered 503",
+                      extra={"path": scope["path"], "deadline_s": self.deadline_s, "problem": problem})
+            await send({"type": "http.response.start", "status": 503, "headers": [
+                (b"content-type", b"application/json"), (b"retry-after", str(RETRY_AFTER_S).encode()),
+                (b"content-length", str(len(_BODY)).encode()),
+            ]})
+            await send({"type": "http.response.body", "body": _BODY})
+
+        def at_deadline() -> None:
+            if not (finished or started):
+                check = asyncio.ensure_future(past_deadline())
+                self._checks.add(check)  # referenced until it finishes
+                check.add_done_callback(self._checks.discard)
+
+        # The request runs in this task; a timer starts the check only if it is still running at
+        # its deadline (a task and an asyncio.wait per request cost ~35 us, 4 % of a webhook).
+        deadline = asyncio.get_running_loop().call_later(self.deadline_s, at_deadline)
+        try:
+            await self._outage_as_503(scope, receive, guarded_send)
+        except Exception as error:
+            if not late:
+                raise
+            log.warning("ingest past its deadline failed afterwards", extra={"error": repr(error)})
+        finally:
+            finished = True
+            deadline.cancel()
 
     async def _outage_as_503(self, scope: Scope, receive: Receive, send: Send) -> None:
         """A database error raised by a middleware (outside the exception handlers) before the
@@ -102,8 +121,3 @@ class DeadlineMiddleware:
                 raise
             response = await database_unavailable(Request(scope), error)
             await response(scope, receive, send)
-
-    def _finished(self, task: asyncio.Task[None]) -> None:
-        self._abandoned.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.warning("ingest past its deadline failed afterwards", extra={"error": repr(task.exception())})

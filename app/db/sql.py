@@ -50,7 +50,9 @@ def next_uplink_id(dialect: Dialect) -> ColumnElement[int]:
 def allocate_uplink_ids(connection: Connection, count: int) -> list[int]:
     """``count`` new ``uplinks.id`` values in one round trip, for a batch's multi-row INSERT.
 
-    PostgreSQL: drawn from the BIGSERIAL sequence (never reused, even if the batch rolls back);
+    PostgreSQL: drawn from the BIGSERIAL sequence (never reused, even if the batch rolls back;
+    a group-commit batch draws them with its lock statement instead, and comes here only when it
+    locked no stored badge);
     SQLite: max + 1 .. max + count, race-free under the writer lock of the batch's transaction
     (the same rule as ``next_uplink_id``).
     """

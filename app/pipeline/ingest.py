@@ -44,7 +44,20 @@ from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
 from typing import Any, Literal, Protocol, cast
 
-from sqlalchemy import Connection, Dialect, Engine, Select, String, Table, any_, bindparam, select, update
+from sqlalchemy import (
+    Connection,
+    Dialect,
+    Engine,
+    Integer,
+    Select,
+    String,
+    Table,
+    any_,
+    bindparam,
+    func,
+    select,
+    update,
+)
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
@@ -161,9 +174,13 @@ class ForeignDeviceError(PermissionError):
     """
 
 
-def _retryable_sqlstate(error: DBAPIError) -> str | None:
-    """The SQLSTATE of a deadlock or serialization failure (the transaction may simply be run
-    again), else None."""
+def _retry_reason(error: DBAPIError) -> str | None:
+    """Why the failed transaction may simply be run again (the SQLSTATE of a deadlock or
+    serialization failure, or "disconnect": its connection dropped, and SQLAlchemy invalidated it,
+    so the next attempt reconnects), else None. A database that is really down fails the retry's
+    connect too, as before."""
+    if error.connection_invalidated:
+        return "disconnect"
     sqlstate = getattr(error.orig, "sqlstate", None)
     return sqlstate if sqlstate in _RETRYABLE_SQLSTATES else None
 
@@ -259,15 +276,33 @@ _LOCK_BADGE = (
     .with_for_update(of=Badge)
 )
 # Group commit: every badge of a batch locked by one statement, in dev_eui order (two processes
-# locking overlapping sets take the rows in the same order: no deadlock). Without the mapped
-# facility of the message's application, which differs per message: read by _MAPPED_FACILITIES.
+# locking overlapping sets take the rows in the same order: no deadlock). With the mapped facility
+# of the badge's stored application (``stored_mapped_facility_id``): a message of that application
+# (nearly all of them) needs no other statement; another application is read by _MAPPED_FACILITIES.
+_STORED_MAPPED_FACILITY = (
+    select(FacilityApplication.facility_id)
+    .where(FacilityApplication.application_id == Badge.application_id)
+    .scalar_subquery()
+    .label("stored_mapped_facility_id")
+)
+
+
 def _lock_badges(dialect: Dialect) -> Select[Any]:
     """PostgreSQL: ``dev_eui = ANY(:array)``, one SQL text whatever the batch size (psycopg
-    parses and prepares it once; an ``IN (...)`` list would be a new statement per size)."""
-    badges = (bindparam("lock_dev_euis", type_=postgresql.ARRAY(String)) if dialect.name == "postgresql"
-              else None)
+    parses and prepares it once; an ``IN (...)`` list would be a new statement per size); and
+    ``new_uplink_ids``, ``:new_id_count`` ids drawn from the uplinks' sequence for the batch's raw
+    rows (an uncorrelated subquery: evaluated once, not per row), so that drawing them costs no
+    round trip of its own. A batch whose badges are all new locks none and draws them apart."""
+    postgres = dialect.name == "postgresql"
+    badges = bindparam("lock_dev_euis", type_=postgresql.ARRAY(String)) if postgres else None
+    new_ids = [
+        select(func.array_agg(func.nextval("uplinks_id_seq")))
+        .select_from(func.generate_series(1, bindparam("new_id_count", type_=Integer)))
+        .scalar_subquery().label("new_uplink_ids")
+    ] if postgres else []
     return (
-        select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"])
+        select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"],
+               _STORED_MAPPED_FACILITY, *new_ids)
         .join(Facility, Facility.id == Badge.facility_id)
         .where(Badge.dev_eui == any_(badges) if badges is not None
                else Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
@@ -360,18 +395,26 @@ class Pipeline:
         # SQLite has one writer at a time anyway; queueing on a Python lock instead of SQLite's
         # busy handler (sleep-and-retry) keeps latency low. PostgreSQL locks per badge row.
         self._sqlite_lock = threading.Lock() if engine.dialect.name == "sqlite" else None
+        self._held = threading.local()  # .connection: see holding_connection
         # Built once: executed with a parameter dictionary per uplink (no per-call statement
         # construction); the id comes from inside the INSERT (no separate nextval round trip).
         self._insert_uplink = insert_ignore(
             engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
         ).returning(_UPLINKS.c.id)
-        # A batch's rows, with ids drawn beforehand (allocate_uplink_ids), as one executemany: one
-        # SQL text, which psycopg 3 prepares once and pipelines (no RETURNING: with it SQLAlchemy
-        # would build a multi-row VALUES text per batch size). The row count tells the common
-        # case (all inserted) from a repeat of a stored uplink.
+        # A batch's rows, with ids drawn beforehand (by the lock statement on PostgreSQL, else
+        # allocate_uplink_ids), as one executemany: one SQL text, which psycopg 3 prepares once
+        # and pipelines. (Measured, not kept: the ids drawn by the INSERT itself, RETURNING them:
+        # SQLAlchemy then builds a multi-row VALUES text per execution, and the batch cost 2 % more
+        # CPU, not less; docs/storage.md.) The row count tells the common case (all inserted) from
+        # a repeat of a stored uplink.
         self._insert_uplinks = insert_ignore(engine.dialect, _UPLINKS, {}, ["dedup_key", "day"])
         self._insert_badges = insert_ignore(engine.dialect, _BADGES, {}, ["dev_eui"])
         self._lock_badges = _lock_badges(engine.dialect)
+        self._draws_ids = engine.dialect.name == "postgresql"  # the lock draws the raw rows' ids
+
+    def _lock_parameters(self, dev_euis: list[str], new_ids: int) -> dict[str, Any]:
+        """``_lock_badges``'s parameters: the badges, and (PostgreSQL) how many uplink ids to draw."""
+        return {"lock_dev_euis": dev_euis, "new_id_count": new_ids} if self._draws_ids else {"lock_dev_euis": dev_euis}
 
     @property
     def settings(self) -> Settings:
@@ -382,9 +425,42 @@ class Pipeline:
         return self._engine.dialect.name
 
     @contextmanager
+    def holding_connection(self) -> Iterator[None]:
+        """Run this thread's ingest transactions on one connection of its own until the block ends.
+
+        For a long-lived writer (a group-commit committer): the pool's checkout, its pre-ping (a
+        round trip of its own) and its return are paid once, not per batch. A connection that
+        dropped meanwhile (database restart, idle timeout) fails its next statement as a
+        disconnect: SQLAlchemy invalidates it (and the pool's other connections of that time),
+        the transaction is retried (``_retry_reason``) and the retry reconnects through the pool,
+        pre-ping included.
+        """
+        self._held.holding = True
+        try:
+            yield
+        finally:
+            self._held.holding = False
+            connection: Connection | None = getattr(self._held, "connection", None)
+            self._held.connection = None
+            if connection is not None:
+                connection.close()
+
+    def _bind(self) -> Engine | Connection:
+        """What this thread's next transaction runs on: its held connection (connected on first
+        use, so that a database down when the thread starts fails a batch, not the thread), or
+        the pool."""
+        if not getattr(self._held, "holding", False):
+            return self._write_engine
+        connection: Connection | None = getattr(self._held, "connection", None)
+        if connection is None:
+            connection = self._held.connection = self._write_engine.connect()
+        return connection
+
+    @contextmanager
     def _transaction(self) -> Iterator[Session]:
+        bind = self._bind()
         with self._sqlite_lock or nullcontext():
-            with self._session_factory(bind=self._write_engine) as session, session.begin():
+            with self._session_factory(bind=bind) as session, session.begin():
                 yield session
 
     def _retrying(self, work: Callable[[Session], IngestOutcome]) -> IngestOutcome:
@@ -393,8 +469,8 @@ class Pipeline:
                 with self._transaction() as session:
                     return work(session)
             except DBAPIError as error:
-                if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
-                    log.warning("ingest transaction retried", extra={"sqlstate": sqlstate, "attempt": attempt})
+                if (reason := _retry_reason(error)) and attempt < MAX_ATTEMPTS:
+                    log.warning("ingest transaction retried", extra={"reason": reason, "attempt": attempt})
                     continue
                 raise
         raise AssertionError("unreachable")
@@ -450,8 +526,8 @@ class Pipeline:
                         raise RuntimeError("the batch's insert count does not add up") from None
                     forced.update(reclassify.indexes)
                 except DBAPIError as error:
-                    if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
-                        log.warning("ingest batch retried", extra={"sqlstate": sqlstate, "attempt": attempt})
+                    if (reason := _retry_reason(error)) and attempt < MAX_ATTEMPTS:
+                        log.warning("ingest batch retried", extra={"reason": reason, "attempt": attempt})
                         continue
                     raise
             else:
@@ -492,13 +568,20 @@ class Pipeline:
             return {}, refused
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
-        rows = {row.dev_eui: row for row in connection.execute(self._lock_badges, {"lock_dev_euis": dev_euis})}
+        locked = connection.execute(self._lock_badges, self._lock_parameters(dev_euis, len(candidates))).all()
+        rows = {row.dev_eui: row for row in locked}
+        drawn: list[int] = (locked[0].new_uplink_ids or []) if locked and self._draws_ids else []
+        # Application -> mapped facility (None: not mapped): the locked badges' own applications
+        # came with the lock; any other (a device moved to another application, a first-seen
+        # badge's) is read here.
+        mapped: dict[str, int | None] = {row.application_id: row.stored_mapped_facility_id
+                                         for row in rows.values() if row.application_id is not None}
         application_ids = sorted({application_id for index in candidates
-                                  if (application_id := uplinks[index].application_id)})
-        mapped: dict[str, int] = {
-            row.application_id: row.facility_id
-            for row in connection.execute(_MAPPED_FACILITIES, {"application_ids": application_ids})
-        } if application_ids else {}
+                                  if (application_id := uplinks[index].application_id)
+                                  and application_id not in mapped})
+        if application_ids:
+            mapped.update({row.application_id: row.facility_id for row in
+                           connection.execute(_MAPPED_FACILITIES, {"application_ids": application_ids})})
         creators = self._create_badges(session, requests, [index for index in candidates
                                                            if uplinks[index].dev_eui.lower() not in rows],
                                        rows, refused)
@@ -533,7 +616,7 @@ class Pipeline:
         if not chosen:
             return {}, refused
         # The raw rows first (one statement), then the steps in arrival order.
-        ids = allocate_uplink_ids(connection, len(chosen))
+        ids = drawn[:len(chosen)] if len(drawn) >= len(chosen) else allocate_uplink_ids(connection, len(chosen))
         archived = [_archive_row(uplinks[index], prepared[index], facility_id=views[dev_eui].facility_id,
                                  badge_id=views[dev_eui].id, dedup_key=prepared[index].dedup_key,
                                  status="processed", error=None, dev_eui=None) | {"id": uplink_id}
@@ -605,7 +688,7 @@ class Pipeline:
             return {}
         connection = session.connection()
         connection.execute(self._insert_badges, [values[dev_eui] for dev_eui in sorted(values)])
-        for row in connection.execute(self._lock_badges, {"lock_dev_euis": sorted(values)}):
+        for row in connection.execute(self._lock_badges, self._lock_parameters(sorted(values), 0)):
             if row.facility_id != values[row.dev_eui]["facility_id"]:
                 creators.pop(row.dev_eui)  # another facility's message created it first: the single path
                 continue
@@ -614,7 +697,7 @@ class Pipeline:
         return creators
 
     def _claims_badge(
-        self, session: Session, index: int, request: IngestRequest, row: Any, mapped: dict[str, int],
+        self, session: Session, index: int, request: IngestRequest, row: Any, mapped: dict[str, int | None],
         refused: dict[int, Exception], *, created: bool,
     ) -> bool:
         """Whether this message feeds the locked badge ``row`` (``ownership``); False for a
