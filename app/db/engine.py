@@ -44,9 +44,7 @@ def make_engine(database_url: str) -> Engine:
     # PgBouncer >= 1.21 (max_prepared_statements) or ``prepare_threshold=None``.
     # Pool: 10 + 20 overflow covers serve's thread pool and mqtt's workers per process; the
     # pre-ping (one empty query per checkout, ~0.05 ms on loopback) is kept: it turns a database
-    # restart into a reconnect instead of a failed ingest. The group-commit committers check out
-    # once and keep their connection (``Pipeline.holding_connection``): no pre-ping per batch; a
-    # dropped one fails its batch as a disconnect, which is retried on a new connection.
+    # restart into a reconnect instead of a failed ingest.
     connect_args: dict[str, Any] = {}
     if make_url(database_url).get_driver_name() == "psycopg":
         connect_args["prepare_threshold"] = 5

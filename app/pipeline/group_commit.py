@@ -26,11 +26,9 @@ thread future wrapped for the loop: a batch's answers reach each loop in one
 ``call_soon_threadsafe``, where wrapping cost a thread future, a chained asyncio future and a
 wake-up of the loop per request (together about a tenth of the server's time per uplink).
 
-Each committer keeps one database connection for its life (``Pipeline.holding_connection``):
-the pool's checkout, pre-ping and return are not paid per batch. With the lock statement drawing
-the batch's uplink ids and the mapped facilities of its badges' applications, a steady-state batch
-is BEGIN, the lock, three pipelined executemany (raw rows, chunks, badge updates) and COMMIT:
-6 round trips where it was 9.
+With the lock statement drawing the batch's uplink ids and the mapped facilities of its badges'
+applications, a steady-state batch is the pool's pre-ping, BEGIN, the lock, three pipelined
+executemany (raw rows, chunks, badge updates) and COMMIT: 7 round trips where it was 9.
 
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.
@@ -148,10 +146,6 @@ class GroupCommit:
     # ------------------------------------------------------------------ committer thread
 
     def _run(self) -> None:
-        with self._pipeline.holding_connection():
-            self._commit_until_stopped()
-
-    def _commit_until_stopped(self) -> None:
         stopping = False
         while not stopping:
             first = self._queue.get()

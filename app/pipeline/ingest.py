@@ -174,13 +174,9 @@ class ForeignDeviceError(PermissionError):
     """
 
 
-def _retry_reason(error: DBAPIError) -> str | None:
-    """Why the failed transaction may simply be run again (the SQLSTATE of a deadlock or
-    serialization failure, or "disconnect": its connection dropped, and SQLAlchemy invalidated it,
-    so the next attempt reconnects), else None. A database that is really down fails the retry's
-    connect too, as before."""
-    if error.connection_invalidated:
-        return "disconnect"
+def _retryable_sqlstate(error: DBAPIError) -> str | None:
+    """The SQLSTATE of a deadlock or serialization failure (the transaction may simply be run
+    again), else None."""
     sqlstate = getattr(error.orig, "sqlstate", None)
     return sqlstate if sqlstate in _RETRYABLE_SQLSTATES else None
 
@@ -395,7 +391,6 @@ class Pipeline:
         # SQLite has one writer at a time anyway; queueing on a Python lock instead of SQLite's
         # busy handler (sleep-and-retry) keeps latency low. PostgreSQL locks per badge row.
         self._sqlite_lock = threading.Lock() if engine.dialect.name == "sqlite" else None
-        self._held = threading.local()  # .connection: see holding_connection
         # Built once: executed with a parameter dictionary per uplink (no per-call statement
         # construction); the id comes from inside the INSERT (no separate nextval round trip).
         self._insert_uplink = insert_ignore(
@@ -425,42 +420,9 @@ class Pipeline:
         return self._engine.dialect.name
 
     @contextmanager
-    def holding_connection(self) -> Iterator[None]:
-        """Run this thread's ingest transactions on one connection of its own until the block ends.
-
-        For a long-lived writer (a group-commit committer): the pool's checkout, its pre-ping (a
-        round trip of its own) and its return are paid once, not per batch. A connection that
-        dropped meanwhile (database restart, idle timeout) fails its next statement as a
-        disconnect: SQLAlchemy invalidates it (and the pool's other connections of that time),
-        the transaction is retried (``_retry_reason``) and the retry reconnects through the pool,
-        pre-ping included.
-        """
-        self._held.holding = True
-        try:
-            yield
-        finally:
-            self._held.holding = False
-            connection: Connection | None = getattr(self._held, "connection", None)
-            self._held.connection = None
-            if connection is not None:
-                connection.close()
-
-    def _bind(self) -> Engine | Connection:
-        """What this thread's next transaction runs on: its held connection (connected on first
-        use, so that a database down when the thread starts fails a batch, not the thread), or
-        the pool."""
-        if not getattr(self._held, "holding", False):
-            return self._write_engine
-        connection: Connection | None = getattr(self._held, "connection", None)
-        if connection is None:
-            connection = self._held.connection = self._write_engine.connect()
-        return connection
-
-    @contextmanager
     def _transaction(self) -> Iterator[Session]:
-        bind = self._bind()
         with self._sqlite_lock or nullcontext():
-            with self._session_factory(bind=bind) as session, session.begin():
+            with self._session_factory(bind=self._write_engine) as session, session.begin():
                 yield session
 
     def _retrying(self, work: Callable[[Session], IngestOutcome]) -> IngestOutcome:
@@ -469,8 +431,8 @@ class Pipeline:
                 with self._transaction() as session:
                     return work(session)
             except DBAPIError as error:
-                if (reason := _retry_reason(error)) and attempt < MAX_ATTEMPTS:
-                    log.warning("ingest transaction retried", extra={"reason": reason, "attempt": attempt})
+                if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
+                    log.warning("ingest transaction retried", extra={"sqlstate": sqlstate, "attempt": attempt})
                     continue
                 raise
         raise AssertionError("unreachable")
@@ -526,8 +488,8 @@ class Pipeline:
                         raise RuntimeError("the batch's insert count does not add up") from None
                     forced.update(reclassify.indexes)
                 except DBAPIError as error:
-                    if (reason := _retry_reason(error)) and attempt < MAX_ATTEMPTS:
-                        log.warning("ingest batch retried", extra={"reason": reason, "attempt": attempt})
+                    if (sqlstate := _retryable_sqlstate(error)) and attempt < MAX_ATTEMPTS:
+                        log.warning("ingest batch retried", extra={"sqlstate": sqlstate, "attempt": attempt})
                         continue
                     raise
             else:

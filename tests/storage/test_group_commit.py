@@ -8,7 +8,7 @@ import multiprocessing
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from sqlalchemy import func, select, text
+from sqlalchemy import func, select
 
 from app.db.models import Badge, TrackChunk
 from app.db.models import Uplink as UplinkRow
@@ -201,29 +201,3 @@ def test_group_commit_off_is_the_single_path(database_url: str) -> None:
         assert [group.ingest(item).status for item in items] == ["processed"] * len(items)
         assert calls == []
         group.close()
-
-
-def test_a_committers_held_connection_that_dropped_is_retried_on_a_new_one(
-    database_url: str, caplog: pytest.LogCaptureFixture,
-) -> None:
-    """A committer keeps one connection across batches (no checkout and pre-ping per batch);
-    when the database drops it between batches (a restart, an idle timeout), the next batch fails
-    on it as a disconnect and is retried at once on a new connection: stored, in the batched path."""
-    if not database_url.startswith("postgresql"):
-        pytest.skip("connections dropped by the server: PostgreSQL")
-    streams = [messages(walk(index, 90.0), f"ac0000000000000{index}") for index in range(3)]
-    with pipeline_for(database_url) as (pipeline, factory, engine), pipeline.holding_connection():
-        assert _statuses(_batch(pipeline, [stream[0] for stream in streams])) == ["processed"] * 3
-        with engine.connect() as admin:
-            killed = admin.execute(text(
-                "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
-                "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalar_one()
-        assert killed >= 1
-        with caplog.at_level("WARNING", logger="app.pipeline.ingest"):
-            results = _batch(pipeline, [stream[1] for stream in streams])
-        assert _statuses(results) == ["processed"] * 3
-        reasons = [getattr(record, "reason", None) for record in caplog.records]
-        assert "disconnect" in reasons
-        assert not any("one by one" in record.getMessage() for record in caplog.records)
-        assert _statuses(_batch(pipeline, [stream[2] for stream in streams])) == ["processed"] * 3
-        assert _count(factory, UplinkRow) == 9
