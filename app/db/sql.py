@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections import namedtuple
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import ColumnElement, Connection, Dialect, Table, func, select, text
+from sqlalchemy import ClauseElement, ColumnElement, Connection, Dialect, Select, Table, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
+from sqlalchemy.sql.compiler import SQLCompiler
 from sqlalchemy.sql.dml import Insert
 
 
@@ -66,3 +69,122 @@ def allocate_uplink_ids(connection: Connection, count: int) -> list[int]:
 
     highest = int(connection.execute(select(func.coalesce(func.max(Uplink.id), 0))).scalar_one())
     return list(range(highest + 1, highest + 1 + count))
+
+
+class _Compiled:
+    """One Core statement compiled for one dialect and one set of parameter names, with
+    SQLAlchemy's own bind and result processors for its types (so the driver sees the values
+    ``Connection.execute`` would give it, and rows come back as it would return them)."""
+
+    def __init__(self, statement: ClauseElement, dialect: Dialect, keys: tuple[str, ...] | None) -> None:
+        compiled = cast(SQLCompiler, statement.compile(dialect=dialect,
+                                                      column_keys=list(keys) if keys is not None else None))
+        self.sql = compiled.string
+        binds = compiled.binds
+        fixed = {name: bind.value for name, bind in binds.items() if not bind.required}
+        missing = [name for name in binds if name not in fixed and (keys is None or name not in keys)]
+        if keys is not None and missing:
+            # A bind the parameters do not name (a Python-side column default SQLAlchemy would
+            # compute per row): not handled here.
+            raise ValueError(f"parameters {missing} are not given: use Connection.execute")
+        self._fixed = fixed
+        self._names = list(compiled.positiontup) if compiled.positional and compiled.positiontup else None
+        self._processors = [(name, processor) for name, bind in binds.items()
+                            if (processor := bind.type.dialect_impl(dialect).bind_processor(dialect)) is not None]
+        columns = list(statement.selected_columns) if isinstance(statement, Select) else []
+        self._types = [column.type.dialect_impl(dialect) for column in columns]
+        self.row: Any = namedtuple("Row", [column.key for column in columns]) if columns else None  # type: ignore[misc]
+        self._result: list[tuple[int, Any]] | None = None  # (index, processor), from the first description
+
+    def parameters(self, values: Mapping[str, Any]) -> Any:
+        merged = {**self._fixed, **values}
+        for name, processor in self._processors:
+            merged[name] = processor(merged[name])
+        return merged if self._names is None else tuple(merged[name] for name in self._names)
+
+    def rows(self, cursor: Any, dialect: Dialect) -> list[Any]:
+        fetched = cursor.fetchall()
+        if self._result is None:  # the driver's column types: read once (building them per execution is costly)
+            self._result = [(index, processor) for index, (kind, column) in
+                            enumerate(zip(self._types, cursor.description, strict=True))
+                            if (processor := kind.result_processor(dialect, column[1])) is not None]
+        assert self.row is not None
+        make = self.row._make
+        if not self._result:
+            return [make(values) for values in fetched]
+        processed = []
+        for values in fetched:
+            values = list(values)
+            for index, processor in self._result:
+                values[index] = processor(values[index])
+            processed.append(make(values))
+        return processed
+
+
+_COMPILED: dict[tuple[ClauseElement, str, tuple[str, ...] | None], _Compiled] = {}
+
+
+def _compiled(statement: ClauseElement, dialect: Dialect, keys: tuple[str, ...] | None) -> _Compiled:
+    key = (statement, dialect.name, keys)
+    found = _COMPILED.get(key)
+    if found is None:  # a race compiles it twice: harmless
+        found = _COMPILED[key] = _Compiled(statement, dialect, keys)
+    return found
+
+
+def _on_driver(connection: Connection, compiled: _Compiled, work: Any) -> Any:
+    """``work(cursor)`` on the connection's DB-API cursor, in its transaction; a driver error is
+    raised as SQLAlchemy's (``OperationalError`` for an outage, with the SQLSTATE in ``orig``), and
+    a dropped connection is invalidated, as ``Connection.execute`` does."""
+    dialect = connection.dialect
+    dbapi_connection = connection.connection.dbapi_connection
+    assert dbapi_connection is not None
+    cursor = dbapi_connection.cursor()
+    try:
+        return work(cursor)
+    except dialect.loaded_dbapi.Error as error:
+        disconnect = dialect.is_disconnect(error, dbapi_connection, cursor)
+        if disconnect:
+            connection.invalidate(error)
+        raise DBAPIError.instance(compiled.sql, None, error, dialect.loaded_dbapi.Error,
+                                  connection_invalidated=disconnect, dialect=dialect) from error
+    finally:
+        try:
+            cursor.close()
+        except dialect.loaded_dbapi.Error:
+            pass
+
+
+def driver_rows(connection: Connection, statement: Select[Any], parameters: Mapping[str, Any]) -> list[Any]:
+    """``connection.execute(statement, parameters).all()`` for a statement of the hot path, on the
+    driver's cursor: compiled once per dialect, SQLAlchemy's type processing, rows as named tuples.
+
+    Measured (docs/storage.md): the batch's lock statement 0.31 → 0.11 ms of CPU; most of the
+    difference is SQLAlchemy's execution context and result set-up, and psycopg building the
+    cursor's description (33 column objects) for it on every execution."""
+    compiled = _compiled(statement, connection.dialect, None)
+    values = compiled.parameters(parameters)
+
+    def run(cursor: Any) -> list[Any]:
+        cursor.execute(compiled.sql, values)
+        return compiled.rows(cursor, connection.dialect)
+
+    return cast(list[Any], _on_driver(connection, compiled, run))
+
+
+def driver_executemany(connection: Connection, statement: ClauseElement, rows: Sequence[Mapping[str, Any]]) -> int:
+    """``connection.execute(statement, rows)`` (an INSERT or UPDATE, every row with the same keys)
+    on the driver's cursor, compiled once per dialect and key set; returns the rows affected."""
+    if not rows:
+        return 0
+    compiled = _compiled(statement, connection.dialect, tuple(rows[0]))
+    values = [compiled.parameters(row) for row in rows]
+
+    def run(cursor: Any) -> int:
+        if len(values) == 1:
+            cursor.execute(compiled.sql, values[0])
+        else:
+            cursor.executemany(compiled.sql, values)
+        return int(cursor.rowcount)
+
+    return cast(int, _on_driver(connection, compiled, run))

@@ -45,6 +45,7 @@ from datetime import date, datetime, timedelta
 from typing import Any, Literal, Protocol, cast
 
 from sqlalchemy import (
+    JSON,
     Connection,
     Dialect,
     Engine,
@@ -55,6 +56,7 @@ from sqlalchemy import (
     any_,
     bindparam,
     func,
+    literal_column,
     select,
     update,
 )
@@ -69,7 +71,7 @@ from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import allocate_uplink_ids, insert_ignore, next_uplink_id
+from app.db.sql import allocate_uplink_ids, driver_executemany, driver_rows, insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
@@ -284,24 +286,27 @@ _STORED_MAPPED_FACILITY = (
 
 
 def _lock_badges(dialect: Dialect) -> Select[Any]:
-    """PostgreSQL: ``dev_eui = ANY(:array)``, one SQL text whatever the batch size (psycopg
-    parses and prepares it once; an ``IN (...)`` list would be a new statement per size); and
-    ``new_uplink_ids``, ``:new_id_count`` ids drawn from the uplinks' sequence for the batch's raw
-    rows (an uncorrelated subquery: evaluated once, not per row), so that drawing them costs no
-    round trip of its own. A batch whose badges are all new locks none and draws them apart."""
+    """One SQL text whatever the batch size (prepared once by psycopg, compiled once by
+    ``driver_rows``; an ``IN (...)`` list would be a new statement per size): PostgreSQL
+    ``dev_eui = ANY(:array)``, SQLite ``dev_eui IN (SELECT value FROM json_each(:json_list))``.
+    PostgreSQL also draws ``new_uplink_ids``, ``:new_id_count`` ids from the uplinks' sequence for
+    the batch's raw rows (an uncorrelated subquery: evaluated once, not per row), so that drawing
+    them costs no round trip of its own. A batch whose badges are all new locks none and draws
+    them apart."""
     postgres = dialect.name == "postgresql"
-    badges = bindparam("lock_dev_euis", type_=postgresql.ARRAY(String)) if postgres else None
     new_ids = [
         select(func.array_agg(func.nextval("uplinks_id_seq")))
         .select_from(func.generate_series(1, bindparam("new_id_count", type_=Integer)))
         .scalar_subquery().label("new_uplink_ids")
     ] if postgres else []
+    badges = (Badge.dev_eui == any_(bindparam("lock_dev_euis", type_=postgresql.ARRAY(String))) if postgres
+              else Badge.dev_eui.in_(select(literal_column("value")).select_from(
+                  func.json_each(bindparam("lock_dev_euis", type_=JSON)))))
     return (
         select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"],
                _STORED_MAPPED_FACILITY, *new_ids)
         .join(Facility, Facility.id == Badge.facility_id)
-        .where(Badge.dev_eui == any_(badges) if badges is not None
-               else Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
+        .where(badges)
         .order_by(Badge.dev_eui)
         .with_for_update(of=Badge)
     )
@@ -530,7 +535,7 @@ class Pipeline:
             return {}, refused
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
-        locked = connection.execute(self._lock_badges, self._lock_parameters(dev_euis, len(candidates))).all()
+        locked = driver_rows(connection, self._lock_badges, self._lock_parameters(dev_euis, len(candidates)))
         rows = {row.dev_eui: row for row in locked}
         drawn: list[int] = (locked[0].new_uplink_ids or []) if locked and self._draws_ids else []
         # Application -> mapped facility (None: not mapped): the locked badges' own applications
@@ -573,7 +578,7 @@ class Pipeline:
                 continue
             order_key[dev_eui] = (decoded.t0, decoded.end_s)
             dedup_keys.add(prepared[index].dedup_key)
-            views.setdefault(dev_eui, _BadgeView(dict(row._mapping)))
+            views.setdefault(dev_eui, _BadgeView(row._asdict()))
             chosen.append(index)
         if not chosen:
             return {}, refused
@@ -584,8 +589,7 @@ class Pipeline:
                                  status="processed", error=None, dev_eui=None) | {"id": uplink_id}
                     for index, uplink_id in zip(chosen, ids, strict=True)
                     for dev_eui in (uplinks[index].dev_eui.lower(),)]
-        if connection.execute(self._insert_uplinks, archived,
-                              execution_options={"preserve_rowcount": True}).rowcount != len(archived):
+        if driver_executemany(connection, self._insert_uplinks, archived) != len(archived):
             # A repeat of an uplink stored earlier (rare: it would be behind the badge's newest):
             # roll back, and the single path says 'duplicate'.
             inserted = set(connection.execute(select(_UPLINKS.c.id).where(_UPLINKS.c.id.in_(ids))).scalars())
@@ -608,7 +612,7 @@ class Pipeline:
         for badge_id, values in changes.items():
             by_columns.setdefault(tuple(sorted(values)), []).append({**values, "update_badge_id": badge_id})
         for parameters in by_columns.values():
-            connection.execute(_UPDATE_BADGE, parameters)
+            driver_executemany(connection, _UPDATE_BADGE, parameters)
         return outcomes, refused
 
     def _create_badges(
@@ -650,7 +654,7 @@ class Pipeline:
             return {}
         connection = session.connection()
         connection.execute(self._insert_badges, [values[dev_eui] for dev_eui in sorted(values)])
-        for row in connection.execute(self._lock_badges, self._lock_parameters(sorted(values), 0)):
+        for row in driver_rows(connection, self._lock_badges, self._lock_parameters(sorted(values), 0)):
             if row.facility_id != values[row.dev_eui]["facility_id"]:
                 creators.pop(row.dev_eui)  # another facility's message created it first: the single path
                 continue

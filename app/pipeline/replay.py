@@ -27,6 +27,7 @@ from sqlalchemy.orm import Session
 from app.common import metrics
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
+from app.db.sql import driver_executemany
 from app.pipeline.facilities import facility_frame, set_origin
 from app.tracks.archive import ArchivedUplink
 from app.tracks.chunks import TrackArrays, chunk_rows, events_json, to_datetime
@@ -62,8 +63,7 @@ _CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
 
 def insert_chunks(session: Session, rows: list[dict[str, Any]]) -> None:
     """Insert chunk rows a ``BadgeRunner`` collected (one executemany: pipelined by psycopg 3)."""
-    if rows:
-        session.connection().execute(_CHUNK_INSERT, rows)
+    driver_executemany(session.connection(), _CHUNK_INSERT, rows)
 
 
 def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:

@@ -38,10 +38,13 @@ def _count(factory: object, table: type) -> int:
         return int(session.scalar(select(func.count()).select_from(table)))
 
 
-def test_a_batch_stores_what_one_by_one_ingestion_stores(database_url: str) -> None:
+def test_a_batch_stores_what_one_by_one_ingestion_stores(
+    database_url: str, caplog: pytest.LogCaptureFixture,
+) -> None:
     """Three badges, their uplinks interleaved in batches of 12 (first-seen badges created in
     bulk by the first batch): every track equals the track of the same uplinks ingested one by one,
-    bit for bit, and every uplink took the batched path (no replay)."""
+    bit for bit, and every uplink took the batched path (no replay, no batch failed over to the
+    single path: that fallback stores the same, so only its log line tells)."""
     walks = [walk(index, 200.0) for index in range(3)]
     with pipeline_for(database_url) as (pipeline, factory, _engine):
         for index, sim in enumerate(walks):
@@ -49,8 +52,10 @@ def test_a_batch_stores_what_one_by_one_ingestion_stores(database_url: str) -> N
         streams = [messages(sim, f"bb0000000000000{index}") for index, sim in enumerate(walks)]
         interleaved = [item for round_ in zip(*streams, strict=False) for item in round_]
         outcomes = []
-        for start in range(0, len(interleaved), 12):
-            outcomes += _batch(pipeline, interleaved[start:start + 12])
+        with caplog.at_level("WARNING", logger="app.pipeline.ingest"):
+            for start in range(0, len(interleaved), 12):
+                outcomes += _batch(pipeline, interleaved[start:start + 12])
+        assert [record.getMessage() for record in caplog.records] == []
         assert _statuses(outcomes) == ["processed"] * len(interleaved)
         assert not any(outcome.replayed for outcome in outcomes if isinstance(outcome, IngestOutcome))
         for index in range(3):
