@@ -112,11 +112,12 @@ def main() -> None:
                 samples += [(size, spent) for spent in times]
         if profiler is not None:
             profiler.dump_stats(str(args.profile))
-    # Least squares: batch CPU = fixed + size * per uplink (with two sizes at least).
+    # Least squares: batch CPU = fixed + size * per uplink (one size: no line).
     mean_size = statistics.fmean(size for size, _ in samples)
     mean_cpu = statistics.fmean(spent for _, spent in samples)
-    slope = 0.0 if len(sizes) < 2 else (sum((size - mean_size) * (spent - mean_cpu) for size, spent in samples)
-             / sum((size - mean_size) ** 2 for size, _ in samples))
+    spread_size = sum((size - mean_size) ** 2 for size, _ in samples)
+    covariance = sum((size - mean_size) * (spent - mean_cpu) for size, spent in samples)
+    slope = covariance / spread_size if spread_size else 0.0
     fixed = mean_cpu - slope * mean_size
     print("| batch size | ms CPU per batch (median of blocks) | ms CPU per uplink | spread of blocks |")
     print("|---|---|---|---|")
@@ -124,7 +125,7 @@ def main() -> None:
         median = statistics.median(per_size[size])
         spread = f"{min(per_size[size]) * 1e3:.2f}-{max(per_size[size]) * 1e3:.2f}"
         print(f"| {size} | {median * 1e3:.3f} | {median * 1e3 / size:.3f} | {spread} |")
-    if len(sizes) > 1:
+    if spread_size:
         print(f"fit: {fixed * 1e3:.3f} ms per batch + {slope * 1e3:.3f} ms per uplink "
               f"({len(samples)} batches, {args.blocks} blocks of {args.batches} per size)")
 
