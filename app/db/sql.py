@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections import namedtuple
 from collections.abc import Mapping, Sequence
 from typing import Any, cast
+from weakref import WeakKeyDictionary
 
 from sqlalchemy import ClauseElement, ColumnElement, Connection, Dialect, Select, Table, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
@@ -121,14 +122,19 @@ class _Compiled:
         return processed
 
 
-_COMPILED: dict[tuple[ClauseElement, str, tuple[str, ...] | None], _Compiled] = {}
+# Per statement object (gone with it: a Pipeline's statements live as long as the Pipeline),
+# per dialect and key set.
+_COMPILED: WeakKeyDictionary[ClauseElement, dict[tuple[str, tuple[str, ...] | None], _Compiled]] = \
+    WeakKeyDictionary()
 
 
 def _compiled(statement: ClauseElement, dialect: Dialect, keys: tuple[str, ...] | None) -> _Compiled:
-    key = (statement, dialect.name, keys)
-    found = _COMPILED.get(key)
-    if found is None:  # a race compiles it twice: harmless
-        found = _COMPILED[key] = _Compiled(statement, dialect, keys)
+    variants = _COMPILED.get(statement)
+    if variants is None:  # a race compiles it twice: harmless
+        variants = _COMPILED[statement] = {}
+    found = variants.get((dialect.name, keys))
+    if found is None:
+        found = variants[(dialect.name, keys)] = _Compiled(statement, dialect, keys)
     return found
 
 
