@@ -26,6 +26,10 @@ thread future wrapped for the loop: a batch's answers reach each loop in one
 ``call_soon_threadsafe``, where wrapping cost a thread future, a chained asyncio future and a
 wake-up of the loop per request (together about a tenth of the server's time per uplink).
 
+With the lock statement drawing the batch's uplink ids and the mapped facilities of its badges'
+applications, a steady-state batch is the pool's pre-ping, BEGIN, the lock, three pipelined
+executemany (raw rows, chunks, badge updates) and COMMIT: 7 round trips where it was 9.
+
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.
 """
