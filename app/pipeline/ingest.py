@@ -44,7 +44,22 @@ from dataclasses import dataclass, field
 from datetime import date, datetime, timedelta
 from typing import Any, Literal, Protocol, cast
 
-from sqlalchemy import Connection, Dialect, Engine, Select, String, Table, any_, bindparam, select, update
+from sqlalchemy import (
+    JSON,
+    Connection,
+    Dialect,
+    Engine,
+    Integer,
+    Select,
+    String,
+    Table,
+    any_,
+    bindparam,
+    func,
+    literal_column,
+    select,
+    update,
+)
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
@@ -56,7 +71,7 @@ from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import allocate_uplink_ids, insert_ignore, next_uplink_id
+from app.db.sql import allocate_uplink_ids, driver_executemany, driver_rows, insert_ignore, next_uplink_id
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
@@ -259,18 +274,39 @@ _LOCK_BADGE = (
     .with_for_update(of=Badge)
 )
 # Group commit: every badge of a batch locked by one statement, in dev_eui order (two processes
-# locking overlapping sets take the rows in the same order: no deadlock). Without the mapped
-# facility of the message's application, which differs per message: read by _MAPPED_FACILITIES.
+# locking overlapping sets take the rows in the same order: no deadlock). With the mapped facility
+# of the badge's stored application (``stored_mapped_facility_id``): a message of that application
+# (nearly all of them) needs no other statement; another application is read by _MAPPED_FACILITIES.
+_STORED_MAPPED_FACILITY = (
+    select(FacilityApplication.facility_id)
+    .where(FacilityApplication.application_id == Badge.application_id)
+    .scalar_subquery()
+    .label("stored_mapped_facility_id")
+)
+
+
 def _lock_badges(dialect: Dialect) -> Select[Any]:
-    """PostgreSQL: ``dev_eui = ANY(:array)``, one SQL text whatever the batch size (psycopg
-    parses and prepares it once; an ``IN (...)`` list would be a new statement per size)."""
-    badges = (bindparam("lock_dev_euis", type_=postgresql.ARRAY(String)) if dialect.name == "postgresql"
-              else None)
+    """One SQL text whatever the batch size (prepared once by psycopg, compiled once by
+    ``driver_rows``; an ``IN (...)`` list would be a new statement per size): PostgreSQL
+    ``dev_eui = ANY(:array)``, SQLite ``dev_eui IN (SELECT value FROM json_each(:json_list))``.
+    PostgreSQL also draws ``new_uplink_ids``, ``:new_id_count`` ids from the uplinks' sequence for
+    the batch's raw rows (an uncorrelated subquery: evaluated once, not per row), so that drawing
+    them costs no round trip of its own. A batch whose badges are all new locks none and draws
+    them apart."""
+    postgres = dialect.name == "postgresql"
+    new_ids = [
+        select(func.array_agg(func.nextval("uplinks_id_seq")))
+        .select_from(func.generate_series(1, bindparam("new_id_count", type_=Integer)))
+        .scalar_subquery().label("new_uplink_ids")
+    ] if postgres else []
+    badges = (Badge.dev_eui == any_(bindparam("lock_dev_euis", type_=postgresql.ARRAY(String))) if postgres
+              else Badge.dev_eui.in_(select(literal_column("value")).select_from(
+                  func.json_each(bindparam("lock_dev_euis", type_=JSON)))))
     return (
-        select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"])
+        select(*[column for column in _LOCK_BADGE.selected_columns if column.key != "mapped_facility_id"],
+               _STORED_MAPPED_FACILITY, *new_ids)
         .join(Facility, Facility.id == Badge.facility_id)
-        .where(Badge.dev_eui == any_(badges) if badges is not None
-               else Badge.dev_eui.in_(bindparam("lock_dev_euis", expanding=True)))
+        .where(badges)
         .order_by(Badge.dev_eui)
         .with_for_update(of=Badge)
     )
@@ -365,13 +401,20 @@ class Pipeline:
         self._insert_uplink = insert_ignore(
             engine.dialect, _UPLINKS, {"id": next_uplink_id(engine.dialect)}, ["dedup_key", "day"]
         ).returning(_UPLINKS.c.id)
-        # A batch's rows, with ids drawn beforehand (allocate_uplink_ids), as one executemany: one
-        # SQL text, which psycopg 3 prepares once and pipelines (no RETURNING: with it SQLAlchemy
-        # would build a multi-row VALUES text per batch size). The row count tells the common
-        # case (all inserted) from a repeat of a stored uplink.
+        # A batch's rows, with ids drawn beforehand (by the lock statement on PostgreSQL, else
+        # allocate_uplink_ids), as one executemany: one SQL text, which psycopg 3 prepares once
+        # and pipelines. (Measured, not kept: the ids drawn by the INSERT itself, RETURNING them:
+        # SQLAlchemy then builds a multi-row VALUES text per execution, and the batch cost 2 % more
+        # CPU, not less; docs/storage.md.) The row count tells the common case (all inserted) from
+        # a repeat of a stored uplink.
         self._insert_uplinks = insert_ignore(engine.dialect, _UPLINKS, {}, ["dedup_key", "day"])
         self._insert_badges = insert_ignore(engine.dialect, _BADGES, {}, ["dev_eui"])
         self._lock_badges = _lock_badges(engine.dialect)
+        self._draws_ids = engine.dialect.name == "postgresql"  # the lock draws the raw rows' ids
+
+    def _lock_parameters(self, dev_euis: list[str], new_ids: int) -> dict[str, Any]:
+        """``_lock_badges``'s parameters: the badges, and (PostgreSQL) how many uplink ids to draw."""
+        return {"lock_dev_euis": dev_euis, "new_id_count": new_ids} if self._draws_ids else {"lock_dev_euis": dev_euis}
 
     @property
     def settings(self) -> Settings:
@@ -492,13 +535,20 @@ class Pipeline:
             return {}, refused
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
-        rows = {row.dev_eui: row for row in connection.execute(self._lock_badges, {"lock_dev_euis": dev_euis})}
+        locked = driver_rows(connection, self._lock_badges, self._lock_parameters(dev_euis, len(candidates)))
+        rows = {row.dev_eui: row for row in locked}
+        drawn: list[int] = (locked[0].new_uplink_ids or []) if locked and self._draws_ids else []
+        # Application -> mapped facility (None: not mapped): the locked badges' own applications
+        # came with the lock; any other (a device moved to another application, a first-seen
+        # badge's) is read here.
+        mapped: dict[str, int | None] = {row.application_id: row.stored_mapped_facility_id
+                                         for row in rows.values() if row.application_id is not None}
         application_ids = sorted({application_id for index in candidates
-                                  if (application_id := uplinks[index].application_id)})
-        mapped: dict[str, int] = {
-            row.application_id: row.facility_id
-            for row in connection.execute(_MAPPED_FACILITIES, {"application_ids": application_ids})
-        } if application_ids else {}
+                                  if (application_id := uplinks[index].application_id)
+                                  and application_id not in mapped})
+        if application_ids:
+            mapped.update({row.application_id: row.facility_id for row in
+                           connection.execute(_MAPPED_FACILITIES, {"application_ids": application_ids})})
         creators = self._create_badges(session, requests, [index for index in candidates
                                                            if uplinks[index].dev_eui.lower() not in rows],
                                        rows, refused)
@@ -528,19 +578,18 @@ class Pipeline:
                 continue
             order_key[dev_eui] = (decoded.t0, decoded.end_s)
             dedup_keys.add(prepared[index].dedup_key)
-            views.setdefault(dev_eui, _BadgeView(dict(row._mapping)))
+            views.setdefault(dev_eui, _BadgeView(row._asdict()))
             chosen.append(index)
         if not chosen:
             return {}, refused
         # The raw rows first (one statement), then the steps in arrival order.
-        ids = allocate_uplink_ids(connection, len(chosen))
+        ids = drawn[:len(chosen)] if len(drawn) >= len(chosen) else allocate_uplink_ids(connection, len(chosen))
         archived = [_archive_row(uplinks[index], prepared[index], facility_id=views[dev_eui].facility_id,
                                  badge_id=views[dev_eui].id, dedup_key=prepared[index].dedup_key,
                                  status="processed", error=None, dev_eui=None) | {"id": uplink_id}
                     for index, uplink_id in zip(chosen, ids, strict=True)
                     for dev_eui in (uplinks[index].dev_eui.lower(),)]
-        if connection.execute(self._insert_uplinks, archived,
-                              execution_options={"preserve_rowcount": True}).rowcount != len(archived):
+        if driver_executemany(connection, self._insert_uplinks, archived) != len(archived):
             # A repeat of an uplink stored earlier (rare: it would be behind the badge's newest):
             # roll back, and the single path says 'duplicate'.
             inserted = set(connection.execute(select(_UPLINKS.c.id).where(_UPLINKS.c.id.in_(ids))).scalars())
@@ -563,7 +612,7 @@ class Pipeline:
         for badge_id, values in changes.items():
             by_columns.setdefault(tuple(sorted(values)), []).append({**values, "update_badge_id": badge_id})
         for parameters in by_columns.values():
-            connection.execute(_UPDATE_BADGE, parameters)
+            driver_executemany(connection, _UPDATE_BADGE, parameters)
         return outcomes, refused
 
     def _create_badges(
@@ -605,7 +654,7 @@ class Pipeline:
             return {}
         connection = session.connection()
         connection.execute(self._insert_badges, [values[dev_eui] for dev_eui in sorted(values)])
-        for row in connection.execute(self._lock_badges, {"lock_dev_euis": sorted(values)}):
+        for row in driver_rows(connection, self._lock_badges, self._lock_parameters(sorted(values), 0)):
             if row.facility_id != values[row.dev_eui]["facility_id"]:
                 creators.pop(row.dev_eui)  # another facility's message created it first: the single path
                 continue
@@ -614,7 +663,7 @@ class Pipeline:
         return creators
 
     def _claims_badge(
-        self, session: Session, index: int, request: IngestRequest, row: Any, mapped: dict[str, int],
+        self, session: Session, index: int, request: IngestRequest, row: Any, mapped: dict[str, int | None],
         refused: dict[int, Exception], *, created: bool,
     ) -> bool:
         """Whether this message feeds the locked badge ``row`` (``ownership``); False for a
