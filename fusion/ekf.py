@@ -395,7 +395,7 @@ class BadgeFilter:
             raise ValueError(f"unknown filter checkpoint version {version}")
         copy_block = b""
         copy_struct = _COPY if version == _CHECKPOINT_VERSION else _COPY_V6
-        if version >= 6 and expected is not None and len(data) == expected + copy_struct.size:
+        if version >= 6 and len(data) == expected + copy_struct.size:
             data, copy_block = data[:expected], data[expected:]
             if data[-1] != 1:
                 raise ValueError("filter checkpoint: a copy without its flag")
