@@ -56,7 +56,7 @@ FS_SH_X = FS_SH_REJECTED + 1
 FS_SH_P = FS_SH_X + 5
 FS_SH_FS = FS_SH_P + 25
 FS_SH_IS = FS_SH_FS + N_FS_FILTER
-N_FS = FS_SH_IS + 16  # N_IS
+N_FS = FS_SH_IS + 17  # N_IS
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -74,7 +74,10 @@ IS_ZARU_REJECTED = 12  # standing segments and stands the ZARU gate rejected (tu
 IS_STYLE_CHANGES = 13  # step-style changes detected
 IS_COURSES_REJECTED = 14  # courses dropped from fixes whose position passed the gate
 IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised after N)
-N_IS = 16
+# 1 while the position rests on its (re-)initialising fix alone: no fix accepted since (such an
+# origin is replaced by the first fix that rejects it, ``reinit_after_rejections_of_origin``).
+IS_ORIGIN_ALONE = 16
+N_IS = 17
 assert FS_SH_IS + N_IS == N_FS
 
 # Fix outcome codes (fix_status).
@@ -535,9 +538,14 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
         state[IS_COURSE_CONSECUTIVE] = 0
     if not course_dropped and not nis <= threshold:  # also catches NaN
         state[IS_CONSECUTIVE] += 1
-        if state[IS_CONSECUTIVE] >= int(prm[C.P_REINIT_N]):
+        # An origin no later fix has confirmed is one fix against the one rejecting it, and the
+        # newer is no less credible: it replaces the origin (a multipath first fix is an
+        # outlier, not the origin; docs/fusion.md "A multipath origin").
+        needed = prm[C.P_REINIT_ORIGIN_N] if state[IS_ORIGIN_ALONE] != 0 else prm[C.P_REINIT_N]
+        if state[IS_CONSECUTIVE] >= int(needed):
             # Stuck on a wrong position: restart position (and heading) from this fix.
             state[IS_CONSECUTIVE] = 0
+            state[IS_ORIGIN_ALONE] = 1
             state[IS_REINITS] += 1
             state[IS_FIXES_USED] += 1
             x[0] = z_n
@@ -555,6 +563,7 @@ def update_fix(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
         # that passes with its course dropped does not say the heading is right, and the track
         # drifts off again on it (held-out fleet seed 74, docs/fusion.md "Gate").
         state[IS_CONSECUTIVE] = 0
+    state[IS_ORIGIN_ALONE] = 0  # its position agreed with the origin: confirmed
     state[IS_FIXES_USED] += 1
     # K = P H^T S^-1 (5 x m); x += K y.
     K = np.zeros((5, 3))
@@ -613,6 +622,7 @@ def initialise(x, P, state, z_n, z_e, z_psi, has_course, r_pos, r_psi, prm):
     state[IS_INITIALISED] = 1
     state[IS_HEADING_KNOWN] = 1 if has_course else 0
     state[IS_CONSECUTIVE] = 0
+    state[IS_ORIGIN_ALONE] = 1
     state[IS_FIXES_USED] += 1
 
 

@@ -59,7 +59,8 @@ class FixOutcome:
 
     ``accepted``: the fix passed the gate and updated the state (or initialised it, then
     ``initialised`` is True and ``nis`` is 0). ``reinitialised``: it failed the gate as the
-    ``reinit_after_rejections``-th in a row and the position was restarted on it.
+    ``reinit_after_rejections``-th in a row (or rejected an origin no fix had confirmed,
+    ``reinit_after_rejections_of_origin``) and the position was restarted on it.
     ``course_rejected``: the fix failed the gate with its course but passed without it, and was
     applied as a position-only fix (``nis`` is the failed 3-dof statistic).
     ``withdrew_previous``: the fix failed the gate, but the filter without the last accepted
@@ -211,7 +212,10 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # then, only when one is, the two explanations' costs and the copy: x, the upper triangle of P,
 # its float state (N_FS_FILTER doubles) and its integer state (N_IS int64). Older versions load
 # with no copy and no last fix (the next fix counts as sparse).
-_CHECKPOINT_VERSION = 6
+# Version 7 inserts, before the copy flag, whether the position rests on its (re-)initialising fix
+# alone (u8; its copy's integer state has that entry too); older versions load as confirmed (a
+# badge with a checkpoint has been running on accepted fixes).
+_CHECKPOINT_VERSION = 7
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -224,7 +228,10 @@ _STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
 _CHECKPOINT_V5_TAIL = struct.Struct("<dd")
 _CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
 _CHECKPOINT_V6_TAIL = struct.Struct("<dB")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
+_CHECKPOINT_V6 = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
+_COPY_V6 = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.IS_ORIGIN_ALONE}q")
+_CHECKPOINT_V7_TAIL = struct.Struct("<dBB")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V7_TAIL.format[1:])
 _COPY = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.N_IS}q")
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
@@ -323,7 +330,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (325 bytes; 789 while a copy of the filter is carried, see
+        """Compact checkpoint (326 bytes; 798 while a copy of the filter is carried, see
         ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
@@ -357,6 +364,7 @@ class BadgeFilter:
             *(float(self._fs[0, i]) for i in _BANK_FS),
             *(float(self._fs[0, i]) for i in _STAND_FS),
             float(self._fs[0, K.FS_LAST_FIX_T]),
+            1 if state[K.IS_ORIGIN_ALONE] else 0,
             1 if carried else 0,
         )
         if not carried:
@@ -381,13 +389,14 @@ class BadgeFilter:
             raise ValueError("empty filter checkpoint")
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size,
+                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size, 6: _CHECKPOINT_V6.size,
                     _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         copy_block = b""
-        if version == _CHECKPOINT_VERSION and len(data) == _CHECKPOINT.size + _COPY.size:
-            data, copy_block = data[:_CHECKPOINT.size], data[_CHECKPOINT.size:]
+        copy_struct = _COPY if version == _CHECKPOINT_VERSION else _COPY_V6
+        if version >= 6 and len(data) == expected + copy_struct.size:
+            data, copy_block = data[:expected], data[expected:]
             if data[-1] != 1:
                 raise ValueError("filter checkpoint: a copy without its flag")
         if len(data) != expected:
@@ -409,10 +418,14 @@ class BadgeFilter:
         elif version == 5:
             fields_ = _CHECKPOINT_V5.unpack(data)
         else:
-            fields_ = _CHECKPOINT.unpack(data)
+            if version == 6:
+                v6 = _CHECKPOINT_V6.unpack(data)
+                fields_ = v6[:-1] + (0,) + v6[-1:]  # the origin confirmed
+            else:
+                fields_ = _CHECKPOINT.unpack(data)
             if fields_[-1] == 1 and not copy_block:
                 raise ValueError(f"filter checkpoint of version {version} with a copy must be "
-                                 f"{_CHECKPOINT.size + _COPY.size} bytes, got {len(data)}")
+                                 f"{expected + copy_struct.size} bytes, got {len(data)}")
         flags = fields_[1]
         self = cls(config)
         self._fs[0, K.FS_TIME] = fields_[2]
@@ -455,8 +468,11 @@ class BadgeFilter:
             self._fs[0, i] = value
         if version >= 6:
             self._fs[0, K.FS_LAST_FIX_T] = fields_[stand_end]
+            state[K.IS_ORIGIN_ALONE] = fields_[stand_end + 1]
         if copy_block:
-            block = _COPY.unpack(copy_block)
+            block = copy_struct.unpack(copy_block)
+            if version == 6:
+                block = block + (0,)  # the copy's origin confirmed
             fs = self._fs[0]
             fs[K.FS_SH_ACTIVE] = 1.0
             fs[K.FS_SH_COST_KEEP], fs[K.FS_SH_COST_DROP], fs[K.FS_SH_REJECTED] = block[0:3]
