@@ -4,6 +4,7 @@ one-by-one ingestion stores, keeps per-badge order, and one bad message does not
 from __future__ import annotations
 
 import dataclasses
+import logging
 import multiprocessing
 from concurrent.futures import ThreadPoolExecutor
 
@@ -52,10 +53,14 @@ def test_a_batch_stores_what_one_by_one_ingestion_stores(
         streams = [messages(sim, f"bb0000000000000{index}") for index, sim in enumerate(walks)]
         interleaved = [item for round_ in zip(*streams, strict=False) for item in round_]
         outcomes = []
+        caplog.clear()
         with caplog.at_level("WARNING", logger="app.pipeline.ingest"):
             for start in range(0, len(interleaved), 12):
                 outcomes += _batch(pipeline, interleaved[start:start + 12])
-        assert [record.getMessage() for record in caplog.records] == []
+        # The pipeline's warnings only (the fallback's and the retries'): INFO lines of other
+        # loggers reach caplog too once an earlier test has configured logging.
+        assert [record.getMessage() for record in caplog.records
+                if record.name == "app.pipeline.ingest" and record.levelno >= logging.WARNING] == []
         assert _statuses(outcomes) == ["processed"] * len(interleaved)
         assert not any(outcome.replayed for outcome in outcomes if isinstance(outcome, IngestOutcome))
         for index in range(3):
