@@ -140,18 +140,7 @@ class _RunResult:
                 times.tolist(), self.fix_res[fi, K.FR_STATUS].tolist(), self.fix_res[fi, K.FR_NIS].tolist(),
                 self.fix_res[fi, K.FR_WITHDREW].tolist(), strict=True
             ):
-                initialised = status == K.FIX_INITIALISED
-                fixes.append(
-                    FixOutcome(
-                        time_s=time_s,
-                        accepted=status in _ACCEPTED or initialised,
-                        nis=nis,
-                        reinitialised=status == K.FIX_REINITIALISED,
-                        initialised=initialised,
-                        course_rejected=status == K.FIX_COURSE_REJECTED,
-                        withdrew_previous=withdrew != -1.0,
-                    )
-                )
+                fixes.append(_fix_outcome(time_s, status, nis, withdrew))
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
 
     def history(self, badge: int) -> _History:
@@ -186,6 +175,20 @@ def _run(
     K.run(X, P, FS, IS, params, packed.badge_up, packed.up_f, packed.up_i, packed.seg, packed.fix,
           out, up_res, fix_res, record, hx, hp)
     return _RunResult(packed, out, up_res, fix_res, hx if record else None, hp if record else None)
+
+
+def _fix_outcome(time_s: float, status: float, nis: float, withdrew: float) -> FixOutcome:
+    """A fix's outcome from the kernel's result row (status code, NIS, withdrawn index or -1)."""
+    initialised = status == K.FIX_INITIALISED
+    return FixOutcome(
+        time_s=time_s,
+        accepted=status in _ACCEPTED or initialised,
+        nis=nis,
+        reinitialised=status == K.FIX_REINITIALISED,
+        initialised=initialised,
+        course_rejected=status == K.FIX_COURSE_REJECTED,
+        withdrew_previous=withdrew != -1.0,
+    )
 
 
 def _log_reinitialised(outcome: FixOutcome) -> None:
@@ -295,18 +298,8 @@ class BadgeFilter:
         gaps = [Gap(t0 - gap_s, t0)] if gap_s > 0.0 else []
         fixes = []
         if has_fix:
-            initialised = status == K.FIX_INITIALISED
-            fixes.append(
-                FixOutcome(
-                    time_s=min(max(flat[K.FLAT_FIX + K.FIX_T], t0), flat[K.FLAT_END]),
-                    accepted=status in _ACCEPTED or initialised,
-                    nis=nis,
-                    reinitialised=status == K.FIX_REINITIALISED,
-                    initialised=initialised,
-                    course_rejected=status == K.FIX_COURSE_REJECTED,
-                    withdrew_previous=withdrew != -1.0,
-                )
-            )
+            fixes.append(_fix_outcome(min(max(flat[K.FLAT_FIX + K.FIX_T], t0), flat[K.FLAT_END]),
+                                      status, nis, withdrew))
             if status == K.FIX_REINITIALISED:
                 _log_reinitialised(fixes[0])
         return FilterOutput(points=points, gaps=gaps, fixes=fixes)
