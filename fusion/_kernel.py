@@ -43,7 +43,11 @@ SLOT_VAR = 2
 # ``update_zero_rate``): its raw gyro integral, rad, and its duration, s (0: none).
 FS_STAND_DPSI = FS_STYLE_BANK + STYLE_SLOTS * STYLE_SLOT_SIZE
 FS_STAND_S = FS_STAND_DPSI + 1
-N_FS_FILTER = FS_STAND_S + 1  # what one filter's processing reads and writes
+# The evidence that the R scale differs from its prior (see ``update_scale_evidence``): the log
+# posterior odds of "s learnt" (the inverse-gamma posterior above) against "s = the prior
+# hacc_scale^2", 0 = even (nothing seen yet).
+FS_R_LOG_ODDS = FS_STAND_S + 1
+N_FS_FILTER = FS_R_LOG_ODDS + 1  # what one filter's processing reads and writes
 # Withdrawing an accepted fix (see ``run``): the time of the last fix seen, then the copy of the
 # filter without the last accepted sparse fix (x, P, its float state, its integer state stored as
 # floats) and the two explanations' costs since that fix.
@@ -677,12 +681,69 @@ F_ENTRIES = ((0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3))
 
 
 @njit(cache=True)
-def r_scale_of(fs, prm):
-    """The badge's learnt R scale (true fix error variance / hacc^2), bounded; the prior
-    hacc_scale^2 before any fix taught anything, and always when adaptation is off."""
-    if prm[C.P_ADAPT] == 0.0 or fs[FS_R_ALPHA] <= 0.0:
+def r_scale_learnt(fs, prm):
+    """The R scale of the learnt model alone: the inverse-gamma posterior's beta / alpha,
+    bounded; the prior hacc_scale^2 before any fix taught anything."""
+    if fs[FS_R_ALPHA] <= 0.0:
         return prm[C.P_R_SCALE0]
     return min(max(fs[FS_R_BETA] / fs[FS_R_ALPHA], prm[C.P_R_SCALE_MIN]), prm[C.P_R_SCALE_MAX])
+
+
+@njit(cache=True)
+def r_scale_probability(fs, prm):
+    """Posterior probability that the R scale differs from its prior (the learnt model), from
+    the log odds ``update_scale_evidence`` keeps; 1 without model averaging."""
+    if prm[C.P_NOISE_AVERAGING] == 0.0:
+        return 1.0
+    odds = fs[FS_R_LOG_ODDS]
+    if odds >= 0.0:
+        return 1.0 / (1.0 + math.exp(-odds))
+    e = math.exp(odds)
+    return e / (1.0 + e)
+
+
+@njit(cache=True)
+def r_scale_of(fs, prm):
+    """The badge's R scale in use (true fix error variance / hacc^2): the prior hacc_scale^2
+    and the learnt scale averaged by their posterior probabilities (``noise_model_averaging``;
+    the learnt scale alone without it); the prior before any fix taught anything, and always
+    when adaptation is off."""
+    if prm[C.P_ADAPT] == 0.0 or fs[FS_R_ALPHA] <= 0.0:
+        return prm[C.P_R_SCALE0]
+    p = r_scale_probability(fs, prm)
+    return (1.0 - p) * prm[C.P_R_SCALE0] + p * r_scale_learnt(fs, prm)
+
+
+@njit(cache=True)
+def update_scale_evidence(fs, prm, weight, e):
+    """One fix's evidence that the R scale is not its prior, before alpha and beta learn it.
+
+    The learning counts each fix as ``weight`` of an observation of the per-axis error variance
+    ``e`` (in hacc^2, both axes: a likelihood s^-1 exp(-e / s) per whole fix, raised to the
+    weight) and keeps the inverse-gamma posterior IG(alpha, beta) of s. Two models explain the
+    fixes: M0, s = s0 (the prior hacc_scale^2), and M1, s learnt. The same tempered observation's
+    predictive likelihood under each:
+      M0: s0^-w exp(-w e / s0)
+      M1: the IG posterior so far integrated,
+          beta^alpha / Gamma(alpha) * Gamma(alpha + w) / (beta + w e)^(alpha + w),
+    and the log posterior odds M1 : M0 (even at the start) gain log p1 - log p0: the Bayes
+    factor, fix by fix. The odds forget at the learning's rate rho (dynamic model averaging,
+    Raftery, Karny & Ettler, Technometrics 52(1), 2010: the model probabilities flattened by the
+    power rho before each update), so a receiver that changes can still move them. M1's prior is
+    the learning's (``noise_prior_fixes`` fixes at s0): its predictive is wide at first, and a
+    sample of fixes consistent with s0 keeps the odds below even and the scale in use near s0
+    (``r_scale_of``)."""
+    if prm[C.P_NOISE_AVERAGING] == 0.0 or weight <= 0.0:
+        return
+    alpha = fs[FS_R_ALPHA]
+    beta = fs[FS_R_BETA]
+    if beta <= 0.0 or beta + weight * e <= 0.0:
+        return  # outside the model the learning assumes
+    s0 = prm[C.P_R_SCALE0]
+    log_p1 = (alpha * math.log(beta) - math.lgamma(alpha) + math.lgamma(alpha + weight)
+              - (alpha + weight) * math.log(beta + weight * e))
+    log_p0 = -weight * math.log(s0) - weight * e / s0
+    fs[FS_R_LOG_ODDS] = prm[C.P_FORGET] * fs[FS_R_LOG_ODDS] + log_p1 - log_p0
 
 
 @njit(cache=True)
@@ -718,12 +779,16 @@ def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e, prior_var_m2, s_used, y
     if prm[C.P_NOISE_WEIGHTING] != 0.0:
         c = s_used * r_hacc_m2
         weight = (c / (prior_var_m2 + c)) ** 2
+        e = (0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2) / r_hacc_m2
+        update_scale_evidence(fs, prm, weight, e)
         fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + weight
         fs[FS_R_BETA] = rho * fs[FS_R_BETA] + weight * (
             0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2) / r_hacc_m2
         return
     e_n = z_n - x[0]
     e_e = z_e - x[1]
+    update_scale_evidence(fs, prm, 1.0, 0.5 * (e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1])
+                          / r_hacc_m2)
     fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + 1.0
     fs[FS_R_BETA] = rho * fs[FS_R_BETA] + 0.5 * (
         e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2

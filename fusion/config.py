@@ -164,6 +164,9 @@ class FilterConfig:
     noise_prior_fixes: float = 3.0  # weight of the prior, in fixes
     # each fix counts for its share of information about the scale (docs/fusion.md)
     noise_information_weighting: bool = True
+    # the prior scale and the learnt one averaged by their posterior probabilities (the evidence
+    # that the prior is wrong; docs/fusion.md, "Noise learnt per badge")
+    noise_model_averaging: bool = True
     hacc_scale_min: float = 0.4
     hacc_scale_max: float = 3.0
 
@@ -266,6 +269,7 @@ def _kernel_parameters(config: FilterConfig) -> npt.NDArray[np.float64]:
     params[P_R_SCALE_MIN] = config.hacc_scale_min**2
     params[P_R_SCALE_MAX] = config.hacc_scale_max**2
     params[P_NOISE_WEIGHTING] = 1.0 if config.noise_information_weighting else 0.0
+    params[P_NOISE_AVERAGING] = 1.0 if config.noise_model_averaging else 0.0
     params[P_STYLE_MEMORY] = 1.0 if config.style_memory else 0.0
     params[P_TURN_PLACE] = 1.0 if config.segment_turn_place else 0.0
     # a hair below the limit: the increment is sent at 0.01 deg
@@ -317,4 +321,5 @@ P_CLOSE_TURN_RAD = 39
 P_WITHDRAW_GAP_S = 40  # 0: no withdrawal
 P_WITHDRAW_N = 41
 P_REINIT_ORIGIN_N = 42
-N_PARAMS = 43
+P_NOISE_AVERAGING = 43
+N_PARAMS = 44

@@ -218,7 +218,11 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # Version 7 inserts, before the copy flag, whether the position rests on its (re-)initialising fix
 # alone (u8; its copy's integer state has that entry too); older versions load as confirmed (a
 # badge with a checkpoint has been running on accepted fixes).
-_CHECKPOINT_VERSION = 7
+# Version 8 inserts, after the time of the last fix, the log posterior odds of the learnt R scale
+# against the prior one (``fusion._kernel.update_scale_evidence``; double; the copy's float state
+# has that entry too); older versions load with the odds their alpha and beta imply (``_log_odds_
+# of``), 0 where nothing was learnt.
+_CHECKPOINT_VERSION = 8
 _CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
 _CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
 _CHECKPOINT_V3_TAIL = struct.Struct("<dd")
@@ -232,9 +236,12 @@ _CHECKPOINT_V5_TAIL = struct.Struct("<dd")
 _CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
 _CHECKPOINT_V6_TAIL = struct.Struct("<dB")
 _CHECKPOINT_V6 = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
-_COPY_V6 = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.IS_ORIGIN_ALONE}q")
+_COPY_V6 = struct.Struct(f"<3d5d15d{K.FS_R_LOG_ODDS}d{K.IS_ORIGIN_ALONE}q")
 _CHECKPOINT_V7_TAIL = struct.Struct("<dBB")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V7_TAIL.format[1:])
+_CHECKPOINT_V7 = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V7_TAIL.format[1:])
+_COPY_V7 = struct.Struct(f"<3d5d15d{K.FS_R_LOG_ODDS}d{K.N_IS}q")
+_CHECKPOINT_V8_TAIL = struct.Struct("<ddBB")
+_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V8_TAIL.format[1:])
 _COPY = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.N_IS}q")
 _NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
@@ -323,7 +330,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (326 bytes; 798 while a copy of the filter is carried, see
+        """Compact checkpoint (334 bytes; 814 while a copy of the filter is carried, see
         ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
         state = self._is[0]
         flags = (
@@ -357,6 +364,7 @@ class BadgeFilter:
             *(float(self._fs[0, i]) for i in _BANK_FS),
             *(float(self._fs[0, i]) for i in _STAND_FS),
             float(self._fs[0, K.FS_LAST_FIX_T]),
+            float(self._fs[0, K.FS_R_LOG_ODDS]),
             1 if state[K.IS_ORIGIN_ALONE] else 0,
             1 if carried else 0,
         )
@@ -383,11 +391,11 @@ class BadgeFilter:
         version = data[0]
         expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
                     4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size, 6: _CHECKPOINT_V6.size,
-                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
+                    7: _CHECKPOINT_V7.size, _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
         if expected is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         copy_block = b""
-        copy_struct = _COPY if version == _CHECKPOINT_VERSION else _COPY_V6
+        copy_struct = {6: _COPY_V6, 7: _COPY_V7}.get(version, _COPY)
         if version >= 6 and len(data) == expected + copy_struct.size:
             data, copy_block = data[:expected], data[expected:]
             if data[-1] != 1:
@@ -413,7 +421,10 @@ class BadgeFilter:
         else:
             if version == 6:
                 v6 = _CHECKPOINT_V6.unpack(data)
-                fields_ = v6[:-1] + (0,) + v6[-1:]  # the origin confirmed
+                fields_ = v6[:-1] + (None, 0) + v6[-1:]  # the origin confirmed
+            elif version == 7:
+                v7 = _CHECKPOINT_V7.unpack(data)
+                fields_ = v7[:-2] + (None,) + v7[-2:]
             else:
                 fields_ = _CHECKPOINT.unpack(data)
             if fields_[-1] == 1 and not copy_block:
@@ -461,9 +472,19 @@ class BadgeFilter:
             self._fs[0, i] = value
         if version >= 6:
             self._fs[0, K.FS_LAST_FIX_T] = fields_[stand_end]
-            state[K.IS_ORIGIN_ALONE] = fields_[stand_end + 1]
+            state[K.IS_ORIGIN_ALONE] = fields_[stand_end + 2]
+        odds = fields_[stand_end + 1] if version >= 8 else None
+        self._fs[0, K.FS_R_LOG_ODDS] = (
+            _log_odds_of(self._fs[0], self.config) if odds is None else odds)
         if copy_block:
             block = copy_struct.unpack(copy_block)
+            if version < 8:
+                # the copy's log odds (the last of its float state) from its alpha and beta
+                fs_end = 23 + K.FS_R_LOG_ODDS
+                copy_fs = np.zeros(K.N_FS_FILTER)
+                copy_fs[:K.FS_R_LOG_ODDS] = block[23:fs_end]
+                copy_fs[K.FS_R_LOG_ODDS] = _log_odds_of(copy_fs, self.config)
+                block = block[:23] + tuple(copy_fs.tolist()) + block[fs_end:]
             if version == 6:
                 block = block + (0,)  # the copy's origin confirmed
             fs = self._fs[0]
@@ -515,7 +536,25 @@ class BadgeFilter:
             "courses_rejected": int(state[K.IS_COURSES_REJECTED]),
             # Noise learnt for this badge: a fix's true error / its reported hacc.
             "hacc_scale": math.sqrt(K.r_scale_of(self._fs[0], self._params)),
+            "hacc_scale_evidence": K.r_scale_probability(self._fs[0], self._params),
+            "hacc_scale_learnt": math.sqrt(K.r_scale_learnt(self._fs[0], self._params)),
         }
+
+
+def _log_odds_of(fs: npt.NDArray[np.float64], config: FilterConfig) -> float:
+    """The log odds of the learnt R scale against the prior one that a float state's alpha and
+    beta imply, for a checkpoint written before the odds were kept: the closed-form Bayes factor
+    of the inverse-gamma posterior IG(alpha, beta) against the prior IG(n0, n0 s0) it grew from,
+    as if nothing had been forgotten (with ``noise_forgetting`` 1 it is the odds the kernel keeps,
+    fix by fix; tested). 0 (even) where nothing was learnt."""
+    alpha, beta = float(fs[K.FS_R_ALPHA]), float(fs[K.FS_R_BETA])
+    if alpha <= 0.0 or beta <= 0.0:
+        return 0.0
+    s0 = config.hacc_scale**2
+    alpha0 = config.noise_prior_fixes
+    beta0 = alpha0 * s0
+    return (alpha0 * math.log(beta0) - math.lgamma(alpha0) + math.lgamma(alpha)
+            - alpha * math.log(beta) + (alpha - alpha0) * math.log(s0) + (beta - beta0) / s0)
 
 
 def process_batch(

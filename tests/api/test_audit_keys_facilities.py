@@ -228,6 +228,7 @@ def test_badge_detail_and_metadata(api: Deployment) -> None:
         assert health is not None and health["steps"] > 0 and health["fixes_used"] > 0
         assert health["step_constant_k"] is not None and health["gyro_bias_deg_s"] is not None
         assert 0.4 <= health["hacc_scale"] <= 3.0  # learnt from the badge's fixes (docs/fusion.md)
+        assert 0.4 <= health["hacc_scale_learnt"] <= 3.0 and 0.0 <= health["hacc_scale_evidence"] <= 1.0
         updated = admin.put(f"/api/v1/badges/{dev_eui}", json={"display_name": "Dock 3", "wearer": "shift B"})
         assert updated.status_code == 200 and updated.json()["display_name"] == "Dock 3"
         assert admin.put(f"/api/v1/badges/{dev_eui}", json={"active": False}).json()["wearer"] == "shift B"

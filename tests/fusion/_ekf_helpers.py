@@ -201,6 +201,8 @@ class Oracle:
         self.q_dk = c.step_constant_sigma_per_step**2
         # Noise learnt per badge (docs/fusion.md): the R scale ~ IG(alpha, beta).
         self.alpha = self.beta = 0.0
+        # ... and the log posterior odds of that learnt scale against the prior one.
+        self.log_odds = 0.0
         self.last_status = ""
         self.last_nis = 0.0
         # Withdrawing an accepted fix (docs/fusion.md): the filter without the last accepted
@@ -210,12 +212,40 @@ class Oracle:
         self.cost_keep = self.cost_drop = 0.0
         self.rejected_since = 0  # fixes the gate rejected since the one the copy is without
 
+    def r_scale_learnt(self) -> float:
+        c = self.c
+        if self.alpha <= 0.0:
+            return c.hacc_scale**2
+        return min(max(self.beta / self.alpha, c.hacc_scale_min**2), c.hacc_scale_max**2)
+
+    def r_scale_probability(self) -> float:
+        """Posterior probability of the learnt scale against the prior one."""
+        if not self.c.noise_model_averaging:
+            return 1.0
+        return 1.0 / (1.0 + math.exp(-self.log_odds))
+
     def r_scale(self) -> float:
-        """R scale in use: the prior until a fix taught something, bounded."""
+        """R scale in use: the prior until a fix taught something, then the prior and the
+        learnt scale averaged by their posterior probabilities; bounded."""
         c = self.c
         if not c.adapt_noise or self.alpha <= 0.0:
             return c.hacc_scale**2
-        return min(max(self.beta / self.alpha, c.hacc_scale_min**2), c.hacc_scale_max**2)
+        p = self.r_scale_probability()
+        return (1.0 - p) * c.hacc_scale**2 + p * self.r_scale_learnt()
+
+    def evidence(self, w: float, e: float) -> None:
+        """The fix's Bayes factor, learnt scale against the prior one (docs/fusion.md): the
+        inverse-gamma predictive of the tempered observation e (weight w) against s0's."""
+        c = self.c
+        if not c.noise_model_averaging or w <= 0.0:
+            return
+        a, b, s0 = self.alpha, self.beta, c.hacc_scale**2
+        if b <= 0.0 or b + w * e <= 0.0:
+            return
+        log_p1 = (a * math.log(b) - math.lgamma(a) + math.lgamma(a + w)
+                  - (a + w) * math.log(b + w * e))
+        log_p0 = -w * math.log(s0) - w * e / s0
+        self.log_odds = c.noise_forgetting * self.log_odds + log_p1 - log_p0
 
     def learn(self, r_hacc: float, z: np.ndarray, prior_var: float, s_used: float,
               innovation: np.ndarray) -> None:
@@ -229,10 +259,12 @@ class Oracle:
         rho = c.noise_forgetting
         if c.noise_information_weighting:
             w = (s_used * r_hacc / (prior_var + s_used * r_hacc)) ** 2
+            self.evidence(w, (0.5 * innovation @ innovation - prior_var) / r_hacc)
             self.alpha = rho * self.alpha + w
             self.beta = rho * self.beta + w * (0.5 * innovation @ innovation - prior_var) / r_hacc
             return
         e = z - self.kf.x[:2, 0]
+        self.evidence(1.0, 0.5 * (e @ e + self.kf.P[0, 0] + self.kf.P[1, 1]) / r_hacc)
         self.alpha = rho * self.alpha + 1.0
         self.beta = rho * self.beta + 0.5 * (e @ e + self.kf.P[0, 0] + self.kf.P[1, 1]) / r_hacc
 

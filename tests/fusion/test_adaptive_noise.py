@@ -203,3 +203,43 @@ def test_a_multipath_origin_is_replaced_and_teaches_the_scale_nothing() -> None:
         assert worst_bad <= 1.25 * worst_clean + 3.0, (seed, worst_bad, worst_clean)
         # the second fix rejects the origin and replaces it
         assert bad.summary["reinitialisations"] > clean.summary["reinitialisations"]
+
+
+def test_the_scale_moves_from_the_prior_only_as_far_as_the_evidence_says_it_is_wrong() -> None:
+    # docs/fusion.md, "Evidence that the prior is wrong". On `nominal` the prior is the truth and
+    # the 24 dense fixes of a shift learn it with their sampling error (10-17 % on these seeds):
+    # the evidence against the prior stays below even and the scale in use stays nearer 1. On
+    # `low` (0.6) and `high` (1.4-1.8) the evidence grows fast and the learnt scale is used.
+    learnt_error, used_error = [], []
+    for seed in range(1, 8):
+        walk = _walk("shift", "nominal", seed)
+        summary = run_filter(walk.uplinks, FRAME).summary
+        alone = run_filter(walk.uplinks, FRAME, FilterConfig(noise_model_averaging=False)).summary
+        assert isinstance(summary["hacc_scale_evidence"], float)
+        assert summary["hacc_scale_evidence"] < 0.5
+        assert alone["hacc_scale_evidence"] == 1.0 and alone["hacc_scale"] == alone["hacc_scale_learnt"]
+        learnt_error.append(abs(float(alone["hacc_scale"]) - 1.0))  # type: ignore[arg-type]
+        used_error.append(abs(float(summary["hacc_scale"]) - 1.0))  # type: ignore[arg-type]
+    assert max(learnt_error) > 0.09
+    assert sum(used_error) < 0.6 * sum(learnt_error)
+    for name, profile, seed in CASES:
+        summary = run_filter(_walk(name, profile, seed).uplinks, FRAME).summary
+        evidence = summary["hacc_scale_evidence"]
+        assert isinstance(evidence, float) and evidence > (0.99 if name == "thesis" else 0.85)
+        assert summary["hacc_scale"] == pytest.approx(summary["hacc_scale_learnt"], rel=0.05)
+
+
+def test_the_evidence_kept_fix_by_fix_is_the_closed_form_bayes_factor() -> None:
+    # Without forgetting, the log odds accumulated fix by fix (each fix's predictive under the
+    # inverse-gamma posterior so far against its likelihood at the prior scale) are the Bayes
+    # factor of the whole posterior against the prior, the formula older checkpoints load with.
+    from fusion.ekf import _log_odds_of
+
+    config = FilterConfig(noise_forgetting=1.0)
+    for profile in ("low", "nominal", "high"):
+        flt = BadgeFilter(config)
+        for uplink in _walk("thesis", profile, 2).uplinks:
+            flt.process(uplink, FRAME)
+        odds = flt._fs[0, K.FS_R_LOG_ODDS]
+        assert odds != 0.0
+        assert _log_odds_of(flt._fs[0], config) == pytest.approx(odds, rel=1e-9, abs=1e-9)

@@ -19,7 +19,10 @@ from fusion.ekf import (
     _CHECKPOINT_V3,
     _CHECKPOINT_V4,
     _CHECKPOINT_V5,
+    _CHECKPOINT_V7,
+    _COPY_V7,
     BadgeFilter,
+    _log_odds_of,
 )
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
@@ -204,7 +207,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) in (326, 798) and data[0] == 7
+    assert len(data) in (334, 814) and data[0] == 8
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -212,7 +215,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7
+    assert old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -232,7 +235,7 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 8 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
 
@@ -252,11 +255,11 @@ def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() 
     v3 = bytes([3]) + data[1:_CHECKPOINT_V3.size]  # what version 3 wrote: the same prefix
     old = BadgeFilter.from_bytes(v3)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
-    assert old.summary()["hacc_scale"] == f.summary()["hacc_scale"]  # v3's learnt noise kept
+    assert old.summary()["hacc_scale_learnt"] == f.summary()["hacc_scale_learnt"]  # v3 learnt noise kept
     assert not np.any(_slots(old))
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    assert old.to_bytes()[0] == 8 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
     with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
         BadgeFilter.from_bytes(v3 + b"\x00")
 
@@ -270,16 +273,16 @@ def test_version_4_checkpoint_loads_with_no_stand_in_progress() -> None:
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_STAND_S] == 0.0 and f._fs[0, K.FS_STAND_S] == 61.0
     _walk_on(old, T0 + 61, 0.5)
-    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 7
+    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 4 must be 300 bytes"):
         BadgeFilter.from_bytes(v4 + b"\x00")
 
 
-def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
+def _after_a_sparse_fix(config: FilterConfig | None = None) -> tuple[BadgeFilter, list[Uplink]]:
     """A filter right after an accepted sparse fix (carrying a copy without it), and the rest
     of the walk."""
     walk = make_walk(21, n_uplinks=40, fix_every=3)
-    f = BadgeFilter()
+    f = BadgeFilter(config)
     for n, u in enumerate(walk.uplinks):
         f.process(u, FRAME)
         if n > 10 and f._fs[0, K.FS_SH_ACTIVE] != 0.0:
@@ -290,14 +293,14 @@ def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
 def test_version_5_checkpoint_loads_with_no_copy_and_no_last_fix() -> None:
     f, rest = _after_a_sparse_fix()
     data = f.to_bytes()
-    assert len(data) == 798 and data[0] == 7  # the copy goes with the checkpoint
+    assert len(data) == 814 and data[0] == 8  # the copy goes with the checkpoint
     v5 = bytes([5]) + data[1:_CHECKPOINT_V5.size]  # what version 5 wrote: the same prefix
     old = BadgeFilter.from_bytes(v5)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_SH_ACTIVE] == 0.0 and old._fs[0, K.FS_LAST_FIX_T] == 0.0
     for u in rest:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7
+    assert old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 5 must be 316 bytes"):
         BadgeFilter.from_bytes(v5 + b"\x00")
 
@@ -315,15 +318,29 @@ def test_a_checkpoint_carrying_a_copy_restores_it_bit_exactly() -> None:
         for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
             np.testing.assert_array_equal(getattr(a.points, name), getattr(b.points, name))
     assert restored.to_bytes() == f.to_bytes()
-    with pytest.raises(ValueError, match="with a copy must be 798 bytes"):
-        BadgeFilter.from_bytes(data[:-1][:326])
+    with pytest.raises(ValueError, match="with a copy must be 814 bytes"):
+        BadgeFilter.from_bytes(data[:-1][:334])
+
+
+_ODDS_AT = _CHECKPOINT_V5.size + 8  # version 8's log odds: after the time of the last fix
+_COPY_ODDS_AT = _CHECKPOINT.size + 8 * (3 + 5 + 15 + K.FS_R_LOG_ODDS)  # the copy's
+
+
+def _as_version_7(data: bytes) -> bytes:
+    """What version 7 wrote for the same state: no log odds, in the checkpoint or its copy."""
+    fixed = bytes([7]) + data[1:_ODDS_AT] + data[_ODDS_AT + 8:_CHECKPOINT.size]
+    if len(data) == _CHECKPOINT.size:
+        return fixed
+    return fixed + data[_CHECKPOINT.size:_COPY_ODDS_AT] + data[_COPY_ODDS_AT + 8:]
 
 
 def _as_version_6(data: bytes) -> bytes:
     """What version 6 wrote for the same state: no origin flag, the copy's integer state without
     its last entry (the origin flag)."""
-    fixed = bytes([6]) + data[1:_CHECKPOINT_V5.size + 8] + data[_CHECKPOINT.size - 1:_CHECKPOINT.size]
-    return fixed + (data[_CHECKPOINT.size:-8] if len(data) > _CHECKPOINT.size else b"")
+    data = _as_version_7(data)
+    fixed = (bytes([6]) + data[1:_CHECKPOINT_V5.size + 8]
+             + data[_CHECKPOINT_V7.size - 1:_CHECKPOINT_V7.size])
+    return fixed + (data[_CHECKPOINT_V7.size:-8] if len(data) > _CHECKPOINT_V7.size else b"")
 
 
 def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
@@ -332,15 +349,45 @@ def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
     assert data[_CHECKPOINT.size - 2] == 1
     old = BadgeFilter.from_bytes(_as_version_6(data))
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
-    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 7  # a running badge's
+    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 8  # a running badge's
     assert BadgeFilter.from_bytes(data).to_bytes() == data
     with pytest.raises(ValueError, match="version 6 must be 325 bytes"):
         BadgeFilter.from_bytes(_as_version_6(data) + b"\x00")
     g, _ = _after_a_sparse_fix()  # with a copy
     with_copy = g.to_bytes()
     old = BadgeFilter.from_bytes(_as_version_6(with_copy))
-    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old.to_bytes() == with_copy[:_CHECKPOINT.size - 2] + (
-        bytes([0]) + with_copy[_CHECKPOINT.size - 1:-8] + bytes(8))
+    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0
+    copy_odds = K.FS_SH_FS + K.FS_R_LOG_ODDS  # loaded from the copy's alpha and beta
+    np.testing.assert_array_equal(old._fs[0, K.FS_SH_X:copy_odds], g._fs[0, K.FS_SH_X:copy_odds])
+    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 0
+
+
+def test_version_7_checkpoint_loads_with_the_odds_its_posterior_implies() -> None:
+    # Written with no forgetting, the odds a version-7 checkpoint's alpha and beta imply (the
+    # closed-form Bayes factor against the prior) are the odds the kernel keeps fix by fix.
+    config = FilterConfig(noise_forgetting=1.0)
+    g, rest = _after_a_sparse_fix(config)  # with a copy
+    odds = g._fs[0, K.FS_R_LOG_ODDS]
+    assert odds != 0.0
+    assert _log_odds_of(g._fs[0], config) == pytest.approx(odds, rel=1e-9, abs=1e-12)
+    copy_fs = g._fs[0, K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER]
+    assert _log_odds_of(copy_fs, config) == pytest.approx(copy_fs[K.FS_R_LOG_ODDS], rel=1e-9)
+    data = g.to_bytes()
+    v7 = _as_version_7(data)
+    assert len(v7) == _CHECKPOINT_V7.size + _COPY_V7.size
+    old = BadgeFilter.from_bytes(v7, config)
+    assert old._fs[0, K.FS_R_LOG_ODDS] == pytest.approx(odds, rel=1e-9)
+    assert old.summary()["hacc_scale"] == pytest.approx(g.summary()["hacc_scale"], rel=1e-9)
+    assert old.to_bytes()[0] == 8 and len(old.to_bytes()) == len(data)
+    for u in rest:
+        a, b = old.process(u, FRAME), g.process(u, FRAME)
+        assert [o.accepted for o in a.fixes] == [o.accepted for o in b.fixes]
+    np.testing.assert_allclose(old.x, g.x, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="version 7 must be 326 bytes"):
+        BadgeFilter.from_bytes(v7[:_CHECKPOINT_V7.size] + b"\x00")
+    # nothing learnt yet: even odds
+    assert BadgeFilter.from_bytes(_as_version_7(BadgeFilter().to_bytes()))._fs[
+        0, K.FS_R_LOG_ODDS] == 0.0
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,

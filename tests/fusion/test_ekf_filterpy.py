@@ -55,6 +55,9 @@ def _compare(walk_uplinks, config: FilterConfig | None = None) -> tuple[BadgeFil
     assert s["zero_rate_rejected"] == oracle.counts["zaru_rejected"]
     assert s["step_style_changes"] == oracle.counts["style_changes"]
     assert s["courses_rejected"] == oracle.counts["courses_rejected"]
+    # The noise learnt, and the evidence for it against the prior.
+    assert s["hacc_scale"] == pytest.approx(math.sqrt(oracle.r_scale()), rel=1e-9)
+    assert s["hacc_scale_evidence"] == pytest.approx(oracle.r_scale_probability(), rel=1e-9)
     return ours, oracle
 
 

@@ -376,11 +376,18 @@ def test_a_sparse_multipath_fix_after_dead_reckoning_is_dropped_and_the_next_one
     sensors = sensor_profile("high", 3)
     scenario = dataclasses.replace(shift_scenario(), sensors=sensors)
     walk = simulate(scenario, 3, start_time_s=SIM_START_S, frame=SIM_FRAME)
-    config = FilterConfig()
+    # The learnt scale alone (1.26 for a true 1.45): with the evidence against the prior
+    # weighing it (docs/fusion.md, "Evidence that the prior is wrong"; 0.67 here) the scale in use
+    # is 1.17, and the hindsight test also drops the good fixes of 2762 s and 3001 s ("Known
+    # limits"). This test is about the multipath pair, not the scale.
+    config = FilterConfig(noise_model_averaging=False)
     result = smooth_outliers(None, walk.uplinks, SIM_FRAME, config)
     outliers = {round(f.time_s - SIM_START_S) for f in walk.fixes if f.outlier and not f.failed}
     dropped_s = {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in result.dropped}
     assert dropped_s == {2043} and dropped_s <= outliers and 2284 in outliers
+    averaged = smooth_outliers(None, walk.uplinks, SIM_FRAME, FilterConfig())
+    assert {round(walk.uplinks[u].fix_time_s - SIM_START_S) for u in averaged.dropped} == {
+        2043, 2762, 3001}
     packed = pack([walk.uplinks], [SIM_FRAME], config)
     fixes = smoother._packed_fixes(packed)
     first = int(np.flatnonzero(np.round(fixes.time_s - SIM_START_S) == 2043)[0])
@@ -452,7 +459,10 @@ def test_an_applied_fix_before_a_gate_rejected_fix_that_its_hindsight_test_doubt
 
     scenario = dataclasses.replace(shift_scenario(), sensors=sensor_profile("high", 118))
     walk = simulate(scenario, 118, start_time_s=SIM_START_S, frame=SIM_FRAME)
-    config = FilterConfig(withdraw_min_gap_s=0.0)
+    # (the learnt scale alone: weighed by the evidence against the prior, the scale in use is
+    # lower and the good fix's statistic crosses the threshold, 18.9, so the pair is not the
+    # near-threshold case this test is about)
+    config = FilterConfig(withdraw_min_gap_s=0.0, noise_model_averaging=False)
     plain = smooth_outliers(None, walk.uplinks, SIM_FRAME, config, max_outlier_iterations=0)
     by_time = {round(walk.uplinks[c.uplink_index].fix_time_s - SIM_START_S): c for c in plain.fixes}
     multipath, good = by_time[1323], by_time[1565]

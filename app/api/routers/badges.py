@@ -62,7 +62,15 @@ class FilterHealth(BaseModel):
     steps: int | None = Field(default=None, examples=[5321])
     fixes_used: int | None = Field(default=None, examples=[37])
     hacc_scale: float | None = Field(
-        default=None, description="learnt ratio of a fix's true error to the hAcc it reports", examples=[1.2]
+        default=None, description="ratio of a fix's true error to the hAcc it reports, in use: the prior (1) and "
+                                  "the learnt ratio averaged by their posterior probabilities", examples=[1.2]
+    )
+    hacc_scale_learnt: float | None = Field(
+        default=None, description="the ratio learnt from this badge's fixes alone", examples=[1.21]
+    )
+    hacc_scale_evidence: float | None = Field(
+        default=None, description="posterior probability that this badge's ratio differs from the prior (0.5: "
+                                  "nothing seen yet)", examples=[0.97]
     )
 
 
@@ -76,7 +84,8 @@ class BadgeOut(BaseModel):
                      "heading_deg": 87.5},
         "filter": {"gyro_bias_deg_s": 0.42, "step_constant_k": 0.51, "sigma_position_m": 2.1,
                    "outliers_rejected": 1, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
-                   "steps": 5321, "fixes_used": 37, "hacc_scale": 1.2},
+                   "steps": 5321, "fixes_used": 37, "hacc_scale": 1.2,
+                   "hacc_scale_learnt": 1.21, "hacc_scale_evidence": 0.97},
     }]})
 
     dev_eui: str = Field(examples=["70b3d57ed0001a2b"])
