@@ -1,0 +1,81 @@
+"""Every checkpoint version ever written still loads as it did: frozen checkpoints written by the
+code of each version's time (tests/fusion/data/make_old_checkpoints.py says how), compared field
+by field with what main's ``from_bytes`` restored from them before the layout table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion import _kernel as K
+from fusion import ekf
+from fusion.ekf import BadgeFilter
+
+_DOC = json.loads((Path(__file__).parent / "data" / "old_checkpoints.json").read_text())
+_CASES = [
+    pytest.param(int(version), cp, id=f"v{version}-after-{cp['after_uplink']}-{len(cp['hex']) // 2}B")
+    for version, entry in _DOC["versions"].items()
+    for cp in entry["checkpoints"]
+]
+_RANGES = {"FS_STYLE_BANK": K.STYLE_SLOTS * K.STYLE_SLOT_SIZE, "FS_SH_X": 5, "FS_SH_P": 25,
+           "FS_SH_FS": K.N_FS_FILTER, "FS_SH_IS": K.N_IS}
+
+
+def _restored(f: BadgeFilter) -> dict[str, object]:
+    """The filter's state by field name, as the reference file has it."""
+    fs = f._fs[0]
+    state: dict[str, object] = {"x": f._x[0].tolist(), "P": f._p[0].reshape(25).tolist()}
+    for name in dir(K):
+        index = getattr(K, name)
+        if name.startswith("FS_") and isinstance(index, int):
+            state[name] = fs[index:index + _RANGES.get(name, 1)].tolist()
+        elif name.startswith("IS_"):
+            state[name] = int(f._is[0, index])
+    return state
+
+
+def test_every_version_is_covered() -> None:
+    versions = {int(v) for v in _DOC["versions"]}
+    assert versions == set(range(1, max(versions) + 1)) and max(versions) >= 7
+    # with and without a carried copy where the version has one
+    for version in ("6", "7"):
+        sizes = {len(cp["hex"]) // 2 for cp in _DOC["versions"][version]["checkpoints"]}
+        assert len(sizes) == 2, (version, sizes)
+
+
+@pytest.mark.parametrize(("version", "checkpoint"), _CASES)
+def test_an_old_checkpoint_restores_as_it_did(version: int, checkpoint: dict) -> None:
+    data = bytes.fromhex(checkpoint["hex"])
+    assert data[0] == version
+    f = BadgeFilter.from_bytes(data)
+    now = _restored(f)
+    reference = checkpoint["restored_by_main"]
+    for name, value in now.items():
+        if name not in reference:  # a field newer than the reference: its default for old data
+            assert value == 0 or value == [0.0] * len(value), name  # type: ignore[arg-type]
+            continue
+        expected = reference[name]
+        if isinstance(value, list):
+            # bit for bit; a range that has grown since (the copy's integer state): new entries 0
+            assert value[:len(expected)] == expected, name
+            assert all(v == 0.0 for v in value[len(expected):]), name
+        else:
+            assert value == expected, name
+    # and it goes on as the current version, restoring to the same state
+    again = BadgeFilter.from_bytes(f.to_bytes())
+    assert f.to_bytes()[0] == ekf._CHECKPOINT_VERSION
+    np.testing.assert_array_equal(again._fs, f._fs)
+    np.testing.assert_array_equal(again._is, f._is)
+    np.testing.assert_array_equal(again._x, f._x)
+    np.testing.assert_array_equal(again._p, f._p)
+
+
+@pytest.mark.parametrize(("version", "checkpoint"), _CASES)
+def test_an_old_checkpoint_of_another_length_is_refused(version: int, checkpoint: dict) -> None:
+    data = bytes.fromhex(checkpoint["hex"])
+    for wrong in (data[:-1], data + b"\x00"):
+        with pytest.raises(ValueError, match=f"version {version}"):
+            BadgeFilter.from_bytes(wrong)
