@@ -20,10 +20,11 @@ Model summary (details and choices: docs/fusion.md):
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import struct
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -198,49 +199,212 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
     )
 
 
-# Checkpoint layout: version, flags, time, gap seconds, x, upper triangle of P, counters; version
-# 2 appends the reference A^(1/4) of the step-style detector, the ZARU / style / dropped-course
-# counters and the consecutive dropped-course count.
-# Version 3 appends the noise learnt per badge (alpha and beta of the R scale, see
-# ``fusion._kernel.learn_hacc_scale``). Older checkpoints still load: version 1 (written before the
-# model additions) without a reference amplitude (the next walking segment sets it) and with zero
-# counters; versions 1 and 2 with nothing learnt yet (the prior).
-# Version 4 appends the step constant remembered per step style (``fusion._kernel.remember_style``:
-# STYLE_SLOTS slots of A^(1/4), dK, its variance; float32, the precision the kernel stores them
-# at); older versions load with no style remembered (the next style changes fill it).
-# Version 5 appends the stand in progress (``fusion._kernel.update_zero_rate``: its raw gyro
-# integral and duration); older versions load with none (the stand restarts).
-# Version 6 appends the time of the last fix seen and whether a copy of the filter without the
-# last accepted sparse fix is carried (``fusion._kernel.run``, "Withdrawing an accepted fix"),
-# then, only when one is, the two explanations' costs and the copy: x, the upper triangle of P,
-# its float state (N_FS_FILTER doubles) and its integer state (N_IS int64). Older versions load
-# with no copy and no last fix (the next fix counts as sparse).
-# Version 7 inserts, before the copy flag, whether the position rests on its (re-)initialising fix
-# alone (u8; its copy's integer state has that entry too); older versions load as confirmed (a
-# badge with a checkpoint has been running on accepted fixes).
+# --- Checkpoint ------------------------------------------------------------------------------
+# A checkpoint is the version byte, then that version's fields (``_LAYOUTS``), little-endian
+# ``struct``, then, for versions that have one and only while it is carried, the copy of the filter
+# of "Withdrawing an accepted fix" (``_copy_struct``). Each field is named once in ``_FIELDS``: its
+# format, how it is read from a filter and written back, and its value in a checkpoint written
+# before it existed. Adding a version: define its new fields (defaults included) in ``_FIELDS``,
+# add its row to ``_LAYOUTS``, and raise ``_CHECKPOINT_VERSION``; older checkpoints keep loading
+# by their own rows (tests/fusion/test_checkpoint_versions.py holds one of each, written by the
+# code of its time). docs/fusion.md ("Checkpoint") has the history in words:
+# 1: flags, time, gap seconds, x, upper triangle of P, counters, consecutive rejections;
+# 2: + the step-style reference A^(1/4), ZARU / style / dropped-course counters, consecutive
+#    dropped courses (version 1 loads with no reference amplitude, the next walking segment sets
+#    it, and zero counters);
+# 3: + the noise learnt per badge (``fusion._kernel.learn_hacc_scale``; older: the prior);
+# 4: + the step constant remembered per step style (``fusion._kernel.remember_style``, float32,
+#    the precision the kernel stores them at; older: none remembered);
+# 5: + the stand in progress (``fusion._kernel.update_zero_rate``; older: none, it restarts);
+# 6: + the time of the last fix seen and whether a copy is carried, then the copy (its integer
+#    state 16 entries; older: no copy, no last fix: the next fix counts as sparse);
+# 7: the origin flag inserted before the copy flag, the copy's integer state 17 entries (older:
+#    the origin confirmed: a badge with a checkpoint has been running on accepted fixes).
 _CHECKPOINT_VERSION = 7
-_CHECKPOINT_V1 = struct.Struct("<BBdd5d15dQIIIIIIB")
-_CHECKPOINT_V2_TAIL = struct.Struct("<dIIIIB")
-_CHECKPOINT_V3_TAIL = struct.Struct("<dd")
-_CHECKPOINT_V2 = struct.Struct(_CHECKPOINT_V1.format + _CHECKPOINT_V2_TAIL.format[1:])
-_CHECKPOINT_V3 = struct.Struct(_CHECKPOINT_V2.format + _CHECKPOINT_V3_TAIL.format[1:])
-_BANK_FS = range(K.FS_STYLE_BANK, K.FS_STYLE_BANK + K.STYLE_SLOTS * K.STYLE_SLOT_SIZE)
-_CHECKPOINT_V4_TAIL = struct.Struct(f"<{len(_BANK_FS)}f")
-_CHECKPOINT_V4 = struct.Struct(_CHECKPOINT_V3.format + _CHECKPOINT_V4_TAIL.format[1:])
-_STAND_FS = (K.FS_STAND_DPSI, K.FS_STAND_S)
-_CHECKPOINT_V5_TAIL = struct.Struct("<dd")
-_CHECKPOINT_V5 = struct.Struct(_CHECKPOINT_V4.format + _CHECKPOINT_V5_TAIL.format[1:])
-_CHECKPOINT_V6_TAIL = struct.Struct("<dB")
-_CHECKPOINT_V6 = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V6_TAIL.format[1:])
-_COPY_V6 = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.IS_ORIGIN_ALONE}q")
-_CHECKPOINT_V7_TAIL = struct.Struct("<dBB")
-_CHECKPOINT = struct.Struct(_CHECKPOINT_V5.format + _CHECKPOINT_V7_TAIL.format[1:])
-_COPY = struct.Struct(f"<3d5d15d{K.N_FS_FILTER}d{K.N_IS}q")
-_NOISE_FS = (K.FS_R_ALPHA, K.FS_R_BETA)
 _UPPER = np.triu_indices(5)
+_UPPER_PAIRS = list(zip(*(ix.tolist() for ix in _UPPER), strict=True))
 _FLAG_INITIALISED = 1
 _FLAG_HEADING_KNOWN = 2
 _FLAG_HAS_TIME = 4
+_Values = tuple[float | int, ...]
+# What a field reads and writes: one badge's x, the upper triangle of P, FS and IS, as Python
+# lists (converted from and to the filter's arrays once per checkpoint).
+_Lists = tuple[list[float], list[float], list[float], list[int]]
+
+
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """One checkpoint field: struct format, reader, writer, value(s) before it existed."""
+
+    fmt: str
+    get: Callable[[_Lists], _Values]
+    put: Callable[[_Lists, _Values], None]
+    default: _Values
+    # where a plain field's values go: (2: FS, 3: IS; first index), read back by ``_Layout``
+    # without calling ``put``
+    target: tuple[int, int] | None = None
+    count: int = field(init=False)  # values in the field
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "count", struct.calcsize("<" + self.fmt) // struct.calcsize("<" + self.fmt[-1]))
+
+
+def _is_field(index: int, fmt: str = "I") -> _Field:
+    """An integer-state entry (a u8 saturates at 255: the consecutive counts)."""
+    def put(a: _Lists, values: _Values) -> None:
+        a[3][index] = int(values[0])
+
+    if fmt == "B":
+        return _Field(fmt, lambda a: (min(a[3][index], 255),), put, (0,), (3, index))
+    return _Field(fmt, lambda a: (a[3][index],), put, (0,), (3, index))
+
+
+def _fs_field(first: int, n: int = 1, fmt: str = "d") -> _Field:
+    """n consecutive float-state entries."""
+    def put(a: _Lists, values: _Values) -> None:
+        a[2][first:first + n] = values
+
+    return _Field(f"{n}{fmt}" if n > 1 else fmt, lambda a: tuple(a[2][first:first + n]), put, (0.0,) * n,
+                  (2, first))
+
+
+def _get_flags(a: _Lists) -> _Values:
+    state = a[3]
+    return ((_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
+            | (_FLAG_HEADING_KNOWN if state[K.IS_HEADING_KNOWN] else 0)
+            | (_FLAG_HAS_TIME if state[K.IS_HAS_TIME] else 0),)
+
+
+def _put_flags(a: _Lists, values: _Values) -> None:
+    flags = int(values[0])
+    a[3][K.IS_INITIALISED] = 1 if flags & _FLAG_INITIALISED else 0
+    a[3][K.IS_HEADING_KNOWN] = 1 if flags & _FLAG_HEADING_KNOWN else 0
+    a[3][K.IS_HAS_TIME] = 1 if flags & _FLAG_HAS_TIME else 0
+
+
+def _put_x(a: _Lists, values: _Values) -> None:
+    a[0][:] = values
+
+
+def _put_p(a: _Lists, values: _Values) -> None:
+    a[1][:] = values
+
+
+def _put_carried(a: _Lists, values: _Values) -> None:
+    """The copy flag (``from_bytes`` restores the copy from the block that follows)."""
+    a[2][K.FS_SH_ACTIVE] = 1.0 if values[0] == 1 else 0.0
+
+
+_FIELDS: dict[str, _Field] = {
+    "flags": _Field("B", _get_flags, _put_flags, (0,)),
+    "time": _fs_field(K.FS_TIME),
+    "gap_seconds": _fs_field(K.FS_GAP_SECONDS),
+    "x": _Field("5d", lambda a: tuple(a[0]), _put_x, (0.0,) * 5),
+    "P": _Field("15d", lambda a: tuple(a[1]), _put_p, (0.0,) * 15),
+    "steps": _is_field(K.IS_STEPS, "Q"),
+    "fixes_used": _is_field(K.IS_FIXES_USED),
+    "outliers": _is_field(K.IS_OUTLIERS),
+    "reinitialisations": _is_field(K.IS_REINITS),
+    "gaps": _is_field(K.IS_GAPS),
+    "overlaps": _is_field(K.IS_OVERLAPS),
+    "fixes_seen": _is_field(K.IS_FIXES_SEEN),
+    "consecutive": _is_field(K.IS_CONSECUTIVE, "B"),
+    "amp_ref": _fs_field(K.FS_AMP_REF),  # 0: none yet, the next walking segment sets it
+    "zaru_used": _is_field(K.IS_ZARU_USED),
+    "zaru_rejected": _is_field(K.IS_ZARU_REJECTED),
+    "style_changes": _is_field(K.IS_STYLE_CHANGES),
+    "courses_rejected": _is_field(K.IS_COURSES_REJECTED),
+    "course_consecutive": _is_field(K.IS_COURSE_CONSECUTIVE, "B"),
+    "noise": _fs_field(K.FS_R_ALPHA, 2),  # alpha, beta; 0: nothing learnt (the prior)
+    "style_bank": _fs_field(K.FS_STYLE_BANK, K.STYLE_SLOTS * K.STYLE_SLOT_SIZE, "f"),
+    "stand": _fs_field(K.FS_STAND_DPSI, 2),  # raw gyro integral, duration; 0: none
+    "last_fix_t": _fs_field(K.FS_LAST_FIX_T),  # 0: the next fix counts as sparse
+    "origin_alone": _is_field(K.IS_ORIGIN_ALONE, "B"),  # 0: the origin confirmed
+    "copy_carried": _Field("B", lambda a: (1 if a[2][K.FS_SH_ACTIVE] != 0.0 else 0,), _put_carried, (0,)),
+}
+assert _FIELDS["stand"].count == 2 and _FIELDS["style_bank"].count == K.STYLE_SLOTS * K.STYLE_SLOT_SIZE
+
+
+class _Layout:
+    """One checkpoint version: its fields in order, and the size of its copy's float and integer
+    state (0: the version has no copy). A field the version lacks takes its default; ``convert``
+    adjusts an old version's values (by field name, absent ones included) where that is not
+    enough (none needs it so far)."""
+
+    def __init__(self, version: int, fields: tuple[str, ...], copy_fs: int = 0, copy_is: int = 0,
+                 convert: Callable[[dict[str, _Values]], None] | None = None) -> None:
+        self.version = version
+        self.fields = [(name, _FIELDS[name]) for name in fields]
+        self.struct = struct.Struct("<B" + "".join(f.fmt for _, f in self.fields))
+        starts = list(itertools.accumulate((f.count for _, f in self.fields), initial=1))
+        self._slices = [(name, f, slice(a, b))
+                        for (name, f), a, b in zip(self.fields, starts, starts[1:], strict=False)]
+        # plain fields as (index in the unpacked values, index in FS / IS); the others by put
+        self._to_fs: list[tuple[int, int]] = []
+        self._to_is: list[tuple[int, int]] = []
+        self._special = []
+        for _, f, part in self._slices:
+            if f.target is None:
+                self._special.append((f.put, part))
+            else:
+                to = self._to_fs if f.target[0] == 2 else self._to_is
+                to.extend((part.start + i, f.target[1] + i) for i in range(f.count))
+        self._absent = {name: f.default for name, f in _FIELDS.items() if name not in fields}
+        # those whose default is not the zeros of a new filter
+        self._absent_set = [(_FIELDS[name].put, v) for name, v in self._absent.items() if any(v)]
+        self.copy = _copy_struct(copy_fs, copy_is) if copy_fs else None
+        self.copy_fs, self.copy_is = copy_fs, copy_is
+        self.convert = convert
+
+    def fields_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _ in self.fields)
+
+    def restore(self, data: bytes) -> _Lists:
+        """The state in a main block of this version (``struct.size`` bytes); the copy's entries
+        0 but FS_SH_ACTIVE, its flag."""
+        flat = self.struct.unpack(data)
+        lists: _Lists = ([0.0] * 5, [0.0] * 15, [0.0] * K.N_FS, [0] * K.N_IS)
+        if self.convert is None:
+            fs, state = lists[2], lists[3]
+            for src, dst in self._to_fs:
+                fs[dst] = flat[src]
+            for src, dst in self._to_is:
+                state[dst] = flat[src]
+            for put, part in self._special:
+                put(lists, flat[part])
+            for put, default in self._absent_set:
+                put(lists, default)
+        else:
+            values = dict(self._absent) | {name: flat[part] for name, _, part in self._slices}
+            self.convert(values)
+            for name, value in values.items():
+                _FIELDS[name].put(lists, value)
+        return lists
+
+
+def _copy_struct(n_fs: int, n_is: int) -> struct.Struct:
+    """The copy: the two explanations' costs and the rejections since its fix (3 doubles), its
+    x, the upper triangle of its P, its float state (doubles) and its integer state (int64)."""
+    return struct.Struct(f"<3d5d15d{n_fs}d{n_is}q")
+
+
+_V1 = ("flags", "time", "gap_seconds", "x", "P", "steps", "fixes_used", "outliers", "reinitialisations",
+       "gaps", "overlaps", "fixes_seen", "consecutive")
+_V2 = _V1 + ("amp_ref", "zaru_used", "zaru_rejected", "style_changes", "courses_rejected", "course_consecutive")
+_V5 = _V2 + ("noise", "style_bank", "stand")
+_V7 = _V5 + ("last_fix_t", "origin_alone", "copy_carried")
+_LAYOUTS = {layout.version: layout for layout in (
+    _Layout(1, _V1),
+    _Layout(2, _V2),
+    _Layout(3, _V2 + ("noise",)),
+    _Layout(4, _V2 + ("noise", "style_bank")),
+    _Layout(5, _V5),
+    _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
+    _Layout(7, _V7, copy_fs=K.N_FS_FILTER, copy_is=K.N_IS),
+)}
+_CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
+assert _CHECKPOINT.copy_fs == K.N_FS_FILTER and _CHECKPOINT.copy_is == K.N_IS
+assert K.FS_SH_X == K.FS_SH_COST_KEEP + 3  # the copy block's first 8 values, in one slice
 # Shared by every filter built without a config (frozen, so sharing is safe): building one
 # validates every field, a measurable share of an uplink's ingest when done per checkpoint.
 _DEFAULT_CONFIG = FilterConfig()
@@ -325,53 +489,24 @@ class BadgeFilter:
     def to_bytes(self) -> bytes:
         """Compact checkpoint (326 bytes; 798 while a copy of the filter is carried, see
         ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
-        state = self._is[0]
-        flags = (
-            (_FLAG_INITIALISED if state[K.IS_INITIALISED] else 0)
-            | (_FLAG_HEADING_KNOWN if state[K.IS_HEADING_KNOWN] else 0)
-            | (_FLAG_HAS_TIME if state[K.IS_HAS_TIME] else 0)
-        )
-        carried = self._fs[0, K.FS_SH_ACTIVE] != 0.0
-        data = _CHECKPOINT.pack(
-            _CHECKPOINT_VERSION,
-            flags,
-            float(self._fs[0, K.FS_TIME]),
-            float(self._fs[0, K.FS_GAP_SECONDS]),
-            *self._x[0].tolist(),
-            *self._p[0][_UPPER].tolist(),
-            int(state[K.IS_STEPS]),
-            int(state[K.IS_FIXES_USED]),
-            int(state[K.IS_OUTLIERS]),
-            int(state[K.IS_REINITS]),
-            int(state[K.IS_GAPS]),
-            int(state[K.IS_OVERLAPS]),
-            int(state[K.IS_FIXES_SEEN]),
-            min(int(state[K.IS_CONSECUTIVE]), 255),
-            float(self._fs[0, K.FS_AMP_REF]),
-            int(state[K.IS_ZARU_USED]),
-            int(state[K.IS_ZARU_REJECTED]),
-            int(state[K.IS_STYLE_CHANGES]),
-            int(state[K.IS_COURSES_REJECTED]),
-            min(int(state[K.IS_COURSE_CONSECUTIVE]), 255),
-            *(float(self._fs[0, i]) for i in _NOISE_FS),
-            *(float(self._fs[0, i]) for i in _BANK_FS),
-            *(float(self._fs[0, i]) for i in _STAND_FS),
-            float(self._fs[0, K.FS_LAST_FIX_T]),
-            1 if state[K.IS_ORIGIN_ALONE] else 0,
-            1 if carried else 0,
-        )
-        if not carried:
+        fs = self._fs[0].tolist()
+        lists = (self._x[0].tolist(), self._p[0][_UPPER].tolist(), fs, self._is[0].tolist())
+        values: list[float | int] = [_CHECKPOINT_VERSION]
+        for _, f in _CHECKPOINT.fields:
+            values.extend(f.get(lists))
+        data = _CHECKPOINT.struct.pack(*values)
+        if fs[K.FS_SH_ACTIVE] == 0.0:
             return data
-        fs = self._fs[0]
-        copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
-        return data + _COPY.pack(
-            float(fs[K.FS_SH_COST_KEEP]),
-            float(fs[K.FS_SH_COST_DROP]),
-            float(fs[K.FS_SH_REJECTED]),
-            *fs[K.FS_SH_X:K.FS_SH_X + 5].tolist(),
+        assert _CHECKPOINT.copy is not None
+        copy_p = self._fs[0, K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+        return data + _CHECKPOINT.copy.pack(
+            fs[K.FS_SH_COST_KEEP],
+            fs[K.FS_SH_COST_DROP],
+            fs[K.FS_SH_REJECTED],
+            *fs[K.FS_SH_X:K.FS_SH_X + 5],
             *copy_p[_UPPER].tolist(),
-            *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
-            *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS].tolist()),
+            *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER],
+            *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS]),
         )
 
     @classmethod
@@ -381,102 +516,44 @@ class BadgeFilter:
         if not data:
             raise ValueError("empty filter checkpoint")
         version = data[0]
-        expected = {1: _CHECKPOINT_V1.size, 2: _CHECKPOINT_V2.size, 3: _CHECKPOINT_V3.size,
-                    4: _CHECKPOINT_V4.size, 5: _CHECKPOINT_V5.size, 6: _CHECKPOINT_V6.size,
-                    _CHECKPOINT_VERSION: _CHECKPOINT.size}.get(version)
-        if expected is None:
+        layout = _LAYOUTS.get(version)
+        if layout is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
+        size = layout.struct.size
         copy_block = b""
-        copy_struct = _COPY if version == _CHECKPOINT_VERSION else _COPY_V6
-        if version >= 6 and len(data) == expected + copy_struct.size:
-            data, copy_block = data[:expected], data[expected:]
-            if data[-1] != 1:
-                raise ValueError("filter checkpoint: a copy without its flag")
-        if len(data) != expected:
-            raise ValueError(
-                f"filter checkpoint of version {version} must be {expected} bytes, got {len(data)}"
-            )
-        nothing_learnt = (0.0, 0.0)
-        no_style = (0.0,) * len(_BANK_FS)
-        no_stand = (0.0,) * len(_STAND_FS)
-        if version == 1:
-            fields_ = (_CHECKPOINT_V1.unpack(data) + (0.0, 0, 0, 0, 0, 0) + nothing_learnt
-                       + no_style + no_stand)
-        elif version == 2:
-            fields_ = _CHECKPOINT_V2.unpack(data) + nothing_learnt + no_style + no_stand
-        elif version == 3:
-            fields_ = _CHECKPOINT_V3.unpack(data) + no_style + no_stand
-        elif version == 4:
-            fields_ = _CHECKPOINT_V4.unpack(data) + no_stand
-        elif version == 5:
-            fields_ = _CHECKPOINT_V5.unpack(data)
-        else:
-            if version == 6:
-                v6 = _CHECKPOINT_V6.unpack(data)
-                fields_ = v6[:-1] + (0,) + v6[-1:]  # the origin confirmed
-            else:
-                fields_ = _CHECKPOINT.unpack(data)
-            if fields_[-1] == 1 and not copy_block:
-                raise ValueError(f"filter checkpoint of version {version} with a copy must be "
-                                 f"{expected + copy_struct.size} bytes, got {len(data)}")
-        flags = fields_[1]
+        if layout.copy is not None and len(data) == size + layout.copy.size:
+            data, copy_block = data[:size], data[size:]
+        if len(data) != size:
+            raise ValueError(f"filter checkpoint of version {version} must be {size} bytes, got {len(data)}")
+        lists = layout.restore(data)
+        carried = lists[2][K.FS_SH_ACTIVE] == 1.0
+        if copy_block and not carried:
+            raise ValueError("filter checkpoint: a copy without its flag")
+        if carried and not copy_block:
+            assert layout.copy is not None
+            raise ValueError(f"filter checkpoint of version {version} with a copy must be "
+                             f"{size + layout.copy.size} bytes, got {len(data)}")
+        if copy_block:
+            assert layout.copy is not None
+            block = layout.copy.unpack(copy_block)
+            fs = lists[2]
+            fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5] = block[0:8]  # 3 costs, x
+            for (i, j), value in zip(_UPPER_PAIRS, block[8:23], strict=True):
+                fs[K.FS_SH_P + 5 * i + j] = fs[K.FS_SH_P + 5 * j + i] = value
+            # an older copy's float and integer states are prefixes of today's: the entries
+            # added since keep their defaults (0; for the integer state, e.g. the origin flag:
+            # confirmed)
+            fs_end = 23 + layout.copy_fs
+            fs[K.FS_SH_FS:K.FS_SH_FS + layout.copy_fs] = block[23:fs_end]
+            fs[K.FS_SH_IS:K.FS_SH_IS + layout.copy_is] = block[fs_end:]
         self = cls(config)
-        self._fs[0, K.FS_TIME] = fields_[2]
-        self._fs[0, K.FS_GAP_SECONDS] = fields_[3]
-        self._x[0] = fields_[4:9]
-        upper = np.asarray(fields_[9:24])
-        p = np.zeros((5, 5))
+        self._x[0] = lists[0]
+        upper = np.array(lists[1])
+        p = self._p[0]
         p[_UPPER] = upper
         p.T[_UPPER] = upper
-        self._p[0] = p
-        state = self._is[0]
-        state[K.IS_INITIALISED] = 1 if flags & _FLAG_INITIALISED else 0
-        state[K.IS_HEADING_KNOWN] = 1 if flags & _FLAG_HEADING_KNOWN else 0
-        state[K.IS_HAS_TIME] = 1 if flags & _FLAG_HAS_TIME else 0
-        (
-            state[K.IS_STEPS],
-            state[K.IS_FIXES_USED],
-            state[K.IS_OUTLIERS],
-            state[K.IS_REINITS],
-            state[K.IS_GAPS],
-            state[K.IS_OVERLAPS],
-            state[K.IS_FIXES_SEEN],
-            state[K.IS_CONSECUTIVE],
-        ) = fields_[24:32]
-        self._fs[0, K.FS_AMP_REF] = fields_[32]
-        (
-            state[K.IS_ZARU_USED],
-            state[K.IS_ZARU_REJECTED],
-            state[K.IS_STYLE_CHANGES],
-            state[K.IS_COURSES_REJECTED],
-            state[K.IS_COURSE_CONSECUTIVE],
-        ) = fields_[33:38]
-        for i, value in zip(_NOISE_FS, fields_[38:40], strict=True):
-            self._fs[0, i] = value
-        bank_end = 40 + len(_BANK_FS)
-        for i, value in zip(_BANK_FS, fields_[40:bank_end], strict=True):
-            self._fs[0, i] = value
-        stand_end = bank_end + len(_STAND_FS)
-        for i, value in zip(_STAND_FS, fields_[bank_end:stand_end], strict=True):
-            self._fs[0, i] = value
-        if version >= 6:
-            self._fs[0, K.FS_LAST_FIX_T] = fields_[stand_end]
-            state[K.IS_ORIGIN_ALONE] = fields_[stand_end + 1]
-        if copy_block:
-            block = copy_struct.unpack(copy_block)
-            if version == 6:
-                block = block + (0,)  # the copy's origin confirmed
-            fs = self._fs[0]
-            fs[K.FS_SH_ACTIVE] = 1.0
-            fs[K.FS_SH_COST_KEEP], fs[K.FS_SH_COST_DROP], fs[K.FS_SH_REJECTED] = block[0:3]
-            fs[K.FS_SH_X:K.FS_SH_X + 5] = block[3:8]
-            copy_p = np.zeros((5, 5))
-            copy_p[_UPPER] = block[8:23]
-            copy_p.T[_UPPER] = block[8:23]
-            fs[K.FS_SH_P:K.FS_SH_P + 25] = copy_p.reshape(25)
-            fs_end = 23 + K.N_FS_FILTER
-            fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] = block[23:fs_end]
-            fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] = block[fs_end:]
+        self._fs[0] = lists[2]
+        self._is[0] = lists[3]
         return self
 
     def copy(self) -> BadgeFilter:

@@ -79,3 +79,25 @@ def test_an_old_checkpoint_of_another_length_is_refused(version: int, checkpoint
     for wrong in (data[:-1], data + b"\x00"):
         with pytest.raises(ValueError, match=f"version {version}"):
             BadgeFilter.from_bytes(wrong)
+
+
+def test_the_current_layout_writes_every_field() -> None:
+    # a field defined but left out of the current row would silently reset on every checkpoint
+    assert {name for name, _ in ekf._CHECKPOINT.fields} == set(ekf._FIELDS)
+    assert sorted(ekf._LAYOUTS) == list(range(1, ekf._CHECKPOINT_VERSION + 1))
+
+
+def test_a_row_can_convert_what_defaults_cannot() -> None:
+    # (no version needs it yet) a row's conversion sees every field by name, absent ones at
+    # their defaults, before the state is built
+    def origin_alone_when_uninitialised(values: dict) -> None:
+        values["origin_alone"] = (0 if values["flags"][0] & 1 else 1,)
+
+    row = ekf._Layout(5, ekf._LAYOUTS[5].fields_names(), convert=origin_alone_when_uninitialised)
+    data = bytes.fromhex(_DOC["versions"]["5"]["checkpoints"][0]["hex"])
+    plain = ekf._LAYOUTS[5].restore(data)
+    converted = row.restore(data)
+    assert converted[2] == plain[2] and converted[0] == plain[0] and converted[1] == plain[1]
+    assert [a for i, a in enumerate(converted[3]) if i != K.IS_ORIGIN_ALONE] == [
+        a for i, a in enumerate(plain[3]) if i != K.IS_ORIGIN_ALONE]
+    assert plain[3][K.IS_ORIGIN_ALONE] == 0 and converted[3][K.IS_ORIGIN_ALONE] == (0 if plain[3][0] else 1)

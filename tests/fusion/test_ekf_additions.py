@@ -12,21 +12,17 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import (
-    _CHECKPOINT,
-    _CHECKPOINT_V1,
-    _CHECKPOINT_V2,
-    _CHECKPOINT_V3,
-    _CHECKPOINT_V4,
-    _CHECKPOINT_V5,
-    BadgeFilter,
-)
+from fusion.ekf import _LAYOUTS, BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
 from tests.fusion._ekf_helpers import FRAME, make_walk
 
 T0 = 1_760_000_000
+# the main block of each version (fusion.ekf._LAYOUTS; the frozen checkpoints of every version,
+# as the code of its time wrote them: tests/fusion/test_checkpoint_versions.py)
+_CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, _CHECKPOINT_V4, _CHECKPOINT_V5, _CHECKPOINT = (
+    _LAYOUTS[v].struct for v in (1, 2, 3, 4, 5, 7))
 
 
 def _fix_at(north: float, east: float, offset_s: float = 0.0, course_deg: float | None = 0.0) -> Fix:
