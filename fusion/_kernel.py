@@ -56,7 +56,7 @@ FS_SH_X = FS_SH_REJECTED + 1
 FS_SH_P = FS_SH_X + 5
 FS_SH_FS = FS_SH_P + 25
 FS_SH_IS = FS_SH_FS + N_FS_FILTER
-N_FS = FS_SH_IS + 17  # N_IS
+N_FS = FS_SH_IS + 18  # N_IS
 # Integer state layout.
 IS_INITIALISED = 0
 IS_HEADING_KNOWN = 1
@@ -77,7 +77,10 @@ IS_COURSE_CONSECUTIVE = 15  # courses dropped in a row (heading re-initialised a
 # 1 while the position rests on its (re-)initialising fix alone: no fix accepted since (such an
 # origin is replaced by the first fix that rejects it, ``reinit_after_rejections_of_origin``).
 IS_ORIGIN_ALONE = 16
-N_IS = 17
+# accepted fixes withdrawn later as outliers (see ``run``); IS_OUTLIERS counts those the gate
+# rejected on arrival, so the two never count one fix twice
+IS_WITHDRAWN = 17
+N_IS = 18
 assert FS_SH_IS + N_IS == N_FS
 
 # Fix outcome codes (fix_status).
@@ -1110,12 +1113,14 @@ def run(X, PP, FS, IS, prm, badge_up, up_f, up_i, seg, fix, out, up_res, fix_res
                 rejected = fs[FS_SH_REJECTED] + 1.0
                 if s_used and drop < keep and rejected >= prm[C.P_WITHDRAW_N]:
                     # The copy explains the fixes better: continue from it, this uplink again.
+                    # The withdrawn fix, now an outlier, is counted in the copy's state: it is
+                    # also the base of the next copy, which may be withdrawn to in turn.
+                    sh0_is[IS_FIXES_SEEN] += 1
+                    sh0_is[IS_WITHDRAWN] += 1
                     _copy_filter(sh0_x, sh0_P, sh0_is, sh0_fs, x, P, state, fs)
                     k, cut = _uplink(x, P, state, fs, prm, u, fi, up_f, up_i, seg, fix, out,
                                      up_res, fix_res, record, hx, hp, Facc, xpred, ppred, k_start,
                                      True)
-                    state[IS_FIXES_SEEN] += 1  # the withdrawn fix, now an outlier
-                    state[IS_OUTLIERS] += 1
                     fs[FS_LAST_FIX_T] = t_fix
                     fix_res[fi, FR_WITHDREW] = candidate if candidate >= 0 else WITHDREW_EARLIER
                     status = fix_res[fi, FR_STATUS]

@@ -219,8 +219,10 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # 6: + the time of the last fix seen and whether a copy is carried, then the copy (its integer
 #    state 16 entries; older: no copy, no last fix: the next fix counts as sparse);
 # 7: the origin flag inserted before the copy flag, the copy's integer state 17 entries (older:
-#    the origin confirmed: a badge with a checkpoint has been running on accepted fixes).
-_CHECKPOINT_VERSION = 7
+#    the origin confirmed: a badge with a checkpoint has been running on accepted fixes);
+# 8: + the count of accepted fixes withdrawn, the copy's integer state 18 entries (older: 0;
+#    their withdrawals, if any, stay counted in the outliers, where versions up to 7 put them).
+_CHECKPOINT_VERSION = 8
 _UPPER = np.triu_indices(5)
 _UPPER_PAIRS = list(zip(*(ix.tolist() for ix in _UPPER), strict=True))
 _FLAG_INITIALISED = 1
@@ -320,6 +322,7 @@ _FIELDS: dict[str, _Field] = {
     "stand": _fs_field(K.FS_STAND_DPSI, 2),  # raw gyro integral, duration; 0: none
     "last_fix_t": _fs_field(K.FS_LAST_FIX_T),  # 0: the next fix counts as sparse
     "origin_alone": _is_field(K.IS_ORIGIN_ALONE, "B"),  # 0: the origin confirmed
+    "fixes_withdrawn": _is_field(K.IS_WITHDRAWN),
     "copy_carried": _Field("B", lambda a: (1 if a[2][K.FS_SH_ACTIVE] != 0.0 else 0,), _put_carried, (0,)),
 }
 assert _FIELDS["stand"].count == 2 and _FIELDS["style_bank"].count == K.STYLE_SLOTS * K.STYLE_SLOT_SIZE
@@ -400,7 +403,8 @@ _LAYOUTS = {layout.version: layout for layout in (
     _Layout(4, _V2 + ("noise", "style_bank")),
     _Layout(5, _V5),
     _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
-    _Layout(7, _V7, copy_fs=K.N_FS_FILTER, copy_is=K.N_IS),
+    _Layout(7, _V7, copy_fs=19, copy_is=17),
+    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=K.N_FS_FILTER, copy_is=K.N_IS),
 )}
 _CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
 assert _CHECKPOINT.copy_fs == K.N_FS_FILTER and _CHECKPOINT.copy_is == K.N_IS
@@ -487,7 +491,7 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (326 bytes; 798 while a copy of the filter is carried, see
+        """Compact checkpoint (330 bytes; 810 while a copy of the filter is carried, see
         ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
         fs = self._fs[0].tolist()
         lists = (self._x[0].tolist(), self._p[0][_UPPER].tolist(), fs, self._is[0].tolist())
@@ -578,7 +582,8 @@ class BadgeFilter:
             # RMS of the per-axis sigmas, and the 95 % circle the track reports.
             "sigma_position_m": math.sqrt(0.5 * (p[0, 0] + p[1, 1])) if ready else None,
             "accuracy_m": K.radius95(p[0, 0], p[0, 1], p[1, 1]) if ready else None,
-            "outliers_rejected": int(state[K.IS_OUTLIERS]),
+            "outliers_rejected": int(state[K.IS_OUTLIERS]),  # by the gate, on arrival
+            "fixes_withdrawn": int(state[K.IS_WITHDRAWN]),  # accepted, withdrawn later: not in the above
             "reinitialisations": int(state[K.IS_REINITS]),
             "gaps": int(state[K.IS_GAPS]),
             "gap_seconds": float(self._fs[0, K.FS_GAP_SECONDS]),

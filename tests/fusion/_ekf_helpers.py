@@ -183,7 +183,7 @@ class Oracle:
         self.origin_alone = False  # the position rests on its (re-)initialising fix alone
         self.counts = {"outliers": 0, "reinits": 0, "gaps": 0, "fixes_used": 0, "steps": 0,
                        "zaru_used": 0, "zaru_rejected": 0, "style_changes": 0,
-                       "courses_rejected": 0}
+                       "courses_rejected": 0, "withdrawn": 0, "fixes_seen": 0}
         self.course_consecutive = 0
         self.amp_ref = 0.0  # reference A^(1/4) of the step-style detector
         self.stand = (0.0, 0.0)  # the stand in progress: raw gyro integral rad, duration s
@@ -364,6 +364,7 @@ class Oracle:
     def fix(self, zn: float, ze: float, course_deg: float | None, hacc: float, cacc: int | None,
             omega: float | None = None, duration: float = 0.0, fraction: float = 0.0) -> bool:
         c = self.c
+        self.counts["fixes_seen"] += 1
         r_hacc = max(hacc, c.min_position_sigma_m) ** 2
         r_pos = r_hacc * self.r_scale()
         has_course = course_deg is not None
@@ -518,9 +519,10 @@ class Oracle:
             if used and drop < keep and rejected >= c.withdraw_after_rejections:
                 del self.points[n_points:]
                 del self.nis[n_nis:]
+                carried_before.counts["withdrawn"] += 1  # also in the next copy's base
+                carried_before.counts["fixes_seen"] += 1
                 self._become(carried_before)
                 self._process(uplink, frame)
-                self.counts["outliers"] += 1  # the withdrawn fix
                 base = carried_before
             else:
                 self.copy = carried
@@ -664,3 +666,78 @@ class Oracle:
                 t_last = max(end, t_last)
                 self._emit(t_last)
         self.time = max(end, t_last)
+
+
+# A straight out-and-back patrol (250 m legs, U-turns of 12 steps of 15 degrees), one uplink per
+# 5 s for the first 120 s and then per 30 s, fixes every 5 s and then every 240 s (the shift
+# schedule), gyro bias 0.3 deg/s; each fix 2.5 m of noise (seeded per fix) and 3 deg of course.
+_PATROL_STEP_S = 0.5
+_PATROL_AMP = 3.0
+_PATROL_K = 0.5
+
+
+def patrol(duration_s: float, fix_times_s: list[float], outlier: tuple[int, float, float],
+           frame: LocalFrame = FRAME, t_start: int = T_START) -> tuple[list[Uplink], np.ndarray]:
+    """Uplinks and the truth (t, N, E) of the patrol; fix number ``outlier[0]`` is moved by
+    ``outlier[1]`` m towards bearing ``outlier[2]`` deg (multipath). Times from ``t_start``."""
+    length = _PATROL_K * _PATROL_AMP**0.25
+    t = n = e = psi = along = 0.0
+    truth = [(t, n, e, psi)]
+    steps: list[tuple[float, float]] = []  # (end time, turn in deg)
+    while t < duration_s:
+        turning = along >= 250.0
+        for _ in range(12 if turning else 1):
+            if turning:
+                psi = (psi + math.radians(15.0)) % (2 * math.pi)
+            n += length * math.cos(psi)
+            e += length * math.sin(psi)
+            t += _PATROL_STEP_S
+            truth.append((t, n, e, psi))
+            steps.append((t, 15.0 if turning else 0.0))
+        along = 0.0 if turning else along + length
+    track = np.array(truth)
+    uplinks = []
+    start = 0.0
+    fixes = iter(enumerate(fix_times_s))
+    index, t_fix = next(fixes)
+    while start < duration_s:
+        span = 5.0 if start < 120.0 else 30.0
+        groups: list[list[tuple[float, float]]] = []
+        for step in (s for s in steps if start < s[0] <= start + span + 1e-9):
+            if step[1] != 0.0 or not groups or groups[-1][-1][1] != 0.0:
+                groups.append([step])  # a turning step is a segment of its own
+            else:
+                groups[-1].append(step)
+        segments = tuple(
+            Segment(len(g), len(g) * _PATROL_STEP_S, _PATROL_AMP,
+                    round(sum(turn for _, turn in g) + 0.3 * len(g) * _PATROL_STEP_S, 2))
+            for g in groups)
+        fix = None
+        if start < t_fix <= start + span:
+            _, fn, fe, heading = track[np.searchsorted(track[:, 0], t_fix, side="right") - 1]
+            rng = np.random.default_rng(int(t_fix))
+            fn, fe = fn + rng.normal(0, 2.5), fe + rng.normal(0, 2.5)
+            course = math.degrees(heading) + rng.normal(0, 3.0)
+            if index == outlier[0]:
+                fn += outlier[1] * math.cos(math.radians(outlier[2]))
+                fe += outlier[1] * math.sin(math.radians(outlier[2]))
+            lat, lon = frame.to_geodetic(fn, fe)
+            fix = Fix(round(t_fix - start, 1), lat, lon, int(frame.alt0_m), 2.5,
+                      round(course % 360.0, 2) % 360.0, 4)
+            index, t_fix = next(fixes, (-1, math.inf))
+        uplinks.append(Uplink(t0=t_start + int(start), segments=segments, fix=fix))
+        start += span
+    return uplinks, track[:, :3]
+
+
+def patrol_with_multipath(frame: LocalFrame = FRAME, t_start: int = T_START
+                          ) -> tuple[list[Uplink], np.ndarray, list[float], int]:
+    """The patrol with 35 m of multipath at its second sparse fix (363 s), after 240 s of dead
+    reckoning: (uplinks, truth, the sparse fix times, the outlier's index among all fixes). The
+    filter accepts it and withdraws it at the second good fix after it (docs/fusion.md,
+    "Withdrawing an accepted fix"; tests/fusion/test_ekf.py)."""
+    dense = [5.0 * k + 2.5 for k in range(24)]
+    sparse = [123.0 + 240.0 * k for k in range(14)]
+    outlier = len(dense) + 1
+    uplinks, truth = patrol(3480.0, dense + sparse, (outlier, 35.0, 270.0), frame, t_start)
+    return uplinks, truth, sparse, outlier

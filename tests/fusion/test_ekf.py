@@ -12,7 +12,7 @@ from fusion.config import FilterConfig
 from fusion.ekf import BadgeFilter, process_batch
 from fusion.track import TrackPoints
 from fusion.uplink import Fix, Segment, Uplink
-from tests.fusion._ekf_helpers import FRAME, make_walk
+from tests.fusion._ekf_helpers import FRAME, make_walk, patrol_with_multipath
 
 T0 = 1_760_000_000
 
@@ -231,76 +231,11 @@ def test_a_position_accepted_with_its_course_dropped_does_not_end_a_run_of_rejec
     assert f.x[0] == pytest.approx(100.0, abs=0.01)
 
 
-# A straight out-and-back patrol (250 m legs, U-turns of 12 steps of 15 degrees), one uplink per
-# 5 s for the first 120 s and then per 30 s, fixes every 5 s and then every 240 s (the shift
-# schedule), gyro bias 0.3 deg/s; each fix 2.5 m of noise (seeded per fix) and 3 deg of course.
-_PATROL_STEP_S = 0.5
-_PATROL_AMP = 3.0
-_PATROL_K = 0.5
-
-
-def _patrol(duration_s: float, fix_times_s: list[float], outlier: tuple[int, float, float]
-            ) -> tuple[list[Uplink], np.ndarray]:
-    """Uplinks and the truth (t, N, E) of the patrol; fix number ``outlier[0]`` is moved by
-    ``outlier[1]`` m towards bearing ``outlier[2]`` deg (multipath)."""
-    length = _PATROL_K * _PATROL_AMP**0.25
-    t = n = e = psi = along = 0.0
-    truth = [(t, n, e, psi)]
-    steps: list[tuple[float, float]] = []  # (end time, turn in deg)
-    while t < duration_s:
-        turning = along >= 250.0
-        for _ in range(12 if turning else 1):
-            if turning:
-                psi = (psi + math.radians(15.0)) % (2 * math.pi)
-            n += length * math.cos(psi)
-            e += length * math.sin(psi)
-            t += _PATROL_STEP_S
-            truth.append((t, n, e, psi))
-            steps.append((t, 15.0 if turning else 0.0))
-        along = 0.0 if turning else along + length
-    track = np.array(truth)
-    uplinks = []
-    start = 0.0
-    fixes = iter(enumerate(fix_times_s))
-    index, t_fix = next(fixes)
-    while start < duration_s:
-        span = 5.0 if start < 120.0 else 30.0
-        groups: list[list[tuple[float, float]]] = []
-        for step in (s for s in steps if start < s[0] <= start + span + 1e-9):
-            if step[1] != 0.0 or not groups or groups[-1][-1][1] != 0.0:
-                groups.append([step])  # a turning step is a segment of its own
-            else:
-                groups[-1].append(step)
-        segments = tuple(
-            Segment(len(g), len(g) * _PATROL_STEP_S, _PATROL_AMP,
-                    round(sum(turn for _, turn in g) + 0.3 * len(g) * _PATROL_STEP_S, 2))
-            for g in groups)
-        fix = None
-        if start < t_fix <= start + span:
-            _, fn, fe, heading = track[np.searchsorted(track[:, 0], t_fix, side="right") - 1]
-            rng = np.random.default_rng(int(t_fix))
-            fn, fe = fn + rng.normal(0, 2.5), fe + rng.normal(0, 2.5)
-            course = math.degrees(heading) + rng.normal(0, 3.0)
-            if index == outlier[0]:
-                fn += outlier[1] * math.cos(math.radians(outlier[2]))
-                fe += outlier[1] * math.sin(math.radians(outlier[2]))
-            lat, lon = FRAME.to_geodetic(fn, fe)
-            fix = Fix(round(t_fix - start, 1), lat, lon, int(FRAME.alt0_m), 2.5,
-                      round(course % 360.0, 2) % 360.0, 4)
-            index, t_fix = next(fixes, (-1, math.inf))
-        uplinks.append(Uplink(t0=T0 + int(start), segments=segments, fix=fix))
-        start += span
-    return uplinks, track[:, :3]
-
-
 def _patrol_with_multipath(config: FilterConfig) -> tuple[list, np.ndarray, np.ndarray, list[float], int]:
-    """The patrol with 35 m of multipath at its second sparse fix (363 s), after 240 s of dead
-    reckoning, through a filter: (fix outcomes from the outlier on, point times from T0, point
-    errors, the sparse fix times, the outlier's index among the sparse fixes)."""
-    dense = [5.0 * k + 2.5 for k in range(24)]
-    sparse = [123.0 + 240.0 * k for k in range(14)]
-    outlier = len(dense) + 1
-    uplinks, truth = _patrol(3480.0, dense + sparse, (outlier, 35.0, 270.0))
+    """The patrol with multipath (``_patrol_uplinks``) through a filter: (fix outcomes from the
+    outlier on, point times from T0, point errors, the sparse fix times, the outlier's index
+    among the sparse fixes)."""
+    uplinks, truth, sparse, outlier = patrol_with_multipath()
     f = BadgeFilter(config)
     outcomes = []
     points = []
@@ -328,6 +263,41 @@ def test_an_accepted_multipath_fix_is_withdrawn_at_the_good_fix_after_it() -> No
     assert all(o.accepted and not o.withdrew_previous for o in after[3:])
     assert error[(t > sparse[i]) & (t < sparse[i + 2])].max() > 30.0  # pulled until then
     assert error[t > sparse[i + 2]].max() < 20.0
+
+
+def test_a_withdrawn_fix_is_counted_apart_from_the_rejected_ones() -> None:
+    """The patrol's multipath fix, accepted then withdrawn, counts in ``fixes_withdrawn``, not
+    in ``outliers_rejected``: every fix seen is used, rejected or withdrawn, once. The counters
+    tell the history the filter continued on: the copy's, where the good fix the gate rejected
+    in real time (its FixOutcome) was used (docs/fusion.md, "Withdrawing an accepted fix"). The
+    count survives a checkpoint."""
+    uplinks, _, _, outlier = patrol_with_multipath()
+    f = BadgeFilter()
+    outcomes = [o for u in uplinks for o in f.process(u, FRAME).fixes]
+    s = f.summary()
+    assert sum(o.withdrew_previous for o in outcomes) == 1 and s["fixes_withdrawn"] == 1
+    assert not outcomes[outlier + 1].accepted  # in real time
+    assert s["outliers_rejected"] == 0 and s["reinitialisations"] == 0  # in the history kept
+    assert s["fixes_seen"] == len(outcomes) == s["fixes_used"] + s["outliers_rejected"] + s["fixes_withdrawn"]
+    restored = BadgeFilter.from_bytes(f.to_bytes())
+    assert restored.summary() == s
+    # without the withdrawal the multipath fix stays used, and the good ones are rejected
+    g = BadgeFilter(FilterConfig(withdraw_min_gap_s=0.0))
+    for u in uplinks:
+        g.process(u, FRAME)
+    assert g.summary()["fixes_withdrawn"] == 0 and g.summary()["outliers_rejected"] >= 2
+
+
+def test_a_withdrawal_after_a_withdrawal_counts_both() -> None:
+    """A withdrawal whose re-processed fix starts the next copy, withdrawn to in turn: the first
+    withdrawn fix is counted in that copy too (it was lost there: fixes_seen 19 of 20)."""
+    walk = make_walk(22, n_uplinks=80, fix_every=4, multipath_prob=0.3)
+    f = BadgeFilter()
+    outcomes = [o for u in walk.uplinks for o in f.process(u, FRAME).fixes]
+    s = f.summary()
+    assert sum(o.withdrew_previous for o in outcomes) == 2 == s["fixes_withdrawn"]
+    assert s["fixes_seen"] == len(outcomes) == 20
+    assert s["fixes_seen"] == s["fixes_used"] + s["outliers_rejected"] + s["fixes_withdrawn"]
 
 
 def test_an_accepted_multipath_fix_does_not_lock_the_good_fixes_out() -> None:
@@ -444,8 +414,8 @@ def test_checkpoint_round_trip_continues_bit_exactly() -> None:
     points = [first.process(u, FRAME).points for u in walk.uplinks[:half]]
     data = first.to_bytes()
     # stored with every uplink (docs/storage.md): keep it compact (a carried copy of the filter,
-    # "Withdrawing an accepted fix" in docs/fusion.md, adds 472 bytes while it is carried)
-    assert len(data) <= (798 if first._fs[0, K.FS_SH_ACTIVE] else 326)
+    # "Withdrawing an accepted fix" in docs/fusion.md, adds 480 bytes while it is carried)
+    assert len(data) <= (810 if first._fs[0, K.FS_SH_ACTIVE] else 330)
     restored = BadgeFilter.from_bytes(data)
     assert restored.to_bytes() == data
     assert restored.summary() == first.summary()

@@ -55,6 +55,8 @@ def _compare(walk_uplinks, config: FilterConfig | None = None) -> tuple[BadgeFil
     assert s["zero_rate_rejected"] == oracle.counts["zaru_rejected"]
     assert s["step_style_changes"] == oracle.counts["style_changes"]
     assert s["courses_rejected"] == oracle.counts["courses_rejected"]
+    assert s["fixes_withdrawn"] == oracle.counts["withdrawn"]
+    assert s["fixes_seen"] == oracle.counts["fixes_seen"] == sum(1 for u in walk_uplinks if u.fix is not None)
     return ours, oracle
 
 
@@ -65,11 +67,12 @@ def test_equal_to_filterpy_over_whole_walks(seed: int) -> None:
     assert ours.summary()["fixes_used"] > 10
 
 
-@pytest.mark.parametrize("seed", [7, 27])
-def test_equal_to_filterpy_when_an_accepted_fix_is_withdrawn(seed: int) -> None:
+@pytest.mark.parametrize(("seed", "n_uplinks", "multipath"), [(7, 60, 0.15), (27, 60, 0.15), (22, 80, 0.3)])
+def test_equal_to_filterpy_when_an_accepted_fix_is_withdrawn(seed: int, n_uplinks: int, multipath: float) -> None:
     # sparse fixes (every 4th uplink) with multipath: the filter withdraws an accepted fix at
-    # the second rejected one after it (docs/fusion.md, "Withdrawing an accepted fix")
-    walk = make_walk(seed, n_uplinks=60, fix_every=4, multipath_prob=0.15)
+    # the second rejected one after it (docs/fusion.md, "Withdrawing an accepted fix"); seed 22
+    # twice, the second time to a copy started at the first withdrawal (its counters)
+    walk = make_walk(seed, n_uplinks=n_uplinks, fix_every=4, multipath_prob=multipath)
     ours = BadgeFilter()
     withdrawn = sum(o.withdrew_previous for u in walk.uplinks for o in ours.process(u, FRAME).fixes)
     assert withdrawn >= 1

@@ -55,7 +55,12 @@ class FilterHealth(BaseModel):
     gyro_bias_deg_s: float | None = Field(default=None, examples=[0.42])
     step_constant_k: float | None = Field(default=None, description="Weinberg step constant", examples=[0.51])
     sigma_position_m: float | None = Field(default=None, examples=[2.1])
-    outliers_rejected: int | None = Field(default=None, examples=[1])
+    outliers_rejected: int | None = Field(
+        default=None, description="GNSS fixes the filter's gate rejected (withdrawn ones are in fixes_withdrawn)",
+        examples=[1])
+    fixes_withdrawn: int | None = Field(
+        default=None, description="GNSS fixes the filter accepted and withdrew later as outliers, when the fixes "
+                                  "after them contradicted them (not counted in outliers_rejected)", examples=[0])
     reinitialisations: int | None = Field(default=None, examples=[0])
     gaps: int | None = Field(default=None, description="lost-uplink gaps detected", examples=[2])
     gap_seconds: float | None = Field(default=None, examples=[60.0])
@@ -75,7 +80,7 @@ class BadgeOut(BaseModel):
         "position": {"time": "2026-12-12T05:06:24.500Z", "lat": -23.5614, "lon": -46.6559, "accuracy_m": 4.2,
                      "heading_deg": 87.5},
         "filter": {"gyro_bias_deg_s": 0.42, "step_constant_k": 0.51, "sigma_position_m": 2.1,
-                   "outliers_rejected": 1, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
+                   "outliers_rejected": 1, "fixes_withdrawn": 0, "reinitialisations": 0, "gaps": 2, "gap_seconds": 60.0,
                    "steps": 5321, "fixes_used": 37, "hacc_scale": 1.2},
     }]})
 
