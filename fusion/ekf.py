@@ -221,7 +221,9 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # 7: the origin flag inserted before the copy flag, the copy's integer state 17 entries (older:
 #    the origin confirmed: a badge with a checkpoint has been running on accepted fixes);
 # 8: + the count of accepted fixes withdrawn, the copy's integer state 18 entries (older: 0;
-#    their withdrawals, if any, stay counted in the outliers, where versions up to 7 put them).
+#    their withdrawals, if any, stay counted in the outliers, where versions up to 7 put them);
+#    the copy stored as its difference from the filter (``_COPY_HEAD``: 192 bytes and 8 per
+#    entry of its float and integer state that differs, instead of 480).
 _CHECKPOINT_VERSION = 8
 _UPPER = np.triu_indices(5)
 _UPPER_PAIRS = list(zip(*(ix.tolist() for ix in _UPPER), strict=True))
@@ -335,7 +337,7 @@ class _Layout:
     enough (none needs it so far)."""
 
     def __init__(self, version: int, fields: tuple[str, ...], copy_fs: int = 0, copy_is: int = 0,
-                 convert: Callable[[dict[str, _Values]], None] | None = None) -> None:
+                 convert: Callable[[dict[str, _Values]], None] | None = None, copy_delta: bool = False) -> None:
         self.version = version
         self.fields = [(name, _FIELDS[name]) for name in fields]
         self.struct = struct.Struct("<B" + "".join(f.fmt for _, f in self.fields))
@@ -355,8 +357,14 @@ class _Layout:
         self._absent = {name: f.default for name, f in _FIELDS.items() if name not in fields}
         # those whose default is not the zeros of a new filter
         self._absent_set = [(_FIELDS[name].put, v) for name, v in self._absent.items() if any(v)]
-        self.copy = _copy_struct(copy_fs, copy_is) if copy_fs else None
-        self.copy_fs, self.copy_is = copy_fs, copy_is
+        # the copy whole, or (``copy_delta``) its head and the entries of its float and integer
+        # state that differ from the filter's (``_copy_delta``)
+        self.copy = (_COPY_HEAD if copy_delta else _copy_struct(copy_fs, copy_is)) if copy_fs else None
+        self.copy_fs: int = copy_fs
+        self.copy_is: int = copy_is
+        self.copy_delta = copy_delta
+        self.copy_mask = ((1 << copy_fs) - 1) | (((1 << copy_is) - 1) << 32)
+        assert copy_fs <= 32 and copy_is <= 32
         self.convert = convert
 
     def fields_names(self) -> tuple[str, ...]:
@@ -391,6 +399,18 @@ def _copy_struct(n_fs: int, n_is: int) -> struct.Struct:
     return struct.Struct(f"<3d5d15d{n_fs}d{n_is}q")
 
 
+# The copy from version 8: the same head, then a mask (u64; bit i: float-state entry i, bit
+# 32 + i: integer-state entry i) of the entries of its float and integer state that differ (bit
+# for bit) from the filter's as the checkpoint restores it, then those, doubles then int64. The
+# copy is the filter without one fix, run on the same uplinks: it shares time, gaps, the stand,
+# the step style and most counters; the learnt noise and the fix counters differ.
+_COPY_HEAD = struct.Struct("<3d5d15dQ")
+
+
+def _delta_struct(n_fs: int, n_is: int) -> struct.Struct:
+    return struct.Struct(f"<{n_fs}d{n_is}q")
+
+
 _V1 = ("flags", "time", "gap_seconds", "x", "P", "steps", "fixes_used", "outliers", "reinitialisations",
        "gaps", "overlaps", "fixes_seen", "consecutive")
 _V2 = _V1 + ("amp_ref", "zaru_used", "zaru_rejected", "style_changes", "courses_rejected", "course_consecutive")
@@ -404,11 +424,52 @@ _LAYOUTS = {layout.version: layout for layout in (
     _Layout(5, _V5),
     _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
     _Layout(7, _V7, copy_fs=19, copy_is=17),
-    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=K.N_FS_FILTER, copy_is=K.N_IS),
+    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=K.N_FS_FILTER, copy_is=K.N_IS, copy_delta=True),
 )}
 _CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
 assert _CHECKPOINT.copy_fs == K.N_FS_FILTER and _CHECKPOINT.copy_is == K.N_IS
 assert K.FS_SH_X == K.FS_SH_COST_KEEP + 3  # the copy block's first 8 values, in one slice
+
+
+def _restore_copy(lists: _Lists, block: bytes, layout: _Layout) -> None:
+    """The carried copy of a checkpoint into ``lists`` (the filter restored from its main block)."""
+    assert layout.copy is not None
+    copy_fs: list[float]
+    copy_is: list[float | int]
+    if layout.copy_delta:
+        if len(block) < _COPY_HEAD.size:
+            raise ValueError(f"filter checkpoint of version {layout.version}: a copy of {len(block)} bytes")
+        head = _COPY_HEAD.unpack_from(block)
+        mask = head[23]
+        if mask & ~layout.copy_mask:
+            raise ValueError(f"filter checkpoint of version {layout.version}: copy mask {mask:#x}")
+        fs_differs = [i for i in range(layout.copy_fs) if mask >> i & 1]
+        is_differs = [i for i in range(layout.copy_is) if mask >> (32 + i) & 1]
+        delta = _delta_struct(len(fs_differs), len(is_differs))
+        if len(block) != _COPY_HEAD.size + delta.size:
+            raise ValueError(f"filter checkpoint of version {layout.version}: its copy must be "
+                             f"{_COPY_HEAD.size + delta.size} bytes, got {len(block)}")
+        values = delta.unpack_from(block, _COPY_HEAD.size)
+        copy_fs = lists[2][:layout.copy_fs]  # the filter's, but where the copy differs
+        copy_is = list(lists[3][:layout.copy_is])
+        for i, value in zip(fs_differs, values, strict=False):
+            copy_fs[i] = value
+        for i, value in zip(is_differs, values[len(fs_differs):], strict=True):
+            copy_is[i] = value
+    else:
+        head = layout.copy.unpack(block)
+        fs_end = 23 + layout.copy_fs
+        copy_fs, copy_is = list(head[23:fs_end]), list(head[fs_end:])
+    fs = lists[2]
+    fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5] = head[0:8]  # 3 costs, x
+    for (i, j), value in zip(_UPPER_PAIRS, head[8:23], strict=True):
+        fs[K.FS_SH_P + 5 * i + j] = fs[K.FS_SH_P + 5 * j + i] = value
+    # an older copy's float and integer states are prefixes of today's: the entries added since
+    # keep their defaults (0; for the integer state, e.g. the origin flag: confirmed)
+    fs[K.FS_SH_FS:K.FS_SH_FS + layout.copy_fs] = copy_fs
+    fs[K.FS_SH_IS:K.FS_SH_IS + layout.copy_is] = copy_is
+
+
 # Shared by every filter built without a config (frozen, so sharing is safe): building one
 # validates every field, a measurable share of an uplink's ingest when done per checkpoint.
 _DEFAULT_CONFIG = FilterConfig()
@@ -491,8 +552,10 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (330 bytes; 810 while a copy of the filter is carried, see
-        ``fusion._kernel.run``). P is exactly symmetric, so its upper triangle suffices."""
+        """Compact checkpoint (330 bytes; while a copy of the filter is carried, see
+        ``fusion._kernel.run``, 192 more and 8 per entry of its state that differs from the
+        filter's: 554-586 on simulator walks). P is exactly symmetric, so its upper triangle
+        suffices."""
         fs = self._fs[0].tolist()
         lists = (self._x[0].tolist(), self._p[0][_UPPER].tolist(), fs, self._is[0].tolist())
         values: list[float | int] = [_CHECKPOINT_VERSION]
@@ -501,17 +564,21 @@ class BadgeFilter:
         data = _CHECKPOINT.struct.pack(*values)
         if fs[K.FS_SH_ACTIVE] == 0.0:
             return data
-        assert _CHECKPOINT.copy is not None
         copy_p = self._fs[0, K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
-        return data + _CHECKPOINT.copy.pack(
-            fs[K.FS_SH_COST_KEEP],
-            fs[K.FS_SH_COST_DROP],
-            fs[K.FS_SH_REJECTED],
-            *fs[K.FS_SH_X:K.FS_SH_X + 5],
-            *copy_p[_UPPER].tolist(),
-            *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER],
-            *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS]),
-        )
+        head = (fs[K.FS_SH_COST_KEEP], fs[K.FS_SH_COST_DROP], fs[K.FS_SH_REJECTED],
+                *fs[K.FS_SH_X:K.FS_SH_X + 5], *copy_p[_UPPER].tolist())
+        # against the filter as from_bytes restores it (some fields are stored narrower), bit
+        # for bit (0.0 and -0.0 differ)
+        restored = _CHECKPOINT.restore(data)
+        copy_fs = fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER]
+        fs_differs = [i for i, (a, b) in enumerate(zip(copy_fs, restored[2], strict=False))
+                      if a != b or (a == 0.0 and math.copysign(1.0, a) != math.copysign(1.0, b))]
+        copy_is = [int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS]]
+        is_differs = [i for i, (a, b) in enumerate(zip(copy_is, restored[3], strict=True)) if a != b]
+        mask = sum(1 << i for i in fs_differs) | sum(1 << (32 + i) for i in is_differs)
+        return (data + _COPY_HEAD.pack(*head, mask)
+                + _delta_struct(len(fs_differs), len(is_differs)).pack(
+                    *(copy_fs[i] for i in fs_differs), *(copy_is[i] for i in is_differs)))
 
     @classmethod
     def from_bytes(cls, data: bytes, config: FilterConfig | None = None) -> BadgeFilter:
@@ -524,32 +591,23 @@ class BadgeFilter:
         if layout is None:
             raise ValueError(f"unknown filter checkpoint version {version}")
         size = layout.struct.size
-        copy_block = b""
-        if layout.copy is not None and len(data) == size + layout.copy.size:
-            data, copy_block = data[:size], data[size:]
-        if len(data) != size:
+        main, copy_block = data[:size], data[size:]
+        if len(main) != size or (copy_block and (layout.copy is None or (
+                not layout.copy_delta and len(copy_block) != layout.copy.size))):
             raise ValueError(f"filter checkpoint of version {version} must be {size} bytes, got {len(data)}")
-        lists = layout.restore(data)
+        lists = layout.restore(main)
         carried = lists[2][K.FS_SH_ACTIVE] == 1.0
         if copy_block and not carried:
+            if layout.copy_delta:
+                raise ValueError(f"filter checkpoint of version {version} must be {size} bytes, got {len(data)}")
             raise ValueError("filter checkpoint: a copy without its flag")
         if carried and not copy_block:
             assert layout.copy is not None
             raise ValueError(f"filter checkpoint of version {version} with a copy must be "
-                             f"{size + layout.copy.size} bytes, got {len(data)}")
+                             f"{'at least ' if layout.copy_delta else ''}{size + layout.copy.size} bytes, "
+                             f"got {len(data)}")
         if copy_block:
-            assert layout.copy is not None
-            block = layout.copy.unpack(copy_block)
-            fs = lists[2]
-            fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5] = block[0:8]  # 3 costs, x
-            for (i, j), value in zip(_UPPER_PAIRS, block[8:23], strict=True):
-                fs[K.FS_SH_P + 5 * i + j] = fs[K.FS_SH_P + 5 * j + i] = value
-            # an older copy's float and integer states are prefixes of today's: the entries
-            # added since keep their defaults (0; for the integer state, e.g. the origin flag:
-            # confirmed)
-            fs_end = 23 + layout.copy_fs
-            fs[K.FS_SH_FS:K.FS_SH_FS + layout.copy_fs] = block[23:fs_end]
-            fs[K.FS_SH_IS:K.FS_SH_IS + layout.copy_is] = block[fs_end:]
+            _restore_copy(lists, copy_block, layout)
         self = cls(config)
         self._x[0] = lists[0]
         upper = np.array(lists[1])

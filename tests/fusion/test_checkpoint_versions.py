@@ -101,3 +101,27 @@ def test_a_row_can_convert_what_defaults_cannot() -> None:
     assert [a for i, a in enumerate(converted[3]) if i != K.IS_ORIGIN_ALONE] == [
         a for i, a in enumerate(plain[3]) if i != K.IS_ORIGIN_ALONE]
     assert plain[3][K.IS_ORIGIN_ALONE] == 0 and converted[3][K.IS_ORIGIN_ALONE] == (0 if plain[3][0] else 1)
+
+
+@pytest.mark.parametrize("carried", [False, True])
+def test_every_entry_of_the_state_survives_a_checkpoint(carried: bool) -> None:
+    # distinct values everywhere (a float32-exact one in each float entry, the style bank's
+    # precision; flags 0/1): an entry the current layout forgot would come back 0
+    f = BadgeFilter()
+    rng = np.random.default_rng(3)
+    f._x[0] = rng.normal(size=5)
+    p = rng.normal(size=(5, 5))
+    f._p[0] = p + p.T
+    f._fs[0] = np.arange(K.N_FS) + 0.25
+    f._fs[0, K.FS_SH_ACTIVE] = 1.0 if carried else 0.0
+    sh_p = rng.normal(size=(5, 5))
+    f._fs[0, K.FS_SH_P:K.FS_SH_P + 25] = (sh_p + sh_p.T).reshape(25)
+    f._fs[0, K.FS_SH_IS:K.FS_SH_IS + K.N_IS] = np.arange(K.N_IS) + 100.0
+    f._fs[0, K.FS_SH_IS + K.IS_INITIALISED:K.FS_SH_IS + K.IS_HAS_TIME + 1] = 1.0
+    f._is[0] = np.arange(K.N_IS) + 7
+    f._is[0, K.IS_INITIALISED:K.IS_HAS_TIME + 1] = 1
+    if not carried:  # nothing of a copy is kept while none is carried
+        f._fs[0, K.FS_SH_ACTIVE + 1:] = 0.0
+    g = BadgeFilter.from_bytes(f.to_bytes())
+    for name in ("_x", "_p", "_fs", "_is"):
+        np.testing.assert_array_equal(getattr(g, name), getattr(f, name), err_msg=name)

@@ -414,8 +414,9 @@ def test_checkpoint_round_trip_continues_bit_exactly() -> None:
     points = [first.process(u, FRAME).points for u in walk.uplinks[:half]]
     data = first.to_bytes()
     # stored with every uplink (docs/storage.md): keep it compact (a carried copy of the filter,
-    # "Withdrawing an accepted fix" in docs/fusion.md, adds 480 bytes while it is carried)
-    assert len(data) <= (810 if first._fs[0, K.FS_SH_ACTIVE] else 330)
+    # "Withdrawing an accepted fix" in docs/fusion.md, adds 192 bytes and those of its state
+    # that differ from the filter's while it is carried, at most 488)
+    assert len(data) <= (330 + 488 if first._fs[0, K.FS_SH_ACTIVE] else 330)
     restored = BadgeFilter.from_bytes(data)
     assert restored.to_bytes() == data
     assert restored.summary() == first.summary()

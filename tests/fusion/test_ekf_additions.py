@@ -200,7 +200,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) in (330, 810) and data[0] == 8
+    assert len(data) >= 330 and data[0] == 8
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -286,7 +286,7 @@ def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
 def test_version_5_checkpoint_loads_with_no_copy_and_no_last_fix() -> None:
     f, rest = _after_a_sparse_fix()
     data = f.to_bytes()
-    assert len(data) == 810 and data[0] == 8  # the copy goes with the checkpoint
+    assert len(data) > 330 and data[0] == 8  # the copy goes with the checkpoint
     v5 = bytes([5]) + data[1:_CHECKPOINT_V5.size]  # what version 5 wrote: the same prefix
     old = BadgeFilter.from_bytes(v5)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -311,21 +311,63 @@ def test_a_checkpoint_carrying_a_copy_restores_it_bit_exactly() -> None:
         for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
             np.testing.assert_array_equal(getattr(a.points, name), getattr(b.points, name))
     assert restored.to_bytes() == f.to_bytes()
-    with pytest.raises(ValueError, match="with a copy must be 810 bytes"):
-        BadgeFilter.from_bytes(data[:-1][:330])
+    with pytest.raises(ValueError, match="with a copy must be at least 522 bytes"):
+        BadgeFilter.from_bytes(data[:330])
+    for wrong in (data[:-1], data + bytes(8)):
+        with pytest.raises(ValueError, match="its copy must be"):
+            BadgeFilter.from_bytes(wrong)
+    with pytest.raises(ValueError, match="a copy of 191 bytes"):
+        BadgeFilter.from_bytes(data[:521])
+    bad_mask = bytearray(data)
+    bad_mask[330 + 23 * 8 + 7] |= 0x80  # bit 63: no such entry
+    with pytest.raises(ValueError, match="copy mask"):
+        BadgeFilter.from_bytes(bytes(bad_mask))
 
 
-def _as_version_7(data: bytes) -> bytes:
-    """What version 7 wrote for the same state: no withdrawn-fix count (the main block's last
-    u32), the copy's integer state without its last entry (that count)."""
-    fixed = bytes([7]) + data[1:_CHECKPOINT_V7.size]
-    return fixed + (data[_CHECKPOINT.size:-8] if len(data) > _CHECKPOINT.size else b"")
+def test_the_copy_is_stored_as_its_difference_from_the_filter() -> None:
+    """Version 8 stores of the copy's float and integer state only the entries that differ
+    from the filter's: here the learnt noise and the fix counters (the copy did not see the
+    fix), 4 of 37 entries."""
+    f, _ = _after_a_sparse_fix()
+    data = f.to_bytes()
+    fs = f._fs[0]
+    differ_fs = np.flatnonzero(fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] != fs[:K.N_FS_FILTER]).tolist()
+    differ_is = np.flatnonzero(fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] != f._is[0]).tolist()
+    assert {K.FS_R_ALPHA, K.FS_R_BETA} <= set(differ_fs) and {K.IS_FIXES_USED, K.IS_FIXES_SEEN} <= set(differ_is)
+    assert len(data) == 330 + 24 + 40 + 120 + 8 + 8 * (len(differ_fs) + len(differ_is)) < 330 + 480
+    # bit for bit: a -0.0 where the filter has 0.0 is stored
+    g = BadgeFilter.from_bytes(data)
+    g._fs[0, K.FS_SH_FS + K.FS_STAND_DPSI] = -0.0
+    assert g._fs[0, K.FS_STAND_DPSI] == 0.0
+    h = BadgeFilter.from_bytes(g.to_bytes())
+    assert len(g.to_bytes()) == len(data) + 8 and np.signbit(h._fs[0, K.FS_SH_FS + K.FS_STAND_DPSI])
+    # a consecutive count the main block saturates (u8) is the copy's own where they differ
+    g._is[0, K.IS_CONSECUTIVE] = 300
+    g._fs[0, K.FS_SH_IS + K.IS_CONSECUTIVE] = 300.0
+    h = BadgeFilter.from_bytes(g.to_bytes())
+    assert h._is[0, K.IS_CONSECUTIVE] == 255 and h._fs[0, K.FS_SH_IS + K.IS_CONSECUTIVE] == 300.0
 
 
-def _as_version_6(data: bytes) -> bytes:
-    """What version 6 wrote for the same state: no origin flag, the copy's integer state without
-    its last entry (the origin flag)."""
-    data = _as_version_7(data)
+def _as_version_7(f: BadgeFilter) -> bytes:
+    """What version 7 wrote for the state of ``f``: no withdrawn-fix count (the main block's
+    last u32), the copy whole, its integer state without its last entry (that count)."""
+    fixed = bytes([7]) + f.to_bytes()[1:_CHECKPOINT_V7.size]
+    fs = f._fs[0]
+    if not fs[K.FS_SH_ACTIVE]:
+        return fixed
+    copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+    copy = _LAYOUTS[7].copy
+    assert copy is not None
+    return fixed + copy.pack(
+        *fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5].tolist(), *copy_p[np.triu_indices(5)].tolist(),
+        *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
+        *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + 17]))
+
+
+def _as_version_6(f: BadgeFilter) -> bytes:
+    """What version 6 wrote for the state of ``f``: no origin flag, the copy's integer state
+    without its last entry (the origin flag)."""
+    data = _as_version_7(f)
     fixed = bytes([6]) + data[1:_CHECKPOINT_V5.size + 8] + data[_CHECKPOINT_V7.size - 1:_CHECKPOINT_V7.size]
     return fixed + (data[_CHECKPOINT_V7.size:-8] if len(data) > _CHECKPOINT_V7.size else b"")
 
@@ -334,19 +376,23 @@ def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
     f = _started()  # the origin: no fix has confirmed it yet
     data = f.to_bytes()
     assert data[_CHECKPOINT_V7.size - 2] == 1
-    old = BadgeFilter.from_bytes(_as_version_6(data))
+    old = BadgeFilter.from_bytes(_as_version_6(f))
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 8  # a running badge's
     assert BadgeFilter.from_bytes(data).to_bytes() == data
     with pytest.raises(ValueError, match="version 6 must be 325 bytes"):
-        BadgeFilter.from_bytes(_as_version_6(data) + b"\x00")
+        BadgeFilter.from_bytes(_as_version_6(f) + b"\x00")
     g, _ = _after_a_sparse_fix()  # with a copy
-    with_copy = g.to_bytes()
-    old = BadgeFilter.from_bytes(_as_version_6(with_copy))
+    g._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] = 1  # (its copy's origin alone, to see it confirmed)
+    old = BadgeFilter.from_bytes(_as_version_6(g))
     # the origin flags (the badge's, its copy's) confirmed; the copy's withdrawn count 0 (the
-    # badge's is 0 here too)
-    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old.to_bytes() == with_copy[:_CHECKPOINT_V7.size - 2] + (
-        bytes([0]) + with_copy[_CHECKPOINT_V7.size - 1:-16] + bytes(16))
+    # badge's is 0 here too); the rest as it was
+    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 0.0
+    expected = g._fs[0].copy()
+    expected[K.FS_SH_IS + K.IS_ORIGIN_ALONE] = 0.0
+    np.testing.assert_array_equal(old._fs[0], expected)
+    np.testing.assert_array_equal(old._is[0], g._is[0])
+    assert BadgeFilter.from_bytes(_as_version_7(g))._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 1.0
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,
