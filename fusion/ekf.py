@@ -207,7 +207,9 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # before it existed. Adding a version: define its new fields (defaults included) in ``_FIELDS``,
 # add its row to ``_LAYOUTS``, and raise ``_CHECKPOINT_VERSION``; older checkpoints keep loading
 # by their own rows (tests/fusion/test_checkpoint_versions.py holds one of each, written by the
-# code of its time). docs/fusion.md ("Checkpoint") has the history in words:
+# code of its time: add the new version's with tests/fusion/data/make_old_checkpoints.py). A row
+# keeps its copy's sizes as numbers: they are that version's, whatever the kernel's are later.
+# docs/fusion.md ("Checkpoint") has the history in words:
 # 1: flags, time, gap seconds, x, upper triangle of P, counters, consecutive rejections;
 # 2: + the step-style reference A^(1/4), ZARU / style / dropped-course counters, consecutive
 #    dropped courses (version 1 loads with no reference amplitude, the next walking segment sets
@@ -424,10 +426,11 @@ _LAYOUTS = {layout.version: layout for layout in (
     _Layout(5, _V5),
     _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
     _Layout(7, _V7, copy_fs=19, copy_is=17),
-    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=K.N_FS_FILTER, copy_is=K.N_IS, copy_delta=True),
+    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=19, copy_is=18, copy_delta=True),
 )}
 _CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
-assert _CHECKPOINT.copy_fs == K.N_FS_FILTER and _CHECKPOINT.copy_is == K.N_IS
+# (rows keep their own sizes: a kernel state entry added since the current row needs a new row)
+assert _CHECKPOINT.copy_fs == K.N_FS_FILTER and _CHECKPOINT.copy_is == K.N_IS, "a new checkpoint version"
 assert K.FS_SH_X == K.FS_SH_COST_KEEP + 3  # the copy block's first 8 values, in one slice
 
 

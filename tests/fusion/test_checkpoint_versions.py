@@ -1,6 +1,7 @@
 """Every checkpoint version ever written still loads as it did: frozen checkpoints written by the
 code of each version's time (tests/fusion/data/make_old_checkpoints.py says how), compared field
-by field with what main's ``from_bytes`` restored from them before the layout table."""
+by field with what ``from_bytes`` restored from them then (versions 1-7: main 597e7a0, before the
+layout table; 8: the tree that introduced it). A new version adds its own the same way."""
 
 from __future__ import annotations
 

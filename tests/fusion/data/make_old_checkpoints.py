@@ -9,7 +9,11 @@ run on the same walk, then the restore on main 597e7a0, before the table-driven 
         mkdir -p /tmp/old/${v%%:*} && git archive ${v#*:} fusion | tar -x -C /tmp/old/${v%%:*}
         PYTHONPATH=/tmp/old/${v%%:*} python tests/fusion/data/make_old_checkpoints.py write ${v%%:*} ${v#*:}
     done
-    PYTHONPATH=/tmp/old/7 python tests/fusion/data/make_old_checkpoints.py restore
+    PYTHONPATH=/tmp/old/7 python tests/fusion/data/make_old_checkpoints.py restore 597e7a0 1 2 3 4 5 6 7
+
+and version 8, by the tree that introduced it (the table-driven ``from_bytes``, branch
+fusion-checkpoint), from that tree: ``write 8 <commit>`` then ``restore <commit> 8``. A new
+version: the same two commands from its tree.
 
 It only uses what every version has: ``Uplink``/``Segment``/``Fix``, ``LocalFrame``,
 ``BadgeFilter.process`` / ``to_bytes`` / ``from_bytes`` and the kernel's FS_* / IS_* names.
@@ -84,16 +88,17 @@ def write(version: int, commit: str) -> None:
         if seen.get(len(data), 0) < 1 or n in (3, 160, 200, 298):
             seen[len(data)] = seen.get(len(data), 0) + 1
             taken.append({"after_uplink": n, "hex": data.hex()})
-    doc = json.loads(OUT.read_text()) if OUT.exists() else {"restored_by": None, "versions": {}}
-    doc["versions"][str(version)] = {"commit": commit, "checkpoints": taken}
+    doc = json.loads(OUT.read_text()) if OUT.exists() else {"versions": {}}
+    doc["versions"][str(version)] = {"commit": commit, "restored_by": None, "checkpoints": taken}
     _dump(doc)
 
 
 def _dump(doc: dict) -> None:
     """One line per checkpoint (a frozen fixture: diffs stay readable)."""
-    lines = ["{", f' "restored_by": {json.dumps(doc.get("restored_by"))},', ' "versions": {']
+    lines = ["{", ' "versions": {']
     for n, (version, entry) in enumerate(sorted(doc["versions"].items())):
-        lines.append(f'  "{version}": {{"commit": "{entry["commit"]}", "checkpoints": [')
+        lines.append(f'  "{version}": {{"commit": "{entry["commit"]}", "restored_by": "{entry["restored_by"]}", '
+                     '"checkpoints": [')
         cps = entry["checkpoints"]
         lines += [f"   {json.dumps(cp, separators=(',', ':'))}{',' if i < len(cps) - 1 else ''}"
                   for i, cp in enumerate(cps)]
@@ -102,8 +107,9 @@ def _dump(doc: dict) -> None:
     OUT.write_text("\n".join(lines) + "\n")
 
 
-def restore() -> None:
-    """Main's restore of every stored checkpoint, by field name (lists of floats / ints)."""
+def restore(commit: str, versions: list[str]) -> None:
+    """The restore of the given versions' checkpoints by this tree, by field name (lists of
+    floats / ints)."""
     import numpy as np
 
     from fusion import _kernel as K
@@ -113,7 +119,9 @@ def restore() -> None:
                       key=lambda n: getattr(K, n))
     is_names = sorted((n for n in dir(K) if n.startswith("IS_")), key=lambda n: getattr(K, n))
     doc = json.loads(OUT.read_text())
-    for entry in doc["versions"].values():
+    for version in versions:
+        entry = doc["versions"][version]
+        entry["restored_by"] = commit
         for cp in entry["checkpoints"]:
             f = BadgeFilter.from_bytes(bytes.fromhex(cp["hex"]))
             fs = f._fs[0]
@@ -128,7 +136,6 @@ def restore() -> None:
                 state[name] = int(f._is[0, getattr(K, name)])
             assert np.all(np.isfinite(fs))
             cp["restored_by_main"] = state
-    doc["restored_by"] = "597e7a0"
     _dump(doc)
 
 
@@ -136,4 +143,4 @@ if __name__ == "__main__":
     if sys.argv[1] == "write":
         write(int(sys.argv[2]), sys.argv[3])
     else:
-        restore()
+        restore(sys.argv[2], sys.argv[3:])
