@@ -12,21 +12,17 @@ import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import (
-    _CHECKPOINT,
-    _CHECKPOINT_V1,
-    _CHECKPOINT_V2,
-    _CHECKPOINT_V3,
-    _CHECKPOINT_V4,
-    _CHECKPOINT_V5,
-    BadgeFilter,
-)
+from fusion.ekf import _LAYOUTS, BadgeFilter
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
 from tests.fusion._ekf_helpers import FRAME, make_walk
 
 T0 = 1_760_000_000
+# the main block of each version (fusion.ekf._LAYOUTS; the frozen checkpoints of every version,
+# as the code of its time wrote them: tests/fusion/test_checkpoint_versions.py)
+_CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, _CHECKPOINT_V4, _CHECKPOINT_V5, _CHECKPOINT_V7, _CHECKPOINT = (
+    _LAYOUTS[v].struct for v in (1, 2, 3, 4, 5, 7, 8))
 
 
 def _fix_at(north: float, east: float, offset_s: float = 0.0, course_deg: float | None = 0.0) -> Fix:
@@ -204,7 +200,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) in (326, 798) and data[0] == 7
+    assert len(data) >= 330 and data[0] == 8
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -212,7 +208,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7
+    assert old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -232,7 +228,7 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 8 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
 
@@ -256,7 +252,7 @@ def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() 
     assert not np.any(_slots(old))
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    assert old.to_bytes()[0] == 8 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
     with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
         BadgeFilter.from_bytes(v3 + b"\x00")
 
@@ -270,7 +266,7 @@ def test_version_4_checkpoint_loads_with_no_stand_in_progress() -> None:
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_STAND_S] == 0.0 and f._fs[0, K.FS_STAND_S] == 61.0
     _walk_on(old, T0 + 61, 0.5)
-    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 7
+    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 4 must be 300 bytes"):
         BadgeFilter.from_bytes(v4 + b"\x00")
 
@@ -290,14 +286,14 @@ def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
 def test_version_5_checkpoint_loads_with_no_copy_and_no_last_fix() -> None:
     f, rest = _after_a_sparse_fix()
     data = f.to_bytes()
-    assert len(data) == 798 and data[0] == 7  # the copy goes with the checkpoint
+    assert len(data) > 330 and data[0] == 8  # the copy goes with the checkpoint
     v5 = bytes([5]) + data[1:_CHECKPOINT_V5.size]  # what version 5 wrote: the same prefix
     old = BadgeFilter.from_bytes(v5)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_SH_ACTIVE] == 0.0 and old._fs[0, K.FS_LAST_FIX_T] == 0.0
     for u in rest:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 7
+    assert old.to_bytes()[0] == 8
     with pytest.raises(ValueError, match="version 5 must be 316 bytes"):
         BadgeFilter.from_bytes(v5 + b"\x00")
 
@@ -315,32 +311,88 @@ def test_a_checkpoint_carrying_a_copy_restores_it_bit_exactly() -> None:
         for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
             np.testing.assert_array_equal(getattr(a.points, name), getattr(b.points, name))
     assert restored.to_bytes() == f.to_bytes()
-    with pytest.raises(ValueError, match="with a copy must be 798 bytes"):
-        BadgeFilter.from_bytes(data[:-1][:326])
+    with pytest.raises(ValueError, match="with a copy must be at least 522 bytes"):
+        BadgeFilter.from_bytes(data[:330])
+    for wrong in (data[:-1], data + bytes(8)):
+        with pytest.raises(ValueError, match="its copy must be"):
+            BadgeFilter.from_bytes(wrong)
+    with pytest.raises(ValueError, match="a copy of 191 bytes"):
+        BadgeFilter.from_bytes(data[:521])
+    bad_mask = bytearray(data)
+    bad_mask[330 + 23 * 8 + 7] |= 0x80  # bit 63: no such entry
+    with pytest.raises(ValueError, match="copy mask"):
+        BadgeFilter.from_bytes(bytes(bad_mask))
 
 
-def _as_version_6(data: bytes) -> bytes:
-    """What version 6 wrote for the same state: no origin flag, the copy's integer state without
-    its last entry (the origin flag)."""
-    fixed = bytes([6]) + data[1:_CHECKPOINT_V5.size + 8] + data[_CHECKPOINT.size - 1:_CHECKPOINT.size]
-    return fixed + (data[_CHECKPOINT.size:-8] if len(data) > _CHECKPOINT.size else b"")
+def test_the_copy_is_stored_as_its_difference_from_the_filter() -> None:
+    """Version 8 stores of the copy's float and integer state only the entries that differ
+    from the filter's: here the learnt noise and the fix counters (the copy did not see the
+    fix), 4 of 37 entries."""
+    f, _ = _after_a_sparse_fix()
+    data = f.to_bytes()
+    fs = f._fs[0]
+    differ_fs = np.flatnonzero(fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] != fs[:K.N_FS_FILTER]).tolist()
+    differ_is = np.flatnonzero(fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] != f._is[0]).tolist()
+    assert {K.FS_R_ALPHA, K.FS_R_BETA} <= set(differ_fs) and {K.IS_FIXES_USED, K.IS_FIXES_SEEN} <= set(differ_is)
+    assert len(data) == 330 + 24 + 40 + 120 + 8 + 8 * (len(differ_fs) + len(differ_is)) < 330 + 480
+    # bit for bit: a -0.0 where the filter has 0.0 is stored
+    g = BadgeFilter.from_bytes(data)
+    g._fs[0, K.FS_SH_FS + K.FS_STAND_DPSI] = -0.0
+    assert g._fs[0, K.FS_STAND_DPSI] == 0.0
+    h = BadgeFilter.from_bytes(g.to_bytes())
+    assert len(g.to_bytes()) == len(data) + 8 and np.signbit(h._fs[0, K.FS_SH_FS + K.FS_STAND_DPSI])
+    # a consecutive count the main block saturates (u8) is the copy's own where they differ
+    g._is[0, K.IS_CONSECUTIVE] = 300
+    g._fs[0, K.FS_SH_IS + K.IS_CONSECUTIVE] = 300.0
+    h = BadgeFilter.from_bytes(g.to_bytes())
+    assert h._is[0, K.IS_CONSECUTIVE] == 255 and h._fs[0, K.FS_SH_IS + K.IS_CONSECUTIVE] == 300.0
+
+
+def _as_version_7(f: BadgeFilter) -> bytes:
+    """What version 7 wrote for the state of ``f``: no withdrawn-fix count (the main block's
+    last u32), the copy whole, its integer state without its last entry (that count)."""
+    fixed = bytes([7]) + f.to_bytes()[1:_CHECKPOINT_V7.size]
+    fs = f._fs[0]
+    if not fs[K.FS_SH_ACTIVE]:
+        return fixed
+    copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+    copy = _LAYOUTS[7].copy
+    assert copy is not None
+    return fixed + copy.pack(
+        *fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5].tolist(), *copy_p[np.triu_indices(5)].tolist(),
+        *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
+        *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + 17]))
+
+
+def _as_version_6(f: BadgeFilter) -> bytes:
+    """What version 6 wrote for the state of ``f``: no origin flag, the copy's integer state
+    without its last entry (the origin flag)."""
+    data = _as_version_7(f)
+    fixed = bytes([6]) + data[1:_CHECKPOINT_V5.size + 8] + data[_CHECKPOINT_V7.size - 1:_CHECKPOINT_V7.size]
+    return fixed + (data[_CHECKPOINT_V7.size:-8] if len(data) > _CHECKPOINT_V7.size else b"")
 
 
 def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
     f = _started()  # the origin: no fix has confirmed it yet
     data = f.to_bytes()
-    assert data[_CHECKPOINT.size - 2] == 1
-    old = BadgeFilter.from_bytes(_as_version_6(data))
+    assert data[_CHECKPOINT_V7.size - 2] == 1
+    old = BadgeFilter.from_bytes(_as_version_6(f))
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
-    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 7  # a running badge's
+    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 8  # a running badge's
     assert BadgeFilter.from_bytes(data).to_bytes() == data
     with pytest.raises(ValueError, match="version 6 must be 325 bytes"):
-        BadgeFilter.from_bytes(_as_version_6(data) + b"\x00")
+        BadgeFilter.from_bytes(_as_version_6(f) + b"\x00")
     g, _ = _after_a_sparse_fix()  # with a copy
-    with_copy = g.to_bytes()
-    old = BadgeFilter.from_bytes(_as_version_6(with_copy))
-    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old.to_bytes() == with_copy[:_CHECKPOINT.size - 2] + (
-        bytes([0]) + with_copy[_CHECKPOINT.size - 1:-8] + bytes(8))
+    g._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] = 1  # (its copy's origin alone, to see it confirmed)
+    old = BadgeFilter.from_bytes(_as_version_6(g))
+    # the origin flags (the badge's, its copy's) confirmed; the copy's withdrawn count 0 (the
+    # badge's is 0 here too); the rest as it was
+    assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 0.0
+    expected = g._fs[0].copy()
+    expected[K.FS_SH_IS + K.IS_ORIGIN_ALONE] = 0.0
+    np.testing.assert_array_equal(old._fs[0], expected)
+    np.testing.assert_array_equal(old._is[0], g._is[0])
+    assert BadgeFilter.from_bytes(_as_version_7(g))._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 1.0
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,
