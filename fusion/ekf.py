@@ -567,7 +567,7 @@ class BadgeFilter:
     def to_bytes(self) -> bytes:
         """Compact checkpoint (338 bytes; while a copy of the filter is carried, see
         ``fusion._kernel.run``, 192 more and 8 per entry of its state that differs from the
-        filter's: 554-586 on simulator walks). P is exactly symmetric, so its upper triangle
+        filter's: 570-602 on simulator walks). P is exactly symmetric, so its upper triangle
         suffices."""
         fs = self._fs[0].tolist()
         lists = (self._x[0].tolist(), self._p[0][_UPPER].tolist(), fs, self._is[0].tolist())

@@ -12,8 +12,10 @@ run on the same walk, then the restore on main 597e7a0, before the table-driven 
     PYTHONPATH=/tmp/old/7 python tests/fusion/data/make_old_checkpoints.py restore 597e7a0 1 2 3 4 5 6 7
 
 and version 8, by the tree that introduced it (the table-driven ``from_bytes``, branch
-fusion-checkpoint), from that tree: ``write 8 <commit>`` then ``restore <commit> 8``. A new
-version: the same two commands from its tree.
+fusion-checkpoint), from that tree: ``write 8 <commit>`` then ``restore <commit> 8``; version 9
+(the log odds of the learnt R scale) the same from the merge that introduced it (branch
+fusion-evidence, bcb1eb1): ``write 9 bcb1eb1`` then ``restore bcb1eb1 9``. A new version: the
+same two commands from its tree.
 
 It only uses what every version has: ``Uplink``/``Segment``/``Fix``, ``LocalFrame``,
 ``BadgeFilter.process`` / ``to_bytes`` / ``from_bytes`` and the kernel's FS_* / IS_* names.
