@@ -15,6 +15,12 @@ Usage::
 
 A PostgreSQL URL is an admin URL: the run gets a fresh database of its own. A ``sqlite:///``
 URL is used as given (a fresh file each run is the caller's business).
+
+On PostgreSQL the run also measures the database's side of every batch: the on-CPU time of the
+backends serving the run's database (``/proc/<pid>/schedstat``, nanoseconds, read before and
+after each batch, outside the committer's CPU window), fitted the same way. A batch's commit and
+its statements cost the backend something whatever the batch holds; this is that cost, which a
+smaller batch pays per fewer uplinks.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
+from urllib.parse import urlsplit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -46,6 +53,45 @@ def _database(url: str) -> Iterator[str]:
     else:
         upgrade(url)
         yield url
+
+
+def backend_pids(database: str) -> list[int]:
+    """The PostgreSQL backends serving ``database`` (their process title names it:
+    ``postgres: 15/main: user database host(port) state``)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            words = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace").split()
+        except OSError:
+            continue
+        if len(words) >= 4 and words[0] == "postgres:" and database in words[2:4]:
+            pids.append(int(entry.name))
+    return pids
+
+
+def on_cpu_s(pids: list[int]) -> float:
+    """On-CPU seconds so far of ``pids`` (the first field of ``/proc/<pid>/schedstat``, in ns;
+    a process gone meanwhile counts 0)."""
+    total = 0
+    for pid in pids:
+        try:
+            total += int(Path(f"/proc/{pid}/schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return total / 1e9
+
+
+def _fit(samples: list[tuple[int, float]]) -> tuple[float, float] | None:
+    """Least squares: CPU per batch = fixed + size * per uplink; None with one size only."""
+    mean_size = statistics.fmean(size for size, _ in samples)
+    mean_cpu = statistics.fmean(spent for _, spent in samples)
+    spread_size = sum((size - mean_size) ** 2 for size, _ in samples)
+    if not spread_size:
+        return None
+    slope = sum((size - mean_size) * (spent - mean_cpu) for size, spent in samples) / spread_size
+    return mean_cpu - slope * mean_size, slope
 
 
 def main() -> None:
@@ -83,10 +129,17 @@ def main() -> None:
 
     with _database(args.database_url) as url, pipeline_for(url) as (pipeline, _factory, _engine), \
             getattr(pipeline, "holding_connection", nullcontext)():  # as a committer (older trees: none)
+        database = urlsplit(url).path.lstrip("/") if url.startswith("postgresql") else None
+        backends: list[int] = []
+        postgres_samples: list[tuple[int, float]] = []
+
         def run(items: list[NetworkUplink]) -> float:
+            backend_before = on_cpu_s(backends) if backends else 0.0
             before = time.thread_time()
             results = pipeline.ingest_batch([IngestRequest(item) for item in items])
             spent = time.thread_time() - before
+            if backends:
+                postgres_samples.append((len(items), on_cpu_s(backends) - backend_before))
             bad = [result for result in results if not isinstance(result, IngestOutcome)
                    or result.status != "processed" or result.replayed]
             if bad:
@@ -97,6 +150,8 @@ def main() -> None:
         # (after 5 executions per connection) in place for every size.
         for size in [args.badges, *sizes * 8]:
             run(take(size))
+        if database:  # the pool's connections are open now
+            backends = backend_pids(database)
         profiler = cProfile.Profile(time.thread_time) if args.profile else None  # CPU, not waits
         per_size: dict[int, list[float]] = {size: [] for size in sizes}
         samples: list[tuple[int, float]] = []
@@ -112,22 +167,24 @@ def main() -> None:
                 samples += [(size, spent) for spent in times]
         if profiler is not None:
             profiler.dump_stats(str(args.profile))
-    # Least squares: batch CPU = fixed + size * per uplink (one size: no line).
-    mean_size = statistics.fmean(size for size, _ in samples)
-    mean_cpu = statistics.fmean(spent for _, spent in samples)
-    spread_size = sum((size - mean_size) ** 2 for size, _ in samples)
-    covariance = sum((size - mean_size) * (spent - mean_cpu) for size, spent in samples)
-    slope = covariance / spread_size if spread_size else 0.0
-    fixed = mean_cpu - slope * mean_size
-    print("| batch size | ms CPU per batch (median of blocks) | ms CPU per uplink | spread of blocks |")
-    print("|---|---|---|---|")
+    pg_per_size = {size: [spent for n, spent in postgres_samples if n == size] for size in sizes}
+    print("| batch size | ms CPU per batch (median of blocks) | ms CPU per uplink | spread of blocks "
+          "| PostgreSQL ms per batch (mean) | PostgreSQL ms per uplink |")
+    print("|---|---|---|---|---|---|")
     for size in sizes:
         median = statistics.median(per_size[size])
         spread = f"{min(per_size[size]) * 1e3:.2f}-{max(per_size[size]) * 1e3:.2f}"
-        print(f"| {size} | {median * 1e3:.3f} | {median * 1e3 / size:.3f} | {spread} |")
-    if spread_size:
-        print(f"fit: {fixed * 1e3:.3f} ms per batch + {slope * 1e3:.3f} ms per uplink "
+        pg = (f" {statistics.fmean(pg_per_size[size]) * 1e3:.3f} | "
+              f"{statistics.fmean(pg_per_size[size]) * 1e3 / size:.3f} |") if pg_per_size[size] else " | |"
+        print(f"| {size} | {median * 1e3:.3f} | {median * 1e3 / size:.3f} | {spread} |{pg}")
+    line = _fit(samples)
+    if line:
+        print(f"fit: {line[0] * 1e3:.3f} ms per batch + {line[1] * 1e3:.3f} ms per uplink "
               f"({len(samples)} batches, {args.blocks} blocks of {args.batches} per size)")
+    pg_line = _fit(postgres_samples) if postgres_samples else None
+    if pg_line:
+        print(f"PostgreSQL (backends of the run's database, {len(backends)}): {pg_line[0] * 1e3:.3f} ms per batch "
+              f"+ {pg_line[1] * 1e3:.3f} ms per uplink")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,13 @@ use the same cluster), before and after the row. Unlike requests/s these hold on
 machine, and they bound the rate: ``rate <= cores / (server + PostgreSQL CPU per uplink)``,
 printed at the end for every variant.
 
+Ingest rows also give the group commit's batches: ``batch`` is the mean number of messages one
+committed batch held and ``commits/uplink`` the batches per stored uplink, both from the server's
+``badgetrack_group_commit_batch_size`` histogram (``/metrics``, every worker's summed: its
+``_count`` and ``_sum`` read before and after the row, outside the CPU window). At a fixed
+offered rate a committer that is idle sooner takes the next message sooner: smaller batches, more
+transactions, and each transaction costs PostgreSQL (and the server) a commit and its round trips.
+
 Bodies come from ``badgetrack simulate``'s fleet (``app.cli.simulate.fleet_schedule``).
 
 Usage::
@@ -56,6 +63,7 @@ import argparse
 import json
 import math
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -253,6 +261,37 @@ def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+_BATCH_METRIC = re.compile(rb"^badgetrack_group_commit_batch_size_(count|sum)(?:\{[^}]*\})? (\S+)$", re.M)
+
+
+def group_commit_totals(base: str) -> tuple[float, float]:
+    """(batches, messages) the server at ``base`` has group-committed so far: the ``_count`` and
+    ``_sum`` of its ``badgetrack_group_commit_batch_size`` histogram (every worker's, summed by
+    ``/metrics`` in multi-process mode)."""
+    import httpx
+
+    response = httpx.get(base + "/metrics", timeout=30)
+    response.raise_for_status()
+    return parse_group_commit_totals(response.content)
+
+
+def parse_group_commit_totals(exposition: bytes) -> tuple[float, float]:
+    """(batches, messages) from a Prometheus text exposition (:func:`group_commit_totals`)."""
+    totals = {b"count": 0.0, b"sum": 0.0}
+    for kind, value in _BATCH_METRIC.findall(exposition):
+        totals[kind] += float(value)
+    return totals[b"count"], totals[b"sum"]
+
+
+def batch_figures(figures: dict[str, Any], before: tuple[float, float], after: tuple[float, float]) -> None:
+    """``batches``, ``batch`` (mean messages per batch) and ``commits_per_uplink`` (batches per
+    stored uplink) of one row, from two :func:`group_commit_totals` readings."""
+    batches, messages = after[0] - before[0], after[1] - before[1]
+    figures["batches"] = batches
+    figures["batch"] = messages / batches if batches else float("nan")
+    figures["commits_per_uplink"] = batches / figures["stored"] if figures.get("stored") else float("nan")
 
 
 # --- CPU time from /proc (Linux): the load-robust figure --------------------------------------
@@ -554,8 +593,8 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
           f"{os.cpu_count()} CPUs, load average {_load()} at start; code from {REPO}"
           + "".join(f"; {key}={value}" for key, value in _SERVER_SETTINGS.items()) + "\n")
     print("| row | requests | seconds | per s | p50 ms | p99 ms | errors | vs ceiling "
-          "| server ms CPU/uplink | PostgreSQL ms CPU/uplink |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| server ms CPU/uplink | PostgreSQL ms CPU/uplink | batch | commits/uplink |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     client_rate = _client_ceilings(database_url, connections=connections, seconds=ceiling_s,
                                    workers=None if 2 in serve_workers else 2)
     ceilings: dict[int, list[dict[str, float]]] = {workers: [] for workers in serve_workers}
@@ -615,12 +654,15 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
                 for name, label in (("first", "first-seen badges"), ("steady", "steady state")):
                     before = stored_uplinks(url)
                     items = first if name == "first" else steady
+                    batches_before = group_commit_totals(base)
                     meter = CpuMeter(server.pid, database)
                     meter.start()
                     figures = meter.stop(_wrk(base + INGEST_PATH, token, files[name], script,
                                               connections=connections, limit=len(items), duration_s=600))
+                    batches_after = group_commit_totals(base)
                     figures["stored"] = stored = stored_uplinks(url) - before
                     CpuMeter.per(figures, stored)
+                    batch_figures(figures, batches_before, batches_after)
                     label = f"{label}, group commit {variant}{_workers_note(workers)}"
                     ingest_rows.append((label, figures))
                     _row(f"TTS webhook, {label} (run {attempt + 1}; {stored} stored)", figures,
@@ -628,11 +670,14 @@ def run(database_url: str, *, badges: int, per_badge: int, connections: int, cei
                     ceiling()
                 for rate, items in zip(paced_rates, paced, strict=True):
                     before = stored_uplinks(url)
+                    batches_before = group_commit_totals(base)
                     meter = CpuMeter(server.pid, database)
                     meter.start()
                     figures = meter.stop(_paced(base, token, items, badges=badges, rate=rate,
                                                 max_connections=paced_connections))
+                    batches_after = group_commit_totals(base)
                     figures["stored"] = stored = stored_uplinks(url) - before
+                    batch_figures(figures, batches_before, batches_after)
                     key = f"steady at {rate:g}/s offered, group commit {variant}{_workers_note(workers)}"
                     ingest_rows.append((key, figures))
                     label = f"{_paced_label(rate, figures)}, group commit {variant}{_workers_note(workers)}"
@@ -668,7 +713,7 @@ def _summary(ingest_rows: list[tuple[str, dict[str, Any]]], ceilings: dict[int, 
                 pg_ms = statistics.median(f["pg_ms"] for f in found)
                 print(f"group commit {variant}{note}, {label}: median {rate:.0f} uplinks/s = "
                       f"{100 * rate / ceiling_rate:.1f} % of the ceiling; CPU/uplink server {server_ms:.2f} ms + "
-                      f"PostgreSQL {pg_ms:.2f} ms")
+                      f"PostgreSQL {pg_ms:.2f} ms; {_batches_note(found)}")
                 bounds.append(f"group commit {variant}{note}, {label}: {cores} cores / ({server_ms:.2f} + "
                               f"{pg_ms:.2f}) ms = {1000.0 * cores / (server_ms + pg_ms):.0f} uplinks/s")
             for paced_rate in paced_rates:
@@ -679,7 +724,7 @@ def _summary(ingest_rows: list[tuple[str, dict[str, Any]]], ceilings: dict[int, 
                       f"({min(f['offered'] for f in found):.0f}/s achieved): "
                       f"{statistics.median(f['rate'] for f in found):.0f} uplinks/s answered, "
                       f"p99 {worst['p99_ms']:.1f} ms from the scheduled send (worst run), "
-                      f"{sum(f['errors'] for f in found)} errors{kept}")
+                      f"{sum(f['errors'] for f in found)} errors; {_batches_note(found)}{kept}")
                 server_ms = statistics.median(f["server_ms"] for f in found)
                 pg_ms = statistics.median(f["pg_ms"] for f in found)
                 bounds.append(f"group commit {variant}{note}, paced at {paced_rate:g}/s: {cores} cores / "
@@ -694,6 +739,12 @@ def _summary(ingest_rows: list[tuple[str, dict[str, Any]]], ceilings: dict[int, 
     print(f"load average at the end: {_load()}")
 
 
+def _batches_note(found: list[dict[str, Any]]) -> str:
+    """The rows' median group-commit batch and commits per uplink."""
+    return (f"batch {statistics.median(f['batch'] for f in found):.1f} messages, "
+            f"{statistics.median(f['commits_per_uplink'] for f in found):.3f} commits/uplink")
+
+
 def _load() -> str:
     """``uptime``'s three load averages (1, 5, 15 min)."""
     return "/".join(f"{value:.1f}" for value in os.getloadavg())
@@ -702,10 +753,12 @@ def _load() -> str:
 def _row(label: str, figures: dict[str, float], ceiling_rate: float | None) -> None:
     ratio = f"{100 * figures['rate'] / ceiling_rate:.1f} %" if ceiling_rate else ""
     pg_ms = figures.get("pg_ms", float("nan"))
+    batch, commits = figures.get("batch"), figures.get("commits_per_uplink")
+    batches = "" if batch is None else f" {batch:.1f} | {commits:.3f} |"
     print(f"| {label} | {figures['requests']:.0f} | {figures['seconds']:.2f} | {figures['rate']:.0f} | "
           f"{figures['p50_ms']:.1f} | {figures['p99_ms']:.1f} | {figures['errors']:.0f} | {ratio} | "
-          f"{figures.get('server_ms', float('nan')):.3f} | {'' if math.isnan(pg_ms) else f'{pg_ms:.3f}'} |",
-          flush=True)
+          f"{figures.get('server_ms', float('nan')):.3f} | {'' if math.isnan(pg_ms) else f'{pg_ms:.3f}'} |"
+          + (batches or " | |"), flush=True)
 
 
 def _wait_ready(base: str, token: str, server: subprocess.Popen[bytes]) -> None:

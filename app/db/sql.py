@@ -138,7 +138,7 @@ def _compiled(statement: ClauseElement, dialect: Dialect, keys: tuple[str, ...] 
     return found
 
 
-def _on_driver(connection: Connection, compiled: _Compiled, work: Any) -> Any:
+def _on_driver(connection: Connection, sql: str, work: Any) -> Any:
     """``work(cursor)`` on the connection's DB-API cursor, in its transaction; a driver error is
     raised as SQLAlchemy's (``OperationalError`` for an outage, with the SQLSTATE in ``orig``), and
     a dropped connection is invalidated, as ``Connection.execute`` does."""
@@ -152,7 +152,7 @@ def _on_driver(connection: Connection, compiled: _Compiled, work: Any) -> Any:
         disconnect = dialect.is_disconnect(error, dbapi_connection, cursor)
         if disconnect:
             connection.invalidate(error)
-        raise DBAPIError.instance(compiled.sql, None, error, dialect.loaded_dbapi.Error,
+        raise DBAPIError.instance(sql, None, error, dialect.loaded_dbapi.Error,
                                   connection_invalidated=disconnect, dialect=dialect) from error
     finally:
         try:
@@ -175,7 +175,7 @@ def driver_rows(connection: Connection, statement: Select[Any], parameters: Mapp
         cursor.execute(compiled.sql, values)
         return compiled.rows(cursor, connection.dialect)
 
-    return cast(list[Any], _on_driver(connection, compiled, run))
+    return cast(list[Any], _on_driver(connection, compiled.sql, run))
 
 
 def driver_executemany(connection: Connection, statement: ClauseElement, rows: Sequence[Mapping[str, Any]]) -> int:
@@ -193,4 +193,10 @@ def driver_executemany(connection: Connection, statement: ClauseElement, rows: S
             cursor.executemany(compiled.sql, values)
         return int(cursor.rowcount)
 
-    return cast(int, _on_driver(connection, compiled, run))
+    return cast(int, _on_driver(connection, compiled.sql, run))
+
+
+def driver_statement(connection: Connection, sql: str) -> None:
+    """A statement without parameters or rows (``SET LOCAL ...``) on the driver's cursor, in the
+    connection's transaction: one round trip, without SQLAlchemy's execution context."""
+    _on_driver(connection, sql, lambda cursor: cursor.execute(sql))

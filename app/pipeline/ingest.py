@@ -71,7 +71,14 @@ from app.db import partitions
 from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import allocate_uplink_ids, driver_executemany, driver_rows, insert_ignore, next_uplink_id
+from app.db.sql import (
+    allocate_uplink_ids,
+    driver_executemany,
+    driver_rows,
+    driver_statement,
+    insert_ignore,
+    next_uplink_id,
+)
 from app.pipeline.facilities import local_frame, resolve_facility
 from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
@@ -312,6 +319,16 @@ def _lock_badges(dialect: Dialect) -> Select[Any]:
     )
 
 
+# PostgreSQL: the batched path's prepared statements run their generic plans. Left to itself,
+# the plan cache re-plans the lock statement on every execution at the batch sizes of a moderate
+# rate (its generic plan is costed for 10 badges and 1,000 ids, so a custom plan for 2 badges
+# looks cheaper every time): measured, 0 generic and 65 custom plans in 65 batches of 2, about
+# 0.14 ms of the backend's CPU per batch spent planning (docs/storage.md). Every statement of
+# this transaction has one plan whatever its parameters (an index lookup per badge, an INSERT, an
+# UPDATE by id), so nothing is lost; LOCAL: the single path's and the API's statements keep the
+# cache's own choice.
+_GENERIC_PLANS = "SET LOCAL plan_cache_mode = force_generic_plan"
+
 _MAPPED_FACILITIES = select(FacilityApplication.application_id, FacilityApplication.facility_id).where(
     FacilityApplication.application_id.in_(bindparam("application_ids", expanding=True)))
 # Executed with the changed columns as parameters (the SET list follows the dictionary's keys).
@@ -535,6 +552,8 @@ class Pipeline:
             return {}, refused
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
+        if self._draws_ids:
+            driver_statement(connection, _GENERIC_PLANS)
         locked = driver_rows(connection, self._lock_badges, self._lock_parameters(dev_euis, len(candidates)))
         rows = {row.dev_eui: row for row in locked}
         drawn: list[int] = (locked[0].new_uplink_ids or []) if locked and self._draws_ids else []

@@ -18,7 +18,15 @@ from typing import Any
 
 import pytest
 
-from bench.ingest_ceiling import _cpu_delta_s, _paced, _postgres_cpu, _processes, _tree_cpu_s
+from bench.ingest_ceiling import (
+    _cpu_delta_s,
+    _paced,
+    _postgres_cpu,
+    _processes,
+    _tree_cpu_s,
+    batch_figures,
+    parse_group_commit_totals,
+)
 from tests.databases import fresh_postgres_database
 
 
@@ -162,3 +170,20 @@ def test_server_env_settings_go_to_every_bench_server(monkeypatch: pytest.Monkey
     env = ingest_ceiling._server_env("postgresql+psycopg://h/db", "token", "off")
     assert env["BADGETRACK_GROUP_COMMIT_MS"] == "10" and env["BADGETRACK_GROUP_COMMIT_MAX"] == "1"
     assert env["DATABASE_URL"] == "postgresql+psycopg://h/db" and env["BADGETRACK_INGEST_TOKEN"] == "token"
+
+
+def test_batch_columns_read_the_servers_group_commit_histogram() -> None:
+    """The batch and commits/uplink columns: deltas of the histogram's _count and _sum as
+    ``/metrics`` renders them (the process's real registry), per stored uplink."""
+    from app.common import metrics
+
+    before = parse_group_commit_totals(metrics.render())
+    for size in (3, 5, 12):
+        metrics.record_group_commit(size)
+    after = parse_group_commit_totals(metrics.render())
+    assert (after[0] - before[0], after[1] - before[1]) == (3.0, 20.0)
+    figures: dict[str, Any] = {"stored": 20}
+    batch_figures(figures, before, after)
+    assert figures["batches"] == 3.0
+    assert figures["batch"] == pytest.approx(20 / 3)
+    assert figures["commits_per_uplink"] == pytest.approx(3 / 20)

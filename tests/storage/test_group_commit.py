@@ -9,7 +9,7 @@ import multiprocessing
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, text
 
 from app.db.models import Badge, TrackChunk
 from app.db.models import Uplink as UplinkRow
@@ -211,3 +211,26 @@ def test_group_commit_off_is_the_single_path(database_url: str) -> None:
         assert [group.ingest(item).status for item in items] == ["processed"] * len(items)
         assert calls == []
         group.close()
+
+
+def test_small_batches_lock_their_badges_with_a_generic_plan(database_url: str) -> None:
+    """PostgreSQL: the batched path's statements run their prepared generic plans. Left to the
+    plan cache, the lock statement of a batch of 2 was planned anew on every execution (its
+    generic plan costed for 10 badges and 1,000 ids loses to a custom plan for 2 every time):
+    0.14 ms of the backend's CPU per batch (docs/storage.md)."""
+    if not database_url.startswith("postgresql"):
+        pytest.skip("PostgreSQL's plan cache")
+    streams = [messages(walk(index, 400.0), f"cc00000000000{index:03d}") for index in range(8)]
+    with pipeline_for(database_url) as (pipeline, _factory, engine):
+        assert set(_statuses(_batch(pipeline, [stream[0] for stream in streams]))) == {"processed"}
+        for round_ in range(1, 9):  # 32 batches of 2, on the pool's one connection
+            for pair in range(0, 8, 2):
+                items = [streams[pair][round_], streams[pair + 1][round_]]
+                assert _statuses(_batch(pipeline, items)) == ["processed", "processed"]
+        with engine.connect() as connection:
+            plans = connection.execute(text(
+                "SELECT generic_plans, custom_plans FROM pg_prepared_statements "
+                "WHERE statement LIKE '%FOR UPDATE OF badges%' AND statement LIKE '%ANY%'")).all()
+    assert len(plans) == 1
+    generic, custom = plans[0]
+    assert generic >= 25 and custom == 0
