@@ -76,6 +76,13 @@ class Settings(BaseSettings):
     # the commit that holds its uplink. A batch size of 1 turns it off (one transaction per uplink).
     group_commit_ms: float = Field(default=2.0, ge=0.0, le=1000.0, alias="BADGETRACK_GROUP_COMMIT_MS")
     group_commit_max: int = Field(default=64, ge=1, le=1000, alias="BADGETRACK_GROUP_COMMIT_MAX")
+    # While messages keep arriving about as fast as the recent arrival rate says (each within 1.5
+    # mean gaps of the previous one), a batch keeps gathering beyond ``group_commit_ms`` for up to
+    # this many milliseconds from its first message: at moderate rates (a few hundred per second)
+    # a batch then holds several uplinks instead of one, and pays its transaction's fixed cost
+    # once for them. Only when at least 2 arrivals are expected within it; <= group_commit_ms: off.
+    group_commit_max_wait_ms: float = Field(default=8.0, ge=0.0, le=1000.0,
+                                            alias="BADGETRACK_GROUP_COMMIT_MAX_WAIT_MS")
     # Batches stored at once per process (PostgreSQL; SQLite has one writer and uses 1): while one
     # batch waits for the database, the next is gathered and sent. Two overlap the database's work
     # with ours; more only split the same arrivals into smaller batches, each paying a

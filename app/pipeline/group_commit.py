@@ -5,11 +5,19 @@ whatever it holds; a batch of N uplinks pays them once (``Pipeline.ingest_batch`
 webhook routes, the MQTT workers) hand their message to ``GroupCommit`` and get its outcome back
 only after the commit that holds it, so "2xx / ack only after commit" is unchanged.
 
-Committer threads drain one queue: each takes the first waiting message, then gathers more for
-up to ``BADGETRACK_GROUP_COMMIT_MS`` or until ``BADGETRACK_GROUP_COMMIT_MAX`` are in hand, and
-runs the batch. Messages that arrive while batches are being stored wait in the queue and form
-the next ones, so under load batches grow by themselves and the window matters only when the
-server is nearly idle (it then adds at most that much latency). Arrival order in the queue is
+Committer threads drain one queue, one gathering at a time (two gathering at once would take
+turns with the arrivals and split a batch in two): it takes the first waiting message, then
+gathers more for up to ``BADGETRACK_GROUP_COMMIT_MS`` or until ``BADGETRACK_GROUP_COMMIT_MAX``
+are in hand, and runs the batch while the next committer gathers. At a moderate rate, when at
+least 2 arrivals are expected within ``BADGETRACK_GROUP_COMMIT_MAX_WAIT_MS`` (8 ms) at the
+recent arrival rate, it keeps gathering past the window while each message comes within 1.5 mean
+gaps of the previous one, up to that bound from the first: at 333 uplinks/s (3 ms apart) a
+2 ms window alone holds one uplink per batch, so every uplink paid a transaction's fixed cost
+(about 1.1 ms of our CPU and 0.6 ms of PostgreSQL's, bench/batch_cost.py). A closed loop of
+clients that all wait on the batch sends nothing more: the gap passes and the batch goes.
+Messages that arrive while batches are being stored wait in the queue and form the next ones,
+so under load batches grow by themselves; on a nearly idle server only the window applies (it
+then adds at most that much latency). Arrival order in the queue is
 the batch's order, which ``ingest_batch`` keeps per badge. On PostgreSQL
 ``BADGETRACK_GROUP_COMMIT_WORKERS`` (2) batches are stored at once: a batch spends much of its
 time waiting for its round trips and its commit, and one committer alone would leave the
@@ -63,22 +71,31 @@ class GroupCommit:
     """Thread-safe; one per process, in front of its ``Pipeline``. ``close()`` stores what was
     handed in before it and stops the committer threads (started by the first ``submit``)."""
 
-    def __init__(self, pipeline: Pipeline, *, window_ms: float, max_batch: int, workers: int = 1) -> None:
+    def __init__(self, pipeline: Pipeline, *, window_ms: float, max_batch: int, workers: int = 1,
+                 max_wait_ms: float = 0.0) -> None:
         self._pipeline = pipeline
         self._workers = workers
         self._window_s = window_ms / 1000.0
+        self._max_wait_s = max(self._window_s, max_wait_ms / 1000.0)
         self._max_batch = max_batch
         self._queue: queue.SimpleQueue[_Item | None] = queue.SimpleQueue()
         self._lock = threading.Lock()
+        # One committer gathers at a time: two waiting on the queue at once would take turns with
+        # its arrivals and split one batch into two. The others store meanwhile.
+        self._gathering = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._closed = False
+        # The arrival rate: messages handed in (counted under _lock), sampled by the gatherer.
+        self._arrived = 0
+        self._rate_mark = (time.monotonic(), 0)
+        self._rate_per_s = 0.0
 
     @classmethod
     def from_pipeline(cls, pipeline: Pipeline) -> GroupCommit:
         settings = pipeline.settings
         workers = settings.group_commit_workers if pipeline.dialect_name == "postgresql" else 1
         return cls(pipeline, window_ms=settings.group_commit_ms, max_batch=settings.group_commit_max,
-                   workers=workers)
+                   workers=workers, max_wait_ms=settings.group_commit_max_wait_ms)
 
     @property
     def enabled(self) -> bool:
@@ -130,6 +147,7 @@ class GroupCommit:
                                  for index in range(self._workers)]
                 for thread in self._threads:
                     thread.start()
+            self._arrived += 1
             self._queue.put((request, waiter))
             return True
 
@@ -148,22 +166,56 @@ class GroupCommit:
     def _run(self) -> None:
         stopping = False
         while not stopping:
-            first = self._queue.get()
-            if first is _STOP:
-                return
-            batch = [first]
-            deadline_s = time.monotonic() + self._window_s
-            while len(batch) < self._max_batch:
-                try:
-                    remaining_s = deadline_s - time.monotonic()
-                    item = self._queue.get(timeout=remaining_s) if remaining_s > 0 else self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is _STOP:
-                    stopping = True
-                    break
-                batch.append(item)
-            self._store(batch)
+            with self._gathering:
+                batch, stopping = self._gather()
+            if batch:
+                self._store(batch)
+
+    def arrival_rate(self, now_s: float) -> float:
+        """Messages handed in per second, recently: a rate over spans of >= 0.25 s, smoothed."""
+        mark_s, mark_count = self._rate_mark
+        if now_s - mark_s >= 0.25:
+            arrived = self._arrived
+            rate = (arrived - mark_count) / (now_s - mark_s)
+            # A span longer than a second says less about now: the older estimate fades.
+            weight = 0.5 if now_s - mark_s < 1.0 else 1.0
+            self._rate_per_s = weight * rate + (1.0 - weight) * self._rate_per_s
+            self._rate_mark = (now_s, arrived)
+        return self._rate_per_s
+
+    def gap_wait_s(self, rate_per_s: float) -> float | None:
+        """How long a batch waits for its next message beyond the window: 1.5 mean gaps at the
+        arrival rate, while it is worth it (at least 2 arrivals expected within the bound);
+        None: the window alone."""
+        if self._max_wait_s <= self._window_s or rate_per_s * self._max_wait_s < 2.0:
+            return None
+        return 1.5 / rate_per_s
+
+    def _gather(self) -> tuple[list[_Item], bool]:
+        """(the next batch, whether a stop came): the first waiting message, then more until the
+        batch is full, or the window has passed and (at a moderate rate) the next message is
+        later than 1.5 mean gaps, or ``max_wait`` has passed since the first."""
+        first = self._queue.get()
+        if first is _STOP:
+            return [], True
+        batch = [first]
+        started_s = time.monotonic()
+        window_end_s = started_s + self._window_s
+        gap_s = self.gap_wait_s(self.arrival_rate(started_s))
+        bound_s = started_s + self._max_wait_s
+        last_s = started_s
+        while len(batch) < self._max_batch:
+            deadline_s = window_end_s if gap_s is None else min(bound_s, max(window_end_s, last_s + gap_s))
+            try:
+                remaining_s = deadline_s - time.monotonic()
+                item = self._queue.get(timeout=remaining_s) if remaining_s > 0 else self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if item is _STOP:
+                return batch, True
+            batch.append(item)
+            last_s = time.monotonic()
+        return batch, False
 
     def _store(self, batch: list[_Item]) -> None:
         metrics.record_group_commit(len(batch))

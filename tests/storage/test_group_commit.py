@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import multiprocessing
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -234,3 +235,52 @@ def test_small_batches_lock_their_badges_with_a_generic_plan(database_url: str) 
     assert len(plans) == 1
     generic, custom = plans[0]
     assert generic >= 25 and custom == 0
+
+
+def _paced_batches(pipeline: Pipeline, items: list[NetworkUplink], gap_s: float) -> list[int]:
+    """``items`` handed to a fresh group commit one every ``gap_s`` (open loop, on a schedule);
+    the sizes of the batches it stored, after every uplink is committed."""
+    group = GroupCommit.from_pipeline(pipeline)
+    sizes: list[int] = []
+    original = pipeline.ingest_batch
+
+    def recording(requests: list[IngestRequest]) -> list[IngestOutcome | Exception]:
+        sizes.append(len(requests))
+        return original(requests)
+
+    pipeline.ingest_batch = recording  # type: ignore[method-assign]
+    try:
+        futures = []
+        started = time.perf_counter()
+        for index, item in enumerate(items):
+            time.sleep(max(0.0, started + index * gap_s - time.perf_counter()))
+            futures.append(group.submit(item))
+        assert {future.result(timeout=120).status for future in futures} == {"processed"}
+    finally:
+        group.close()
+        pipeline.ingest_batch = original  # type: ignore[method-assign]
+    return sizes
+
+
+def test_a_moderate_steady_stream_gathers_past_the_window(database_url: str) -> None:
+    """Uplinks 4 ms apart (250/s), a 1 ms window: alone it closes before the next uplink
+    arrives, so batches hold what queued while the previous one was stored. With the arrival
+    rate's wait (up to 40 ms here) a batch keeps gathering while uplinks keep coming: several
+    times larger batches, the same tracks."""
+    sims = [walk(60 + index, 200.0) for index in range(16)]
+    streams = {name: [messages(sim, f"{name}{index:013x}") for index, sim in enumerate(sims)]
+               for name in ("ab1", "ab2")}
+
+    def interleaved(name: str) -> list[NetworkUplink]:
+        return [item for round_ in zip(*streams[name], strict=False) for item in round_]
+
+    sizes = {}
+    for name, max_wait_ms in (("ab1", 0), ("ab2", 40)):
+        with pipeline_for(database_url, BADGETRACK_GROUP_COMMIT_MS=1,
+                          BADGETRACK_GROUP_COMMIT_MAX_WAIT_MS=max_wait_ms) as (pipeline, factory, _engine):
+            sizes[name] = _paced_batches(pipeline, interleaved(name), 0.004)
+    window_only = sum(sizes["ab1"]) / len(sizes["ab1"])
+    rate_aware = sum(sizes["ab2"]) / len(sizes["ab2"])
+    assert rate_aware >= 4.0 and rate_aware >= 2.0 * window_only, (window_only, rate_aware)
+    for index in range(len(sims)):
+        assert _same_track(factory, f"ab2{index:013x}", f"ab1{index:013x}")
