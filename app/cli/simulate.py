@@ -10,16 +10,21 @@ Badge time is wall time (less the seconds the schedule took to prepare): each ba
 the start of the run, sends an uplink every ``--period-s`` and posts it when its last segment
 ends (the badges' phases are spread evenly over one period, as a real fleet's are; a GNSS fix
 goes up at once, in an uplink of its own, so a fleet "at 30 s" sends somewhat more than one
-uplink per badge per 30 s). Each badge has at most one request in flight and sends its next
-uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
-it does for a network server's per-device queue (the connections: app/cli/load_client.py).
+uplink per badge per 30 s). A badge takes a fix in each of its first uplinks (its start-up), then
+one every 8 periods, on a fix phase of its own (badge b: the first of those fixes 1 + b mod 8
+periods after the start-up's), so the fleet's sparse fixes are spread over the whole 8 periods, as
+a real fleet's GNSS schedules are, not all due in the same period. Each badge has at most one
+request in flight and sends its next uplink only once the previous one is answered, so per-badge
+order holds at any concurrency, as it does for a network server's per-device queue (the
+connections: app/cli/load_client.py).
 ``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
 badges fall behind and the progress line says so. SIGINT (Ctrl-C) or SIGTERM stops a run early:
 the requests in flight are answered, then the summary counts what was not sent.
 
-The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
-replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
-than the run.
+The walks are simulated ahead of time for a few template badges (``--walks``, rounded up to a
+multiple of the 8 fix phases: template t has fix phase t mod 8) and badge b replays template
+b mod that count, shifted in time by its phase: simulating 10,000 walks would take longer than
+the run.
 """
 
 from __future__ import annotations
@@ -51,9 +56,23 @@ NETWORK_PATHS: dict[str, str] = {"tts": "/api/v1/ingest/ttn", "chirpstack": "/ap
 SIMULATE_APPLICATION_ID = "badgetrack-simulate"
 # The fleet's facility (fleet_scenario walks within +-150 m of it): the demo's origin.
 SIMULATE_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
-# A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight.
+# A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight, the
+# first of those 1..8 periods after the start-up's, by badge (its fix phase: fix_phase_periods).
 _FIRST_FIXES = 3
 _FIX_EVERY_UPLINKS = 8
+
+
+def fix_phase_periods(badge: int) -> int:
+    """Periods from badge ``badge``'s last start-up fix to its first sparse one (1.._FIX_EVERY_UPLINKS).
+    The same for every badge would align the whole fleet's fix uplinks, the heavier ones, in one
+    period out of every eight: a burst of twice the mean rate no real fleet sends."""
+    return 1 + badge % _FIX_EVERY_UPLINKS
+
+
+def template_count(options: SimulateOptions) -> int:
+    """Walks simulated: ``--walks`` rounded up to a multiple of the fix phases (so that template
+    ``badge mod count`` has the badge's fix phase), at most one per badge."""
+    return min(options.badges, -(-options.walks // _FIX_EVERY_UPLINKS) * _FIX_EVERY_UPLINKS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,11 +137,13 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
     walk_s = options.duration_s + 2 * options.period_s + 60.0  # room for every badge's phase shift
     start_time_s = run_start_s - math.ceil(options.period_s)
     templates = []
-    for index in range(min(options.walks, options.badges)):
+    start_up_s = _FIRST_FIXES * options.period_s
+    for index in range(template_count(options)):
+        first_sparse_s = fix_phase_periods(index) * options.period_s  # one fix at the start-up's end + this
         scenario = dataclasses.replace(
             fleet_scenario(index, walk_s),
             uplink_schedule=(Phase(math.inf, options.period_s),),
-            fix_schedule=(Phase(_FIRST_FIXES * options.period_s, options.period_s),
+            fix_schedule=(Phase(start_up_s, options.period_s), Phase(start_up_s + first_sparse_s, first_sparse_s),
                           Phase(math.inf, _FIX_EVERY_UPLINKS * options.period_s)),
         )
         templates.append(simulate(scenario, options.seed + index, start_time_s=start_time_s, frame=frame).uplinks)
@@ -379,7 +400,8 @@ def register(subparsers: Any) -> None:
                           help="webhook format: The Things Stack (tts) or ChirpStack (default tts)")
     simulate.add_argument("--rate", type=float, help="cap on the total uplinks/s (default: no cap)")
     simulate.add_argument("--connections", type=int, default=64, help="HTTP connections at most (default 64)")
-    simulate.add_argument("--walks", type=int, default=32, help="distinct simulated walks the badges replay")
+    simulate.add_argument("--walks", type=int, default=32,
+                          help="distinct simulated walks the badges replay (rounded up to a multiple of 8)")
     simulate.add_argument("--seed", type=int, default=0, help="first simulator seed")
     simulate.add_argument("--dev-eui-prefix", help="10 hex digits the DevEUIs start with (default: random)")
     simulate.add_argument("--json", action="store_true", help="print the summary as one JSON object")

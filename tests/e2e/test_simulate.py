@@ -1,5 +1,6 @@
 """``badgetrack simulate`` against a real server on loopback: every uplink it reports as
-delivered is stored, in order per badge, on both databases and in both webhook formats."""
+delivered is stored, in order per badge, on both databases and in both webhook formats; and the
+fleet's schedule (``fleet_schedule``) has no burst of its own making after the start-up."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
 from sqlalchemy import select
 
+from app.cli.simulate import SimulateOptions, fleet_schedule
 from app.db.engine import make_engine, make_session_factory
 from app.db.models import Badge, Uplink
 from tests.e2e.conftest import serve
@@ -94,6 +97,32 @@ def test_a_signal_stops_the_run_with_its_summary(database_url: str) -> None:
     assert process.returncode == 1 and stderr == "", stderr
     assert summary["stopped"] and 0 < summary["sent"] < summary["scheduled"] and summary["failed"] == 0
     assert summary["acknowledged"] == summary["sent"] == sum(len(rows) for rows in stored.values())
+
+
+def test_the_fleets_fix_uplinks_are_spread_over_the_fix_period_not_aligned() -> None:
+    """After the start-up (every badge's first fixes, its first 3 periods), a badge takes a fix
+    every 8 periods. Were every badge's fix phase the same, the whole fleet's fix uplinks (each
+    an uplink of its own, on top of the periodic ones) would fall in one period of every eight: a
+    burst of about twice the mean rate every 240 s at 30 s. Spread per badge, every period after
+    the start-up carries about an eighth of the fleet's fixes, and the total rate is flat."""
+    badges, period_s = 400, 30.0
+    options = SimulateOptions(url="http://unused", token="unused", badges=badges, period_s=period_s,
+                              duration_s=600.0, walks=8)
+    schedule = fleet_schedule(options, int(time.time()))
+    fixes: Counter[int] = Counter()
+    totals: Counter[int] = Counter()
+    for uplinks in schedule:
+        assert [u.f_cnt for u in uplinks] == list(range(len(uplinks)))  # per-badge order kept
+        assert all(a.due_s <= b.due_s for a, b in zip(uplinks, uplinks[1:], strict=False))
+        for uplink in uplinks:
+            totals[int(uplink.due_s // period_s)] += 1
+            # A GNSS attempt's uplink: its fix, or the flag of a failed attempt (no fix).
+            fixes[int(uplink.due_s // period_s)] += uplink.template.fix is not None or uplink.template.fix_failed
+    steady = range(4, 20)  # the periods after the start-up's fixes (due up to ~3 periods + TTFF in)
+    per_period = badges / 8
+    assert all(0.6 * per_period <= fixes[k] <= 1.4 * per_period for k in steady), [fixes[k] for k in steady]
+    assert max(totals[k] for k in steady) <= 1.2 * min(totals[k] for k in steady), [totals[k] for k in steady]
+    assert sum(fixes[k] for k in range(3)) >= 0.9 * 3 * badges  # the start-up stays: a fix in each of its first 3
 
 
 def test_bad_options_are_one_line_usage_errors() -> None:
