@@ -20,6 +20,17 @@ PostgreSQL database with the live stream through Redis (a channel of its own), a
   that has loaded its code (the filter's compiled kernels, the database pools of every worker)
   holds before it knows any badge; the cold figure is printed beside it.
 
+Every ``--memory-every-s`` it also reads, from ``/proc``, the CPU of the server tree, of the
+PostgreSQL processes of its database, of Redis, of ``simulate`` and of this process, the machine's
+busy share, and ``simulate``'s progress line (sent so far): the run in windows of ``--window-s``
+(the probes' latencies of the window, split into webhook answer and answer-to-socket), to tell a
+saturated machine from a slow stream. The whole series: ``--series-json``.
+
+The run has two regimes, judged apart: the **start-up** (the fleet's first ``START_UP_FIXES + 1``
+periods: every badge first seen in the first period, and its start-up fixes, each an uplink of its
+own: about twice the steady rate) and the **steady** minutes after it. Their times count from the
+fleet's first position on the socket.
+
 Afterwards the database is counted (every acknowledged uplink stored, once) and a PASS/FAIL table
 printed. Usage::
 
@@ -37,6 +48,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import secrets
 import signal
 import subprocess
@@ -75,17 +87,32 @@ def _percentile(values: list[float], fraction: float) -> float:
     return ordered[min(len(ordered) - 1, int(fraction * len(ordered)))]
 
 
+@dataclass(slots=True)
+class ProbeUplink:
+    """One probe uplink: its span (Unix s) and when (``time.perf_counter``) it was posted, answered
+    2xx and seen on the socket."""
+
+    t0: float
+    end_s: float
+    sent: float
+    measured: bool
+    acked: float | None = None
+    arrived: float | None = None
+
+
 @dataclass
 class Stream:
-    """What the WebSocket client saw: probe latencies and fleet positions per badge."""
+    """What the WebSocket client saw: probe uplinks' arrivals and fleet positions per badge."""
 
     probe_prefix: str
     fleet_prefix: str
-    # Per probe badge, its posted uplinks not yet seen on the socket: (t0, end_s, sent, measured).
-    pending: dict[str, list[tuple[float, float, float, bool]]] = field(default_factory=dict)
+    # Per probe badge, its posted uplinks not yet seen on the socket.
+    pending: dict[str, list[ProbeUplink]] = field(default_factory=dict)
+    probe_uplinks: list[ProbeUplink] = field(default_factory=list)  # every one posted
     probe_positions: int = 0
-    probe_latencies_ms: list[float] = field(default_factory=list)
     fleet_positions: Counter[str] = field(default_factory=Counter)
+    fleet_total: int = 0
+    fleet_first: float | None = None  # perf_counter of the fleet's first position: its time 0
 
     def on_message(self, text: str) -> None:
         now = time.perf_counter()
@@ -96,15 +123,22 @@ class Stream:
         point_s = datetime.fromisoformat(message["time"]).timestamp()
         if badge.startswith(self.probe_prefix):
             # The uplink whose span holds the position's time (its newest point).
-            for index, (t0, end_s, sent, measured) in enumerate(self.pending.get(badge, [])):
-                if t0 - 1.0 <= point_s <= end_s + 1.0:
+            for index, uplink in enumerate(self.pending.get(badge, [])):
+                if uplink.t0 - 1.0 <= point_s <= uplink.end_s + 1.0:
                     self.probe_positions += 1
-                    if measured:
-                        self.probe_latencies_ms.append(1000.0 * (now - sent))
+                    uplink.arrived = now
                     del self.pending[badge][index]
                     break
         elif badge.startswith(self.fleet_prefix):
             self.fleet_positions[badge] += 1
+            self.fleet_total += 1
+            if self.fleet_first is None:
+                self.fleet_first = now
+
+    def probe_latencies_ms(self, start: float = -math.inf, end: float = math.inf) -> list[float]:
+        """Webhook-to-WebSocket of the measured probe uplinks posted in [start, end) (perf_counter)."""
+        return [1000.0 * (u.arrived - u.sent) for u in self.probe_uplinks
+                if u.measured and u.arrived is not None and start <= u.sent < end]
 
 
 async def _listen(ws_url: str, token: str, stream: Stream, connected: asyncio.Event) -> None:
@@ -148,7 +182,9 @@ class Probes:
         body = webhook_body(self.options, dev_eui, uplink)
         decoded = decode_uplink(uplink.payload)
         sent = time.perf_counter()
-        stream.pending.setdefault(dev_eui, []).append((decoded.t0, decoded.end_s, sent, measured))
+        record = ProbeUplink(decoded.t0, decoded.end_s, sent, measured)
+        stream.pending.setdefault(dev_eui, []).append(record)
+        stream.probe_uplinks.append(record)
         try:
             response = await client.post(NETWORK_PATHS["tts"], content=body)
         except Exception as error:  # noqa: BLE001 - every failure is a figure here
@@ -158,7 +194,8 @@ class Probes:
             self.failed[str(response.status_code)] += 1
             return
         self.acknowledged += 1
-        self.ack_ms.append(1000.0 * (time.perf_counter() - sent))
+        record.acked = time.perf_counter()
+        self.ack_ms.append(1000.0 * (record.acked - sent))
 
     async def run_badge(self, client: Any, stream: Stream, badge: int, uplinks: list[Any],
                         started: float, until: float) -> None:
@@ -168,6 +205,80 @@ class Probes:
                 return
             await asyncio.sleep(max(0.0, due - time.monotonic()))
             await self.post(client, stream, badge, uplink)
+
+
+def _machine_cpu_s() -> tuple[float, float]:
+    """(busy, total) CPU seconds of the whole machine so far, all cores (``/proc/stat``; idle and
+    iowait are not busy)."""
+    from bench.ingest_ceiling import _CLOCK_TICKS_S
+
+    ticks = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    total = sum(ticks)
+    return (total - ticks[3] - ticks[4]) / _CLOCK_TICKS_S, total / _CLOCK_TICKS_S
+
+
+@dataclass
+class Sampler:
+    """Every few seconds: the server's RSS, the CPU of each party since the last sample (cores:
+    CPU seconds per second), the machine's busy share, the fleet's sends so far (``simulate``'s
+    progress line, parsed as it comes) and positions received. ``rows`` holds one per interval."""
+
+    server_pid: int
+    database: str
+    stream: Stream
+    simulate_pid: int | None = None
+    fleet_sent: int = 0
+    fleet_p99_ms: float = math.nan  # simulate's webhook p99 of its last progress interval
+    rows: list[dict[str, float]] = field(default_factory=list)
+    _last: dict[str, Any] = field(default_factory=dict)
+
+    def _read(self) -> dict[str, Any]:
+        from bench.ingest_ceiling import _postgres_cpu, _processes, _tree_cpu_s
+
+        table = _processes()
+        busy_s, total_s = _machine_cpu_s()
+        own = os.times()
+        simulate_s = self._last.get("simulate_s", 0.0)
+        if self.simulate_pid in table:  # (once it has exited: its last reading)
+            simulate_s = _tree_cpu_s(self.simulate_pid, table)
+        return {"t": time.perf_counter(), "server_s": _tree_cpu_s(self.server_pid, table),
+                "pg": _postgres_cpu(self.database, table), "simulate_s": simulate_s,
+                "redis_s": sum(row[1] for row in table.values() if row[3].startswith("redis-server")),
+                "soak_s": own.user + own.system, "busy_s": busy_s, "total_s": total_s,
+                "sent": self.fleet_sent, "positions": self.stream.fleet_total,
+                "probe_posts": len(self.stream.probe_uplinks)}
+
+    def start(self) -> None:
+        self._last = self._read()
+
+    def sample(self) -> dict[str, float]:
+        from bench.ingest_ceiling import _cpu_delta_s
+
+        now, last = self._read(), self._last
+        dt = max(now["t"] - last["t"], 1e-9)
+        def rate(key: str) -> float:
+            return float(now[key] - last[key]) / dt
+
+        row = {"t": now["t"], "dt": dt, "rss_mb": rss_mb(self.server_pid), "server": rate("server_s"),
+               "pg": _cpu_delta_s(last["pg"], now["pg"]) / dt, "redis": rate("redis_s"),
+               "simulate": rate("simulate_s"), "soak": rate("soak_s"),
+               "busy": (now["busy_s"] - last["busy_s"]) / max(now["total_s"] - last["total_s"], 1e-9),
+               "sent_per_s": rate("sent"), "positions_per_s": rate("positions"),
+               "fleet_p99_ms": self.fleet_p99_ms, "load1": os.getloadavg()[0]}
+        self._last = now
+        self.rows.append(row)
+        return row
+
+    async def follow(self, progress: asyncio.StreamReader) -> None:
+        """``simulate``'s progress lines: echoed to stderr, its sent count and p99 kept."""
+        while line := await progress.readline():
+            text = line.decode(errors="replace")
+            sys.stderr.write(text)
+            if sent := re.search(r"\bsent (\d+)", text):
+                self.fleet_sent = int(sent.group(1))
+            if p99 := re.search(r"\bp99\s+(\S+) ms", text):
+                with contextlib.suppress(ValueError):
+                    self.fleet_p99_ms = float(p99.group(1))
 
 
 def _server_env(database_url: str, token: str, operator: str, redis_url: str | None) -> dict[str, str]:
@@ -208,6 +319,7 @@ async def _wait_ready(base_url: str, server: subprocess.Popen[bytes], workers: i
 
 async def soak(args: argparse.Namespace, database_url: str) -> dict[str, Any]:
     import httpx
+    from sqlalchemy.engine import make_url
 
     token, operator = secrets.token_urlsafe(16), secrets.token_urlsafe(16)
     redis_url = None if args.redis_url == "none" else args.redis_url
@@ -237,42 +349,56 @@ async def soak(args: argparse.Namespace, database_url: str) -> dict[str, Any]:
             await asyncio.sleep(2.0)
             figures["idle_warm_mb"] = rss_mb(server.pid)
             figures["probe_warmup_acknowledged"] = probes.acknowledged
+            sampler = Sampler(server.pid, make_url(database_url).database or "", stream)
+            sampler.start()
             simulate = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "app.cli", "simulate", "--url", base_url, "--token", token,
                 "--badges", str(args.badges), "--period-s", str(args.period_s), "--duration-s", str(args.duration_s),
                 "--connections", str(args.connections), "--dev-eui-prefix", fleet_prefix, "--json",
-                cwd=REPO, stdout=asyncio.subprocess.PIPE, env={k: v for k, v in os.environ.items()
-                                                               if not k.startswith("BADGETRACK_")})
+                cwd=REPO, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+                env={k: v for k, v in os.environ.items() if not k.startswith("BADGETRACK_")})
+            sampler.simulate_pid = simulate.pid
+            assert simulate.stderr is not None
+            following = asyncio.create_task(sampler.follow(simulate.stderr))
             started = time.monotonic() - (time.time() - probes.run_start_s)
             until = time.monotonic() + args.duration_s
             probing = asyncio.gather(*(probes.run_badge(client, stream, b, uplinks[1:], started, until)
                                        for b, uplinks in enumerate(probe_schedule)))
-            memory: list[tuple[float, float]] = []
-            communicate = asyncio.create_task(simulate.communicate())
+            assert simulate.stdout is not None
+            communicate = asyncio.create_task(simulate.stdout.read())
             t0 = time.monotonic()
             while not communicate.done():
                 await asyncio.wait([communicate], timeout=args.memory_every_s)
-                memory.append((time.monotonic() - t0, rss_mb(server.pid)))
+                sampler.sample()
                 if time.monotonic() - t0 > args.duration_s + args.period_s and simulate.returncode is None:
                     # A server slower than the schedule would stretch the run: the soak lasts its
                     # duration; what simulate could not send by then it reports as unsent.
                     with contextlib.suppress(ProcessLookupError):
                         simulate.send_signal(signal.SIGINT)
-            stdout, _ = communicate.result()
+            stdout = communicate.result()
+            await simulate.wait()
+            await following
             probing.cancel()  # the probes' schedule ends with the fleet's
             with contextlib.suppress(asyncio.CancelledError):
                 await probing
         await asyncio.sleep(3.0)  # the last positions through Redis to the socket
         figures["loaded_end_mb"] = rss_mb(server.pid)
+        fleet_t0 = stream.fleet_first if stream.fleet_first is not None else sampler.rows[0]["t"]
+        memory = [(row["t"] - fleet_t0, row["rss_mb"]) for row in sampler.rows]
         figures["loaded_peak_mb"] = max(mb for _, mb in memory)
         figures["memory_samples"] = memory
+        figures["series"] = [{**row, "t": row["t"] - fleet_t0} for row in sampler.rows]
+        figures["probe_uplinks"] = [
+            {"sent": u.sent - fleet_t0, "ack_ms": None if u.acked is None else 1000.0 * (u.acked - u.sent),
+             "socket_ms": None if u.arrived is None else 1000.0 * (u.arrived - u.sent)}
+            for u in stream.probe_uplinks if u.measured]
         listener.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await listener
         figures["simulate_returncode"] = simulate.returncode
         figures["simulate"] = json.loads(stdout.decode().strip().splitlines()[-1])
         figures["probes"] = {"acknowledged": probes.acknowledged, "failed": dict(probes.failed),
-                             "positions": stream.probe_positions, "latencies_ms": stream.probe_latencies_ms,
+                             "positions": stream.probe_positions, "latencies_ms": stream.probe_latencies_ms(),
                              "ack_ms": probes.ack_ms}
         figures["fleet_prefix"], figures["probe_prefix"] = fleet_prefix, probes.prefix
         figures["fleet_positions"] = sum(stream.fleet_positions.values())
@@ -314,6 +440,55 @@ def _stored(database_url: str, prefixes: list[str]) -> tuple[Counter[str], list[
     return counts, owed
 
 
+def phases(period_s: float, duration_s: float) -> list[tuple[str, float, float]]:
+    """(name, start s, end s) of the run's regimes, from the fleet's time 0: every badge's first
+    uplink in the first period; its start-up fixes (an uplink each) up to START_UP_FIXES periods
+    later (due by START_UP_FIXES periods + a few seconds: a margin of one period); then steady."""
+    from app.cli.simulate import START_UP_FIXES
+
+    first_seen_end_s = min(period_s, duration_s)
+    start_up_end_s = min(duration_s, (START_UP_FIXES + 1) * period_s)
+    return [("first-seen", 0.0, first_seen_end_s), ("start-up fixes", first_seen_end_s, start_up_end_s),
+            ("steady", start_up_end_s, math.inf)]
+
+
+def span(figures: dict[str, Any], start_s: float, end_s: float) -> dict[str, float]:
+    """The run between ``start_s`` and ``end_s`` (fleet time): the probe uplinks posted in it
+    (webhook-to-WebSocket p50 / p99, the webhook's answer p99 and the socket's lag after it) and
+    the samples whose interval ended in it (mean rates, CPU in cores, the machine's busy share)."""
+    probes = [u for u in figures["probe_uplinks"] if start_s <= u["sent"] < end_s]
+    socket = [u["socket_ms"] for u in probes if u["socket_ms"] is not None]
+    ack = [u["ack_ms"] for u in probes if u["ack_ms"] is not None]
+    after = [u["socket_ms"] - u["ack_ms"] for u in probes if u["socket_ms"] is not None and u["ack_ms"] is not None]
+    rows = [row for row in figures["series"] if start_s < row["t"] <= end_s + 1e-9 or
+            (start_s == 0.0 and row["t"] <= 0.0)]
+    seconds = sum(row["dt"] for row in rows)
+
+    def mean(key: str) -> float:
+        return sum(row[key] * row["dt"] for row in rows) / seconds if seconds else math.nan
+
+    p99s = [row["fleet_p99_ms"] for row in rows if not math.isnan(row["fleet_p99_ms"])]
+    return {"n": len(socket), "p50": _percentile(socket, 0.5), "p99": _percentile(socket, 0.99),
+            "ack_p99": _percentile(ack, 0.99), "after_ack_p99": _percentile(after, 0.99),
+            "after_ack_p50": _percentile(after, 0.5), "sent_per_s": mean("sent_per_s"),
+            "fleet_p99_max": max(p99s) if p99s else math.nan, "busy": mean("busy"), "server": mean("server"),
+            "pg": mean("pg"), "redis": mean("redis"), "simulate": mean("simulate"), "soak": mean("soak"),
+            "load1": max((row["load1"] for row in rows), default=math.nan)}
+
+
+_SPAN_HEADER = ("| {label} | probes | socket p50 / p99 ms | webhook answer p99 ms | socket after answer p50 / p99 ms "
+                "| fleet sent/s | fleet webhook p99 ms (worst 5 s) | machine busy "
+                "| CPU cores: server / PostgreSQL / Redis / simulate / soak | load |\n"
+                "|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _span_row(label: str, f: dict[str, float]) -> str:
+    return (f"| {label} | {f['n']} | {f['p50']:.0f} / {f['p99']:.0f} | {f['ack_p99']:.0f} | "
+            f"{f['after_ack_p50']:.1f} / {f['after_ack_p99']:.1f} | {f['sent_per_s']:.0f} | {f['fleet_p99_max']:.0f} | "
+            f"{100 * f['busy']:.0f} % | {f['server']:.2f} / {f['pg']:.2f} / {f['redis']:.2f} / {f['simulate']:.2f} / "
+            f"{f['soak']:.2f} | {f['load1']:.1f} |")
+
+
 def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[str], load: list[float]) -> bool:
     summary, probes = figures["simulate"], figures["probes"]
     duplicates = stored.pop("__duplicate_keys__")
@@ -333,6 +508,10 @@ def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[st
     # a duplicate), nothing stored that was not sent, nothing twice. Per uplink and badge order:
     # tests/e2e/test_simulate.py.
     intact = acknowledged <= stored_total <= sent and duplicates == 0
+    regimes = phases(args.period_s, args.duration_s)
+    # Judged apart: the start-up (first-seen badges and their start-up fixes) and the steady minutes.
+    judged = [("start-up", regimes[0][1], regimes[1][2], span(figures, regimes[0][1], regimes[1][2])),
+              ("steady", regimes[2][1], regimes[2][2], span(figures, regimes[2][1], regimes[2][2]))]
     rows = [
         ("nothing lost",
          f"{summary['sent']}/{summary['scheduled']} sent, {summary['acknowledged']} + {probes['acknowledged']} probe "
@@ -340,7 +519,14 @@ def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[st
          f"the {sum(failures.values())} failed), {duplicates} stored twice; failed {dict(failures) or 0}",
          "every acknowledged uplink stored once, no 5xx",
          intact and five_xx == 0 and not failures and figures["server_alive"]),
-        ("live stream keeps up",
+        *(
+            (f"live stream keeps up, {name} ({start:.0f}-{min(end, args.duration_s):.0f} s)",
+             f"probe webhook-to-WebSocket p50 {f['p50']:.1f} ms, p99 {f['p99']:.1f} ms (n={f['n']}; fleet "
+             f"{f['sent_per_s']:.0f} uplinks/s sent)", f"p99 < {LATENCY_GOAL_MS:.0f} ms",
+             f["p99"] < LATENCY_GOAL_MS and f["n"] > 0)
+            for name, start, end, f in judged
+        ),
+        ("live stream keeps up, whole run",
          f"probe webhook-to-WebSocket p50 {p50:.1f} ms, p99 {p99:.1f} ms (n={len(latencies)}; "
          f"{probes['positions']} of {figures['probe_positions_owed']} probe positions arrived); "
          f"fleet positions received {figures['fleet_positions']} of the {owed} its uplinks with track "
@@ -369,6 +555,15 @@ def report(args: argparse.Namespace, figures: dict[str, Any], stored: Counter[st
         print(f"| {goal} | {measured} | {target} | {'PASS' if ok else 'FAIL'} |")
     print("server RSS MB over the run (s: MB): " + ", ".join(
         f"{t:.0f}: {mb:.0f}" for t, mb in figures["memory_samples"][:: max(1, len(figures["memory_samples"]) // 12)]))
+    print("\nBy regime (fleet time from its first position on the socket; the probes' figures by the time they were "
+          "posted; CPU in cores, of " + f"{os.cpu_count()}):\n" + _SPAN_HEADER.format(label="regime"))
+    for name, start, end in regimes:
+        print(_span_row(f"{name} {start:.0f}-{min(end, args.duration_s):.0f} s", span(figures, start, end)))
+    print(f"\nBy {args.window_s:g} s window:\n" + _SPAN_HEADER.format(label="window"))
+    start = 0.0
+    while start < args.duration_s:
+        print(_span_row(f"{start:.0f}-{start + args.window_s:.0f} s", span(figures, start, start + args.window_s)))
+        start += args.window_s
     return all(row[3] for row in rows)
 
 
@@ -384,7 +579,9 @@ def main() -> None:
     parser.add_argument("--connections", type=int, default=64, help="badgetrack simulate's HTTP connections")
     parser.add_argument("--probes", type=int, default=20)
     parser.add_argument("--probe-period-s", type=float, default=10.0)
-    parser.add_argument("--memory-every-s", type=float, default=5.0)
+    parser.add_argument("--memory-every-s", type=float, default=5.0, help="sampling interval (memory, CPU, rates)")
+    parser.add_argument("--window-s", type=float, default=30.0, help="the per-window table's window")
+    parser.add_argument("--series-json", type=Path, help="write the samples and probe uplinks (fleet time) here")
     parser.add_argument("--port", type=int, default=0, help="server port (default: a free one)")
     args = parser.parse_args()
     if not args.database_url or not args.database_url.startswith("postgresql"):
@@ -400,6 +597,8 @@ def main() -> None:
         figures = asyncio.run(soak(args, url))
         stored, (figures["fleet_positions_owed"], figures["probe_positions_owed"]) = _stored(
             url, [figures["fleet_prefix"], figures["probe_prefix"]])
+    if args.series_json:
+        args.series_json.write_text(json.dumps({key: figures[key] for key in ("series", "probe_uplinks")}))
     ok = report(args, figures, stored, load)
     sys.exit(0 if ok else 1)
 

@@ -58,7 +58,7 @@ SIMULATE_APPLICATION_ID = "badgetrack-simulate"
 SIMULATE_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
 # A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight, the
 # first of those 1..8 periods after the start-up's, by badge (its fix phase: fix_phase_periods).
-_FIRST_FIXES = 3
+START_UP_FIXES = 3
 _FIX_EVERY_UPLINKS = 8
 
 
@@ -137,7 +137,7 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
     walk_s = options.duration_s + 2 * options.period_s + 60.0  # room for every badge's phase shift
     start_time_s = run_start_s - math.ceil(options.period_s)
     templates = []
-    start_up_s = _FIRST_FIXES * options.period_s
+    start_up_s = START_UP_FIXES * options.period_s
     for index in range(template_count(options)):
         first_sparse_s = fix_phase_periods(index) * options.period_s  # one fix at the start-up's end + this
         scenario = dataclasses.replace(
