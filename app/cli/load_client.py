@@ -59,7 +59,7 @@ class Target:
 
 
 class Connection:
-    """One connection, one request at a time (the caller serialises: a simulate lane)."""
+    """One connection, one request at a time (the caller serialises: simulate's pool)."""
 
     def __init__(self, target: Target, headers: dict[str, str], timeout_s: float) -> None:
         self._target = target

@@ -15,8 +15,10 @@ one every 8 periods, on a fix phase of its own (badge b: the first of those fixe
 periods after the start-up's), so the fleet's sparse fixes are spread over the whole 8 periods, as
 a real fleet's GNSS schedules are, not all due in the same period. Each badge has at most one
 request in flight and sends its next uplink only once the previous one is answered, so per-badge
-order holds at any concurrency, as it does for a network server's per-device queue (the
-connections: app/cli/load_client.py).
+order holds at any concurrency, as it does for a network server's per-device queue. A badge due
+takes whichever of the ``--connections`` is free (app/cli/load_client.py), so a connection that
+answers slowly (the busier of a deployment's workers) holds up one request, not a share of the
+fleet.
 ``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
 badges fall behind and the progress line says so. SIGINT (Ctrl-C) or SIGTERM stops a run early:
 the requests in flight are answered, then the summary counts what was not sent.
@@ -40,8 +42,8 @@ import signal
 import statistics
 import sys
 import time
-from collections import Counter
-from collections.abc import Sequence
+from collections import Counter, deque
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, Literal, TextIO
@@ -221,17 +223,49 @@ class RateLimit:
             await asyncio.sleep(slot - now)
 
 
-@dataclass(slots=True)
-class _Lane:
-    """One of ``--connections`` HTTP connections, used by one request at a time; badge b posts
-    on lane b mod N. (Requests queue on the lanes' locks, O(1) each, not in a connection pool:
-    thousands of badges due at once while the target lags is the normal case of a load test.)"""
+class _Pool:
+    """The ``--connections`` HTTP connections, each used by one request at a time. A badge due
+    takes an idle one, else waits for the next one freed, handed to the waiters in the order
+    they asked (a badge that has just posted and is still behind asks again at the back: no
+    badge catches up at the others' expense). O(1) each: thousands of badges due at once while
+    the target lags is the normal case of a load test. Not a connection per group of badges:
+    badges pinned to connection b mod N queue behind each other, so those whose connection the
+    slower of a deployment's workers accepted fall behind alone (the soak of 2026-12-18 16:33 UTC:
+    badges up to 133 s late while the whole schedule was still sent on time)."""
 
-    connection: Connection
-    busy: asyncio.Lock = field(default_factory=asyncio.Lock)
+    def __init__(self, connections: list[Connection]) -> None:
+        self.connections = connections
+        self._idle: deque[Connection] = deque(connections)
+        self._waiters: deque[asyncio.Future[Connection]] = deque()
+
+    @contextlib.asynccontextmanager
+    async def take(self) -> AsyncIterator[Connection]:
+        if self._idle:  # (never while badges wait: a freed connection goes to the first of them)
+            connection = self._idle.popleft()
+        else:
+            waiter: asyncio.Future[Connection] = asyncio.get_running_loop().create_future()
+            self._waiters.append(waiter)
+            try:
+                connection = await waiter
+            except asyncio.CancelledError:
+                if waiter.done() and not waiter.cancelled():
+                    self._free(waiter.result())  # handed over as this badge was cancelled
+                raise
+        try:
+            yield connection
+        finally:
+            self._free(connection)
+
+    def _free(self, connection: Connection) -> None:
+        while self._waiters:
+            waiter = self._waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(connection)
+                return
+        self._idle.append(connection)
 
 
-async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
+async def _badge(pool: _Pool, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
                  started: float, limit: RateLimit, tally: Tally, stop: asyncio.Event) -> None:
     dev_eui = options.dev_eui(badge)
     path = NETWORK_PATHS[options.network]
@@ -243,15 +277,15 @@ async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: lis
         if stop.is_set():
             return
         await limit.wait()
-        async with lane.busy:
+        async with pool.take() as connection:
             if stop.is_set():
-                return  # stopped while waiting for the lane: this one stays unsent
-            await _post(lane.connection, path, webhook_body(options, dev_eui, uplink), tally,
+                return  # stopped while waiting for a connection: this one stays unsent
+            await _post(connection, path, webhook_body(options, dev_eui, uplink), tally,
                         behind_s=time.monotonic() - started - uplink.due_s)
 
 
 async def _post(connection: Connection, path: str, body: bytes, tally: Tally, *, behind_s: float) -> None:
-    """One request, on the caller's lane (held)."""
+    """One request, on the caller's connection (held)."""
     tally.behind_s = max(0.0, behind_s)
     tally.sent += 1
     tally.in_flight += 1
@@ -330,12 +364,11 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None, *,
     signals = (signal.SIGINT, signal.SIGTERM) if stop_on_signals else ()
     for number in signals:
         asyncio.get_running_loop().add_signal_handler(number, stop.set)
-    # Badge b on lane b mod N: consecutive badges (consecutive phases) on different lanes.
-    lanes = [_Lane(Connection(target, headers, options.timeout_s))
-             for _ in range(min(options.connections, options.badges))]
+    pool = _Pool([Connection(target, headers, options.timeout_s)
+                  for _ in range(min(options.connections, options.badges))])
     try:
         badges = asyncio.gather(*(
-            _badge(lanes[badge % len(lanes)], options, badge, uplinks, started, limit, tally, stop)
+            _badge(pool, options, badge, uplinks, started, limit, tally, stop)
             for badge, uplinks in enumerate(schedule)
         ))
         while line is not None and not badges.done():
@@ -343,8 +376,8 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None, *,
             line.draw(time.monotonic() - started)
         await badges
     finally:
-        for lane in lanes:
-            lane.connection.close()
+        for connection in pool.connections:
+            connection.close()
         for number in signals:
             asyncio.get_running_loop().remove_signal_handler(number)
     elapsed_s = time.monotonic() - started

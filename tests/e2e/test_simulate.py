@@ -4,13 +4,17 @@ fleet's schedule (``fleet_schedule``) has no burst of its own making after the s
 
 from __future__ import annotations
 
+import asyncio
+import itertools
 import json
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
@@ -123,6 +127,76 @@ def test_the_fleets_fix_uplinks_are_spread_over_the_fix_period_not_aligned() -> 
     assert all(0.6 * per_period <= fixes[k] <= 1.4 * per_period for k in steady), [fixes[k] for k in steady]
     assert max(totals[k] for k in steady) <= 1.2 * min(totals[k] for k in steady), [totals[k] for k in steady]
     assert sum(fixes[k] for k in range(3)) >= 0.9 * 3 * badges  # the start-up stays: a fix in each of its first 3
+
+
+class _FirstConnectionSlow(BaseHTTPRequestHandler):
+    """Answers every POST 200 ``processed``; on the first connection accepted, only after
+    ``SLOW_S`` (a deployment's busier worker). One handler per keep-alive connection."""
+
+    protocol_version = "HTTP/1.1"
+    SLOW_S = 1.0
+    accepted = itertools.count()
+
+    def setup(self) -> None:
+        super().setup()
+        self.slow = next(self.accepted) == 0
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's name
+        self.rfile.read(int(self.headers["Content-Length"]))
+        if self.slow:
+            time.sleep(self.SLOW_S)
+        body = b'{"status":"processed"}'
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - http.server's name
+        pass
+
+
+def test_a_slow_connection_holds_up_one_request_not_a_share_of_the_badges() -> None:
+    """Badges take whichever connection is free: with one of two connections answering after 1 s,
+    the fleet's ~33 uplinks still go out about on schedule (on connections pinned to badge b mod
+    2, half the badges queued behind the slow one: 17.8 s for 4 s of schedule)."""
+    server = ThreadingHTTPServer(("127.0.0.1", 0), _FirstConnectionSlow)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        run = _simulate("--url", f"http://127.0.0.1:{server.server_address[1]}", "--token", "t", "--badges", "8",
+                        "--period-s", "1", "--duration-s", "4", "--connections", "2", "--walks", "1",
+                        "--json", "--quiet")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert run.returncode == 0, run.stderr + run.stdout
+    summary = json.loads(run.stdout)
+    assert summary["acknowledged"] == summary["scheduled"] >= 8 * 4
+    slow_share = summary["scheduled"] * _FirstConnectionSlow.SLOW_S / 2
+    assert summary["elapsed_s"] < 4 + 3 < slow_share, summary
+
+
+def test_the_connections_go_to_the_badges_in_the_order_they_asked() -> None:
+    """A badge that has just posted and asks again (it is behind) waits behind the badges already
+    waiting: nobody catches up at the others' expense."""
+    from app.cli.load_client import Connection, Target
+    from app.cli.simulate import _Pool
+
+    async def scenario() -> list[str]:
+        pool = _Pool([Connection(Target.parse("http://127.0.0.1:9"), {}, 1.0)])
+        order: list[str] = []
+
+        async def badge(name: str, times: int) -> None:
+            for _ in range(times):
+                async with pool.take():
+                    order.append(name)
+                    await asyncio.sleep(0)
+
+        await asyncio.gather(badge("a", 3), badge("b", 2), badge("c", 2))
+        return order
+
+    assert asyncio.run(scenario()) == ["a", "b", "c", "a", "b", "c", "a"]
 
 
 def test_bad_options_are_one_line_usage_errors() -> None:
