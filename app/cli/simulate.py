@@ -10,16 +10,23 @@ Badge time is wall time (less the seconds the schedule took to prepare): each ba
 the start of the run, sends an uplink every ``--period-s`` and posts it when its last segment
 ends (the badges' phases are spread evenly over one period, as a real fleet's are; a GNSS fix
 goes up at once, in an uplink of its own, so a fleet "at 30 s" sends somewhat more than one
-uplink per badge per 30 s). Each badge has at most one request in flight and sends its next
-uplink only once the previous one is answered, so per-badge order holds at any concurrency, as
-it does for a network server's per-device queue (the connections: app/cli/load_client.py).
+uplink per badge per 30 s). A badge takes a fix in each of its first uplinks (its start-up), then
+one every 8 periods, on a fix phase of its own (badge b: the first of those fixes 1 + b mod 8
+periods after the start-up's), so the fleet's sparse fixes are spread over the whole 8 periods, as
+a real fleet's GNSS schedules are, not all due in the same period. Each badge has at most one
+request in flight and sends its next uplink only once the previous one is answered, so per-badge
+order holds at any concurrency, as it does for a network server's per-device queue. A badge due
+takes whichever of the ``--connections`` is free (app/cli/load_client.py), so a connection that
+answers slowly (the busier of a deployment's workers) holds up one request, not a share of the
+fleet.
 ``--rate`` caps the total send rate; when the target answers slower than the schedule asks, the
 badges fall behind and the progress line says so. SIGINT (Ctrl-C) or SIGTERM stops a run early:
 the requests in flight are answered, then the summary counts what was not sent.
 
-The walks are simulated ahead of time for a few template badges (``--walks``) and every badge
-replays one of them, shifted in time by its phase: simulating 10,000 walks would take longer
-than the run.
+The walks are simulated ahead of time for a few template badges (``--walks``, rounded up to a
+multiple of the 8 fix phases: template t has fix phase t mod 8) and badge b replays template
+b mod that count, shifted in time by its phase: simulating 10,000 walks would take longer than
+the run.
 """
 
 from __future__ import annotations
@@ -35,8 +42,8 @@ import signal
 import statistics
 import sys
 import time
-from collections import Counter
-from collections.abc import Sequence
+from collections import Counter, deque
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any, Literal, TextIO
@@ -51,9 +58,23 @@ NETWORK_PATHS: dict[str, str] = {"tts": "/api/v1/ingest/ttn", "chirpstack": "/ap
 SIMULATE_APPLICATION_ID = "badgetrack-simulate"
 # The fleet's facility (fleet_scenario walks within +-150 m of it): the demo's origin.
 SIMULATE_ORIGIN: tuple[float, float] = (-27.6008, -48.5187)
-# A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight.
-_FIRST_FIXES = 3
+# A GNSS fix in each of the first uplinks (the badge's start-up), then in about one of eight, the
+# first of those 1..8 periods after the start-up's, by badge (its fix phase: fix_phase_periods).
+START_UP_FIXES = 3
 _FIX_EVERY_UPLINKS = 8
+
+
+def fix_phase_periods(badge: int) -> int:
+    """Periods from badge ``badge``'s last start-up fix to its first sparse one (1.._FIX_EVERY_UPLINKS).
+    The same for every badge would align the whole fleet's fix uplinks, the heavier ones, in one
+    period out of every eight: a burst of twice the mean rate no real fleet sends."""
+    return 1 + badge % _FIX_EVERY_UPLINKS
+
+
+def template_count(options: SimulateOptions) -> int:
+    """Walks simulated: ``--walks`` rounded up to a multiple of the fix phases (so that template
+    ``badge mod count`` has the badge's fix phase), at most one per badge."""
+    return min(options.badges, -(-options.walks // _FIX_EVERY_UPLINKS) * _FIX_EVERY_UPLINKS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,11 +139,13 @@ def fleet_schedule(options: SimulateOptions, run_start_s: int) -> list[list[Sche
     walk_s = options.duration_s + 2 * options.period_s + 60.0  # room for every badge's phase shift
     start_time_s = run_start_s - math.ceil(options.period_s)
     templates = []
-    for index in range(min(options.walks, options.badges)):
+    start_up_s = START_UP_FIXES * options.period_s
+    for index in range(template_count(options)):
+        first_sparse_s = fix_phase_periods(index) * options.period_s  # one fix at the start-up's end + this
         scenario = dataclasses.replace(
             fleet_scenario(index, walk_s),
             uplink_schedule=(Phase(math.inf, options.period_s),),
-            fix_schedule=(Phase(_FIRST_FIXES * options.period_s, options.period_s),
+            fix_schedule=(Phase(start_up_s, options.period_s), Phase(start_up_s + first_sparse_s, first_sparse_s),
                           Phase(math.inf, _FIX_EVERY_UPLINKS * options.period_s)),
         )
         templates.append(simulate(scenario, options.seed + index, start_time_s=start_time_s, frame=frame).uplinks)
@@ -200,17 +223,49 @@ class RateLimit:
             await asyncio.sleep(slot - now)
 
 
-@dataclass(slots=True)
-class _Lane:
-    """One of ``--connections`` HTTP connections, used by one request at a time; badge b posts
-    on lane b mod N. (Requests queue on the lanes' locks, O(1) each, not in a connection pool:
-    thousands of badges due at once while the target lags is the normal case of a load test.)"""
+class _Pool:
+    """The ``--connections`` HTTP connections, each used by one request at a time. A badge due
+    takes an idle one, else waits for the next one freed, handed to the waiters in the order
+    they asked (a badge that has just posted and is still behind asks again at the back: no
+    badge catches up at the others' expense). O(1) each: thousands of badges due at once while
+    the target lags is the normal case of a load test. Not a connection per group of badges:
+    badges pinned to connection b mod N queue behind each other, so those whose connection the
+    slower of a deployment's workers accepted fall behind alone (the soak of 2026-12-18 16:33 UTC:
+    badges up to 133 s late while the whole schedule was still sent on time)."""
 
-    connection: Connection
-    busy: asyncio.Lock = field(default_factory=asyncio.Lock)
+    def __init__(self, connections: list[Connection]) -> None:
+        self.connections = connections
+        self._idle: deque[Connection] = deque(connections)
+        self._waiters: deque[asyncio.Future[Connection]] = deque()
+
+    @contextlib.asynccontextmanager
+    async def take(self) -> AsyncIterator[Connection]:
+        if self._idle:  # (never while badges wait: a freed connection goes to the first of them)
+            connection = self._idle.popleft()
+        else:
+            waiter: asyncio.Future[Connection] = asyncio.get_running_loop().create_future()
+            self._waiters.append(waiter)
+            try:
+                connection = await waiter
+            except asyncio.CancelledError:
+                if waiter.done() and not waiter.cancelled():
+                    self._free(waiter.result())  # handed over as this badge was cancelled
+                raise
+        try:
+            yield connection
+        finally:
+            self._free(connection)
+
+    def _free(self, connection: Connection) -> None:
+        while self._waiters:
+            waiter = self._waiters.popleft()
+            if not waiter.done():
+                waiter.set_result(connection)
+                return
+        self._idle.append(connection)
 
 
-async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
+async def _badge(pool: _Pool, options: SimulateOptions, badge: int, uplinks: list[ScheduledUplink],
                  started: float, limit: RateLimit, tally: Tally, stop: asyncio.Event) -> None:
     dev_eui = options.dev_eui(badge)
     path = NETWORK_PATHS[options.network]
@@ -222,15 +277,15 @@ async def _badge(lane: _Lane, options: SimulateOptions, badge: int, uplinks: lis
         if stop.is_set():
             return
         await limit.wait()
-        async with lane.busy:
+        async with pool.take() as connection:
             if stop.is_set():
-                return  # stopped while waiting for the lane: this one stays unsent
-            await _post(lane.connection, path, webhook_body(options, dev_eui, uplink), tally,
+                return  # stopped while waiting for a connection: this one stays unsent
+            await _post(connection, path, webhook_body(options, dev_eui, uplink), tally,
                         behind_s=time.monotonic() - started - uplink.due_s)
 
 
 async def _post(connection: Connection, path: str, body: bytes, tally: Tally, *, behind_s: float) -> None:
-    """One request, on the caller's lane (held)."""
+    """One request, on the caller's connection (held)."""
     tally.behind_s = max(0.0, behind_s)
     tally.sent += 1
     tally.in_flight += 1
@@ -309,12 +364,11 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None, *,
     signals = (signal.SIGINT, signal.SIGTERM) if stop_on_signals else ()
     for number in signals:
         asyncio.get_running_loop().add_signal_handler(number, stop.set)
-    # Badge b on lane b mod N: consecutive badges (consecutive phases) on different lanes.
-    lanes = [_Lane(Connection(target, headers, options.timeout_s))
-             for _ in range(min(options.connections, options.badges))]
+    pool = _Pool([Connection(target, headers, options.timeout_s)
+                  for _ in range(min(options.connections, options.badges))])
     try:
         badges = asyncio.gather(*(
-            _badge(lanes[badge % len(lanes)], options, badge, uplinks, started, limit, tally, stop)
+            _badge(pool, options, badge, uplinks, started, limit, tally, stop)
             for badge, uplinks in enumerate(schedule)
         ))
         while line is not None and not badges.done():
@@ -322,8 +376,8 @@ async def run_load(options: SimulateOptions, progress: TextIO | None = None, *,
             line.draw(time.monotonic() - started)
         await badges
     finally:
-        for lane in lanes:
-            lane.connection.close()
+        for connection in pool.connections:
+            connection.close()
         for number in signals:
             asyncio.get_running_loop().remove_signal_handler(number)
     elapsed_s = time.monotonic() - started
@@ -379,7 +433,8 @@ def register(subparsers: Any) -> None:
                           help="webhook format: The Things Stack (tts) or ChirpStack (default tts)")
     simulate.add_argument("--rate", type=float, help="cap on the total uplinks/s (default: no cap)")
     simulate.add_argument("--connections", type=int, default=64, help="HTTP connections at most (default 64)")
-    simulate.add_argument("--walks", type=int, default=32, help="distinct simulated walks the badges replay")
+    simulate.add_argument("--walks", type=int, default=32,
+                          help="distinct simulated walks the badges replay (rounded up to a multiple of 8)")
     simulate.add_argument("--seed", type=int, default=0, help="first simulator seed")
     simulate.add_argument("--dev-eui-prefix", help="10 hex digits the DevEUIs start with (default: random)")
     simulate.add_argument("--json", action="store_true", help="print the summary as one JSON object")
