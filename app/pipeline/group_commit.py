@@ -12,8 +12,9 @@ are in hand, and runs the batch while the next committer gathers. At a moderate 
 least 2 arrivals are expected within ``BADGETRACK_GROUP_COMMIT_MAX_WAIT_MS`` (8 ms) at the
 recent arrival rate, it keeps gathering past the window while each message comes within 1.5 mean
 gaps of the previous one, up to that bound from the first: at 333 uplinks/s (3 ms apart) a
-2 ms window alone holds one uplink per batch, so every uplink paid a transaction's fixed cost
-(about 1.1 ms of our CPU and 0.6 ms of PostgreSQL's, bench/batch_cost.py). A closed loop of
+2 ms window alone closes before the next uplink arrives, so a batch held only what queued while
+the previous one was stored (2.1-2.9 uplinks on the bench), each batch paying a transaction's
+fixed cost (about 1.1 ms of our CPU and 0.5-0.6 ms of PostgreSQL's, bench/batch_cost.py). A closed loop of
 clients that all wait on the batch sends nothing more: the gap passes and the batch goes.
 Messages that arrive while batches are being stored wait in the queue and form the next ones,
 so under load batches grow by themselves; on a nearly idle server only the window applies (it
