@@ -225,8 +225,13 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 # 8: + the count of accepted fixes withdrawn, the copy's integer state 18 entries (older: 0;
 #    their withdrawals, if any, stay counted in the outliers, where versions up to 7 put them);
 #    the copy stored as its difference from the filter (``_COPY_HEAD``: 192 bytes and 8 per
-#    entry of its float and integer state that differs, instead of 480).
-_CHECKPOINT_VERSION = 8
+#    entry of its float and integer state that differs, instead of 480);
+# 9: + the log posterior odds of the learnt R scale against the prior one
+#    (``fusion._kernel.update_scale_evidence``; double), the copy's float state 20 entries (older:
+#    the odds their alpha and beta imply, ``_log_odds_of``, 0 where nothing was learnt; for the
+#    filter and its copy alike; it depends on the config, so ``from_bytes`` sets it after the
+#    restore, ``_Layout.odds_from_noise``).
+_CHECKPOINT_VERSION = 9
 _UPPER = np.triu_indices(5)
 _UPPER_PAIRS = list(zip(*(ix.tolist() for ix in _UPPER), strict=True))
 _FLAG_INITIALISED = 1
@@ -327,6 +332,7 @@ _FIELDS: dict[str, _Field] = {
     "last_fix_t": _fs_field(K.FS_LAST_FIX_T),  # 0: the next fix counts as sparse
     "origin_alone": _is_field(K.IS_ORIGIN_ALONE, "B"),  # 0: the origin confirmed
     "fixes_withdrawn": _is_field(K.IS_WITHDRAWN),
+    "r_log_odds": _fs_field(K.FS_R_LOG_ODDS),  # see _Layout.odds_from_noise for older versions
     "copy_carried": _Field("B", lambda a: (1 if a[2][K.FS_SH_ACTIVE] != 0.0 else 0,), _put_carried, (0,)),
 }
 assert _FIELDS["stand"].count == 2 and _FIELDS["style_bank"].count == K.STYLE_SLOTS * K.STYLE_SLOT_SIZE
@@ -368,6 +374,9 @@ class _Layout:
         self.copy_mask = ((1 << copy_fs) - 1) | (((1 << copy_is) - 1) << 32)
         assert copy_fs <= 32 and copy_is <= 32
         self.convert = convert
+        # a version without the log odds of the learnt R scale: they are derived from alpha and
+        # beta once the config is known (``_log_odds_of``, in ``from_bytes``)
+        self.odds_from_noise = "r_log_odds" not in fields
 
     def fields_names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.fields)
@@ -427,6 +436,7 @@ _LAYOUTS = {layout.version: layout for layout in (
     _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
     _Layout(7, _V7, copy_fs=19, copy_is=17),
     _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=19, copy_is=18, copy_delta=True),
+    _Layout(9, _V7 + ("fixes_withdrawn", "r_log_odds"), copy_fs=20, copy_is=18, copy_delta=True),
 )}
 _CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
 # (rows keep their own sizes: a kernel state entry added since the current row needs a new row)
@@ -555,9 +565,9 @@ class BadgeFilter:
 
     # --- checkpoint ------------------------------------------------------------------------
     def to_bytes(self) -> bytes:
-        """Compact checkpoint (330 bytes; while a copy of the filter is carried, see
+        """Compact checkpoint (338 bytes; while a copy of the filter is carried, see
         ``fusion._kernel.run``, 192 more and 8 per entry of its state that differs from the
-        filter's: 554-586 on simulator walks). P is exactly symmetric, so its upper triangle
+        filter's: 570-602 on simulator walks). P is exactly symmetric, so its upper triangle
         suffices."""
         fs = self._fs[0].tolist()
         lists = (self._x[0].tolist(), self._p[0][_UPPER].tolist(), fs, self._is[0].tolist())
@@ -612,6 +622,12 @@ class BadgeFilter:
         if copy_block:
             _restore_copy(lists, copy_block, layout)
         self = cls(config)
+        if layout.odds_from_noise:
+            fs = lists[2]
+            fs[K.FS_R_LOG_ODDS] = _log_odds_of(fs, self.config)
+            if carried:
+                copy_fs = fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER]
+                fs[K.FS_SH_FS + K.FS_R_LOG_ODDS] = _log_odds_of(copy_fs, self.config)
         self._x[0] = lists[0]
         upper = np.array(lists[1])
         p = self._p[0]
@@ -658,7 +674,25 @@ class BadgeFilter:
             "courses_rejected": int(state[K.IS_COURSES_REJECTED]),
             # Noise learnt for this badge: a fix's true error / its reported hacc.
             "hacc_scale": math.sqrt(K.r_scale_of(self._fs[0], self._params)),
+            "hacc_scale_evidence": K.r_scale_probability(self._fs[0], self._params),
+            "hacc_scale_learnt": math.sqrt(K.r_scale_learnt(self._fs[0], self._params)),
         }
+
+
+def _log_odds_of(fs: Sequence[float] | npt.NDArray[np.float64], config: FilterConfig) -> float:
+    """The log odds of the learnt R scale against the prior one that a float state's alpha and
+    beta imply, for a checkpoint written before the odds were kept: the closed-form Bayes factor
+    of the inverse-gamma posterior IG(alpha, beta) against the prior IG(n0, n0 s0) it grew from,
+    as if nothing had been forgotten (with ``noise_forgetting`` 1 it is the odds the kernel keeps,
+    fix by fix; tested). 0 (even) where nothing was learnt."""
+    alpha, beta = float(fs[K.FS_R_ALPHA]), float(fs[K.FS_R_BETA])
+    if alpha <= 0.0 or beta <= 0.0:
+        return 0.0
+    s0 = config.hacc_scale**2
+    alpha0 = config.noise_prior_fixes
+    beta0 = alpha0 * s0
+    return (alpha0 * math.log(beta0) - math.lgamma(alpha0) + math.lgamma(alpha)
+            - alpha * math.log(beta) + (alpha - alpha0) * math.log(s0) + (beta - beta0) / s0)
 
 
 def process_batch(

@@ -59,9 +59,9 @@ def test_a_withdrawn_fix_shows_in_the_filter_block_and_survives_the_checkpoint(a
     health = _health(api)
     assert health["fixes_withdrawn"] == 1 and health["outliers_rejected"] == 0
     assert health["fixes_used"] == fixes - 1
-    # the stored checkpoint carries the count (version 8)
+    # the stored checkpoint carries the count (since version 8; written as 9)
     state = _state(api)
-    assert state[0] == 8 and BadgeFilter.from_bytes(state).summary()["fixes_withdrawn"] == 1
+    assert state[0] == 9 and BadgeFilter.from_bytes(state).summary()["fixes_withdrawn"] == 1
 
     # a reprocess from scratch counts again from 0 (not 2), like every counter
     factory = api.app.state.session_factory

@@ -1,7 +1,10 @@
 """Every checkpoint version ever written still loads as it did: frozen checkpoints written by the
 code of each version's time (tests/fusion/data/make_old_checkpoints.py says how), compared field
 by field with what ``from_bytes`` restored from them then (versions 1-7: main 597e7a0, before the
-layout table; 8: the tree that introduced it). A new version adds its own the same way."""
+layout table; 8 and 9: the trees that introduced them). A new version adds its own the same way.
+One entry is derived rather than defaulted: the log odds of the learnt R scale (version 9) load,
+for older versions, as the odds their alpha and beta imply (``ekf._log_odds_of``), the filter's
+and its copy's."""
 
 from __future__ import annotations
 
@@ -42,9 +45,10 @@ def test_every_version_is_covered() -> None:
     versions = {int(v) for v in _DOC["versions"]}
     assert versions == set(range(1, max(versions) + 1)) and max(versions) >= 7
     # with and without a carried copy where the version has one
-    for version in ("6", "7"):
+    for version in sorted(v for v in _DOC["versions"] if int(v) >= 6):
         sizes = {len(cp["hex"]) // 2 for cp in _DOC["versions"][version]["checkpoints"]}
-        assert len(sizes) == 2, (version, sizes)
+        # (from version 8 the copy's size varies: the entries that differ from the filter's)
+        assert min(sizes) == ekf._LAYOUTS[int(version)].struct.size and len(sizes) >= 2, (version, sizes)
 
 
 @pytest.mark.parametrize(("version", "checkpoint"), _CASES)
@@ -53,7 +57,14 @@ def test_an_old_checkpoint_restores_as_it_did(version: int, checkpoint: dict) ->
     assert data[0] == version
     f = BadgeFilter.from_bytes(data)
     now = _restored(f)
-    reference = checkpoint["restored_by_main"]
+    reference = dict(checkpoint["restored_by_main"])
+    if version < 9:
+        noise = [0.0] * K.N_FS_FILTER
+        noise[K.FS_R_ALPHA], noise[K.FS_R_BETA] = reference["FS_R_ALPHA"][0], reference["FS_R_BETA"][0]
+        reference["FS_R_LOG_ODDS"] = [ekf._log_odds_of(noise, f.config)]
+        if reference["FS_SH_ACTIVE"] == [1.0]:
+            copy_fs = reference["FS_SH_FS"]
+            reference["FS_SH_FS"] = [*copy_fs, ekf._log_odds_of(copy_fs, f.config)]
     for name, value in now.items():
         if name not in reference:  # a field newer than the reference: its default for old data
             assert value == 0 or value == [0.0] * len(value), name  # type: ignore[arg-type]

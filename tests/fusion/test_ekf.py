@@ -290,12 +290,14 @@ def test_a_withdrawn_fix_is_counted_apart_from_the_rejected_ones() -> None:
 
 def test_a_withdrawal_after_a_withdrawal_counts_both() -> None:
     """A withdrawal whose re-processed fix starts the next copy, withdrawn to in turn: the first
-    withdrawn fix is counted in that copy too (it was lost there: fixes_seen 19 of 20)."""
-    walk = make_walk(22, n_uplinks=80, fix_every=4, multipath_prob=0.3)
+    withdrawn fix is counted in that copy too (it was lost there: fixes_withdrawn 2 of 3,
+    fixes_seen 19 of 20). (Walk 22 of main, two withdrawals, withdraws nothing once the R scale in
+    use weighs the evidence that the prior is wrong: walk 235, three, one of them chained.)"""
+    walk = make_walk(235, n_uplinks=80, fix_every=4, multipath_prob=0.3)
     f = BadgeFilter()
     outcomes = [o for u in walk.uplinks for o in f.process(u, FRAME).fixes]
     s = f.summary()
-    assert sum(o.withdrew_previous for o in outcomes) == 2 == s["fixes_withdrawn"]
+    assert sum(o.withdrew_previous for o in outcomes) == 3 == s["fixes_withdrawn"]
     assert s["fixes_seen"] == len(outcomes) == 20
     assert s["fixes_seen"] == s["fixes_used"] + s["outliers_rejected"] + s["fixes_withdrawn"]
 
@@ -415,8 +417,8 @@ def test_checkpoint_round_trip_continues_bit_exactly() -> None:
     data = first.to_bytes()
     # stored with every uplink (docs/storage.md): keep it compact (a carried copy of the filter,
     # "Withdrawing an accepted fix" in docs/fusion.md, adds 192 bytes and those of its state
-    # that differ from the filter's while it is carried, at most 488)
-    assert len(data) <= (330 + 488 if first._fs[0, K.FS_SH_ACTIVE] else 330)
+    # that differ from the filter's while it is carried, at most 496)
+    assert len(data) <= (338 + 496 if first._fs[0, K.FS_SH_ACTIVE] else 338)
     restored = BadgeFilter.from_bytes(data)
     assert restored.to_bytes() == data
     assert restored.summary() == first.summary()

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 
 import numpy as np
 import pytest
 
 from fusion import _kernel as K
 from fusion.config import FilterConfig
-from fusion.ekf import _LAYOUTS, BadgeFilter
+from fusion.ekf import _COPY_HEAD, _LAYOUTS, BadgeFilter, _log_odds_of
 from fusion.geodesy import LocalFrame
 from fusion.simulator import Phase, Scenario, Stand, Walk, simulate
 from fusion.uplink import Fix, Segment, Uplink
@@ -22,7 +23,7 @@ T0 = 1_760_000_000
 # the main block of each version (fusion.ekf._LAYOUTS; the frozen checkpoints of every version,
 # as the code of its time wrote them: tests/fusion/test_checkpoint_versions.py)
 _CHECKPOINT_V1, _CHECKPOINT_V2, _CHECKPOINT_V3, _CHECKPOINT_V4, _CHECKPOINT_V5, _CHECKPOINT_V7, _CHECKPOINT = (
-    _LAYOUTS[v].struct for v in (1, 2, 3, 4, 5, 7, 8))
+    _LAYOUTS[v].struct for v in (1, 2, 3, 4, 5, 7, 9))
 
 
 def _fix_at(north: float, east: float, offset_s: float = 0.0, course_deg: float | None = 0.0) -> Fix:
@@ -200,7 +201,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     for u in walk.uplinks[:15]:
         f.process(u, FRAME)
     data = f.to_bytes()
-    assert len(data) >= 330 and data[0] == 8
+    assert len(data) >= 338 and data[0] == 9
     v1 = bytes([1]) + data[1:_CHECKPOINT_V1.size]  # what version 1 wrote: the same prefix
     old = BadgeFilter.from_bytes(v1)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
@@ -208,7 +209,7 @@ def test_version_1_checkpoint_still_loads() -> None:
     assert old._fs[0, K.FS_AMP_REF] == 0.0  # no reference amplitude yet: the next segment sets it
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 8
+    assert old.to_bytes()[0] == 9
     with pytest.raises(ValueError, match="version 1 must be 211 bytes"):
         BadgeFilter.from_bytes(v1 + b"\x00")
     with pytest.raises(ValueError, match="empty"):
@@ -228,7 +229,7 @@ def test_version_2_checkpoint_loads_with_nothing_learnt_and_learns_on() -> None:
     assert old._fs[0, K.FS_R_ALPHA] == 0.0 and old.summary()["hacc_scale"] == 1.0  # the prior
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 8 and old._fs[0, K.FS_R_ALPHA] > 0.0
+    assert old.to_bytes()[0] == 9 and old._fs[0, K.FS_R_ALPHA] > 0.0
     with pytest.raises(ValueError, match="version 2 must be 236 bytes"):
         BadgeFilter.from_bytes(v2[:-1])
 
@@ -248,11 +249,11 @@ def test_version_3_checkpoint_loads_with_no_style_remembered_and_remembers_on() 
     v3 = bytes([3]) + data[1:_CHECKPOINT_V3.size]  # what version 3 wrote: the same prefix
     old = BadgeFilter.from_bytes(v3)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
-    assert old.summary()["hacc_scale"] == f.summary()["hacc_scale"]  # v3's learnt noise kept
+    assert old.summary()["hacc_scale_learnt"] == f.summary()["hacc_scale_learnt"]  # v3 learnt noise kept
     assert not np.any(_slots(old))
     for u in walk.uplinks[15:]:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 8 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
+    assert old.to_bytes()[0] == 9 and np.count_nonzero(_slots(old)[:, K.SLOT_AMP4]) >= 1
     with pytest.raises(ValueError, match="version 3 must be 252 bytes"):
         BadgeFilter.from_bytes(v3 + b"\x00")
 
@@ -266,16 +267,16 @@ def test_version_4_checkpoint_loads_with_no_stand_in_progress() -> None:
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_STAND_S] == 0.0 and f._fs[0, K.FS_STAND_S] == 61.0
     _walk_on(old, T0 + 61, 0.5)
-    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 8
+    assert old.summary()["zero_rate_updates"] == 0 and old.to_bytes()[0] == 9
     with pytest.raises(ValueError, match="version 4 must be 300 bytes"):
         BadgeFilter.from_bytes(v4 + b"\x00")
 
 
-def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
+def _after_a_sparse_fix(config: FilterConfig | None = None) -> tuple[BadgeFilter, list[Uplink]]:
     """A filter right after an accepted sparse fix (carrying a copy without it), and the rest
     of the walk."""
     walk = make_walk(21, n_uplinks=40, fix_every=3)
-    f = BadgeFilter()
+    f = BadgeFilter(config)
     for n, u in enumerate(walk.uplinks):
         f.process(u, FRAME)
         if n > 10 and f._fs[0, K.FS_SH_ACTIVE] != 0.0:
@@ -286,14 +287,14 @@ def _after_a_sparse_fix() -> tuple[BadgeFilter, list[Uplink]]:
 def test_version_5_checkpoint_loads_with_no_copy_and_no_last_fix() -> None:
     f, rest = _after_a_sparse_fix()
     data = f.to_bytes()
-    assert len(data) > 330 and data[0] == 8  # the copy goes with the checkpoint
+    assert len(data) > 338 and data[0] == 9  # the copy goes with the checkpoint
     v5 = bytes([5]) + data[1:_CHECKPOINT_V5.size]  # what version 5 wrote: the same prefix
     old = BadgeFilter.from_bytes(v5)
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
     assert old._fs[0, K.FS_SH_ACTIVE] == 0.0 and old._fs[0, K.FS_LAST_FIX_T] == 0.0
     for u in rest:
         old.process(u, FRAME)
-    assert old.to_bytes()[0] == 8
+    assert old.to_bytes()[0] == 9
     with pytest.raises(ValueError, match="version 5 must be 316 bytes"):
         BadgeFilter.from_bytes(v5 + b"\x00")
 
@@ -311,30 +312,30 @@ def test_a_checkpoint_carrying_a_copy_restores_it_bit_exactly() -> None:
         for name in ("time_s", "north_m", "east_m", "heading_rad", "accuracy_m"):
             np.testing.assert_array_equal(getattr(a.points, name), getattr(b.points, name))
     assert restored.to_bytes() == f.to_bytes()
-    with pytest.raises(ValueError, match="with a copy must be at least 522 bytes"):
-        BadgeFilter.from_bytes(data[:330])
+    with pytest.raises(ValueError, match="with a copy must be at least 530 bytes"):
+        BadgeFilter.from_bytes(data[:338])
     for wrong in (data[:-1], data + bytes(8)):
         with pytest.raises(ValueError, match="its copy must be"):
             BadgeFilter.from_bytes(wrong)
     with pytest.raises(ValueError, match="a copy of 191 bytes"):
-        BadgeFilter.from_bytes(data[:521])
+        BadgeFilter.from_bytes(data[:529])
     bad_mask = bytearray(data)
-    bad_mask[330 + 23 * 8 + 7] |= 0x80  # bit 63: no such entry
+    bad_mask[338 + 23 * 8 + 7] |= 0x80  # bit 63: no such entry
     with pytest.raises(ValueError, match="copy mask"):
         BadgeFilter.from_bytes(bytes(bad_mask))
 
 
 def test_the_copy_is_stored_as_its_difference_from_the_filter() -> None:
-    """Version 8 stores of the copy's float and integer state only the entries that differ
-    from the filter's: here the learnt noise and the fix counters (the copy did not see the
-    fix), 4 of 37 entries."""
+    """Version 8 on stores of the copy's float and integer state only the entries that differ
+    from the filter's: here the learnt noise, its evidence and the fix counters (the copy did not
+    see the fix), a few of 38 entries."""
     f, _ = _after_a_sparse_fix()
     data = f.to_bytes()
     fs = f._fs[0]
     differ_fs = np.flatnonzero(fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER] != fs[:K.N_FS_FILTER]).tolist()
     differ_is = np.flatnonzero(fs[K.FS_SH_IS:K.FS_SH_IS + K.N_IS] != f._is[0]).tolist()
     assert {K.FS_R_ALPHA, K.FS_R_BETA} <= set(differ_fs) and {K.IS_FIXES_USED, K.IS_FIXES_SEEN} <= set(differ_is)
-    assert len(data) == 330 + 24 + 40 + 120 + 8 + 8 * (len(differ_fs) + len(differ_is)) < 330 + 480
+    assert len(data) == 338 + 24 + 40 + 120 + 8 + 8 * (len(differ_fs) + len(differ_is)) < 338 + 8 * (23 + 20 + 18)
     # bit for bit: a -0.0 where the filter has 0.0 is stored
     g = BadgeFilter.from_bytes(data)
     g._fs[0, K.FS_SH_FS + K.FS_STAND_DPSI] = -0.0
@@ -360,8 +361,29 @@ def _as_version_7(f: BadgeFilter) -> bytes:
     assert copy is not None
     return fixed + copy.pack(
         *fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5].tolist(), *copy_p[np.triu_indices(5)].tolist(),
-        *fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER].tolist(),
+        *fs[K.FS_SH_FS:K.FS_SH_FS + _LAYOUTS[7].copy_fs].tolist(),  # no log odds
         *(int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + 17]))
+
+
+def _as_version_8(f: BadgeFilter) -> bytes:
+    """What version 8 wrote for the state of ``f``: no log odds (the main block's last double;
+    the copy's float state 19 entries), the copy as its difference from the filter."""
+    v8 = _LAYOUTS[8]
+    fixed = bytes([8]) + f.to_bytes()[1:v8.struct.size]
+    fs = f._fs[0]
+    if not fs[K.FS_SH_ACTIVE]:
+        return fixed
+    restored = v8.restore(fixed)
+    copy_fs = fs[K.FS_SH_FS:K.FS_SH_FS + v8.copy_fs].tolist()
+    copy_is = [int(v) for v in fs[K.FS_SH_IS:K.FS_SH_IS + v8.copy_is]]
+    fs_differs = [i for i, v in enumerate(copy_fs) if v != restored[2][i]]
+    is_differs = [i for i, v in enumerate(copy_is) if v != restored[3][i]]
+    mask = sum(1 << i for i in fs_differs) | sum(1 << (32 + i) for i in is_differs)
+    copy_p = fs[K.FS_SH_P:K.FS_SH_P + 25].reshape(5, 5)
+    head = _COPY_HEAD.pack(*fs[K.FS_SH_COST_KEEP:K.FS_SH_X + 5].tolist(),
+                           *copy_p[np.triu_indices(5)].tolist(), mask)
+    return (fixed + head + struct.pack(f"<{len(fs_differs)}d{len(is_differs)}q",
+                                       *(copy_fs[i] for i in fs_differs), *(copy_is[i] for i in is_differs)))
 
 
 def _as_version_6(f: BadgeFilter) -> bytes:
@@ -378,7 +400,7 @@ def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
     assert data[_CHECKPOINT_V7.size - 2] == 1
     old = BadgeFilter.from_bytes(_as_version_6(f))
     assert np.array_equal(old.x, f.x) and np.array_equal(old.P, f.P)
-    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 8  # a running badge's
+    assert old._is[0, K.IS_ORIGIN_ALONE] == 0 and old.to_bytes()[0] == 9  # a running badge's
     assert BadgeFilter.from_bytes(data).to_bytes() == data
     with pytest.raises(ValueError, match="version 6 must be 325 bytes"):
         BadgeFilter.from_bytes(_as_version_6(f) + b"\x00")
@@ -390,9 +412,49 @@ def test_version_6_checkpoint_loads_with_its_origin_confirmed() -> None:
     assert old._fs[0, K.FS_SH_ACTIVE] == 1.0 and old._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 0.0
     expected = g._fs[0].copy()
     expected[K.FS_SH_IS + K.IS_ORIGIN_ALONE] = 0.0
+    # (the log odds, the badge's and its copy's, from their alpha and beta: version 9's)
+    expected[K.FS_R_LOG_ODDS] = _log_odds_of(g._fs[0], g.config)
+    expected[K.FS_SH_FS + K.FS_R_LOG_ODDS] = _log_odds_of(g._fs[0, K.FS_SH_FS:], g.config)
     np.testing.assert_array_equal(old._fs[0], expected)
     np.testing.assert_array_equal(old._is[0], g._is[0])
     assert BadgeFilter.from_bytes(_as_version_7(g))._fs[0, K.FS_SH_IS + K.IS_ORIGIN_ALONE] == 1.0
+
+
+@pytest.mark.parametrize("version", [7, 8])
+def test_a_checkpoint_before_version_9_loads_with_the_odds_its_posterior_implies(version: int) -> None:
+    # Written with no forgetting, the odds an old checkpoint's alpha and beta imply (the
+    # closed-form Bayes factor against the prior) are the odds the kernel keeps fix by fix.
+    config = FilterConfig(noise_forgetting=1.0)
+    g, rest = _after_a_sparse_fix(config)  # with a copy
+    odds = g._fs[0, K.FS_R_LOG_ODDS]
+    assert odds != 0.0
+    assert _log_odds_of(g._fs[0], config) == pytest.approx(odds, rel=1e-9, abs=1e-12)
+    copy_fs = g._fs[0, K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER]
+    assert copy_fs[K.FS_R_LOG_ODDS] != odds
+    assert _log_odds_of(copy_fs, config) == pytest.approx(copy_fs[K.FS_R_LOG_ODDS], rel=1e-9)
+    data = g.to_bytes()
+    as_old = _as_version_7 if version == 7 else _as_version_8
+    old_data = as_old(g)
+    copy7 = _LAYOUTS[7].copy
+    assert copy7 is not None
+    # version 8: the same but the two log odds (the copy's differs from the filter's: stored)
+    assert old_data[0] == version and len(old_data) == (
+        _CHECKPOINT_V7.size + copy7.size if version == 7 else len(data) - 16)
+    old = BadgeFilter.from_bytes(old_data, config)
+    assert old._fs[0, K.FS_R_LOG_ODDS] == pytest.approx(odds, rel=1e-9)
+    assert old._fs[0, K.FS_SH_FS + K.FS_R_LOG_ODDS] == pytest.approx(copy_fs[K.FS_R_LOG_ODDS], rel=1e-9)
+    assert old.summary()["hacc_scale"] == pytest.approx(g.summary()["hacc_scale"], rel=1e-9)
+    assert old.to_bytes()[0] == 9 and len(old.to_bytes()) == len(data)
+    # the odds depend on the config (its prior): restored under the one given
+    other = FilterConfig(noise_forgetting=1.0, hacc_scale=1.5)
+    assert BadgeFilter.from_bytes(old_data, other)._fs[0, K.FS_R_LOG_ODDS] == _log_odds_of(g._fs[0], other) != (
+        pytest.approx(odds))
+    for u in rest:
+        a, b = old.process(u, FRAME), g.process(u, FRAME)
+        assert [o.accepted for o in a.fixes] == [o.accepted for o in b.fixes]
+    np.testing.assert_allclose(old.x, g.x, rtol=1e-9, atol=1e-9)
+    # nothing learnt yet: even odds
+    assert BadgeFilter.from_bytes(as_old(BadgeFilter()))._fs[0, K.FS_R_LOG_ODDS] == 0.0
 
 
 def _walk_north(f: BadgeFilter, t0: int, amplitude: float, k_true: float, n_uplinks: int,

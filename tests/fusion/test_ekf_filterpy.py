@@ -57,6 +57,9 @@ def _compare(walk_uplinks, config: FilterConfig | None = None) -> tuple[BadgeFil
     assert s["courses_rejected"] == oracle.counts["courses_rejected"]
     assert s["fixes_withdrawn"] == oracle.counts["withdrawn"]
     assert s["fixes_seen"] == oracle.counts["fixes_seen"] == sum(1 for u in walk_uplinks if u.fix is not None)
+    # The noise learnt, and the evidence for it against the prior.
+    assert s["hacc_scale"] == pytest.approx(math.sqrt(oracle.r_scale()), rel=1e-9)
+    assert s["hacc_scale_evidence"] == pytest.approx(oracle.r_scale_probability(), rel=1e-9)
     return ours, oracle
 
 
@@ -67,11 +70,11 @@ def test_equal_to_filterpy_over_whole_walks(seed: int) -> None:
     assert ours.summary()["fixes_used"] > 10
 
 
-@pytest.mark.parametrize(("seed", "n_uplinks", "multipath"), [(7, 60, 0.15), (27, 60, 0.15), (22, 80, 0.3)])
+@pytest.mark.parametrize(("seed", "n_uplinks", "multipath"), [(7, 60, 0.15), (27, 60, 0.15), (235, 80, 0.3)])
 def test_equal_to_filterpy_when_an_accepted_fix_is_withdrawn(seed: int, n_uplinks: int, multipath: float) -> None:
     # sparse fixes (every 4th uplink) with multipath: the filter withdraws an accepted fix at
-    # the second rejected one after it (docs/fusion.md, "Withdrawing an accepted fix"); seed 22
-    # twice, the second time to a copy started at the first withdrawal (its counters)
+    # the second rejected one after it (docs/fusion.md, "Withdrawing an accepted fix"); seed 235
+    # three times, once to a copy started at the withdrawal before (its counters)
     walk = make_walk(seed, n_uplinks=n_uplinks, fix_every=4, multipath_prob=multipath)
     ours = BadgeFilter()
     withdrawn = sum(o.withdrew_previous for u in walk.uplinks for o in ours.process(u, FRAME).fixes)
