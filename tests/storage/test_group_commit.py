@@ -3,10 +3,12 @@ one-by-one ingestion stores, keeps per-badge order, and one bad message does not
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -136,25 +138,36 @@ def _ingest_concurrently(group: GroupCommit, streams: list[list[NetworkUplink]])
         return [status for statuses in pool.map(run, streams) for status in statuses]
 
 
+@contextlib.contextmanager
+def _batch_sizes(pipeline: Pipeline) -> Iterator[list[int]]:
+    """The size of every batch ``pipeline`` stores inside the block (its ``ingest_batch``
+    wrapped, the real one doing the work)."""
+    sizes: list[int] = []
+    original = pipeline.ingest_batch
+
+    def recording(requests: list[IngestRequest]) -> list[IngestOutcome | Exception]:
+        sizes.append(len(requests))
+        return original(requests)
+
+    pipeline.ingest_batch = recording  # type: ignore[method-assign]
+    try:
+        yield sizes
+    finally:
+        pipeline.ingest_batch = original  # type: ignore[method-assign]
+
+
 def test_concurrent_callers_share_batches_and_store_the_sequential_tracks(database_url: str) -> None:
     sims = [walk(20 + index, 150.0) for index in range(6)]
     with pipeline_for(database_url, BADGETRACK_GROUP_COMMIT_MS=5) as (pipeline, factory, _engine):
         for index, sim in enumerate(sims):
             assert set(ingest_all(pipeline, messages(sim, f"f100000000000{index:03d}"))) == {"processed"}
         group = GroupCommit.from_pipeline(pipeline)
-        sizes: list[int] = []
-        original = pipeline.ingest_batch
-
-        def recording(requests: list[IngestRequest]) -> list[IngestOutcome | Exception]:
-            sizes.append(len(requests))
-            return original(requests)
-
-        pipeline.ingest_batch = recording  # type: ignore[method-assign]
-        try:
-            statuses = _ingest_concurrently(group, [messages(sim, f"f200000000000{index:03d}")
-                                                    for index, sim in enumerate(sims)])
-        finally:
-            group.close()
+        with _batch_sizes(pipeline) as sizes:
+            try:
+                statuses = _ingest_concurrently(group, [messages(sim, f"f200000000000{index:03d}")
+                                                        for index, sim in enumerate(sims)])
+            finally:
+                group.close()
         assert set(statuses) == {"processed"}
         assert max(sizes) > 1, sizes  # the threads' uplinks did share transactions
         for index in range(len(sims)):
@@ -241,24 +254,16 @@ def _paced_batches(pipeline: Pipeline, items: list[NetworkUplink], gap_s: float)
     """``items`` handed to a fresh group commit one every ``gap_s`` (open loop, on a schedule);
     the sizes of the batches it stored, after every uplink is committed."""
     group = GroupCommit.from_pipeline(pipeline)
-    sizes: list[int] = []
-    original = pipeline.ingest_batch
-
-    def recording(requests: list[IngestRequest]) -> list[IngestOutcome | Exception]:
-        sizes.append(len(requests))
-        return original(requests)
-
-    pipeline.ingest_batch = recording  # type: ignore[method-assign]
-    try:
-        futures = []
-        started = time.perf_counter()
-        for index, item in enumerate(items):
-            time.sleep(max(0.0, started + index * gap_s - time.perf_counter()))
-            futures.append(group.submit(item))
-        assert {future.result(timeout=120).status for future in futures} == {"processed"}
-    finally:
-        group.close()
-        pipeline.ingest_batch = original  # type: ignore[method-assign]
+    with _batch_sizes(pipeline) as sizes:
+        try:
+            futures = []
+            started = time.perf_counter()
+            for index, item in enumerate(items):
+                time.sleep(max(0.0, started + index * gap_s - time.perf_counter()))
+                futures.append(group.submit(item))
+            assert {future.result(timeout=120).status for future in futures} == {"processed"}
+        finally:
+            group.close()
     return sizes
 
 
