@@ -782,19 +782,17 @@ def learn_hacc_scale(fs, prm, r_hacc_m2, x, P, z_n, z_e, prior_var_m2, s_used, y
     if prm[C.P_NOISE_WEIGHTING] != 0.0:
         c = s_used * r_hacc_m2
         weight = (c / (prior_var_m2 + c)) ** 2
-        e = (0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2) / r_hacc_m2
-        update_scale_evidence(fs, prm, weight, e)
+        excess_m2 = 0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2
+        update_scale_evidence(fs, prm, weight, excess_m2 / r_hacc_m2)
         fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + weight
-        fs[FS_R_BETA] = rho * fs[FS_R_BETA] + weight * (
-            0.5 * (y_n * y_n + y_e * y_e) - prior_var_m2) / r_hacc_m2
+        fs[FS_R_BETA] = rho * fs[FS_R_BETA] + weight * excess_m2 / r_hacc_m2
         return
     e_n = z_n - x[0]
     e_e = z_e - x[1]
-    update_scale_evidence(fs, prm, 1.0, 0.5 * (e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1])
-                          / r_hacc_m2)
+    e = 0.5 * (e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2
+    update_scale_evidence(fs, prm, 1.0, e)
     fs[FS_R_ALPHA] = rho * fs[FS_R_ALPHA] + 1.0
-    fs[FS_R_BETA] = rho * fs[FS_R_BETA] + 0.5 * (
-        e_n * e_n + e_e * e_e + P[0, 0] + P[1, 1]) / r_hacc_m2
+    fs[FS_R_BETA] = rho * fs[FS_R_BETA] + e
 
 
 @njit(cache=True)
