@@ -230,7 +230,7 @@ def _log_reinitialised(outcome: FixOutcome) -> None:
 #    (``fusion._kernel.update_scale_evidence``; double), the copy's float state 20 entries (older:
 #    the odds their alpha and beta imply, ``_log_odds_of``, 0 where nothing was learnt; for the
 #    filter and its copy alike; it depends on the config, so ``from_bytes`` sets it after the
-#    restore, ``_Layout.odds_from_noise``).
+#    restore: the rows' ``convert``, ``_odds_from_noise``).
 _CHECKPOINT_VERSION = 9
 _UPPER = np.triu_indices(5)
 _UPPER_PAIRS = list(zip(*(ix.tolist() for ix in _UPPER), strict=True))
@@ -332,20 +332,25 @@ _FIELDS: dict[str, _Field] = {
     "last_fix_t": _fs_field(K.FS_LAST_FIX_T),  # 0: the next fix counts as sparse
     "origin_alone": _is_field(K.IS_ORIGIN_ALONE, "B"),  # 0: the origin confirmed
     "fixes_withdrawn": _is_field(K.IS_WITHDRAWN),
-    "r_log_odds": _fs_field(K.FS_R_LOG_ODDS),  # see _Layout.odds_from_noise for older versions
+    "r_log_odds": _fs_field(K.FS_R_LOG_ODDS),  # older versions: _odds_from_noise
     "copy_carried": _Field("B", lambda a: (1 if a[2][K.FS_SH_ACTIVE] != 0.0 else 0,), _put_carried, (0,)),
 }
 assert _FIELDS["stand"].count == 2 and _FIELDS["style_bank"].count == K.STYLE_SLOTS * K.STYLE_SLOT_SIZE
 
 
+# Adjusts a restored older state (the filter's and any copy's) where a field's default is not
+# enough: it may depend on the filter's config (versions before 9: ``_odds_from_noise``).
+_Convert = Callable[[_Lists, FilterConfig], None]
+
+
 class _Layout:
     """One checkpoint version: its fields in order, and the size of its copy's float and integer
     state (0: the version has no copy). A field the version lacks takes its default; ``convert``
-    adjusts an old version's values (by field name, absent ones included) where that is not
-    enough (none needs it so far)."""
+    adjusts the state restored from an old version where that is not enough (``from_bytes``
+    applies it once the copy is restored and the config known)."""
 
     def __init__(self, version: int, fields: tuple[str, ...], copy_fs: int = 0, copy_is: int = 0,
-                 convert: Callable[[dict[str, _Values]], None] | None = None, copy_delta: bool = False) -> None:
+                 convert: _Convert | None = None, copy_delta: bool = False) -> None:
         self.version = version
         self.fields = [(name, _FIELDS[name]) for name in fields]
         self.struct = struct.Struct("<B" + "".join(f.fmt for _, f in self.fields))
@@ -362,9 +367,9 @@ class _Layout:
             else:
                 to = self._to_fs if f.target[0] == 2 else self._to_is
                 to.extend((part.start + i, f.target[1] + i) for i in range(f.count))
-        self._absent = {name: f.default for name, f in _FIELDS.items() if name not in fields}
-        # those whose default is not the zeros of a new filter
-        self._absent_set = [(_FIELDS[name].put, v) for name, v in self._absent.items() if any(v)]
+        # absent fields whose default is not the zeros of a new filter
+        self._absent_set = [(f.put, f.default) for name, f in _FIELDS.items()
+                            if name not in fields and any(f.default)]
         # the copy whole, or (``copy_delta``) its head and the entries of its float and integer
         # state that differ from the filter's (``_copy_delta``)
         self.copy = (_COPY_HEAD if copy_delta else _copy_struct(copy_fs, copy_is)) if copy_fs else None
@@ -374,9 +379,6 @@ class _Layout:
         self.copy_mask = ((1 << copy_fs) - 1) | (((1 << copy_is) - 1) << 32)
         assert copy_fs <= 32 and copy_is <= 32
         self.convert = convert
-        # a version without the log odds of the learnt R scale: they are derived from alpha and
-        # beta once the config is known (``_log_odds_of``, in ``from_bytes``)
-        self.odds_from_noise = "r_log_odds" not in fields
 
     def fields_names(self) -> tuple[str, ...]:
         return tuple(name for name, _ in self.fields)
@@ -386,21 +388,15 @@ class _Layout:
         0 but FS_SH_ACTIVE, its flag."""
         flat = self.struct.unpack(data)
         lists: _Lists = ([0.0] * 5, [0.0] * 15, [0.0] * K.N_FS, [0] * K.N_IS)
-        if self.convert is None:
-            fs, state = lists[2], lists[3]
-            for src, dst in self._to_fs:
-                fs[dst] = flat[src]
-            for src, dst in self._to_is:
-                state[dst] = flat[src]
-            for put, part in self._special:
-                put(lists, flat[part])
-            for put, default in self._absent_set:
-                put(lists, default)
-        else:
-            values = dict(self._absent) | {name: flat[part] for name, _, part in self._slices}
-            self.convert(values)
-            for name, value in values.items():
-                _FIELDS[name].put(lists, value)
+        fs, state = lists[2], lists[3]
+        for src, dst in self._to_fs:
+            fs[dst] = flat[src]
+        for src, dst in self._to_is:
+            state[dst] = flat[src]
+        for put, part in self._special:
+            put(lists, flat[part])
+        for put, default in self._absent_set:
+            put(lists, default)
         return lists
 
 
@@ -422,20 +418,45 @@ def _delta_struct(n_fs: int, n_is: int) -> struct.Struct:
     return struct.Struct(f"<{n_fs}d{n_is}q")
 
 
+def _log_odds_of(fs: Sequence[float] | npt.NDArray[np.float64], config: FilterConfig) -> float:
+    """The log odds of the learnt R scale against the prior one that a float state's alpha and
+    beta imply, for a checkpoint written before the odds were kept: the closed-form Bayes factor
+    of the inverse-gamma posterior IG(alpha, beta) against the prior IG(n0, n0 s0) it grew from,
+    as if nothing had been forgotten (with ``noise_forgetting`` 1 it is the odds the kernel keeps,
+    fix by fix; tested). 0 (even) where nothing was learnt."""
+    alpha, beta = float(fs[K.FS_R_ALPHA]), float(fs[K.FS_R_BETA])
+    if alpha <= 0.0 or beta <= 0.0:
+        return 0.0
+    s0 = config.hacc_scale**2
+    alpha0 = config.noise_prior_fixes
+    beta0 = alpha0 * s0
+    return (alpha0 * math.log(beta0) - math.lgamma(alpha0) + math.lgamma(alpha)
+            - alpha * math.log(beta) + (alpha - alpha0) * math.log(s0) + (beta - beta0) / s0)
+
+
+def _odds_from_noise(lists: _Lists, config: FilterConfig) -> None:
+    """Versions before 9 kept no log odds of the learnt R scale: the odds their alpha and beta
+    imply, for the filter and its copy alike (0 where nothing was learnt)."""
+    fs = lists[2]
+    fs[K.FS_R_LOG_ODDS] = _log_odds_of(fs, config)
+    if fs[K.FS_SH_ACTIVE] == 1.0:
+        fs[K.FS_SH_FS + K.FS_R_LOG_ODDS] = _log_odds_of(fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER], config)
+
+
 _V1 = ("flags", "time", "gap_seconds", "x", "P", "steps", "fixes_used", "outliers", "reinitialisations",
        "gaps", "overlaps", "fixes_seen", "consecutive")
 _V2 = _V1 + ("amp_ref", "zaru_used", "zaru_rejected", "style_changes", "courses_rejected", "course_consecutive")
 _V5 = _V2 + ("noise", "style_bank", "stand")
 _V7 = _V5 + ("last_fix_t", "origin_alone", "copy_carried")
 _LAYOUTS = {layout.version: layout for layout in (
-    _Layout(1, _V1),
-    _Layout(2, _V2),
-    _Layout(3, _V2 + ("noise",)),
-    _Layout(4, _V2 + ("noise", "style_bank")),
-    _Layout(5, _V5),
-    _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16),
-    _Layout(7, _V7, copy_fs=19, copy_is=17),
-    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=19, copy_is=18, copy_delta=True),
+    _Layout(1, _V1, convert=_odds_from_noise),
+    _Layout(2, _V2, convert=_odds_from_noise),
+    _Layout(3, _V2 + ("noise",), convert=_odds_from_noise),
+    _Layout(4, _V2 + ("noise", "style_bank"), convert=_odds_from_noise),
+    _Layout(5, _V5, convert=_odds_from_noise),
+    _Layout(6, _V5 + ("last_fix_t", "copy_carried"), copy_fs=19, copy_is=16, convert=_odds_from_noise),
+    _Layout(7, _V7, copy_fs=19, copy_is=17, convert=_odds_from_noise),
+    _Layout(8, _V7 + ("fixes_withdrawn",), copy_fs=19, copy_is=18, copy_delta=True, convert=_odds_from_noise),
     _Layout(9, _V7 + ("fixes_withdrawn", "r_log_odds"), copy_fs=20, copy_is=18, copy_delta=True),
 )}
 _CHECKPOINT = _LAYOUTS[_CHECKPOINT_VERSION]
@@ -622,12 +643,8 @@ class BadgeFilter:
         if copy_block:
             _restore_copy(lists, copy_block, layout)
         self = cls(config)
-        if layout.odds_from_noise:
-            fs = lists[2]
-            fs[K.FS_R_LOG_ODDS] = _log_odds_of(fs, self.config)
-            if carried:
-                copy_fs = fs[K.FS_SH_FS:K.FS_SH_FS + K.N_FS_FILTER]
-                fs[K.FS_SH_FS + K.FS_R_LOG_ODDS] = _log_odds_of(copy_fs, self.config)
+        if layout.convert is not None:
+            layout.convert(lists, self.config)
         self._x[0] = lists[0]
         upper = np.array(lists[1])
         p = self._p[0]
@@ -677,22 +694,6 @@ class BadgeFilter:
             "hacc_scale_evidence": K.r_scale_probability(self._fs[0], self._params),
             "hacc_scale_learnt": math.sqrt(K.r_scale_learnt(self._fs[0], self._params)),
         }
-
-
-def _log_odds_of(fs: Sequence[float] | npt.NDArray[np.float64], config: FilterConfig) -> float:
-    """The log odds of the learnt R scale against the prior one that a float state's alpha and
-    beta imply, for a checkpoint written before the odds were kept: the closed-form Bayes factor
-    of the inverse-gamma posterior IG(alpha, beta) against the prior IG(n0, n0 s0) it grew from,
-    as if nothing had been forgotten (with ``noise_forgetting`` 1 it is the odds the kernel keeps,
-    fix by fix; tested). 0 (even) where nothing was learnt."""
-    alpha, beta = float(fs[K.FS_R_ALPHA]), float(fs[K.FS_R_BETA])
-    if alpha <= 0.0 or beta <= 0.0:
-        return 0.0
-    s0 = config.hacc_scale**2
-    alpha0 = config.noise_prior_fixes
-    beta0 = alpha0 * s0
-    return (alpha0 * math.log(beta0) - math.lgamma(alpha0) + math.lgamma(alpha)
-            - alpha * math.log(beta) + (alpha - alpha0) * math.log(s0) + (beta - beta0) / s0)
 
 
 def process_batch(

@@ -100,15 +100,16 @@ def test_the_current_layout_writes_every_field() -> None:
 
 
 def test_a_row_can_convert_what_defaults_cannot() -> None:
-    # (no version needs it yet) a row's conversion sees every field by name, absent ones at
-    # their defaults, before the state is built
-    def origin_alone_when_uninitialised(values: dict) -> None:
-        values["origin_alone"] = (0 if values["flags"][0] & 1 else 1,)
+    # a row's conversion sees the restored state (absent fields at their defaults) and the config
+    def origin_alone_when_uninitialised(lists: ekf._Lists, config: object) -> None:
+        lists[3][K.IS_ORIGIN_ALONE] = 0 if lists[3][K.IS_INITIALISED] else 1
 
     row = ekf._Layout(5, ekf._LAYOUTS[5].fields_names(), convert=origin_alone_when_uninitialised)
     data = bytes.fromhex(_DOC["versions"]["5"]["checkpoints"][0]["hex"])
     plain = ekf._LAYOUTS[5].restore(data)
     converted = row.restore(data)
+    assert row.convert is not None
+    row.convert(converted, BadgeFilter().config)
     assert converted[2] == plain[2] and converted[0] == plain[0] and converted[1] == plain[1]
     assert [a for i, a in enumerate(converted[3]) if i != K.IS_ORIGIN_ALONE] == [
         a for i, a in enumerate(plain[3]) if i != K.IS_ORIGIN_ALONE]
