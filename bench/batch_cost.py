@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from app.db.migrate import upgrade  # noqa: E402
 from app.pipeline.ingest import IngestOutcome, IngestRequest  # noqa: E402
+from bench.ingest_ceiling import _processes  # noqa: E402
 from ingest.messages import NetworkUplink  # noqa: E402
 from tests.databases import fresh_postgres_database  # noqa: E402
 from tests.storage.helpers import messages, pipeline_for, walk  # noqa: E402
@@ -59,15 +60,10 @@ def backend_pids(database: str) -> list[int]:
     """The PostgreSQL backends serving ``database`` (their process title names it:
     ``postgres: 15/main: user database host(port) state``)."""
     pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            words = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode("utf-8", "replace").split()
-        except OSError:
-            continue
+    for pid, (*_, command) in _processes().items():
+        words = command.split()
         if len(words) >= 4 and words[0] == "postgres:" and database in words[2:4]:
-            pids.append(int(entry.name))
+            pids.append(pid)
     return pids
 
 
