@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from collections import namedtuple
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from types import TracebackType
 from typing import Any, cast
 from weakref import WeakKeyDictionary
 
@@ -138,27 +140,144 @@ def _compiled(statement: ClauseElement, dialect: Dialect, keys: tuple[str, ...] 
     return found
 
 
+def _raise_driver_error(connection: Connection, sql: str, error: Exception, cursor: Any) -> None:
+    """A driver error raised as SQLAlchemy's (``OperationalError`` for an outage, with the SQLSTATE
+    in ``orig``), a dropped connection invalidated, as ``Connection.execute`` does."""
+    dialect = connection.dialect
+    disconnect = dialect.is_disconnect(cast(Any, error), connection.connection.dbapi_connection, cursor)
+    if disconnect:
+        connection.invalidate(error)
+    raise DBAPIError.instance(sql, None, error, dialect.loaded_dbapi.Error,
+                              connection_invalidated=disconnect, dialect=dialect) from error
+
+
+def _close_cursor(connection: Connection, cursor: Any) -> None:
+    try:
+        cursor.close()
+    except connection.dialect.loaded_dbapi.Error:
+        pass
+
+
 def _on_driver(connection: Connection, sql: str, work: Any) -> Any:
     """``work(cursor)`` on the connection's DB-API cursor, in its transaction; a driver error is
-    raised as SQLAlchemy's (``OperationalError`` for an outage, with the SQLSTATE in ``orig``), and
-    a dropped connection is invalidated, as ``Connection.execute`` does."""
-    dialect = connection.dialect
+    raised as SQLAlchemy's (``_raise_driver_error``)."""
     dbapi_connection = connection.connection.dbapi_connection
     assert dbapi_connection is not None
     cursor = dbapi_connection.cursor()
     try:
         return work(cursor)
-    except dialect.loaded_dbapi.Error as error:
-        disconnect = dialect.is_disconnect(error, dbapi_connection, cursor)
-        if disconnect:
-            connection.invalidate(error)
-        raise DBAPIError.instance(sql, None, error, dialect.loaded_dbapi.Error,
-                                  connection_invalidated=disconnect, dialect=dialect) from error
+    except connection.dialect.loaded_dbapi.Error as error:
+        _raise_driver_error(connection, sql, error, cursor)
+        raise AssertionError("unreachable") from None
     finally:
+        _close_cursor(connection, cursor)
+
+
+def _pipelines(connection: Connection) -> bool:
+    """Whether the connection's driver is psycopg 3 with libpq's pipeline mode."""
+    if connection.dialect.driver != "psycopg":
+        return False
+    from psycopg import Pipeline  # here: SQLite-only installs need not import psycopg at all
+
+    return bool(Pipeline.is_supported())
+
+
+@contextmanager
+def _driver_pipeline(connection: Connection, sql: str) -> Iterator[Any]:
+    """The DB-API connection in psycopg's pipeline mode: statements are sent without waiting for
+    their results, which arrive at the end in one round trip (the pipeline's Sync); driver errors
+    raised as SQLAlchemy's (``_raise_driver_error``), inside the block or at its end."""
+    dbapi_connection = connection.connection.dbapi_connection
+    assert dbapi_connection is not None
+    try:
+        with dbapi_connection.pipeline():
+            yield dbapi_connection
+    except connection.dialect.loaded_dbapi.Error as error:
+        _raise_driver_error(connection, sql, error, None)
+
+
+def driver_statement_and_rows(
+    connection: Connection, sql: str, statement: Select[Any], parameters: Mapping[str, Any]
+) -> list[Any]:
+    """``driver_statement(connection, sql)`` then ``driver_rows(connection, statement, parameters)``
+    in ONE round trip on psycopg (a pipeline; with the transaction's BEGIN, which psycopg sends
+    first when the connection is idle): where the three were three round trips, each costing
+    psycopg's wait and PostgreSQL's reading of a message of its own. Elsewhere, one after the other."""
+    if not _pipelines(connection):
+        driver_statement(connection, sql)
+        return driver_rows(connection, statement, parameters)
+    compiled = _compiled(statement, connection.dialect, None)
+    values = compiled.parameters(parameters)
+    with _driver_pipeline(connection, compiled.sql) as dbapi_connection:
+        first, second = dbapi_connection.cursor(), dbapi_connection.cursor()
+        first.execute(sql)
+        second.execute(compiled.sql, values)
+    try:  # the results arrived with the pipeline's end
+        return compiled.rows(second, connection.dialect)
+    finally:
+        _close_cursor(connection, first)
+        _close_cursor(connection, second)
+
+
+class DriverWrites:
+    """Several ``driver_executemany`` in ONE psycopg pipeline: every row of every statement sent,
+    then one Sync and the results (row counts) read once, where each executemany opened, synced
+    and closed a pipeline of its own (a round trip and psycopg's pipeline set-up each; 15-22 % of
+    the committer threads' samples at 333 uplinks/s, bench/RESULTS.md). Elsewhere (SQLite), each
+    ``executemany`` runs at once.
+
+    The row counts are known only once the block has ended: ``executemany`` returns an index into
+    ``counts``. A failed statement fails the block (the transaction is then aborted anyway): its
+    error, as SQLAlchemy's, is raised at the block's end or by a later ``executemany``.
+    """
+
+    def __init__(self, connection: Connection) -> None:
+        self._connection = connection
+        self._pipelined = _pipelines(connection)
+        self._cursors: list[Any] = []
+        self.counts: list[int] = []
+        self._pipeline: Any = None
+
+    def __enter__(self) -> DriverWrites:
+        if self._pipelined:
+            self._pipeline = _driver_pipeline(self._connection, "-- batched writes")
+            self._dbapi = self._pipeline.__enter__()
+        return self
+
+    def executemany(self, statement: ClauseElement, rows: Sequence[Mapping[str, Any]]) -> int:
+        """Queue (psycopg) or run ``statement`` for ``rows``; the index of its count in ``counts``."""
+        index = len(self.counts)
+        self.counts.append(0)
+        if not rows:
+            return index
+        if not self._pipelined:
+            self.counts[index] = driver_executemany(self._connection, statement, rows)
+            return index
+        cursor = self._dbapi.cursor()
+        self._cursors.append((index, cursor))
         try:
-            cursor.close()
-        except dialect.loaded_dbapi.Error:
-            pass
+            compiled = _compiled(statement, self._connection.dialect, tuple(rows[0]))
+            values = [compiled.parameters(row) for row in rows]
+            if len(values) == 1:
+                cursor.execute(compiled.sql, values[0])
+            else:
+                cursor.executemany(compiled.sql, values)
+        except self._connection.dialect.loaded_dbapi.Error as error:
+            _raise_driver_error(self._connection, "-- batched writes", error, cursor)
+        return index
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
+                 traceback: TracebackType | None) -> None:
+        if self._pipeline is None:
+            return
+        try:
+            self._pipeline.__exit__(kind, error, traceback)
+            if kind is None:
+                for index, cursor in self._cursors:
+                    self.counts[index] = int(cursor.rowcount)
+        finally:
+            for _index, cursor in self._cursors:
+                _close_cursor(self._connection, cursor)
 
 
 def driver_rows(connection: Connection, statement: Select[Any], parameters: Mapping[str, Any]) -> list[Any]:

@@ -72,10 +72,10 @@ from app.db.engine import writer_engine
 from app.db.models import Badge, Facility, FacilityApplication, NetworkEventRecord
 from app.db.models import Uplink as UplinkRow
 from app.db.sql import (
+    DriverWrites,
     allocate_uplink_ids,
-    driver_executemany,
     driver_rows,
-    driver_statement,
+    driver_statement_and_rows,
     insert_ignore,
     next_uplink_id,
 )
@@ -84,11 +84,11 @@ from app.pipeline.gnss_interval import interval_step
 from app.pipeline.gnss_on_demand import FIX_BADGE_COLUMNS, FixBadge, FixOnDemand
 from app.pipeline.ownership import DeviceConflict, StoredDevice, claimed_facility_id
 from app.pipeline.replay import (
+    CHUNK_INSERT,
     BadgeRunner,
     chain_end_values,
     decode_archived,
     delete_chunks,
-    insert_chunks,
     newest_point,
     position_values,
 )
@@ -497,13 +497,14 @@ class Pipeline:
                     if isinstance(request.message, NetworkUplink)}
         forced: set[int] = set()  # found not to fit the batched path (a stored dedup key): one by one
         batched: dict[int, IngestOutcome] = {}
+        fixes: list[tuple[int, int, int]] = []
         try:
             partitions.ensure_days(self._engine, {day for item in prepared.values()
                                                   for day in (item.day, *item.chunk_days)})
             for attempt in range(1, MAX_ATTEMPTS + len(requests) + 1):
                 try:
                     with self._transaction() as session:
-                        batched, refused = self._batch(session, requests, prepared, forced)
+                        batched, refused, fixes = self._batch(session, requests, prepared, forced)
                     break
                 except _NotBatchable as reclassify:
                     if not reclassify.indexes:
@@ -521,7 +522,9 @@ class Pipeline:
             # message that causes it, which reports it (a database outage is a 503, not a bug).
             log.warning("ingest batch failed, its messages are ingested one by one",
                         extra={"batch_size": len(requests), "error": repr(error)[:500]})
-            batched, refused = {}, {}
+            batched, refused, fixes = {}, {}, []
+        for used, rejected, reinitialised in fixes:  # committed: counted once, whatever was rolled back before
+            metrics.record_fixes(used=used, rejected=rejected, reinitialised=reinitialised)
         for index, outcome in batched.items():
             results[index] = outcome
             metrics.record_ingest(requests[index].message.network, outcome.status,
@@ -538,9 +541,10 @@ class Pipeline:
 
     def _batch(
         self, session: Session, requests: Sequence[IngestRequest], prepared: dict[int, _Prepared], forced: set[int],
-    ) -> tuple[dict[int, IngestOutcome], dict[int, Exception]]:
+    ) -> tuple[dict[int, IngestOutcome], dict[int, Exception], list[tuple[int, int, int]]]:
         """The batched path in the open transaction: (outcomes of the batched messages, the
-        messages refused with ForeignDeviceError); the rest is left to ``ingest``."""
+        messages refused with ForeignDeviceError, the fix counts of its steps, to be recorded once
+        it has committed); the rest is left to ``ingest``."""
         connection = session.connection()
         refused: dict[int, Exception] = {}
         candidates = [
@@ -549,12 +553,13 @@ class Pipeline:
             and prepared[index].status == "processed"
         ]
         if not candidates:
-            return {}, refused
+            return {}, refused, []
         uplinks = {index: cast(NetworkUplink, requests[index].message) for index in candidates}
         dev_euis = sorted({uplinks[index].dev_eui.lower() for index in candidates})
-        if self._draws_ids:
-            driver_statement(connection, _GENERIC_PLANS)
-        locked = driver_rows(connection, self._lock_badges, self._lock_parameters(dev_euis, len(candidates)))
+        lock = self._lock_parameters(dev_euis, len(candidates))
+        # PostgreSQL: the SET LOCAL and the lock in one round trip (with BEGIN when it is still due).
+        locked = (driver_statement_and_rows(connection, _GENERIC_PLANS, self._lock_badges, lock) if self._draws_ids
+                  else driver_rows(connection, self._lock_badges, lock))
         rows = {row.dev_eui: row for row in locked}
         drawn: list[int] = (locked[0].new_uplink_ids or []) if locked and self._draws_ids else []
         # Application -> mapped facility (None: not mapped): the locked badges' own applications
@@ -600,21 +605,14 @@ class Pipeline:
             views.setdefault(dev_eui, _BadgeView(row._asdict()))
             chosen.append(index)
         if not chosen:
-            return {}, refused
-        # The raw rows first (one statement), then the steps in arrival order.
+            return {}, refused, []
+        # The steps in arrival order, then the three writes (raw rows, chunks, badge rows) in one
+        # pipeline. The steps read nothing the raw rows hold (an in-order step starts from the
+        # badge row; the alert rules read geofence states and alerts), so their rows can wait
+        # for the end; a step's own statements (alerts) run through SQLAlchemy, outside the pipeline.
         ids = drawn[:len(chosen)] if len(drawn) >= len(chosen) else allocate_uplink_ids(connection, len(chosen))
-        archived = [_archive_row(uplinks[index], prepared[index], facility_id=views[dev_eui].facility_id,
-                                 badge_id=views[dev_eui].id, dedup_key=prepared[index].dedup_key,
-                                 status="processed", error=None, dev_eui=None) | {"id": uplink_id}
-                    for index, uplink_id in zip(chosen, ids, strict=True)
-                    for dev_eui in (uplinks[index].dev_eui.lower(),)]
-        if driver_executemany(connection, self._insert_uplinks, archived) != len(archived):
-            # A repeat of an uplink stored earlier (rare: it would be behind the badge's newest):
-            # roll back, and the single path says 'duplicate'.
-            inserted = set(connection.execute(select(_UPLINKS.c.id).where(_UPLINKS.c.id.in_(ids))).scalars())
-            raise _NotBatchable([index for index, uplink_id in zip(chosen, ids, strict=True)
-                                 if uplink_id not in inserted])
         chunks: list[dict[str, Any]] = []
+        fixes: list[tuple[int, int, int]] = []
         changes: dict[int, dict[str, Any]] = {}
         outcomes: dict[int, IngestOutcome] = {}
         for index, uplink_id in zip(chosen, ids, strict=True):
@@ -622,17 +620,30 @@ class Pipeline:
             decoded = prepared[index].decoded
             assert decoded is not None
             current = _Ingesting(session, cast(LockedBadge, view), uplinks[index], prepared[index], uplink_id,
-                                 chunk_sink=chunks)
+                                 chunk_sink=chunks, fix_sink=fixes)
             outcomes[index] = self._in_order(current, decoded)
             view.apply(current.changes)
             changes.setdefault(view.id, {}).update(current.changes)
-        insert_chunks(session, chunks)
+        archived = [_archive_row(uplinks[index], prepared[index], facility_id=views[dev_eui].facility_id,
+                                 badge_id=views[dev_eui].id, dedup_key=prepared[index].dedup_key,
+                                 status="processed", error=None, dev_eui=None) | {"id": uplink_id}
+                    for index, uplink_id in zip(chosen, ids, strict=True)
+                    for dev_eui in (uplinks[index].dev_eui.lower(),)]
         by_columns: dict[tuple[str, ...], list[dict[str, Any]]] = {}
         for badge_id, values in changes.items():
             by_columns.setdefault(tuple(sorted(values)), []).append({**values, "update_badge_id": badge_id})
-        for parameters in by_columns.values():
-            driver_executemany(connection, _UPDATE_BADGE, parameters)
-        return outcomes, refused
+        with DriverWrites(connection) as writes:
+            raw = writes.executemany(self._insert_uplinks, archived)
+            writes.executemany(CHUNK_INSERT, chunks)
+            for parameters in by_columns.values():
+                writes.executemany(_UPDATE_BADGE, parameters)
+        if writes.counts[raw] != len(archived):
+            # A repeat of an uplink stored earlier (rare: it would be behind the badge's newest):
+            # roll back, and the single path says 'duplicate'.
+            inserted = set(connection.execute(select(_UPLINKS.c.id).where(_UPLINKS.c.id.in_(ids))).scalars())
+            raise _NotBatchable([index for index, uplink_id in zip(chosen, ids, strict=True)
+                                 if uplink_id not in inserted])
+        return outcomes, refused, fixes
 
     def _create_badges(
         self, session: Session, requests: Sequence[IngestRequest], indexes: list[int], rows: dict[str, Any],
@@ -927,7 +938,7 @@ class Pipeline:
             # the facility's first origin. Only while the facility has no origin (rare).
             facility = current.session.get(Facility, current.badge.facility_id, populate_existing=True)
         return BadgeRunner(current.session, current.badge, facility, self._config, frame=frame,
-                           chunk_sink=current.chunk_sink)
+                           chunk_sink=current.chunk_sink, fix_sink=current.fix_sink)
 
     def _finish(self, current: _Ingesting, status: Status, *, alert_points: TrackArrays | None = None,
                 in_order: bool = False, **extra: Any) -> IngestOutcome:
@@ -958,6 +969,9 @@ class _Ingesting:
     # Group commit (``Pipeline.ingest_batch``): chunk rows are collected here and the badge row is
     # written once per batch by the caller, instead of per uplink. None: written at once.
     chunk_sink: list[dict[str, Any]] | None = None
+    # Group commit: the steps' fix counts, recorded by ``ingest_batch`` once the batch has committed
+    # (a batch rolled back and ingested again would count them twice). None: recorded at once.
+    fix_sink: list[tuple[int, int, int]] | None = None
     changes: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:

@@ -27,7 +27,6 @@ from sqlalchemy.orm import Session
 from app.common import metrics
 from app.db.models import Badge, Facility, TrackChunk
 from app.db.models import Uplink as UplinkRow
-from app.db.sql import driver_executemany
 from app.pipeline.facilities import facility_frame, set_origin
 from app.tracks.archive import ArchivedUplink
 from app.tracks.chunks import TrackArrays, chunk_rows, events_json, to_datetime
@@ -58,12 +57,9 @@ class BadgeKey(Protocol):
     def facility_id(self) -> int: ...
 
 
-_CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
-
-
-def insert_chunks(session: Session, rows: list[dict[str, Any]]) -> None:
-    """Insert chunk rows a ``BadgeRunner`` collected (one executemany: pipelined by psycopg 3)."""
-    driver_executemany(session.connection(), _CHUNK_INSERT, rows)
+# The chunk rows' INSERT; a group-commit batch executes it on the driver (``DriverWrites``)
+# with the rows its ``BadgeRunner`` steps collected.
+CHUNK_INSERT = insert(cast(Table, TrackChunk.__table__))
 
 
 def delete_chunks(session: Session, badge_id: int, uplinks: Iterable[ArchivedUplink]) -> None:
@@ -111,7 +107,9 @@ class BadgeRunner:
     spares loading the facility; the ``Facility`` row is then only loaded when a fix must set a
     still-missing origin. Chunks are written with Core on the session's connection (no ORM
     bulk-insert machinery: this is the hot path of every uplink), or, given ``chunk_sink``,
-    appended to it for the caller to insert with the rest of its batch (group commit).
+    appended to it for the caller to insert with the rest of its batch (group commit). Given
+    ``fix_sink``, each step's fix counts (used, rejected, re-initialised) are appended to it for the
+    caller to record once its transaction has committed, instead of being recorded at once.
     """
 
     def __init__(
@@ -123,9 +121,11 @@ class BadgeRunner:
         *,
         frame: LocalFrame | None = None,
         chunk_sink: list[dict[str, Any]] | None = None,
+        fix_sink: list[tuple[int, int, int]] | None = None,
     ) -> None:
         self._session = session
         self._chunk_sink = chunk_sink
+        self._fix_sink = fix_sink
         self._badge_id = badge.id
         self._facility_id = badge.facility_id
         self._facility = facility
@@ -151,11 +151,13 @@ class BadgeRunner:
         filt = BadgeFilter.from_bytes(state, self._config) if state else BadgeFilter(self._config)
         frame = self._frame_for(uplink)
         output = filt.process(uplink, frame)
-        metrics.record_fixes(
-            used=sum(fix.accepted for fix in output.fixes),
-            rejected=sum(not fix.accepted and not fix.reinitialised for fix in output.fixes),
-            reinitialised=sum(fix.reinitialised for fix in output.fixes),
-        )
+        counts = (sum(fix.accepted for fix in output.fixes),
+                  sum(not fix.accepted and not fix.reinitialised for fix in output.fixes),
+                  sum(fix.reinitialised for fix in output.fixes))
+        if self._fix_sink is not None:
+            self._fix_sink.append(counts)
+        else:
+            metrics.record_fixes(used=counts[0], rejected=counts[1], reinitialised=counts[2])
         state_after = filt.to_bytes()
         arrays = TrackArrays.from_points(output.points, frame)
         rows = chunk_rows(
@@ -170,7 +172,7 @@ class BadgeRunner:
         if self._chunk_sink is not None:
             self._chunk_sink.extend(rows)
         else:  # one row (the usual case) as a single execute; several as one executemany
-            self._session.connection().execute(_CHUNK_INSERT, rows[0] if len(rows) == 1 else rows)
+            self._session.connection().execute(CHUNK_INSERT, rows[0] if len(rows) == 1 else rows)
         return StepResult(uplink_id, uplink, state_after, arrays, filt.summary())
 
     def run(self, state: bytes | None, steps: Sequence[tuple[int, Uplink]]) -> list[StepResult]:

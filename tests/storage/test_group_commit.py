@@ -289,3 +289,108 @@ def test_a_moderate_steady_stream_gathers_past_the_window(database_url: str) -> 
     assert rate_aware >= 4.0 and rate_aware >= 2.0 * window_only, (window_only, rate_aware)
     for index in range(len(sims)):
         assert _same_track(factory, f"ab2{index:013x}", f"ab1{index:013x}")
+
+
+def _rows(
+    factory: object, table: type, badge_column: object, dev_eui: str, skip: tuple[str, ...],
+) -> list[tuple[object, ...]]:
+    """Every stored row of ``table`` of the badge, every column but ``skip``, in the table's key order."""
+    columns = [column for column in table.__table__.columns if column.key not in skip]  # type: ignore[attr-defined]
+    with factory() as session:  # type: ignore[operator]
+        badge_id = session.scalars(select(Badge.id).where(Badge.dev_eui == dev_eui)).one()
+        order = [column for column in table.__table__.primary_key.columns if column.key not in skip]  # type: ignore[attr-defined]
+        return [tuple(row) for row in session.execute(
+            select(*columns).where(badge_column == badge_id).order_by(*order, *columns[:2]))]
+
+
+def test_a_batch_writes_every_column_as_one_by_one_ingestion_does(database_url: str) -> None:
+    """The batch's writes (on PostgreSQL sent in one pipeline after the filter steps): every
+    column of the raw rows (the raw body and radio JSON, payload, times, floats), of the chunks
+    (their events JSON included) and of the badge rows equals what the single path stored for the
+    same uplinks, which writes row by row through SQLAlchemy."""
+    walks = [walk(20 + index, 300.0) for index in range(4)]
+    length = min(len(sim.uplinks) for sim in walks)
+    with pipeline_for(database_url) as (pipeline, factory, _engine):
+        for index, sim in enumerate(walks):
+            assert set(ingest_all(pipeline, messages(sim, f"ae0000000000000{index}")[:length])) == {"processed"}
+        streams = [messages(sim, f"af0000000000000{index}")[:length] for index, sim in enumerate(walks)]
+        assert set(_statuses(_batch(pipeline, [stream[0] for stream in streams]))) == {"processed"}  # creates them
+        rest = [item for round_ in zip(*[stream[1:] for stream in streams], strict=True) for item in round_]
+        for start in range(0, len(rest), len(streams)):  # every batch: one uplink of each badge
+            assert set(_statuses(_batch(pipeline, rest[start:start + len(streams)]))) == {"processed"}
+        for index in range(len(walks)):
+            batched, single = f"af0000000000000{index}", f"ae0000000000000{index}"
+            uplink_skip = ("id", "badge_id", "dedup_key", "raw")
+            assert _rows(factory, UplinkRow, UplinkRow.badge_id, batched, uplink_skip) == \
+                _rows(factory, UplinkRow, UplinkRow.badge_id, single, uplink_skip)
+            chunk_skip = ("uplink_id", "badge_id")
+            assert _rows(factory, TrackChunk, TrackChunk.badge_id, batched, chunk_skip) == \
+                _rows(factory, TrackChunk, TrackChunk.badge_id, single, chunk_skip)
+            badge_skip = ("id", "dev_eui", "first_seen_at")
+            assert _rows(factory, Badge, Badge.id, batched, badge_skip) == \
+                _rows(factory, Badge, Badge.id, single, badge_skip)
+            with factory() as session:  # the raw bodies: the same but for the DevEUI they name
+                raws = [session.scalars(select(UplinkRow.raw).join(Badge, Badge.id == UplinkRow.badge_id)
+                                        .where(Badge.dev_eui == dev_eui).order_by(UplinkRow.t0)).all()
+                        for dev_eui in (batched, single)]
+            assert [json_text(raw).replace(batched.upper(), single.upper()).replace(batched, single)
+                    for raw in raws[0]] == [json_text(raw) for raw in raws[1]]
+
+
+def json_text(value: object) -> str:
+    import json
+
+    return json.dumps(value, sort_keys=True)
+
+
+class _ProtocolTrace:
+    """libpq's trace of the messages one pooled psycopg connection sends (``PGconn.trace``)."""
+
+    def __init__(self, engine: object, path: str) -> None:
+        self._file = open(path, "w")  # noqa: SIM115 - closed by close()
+        self.path = path
+
+        def trace(dbapi_connection: object, _record: object, _proxy: object) -> None:
+            pgconn = dbapi_connection.pgconn  # type: ignore[attr-defined]
+            pgconn.trace(self._file.fileno())
+            from psycopg.pq import Trace
+
+            pgconn.set_trace_flags(Trace.SUPPRESS_TIMESTAMPS | Trace.REGRESS_MODE)
+
+        from sqlalchemy import event
+
+        event.listen(engine, "checkout", trace)
+
+    def sent(self) -> list[str]:
+        """The names of the messages sent so far (``F`` lines), in order."""
+        self._file.flush()
+        with open(self.path) as lines:
+            return [line.rstrip("\n").split("\t")[2].split(" ")[0] for line in lines if line.startswith("F\t")]
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def test_a_steady_batch_is_five_round_trips(database_url: str, tmp_path: object) -> None:
+    """PostgreSQL: a steady batch of 8 uplinks (8 badges) sends the pool's pre-ping, BEGIN (psycopg
+    syncs after it), the SET LOCAL and the lock in one pipeline, then the raw rows, the chunks and
+    the badge rows in one pipeline, then COMMIT: 5 waits for the server (a Query or a Sync each),
+    where the SET and the lock had one each and each of the three writes a pipeline (and a Sync) of
+    its own (8)."""
+    if not database_url.startswith("postgresql"):
+        pytest.skip("psycopg's pipeline mode")
+    streams = [messages(walk(index, 200.0), f"ad00000000000{index:03d}") for index in range(8)]
+    with pipeline_for(database_url) as (pipeline, _factory, engine):
+        assert set(_statuses(_batch(pipeline, [stream[0] for stream in streams]))) == {"processed"}
+        trace = _ProtocolTrace(engine, f"{tmp_path}/trace.txt")
+        try:
+            engine.pool.dispose()  # the next checkout connects anew, traced; the first batch below warms it
+            assert set(_statuses(_batch(pipeline, [stream[1] for stream in streams]))) == {"processed"}
+            before = len(trace.sent())
+            assert set(_statuses(_batch(pipeline, [stream[2] for stream in streams]))) == {"processed"}
+            sent = trace.sent()[before:]
+        finally:
+            trace.close()
+    waits = [message for message in sent if message in ("Query", "Sync")]
+    assert len(waits) == 5, "\n".join(sent)
+    assert sent.count("Execute") == 3 + 3 * len(streams), sent  # BEGIN, SET, lock; a row of each write per uplink
