@@ -36,8 +36,10 @@ thread future wrapped for the loop: a batch's answers reach each loop in one
 wake-up of the loop per request (together about a tenth of the server's time per uplink).
 
 With the lock statement drawing the batch's uplink ids and the mapped facilities of its badges'
-applications, a steady-state batch is the pool's pre-ping, BEGIN, the lock, three pipelined
-executemany (raw rows, chunks, badge updates) and COMMIT: 7 round trips where it was 9.
+applications, a steady-state batch on PostgreSQL is 5 round trips: the pool's pre-ping, BEGIN
+(psycopg waits for it), the SET LOCAL and the lock in one pipeline, the three writes (raw rows,
+chunks, badge updates) in one pipeline after the filter steps, and COMMIT (it was 8: the SET, the
+lock and each write had a round trip of their own; ``Pipeline._batch``, ``app.db.sql``).
 
 ``BADGETRACK_GROUP_COMMIT_MAX=1`` turns it off: ``ingest`` calls the pipeline in the caller's
 thread (one transaction per uplink, several in parallel), as before group commit.

@@ -484,9 +484,9 @@ class Pipeline:
         each caller then). The batched path takes the common case: an uplink that decodes, of a
         badge that exists (or is created here, in bulk) and that this message may feed, in order
         (past the badge's newest, counting the batch's earlier uplinks of that badge). For those:
-        one lock statement over the batch's badges in dev_eui order, one multi-row INSERT of the
-        raw rows, the filter steps in arrival order against the in-memory badge state, one
-        executemany of the chunks and of the badge updates, one commit. Everything else (late
+        one lock statement over the batch's badges in dev_eui order, the filter steps in arrival
+        order against the in-memory badge state, then the raw rows, the chunks and the badge
+        updates (on PostgreSQL in one pipeline: ``DriverWrites``), one commit. Everything else (late
         uplinks, duplicates, decode errors, simulated uplinks, events, conflicts), and every later
         message of the same badge in the batch (per-badge order), is then ingested one by one by
         ``ingest``, the exact single path. If the batch's transaction fails, nothing of it is
