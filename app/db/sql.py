@@ -200,20 +200,23 @@ def driver_statement_and_rows(
     connection: Connection, sql: str, statement: Select[Any], parameters: Mapping[str, Any]
 ) -> list[Any]:
     """``driver_statement(connection, sql)`` then ``driver_rows(connection, statement, parameters)``
-    in ONE round trip on psycopg (a pipeline; with the transaction's BEGIN, which psycopg sends
-    first when the connection is idle): where the three were three round trips, each costing
-    psycopg's wait and PostgreSQL's reading of a message of its own. Elsewhere, one after the other."""
+    in ONE round trip on psycopg (a pipeline), where they were two, each costing psycopg's wait and
+    PostgreSQL's reading of a message of its own. (The transaction's BEGIN, which psycopg sends
+    before the first statement on an idle connection, keeps its own: psycopg syncs after it even in
+    a pipeline.) Elsewhere, one after the other."""
     if not _pipelines(connection):
         driver_statement(connection, sql)
         return driver_rows(connection, statement, parameters)
     compiled = _compiled(statement, connection.dialect, None)
     values = compiled.parameters(parameters)
-    with _driver_pipeline(connection, compiled.sql) as dbapi_connection:
-        first, second = dbapi_connection.cursor(), dbapi_connection.cursor()
-        first.execute(sql)
-        second.execute(compiled.sql, values)
-    try:  # the results arrived with the pipeline's end
-        return compiled.rows(second, connection.dialect)
+    dbapi_connection = connection.connection.dbapi_connection
+    assert dbapi_connection is not None
+    first, second = dbapi_connection.cursor(), dbapi_connection.cursor()
+    try:
+        with _driver_pipeline(connection, compiled.sql):
+            first.execute(sql)
+            second.execute(compiled.sql, values)
+        return compiled.rows(second, connection.dialect)  # the results arrived with the pipeline's end
     finally:
         _close_cursor(connection, first)
         _close_cursor(connection, second)
