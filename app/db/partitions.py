@@ -19,6 +19,8 @@ from __future__ import annotations
 import logging
 import re
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, date, datetime, timedelta
 from weakref import WeakKeyDictionary
 
@@ -87,6 +89,19 @@ def ensure_days(engine: Engine, days: set[date] | list[date]) -> None:
                 known.add((table, day))
 
 
+@contextmanager
+def _lock_wait_bounded(connection: Connection) -> Iterator[None]:
+    """The DDL's lock waits bounded (5 s), and only the DDL's: the setting is the session's, and
+    the connection goes back to the engine's pool afterwards, where an ingest transaction would
+    inherit it. It did (issue 11's soak): every batch on that connection gave up on a row lock
+    after 5 s (a first-seen badge another transaction was inserting) and went one by one."""
+    connection.execute(text("SET lock_timeout = '5s'"))
+    try:
+        yield
+    finally:
+        connection.execute(text("RESET lock_timeout"))
+
+
 def _create(connection: Connection, table: str, day: date) -> None:
     low, high = _bounds_sql(table, day)
     ddl = (f'CREATE TABLE IF NOT EXISTS "{partition_name(table, day)}" PARTITION OF "{table}" '
@@ -94,8 +109,8 @@ def _create(connection: Connection, table: str, day: date) -> None:
     for attempt in range(3):
         try:
             # Do not queue behind a long reader for ever while blocking everybody queued behind us.
-            connection.execute(text("SET lock_timeout = '5s'"))
-            connection.execute(text(ddl))
+            with _lock_wait_bounded(connection):
+                connection.execute(text(ddl))
             log.info("partition created", extra={"table": table, "day": day.isoformat()})
             return
         except DBAPIError as error:
@@ -125,8 +140,8 @@ def drop_partitions_before(engine: Engine, cutoff: date) -> list[str]:
     if engine.dialect.name != "postgresql":
         return []
     dropped: list[str] = []
-    with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as connection:
-        connection.execute(text("SET lock_timeout = '5s'"))
+    with engine.connect().execution_options(isolation_level="AUTOCOMMIT") as connection, \
+            _lock_wait_bounded(connection):
         for table in PARTITIONED_TABLES:
             for day, name in sorted(existing_partitions(connection, table).items()):
                 if day < cutoff:
