@@ -10,10 +10,21 @@ A stalled database (SIGSTOP, a partition, a full disk) does not refuse connectio
 answering: the request's thread waits inside the driver, and a network server would wait into its
 own timeout and count the webhook as failed without knowing whether we took it. A request still
 running after ``deadline_s`` makes this middleware ask the database (the readiness check,
-``app.api.readiness``, bounded by ``probe_s``): if it answers, the request is merely slow (a
+``Readiness.database_stalled``, over ``probe_s``): if it answers, the request is merely slow (a
 first filter step compiling its kernels, a busy machine) and is left to finish; if not, the
 middleware answers 503 itself while the request goes on in the background. Should it commit after
 all, the network server's retry is recognised as a duplicate, so "2xx means stored" still holds.
+
+"Does not answer" means the database's silence, not our slowness: a server whose CPU is saturated
+runs the check late and reads its answer late, and answered 503 "database not answering" while it
+was storing uplinks (issue 11's soak), which a network server takes as a failed delivery. The
+Things Stack counts a 503 exactly as it counts its own timeout (5 s by default; any answer outside
+200-299 is a failure, retried only by The Things Stack Cloud's optional retry queue, minutes
+later, and counted toward disabling the webhook where health checks are configured); ChirpStack's
+HTTP integration has a 5-s timeout and never retries. A late 2xx within that timeout is a
+delivered uplink, a 503 a lost one. So the check waits for the database itself: it is stalled only
+when its query has waited ``probe_s`` *and* nothing else of this process got an answer from the
+database meanwhile (a busy server's batches keep committing).
 (A thread blocked in the driver cannot be cancelled; the request is left to finish in its task and
 its response dropped.) The request runs in the middleware's own task and a timer starts that check
 only at the deadline, so a request that finishes in time pays one timer.
@@ -73,7 +84,7 @@ class DeadlineMiddleware:
         async def past_deadline() -> None:
             """The request is still running at its deadline: 503 unless the database answers."""
             nonlocal late
-            problem = await scope["app"].state.readiness.database_problem(self.probe_s)
+            problem = await scope["app"].state.readiness.database_stalled(self.probe_s)
             if problem is None or finished or started:
                 return
             late = True
@@ -85,11 +96,14 @@ class DeadlineMiddleware:
             ]})
             await send({"type": "http.response.body", "body": _BODY})
 
+        checks: list[asyncio.Future[None]] = []
+
         def at_deadline() -> None:
             if not (finished or started):
                 check = asyncio.ensure_future(past_deadline())
                 self._checks.add(check)  # referenced until it finishes
                 check.add_done_callback(self._checks.discard)
+                checks.append(check)
 
         # The request runs in this task; a timer starts the check only if it is still running at
         # its deadline (a task and an asyncio.wait per request cost ~35 us, 4 % of a webhook).
@@ -103,6 +117,9 @@ class DeadlineMiddleware:
         finally:
             finished = True
             deadline.cancel()
+            if not late:  # answered meanwhile: its check need not wait on (the database's own check goes on)
+                for check in checks:
+                    check.cancel()
 
     async def _outage_as_503(self, scope: Scope, receive: Receive, send: Send) -> None:
         """A database error raised by a middleware (outside the exception handlers) before the

@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 
 
 class TcpProxy:
     """Forwards 127.0.0.1:<port> to ``target``; ``start()``/``cut()`` open and sever the link,
     ``stall()``/``resume()`` stop and restart the flow of bytes on every connection, new ones
-    included (as a server stopped by SIGSTOP: connections are accepted, nothing is answered).
+    included (as a server stopped by SIGSTOP: connections are accepted, nothing is answered);
+    ``slow(delay_s)`` delays every answer of the server by that much (a database that answers
+    slowly, but answers).
 
     The port is reserved up front so that a client can be pointed at it before it listens.
     """
@@ -26,6 +29,7 @@ class TcpProxy:
         self._lock = threading.Lock()
         self._flowing = threading.Event()
         self._flowing.set()
+        self._answer_delay_s = 0.0
         self.connections = 0
 
     def start(self) -> None:
@@ -46,8 +50,8 @@ class TcpProxy:
             with self._lock:
                 self._sockets += [client, upstream]
                 self.connections += 1
-            for source, sink in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pump, args=(source, sink), daemon=True).start()
+            for source, sink, answers in ((client, upstream, False), (upstream, client, True)):
+                threading.Thread(target=self._pump, args=(source, sink, answers), daemon=True).start()
 
     def stall(self) -> None:
         self._flowing.clear()
@@ -55,10 +59,16 @@ class TcpProxy:
     def resume(self) -> None:
         self._flowing.set()
 
-    def _pump(self, source: socket.socket, sink: socket.socket) -> None:
+    def slow(self, answer_delay_s: float) -> None:
+        self._answer_delay_s = answer_delay_s
+
+    def _pump(self, source: socket.socket, sink: socket.socket, answers: bool) -> None:
         try:
             while data := source.recv(65536):
+                arrived_s = time.monotonic()
                 self._flowing.wait()
+                if answers and self._answer_delay_s > 0:  # a latency: the pieces of one answer arrive together
+                    time.sleep(max(0.0, arrived_s + self._answer_delay_s - time.monotonic()))
                 sink.sendall(data)
         except OSError:
             pass
