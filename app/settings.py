@@ -132,8 +132,9 @@ class Settings(BaseSettings):
 
     # Operations (docs/operations.md): GET /metrics needs this bearer token when set (open
     # otherwise); an ingest webhook still running after the deadline makes the server check the
-    # database (for at most the probe time) and answer 503 with Retry-After if it does not answer,
-    # so that no network server waits into its own timeout (app/api/deadline.py).
+    # database and answer 503 with Retry-After if the check has waited the probe time for it and
+    # nothing else of the process got an answer meanwhile (a stalled database, not a busy server),
+    # so that no network server waits into its own timeout (app/api/outage.py).
     metrics_token: str | None = Field(default=None, alias="BADGETRACK_METRICS_TOKEN")
     ingest_deadline_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_DEADLINE_S")
     ingest_probe_s: float = Field(default=0.4, gt=0.0, le=60.0, alias="BADGETRACK_INGEST_PROBE_S")
