@@ -507,6 +507,13 @@ def _restore_copy(lists: _Lists, block: bytes, layout: _Layout) -> None:
 # Shared by every filter built without a config (frozen, so sharing is safe): building one
 # validates every field, a measurable share of an uplink's ingest when done per checkpoint.
 _DEFAULT_CONFIG = FilterConfig()
+# Its kernel parameters, looked up once: ``kernel_parameters`` is cached by the config's hash,
+# and hashing every field of a FilterConfig took most of a new filter's 3 us (once per uplink,
+# in ``from_bytes``). The same shared array as that cache returns.
+_DEFAULT_PARAMS = _DEFAULT_CONFIG.kernel_parameters()
+# P's 25 entries (row-major) as indexes into its stored upper triangle: ``from_bytes`` builds P
+# in one list (was an array and two fancy-index assignments).
+_FULL_FROM_UPPER = [_UPPER_PAIRS.index((min(i, j), max(i, j))) for i in range(5) for j in range(5)]
 
 
 class BadgeFilter:
@@ -514,7 +521,7 @@ class BadgeFilter:
 
     def __init__(self, config: FilterConfig | None = None) -> None:
         self.config = config if config is not None else _DEFAULT_CONFIG
-        self._params = self.config.kernel_parameters()
+        self._params = _DEFAULT_PARAMS if config is None else config.kernel_parameters()
         self._x = np.zeros((1, 5))
         self._p = np.zeros((1, 5, 5))
         self._fs = np.zeros((1, K.N_FS))
@@ -642,16 +649,17 @@ class BadgeFilter:
                              f"got {len(data)}")
         if copy_block:
             _restore_copy(lists, copy_block, layout)
-        self = cls(config)
+        self = cls.__new__(cls)
+        self.config = config if config is not None else _DEFAULT_CONFIG
+        self._params = _DEFAULT_PARAMS if config is None else config.kernel_parameters()
         if layout.convert is not None:
             layout.convert(lists, self.config)
-        self._x[0] = lists[0]
-        upper = np.array(lists[1])
-        p = self._p[0]
-        p[_UPPER] = upper
-        p.T[_UPPER] = upper
-        self._fs[0] = lists[2]
-        self._is[0] = lists[3]
+        # The arrays a new filter has (C order, float64 and int64), built from the lists at once.
+        upper = lists[1]
+        self._x = np.array(lists[0], dtype=np.float64).reshape(1, 5)
+        self._p = np.array([upper[k] for k in _FULL_FROM_UPPER], dtype=np.float64).reshape(1, 5, 5)
+        self._fs = np.array(lists[2], dtype=np.float64).reshape(1, K.N_FS)
+        self._is = np.array(lists[3], dtype=np.int64).reshape(1, K.N_IS)
         return self
 
     def copy(self) -> BadgeFilter:
@@ -659,28 +667,30 @@ class BadgeFilter:
 
     def summary(self) -> dict[str, float | int | bool | None]:
         """JSON-safe snapshot for the API (no NaN: unknown values are None)."""
-        state = self._is[0]
-        x = self._x[0]
-        p = self._p[0]
+        # Python lists: indexing a numpy array per entry (25 of them) cost more than the rest.
+        state = self._is[0].tolist()
+        x = self._x[0].tolist()
+        p = self._p[0].tolist()
+        fs = self._fs[0]
         ready = bool(state[K.IS_INITIALISED])
         return {
             "initialised": ready,
             "heading_known": bool(state[K.IS_HEADING_KNOWN]),
-            "time_s": self.time_s,
-            "heading_deg": math.degrees(float(x[2])) if ready else None,
-            "heading_sigma_deg": math.degrees(math.sqrt(p[2, 2])) if ready else None,
+            "time_s": float(fs[K.FS_TIME]) if state[K.IS_HAS_TIME] else None,
+            "heading_deg": math.degrees(x[2]) if ready else None,
+            "heading_sigma_deg": math.degrees(math.sqrt(p[2][2])) if ready else None,
             "gyro_bias_deg_s": math.degrees(x[3]) if ready else None,
-            "gyro_bias_sigma_deg_s": math.degrees(math.sqrt(p[3, 3])) if ready else None,
+            "gyro_bias_sigma_deg_s": math.degrees(math.sqrt(p[3][3])) if ready else None,
             "step_constant_k": float(self.config.k_nominal - x[4]) if ready else None,
-            "step_constant_sigma": math.sqrt(p[4, 4]) if ready else None,
+            "step_constant_sigma": math.sqrt(p[4][4]) if ready else None,
             # RMS of the per-axis sigmas, and the 95 % circle the track reports.
-            "sigma_position_m": math.sqrt(0.5 * (p[0, 0] + p[1, 1])) if ready else None,
-            "accuracy_m": K.radius95(p[0, 0], p[0, 1], p[1, 1]) if ready else None,
+            "sigma_position_m": math.sqrt(0.5 * (p[0][0] + p[1][1])) if ready else None,
+            "accuracy_m": K.radius95(p[0][0], p[0][1], p[1][1]) if ready else None,
             "outliers_rejected": int(state[K.IS_OUTLIERS]),  # by the gate, on arrival
             "fixes_withdrawn": int(state[K.IS_WITHDRAWN]),  # accepted, withdrawn later: not in the above
             "reinitialisations": int(state[K.IS_REINITS]),
             "gaps": int(state[K.IS_GAPS]),
-            "gap_seconds": float(self._fs[0, K.FS_GAP_SECONDS]),
+            "gap_seconds": float(fs[K.FS_GAP_SECONDS]),
             "overlaps": int(state[K.IS_OVERLAPS]),
             "steps": int(state[K.IS_STEPS]),
             "fixes_used": int(state[K.IS_FIXES_USED]),
@@ -690,9 +700,9 @@ class BadgeFilter:
             "step_style_changes": int(state[K.IS_STYLE_CHANGES]),
             "courses_rejected": int(state[K.IS_COURSES_REJECTED]),
             # Noise learnt for this badge: a fix's true error / its reported hacc.
-            "hacc_scale": math.sqrt(K.r_scale_of(self._fs[0], self._params)),
-            "hacc_scale_evidence": K.r_scale_probability(self._fs[0], self._params),
-            "hacc_scale_learnt": math.sqrt(K.r_scale_learnt(self._fs[0], self._params)),
+            "hacc_scale": math.sqrt(K.r_scale_of(fs, self._params)),
+            "hacc_scale_evidence": K.r_scale_probability(fs, self._params),
+            "hacc_scale_learnt": math.sqrt(K.r_scale_learnt(fs, self._params)),
         }
 
 

@@ -107,11 +107,14 @@ def chunk_rows(
     last_time_s = float(arrays.time_s[-1]) if len(arrays) else end_s
     final_end_s = max(end_s, last_time_s, t0_s)
     n_rows = max(1, math.ceil((final_end_s - t0_s) / MAX_CHUNK_SPAN_S))
-    if len(arrays):
-        index = np.clip(((arrays.time_s - t0_s) // MAX_CHUNK_SPAN_S).astype(np.int64), 0, n_rows - 1)
+    # Which row each point goes to, only when there are several rows: an uplink of under an
+    # hour (nearly every one) is one row of all its points, and np.clip and the floor division
+    # on a handful of points were a tenth of the filter step's CPU.
+    index = (np.clip(((arrays.time_s - t0_s) // MAX_CHUNK_SPAN_S).astype(np.int64), 0, n_rows - 1)
+             if len(arrays) and n_rows > 1 else None)
     rows: list[dict[str, Any]] = []
     for k in range(n_rows):
-        part = arrays.take(index == k) if len(arrays) and n_rows > 1 else arrays
+        part = arrays.take(index == k) if index is not None else arrays
         final = k == n_rows - 1
         start_s = t0_s + k * MAX_CHUNK_SPAN_S
         row_end_s = final_end_s if final else start_s + MAX_CHUNK_SPAN_S
