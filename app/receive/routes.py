@@ -31,13 +31,16 @@ from app.common.strict_json import JsonRefused, loads_strict
 from app.notify.push_policy import PushPolicy, RefusedPushUrl
 from app.pipeline.group_commit import GroupCommit
 from app.pipeline.ingest import ForeignDeviceError
+from app.receive.fast_route import IngestRoute
 from ingest.chirpstack import parse_chirpstack
 from ingest.messages import MessageError, NetworkEvent, NetworkUplink
 from ingest.ttn import parse_ttn
 
 log = logging.getLogger(__name__)
 
-router = APIRouter(tags=["ingest"])
+# IngestRoute: the declared signature, without FastAPI's per-request dependency solver (every
+# uplink is a request here; app/receive/fast_route.py).
+router = APIRouter(tags=["ingest"], route_class=IngestRoute)
 
 # ChirpStack's event names are short lower-case words (up, join, status, ack, txack, log,
 # location, integration); the stored event column is 32 characters.
