@@ -2,8 +2,10 @@
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    # numba caches compiled kernels here (the image's filesystem is read-only for the app user)
-    NUMBA_CACHE_DIR=/tmp/numba-cache
+    # numba's cache of the compiled filter kernels: filled when the image is built (below), so a
+    # new container loads them in about 0.5 s instead of compiling them for 20-40 s at start-up
+    # (fusion/warmup.py); owned by the app user, so a host CPU unlike the build's can add its own.
+    NUMBA_CACHE_DIR=/srv/badgetrack/numba-cache
 
 WORKDIR /srv/badgetrack
 COPY pyproject.toml README.md alembic.ini ./
@@ -12,7 +14,9 @@ COPY fusion ./fusion
 COPY ingest ./ingest
 COPY migrations ./migrations
 # Editable install: migrations/ is found next to the app package, as in a checkout.
-RUN pip install --no-cache-dir -e . && useradd --system badgetrack
+RUN pip install --no-cache-dir -e . && useradd --system badgetrack \
+    && python -c "from fusion.warmup import warm_up; warm_up()" \
+    && chown -R badgetrack "$NUMBA_CACHE_DIR"
 USER badgetrack
 
 EXPOSE 8000

@@ -19,6 +19,15 @@ from tests.databases import fresh_postgres_database
 BACKENDS = ["sqlite", "postgresql"]
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile (or load) the filter's kernels once, before any test. Every server a test starts
+    loads them at start-up (``Pipeline.warm_up``) within that test's start-up timeout, from the
+    numba cache this fills: on a fresh checkout compiling them takes 20-40 s."""
+    from fusion.warmup import warm_up
+
+    warm_up()
+
+
 def _postgres_admin_url() -> str | None:
     url = os.environ.get("TEST_DATABASE_URL")
     if not url and os.environ.get("CI"):

@@ -111,6 +111,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     (the alert dispatcher before the downlink sender it sends through)."""
     state = app.state
     bootstrap(app)
+    # Before the first request: uvicorn serves only once the lifespan has started.
+    state.pipeline.warm_up()
     state.retention_job.start()
     state.webhook_worker.start()
     state.live.start(asyncio.get_running_loop())

@@ -33,6 +33,7 @@ def run_mqtt_service(settings: Settings, options: MqttOptions, topics: Iterable[
     ``metrics_address``: where to serve ``GET /metrics`` (None: not served)."""
     engine = make_engine(settings.database_url)
     pipeline = Pipeline(make_session_factory(engine), settings)
+    pipeline.warm_up()
     # Positions reach `badgetrack serve`'s /api/v1/live only through Redis (another process).
     live = LiveHub.from_settings(settings)
     if live.redis_url is None:

@@ -98,6 +98,7 @@ from app.tracks.chunks import TrackArrays
 from fusion.config import FilterConfig
 from fusion.geodesy import LocalFrame
 from fusion.uplink import Uplink
+from fusion.warmup import COLD_KERNELS_S, warm_up
 from ingest.codec import UPLINK_F_PORT, DecodeError, decode_uplink
 from ingest.messages import NetworkEvent, NetworkUplink
 
@@ -436,6 +437,17 @@ class Pipeline:
     @property
     def settings(self) -> Settings:
         return self._settings
+
+    def warm_up(self) -> None:
+        """Load the filter's compiled kernels now (``fusion.warmup``): at start-up, before the
+        first uplink would load them inside its transaction, holding its badges' row locks (with
+        numba's cache cold, for tens of seconds)."""
+        seconds = warm_up(self._config)
+        if seconds > COLD_KERNELS_S:
+            log.warning("filter kernels compiled at start-up: numba's cache was cold or unwritable"
+                        " (NUMBA_CACHE_DIR, docs/operations.md)", extra={"seconds": round(seconds, 1)})
+        else:
+            log.info("filter kernels loaded", extra={"seconds": round(seconds, 2)})
 
     @property
     def dialect_name(self) -> str:
