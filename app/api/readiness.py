@@ -52,7 +52,6 @@ class Readiness:
         self._head = head_revision()
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="readiness")
         self._running: Future[str | None] | None = None
-        self._sent_s: float | None = None  # when the running check began to wait for the database
         self.answered_s = time.monotonic()  # when the database last answered this process (monotonic)
         event.listen(engine, "checkin", self._checked_in)
         self.draining = False  # SIGTERM received: out of the load balancer before the listener closes
@@ -69,7 +68,6 @@ class Readiness:
 
     def _database_problem(self) -> str | None:
         """None when the database answers with the head revision, else why not."""
-        self._sent_s = time.monotonic()
         try:
             try:
                 revision = self._query()
@@ -87,7 +85,6 @@ class Readiness:
     def _check(self) -> Future[str | None]:
         """The running check, or a new one."""
         if self._running is None or self._running.done():
-            self._sent_s = None
             self._running = self._executor.submit(self._database_problem)
         return self._running
 
@@ -105,22 +102,21 @@ class Readiness:
         telling a stalled database from a busy server. Event-loop thread only.
 
         The check's answer, if it comes, decides (None, or the problem it found). Without one,
-        the database counts as stalled only once the check has waited ``window_s`` for the
-        database itself (not for this thread to be scheduled, which a saturated CPU delays) and
+        the database counts as stalled once ``window_s`` has passed since this was asked *and*
         the database has answered nothing else of this process for ``window_s`` either. A busy
         server keeps getting answers (its batches commit, its pool gets its connections back)
         and is left to finish however slow the check is; a stalled one answers nothing, and is
-        found so ``window_s`` after the check began to wait for it."""
+        found so ``window_s`` after its request's deadline. (Counting the window from when the
+        check's thread began to wait, rather than from the request's deadline, added the
+        thread's scheduling delay, 0.27 s under CI's load, to every stalled verdict; the pool's
+        answers are what tells a busy server apart.)"""
         answer = asyncio.wrap_future(self._check())
+        asked_s = time.monotonic()
         while True:
             now_s = time.monotonic()
-            sent_s = self._sent_s
-            if sent_s is None:  # the check thread has not begun yet: our own queueing
-                wake_s = now_s + window_s / 8
-            else:
-                wake_s = max(sent_s, self.answered_s) + window_s
-                if wake_s <= now_s:
-                    return f"database not answering within {window_s:g} s"
+            wake_s = max(asked_s, self.answered_s) + window_s
+            if wake_s <= now_s:
+                return f"database not answering within {window_s:g} s"
             try:
                 return await asyncio.wait_for(asyncio.shield(answer), wake_s - now_s)
             except TimeoutError:
