@@ -259,12 +259,7 @@ class DriverWrites:
         cursor = self._dbapi.cursor()
         self._cursors.append((index, cursor))
         try:
-            compiled = _compiled(statement, self._connection.dialect, tuple(rows[0]))
-            values = [compiled.parameters(row) for row in rows]
-            if len(values) == 1:
-                cursor.execute(compiled.sql, values[0])
-            else:
-                cursor.executemany(compiled.sql, values)
+            _send_rows(cursor, *_rows_parameters(self._connection.dialect, statement, rows))
         except self._connection.dialect.loaded_dbapi.Error as error:
             _raise_driver_error(self._connection, "-- batched writes", error, cursor)
         return index
@@ -305,17 +300,30 @@ def driver_executemany(connection: Connection, statement: ClauseElement, rows: S
     on the driver's cursor, compiled once per dialect and key set; returns the rows affected."""
     if not rows:
         return 0
-    compiled = _compiled(statement, connection.dialect, tuple(rows[0]))
-    values = [compiled.parameters(row) for row in rows]
+    sql, values = _rows_parameters(connection.dialect, statement, rows)
 
     def run(cursor: Any) -> int:
-        if len(values) == 1:
-            cursor.execute(compiled.sql, values[0])
-        else:
-            cursor.executemany(compiled.sql, values)
+        _send_rows(cursor, sql, values)
         return int(cursor.rowcount)
 
-    return cast(int, _on_driver(connection, compiled.sql, run))
+    return cast(int, _on_driver(connection, sql, run))
+
+
+def _rows_parameters(
+    dialect: Dialect, statement: ClauseElement, rows: Sequence[Mapping[str, Any]]
+) -> tuple[str, list[Any]]:
+    """``statement`` compiled for ``rows``' keys (once per dialect and key set) and each row's
+    driver parameters."""
+    compiled = _compiled(statement, dialect, tuple(rows[0]))
+    return compiled.sql, [compiled.parameters(row) for row in rows]
+
+
+def _send_rows(cursor: Any, sql: str, values: list[Any]) -> None:
+    """One row as a plain execute, several as one executemany (psycopg pipelines them)."""
+    if len(values) == 1:
+        cursor.execute(sql, values[0])
+    else:
+        cursor.executemany(sql, values)
 
 
 def driver_statement(connection: Connection, sql: str) -> None:
