@@ -520,12 +520,16 @@ class BadgeFilter:
     """One badge's EKF. Not thread-safe; one instance per badge, uplinks in badge-time order."""
 
     def __init__(self, config: FilterConfig | None = None) -> None:
-        self.config = config if config is not None else _DEFAULT_CONFIG
-        self._params = _DEFAULT_PARAMS if config is None else config.kernel_parameters()
+        self._set_config(config)
         self._x = np.zeros((1, 5))
         self._p = np.zeros((1, 5, 5))
         self._fs = np.zeros((1, K.N_FS))
         self._is = np.zeros((1, K.N_IS), dtype=np.int64)
+
+    def _set_config(self, config: FilterConfig | None) -> None:
+        """The config (None: the shared default) and its kernel parameters."""
+        self.config = config if config is not None else _DEFAULT_CONFIG
+        self._params = _DEFAULT_PARAMS if config is None else config.kernel_parameters()
 
     # --- state -----------------------------------------------------------------------------
     @property
@@ -650,8 +654,7 @@ class BadgeFilter:
         if copy_block:
             _restore_copy(lists, copy_block, layout)
         self = cls.__new__(cls)
-        self.config = config if config is not None else _DEFAULT_CONFIG
-        self._params = _DEFAULT_PARAMS if config is None else config.kernel_parameters()
+        self._set_config(config)
         if layout.convert is not None:
             layout.convert(lists, self.config)
         # The arrays a new filter has (C order, float64 and int64), built from the lists at once.
@@ -676,7 +679,7 @@ class BadgeFilter:
         return {
             "initialised": ready,
             "heading_known": bool(state[K.IS_HEADING_KNOWN]),
-            "time_s": float(fs[K.FS_TIME]) if state[K.IS_HAS_TIME] else None,
+            "time_s": self.time_s,
             "heading_deg": math.degrees(x[2]) if ready else None,
             "heading_sigma_deg": math.degrees(math.sqrt(p[2][2])) if ready else None,
             "gyro_bias_deg_s": math.degrees(x[3]) if ready else None,
